@@ -1,0 +1,3 @@
+from guide_bench.cli import main
+
+raise SystemExit(main())

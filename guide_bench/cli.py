@@ -1,0 +1,60 @@
+"""The ``guide-bench`` command line: one subcommand per module in guide_bench/commands/.
+
+Each command module defines ``HELP`` (one line), ``DESCRIPTION``, ``add_arguments(parser)``
+and ``run(args) -> int``. This is the only place that wires the stages together; library
+code logs, the commands print.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from guide_bench import __version__
+
+# command name -> module under guide_bench.commands
+COMMANDS: dict[str, str] = {}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="guide-bench",
+        description="Build instance occupancy GT, score predictions (mAP_occ, mIoU, "
+        "nuScenes detection and tracking), and report them in the GUIDE paper's layout.",
+    )
+    parser.add_argument("--version", action="version", version=f"guide-bench {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(f"guide_bench.commands.{module_name}")
+        p = sub.add_parser(
+            name,
+            help=module.HELP,
+            description=getattr(module, "DESCRIPTION", module.HELP),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        # User errors (bad files, bad arguments) end with one clear line, not a traceback.
+        if args.verbose:
+            raise
+        print(f"guide-bench {args.command}: error: {e}", file=sys.stderr)
+        return 1

@@ -1,0 +1,239 @@
+"""The evaluation protocol: one frozen, versioned config (PROTOCOL.md), loaded from JSON.
+
+Every constant of the protocol (grid, class lists, thresholds, crowding bins, splat rules)
+lives in ``guide_bench/protocols/<name>.json`` and is read through :func:`load_protocol`.
+Code never hard-codes them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from pathlib import Path
+
+DEFAULT_PROTOCOL = "guide-occ-v1"
+
+
+@dataclass(frozen=True)
+class Grid:
+    range_min: tuple[float, float, float]
+    range_max: tuple[float, float, float]
+    voxel_size: float
+    shape: tuple[int, int, int]
+
+    @property
+    def n_voxels(self) -> int:
+        return self.shape[0] * self.shape[1] * self.shape[2]
+
+    def scaled(self, voxel_size: float) -> Grid:
+        """The same range at another voxel size (0.2 m, 0.1 m grids for splatting)."""
+        shape = tuple(
+            int(round((hi - lo) / voxel_size)) for lo, hi in zip(self.range_min, self.range_max)
+        )
+        return Grid(self.range_min, self.range_max, voxel_size, shape)
+
+
+@dataclass(frozen=True)
+class BuildGT:
+    general_categories: tuple[str, ...]
+    general_code_base: int
+    general_occ3d_class: int
+    candidate_semantics_below: int
+    free_semantics_from: int
+    pass2_enlarge_m: float
+    pass2_rule: str
+    centres_dtype: str
+    sparseocc_pass2_enlarge_m: float
+    eval_min_lidar_pts: int
+
+
+@dataclass(frozen=True)
+class OccupancyMAP:
+    iou_thresholds: tuple[float, ...]
+    tp_iou_strictly_greater: bool
+    mask_predictions_with_camera: bool
+    tie_order: str
+    ap_recall_points: int
+    ap_min_recall: float
+    ap_min_precision: float
+    class_sets: dict[str, tuple[str, ...]]
+    no_gt_class: str
+
+
+@dataclass(frozen=True)
+class MIoU:
+    classes: tuple[str, ...]
+    general_classes: tuple[str, ...]
+    pixel_owner: str
+
+
+@dataclass(frozen=True)
+class Crowding:
+    low_max: int
+    high_min: int
+    iou_threshold: float
+    class_set: str
+
+    def level(self, n_instances: int) -> str:
+        """Crowding level of a sample with ``n_instances`` evaluation GT instances."""
+        if n_instances <= self.low_max:
+            return "low"
+        if n_instances >= self.high_min:
+            return "high"
+        return "medium"
+
+
+@dataclass(frozen=True)
+class Splat:
+    default_threshold: float
+    guide_cuda_support_voxel: float
+    guide_cuda_class_thresholds: dict[str, float]
+    guide_cuda_fill_classes: tuple[str, ...]
+    guide_cuda_fill_scale: float
+    exact_tolerance: float
+
+
+@dataclass(frozen=True)
+class Detection:
+    eval_config: str
+    tracking_config: str
+    tracking_min_score: float
+    tracking_classes: tuple[str, ...]
+    max_boxes_per_sample: int
+    default_attributes: dict[str, str]
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    version: int
+    grid: Grid
+    occ3d_classes: tuple[str, ...]
+    detection_classes: tuple[str, ...]
+    category_to_detection: dict[str, str]
+    build_gt: BuildGT
+    occupancy_map: OccupancyMAP
+    miou: MIoU
+    crowding: Crowding
+    splat: Splat
+    detection: Detection
+
+    def __post_init__(self):
+        _check_protocol(self)
+
+    def occ3d_index(self, name: str) -> int:
+        """Occ3D semantic index of a class name (section 1)."""
+        return self.occ3d_classes.index(name)
+
+    def class_set(self, key: str) -> tuple[str, ...]:
+        if key not in self.occupancy_map.class_sets:
+            raise ValueError(
+                f"unknown class set {key!r}; protocol {self.name} has "
+                f"{sorted(self.occupancy_map.class_sets)}"
+            )
+        return self.occupancy_map.class_sets[key]
+
+    def to_dict(self) -> dict:
+        """The config as plain JSON data (what summaries embed)."""
+        return _plain(self)
+
+
+def _plain(obj):
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (dict, types.MappingProxyType)):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, tuple):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def _check_protocol(p: Protocol) -> None:
+    known = set(p.detection_classes)
+    if not known <= set(p.occ3d_classes):
+        raise ValueError(f"protocol {p.name}: detection classes must be Occ3D class names")
+    for where, names in [
+        ("category_to_detection", p.category_to_detection.values()),
+        ("miou.classes", p.miou.classes),
+        ("detection.tracking_classes", p.detection.tracking_classes),
+        ("splat.guide_cuda_class_thresholds", p.splat.guide_cuda_class_thresholds),
+        *[(f"occupancy_map.class_sets[{k}]", v) for k, v in p.occupancy_map.class_sets.items()],
+    ]:
+        bad = sorted(set(names) - known)
+        if bad:
+            raise ValueError(f"protocol {p.name}: {where} names unknown classes {bad}")
+    if p.crowding.class_set not in p.occupancy_map.class_sets:
+        raise ValueError(f"protocol {p.name}: crowding.class_set {p.crowding.class_set!r} unknown")
+    if p.build_gt.pass2_rule not in ("last", "nearest"):
+        raise ValueError(f"protocol {p.name}: build_gt.pass2_rule must be 'last' or 'nearest'")
+    if p.occupancy_map.tie_order not in ("later_first", "earlier_first"):
+        raise ValueError(f"protocol {p.name}: occupancy_map.tie_order invalid")
+
+
+def _build(cls, value, where: str):
+    """Turn parsed JSON into the typed, frozen dataclass ``cls``; reject unknown keys."""
+    if dataclasses.is_dataclass(cls):
+        if not isinstance(value, dict):
+            raise TypeError(f"{where}: expected an object, got {type(value).__name__}")
+        hints = typing.get_type_hints(cls)
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(value) - set(names))
+        missing = sorted(set(names) - set(value))
+        if unknown:
+            raise ValueError(f"{where}: unknown keys {unknown}")
+        if missing:
+            raise ValueError(f"{where}: missing keys {missing}")
+        return cls(**{n: _build(hints[n], value[n], f"{where}.{n}") for n in names})
+    origin = typing.get_origin(cls)
+    args = typing.get_args(cls)
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise TypeError(f"{where}: expected a list, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_build(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ValueError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_build(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise TypeError(f"{where}: expected an object, got {type(value).__name__}")
+        built = {str(k): _build(args[1], v, f"{where}[{k}]") for k, v in value.items()}
+        return types.MappingProxyType(built)  # read-only: the config is shared and frozen
+    if cls is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if not isinstance(value, cls) or (cls is int and isinstance(value, bool)):
+        raise TypeError(f"{where}: expected {cls.__name__}, got {value!r}")
+    return value
+
+
+def protocol_from_dict(data: dict, where: str = "protocol") -> Protocol:
+    return _build(Protocol, data, where)
+
+
+@cache
+def load_protocol(name_or_path: str = DEFAULT_PROTOCOL) -> Protocol:
+    """Load a protocol by name (a JSON shipped in the package) or from a JSON file path."""
+    path = Path(name_or_path)
+    if path.suffix == ".json" and path.exists():
+        text, where = path.read_text(), str(path)
+    else:
+        res = resources.files("guide_bench.protocols") / f"{name_or_path}.json"
+        if not res.is_file():
+            shipped = sorted(
+                p.name[:-5] for p in resources.files("guide_bench.protocols").iterdir()
+                if p.name.endswith(".json")
+            )
+            raise ValueError(f"unknown protocol {name_or_path!r}; shipped: {shipped}")
+        text, where = res.read_text(), f"protocol {name_or_path}"
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where}: not valid JSON ({e})") from None
+    return protocol_from_dict(data, where)

@@ -1,0 +1,83 @@
+import numpy as np
+import pytest
+
+from guide_bench.gt_store import GTStore, read_gt_store, write_gt_store
+
+
+def tiny_store(**override) -> GTStore:
+    """Two samples; sample 0 has two GT instances (one hidden), sample 1 none."""
+    V = 200 * 200 * 16
+    cam = np.zeros((2, V), bool)
+    cam[0, :100] = True
+    fields = dict(
+        meta={"grid_shape": [200, 200, 16], "protocol": "guide-occ-v1", "split": "val"},
+        sample_token=np.array(["s0", "s1"]),
+        scene_name=np.array(["scene-0001", "scene-0001"]),
+        scene_token=np.array(["sc", "sc"]),
+        lidar_token=np.array(["l0", "l1"]),
+        timestamp=np.array([1_000_000, 1_500_000], np.int64),
+        ego2global_translation=np.zeros((2, 3)),
+        ego2global_rotation=np.tile([1.0, 0, 0, 0], (2, 1)),
+        inst_offsets=np.array([0, 2, 2], np.int64),
+        inst_label=np.array([0, 8], np.int64),
+        inst_id=np.array([5, 7], np.int64),
+        inst_ann_token=np.array(["a", "b"]),
+        inst_box=np.zeros((2, 7)),
+        inst_num_lidar_pts=np.array([3, 1], np.int64),
+        vox_offsets=np.array([0, 3, 3], np.int64),
+        vox_index=np.array([1, 2, 3], np.int64),
+        camera_bits=np.packbits(cam, axis=1),
+        fg_offsets=np.array([0, 3, 3], np.int64),
+        fg_index=np.array([1, 2, 3], np.int64),
+        fg_class=np.array([4, 4, 4], np.uint8),
+    )
+    fields.update(override)
+    return GTStore(**fields)
+
+
+def test_round_trip_and_same_bytes(tmp_path):
+    st = tiny_store()
+    write_gt_store(tmp_path / "a" / "gt_store_val.npz", st)
+    write_gt_store(tmp_path / "b" / "gt_store_val.npz", st)
+    a = (tmp_path / "a" / "gt_store_val.npz").read_bytes()
+    assert a == (tmp_path / "b" / "gt_store_val.npz").read_bytes()
+    back = read_gt_store(tmp_path / "a")  # a directory with one store
+    assert back.meta["version"] == 1 and back.meta["split"] == "val"
+    assert list(back.voxels(0)) == [1, 2, 3] and back.voxels(1).size == 0
+    assert back.instances(1) == slice(2, 2)
+    assert back.camera_mask(0).sum() == 100 and back.camera_mask(1).sum() == 0
+    assert list(back.n_instances_per_sample()) == [2, 0]
+
+
+def test_bad_offsets_rejected(tmp_path):
+    with pytest.raises(ValueError, match="inst_offsets"):
+        write_gt_store(tmp_path / "x.npz", tiny_store(inst_offsets=np.array([0, 3, 2])))
+    assert not list(tmp_path.iterdir())
+
+
+def test_out_of_grid_voxel_rejected(tmp_path):
+    with pytest.raises(ValueError, match="vox_index has voxel indices outside the grid"):
+        write_gt_store(tmp_path / "x.npz", tiny_store(vox_index=np.array([1, 2, 640000])))
+
+
+def test_wrong_version_and_corrupt_file(tmp_path):
+    import json
+    import zipfile
+
+    p = tmp_path / "gt_store_val.npz"
+    write_gt_store(p, tiny_store())
+    with zipfile.ZipFile(p) as zf:
+        items = {n: zf.read(n) for n in zf.namelist()}
+    meta = json.loads(items["meta.json"])
+    meta["version"] = 99
+    items["meta.json"] = json.dumps(meta).encode()
+    q = tmp_path / "old.npz"
+    with zipfile.ZipFile(q, "w") as zf:
+        for n, b in items.items():
+            zf.writestr(n, b)
+    with pytest.raises(ValueError, match="version 99"):
+        read_gt_store(q)
+    r = tmp_path / "corrupt.npz"
+    r.write_bytes(p.read_bytes()[:200])
+    with pytest.raises(ValueError, match="corrupt GT store"):
+        read_gt_store(r)
