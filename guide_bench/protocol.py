@@ -95,6 +95,8 @@ class Splat:
     guide_cuda_class_thresholds: dict[str, float]
     guide_cuda_fill_classes: tuple[str, ...]
     guide_cuda_fill_scale: float
+    guide_cuda_crop_voxels: tuple[int, int, int]
+    guide_cuda_mean_clamp_margin: float
     exact_tolerance: float
 
 

@@ -1,0 +1,350 @@
+"""Gaussian-to-voxel splatting (PROTOCOL.md section 6), sparse output.
+
+Per instance, K Gaussians (mean in ego metres, scale = per-axis standard deviation,
+rotation quaternion w, x, y, z) give ``p(x) = 1 - prod_k (1 - p_k(x))`` with
+``p_k(x) = exp(-1/2 (x - m_k)^T Sigma_k^-1 (x - m_k))``; the instance's voxels are those
+with ``p >= threshold``. Two conventions (docs/splat.md):
+
+- ``exact``: Sigma = R S S^T R^T at true voxel centres; each Gaussian's support is cut at
+  the ellipsoid ``d^T Sigma^-1 d <= 2 ln(K / tolerance)``, so ``0 <= p_true - p <= tolerance``.
+- ``guide-cuda``: what the released GUIDE CUDA kernel and decoder compute (conjugate
+  rotation, cube support, evaluation points offset from the box centre, per-class
+  thresholds, box gating and large-vehicle fill).
+
+Output: per instance a sorted int64 array of linear C-order voxel indices
+``(x * ny + y) * nz + z``. Memory is proportional to the instances' regions, never a dense
+grid per instance.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from guide_bench import _splat_kernels as _k
+from guide_bench.protocol import Grid, Protocol, load_protocol
+
+log = logging.getLogger(__name__)
+
+CONVENTIONS = ("exact", "guide-cuda")
+# Scratch voxels per kernel call (each costs 8 bytes of output capacity, 16 with probs).
+_BATCH_VOXELS = 8_000_000
+
+
+def splat_instances(
+    means,
+    scales,
+    rotations,
+    grid: Grid,
+    threshold=None,
+    convention: str = "exact",
+    labels=None,
+    boxes=None,
+    return_probs: bool = False,
+    tolerance: float | None = None,
+    *,
+    valid=None,
+    protocol: Protocol | None = None,
+    parallel: bool = True,
+):
+    """Voxel sets of N instances of K Gaussians each.
+
+    means, scales: (N, K, 3); rotations: (N, K, 4) quaternions w, x, y, z (normalised here).
+    K may vary per instance: pad with Gaussians whose 10 numbers are all NaN, or pass
+    ``valid`` (N, K) bool (False entries are ignored whatever they hold).
+    threshold: float or (N,); None means the protocol's ``splat.default_threshold`` for
+    ``exact`` and the per-class ``splat.guide_cuda_class_thresholds`` for ``guide-cuda``.
+    labels: (N,) indices into the protocol's detection classes; boxes: (N, 7) ego-frame
+    ``[x, y, z, l, w, h, yaw]``; both required by ``guide-cuda`` only.
+    tolerance (``exact`` only): bound on ``p_true - p`` from the support cut; None means the
+    protocol's ``splat.exact_tolerance``.
+    Returns a list of N sorted int64 arrays, and a list of N float64 arrays of p at those
+    voxels when ``return_probs`` (1.0 for guide-cuda fill-box voxels).
+    """
+    protocol = protocol or load_protocol()
+    if not isinstance(grid, Grid):
+        raise TypeError(f"splat: grid must be a guide_bench.protocol.Grid, got {type(grid).__name__}")
+    if convention not in CONVENTIONS:
+        raise ValueError(f"splat: unknown convention {convention!r}; use one of {list(CONVENTIONS)}")
+    means, scales, rotations, ok = _check_gaussians(means, scales, rotations, valid)
+    n = means.shape[0]
+    if convention == "exact":
+        if labels is not None or boxes is not None:
+            log.debug("splat exact: labels and boxes are not used")
+        thr = _check_threshold(threshold, n, protocol.splat.default_threshold)
+        tol = _check_tolerance(protocol.splat.exact_tolerance if tolerance is None else tolerance)
+        return _splat_exact(means, scales, rotations, ok, grid, thr, tol, return_probs, parallel)
+    if tolerance is not None:
+        raise ValueError("splat: tolerance applies to convention 'exact' only")
+    labels, boxes = _check_labels_boxes(labels, boxes, n, protocol)
+    if threshold is None:
+        per_class = protocol.splat.guide_cuda_class_thresholds
+        table = np.array([per_class[c] for c in protocol.detection_classes])
+        thr = table[labels] if n else np.zeros(0)
+    else:
+        thr = _check_threshold(threshold, n, None)
+    return _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, protocol,
+                             return_probs)
+
+
+# ---------------------------------------------------------------- validation
+
+
+def _as_float(name, value, shape_tail):
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"splat: {name} must be a numeric array") from None
+    if arr.ndim != 2 + len(shape_tail) or arr.shape[2:] != shape_tail:
+        raise ValueError(f"splat: {name} must have shape (N, K, {', '.join(map(str, shape_tail))}), "
+                         f"got {arr.shape}")
+    return arr
+
+
+def _check_gaussians(means, scales, rotations, valid):
+    means = _as_float("means", means, (3,))
+    scales = _as_float("scales", scales, (3,))
+    rotations = _as_float("rotations", rotations, (4,))
+    if not (means.shape[:2] == scales.shape[:2] == rotations.shape[:2]):
+        raise ValueError(f"splat: means {means.shape}, scales {scales.shape} and rotations "
+                         f"{rotations.shape} disagree on (N, K)")
+    allnum = np.concatenate([means, scales, rotations], axis=2)
+    nan = np.isnan(allnum)
+    if valid is None:
+        ok = ~nan.all(axis=2)
+        partial = nan.any(axis=2) & ok
+        if partial.any():
+            i, k = np.argwhere(partial)[0]
+            raise ValueError(f"splat: instance {i}, Gaussian {k} is partly NaN (padding must be "
+                             f"all NaN): {allnum[i, k].tolist()}")
+    else:
+        ok = np.asarray(valid)
+        if ok.dtype != bool or ok.shape != means.shape[:2]:
+            raise ValueError(f"splat: valid must be a bool array of shape {means.shape[:2]}")
+    bad = ok & ~np.isfinite(allnum).all(axis=2)
+    if bad.any():
+        i, k = np.argwhere(bad)[0]
+        raise ValueError(f"splat: instance {i}, Gaussian {k} has non-finite values {allnum[i, k].tolist()}")
+    bad = ok & ~(scales > 0).all(axis=2)
+    if bad.any():
+        i, k = np.argwhere(bad)[0]
+        raise ValueError(f"splat: instance {i}, Gaussian {k}: scales must be > 0, got {scales[i, k].tolist()}")
+    bad = ok & (np.linalg.norm(np.where(ok[..., None], rotations, 1.0), axis=2) < 1e-12)
+    if bad.any():
+        i, k = np.argwhere(bad)[0]
+        raise ValueError(f"splat: instance {i}, Gaussian {k}: rotation quaternion is zero")
+    return means, scales, rotations, ok
+
+
+def _check_threshold(threshold, n, default):
+    if threshold is None:
+        threshold = default
+    thr = np.asarray(threshold, dtype=np.float64)
+    if thr.ndim == 0:
+        thr = np.full(n, float(thr))
+    if thr.shape != (n,):
+        raise ValueError(f"splat: threshold must be a number or shape ({n},), got shape {thr.shape}")
+    if n and not ((thr > 0) & (thr <= 1)).all():
+        raise ValueError(f"splat: thresholds must be in (0, 1], got {thr[~((thr > 0) & (thr <= 1))][:3]}")
+    return thr
+
+
+def _check_tolerance(tol):
+    tol = float(tol)
+    if not 0 < tol < 1:
+        raise ValueError(f"splat: tolerance must be in (0, 1), got {tol}")
+    return tol
+
+
+def _check_labels_boxes(labels, boxes, n, protocol):
+    if labels is None or boxes is None:
+        raise ValueError("splat: convention 'guide-cuda' needs labels (N,) and boxes (N, 7)")
+    labels = np.asarray(labels)
+    if labels.shape != (n,) or (n and labels.dtype.kind not in "iu"):
+        raise ValueError(f"splat: labels must be ({n},) integers, got shape {labels.shape} dtype {labels.dtype}")
+    n_cls = len(protocol.detection_classes)
+    if n and (labels.min() < 0 or labels.max() >= n_cls):
+        raise ValueError(f"splat: labels must index the {n_cls} detection classes, got {labels.min()}..{labels.max()}")
+    boxes = np.asarray(boxes, dtype=np.float64)
+    if boxes.shape != (n, 7):
+        raise ValueError(f"splat: boxes must have shape ({n}, 7) [x, y, z, l, w, h, yaw], got {boxes.shape}")
+    if not np.isfinite(boxes).all():
+        raise ValueError("splat: boxes must be finite")
+    if n and not (boxes[:, 3:6] > 0).all():
+        raise ValueError("splat: box sizes l, w, h must be > 0")
+    return labels.astype(np.int64), boxes
+
+
+# ---------------------------------------------------------------- exact
+
+
+def support_qcut(k: int, tolerance: float) -> float:
+    """Mahalanobis^2 radius of the support ellipsoid: dropping K terms each below
+    tolerance/K changes p = 1 - prod(1 - p_k) by at most tolerance (docs/splat.md)."""
+    return 2.0 * math.log(max(k, 1) / tolerance)
+
+
+def _compact(means, scales, rotations, ok, conjugate):
+    """Valid Gaussians as one parameter table, instance i owning rows g_off[i]:g_off[i+1]."""
+    counts = ok.sum(axis=1)
+    g_off = np.zeros(len(counts) + 1, dtype=np.int64)
+    np.cumsum(counts, out=g_off[1:])
+    gauss = _k._gaussian_params(np.ascontiguousarray(means[ok]), np.ascontiguousarray(scales[ok]),
+                                np.ascontiguousarray(rotations[ok]), conjugate)
+    return gauss, g_off, counts
+
+
+def _grid_args(grid):
+    return (np.asarray(grid.range_min, dtype=np.float64), float(grid.voxel_size),
+            np.asarray(grid.shape, dtype=np.int64))
+
+
+def _region_sizes(reg):
+    return np.prod(np.maximum(reg[:, 1::2] - reg[:, 0::2], 0), axis=1)
+
+
+def _batches(sizes):
+    """Consecutive instance ranges whose scratch regions total at most _BATCH_VOXELS."""
+    start, acc = 0, 0
+    for i, s in enumerate(sizes):
+        if acc and acc + s > _BATCH_VOXELS:
+            yield start, i
+            start, acc = i, 0
+        acc += int(s)
+    yield start, len(sizes)
+
+
+def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
+    """Call ``kernel`` batch by batch; per_inst are arrays indexed by instance (g_off-like
+    offsets are sliced and rebased), shared the arguments after them."""
+    idx_out, p_out = [None] * n, [None] * n
+    for a, b in _batches(sizes):
+        r_off = np.zeros(b - a + 1, dtype=np.int64)
+        np.cumsum(sizes[a:b], out=r_off[1:])
+        out_idx = np.empty(r_off[-1], dtype=np.int64)
+        out_p = np.empty(r_off[-1] if want_probs else 0)
+        counts = np.zeros(b - a, dtype=np.int64)
+        kernel(*per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
+        for j in range(b - a):
+            s = slice(r_off[j], r_off[j] + counts[j])
+            idx_out[a + j] = out_idx[s].copy()
+            if want_probs:
+                p_out[a + j] = out_p[s].copy()
+    return (idx_out, p_out) if want_probs else idx_out
+
+
+def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, parallel):
+    n = means.shape[0]
+    if n == 0:
+        return ([], []) if want_probs else []
+    gauss, g_off, counts = _compact(means, scales, rotations, ok, conjugate=False)
+    qcut = 2.0 * np.log(np.maximum(counts, 1) / tol)
+    lo, vs, shape = _grid_args(grid)
+    reg = _k._exact_regions(gauss, g_off, qcut, lo, vs, shape)
+    sizes = _region_sizes(reg)
+    kernel = _k._splat_exact_batch if parallel else _k._splat_exact_serial
+
+    def per_inst(a, b, r_off):
+        g0 = g_off[a]
+        return (gauss[g0:g_off[b]], g_off[a:b + 1] - g0, qcut[a:b], reg[a:b], r_off, thr[a:b])
+
+    return _run_batches(kernel, per_inst, (lo, vs, shape), sizes, want_probs, n)
+
+
+# ---------------------------------------------------------------- guide-cuda
+
+
+def guide_cuda_geometry(grid: Grid, protocol: Protocol):
+    """The released decoder's crop at this voxel size: cells per axis, half cells, half size
+    (m), and per axis the float32 crop points and the cell the kernel assigns to each point.
+
+    The crop is ``guide_cuda_crop_voxels`` cells of ``guide_cuda_support_voxel`` m (30 x 30 x
+    10 of 0.4 m); at another voxel size the same metric crop is used (docs/splat.md). The
+    kernel's cell of point j is ``int((p_j - pc_min) / vs)`` in float32, which is j - 1 for
+    a few j (e.g. j = 3, 4 on x at 0.4 m): reproduced exactly by this table.
+    """
+    sp = protocol.splat
+    vs = float(grid.voxel_size)
+    f32 = np.float32
+    nc = np.array([int(round(c * sp.guide_cuda_support_voxel / vs)) for c in sp.guide_cuda_crop_voxels])
+    half_m = np.array([c * vs / 2.0 for c in nc])  # the decoder's h * voxel_size / 2
+    pts = np.full((3, nc.max()), np.nan)
+    lut = np.zeros((3, nc.max()), dtype=np.int64)
+    inv = f32(1.0) / f32(vs)  # torch divides by a python scalar as a * (1 / b) in float32
+    for a in range(3):
+        p = np.arange(nc[a], dtype=f32) * f32(vs) - f32(half_m[a])
+        pts[a, : nc[a]] = p
+        lut[a, : nc[a]] = ((p - f32(-half_m[a])) * inv).astype(np.int32)
+    return nc, nc // 2, half_m, pts, lut
+
+
+def box_footprint(boxes, grid: Grid, scale: float = 1.0):
+    """Voxel index ranges [x0, x1, y0, y1, z0, z1) (clipped to the grid) overlapped by each
+    box's axis-aligned footprint, as the released ``bbox_to_voxels`` computes them: corners
+    in float32, lower index floor((min - lo) / vs), upper ceil((max - lo) / vs)."""
+    f32 = np.float32
+    b = np.asarray(boxes, dtype=np.float64).astype(f32)
+    if scale != 1.0:
+        b[:, 3:6] = b[:, 3:6] * f32(scale)
+    x, y, z, length, width, h, yaw = (b[:, i] for i in range(7))
+    c, s = np.cos(yaw), np.sin(yaw)
+    lo = np.asarray(grid.range_min, dtype=np.float64)
+    vs = float(grid.voxel_size)
+    out = np.zeros((len(b), 6), dtype=np.int64)
+    cx = np.stack([-length / 2, length / 2, length / 2, -length / 2], axis=1)
+    cy = np.stack([-width / 2, -width / 2, width / 2, width / 2], axis=1)
+    # (corner row) @ [[c, -s], [s, c]], as the released code multiplies.
+    gx = cx * c[:, None] + cy * s[:, None] + x[:, None]
+    gy = cx * (-s[:, None]) + cy * c[:, None] + y[:, None]
+    for a, (mn, mx) in enumerate([(gx.min(1), gx.max(1)), (gy.min(1), gy.max(1)), (z - h / 2, z + h / 2)]):
+        i0 = np.floor((mn.astype(np.float64) - lo[a]) / vs).astype(np.int64)
+        i1 = np.ceil((mx.astype(np.float64) - lo[a]) / vs).astype(np.int64)
+        out[:, 2 * a] = np.clip(i0, 0, grid.shape[a])
+        out[:, 2 * a + 1] = np.clip(i1, 0, grid.shape[a])
+    out[:, 1::2] = np.maximum(out[:, 1::2], out[:, 0::2])
+    return out
+
+
+def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, protocol, want_probs):
+    n = means.shape[0]
+    if n == 0:
+        return ([], []) if want_probs else []
+    f32 = np.float32
+    sp = protocol.splat
+    vs = float(grid.voxel_size)
+    inv = f32(1.0) / f32(vs)
+    nc, half, half_m, pts, lut = guide_cuda_geometry(grid, protocol)
+    shape = np.asarray(grid.shape, dtype=np.int64)
+    # Box centre voxel: int((c - lo) / vs) in float32, clamped to the grid.
+    c32 = boxes[:, :3].astype(f32)
+    vc = ((c32 - np.asarray(grid.range_min, dtype=f32)) * inv).astype(np.int64)
+    vc = np.clip(vc, 0, shape - 1)
+    win = vc - half  # first grid voxel of the crop
+    # Local means (model output, float32), clamped inside the crop; their crop cell.
+    clamp = (half_m - sp.guide_cuda_mean_clamp_margin).astype(f32)
+    local = np.clip((means - boxes[:, None, :3]).astype(f32), -clamp, clamp)
+    gvox = ((local - (-half_m).astype(f32)) * inv).astype(np.int64)
+    radius = np.maximum(np.ceil(scales.max(axis=2).astype(f32) * inv).astype(np.int64), 1)
+    gauss, g_off, _ = _compact(means, scales, rotations, ok, conjugate=True)
+    gvox, radius = gvox[ok], radius[ok]
+    # Evaluation point of grid voxel u: the float32 crop point of cell u - win.
+    dloc = local[ok].astype(np.float64)
+    reg = box_footprint(boxes, grid)
+    ev = reg.copy()
+    ev[:, 0::2] = np.maximum(reg[:, 0::2], win)
+    ev[:, 1::2] = np.minimum(reg[:, 1::2], win + nc)
+    ev[:, 1::2] = np.maximum(ev[:, 1::2], ev[:, 0::2])
+    fill_cls = np.array([c in sp.guide_cuda_fill_classes for c in protocol.detection_classes])
+    fill = box_footprint(boxes, grid, sp.guide_cuda_fill_scale)
+    fill[~fill_cls[labels]] = 0
+    thr32 = thr.astype(f32).astype(np.float64)  # the kernel compares float32 p with float32 thr
+    sizes = _region_sizes(reg)
+
+    def per_inst(a, b, r_off):
+        g0, g1 = g_off[a], g_off[b]
+        return (gauss[g0:g1], g_off[a:b + 1] - g0, gvox[g0:g1], radius[g0:g1], dloc[g0:g1],
+                win[a:b], reg[a:b], ev[a:b], fill[a:b], r_off, thr32[a:b])
+
+    return _run_batches(_k._splat_cuda_batch, per_inst, (lut, pts, vs, shape), sizes, want_probs, n)
