@@ -264,7 +264,7 @@ def _splat_cuda_batch(gauss, g_off, gvox, radius, dloc, win, reg, ev, fill, r_of
             counts[i] = 0
             continue
         rg = reg[i]
-        x0, x1, y0, y1, z0, z1 = rg[0], rg[1], rg[2], rg[3], rg[4], rg[5]
+        x0, y0, y1, z0, z1 = rg[0], rg[2], rg[3], rg[4], rg[5]
         ny = y1 - y0
         nz = z1 - z0
         e = ev[i]

@@ -130,7 +130,8 @@ def _check_gaussians(means, scales, rotations, valid):
     bad = ok & ~(scales > 0).all(axis=2)
     if bad.any():
         i, k = np.argwhere(bad)[0]
-        raise ValueError(f"splat: instance {i}, Gaussian {k}: scales must be > 0, got {scales[i, k].tolist()}")
+        raise ValueError(f"splat: instance {i}, Gaussian {k}: scales must be > 0, "
+                         f"got {scales[i, k].tolist()}")
     bad = ok & (np.linalg.norm(np.where(ok[..., None], rotations, 1.0), axis=2) < 1e-12)
     if bad.any():
         i, k = np.argwhere(bad)[0]
@@ -163,10 +164,12 @@ def _check_labels_boxes(labels, boxes, n, protocol):
         raise ValueError("splat: convention 'guide-cuda' needs labels (N,) and boxes (N, 7)")
     labels = np.asarray(labels)
     if labels.shape != (n,) or (n and labels.dtype.kind not in "iu"):
-        raise ValueError(f"splat: labels must be ({n},) integers, got shape {labels.shape} dtype {labels.dtype}")
+        raise ValueError(f"splat: labels must be ({n},) integers, got shape {labels.shape} "
+                         f"dtype {labels.dtype}")
     n_cls = len(protocol.detection_classes)
     if n and (labels.min() < 0 or labels.max() >= n_cls):
-        raise ValueError(f"splat: labels must index the {n_cls} detection classes, got {labels.min()}..{labels.max()}")
+        raise ValueError(f"splat: labels must index the {n_cls} detection classes, "
+                         f"got {labels.min()}..{labels.max()}")
     boxes = np.asarray(boxes, dtype=np.float64)
     if boxes.shape != (n, 7):
         raise ValueError(f"splat: boxes must have shape ({n}, 7) [x, y, z, l, w, h, yaw], got {boxes.shape}")
@@ -324,9 +327,11 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
     win = vc - half  # first grid voxel of the crop
     # Local means (model output, float32), clamped inside the crop; their crop cell.
     clamp = (half_m - sp.guide_cuda_mean_clamp_margin).astype(f32)
-    local = np.clip((means - boxes[:, None, :3]).astype(f32), -clamp, clamp)
+    local = np.where(ok[..., None], means - boxes[:, None, :3], 0.0).astype(f32)
+    local = np.clip(local, -clamp, clamp)
     gvox = ((local - (-half_m).astype(f32)) * inv).astype(np.int64)
-    radius = np.maximum(np.ceil(scales.max(axis=2).astype(f32) * inv).astype(np.int64), 1)
+    max_scale = np.where(ok, scales.max(axis=2), 0.0).astype(f32)
+    radius = np.maximum(np.ceil(max_scale * inv).astype(np.int64), 1)
     gauss, g_off, _ = _compact(means, scales, rotations, ok, conjugate=True)
     gvox, radius = gvox[ok], radius[ok]
     # Evaluation point of grid voxel u: the float32 crop point of cell u - win.
