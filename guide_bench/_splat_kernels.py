@@ -113,84 +113,171 @@ def _quad_roots(a, b, c):
 
 
 # A Gaussian whose support is at least this many voxels tall is splatted column by column
-# (exact z range per (x, y) column); shorter ones slab by slab (see _accumulate_exact).
+# (exact z range per (x, y) column); shorter ones cover the plane's whole (y, z) slab.
 _COLUMN_MIN_VOXELS = 12
 
 
-@njit(fastmath=True)
-def _mul_run(b, yc, zc, t0, t1, cxx, bxy, bxz, pyy, pzz, pyz, my, mz, qc):
-    """b[t] *= 1 - p(t) for t in [t0, t1); p = exp(-q/2) where q < qc, else 0. Written
-    branch-free over local slices (min, mask multiply) so that LLVM vectorizes it."""
-    bb = b[t0:t1]
-    y = yc[t0:t1]
-    z = zc[t0:t1]
+@njit(fastmath=True, inline="always")
+def _mul_slab(b, yc, zc, t0, t1, cxx, bxy, bxz, pyy, pzz, pyz, my, mz, qc):
+    """b[t] *= 1 - p(t), t in [t0, t1) of a plane's (y, z) slab with voxel-centre coordinates
+    yc, zc; p = exp(-q/2) where q < qc, else 0. Branch-free over local slices (min, mask
+    multiply; unsigned indices skip numba's negative-index check) so that LLVM vectorizes it."""
+    u0 = np.uint64(t0)
     for t in range(t1 - t0):
-        dy = y[t] - my
-        dz = z[t] - mz
+        k = u0 + np.uint64(t)
+        dy = yc[k] - my
+        dz = zc[k] - mz
         q = cxx + bxy * dy + bxz * dz + pyy * dy * dy + pzz * dz * dz + 2.0 * pyz * dy * dz
         qq = min(q, qc)
-        bb[t] = bb[t] * (1.0 - _exp_neg(-0.5 * qq) * (q < qc))
+        b[k] = b[k] * (1.0 - _exp_neg(-0.5 * qq) * (q < qc))
+
+
+@njit(fastmath=True, inline="always")
+def _mul_column(b, t0, t1, qa, qb, qcc, qc):
+    """b[t] *= 1 - exp(-q/2) along a column where q(t) = (qa (t - t0) + qb) (t - t0) + qcc."""
+    u0 = np.uint64(t0)
+    for t in range(t1 - t0):
+        q = (qa * t + qb) * t + qcc
+        qq = min(q, qc)
+        k = u0 + np.uint64(t)
+        b[k] = b[k] * (1.0 - _exp_neg(-0.5 * qq) * (q < qc))
+
+
+# Per-instance table of a Gaussian's support (built by _support_table).
+T_X0, T_X1, T_SLOPE, T_VAR, T_ISXX, T_IPZZ, T_COLS = range(7)
+
+
+@njit(inline="always")
+def _support_table(gauss, g0, g1, qc, lo, inv_vs, nx):
+    """Per Gaussian of one instance: x index range of the support, and the terms that give
+    the y range of its section at a given x without divisions: y | x has mean
+    slope * dx and variance var, so dy = slope dx +- sqrt(var (qc - dx^2 / Sxx)). T_COLS
+    marks supports tall enough to go column by column."""
+    tab = np.empty((g1 - g0, 7))
+    sq = math.sqrt(qc)
+    for g in range(g0, g1):
+        gp = gauss[g]
+        k = g - g0
+        half = sq * math.sqrt(gp[SXX])
+        tab[k, T_X0] = max(math.ceil((gp[MX] - half - lo[0]) * inv_vs - 0.5), 0)
+        tab[k, T_X1] = min(math.floor((gp[MX] + half - lo[0]) * inv_vs - 0.5) + 1, nx)
+        tab[k, T_SLOPE] = gp[SXY] / gp[SXX]
+        tab[k, T_VAR] = gp[SYY] - gp[SXY] * gp[SXY] / gp[SXX]
+        tab[k, T_ISXX] = 1.0 / gp[SXX]
+        tab[k, T_IPZZ] = 1.0 / gp[PZZ]
+        tab[k, T_COLS] = 2.0 * sq * math.sqrt(gp[SZZ]) * inv_vs >= _COLUMN_MIN_VOXELS
+    return tab
+
+
+@njit(fastmath=True, inline="always")
+def _accumulate_plane(plane, yc, zc, gauss, g, tab, k, qc, ix, reg, lo, vs, inv_vs):
+    """plane (the region's (y, z) slab at x index ix, C order) *= 1 - p of Gaussian
+    gauss[g] (support terms tab[k]), at true voxel centres inside its support d^T P d < qc.
+    Returns the y rows touched."""
+    y0, y1, z0, z1 = reg[2], reg[3], reg[4], reg[5]
+    nz = z1 - z0
+    mx, my, mz = gauss[g, MX], gauss[g, MY], gauss[g, MZ]
+    dx = lo[0] + (ix + 0.5) * vs - mx
+    w2 = qc - dx * dx * tab[k, T_ISXX]
+    if w2 < 0.0:
+        return y0, y0
+    w = math.sqrt(tab[k, T_VAR] * w2)
+    cy = my + tab[k, T_SLOPE] * dx - lo[1]
+    iy0 = max(math.ceil((cy - w) * inv_vs - 0.5), y0)
+    iy1 = min(math.floor((cy + w) * inv_vs - 0.5) + 1, y1)
+    if iy0 >= iy1:
+        return y0, y0
+    pyy, pzz, pyz = gauss[g, PYY], gauss[g, PZZ], gauss[g, PYZ]
+    cxx = gauss[g, PXX] * dx * dx
+    bxy = 2.0 * gauss[g, PXY] * dx
+    bxz = 2.0 * gauss[g, PXZ] * dx
+    if not tab[k, T_COLS]:
+        _mul_slab(plane, yc, zc, (iy0 - y0) * nz, (iy1 - y0) * nz, cxx, bxy, bxz, pyy, pzz, pyz,
+                  my, mz, qc)
+        return iy0, iy1
+    ipzz = tab[k, T_IPZZ]
+    for iy in range(iy0, iy1):
+        dy = lo[1] + (iy + 0.5) * vs - my
+        bz = 0.5 * bxz + pyz * dy
+        c0 = cxx + bxy * dy + pyy * dy * dy
+        # z range: pzz dz^2 + 2 bz dz + c0 <= qc.
+        m = bz * ipzz
+        disc = m * m + (qc - c0) * ipzz
+        if disc < 0.0:
+            continue
+        r = math.sqrt(disc)
+        cz = mz - m - lo[2]
+        iz0 = max(math.ceil((cz - r) * inv_vs - 0.5), z0)
+        iz1 = min(math.floor((cz + r) * inv_vs - 0.5) + 1, z1)
+        if iz0 >= iz1:
+            continue
+        dz0 = lo[2] + (iz0 + 0.5) * vs - mz
+        t = (iy - y0) * nz - z0
+        _mul_column(plane, t + iz0, t + iz1, pzz * vs * vs, 2.0 * (pzz * dz0 + bz) * vs,
+                    pzz * dz0 * dz0 + 2.0 * bz * dz0 + c0, qc)
+    return iy0, iy1
 
 
 @njit(fastmath=True)
-def _accumulate_exact(buf, gauss, g0, g1, qc, reg, lo, vs):
-    """buf (the instance's region, C order) *= prod over Gaussians of (1 - p_k), p_k
-    evaluated at true voxel centres where d^T P d < qc (the support ellipsoid).
-
-    Per x plane, the Gaussian's y range is the ellipse of its (x, y) marginal. A short
-    Gaussian then covers the plane's whole (y, z) slab of the region (one contiguous run,
-    so the inner loop vectorizes although the ellipsoid is a few voxels tall); a tall one
-    goes column by column with the exact z range (fewer wasted evaluations).
-    """
+def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out_idx, out_p, o):
+    """One instance, swept x plane by x plane with a (y, z) scratch the size of one region
+    plane (so it stays in cache); members (p >= thr) are written at out_idx[o:] in C order.
+    Returns how many."""
     x0, x1, y0, y1, z0, z1 = reg[0], reg[1], reg[2], reg[3], reg[4], reg[5]
     ny = y1 - y0
     nz = z1 - z0
-    # Voxel-centre coordinates of every slab position t = (iy - y0) * nz + (iz - z0).
+    inv_vs = 1.0 / vs
+    plane = np.empty(ny * nz)
     yc = np.empty(ny * nz)
     zc = np.empty(ny * nz)
     for a in range(ny):
         for b in range(nz):
             yc[a * nz + b] = lo[1] + (y0 + a + 0.5) * vs
             zc[a * nz + b] = lo[2] + (z0 + b + 0.5) * vs
-    for g in range(g0, g1):
-        gp = gauss[g]
-        mx, my, mz = gp[MX], gp[MY], gp[MZ]
-        pxx, pyy, pzz, pxy, pyz, pxz = gp[PXX], gp[PYY], gp[PZZ], gp[PXY], gp[PYZ], gp[PXZ]
-        # (x, y) marginal: inverse of the 2x2 covariance block bounds y for a given x.
-        sxx, syy, sxy = gp[SXX], gp[SYY], gp[SXY]
-        det2 = sxx * syy - sxy * sxy
-        axx, ayy, axy = syy / det2, sxx / det2, -sxy / det2
-        hx = math.sqrt(qc * sxx)
-        columns = 2.0 * math.sqrt(qc * gp[SZZ]) >= _COLUMN_MIN_VOXELS * vs
-        ix0, ix1 = _index_range(mx, hx, lo[0], vs, x1)
-        for ix in range(max(ix0, x0), ix1):
-            dx = lo[0] + (ix + 0.5) * vs - mx
-            t0, t1 = _quad_roots(ayy, axy * dx, axx * dx * dx - qc)
-            if t0 > t1:
-                continue
-            iy0 = max(math.ceil((my + t0 - lo[1]) / vs - 0.5), y0)
-            iy1 = min(math.floor((my + t1 - lo[1]) / vs - 0.5) + 1, y1)
-            if iy0 >= iy1:
-                continue
-            cxx = pxx * dx * dx
-            bxy = 2.0 * pxy * dx
-            bxz = 2.0 * pxz * dx
-            plane = buf[(ix - x0) * ny * nz:]
-            if not columns:
-                _mul_run(plane, yc, zc, (iy0 - y0) * nz, (iy1 - y0) * nz,
-                         cxx, bxy, bxz, pyy, pzz, pyz, my, mz, qc)
-                continue
-            for iy in range(iy0, iy1):
-                dy = lo[1] + (iy + 0.5) * vs - my
-                bz = pxz * dx + pyz * dy
-                c0 = cxx + bxy * dy + pyy * dy * dy
-                u0, u1 = _quad_roots(pzz, bz, c0 - qc)
-                if u0 > u1:
-                    continue
-                iz0 = max(math.ceil((mz + u0 - lo[2]) / vs - 0.5), z0)
-                iz1 = min(math.floor((mz + u1 - lo[2]) / vs - 0.5) + 1, z1)
-                t = (iy - y0) * nz - z0
-                _mul_run(plane, yc, zc, t + iz0, t + iz1, cxx, bxy, bxz, pyy, pzz, pyz, my, mz, qc)
+    tab = _support_table(gauss, g0, g1, qc, lo, inv_vs, shape[0])
+    keep = 1.0 - thr
+    c = 0
+    for ix in range(x0, x1):
+        plane[:] = 1.0
+        r0, r1 = y1, y0
+        for g in range(g0, g1):
+            if tab[g - g0, T_X0] <= ix < tab[g - g0, T_X1]:
+                a, b = _accumulate_plane(plane, yc, zc, gauss, g, tab, g - g0, qc, ix, reg, lo, vs, inv_vs)
+                if a < b:
+                    r0, r1 = min(r0, a), max(r1, b)
+        for iy in range(r0, r1):
+            row = (ix * shape[1] + iy) * shape[2]
+            k = (iy - y0) * nz
+            for iz in range(z0, z1):
+                if plane[k] <= keep:
+                    out_idx[o + c] = row + iz
+                    if want_probs:
+                        out_p[o + c] = 1.0 - plane[k]
+                    c += 1
+                k += 1
+    return c
+
+
+@njit(cache=True, parallel=True)
+def _splat_exact_batch(gauss, g_off, qcut, reg, r_off, thr, lo, vs, shape, want_probs,
+                       out_idx, out_p, counts):
+    """Instances of one batch in parallel; instance i writes at out_idx[r_off[i]:r_off[i+1]]."""
+    for i in prange(len(g_off) - 1):
+        counts[i] = 0
+        if r_off[i + 1] > r_off[i]:
+            counts[i] = _splat_exact_one(gauss, g_off[i], g_off[i + 1], qcut[i], reg[i], lo, vs, shape,
+                                         thr[i], want_probs, out_idx, out_p, r_off[i])
+
+
+@njit(cache=True)
+def _splat_exact_serial(gauss, g_off, qcut, reg, r_off, thr, lo, vs, shape, want_probs,
+                        out_idx, out_p, counts):
+    """Same as _splat_exact_batch on one thread."""
+    for i in range(len(g_off) - 1):
+        counts[i] = 0
+        if r_off[i + 1] > r_off[i]:
+            counts[i] = _splat_exact_one(gauss, g_off[i], g_off[i + 1], qcut[i], reg[i], lo, vs, shape,
+                                         thr[i], want_probs, out_idx, out_p, r_off[i])
 
 
 @njit(inline="always")
@@ -212,36 +299,6 @@ def _emit(buf, reg, shape, thr, want_probs, out_idx, out_p, o):
                     c += 1
                 k += 1
     return c
-
-
-@njit(cache=True, parallel=True)
-def _splat_exact_batch(gauss, g_off, qcut, reg, r_off, thr, lo, vs, shape, want_probs,
-                       out_idx, out_p, counts):
-    """Instances of one batch in parallel; instance i uses scratch/output [r_off[i], r_off[i+1])."""
-    for i in prange(len(g_off) - 1):
-        n = r_off[i + 1] - r_off[i]
-        if n == 0:
-            counts[i] = 0
-            continue
-        buf = np.ones(n)
-        _accumulate_exact(buf, gauss, g_off[i], g_off[i + 1], qcut[i], reg[i], lo, vs)
-        counts[i] = _emit(buf, reg[i], shape, thr[i], want_probs, out_idx, out_p, r_off[i])
-
-
-@njit(cache=True)
-def _splat_exact_serial(gauss, g_off, qcut, reg, r_off, thr, lo, vs, shape, want_probs,
-                        out_idx, out_p, counts):
-    """Same as _splat_exact_batch on one thread, one scratch buffer reused."""
-    buf = np.empty(max(1, np.max(np.diff(r_off))))
-    for i in range(len(g_off) - 1):
-        n = r_off[i + 1] - r_off[i]
-        if n == 0:
-            counts[i] = 0
-            continue
-        b = buf[:n]
-        b[:] = 1.0
-        _accumulate_exact(b, gauss, g_off[i], g_off[i + 1], qcut[i], reg[i], lo, vs)
-        counts[i] = _emit(b, reg[i], shape, thr[i], want_probs, out_idx, out_p, r_off[i])
 
 
 @njit(cache=True, parallel=True)
