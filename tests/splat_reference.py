@@ -64,8 +64,11 @@ def _bbox_to_voxels(box, grid):
     return out
 
 
-def guide_cuda_restated(means, scales, rotations, label, box, grid, protocol, threshold=None):
-    """Sorted linear voxel indices of one instance under the released rules."""
+def guide_cuda_restated(means, scales, rotations, label, box, grid, protocol, threshold=None,
+                        float32=False):
+    """Sorted linear voxel indices of one instance under the released rules. ``float32``
+    evaluates p as the CUDA kernel does (covariance, inverse, offsets, exp, product in
+    float32) instead of float64 (used to measure that rounding in benchmarks/)."""
     f32 = np.float32
     sp = protocol.splat
     vs = grid.voxel_size
@@ -79,7 +82,8 @@ def guide_cuda_restated(means, scales, rotations, label, box, grid, protocol, th
     axes = [np.arange(n[a], dtype=f32) * f32(vs) - f32(half_m[a]) for a in range(3)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     pint = ((pts - np.array([-h for h in half_m], dtype=f32)) * inv).astype(np.int32)
-    keep = np.ones(len(pts))
+    ft = np.float32 if float32 else np.float64
+    keep = np.ones(len(pts), dtype=ft)
     for m, s, q in zip(means, scales, rotations):
         if np.isnan(m).all():
             continue
@@ -90,11 +94,12 @@ def guide_cuda_restated(means, scales, rotations, label, box, grid, protocol, th
         lo_r = np.maximum(mint - radius, 0)
         hi_r = np.minimum(mint + radius + 1, n)
         inside = np.all((pint >= lo_r) & (pint < hi_r), axis=1)  # getRect cube, per point's voxel
-        r = rotation_matrix(q)
-        prec = np.linalg.inv(r.T @ np.diag(np.square(s)) @ r)  # Sigma = R^T S^2 R
-        d = local.astype(np.float64) - pts[inside].astype(np.float64)
-        keep[inside] *= 1.0 - np.exp(-0.5 * np.einsum("ni,ij,nj->n", d, prec, d))
-    vx = ((1.0 - keep) >= float(f32(thr))).reshape(n)
+        r = rotation_matrix(q).astype(ft)
+        ms = np.diag(s).astype(ft) @ r
+        prec = np.linalg.inv(ms.T @ ms)  # Sigma = (S R)^T (S R) = R^T S^2 R
+        d = local.astype(ft) - pts[inside].astype(ft)
+        keep[inside] *= ft(1.0) - np.exp(ft(-0.5) * np.einsum("ni,ij,nj->n", d, prec, d))
+    vx = ((ft(1.0) - keep) >= ft(f32(thr))).reshape(n)
     # Place the crop at the box-centre voxel (clamped), in a padded grid, then crop.
     idx = ((centre.astype(f32) - np.asarray(grid.range_min, dtype=f32)) * inv).astype(np.int64)
     idx = np.clip(idx, 0, np.asarray(grid.shape) - 1)
