@@ -1,0 +1,64 @@
+"""``guide-bench synth``: write (or check) a synthetic nuScenes + Occ3D dataset."""
+
+from __future__ import annotations
+
+import json
+
+HELP = "write a synthetic nuScenes + Occ3D dataset (or --check one)"
+DESCRIPTION = """\
+Write a synthetic dataset that the real tools read as nuScenes + Occ3D:
+  DIR/v1.0-trainval/*.json     the 13 nuScenes tables (+ splits.json)
+  DIR/gts/<scene>/<sample>/labels.npz   Occ3D semantics, mask_lidar, mask_camera
+  DIR/nuscenes_infos_{train,val}.pkl    mmdet3d-style infos
+  DIR/maps/*.png               map masks
+
+Presets: tiny (2 val scenes x 6 samples, for tests), mini (2 train + 8 val scenes x 20 samples),
+val (150 val scenes x 40 samples). Same preset and seed give the same bytes.
+
+With --check DIR: load DIR with the nuScenes devkit, run DetectionEval and TrackingEval on
+results copied from the ground truth (mAP, NDS, AMOTA must be 1.0) and print the dataset's
+statistics next to those of a real Occ3D frame.
+
+Examples:
+  guide-bench synth --out data/mini --preset mini
+  guide-bench synth --out data/val --preset val --workers 2
+  guide-bench synth --check data/mini
+"""
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--out", metavar="DIR", help="output directory to write")
+    parser.add_argument("--check", metavar="DIR", help="validate an existing synthetic dataset")
+    parser.add_argument("--preset", default="mini", choices=["tiny", "mini", "val"],
+                        help="dataset size (default: mini)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    parser.add_argument("--density", type=float, default=1.0,
+                        help="multiplies the number of objects per scene (default: 1.0)")
+    parser.add_argument("--workers", type=int, default=1, help="processes generating scenes (default: 1)")
+    parser.add_argument("--no-devkit", action="store_true",
+                        help="with --check: statistics only, skip the devkit detection/tracking runs")
+    parser.add_argument("--json", metavar="FILE", help="with --check: also write the statistics as JSON")
+
+
+def run(args) -> int:
+    from guide_bench import synth
+
+    if bool(args.out) == bool(args.check):
+        raise ValueError("give exactly one of --out DIR (generate) or --check DIR (validate)")
+    if args.out:
+        summary = synth.generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
+                                 density=args.density, progress=True)
+        print(f"wrote {summary['preset']} dataset to {summary['out_dir']}: {summary['scenes']} scenes, "
+              f"{summary['samples']} samples, {summary['annotations']} annotations, "
+              f"{summary['instances']} instances ({summary['seconds']} s)")
+        return 0
+    report = synth.check(args.check, devkit=not args.no_devkit, progress=True)
+    from guide_bench.synth.check import format_report
+
+    print(format_report(report))
+    if args.json:
+        from guide_bench.fileio import atomic_write
+
+        with atomic_write(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+    return 0 if report.get("ok", True) else 1

@@ -1,0 +1,16 @@
+"""The synthetic nuScenes + Occ3D world (``guide-bench synth``).
+
+``generate(out_dir, preset, seed)`` writes the 13 nuScenes tables, Occ3D labels and
+mmdet3d-style infos; ``check(out_dir)`` validates them with the nuScenes devkit.
+"""
+
+from guide_bench.synth.generate import PRESETS, VERSION, generate
+
+
+def check(out_dir, **kwargs) -> dict:
+    from guide_bench.synth.check import check as _check
+
+    return _check(out_dir, **kwargs)
+
+
+__all__ = ["PRESETS", "VERSION", "check", "generate"]

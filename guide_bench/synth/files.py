@@ -1,0 +1,47 @@
+"""Byte-reproducible writers: npz with fixed zip timestamps, a grayscale PNG, JSON tables."""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+import zipfile
+import zlib
+
+import numpy as np
+
+from guide_bench.fileio import atomic_write
+
+_FIXED_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def write_npz(path, arrays: dict[str, np.ndarray]) -> None:
+    """Like ``np.savez_compressed`` but with fixed member timestamps, so equal data gives equal bytes."""
+    with atomic_write(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, a in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_FIXED_TIME)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o600 << 16
+            z.writestr(info, buf.getvalue(), compresslevel=6)
+
+
+def write_png_gray(path, image: np.ndarray) -> None:
+    """An 8-bit grayscale PNG (no timestamps or other varying chunks)."""
+    image = np.ascontiguousarray(image, np.uint8)
+    h, w = image.shape
+    raw = b"".join(b"\x00" + image[r].tobytes() for r in range(h))
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
+    with atomic_write(path) as f:
+        f.write(png)
+
+
+def write_json(path, data) -> None:
+    with atomic_write(path, "w") as f:
+        json.dump(data, f, indent=0)

@@ -1,0 +1,328 @@
+"""Write a synthetic nuScenes + Occ3D dataset: the 13 tables, Occ3D labels, infos pickles."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import multiprocessing
+import os
+import pickle
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from guide_bench.fileio import atomic_write
+from guide_bench.synth import catalog, sensors
+from guide_bench.synth.files import write_json, write_npz, write_png_gray
+from guide_bench.synth.render import render
+from guide_bench.synth.world import build_scene
+
+log = logging.getLogger(__name__)
+
+VERSION = "v1.0-trainval"
+LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
+CHANNELS = ("LIDAR_TOP",) + tuple(sensors.CAMERAS)
+SAMPLE_PERIOD_US = 500_000
+FIRST_TIMESTAMP_US = 1_531_883_530_449_377
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    n_train: int
+    n_val: int
+    samples_per_scene: int
+    densities: tuple[float, ...]  # per-scene density, cycled; the knob for crowding levels
+    density_jitter: float  # log-normal spread around the cycled values
+
+
+PRESETS = {
+    "tiny": Preset("tiny", 0, 2, 6, (2.2, 0.7), 0.0),
+    "mini": Preset("mini", 2, 8, 20, (0.6, 1.0, 1.6, 2.4, 0.8), 0.15),
+    "val": Preset("val", 0, 150, 40, (0.5, 0.8, 1.1, 1.5, 2.0, 2.6), 0.2),
+}
+
+
+def token(*parts) -> str:
+    """A deterministic 32-hex-digit token for a record named by ``parts``."""
+    return hashlib.md5("|".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def scene_names(preset: Preset) -> list[tuple[str, str]]:
+    """(name, split) of the preset's scenes: official nuScenes names so eval_set 'val' works."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    splits = create_splits_scenes()
+    return [(n, "train") for n in splits["train"][: preset.n_train]] + [
+        (n, "val") for n in splits["val"][: preset.n_val]]
+
+
+def _static_tables(seed: int) -> dict[str, list[dict]]:
+    cats = [{"token": token("category", n), "name": n, "description": d}
+            for n, (d, _) in catalog.CATEGORIES.items()]
+    attrs = [{"token": token("attribute", n), "name": n, "description": d} for n, d in catalog.ATTRIBUTES.items()]
+    vis = [{"token": t, "level": lv, "description": d} for t, lv, d in catalog.VISIBILITIES]
+    sens = [{"token": token("sensor", c), "channel": c, "modality": "lidar" if c.startswith("LIDAR") else "camera"}
+            for c in CHANNELS]
+    return {"category": cats, "attribute": attrs, "visibility": vis, "sensor": sens}
+
+
+def _visibility_token(n_vox: int, n_vis: int) -> str:
+    f = n_vis / n_vox if n_vox else 0.0
+    return "1" if f < 0.4 else "2" if f < 0.6 else "3" if f < 0.8 else "4"
+
+
+def _scene_job(job):
+    """Generate one scene: write its labels, return its table records and infos (plain data)."""
+    out_dir, seed, index, name, split, density, n_samples = job
+    rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
+    scene = build_scene(name, n_samples, rng, density)
+    st = token(seed, name, "scene")
+    log_token = token(seed, name, "log")
+    location = LOCATIONS[int(rng.integers(len(LOCATIONS)))]
+    t0 = FIRST_TIMESTAMP_US + index * 40_000_000 + int(rng.integers(0, 1_000_000))
+    cams = sensors.cameras()
+    calib = {}
+    recs = {k: [] for k in ("calibrated_sensor", "sample", "sample_data", "ego_pose", "instance",
+                            "sample_annotation")}
+    l2e_t = list(sensors.LIDAR_TRANSLATION)
+    l2e_q = sensors.quat_z(sensors.LIDAR_YAW)
+    for c in CHANNELS:
+        calib[c] = token(seed, name, "calibrated_sensor", c)
+    recs["calibrated_sensor"].append({"token": calib["LIDAR_TOP"], "sensor_token": token("sensor", "LIDAR_TOP"),
+                                      "translation": l2e_t, "rotation": l2e_q, "camera_intrinsic": []})
+    for cam in cams:
+        recs["calibrated_sensor"].append({
+            "token": calib[cam.channel], "sensor_token": token("sensor", cam.channel),
+            "translation": cam.translation.tolist(), "rotation": sensors.quat_from_matrix(cam.rotation),
+            "camera_intrinsic": cam.intrinsic.tolist()})
+
+    inst_ids = [i for i, inst in enumerate(scene.instances) if inst.samples]
+    local = {i: j for j, i in enumerate(inst_ids)}
+    ann_tok = {(i, k): token(seed, name, "ann", i, k) for i in inst_ids for k in scene.instances[i].samples}
+    sample_tokens = [token(seed, name, "sample", k) for k in range(n_samples)]
+    timestamps = [t0 + k * SAMPLE_PERIOD_US for k in range(n_samples)]
+    ann_records: dict[tuple[int, int], dict] = {}
+    infos, frames_stats = [], []
+    for k in range(n_samples):
+        frame = render(scene, k)
+        stok = sample_tokens[k]
+        write_npz(Path(out_dir) / "gts" / name / stok / "labels.npz",
+                  {"semantics": frame.semantics, "mask_lidar": frame.mask_lidar, "mask_camera": frame.mask_camera})
+        recs["sample"].append({"token": stok, "timestamp": timestamps[k], "prev": sample_tokens[k - 1] if k else "",
+                               "next": sample_tokens[k + 1] if k + 1 < n_samples else "", "scene_token": st})
+        ex, ey, eyaw = frame.ego
+        pose = {"translation": [ex, ey, 0.0], "rotation": sensors.quat_z(eyaw)}
+        sd = {}
+        for c in CHANNELS:
+            sd[c] = token(seed, name, "sample_data", c, k)
+            is_lidar = c == "LIDAR_TOP"
+            ext = "pcd.bin" if is_lidar else "jpg"
+            recs["ego_pose"].append({"token": sd[c], "timestamp": timestamps[k], **pose})
+            recs["sample_data"].append({
+                "token": sd[c], "sample_token": stok, "ego_pose_token": sd[c], "calibrated_sensor_token": calib[c],
+                "timestamp": timestamps[k], "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
+                "height": 0 if is_lidar else sensors.IMAGE_SIZE[1], "width": 0 if is_lidar else sensors.IMAGE_SIZE[0],
+                "filename": f"samples/{c}/{name}__{c}__{timestamps[k]}.{ext}",
+                "prev": token(seed, name, "sample_data", c, k - 1) if k else "",
+                "next": token(seed, name, "sample_data", c, k + 1) if k + 1 < n_samples else ""})
+        anns = []
+        for j, i in enumerate(frame.ann):
+            inst = scene.instances[i]
+            x, y, z, l, w, h, yaw = frame.boxes_global[j]
+            rec = {"token": ann_tok[(i, k)], "sample_token": stok, "instance_token": token(seed, name, "instance", i),
+                   "visibility_token": _visibility_token(int(frame.n_voxels[j]), int(frame.n_visible[j])),
+                   "attribute_tokens": [token("attribute", inst.attribute)] if inst.attribute else [],
+                   "translation": [float(x), float(y), float(z)], "size": [float(w), float(l), float(h)],
+                   "rotation": sensors.quat_z(float(yaw)),
+                   "prev": ann_tok.get((i, k - 1), ""), "next": ann_tok.get((i, k + 1), ""),
+                   "num_lidar_pts": int(frame.num_lidar_pts[j]), "num_radar_pts": 0}
+            ann_records[(i, k)] = rec
+            recs["sample_annotation"].append(rec)
+            anns.append((i, rec, float(yaw), inst.category))
+        infos.append(dict(
+            token=stok, frame=frame, anns=anns, sd=sd, timestamp=timestamps[k], pose=pose, k=k))
+        frames_stats.append({"n_voxels": frame.n_voxels, "n_visible": frame.n_visible})
+    for i in inst_ids:
+        inst = scene.instances[i]
+        recs["instance"].append({"token": token(seed, name, "instance", i),
+                                 "category_token": token("category", inst.category),
+                                 "nbr_annotations": len(inst.samples),
+                                 "first_annotation_token": ann_tok[(i, inst.samples[0])],
+                                 "last_annotation_token": ann_tok[(i, inst.samples[-1])]})
+    infos = [_info(seed, name, st, split, rec, ann_records, timestamps, sample_tokens, cams, local, out_dir)
+             for rec in infos]
+    scene_rec = {"token": st, "log_token": log_token, "nbr_samples": n_samples,
+                 "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
+                 "name": name, "description": f"synthetic street, density {density:.2f}"}
+    log_rec = {"token": log_token, "logfile": f"synthetic-{name}", "vehicle": "n015",
+               "date_captured": "2018-07-18", "location": location}
+    return {"scene": scene_rec, "log": log_rec, "split": split, "records": recs, "infos": infos,
+            "n_local_instances": len(inst_ids)}
+
+
+def _velocity(ann_records, timestamps, i, k):
+    """The devkit's box_velocity: centred difference over the neighbours (global frame)."""
+    prev, nxt = (i, k - 1) in ann_records, (i, k + 1) in ann_records
+    a = ann_records[(i, k - 1)] if prev else ann_records[(i, k)]
+    b = ann_records[(i, k + 1)] if nxt else ann_records[(i, k)]
+    ka, kb = (k - 1 if prev else k), (k + 1 if nxt else k)
+    if ka == kb:
+        return np.array([np.nan, np.nan, np.nan])
+    dt = 1e-6 * (timestamps[kb] - timestamps[ka])
+    return (np.array(b["translation"]) - np.array(a["translation"])) / dt
+
+
+def _info(seed, name, st, split, item, ann_records, timestamps, sample_tokens, cams, local, out_dir):
+    """One mmdet3d-style info dict (boxes, velocities in the LIDAR_TOP frame)."""
+    k, frame, pose = item["k"], item["frame"], item["pose"]
+    r_e = sensors.rot_z(frame.ego[2])
+    t_e = np.array(pose["translation"])
+    r_l = sensors.lidar_rotation()
+    t_l = np.array(sensors.LIDAR_TRANSLATION)
+    boxes, names, vels, npts, inst_inds, atoks, itoks = [], [], [], [], [], [], []
+    for i, rec, yaw, cat in item["anns"]:
+        c = r_l.T @ (r_e.T @ (np.array(rec["translation"]) - t_e) - t_l)
+        w, l, h = rec["size"]
+        ly = yaw - frame.ego[2] - sensors.LIDAR_YAW
+        ly = (ly + np.pi) % (2 * np.pi) - np.pi
+        boxes.append([c[0], c[1], c[2], l, w, h, ly])
+        names.append(catalog.detection_name(cat) or cat)
+        v = _velocity(ann_records, timestamps, i, k)
+        v = np.nan_to_num(v, nan=0.0)
+        vels.append((r_l.T @ r_e.T @ v)[:2])
+        npts.append(rec["num_lidar_pts"])
+        inst_inds.append(local[i])
+        atoks.append(rec["token"])
+        itoks.append(rec["instance_token"])
+    cam_infos = {}
+    for cam in cams:
+        cam_infos[cam.channel] = {
+            "data_path": f"samples/{cam.channel}/{name}__{cam.channel}__{item['timestamp']}.jpg",
+            "type": cam.channel, "sample_data_token": item["sd"][cam.channel],
+            "sensor2ego_translation": cam.translation.tolist(),
+            "sensor2ego_rotation": sensors.quat_from_matrix(cam.rotation),
+            "ego2global_translation": list(pose["translation"]), "ego2global_rotation": list(pose["rotation"]),
+            "timestamp": item["timestamp"],
+            "sensor2lidar_rotation": r_l.T @ cam.rotation,
+            "sensor2lidar_translation": r_l.T @ (cam.translation - t_l),
+            "cam_intrinsic": cam.intrinsic.copy()}
+    n = len(boxes)
+    return {
+        "token": item["token"], "lidar_token": item["sd"]["LIDAR_TOP"],
+        "lidar_path": f"samples/LIDAR_TOP/{name}__LIDAR_TOP__{item['timestamp']}.pcd.bin",
+        "sweeps": [], "timestamp": item["timestamp"], "scene_token": st, "scene_name": name, "split": split,
+        "frame_idx": k, "prev": sample_tokens[k - 1] if k else "",
+        "next": sample_tokens[k + 1] if k + 1 < len(sample_tokens) else "",
+        "occ_path": f"gts/{name}/{item['token']}",
+        "lidar2ego_translation": list(sensors.LIDAR_TRANSLATION),
+        "lidar2ego_rotation": sensors.quat_z(sensors.LIDAR_YAW),
+        "ego2global_translation": list(pose["translation"]), "ego2global_rotation": list(pose["rotation"]),
+        "cams": cam_infos,
+        "gt_boxes": np.array(boxes, np.float64).reshape(n, 7),
+        "gt_names": np.array(names, dtype="<U40").reshape(n),
+        "gt_velocity": np.array(vels, np.float64).reshape(n, 2),
+        "num_lidar_pts": np.array(npts, np.int64).reshape(n),
+        "num_radar_pts": np.zeros(n, np.int64),
+        "valid_flag": np.array(npts, np.int64).reshape(n) > 0,
+        "instance_inds": np.array(inst_inds, np.int64).reshape(n),  # local; offset by the caller
+        "ann_tokens": np.array(atoks, dtype="<U32").reshape(n),
+        "instance_tokens": np.array(itoks, dtype="<U32").reshape(n),
+    }
+
+
+def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, density: float = 1.0,
+             progress: bool = False) -> dict:
+    """Write the synthetic dataset of ``preset`` into ``out_dir``; returns a summary dict."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown synth preset {preset!r}; choose from {sorted(PRESETS)}")
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if not density > 0:
+        raise ValueError(f"density must be > 0, got {density}")
+    p = PRESETS[preset]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 10**6]))
+    names = scene_names(p)
+    jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
+    jobs = [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
+             p.samples_per_scene) for i, (n, s) in enumerate(names)]
+    results = _run_jobs(jobs, workers, progress)
+    summary = _write_tables_and_infos(out, seed, results)
+    summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2)})
+    log.info("synth %s: %d scenes, %d samples, %d annotations in %.1f s", preset, summary["scenes"],
+             summary["samples"], summary["annotations"], summary["seconds"])
+    return summary
+
+
+def _run_jobs(jobs, workers, progress):
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc="synth scenes", unit="scene", disable=not progress)
+    if workers == 1 or len(jobs) == 1:
+        results = []
+        for job in jobs:
+            results.append(_scene_job(job))
+            bar.update()
+    else:
+        ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+        with ctx.Pool(workers) as pool:
+            results = []
+            for r in pool.imap(_scene_job, jobs):
+                results.append(r)
+                bar.update()
+    bar.close()
+    return results
+
+
+def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
+    tables = _static_tables(seed)
+    for key in ("instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene", "sample", "sample_data",
+                "sample_annotation", "map"):
+        tables.setdefault(key, [])
+    infos = {"train": [], "val": []}
+    splits = {"train": [], "val": []}
+    offset = 0
+    map_logs: dict[str, list[str]] = {loc: [] for loc in LOCATIONS}
+    cat_of_instance = {}
+    for r in results:
+        for key, recs in r["records"].items():
+            tables[key].extend(recs)
+        tables["scene"].append(r["scene"])
+        tables["log"].append(r["log"])
+        map_logs[r["log"]["location"]].append(r["log"]["token"])
+        splits[r["split"]].append(r["scene"]["name"])
+        for info in r["infos"]:
+            info["instance_inds"] = info["instance_inds"] + offset
+            infos[r["split"]].append(info)
+        offset += r["n_local_instances"]
+    for inst in tables["instance"]:
+        cat_of_instance[inst["token"]] = inst["category_token"]
+    for loc, logs in map_logs.items():
+        if logs:
+            mt = token("map", loc)
+            tables["map"].append({"token": mt, "log_tokens": logs, "category": "semantic_prior",
+                                  "filename": f"maps/{mt}.png"})
+            img = np.zeros((64, 64), np.uint8)
+            img[24:40, :] = 255
+            img[:, 24:40] = 255
+            write_png_gray(out / "maps" / f"{mt}.png", img)
+    root = out / VERSION
+    for key, recs in tables.items():
+        write_json(root / f"{key}.json", recs)
+    write_json(root / "splits.json", splits)
+    for split in ("train", "val"):
+        data = {"infos": sorted(infos[split], key=lambda d: d["timestamp"]), "metadata": {"version": VERSION}}
+        with atomic_write(out / f"nuscenes_infos_{split}.pkl") as f:
+            pickle.dump(data, f, protocol=4)
+    return {"out_dir": str(out), "version": VERSION, "tables": str(root),
+            "infos": {s: str(out / f"nuscenes_infos_{s}.pkl") for s in ("train", "val")},
+            "labels": str(out / "gts"), "scenes": len(tables["scene"]), "samples": len(tables["sample"]),
+            "annotations": len(tables["sample_annotation"]), "instances": len(tables["instance"]),
+            "splits": {s: len(v) for s, v in splits.items()}}

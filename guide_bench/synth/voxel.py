@@ -1,0 +1,165 @@
+"""Numba kernels of the synthetic world: filling oriented boxes, casting rays, counting points.
+
+A ray (Amanatides-Woo voxel walk) starts at a sensor inside the grid and visits voxels until the
+first occupied one, which it visits too (Occ3D's visibility: free space up to the first
+surface, and that surface). A ray that leaves the grid through a side (x or y face) saw free
+space up to something farther away and marks what it crossed; a ray that leaves through the top
+saw the sky (no return) and marks nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _fill_boxes(sem, owner, boxes, classes, owners, lo, vs):
+    """Voxels whose centre is inside box i (inclusive) get classes[i] and owners[i]; later wins."""
+    nx, ny, nz = sem.shape
+    for i in range(boxes.shape[0]):
+        cx, cy, cz, l, w, h, yaw = boxes[i]
+        c, s = np.cos(yaw), np.sin(yaw)
+        r = 0.5 * np.sqrt(l * l + w * w)
+        x0 = max(int(np.floor((cx - r - lo[0]) / vs)), 0)
+        x1 = min(int(np.floor((cx + r - lo[0]) / vs)) + 1, nx)
+        y0 = max(int(np.floor((cy - r - lo[1]) / vs)), 0)
+        y1 = min(int(np.floor((cy + r - lo[1]) / vs)) + 1, ny)
+        z0 = max(int(np.floor((cz - 0.5 * h - lo[2]) / vs)), 0)
+        z1 = min(int(np.floor((cz + 0.5 * h - lo[2]) / vs)) + 1, nz)
+        for ix in range(x0, x1):
+            dx = lo[0] + (ix + 0.5) * vs - cx
+            for iy in range(y0, y1):
+                dy = lo[1] + (iy + 0.5) * vs - cy
+                u = c * dx + s * dy
+                v = -s * dx + c * dy
+                if abs(u) > 0.5 * l or abs(v) > 0.5 * w:
+                    continue
+                for iz in range(z0, z1):
+                    if abs(lo[2] + (iz + 0.5) * vs - cz) <= 0.5 * h:
+                        sem[ix, iy, iz] = classes[i]
+                        owner[ix, iy, iz] = owners[i]
+
+
+@njit(cache=True)
+def _cast_rays(occupied, origin, dirs, lo, vs, side_exit_marks, mask, hits):
+    """Mark in ``mask`` the voxels each ray crosses; hits[i] = flat index of the voxel it hit or -1."""
+    nx, ny, nz = occupied.shape
+    n = np.array([nx, ny, nz])
+    start = np.empty(3, np.int64)
+    for a in range(3):
+        start[a] = int(np.floor((origin[a] - lo[a]) / vs))
+        if start[a] < 0 or start[a] >= n[a]:
+            return
+    step = np.empty(3, np.int64)
+    t_delta = np.empty(3)
+    t_max0 = np.empty(3)
+    for r in range(dirs.shape[0]):
+        for a in range(3):
+            d = dirs[r, a]
+            if d > 0:
+                step[a] = 1
+                t_delta[a] = vs / d
+                t_max0[a] = (lo[a] + (start[a] + 1) * vs - origin[a]) / d
+            elif d < 0:
+                step[a] = -1
+                t_delta[a] = -vs / d
+                t_max0[a] = (lo[a] + start[a] * vs - origin[a]) / d
+            else:
+                step[a] = 0
+                t_delta[a] = np.inf
+                t_max0[a] = np.inf
+        # pass 1: walk to the first occupied voxel or out of the grid
+        hits[r] = -1
+        ix, iy, iz = start[0], start[1], start[2]
+        tx, ty, tz = t_max0[0], t_max0[1], t_max0[2]
+        count = 0
+        keep = False
+        while True:
+            count += 1
+            if occupied[ix, iy, iz]:
+                hits[r] = (ix * ny + iy) * nz + iz
+                keep = True
+                break
+            if tx <= ty and tx <= tz:
+                ix += step[0]
+                tx += t_delta[0]
+                if ix < 0 or ix >= nx:
+                    keep = side_exit_marks
+                    break
+            elif ty <= tz:
+                iy += step[1]
+                ty += t_delta[1]
+                if iy < 0 or iy >= ny:
+                    keep = side_exit_marks
+                    break
+            else:
+                iz += step[2]
+                tz += t_delta[2]
+                if iz < 0 or iz >= nz:
+                    break
+        if not keep:
+            continue
+        # pass 2: the same walk, marking the ``count`` voxels visited
+        ix, iy, iz = start[0], start[1], start[2]
+        tx, ty, tz = t_max0[0], t_max0[1], t_max0[2]
+        for _ in range(count):
+            mask[ix, iy, iz] = 1
+            if tx <= ty and tx <= tz:
+                ix += step[0]
+                tx += t_delta[0]
+            elif ty <= tz:
+                iy += step[1]
+                ty += t_delta[1]
+            else:
+                iz += step[2]
+                tz += t_delta[2]
+
+
+@njit(cache=True)
+def _count_in_boxes(points, boxes, counts):
+    """counts[j] += number of points inside box j (centre, l, w, h, yaw; inclusive faces)."""
+    for j in range(boxes.shape[0]):
+        cx, cy, cz, l, w, h, yaw = boxes[j]
+        c, s = np.cos(yaw), np.sin(yaw)
+        r2 = 0.25 * (l * l + w * w)
+        k = 0
+        for i in range(points.shape[0]):
+            dx = points[i, 0] - cx
+            dy = points[i, 1] - cy
+            if dx * dx + dy * dy > r2 or abs(points[i, 2] - cz) > 0.5 * h:
+                continue
+            if abs(c * dx + s * dy) <= 0.5 * l and abs(-s * dx + c * dy) <= 0.5 * w:
+                k += 1
+        counts[j] += k
+
+
+def fill_boxes(sem, owner, boxes, classes, owners, grid) -> None:
+    """Write oriented boxes (N, 7: x, y, z, l, w, h, yaw in the grid frame) into ``sem``/``owner``."""
+    boxes = np.ascontiguousarray(boxes, np.float64).reshape(-1, 7)
+    _fill_boxes(sem, owner, boxes, np.ascontiguousarray(classes, np.uint8),
+                np.ascontiguousarray(owners, np.int32), np.asarray(grid.range_min, np.float64),
+                float(grid.voxel_size))
+
+
+def cast_rays(occupied, origin, dirs, grid, mask=None, side_exit_marks=False):
+    """Cast rays from ``origin`` (inside the grid) along ``dirs`` (N, 3); returns (mask, hits)."""
+    occupied = np.ascontiguousarray(occupied, np.bool_)
+    if mask is None:
+        mask = np.zeros(occupied.shape, np.uint8)
+    origin = np.asarray(origin, np.float64)
+    lo = np.asarray(grid.range_min, np.float64)
+    inside = np.all((origin >= lo) & (origin < np.asarray(grid.range_max)))
+    if not inside:
+        raise ValueError(f"ray origin {origin.tolist()} is outside the grid")
+    hits = np.full(len(dirs), -1, np.int64)
+    _cast_rays(occupied, origin, np.ascontiguousarray(dirs, np.float64), lo, float(grid.voxel_size),
+               bool(side_exit_marks), mask, hits)
+    return mask, hits
+
+
+def count_in_boxes(points, boxes) -> np.ndarray:
+    boxes = np.ascontiguousarray(boxes, np.float64).reshape(-1, 7)
+    counts = np.zeros(len(boxes), np.int64)
+    _count_in_boxes(np.ascontiguousarray(points, np.float64).reshape(-1, 3), boxes, counts)
+    return counts
