@@ -43,7 +43,8 @@ CATEGORIES: dict[str, tuple[str, float]] = {
 
 ATTRIBUTES: dict[str, str] = {
     "vehicle.moving": "Vehicle is moving.",
-    "vehicle.stopped": "Vehicle, with a driver/rider in/on it, is currently stationary but has an intent to move.",
+    "vehicle.stopped": (
+        "Vehicle, with a driver/rider in/on it, is currently stationary but has an intent to move."),
     "vehicle.parked": "Vehicle is stationary (usually for longer duration) with no immediate intent to move.",
     "cycle.with_rider": "There is a rider on the bicycle or motorcycle.",
     "cycle.without_rider": "There is NO rider on the bicycle or motorcycle.",
@@ -120,14 +121,14 @@ def occ3d_class(category: str) -> int:
 
 
 def sample_size(rng: np.random.Generator, category: str) -> tuple[float, float, float]:
-    (l, w, h), spread = SIZES[category]
+    (ln, w, h), spread = SIZES[category]
     f = np.clip(1.0 + spread * rng.standard_normal(3), 1 - 2.5 * spread, 1 + 2.5 * spread)
-    return float(l * f[0]), float(w * f[1]), float(h * (0.5 * f[1] + 0.5 * f[2]))
+    return float(ln * f[0]), float(w * f[1]), float(h * (0.5 * f[1] + 0.5 * f[2]))
 
 
-def _part(x, y, z0, l, w, h, yaw=0.0):
+def _part(x, y, z0, ln, w, h, yaw=0.0):
     """A part: centre (x, y) in the object frame, from height z0 above ground up to z0 + h."""
-    return (x, y, z0 + 0.5 * h, l, w, h, yaw)
+    return (x, y, z0 + 0.5 * h, ln, w, h, yaw)
 
 
 def shape_parts(rng: np.random.Generator, category: str, size, attribute: str) -> list[tuple]:
@@ -135,44 +136,45 @@ def shape_parts(rng: np.random.Generator, category: str, size, attribute: str) -
 
     The annotated box is (0, 0, h/2, l, w, h, 0). Parts may stick out of it by up to ~0.5 m.
     """
-    l, w, h = size
+    ln, w, h = size
     if category.startswith("vehicle.") and category not in ("vehicle.bicycle", "vehicle.motorcycle"):
-        return _vehicle_parts(rng, category, l, w, h, attribute)
+        return _vehicle_parts(rng, category, ln, w, h, attribute)
     if category in ("vehicle.bicycle", "vehicle.motorcycle", "human.pedestrian.personal_mobility"):
-        return _cycle_parts(rng, l, w, h, attribute == "cycle.with_rider"
+        return _cycle_parts(rng, ln, w, h, attribute == "cycle.with_rider"
                             or category == "human.pedestrian.personal_mobility")
     if category.startswith("human.pedestrian.") and category not in (
             "human.pedestrian.stroller", "human.pedestrian.wheelchair"):
-        return _pedestrian_parts(rng, l, w, h, attribute)
+        return _pedestrian_parts(rng, ln, w, h, attribute)
     if category == "movable_object.trafficcone":
-        return [_part(0, 0, 0, l, w, 0.08), _part(0, 0, 0.08, 0.6 * l, 0.6 * w, h - 0.08)]
+        return [_part(0, 0, 0, ln, w, 0.08), _part(0, 0, 0.08, 0.6 * ln, 0.6 * w, h - 0.08)]
     if category == "movable_object.barrier":
-        return [_part(0, 0, 0.15, l * 0.8, w, h - 0.15), _part(0, 0.42 * w, 0, l, 0.12 * w, 0.15),
-                _part(0, -0.42 * w, 0, l, 0.12 * w, 0.15)]
+        return [_part(0, 0, 0.15, ln * 0.8, w, h - 0.15), _part(0, 0.42 * w, 0, ln, 0.12 * w, 0.15),
+                _part(0, -0.42 * w, 0, ln, 0.12 * w, 0.15)]
     if category == "static_object.bicycle_rack":
-        n = max(2, int(l / 0.8))
-        return [_part(-0.5 * l + (i + 0.5) * l / n, 0, 0, 0.12, w * 0.9, 0.8) for i in range(n)] + [
-            _part(0, 0, 0.7, l, 0.12, 0.12)]
+        n = max(2, int(ln / 0.8))
+        return [_part(-0.5 * ln + (i + 0.5) * ln / n, 0, 0, 0.12, w * 0.9, 0.8) for i in range(n)] + [
+            _part(0, 0, 0.7, ln, 0.12, 0.12)]
     if category == "human.pedestrian.wheelchair":
-        return [_part(0, 0, 0, l * 0.7, w, 0.6), _part(-0.1 * l, 0, 0.6, 0.45, 0.45, h - 0.6 + 0.12)]
+        return [_part(0, 0, 0, ln * 0.7, w, 0.6), _part(-0.1 * ln, 0, 0.6, 0.45, 0.45, h - 0.6 + 0.12)]
     if category == "human.pedestrian.stroller":
-        return [_part(0.1 * l, 0, 0.3, 0.7 * l, w, 0.55), _part(-0.4 * l, 0, 0.5, 0.15, w * 0.9, h - 0.5)]
+        return [_part(0.1 * ln, 0, 0.3, 0.7 * ln, w, 0.55), _part(-0.4 * ln, 0, 0.5, 0.15, w * 0.9, h - 0.5)]
     if category == "animal":
-        return [_part(0, 0, 0.3 * h, l * 0.8, w, 0.7 * h), _part(0.45 * l, 0, 0.6 * h, 0.25, w * 0.8, 0.4 * h)]
-    return [_part(0, 0, 0, l, w, h)]
+        return [_part(0, 0, 0.3 * h, ln * 0.8, w, 0.7 * h),
+                _part(0.45 * ln, 0, 0.6 * h, 0.25, w * 0.8, 0.4 * h)]
+    return [_part(0, 0, 0, ln, w, h)]
 
 
-def _vehicle_parts(rng, category, l, w, h, attribute):
-    parts = [_part(0, 0, 0.25, l, w, h * 0.55 - 0.25),          # body above the wheels
-             _part(-0.05 * l, 0, h * 0.55, l * 0.62, w * 0.94, h * 0.45),   # cabin / box
-             _part(0.33 * l, 0, 0, 0.7, w * 0.95, 0.25), _part(-0.33 * l, 0, 0, 0.7, w * 0.95, 0.25)]
+def _vehicle_parts(rng, category, ln, w, h, attribute):
+    parts = [_part(0, 0, 0.25, ln, w, h * 0.55 - 0.25),          # body above the wheels
+             _part(-0.05 * ln, 0, h * 0.55, ln * 0.62, w * 0.94, h * 0.45),   # cabin / box
+             _part(0.33 * ln, 0, 0, 0.7, w * 0.95, 0.25), _part(-0.33 * ln, 0, 0, 0.7, w * 0.95, 0.25)]
     if category in ("vehicle.bus.rigid", "vehicle.bus.bendy", "vehicle.truck", "vehicle.trailer",
                     "vehicle.construction", "vehicle.emergency.ambulance"):
-        parts[1] = _part(0, 0, h * 0.55, l, w, h * 0.45)
+        parts[1] = _part(0, 0, h * 0.55, ln, w, h * 0.45)
     if category != "vehicle.trailer":
         # side mirrors: excluded from nuScenes boxes by the annotation rules
         out = 0.45 if category.startswith("vehicle.bus") else rng.uniform(0.18, 0.3)
-        mx = 0.5 * l - (0.25 if category.startswith("vehicle.bus") else 0.3 * l)
+        mx = 0.5 * ln - (0.25 if category.startswith("vehicle.bus") else 0.3 * ln)
         mz = h * (0.6 if category.startswith("vehicle.bus") else 0.55)
         for side in (1, -1):
             parts.append(_part(mx, side * (0.5 * w + 0.5 * out), mz, 0.2, out, 0.22))
@@ -181,27 +183,28 @@ def _vehicle_parts(rng, category, l, w, h, attribute):
         side = 1 if rng.random() < 0.5 else -1                  # an open door, hinged at its front
         ang = rng.uniform(0.35, 0.6)
         dl = 1.0
-        hx, hy = 0.15 * l, side * 0.5 * w
+        hx, hy = 0.15 * ln, side * 0.5 * w
         cx, cy = hx - 0.5 * dl * np.cos(ang), hy + side * 0.5 * dl * np.sin(ang)
         parts.append((cx, cy, 0.3 + 0.45 * h, dl, 0.1, 0.8 * h - 0.3, -side * ang))
     if category == "vehicle.construction":
-        parts.append(_part(0.5 * l + 0.2, 0, 0.2, 0.6, w * 0.9, 0.8))   # bucket in front
+        parts.append(_part(0.5 * ln + 0.2, 0, 0.2, 0.6, w * 0.9, 0.8))   # bucket in front
     return parts
 
 
-def _cycle_parts(rng, l, w, h, rider):
-    parts = [_part(0.35 * l, 0, 0, 0.5, 0.3, 0.6), _part(-0.35 * l, 0, 0, 0.5, 0.3, 0.6),
-             _part(0, 0, 0.35, 0.8 * l, 0.4, 0.45), _part(0.38 * l, 0, 0.8, 0.15, w * 1.3, 0.12)]
+def _cycle_parts(rng, ln, w, h, rider):
+    parts = [_part(0.35 * ln, 0, 0, 0.5, 0.3, 0.6), _part(-0.35 * ln, 0, 0, 0.5, 0.3, 0.6),
+             _part(0, 0, 0.35, 0.8 * ln, 0.4, 0.45), _part(0.38 * ln, 0, 0.8, 0.15, w * 1.3, 0.12)]
     if rider:
         top = h + rng.uniform(0.0, 0.25)  # the rider's head often tops the box
-        parts += [_part(-0.05 * l, 0, 0.7, 0.45, 0.5, top - 0.95), _part(-0.05 * l, 0, top - 0.3, 0.3, 0.3, 0.3)]
+        parts += [_part(-0.05 * ln, 0, 0.7, 0.45, 0.5, top - 0.95),
+                  _part(-0.05 * ln, 0, top - 0.3, 0.3, 0.3, 0.3)]
     return parts
 
 
-def _pedestrian_parts(rng, l, w, h, attribute):
+def _pedestrian_parts(rng, ln, w, h, attribute):
     if attribute == "pedestrian.sitting_lying_down":
-        return [_part(0, 0, 0, l, w, h)]
-    parts = [_part(0, 0, 0, 0.35 * l, 0.55 * w, 0.5 * h), _part(0, 0, 0.5 * h, 0.55 * l, 0.8 * w, 0.35 * h),
+        return [_part(0, 0, 0, ln, w, h)]
+    parts = [_part(0, 0, 0, 0.35 * ln, 0.55 * w, 0.5 * h), _part(0, 0, 0.5 * h, 0.55 * ln, 0.8 * w, 0.35 * h),
              _part(0, 0, 0.85 * h, 0.35, 0.3, 0.15 * h)]
     r = rng.random()
     if r < 0.25:    # a bag carried at the side
@@ -210,5 +213,5 @@ def _pedestrian_parts(rng, l, w, h, attribute):
     elif r < 0.33:  # an umbrella over the head
         parts.append(_part(0, 0, h + 0.05, 1.0, 1.0, 0.15))
     elif r < 0.4:   # a suitcase pulled behind
-        parts.append(_part(-0.5 * l - 0.25, 0, 0, 0.35, 0.45, 0.75))
+        parts.append(_part(-0.5 * ln - 0.25, 0, 0, 0.35, 0.45, 0.75))
     return parts

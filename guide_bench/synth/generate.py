@@ -39,9 +39,9 @@ class Preset:
 
 
 PRESETS = {
-    "tiny": Preset("tiny", 0, 2, 6, (2.2, 0.7), 0.0),
-    "mini": Preset("mini", 2, 8, 20, (0.6, 1.0, 1.6, 2.4, 0.8), 0.15),
-    "val": Preset("val", 0, 150, 40, (0.5, 0.8, 1.1, 1.5, 2.0, 2.6), 0.2),
+    "tiny": Preset("tiny", 0, 2, 6, (3.0, 0.6), 0.0),
+    "mini": Preset("mini", 2, 8, 20, (0.5, 1.0, 1.6, 2.4, 3.2), 0.15),
+    "val": Preset("val", 0, 150, 40, (0.4, 0.7, 1.0, 1.5, 2.2, 3.2), 0.2),
 }
 
 
@@ -62,10 +62,11 @@ def scene_names(preset: Preset) -> list[tuple[str, str]]:
 def _static_tables(seed: int) -> dict[str, list[dict]]:
     cats = [{"token": token("category", n), "name": n, "description": d}
             for n, (d, _) in catalog.CATEGORIES.items()]
-    attrs = [{"token": token("attribute", n), "name": n, "description": d} for n, d in catalog.ATTRIBUTES.items()]
+    attrs = [{"token": token("attribute", n), "name": n, "description": d}
+             for n, d in catalog.ATTRIBUTES.items()]
     vis = [{"token": t, "level": lv, "description": d} for t, lv, d in catalog.VISIBILITIES]
-    sens = [{"token": token("sensor", c), "channel": c, "modality": "lidar" if c.startswith("LIDAR") else "camera"}
-            for c in CHANNELS]
+    sens = [{"token": token("sensor", c), "channel": c,
+             "modality": "lidar" if c.startswith("LIDAR") else "camera"} for c in CHANNELS]
     return {"category": cats, "attribute": attrs, "visibility": vis, "sensor": sens}
 
 
@@ -91,8 +92,9 @@ def _scene_job(job):
     l2e_q = sensors.quat_z(sensors.LIDAR_YAW)
     for c in CHANNELS:
         calib[c] = token(seed, name, "calibrated_sensor", c)
-    recs["calibrated_sensor"].append({"token": calib["LIDAR_TOP"], "sensor_token": token("sensor", "LIDAR_TOP"),
-                                      "translation": l2e_t, "rotation": l2e_q, "camera_intrinsic": []})
+    recs["calibrated_sensor"].append({
+        "token": calib["LIDAR_TOP"], "sensor_token": token("sensor", "LIDAR_TOP"),
+        "translation": l2e_t, "rotation": l2e_q, "camera_intrinsic": []})
     for cam in cams:
         recs["calibrated_sensor"].append({
             "token": calib[cam.channel], "sensor_token": token("sensor", cam.channel),
@@ -110,8 +112,10 @@ def _scene_job(job):
         frame = render(scene, k)
         stok = sample_tokens[k]
         write_npz(Path(out_dir) / "gts" / name / stok / "labels.npz",
-                  {"semantics": frame.semantics, "mask_lidar": frame.mask_lidar, "mask_camera": frame.mask_camera})
-        recs["sample"].append({"token": stok, "timestamp": timestamps[k], "prev": sample_tokens[k - 1] if k else "",
+                  {"semantics": frame.semantics, "mask_lidar": frame.mask_lidar,
+                   "mask_camera": frame.mask_camera})
+        recs["sample"].append({"token": stok, "timestamp": timestamps[k],
+                               "prev": sample_tokens[k - 1] if k else "",
                                "next": sample_tokens[k + 1] if k + 1 < n_samples else "", "scene_token": st})
         ex, ey, eyaw = frame.ego
         pose = {"translation": [ex, ey, 0.0], "rotation": sensors.quat_z(eyaw)}
@@ -122,20 +126,23 @@ def _scene_job(job):
             ext = "pcd.bin" if is_lidar else "jpg"
             recs["ego_pose"].append({"token": sd[c], "timestamp": timestamps[k], **pose})
             recs["sample_data"].append({
-                "token": sd[c], "sample_token": stok, "ego_pose_token": sd[c], "calibrated_sensor_token": calib[c],
-                "timestamp": timestamps[k], "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
-                "height": 0 if is_lidar else sensors.IMAGE_SIZE[1], "width": 0 if is_lidar else sensors.IMAGE_SIZE[0],
+                "token": sd[c], "sample_token": stok, "ego_pose_token": sd[c],
+                "calibrated_sensor_token": calib[c], "timestamp": timestamps[k],
+                "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
+                "height": 0 if is_lidar else sensors.IMAGE_SIZE[1],
+                "width": 0 if is_lidar else sensors.IMAGE_SIZE[0],
                 "filename": f"samples/{c}/{name}__{c}__{timestamps[k]}.{ext}",
                 "prev": token(seed, name, "sample_data", c, k - 1) if k else "",
                 "next": token(seed, name, "sample_data", c, k + 1) if k + 1 < n_samples else ""})
         anns = []
         for j, i in enumerate(frame.ann):
             inst = scene.instances[i]
-            x, y, z, l, w, h, yaw = frame.boxes_global[j]
-            rec = {"token": ann_tok[(i, k)], "sample_token": stok, "instance_token": token(seed, name, "instance", i),
+            x, y, z, ln, w, h, yaw = frame.boxes_global[j]
+            rec = {"token": ann_tok[(i, k)], "sample_token": stok,
+                   "instance_token": token(seed, name, "instance", i),
                    "visibility_token": _visibility_token(int(frame.n_voxels[j]), int(frame.n_visible[j])),
                    "attribute_tokens": [token("attribute", inst.attribute)] if inst.attribute else [],
-                   "translation": [float(x), float(y), float(z)], "size": [float(w), float(l), float(h)],
+                   "translation": [float(x), float(y), float(z)], "size": [float(w), float(ln), float(h)],
                    "rotation": sensors.quat_z(float(yaw)),
                    "prev": ann_tok.get((i, k - 1), ""), "next": ann_tok.get((i, k + 1), ""),
                    "num_lidar_pts": int(frame.num_lidar_pts[j]), "num_radar_pts": 0}
@@ -185,10 +192,10 @@ def _info(seed, name, st, split, item, ann_records, timestamps, sample_tokens, c
     boxes, names, vels, npts, inst_inds, atoks, itoks = [], [], [], [], [], [], []
     for i, rec, yaw, cat in item["anns"]:
         c = r_l.T @ (r_e.T @ (np.array(rec["translation"]) - t_e) - t_l)
-        w, l, h = rec["size"]
+        w, ln, h = rec["size"]
         ly = yaw - frame.ego[2] - sensors.LIDAR_YAW
         ly = (ly + np.pi) % (2 * np.pi) - np.pi
-        boxes.append([c[0], c[1], c[2], l, w, h, ly])
+        boxes.append([c[0], c[1], c[2], ln, w, h, ly])
         names.append(catalog.detection_name(cat) or cat)
         v = _velocity(ann_records, timestamps, i, k)
         v = np.nan_to_num(v, nan=0.0)
@@ -204,8 +211,8 @@ def _info(seed, name, st, split, item, ann_records, timestamps, sample_tokens, c
             "type": cam.channel, "sample_data_token": item["sd"][cam.channel],
             "sensor2ego_translation": cam.translation.tolist(),
             "sensor2ego_rotation": sensors.quat_from_matrix(cam.rotation),
-            "ego2global_translation": list(pose["translation"]), "ego2global_rotation": list(pose["rotation"]),
-            "timestamp": item["timestamp"],
+            "ego2global_translation": list(pose["translation"]),
+            "ego2global_rotation": list(pose["rotation"]), "timestamp": item["timestamp"],
             "sensor2lidar_rotation": r_l.T @ cam.rotation,
             "sensor2lidar_translation": r_l.T @ (cam.translation - t_l),
             "cam_intrinsic": cam.intrinsic.copy()}
@@ -283,8 +290,8 @@ def _run_jobs(jobs, workers, progress):
 
 def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
     tables = _static_tables(seed)
-    for key in ("instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene", "sample", "sample_data",
-                "sample_annotation", "map"):
+    for key in ("instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene", "sample",
+                "sample_data", "sample_annotation", "map"):
         tables.setdefault(key, [])
     infos = {"train": [], "val": []}
     splits = {"train": [], "val": []}

@@ -123,9 +123,9 @@ def render(scene: Scene, k: int) -> Frame:
             continue
         ox, oy = scene.to_global(pu, pv)
         oyaw = scene.theta0 + inst.yaw
-        l, w, h = inst.size
+        ln, w, h = inst.size
         if i in ann_pos:
-            ann_boxes[ann_pos[i]] = (ox, oy, GROUND_Z + inst.z0 + 0.5 * h, l, w, h, oyaw)
+            ann_boxes[ann_pos[i]] = (ox, oy, GROUND_Z + inst.z0 + 0.5 * h, ln, w, h, oyaw)
         if np.hypot(pu - u_e, pv - v_e) > RENDER_RANGE:
             continue
         pr = inst.parts
@@ -138,26 +138,28 @@ def render(scene: Scene, k: int) -> Frame:
         part_cls += [occ3d_class(inst.category)] * len(pr)
         part_owner += [ann_pos.get(i, -2)] * len(pr)
     if parts:
-        voxel.fill_boxes(sem, owner, np.concatenate(parts), np.array(part_cls), np.array(part_owner), grid)
+        voxel.fill_boxes(sem, owner, np.concatenate(parts), np.array(part_cls), np.array(part_owner), grid,
+                         overlap=True)
 
-    # lidar: mask and points (the centres of the voxels hit)
+    _hollow(sem, owner, free)
+
+    # lidar: the mask from the dense rays; points of one real sweep = its rays that hit the object
     occupied = sem != free
     lidar_origin = np.array(sensors.LIDAR_TRANSLATION)
     mask_lidar, hits = voxel.cast_rays(occupied, lidar_origin, sensors.lidar_rays(), grid)
-    hit = hits[hits >= 0]
-    ijk = np.stack(np.unravel_index(hit, grid.shape), 1)
-    points = lo + (ijk + 0.5) * vs
+    hit = hits[sensors.lidar_sweep_rays() & (hits >= 0)]
+    hit_owner = owner.ravel()[hit]
+    n_pts = np.bincount(hit_owner[hit_owner >= 0], minlength=len(ann))[: len(ann)].astype(np.int64)
     ego_ann = ann_boxes.copy()
     if len(ann):
         ego_ann[:, 0], ego_ann[:, 1] = to_ego(ann_boxes[:, 0], ann_boxes[:, 1])
         ego_ann[:, 6] -= ego[2]
-    n_pts = voxel.count_in_boxes(points, ego_ann)
     n_pts += _far_points(ego_ann, lidar_origin, grid, scene, k)
 
     cam = np.zeros(grid.shape, np.uint8)
     for camera in sensors.cameras():
         voxel.cast_rays(occupied, camera.translation, sensors.camera_rays(camera), grid, cam)
-    mask_camera = cam & mask_lidar
+    mask_camera = cam
 
     n_vox = np.zeros(len(ann), np.int64)
     n_vis = np.zeros(len(ann), np.int64)
@@ -168,6 +170,24 @@ def render(scene: Scene, k: int) -> Frame:
         n_vis = np.bincount(own[sel], weights=mask_camera.ravel()[sel], minlength=len(ann))[: len(ann)]
     return Frame(sem, mask_lidar, mask_camera, ego, ann, ann_boxes, n_pts,
                  n_vox.astype(np.int64), n_vis.astype(np.int64))
+
+
+def _hollow(sem, owner, free) -> None:
+    """Free the voxels no sensor could ever see: occupied voxels with all six neighbours occupied.
+
+    Occ3D builds its labels from lidar points, so object and building interiors are empty; the
+    ground layer and the grid's border stay (a neighbour outside the grid counts as free).
+    """
+    occ = sem != free
+    inner = occ.copy()
+    inner[0, :, :] = inner[-1, :, :] = False
+    inner[:, 0, :] = inner[:, -1, :] = False
+    inner[:, :, 0] = inner[:, :, -1] = False
+    inner[1:-1] &= occ[:-2] & occ[2:]
+    inner[:, 1:-1] &= occ[:, :-2] & occ[:, 2:]
+    inner[:, :, 1:-1] &= occ[:, :, :-2] & occ[:, :, 2:]
+    sem[inner] = free
+    owner[inner] = -1
 
 
 def _far_points(ego_boxes, origin, grid, scene, k) -> np.ndarray:

@@ -25,10 +25,14 @@ CAMERAS = {
 LIDAR_TRANSLATION = (0.943713, 0.0, 1.84023)
 LIDAR_YAW = -np.pi / 2  # the nuScenes LIDAR_TOP x axis points to the right of the car
 
-# Velodyne HDL-32E-like pattern: 32 beams from -30.67 to +10.67 degrees
-LIDAR_ELEVATIONS_DEG = np.linspace(-30.67, 10.67, 32)
+# Velodyne HDL-32E-like pattern: 32 beams from -30.67 to +10.67 degrees. Occ3D's masks come from
+# many aggregated sweeps, so the mask rays interleave LIDAR_DENSIFY elevations per beam gap; every
+# LIDAR_DENSIFY-th elevation is a real beam (the single sweep that gives num_lidar_pts).
+LIDAR_BEAMS = 32
+LIDAR_DENSIFY = 2
+LIDAR_ELEVATIONS_DEG = np.linspace(-30.67, 10.67, (LIDAR_BEAMS - 1) * LIDAR_DENSIFY + 1)
 LIDAR_AZIMUTHS = 1080
-CAMERA_PIXEL_STRIDE = 10
+CAMERA_PIXEL_STRIDE = 8
 
 
 def rot_z(yaw: float) -> np.ndarray:
@@ -88,11 +92,17 @@ def lidar_rotation() -> np.ndarray:
 
 
 def lidar_rays() -> np.ndarray:
-    """Unit ray directions (N, 3) of one LIDAR_TOP sweep in the ego frame."""
+    """Unit ray directions (N, 3) in the ego frame, elevation-major (see ``lidar_sweep_rays``)."""
     el = np.deg2rad(LIDAR_ELEVATIONS_DEG)[:, None]
     az = (np.arange(LIDAR_AZIMUTHS) + 0.5) * (2 * np.pi / LIDAR_AZIMUTHS)
     d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) * np.ones_like(az)], -1)
     return np.ascontiguousarray(d.reshape(-1, 3))
+
+
+def lidar_sweep_rays() -> np.ndarray:
+    """Boolean (N,) over ``lidar_rays()``: the rays of one real 32-beam sweep."""
+    beam = np.arange(len(LIDAR_ELEVATIONS_DEG)) % LIDAR_DENSIFY == 0
+    return np.repeat(beam, LIDAR_AZIMUTHS)
 
 
 def camera_rays(camera: Camera, stride: int = CAMERA_PIXEL_STRIDE) -> np.ndarray:

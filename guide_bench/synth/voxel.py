@@ -14,29 +14,40 @@ from numba import njit
 
 
 @njit(cache=True)
-def _fill_boxes(sem, owner, boxes, classes, owners, lo, vs):
-    """Voxels whose centre is inside box i (inclusive) get classes[i] and owners[i]; later wins."""
+def _fill_boxes(sem, owner, boxes, classes, owners, lo, vs, pad):
+    """Voxels that box i covers get classes[i] and owners[i]; later boxes win.
+
+    pad = 0: voxels whose centre is inside the box (inclusive). pad = half a voxel (minus a hair):
+    every voxel the box overlaps (a separating-axis test), as Occ3D marks every voxel that holds
+    a lidar point of the object.
+    """
     nx, ny, nz = sem.shape
     for i in range(boxes.shape[0]):
-        cx, cy, cz, l, w, h, yaw = boxes[i]
+        cx, cy, cz, ln, w, h, yaw = boxes[i]
         c, s = np.cos(yaw), np.sin(yaw)
-        r = 0.5 * np.sqrt(l * l + w * w)
+        r = 0.5 * np.sqrt(ln * ln + w * w) + pad
+        ac, as_ = abs(c), abs(s)
+        ex = 0.5 * (ln * ac + w * as_) + pad
+        ey = 0.5 * (ln * as_ + w * ac) + pad
+        eu = 0.5 * ln + pad * (ac + as_)
+        ev = 0.5 * w + pad * (ac + as_)
+        ez = 0.5 * h + pad
         x0 = max(int(np.floor((cx - r - lo[0]) / vs)), 0)
         x1 = min(int(np.floor((cx + r - lo[0]) / vs)) + 1, nx)
         y0 = max(int(np.floor((cy - r - lo[1]) / vs)), 0)
         y1 = min(int(np.floor((cy + r - lo[1]) / vs)) + 1, ny)
-        z0 = max(int(np.floor((cz - 0.5 * h - lo[2]) / vs)), 0)
-        z1 = min(int(np.floor((cz + 0.5 * h - lo[2]) / vs)) + 1, nz)
+        z0 = max(int(np.floor((cz - ez - lo[2]) / vs)), 0)
+        z1 = min(int(np.floor((cz + ez - lo[2]) / vs)) + 1, nz)
         for ix in range(x0, x1):
             dx = lo[0] + (ix + 0.5) * vs - cx
             for iy in range(y0, y1):
                 dy = lo[1] + (iy + 0.5) * vs - cy
                 u = c * dx + s * dy
                 v = -s * dx + c * dy
-                if abs(u) > 0.5 * l or abs(v) > 0.5 * w:
+                if abs(u) > eu or abs(v) > ev or abs(dx) > ex or abs(dy) > ey:
                     continue
                 for iz in range(z0, z1):
-                    if abs(lo[2] + (iz + 0.5) * vs - cz) <= 0.5 * h:
+                    if abs(lo[2] + (iz + 0.5) * vs - cz) <= ez:
                         sem[ix, iy, iz] = classes[i]
                         owner[ix, iy, iz] = owners[i]
 
@@ -120,26 +131,29 @@ def _cast_rays(occupied, origin, dirs, lo, vs, side_exit_marks, mask, hits):
 def _count_in_boxes(points, boxes, counts):
     """counts[j] += number of points inside box j (centre, l, w, h, yaw; inclusive faces)."""
     for j in range(boxes.shape[0]):
-        cx, cy, cz, l, w, h, yaw = boxes[j]
+        cx, cy, cz, ln, w, h, yaw = boxes[j]
         c, s = np.cos(yaw), np.sin(yaw)
-        r2 = 0.25 * (l * l + w * w)
+        r2 = 0.25 * (ln * ln + w * w)
         k = 0
         for i in range(points.shape[0]):
             dx = points[i, 0] - cx
             dy = points[i, 1] - cy
             if dx * dx + dy * dy > r2 or abs(points[i, 2] - cz) > 0.5 * h:
                 continue
-            if abs(c * dx + s * dy) <= 0.5 * l and abs(-s * dx + c * dy) <= 0.5 * w:
+            if abs(c * dx + s * dy) <= 0.5 * ln and abs(-s * dx + c * dy) <= 0.5 * w:
                 k += 1
         counts[j] += k
 
 
-def fill_boxes(sem, owner, boxes, classes, owners, grid) -> None:
-    """Write oriented boxes (N, 7: x, y, z, l, w, h, yaw in the grid frame) into ``sem``/``owner``."""
+def fill_boxes(sem, owner, boxes, classes, owners, grid, overlap: bool = False) -> None:
+    """Write oriented boxes (N, 7: x, y, z, l, w, h, yaw in the grid frame) into ``sem``/``owner``.
+
+    overlap=False: voxels with their centre inside a box; True: every voxel a box overlaps.
+    """
     boxes = np.ascontiguousarray(boxes, np.float64).reshape(-1, 7)
     _fill_boxes(sem, owner, boxes, np.ascontiguousarray(classes, np.uint8),
                 np.ascontiguousarray(owners, np.int32), np.asarray(grid.range_min, np.float64),
-                float(grid.voxel_size))
+                float(grid.voxel_size), 0.5 * float(grid.voxel_size) * (1 - 1e-6) if overlap else 0.0)
 
 
 def cast_rays(occupied, origin, dirs, grid, mask=None, side_exit_marks=False):

@@ -89,8 +89,8 @@ class _Builder:
         self.static: list[tuple] = []
         self.static_cls: list[int] = []
 
-    def add_static(self, u, v, z0, l, w, h, cls, yaw=0.0):
-        self.static.append((u, v, GROUND_Z + z0 + 0.5 * h, l, w, h, yaw))
+    def add_static(self, u, v, z0, ln, w, h, cls, yaw=0.0):
+        self.static.append((u, v, GROUND_Z + z0 + 0.5 * h, ln, w, h, yaw))
         self.static_cls.append(cls)
 
     def add(self, category, p0, yaw, vel=(0.0, 0.0), attribute=None, size=None, z0=0.0) -> Instance:
@@ -120,15 +120,17 @@ TRAFFIC_MIX = {"vehicle.car": 0.78, "vehicle.truck": 0.1, "vehicle.bus.rigid": 0
                "vehicle.construction": 0.008, "vehicle.trailer": 0.006, "vehicle.emergency.police": 0.004,
                "vehicle.emergency.ambulance": 0.001}
 WALKER_MIX = {"human.pedestrian.adult": 0.93, "human.pedestrian.child": 0.02,
-              "human.pedestrian.police_officer": 0.006, "stroller": 0.012, "human.pedestrian.wheelchair": 0.004,
-              "human.pedestrian.personal_mobility": 0.006, "dog": 0.006, "human.pedestrian.construction_worker": 0.01}
+              "human.pedestrian.police_officer": 0.006, "stroller": 0.012,
+              "human.pedestrian.wheelchair": 0.004, "human.pedestrian.personal_mobility": 0.006,
+              "dog": 0.006, "human.pedestrian.construction_worker": 0.01}
 
 
 def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: float) -> Scene:
     """Lay out one scene: street geometry, static world and all object instances."""
     ego_speed = float(rng.choice([0.0, rng.uniform(2, 6), rng.uniform(6, 11)], p=[0.15, 0.35, 0.5]))
     lanes = int(rng.choice([1, 2], p=[0.45, 0.55]))
-    park = {1: rng.random() < 0.55, -1: rng.random() < 0.55}
+    p_park = float(np.clip(0.25 + 0.2 * density, 0.1, 0.9))
+    park = {1: rng.random() < p_park, -1: rng.random() < p_park}
     half = {s: lanes * LANE_W + (PARK_W if park[s] else 0.0) for s in (1, -1)}
     sidewalk = float(rng.uniform(2.0, 4.5))
     length = ego_speed * 0.5 * (n_samples - 1)
@@ -173,9 +175,10 @@ def _roadside(b: _Builder, side: int, half: float, sidewalk: float, u_lo, u_hi, 
     u = u_lo
     while u < u_hi:
         seg = float(rng.uniform(10, 35))
-        kind = _choose(rng, {"building": 0.45, "green": 0.35, "plaza": 0.2})
+        kind = _choose(rng, {"building": 0.35, "green": 0.45, "plaza": 0.2})
         u1 = min(u + seg, u_hi)
-        in_cross = cross is not None and (u1 > cross[0] - cross[1] - sidewalk and u < cross[0] + cross[1] + sidewalk)
+        in_cross = cross is not None and (
+            u1 > cross[0] - cross[1] - sidewalk and u < cross[0] + cross[1] + sidewalk)
         strips.append((u, u1, _cls("other_flat") if kind == "plaza" else _cls("terrain")))
         if not in_cross:
             if kind == "building":
@@ -186,7 +189,7 @@ def _roadside(b: _Builder, side: int, half: float, sidewalk: float, u_lo, u_hi, 
                 x = u + rng.uniform(1, 6)
                 while x < u1:
                     _tree(b, x, side * (edge + rng.uniform(1, 5)))
-                    x += rng.uniform(5, 12)
+                    x += rng.uniform(4, 9)
                 for _ in range(rng.poisson(2)):
                     s = rng.uniform(0.8, 3)
                     b.add_static(rng.uniform(u, u1), side * (edge + rng.uniform(1, 8)), 0, s, s,
@@ -208,7 +211,7 @@ def _roadside(b: _Builder, side: int, half: float, sidewalk: float, u_lo, u_hi, 
     x = u_lo + rng.uniform(0, 10)
     while x < u_hi:
         if cross is None or abs(x - cross[0]) > cross[1] + 1:
-            if rng.random() < 0.3:
+            if rng.random() < 0.5:
                 _tree(b, x, side * (half + sidewalk - 0.6))
             else:
                 b.add_static(x, side * (half + 0.4), 0, 0.3, 0.3, rng.uniform(3, 7), manmade)
@@ -226,7 +229,8 @@ def _facade(b: _Builder, u0, u1, side, v_front, height):
     for x in (u0 + 0.5 * t, u1 - 0.5 * t):
         b.add_static(x, side * (v_front + 0.5 * depth), -0.4, t, depth, height + 0.4, manmade)
     if height < 6:
-        b.add_static(0.5 * (u0 + u1), side * (v_front + 0.5 * depth), height - 0.4, u1 - u0, depth, 0.4, manmade)
+        b.add_static(0.5 * (u0 + u1), side * (v_front + 0.5 * depth), height - 0.4, u1 - u0, depth, 0.4,
+                     manmade)
 
 
 def _tree(b: _Builder, u, v):
@@ -241,7 +245,7 @@ def _tree(b: _Builder, u, v):
 
 def _parked_rows(b: _Builder, park, half, u_lo, u_hi, cross):
     rng = b.rng
-    fill = float(np.clip(0.45 + 0.3 * b.density, 0.2, 0.97))
+    fill = float(np.clip(0.15 + 0.3 * b.density, 0.1, 0.97))
     for side in (1, -1):
         if not park[side]:
             continue
@@ -327,7 +331,7 @@ def _pedestrian(b: _Builder, p, yaw, vel, attribute=None):
 
 def _sidewalk_life(b: _Builder, half, sidewalk, u_lo, u_hi, cross):
     rng = b.rng
-    n_walkers = rng.poisson(b.density * (u_hi - u_lo) / 12.0)
+    n_walkers = rng.poisson(b.density * (u_hi - u_lo) / 30.0)
     for _ in range(n_walkers):
         side = 1 if rng.random() < 0.5 else -1
         p = (rng.uniform(u_lo, u_hi), side * (half[side] + rng.uniform(0.5, sidewalk - 0.5)))
@@ -337,11 +341,11 @@ def _sidewalk_life(b: _Builder, half, sidewalk, u_lo, u_hi, cross):
             sp = rng.uniform(0.8, 1.7) * (1 if rng.random() < 0.5 else -1)
             _pedestrian(b, p, 0.0 if sp > 0 else np.pi, (sp, 0.0), "pedestrian.moving")
     # crowds: dense groups at a corner, a bus stop, a plaza
-    for _ in range(rng.poisson(1.2 * b.density)):
+    for _ in range(rng.poisson(0.5 * b.density)):
         side = 1 if rng.random() < 0.5 else -1
         cu = rng.uniform(u_lo + 40, u_hi - 40)
         cv = side * (half[side] + 0.5 * sidewalk + rng.uniform(-0.3, 2.0))
-        n = 4 + rng.poisson(7 * b.density)
+        n = 3 + rng.poisson(4 * b.density)
         spacing = rng.uniform(0.55, 0.9)
         cols = max(2, int(np.ceil(np.sqrt(n * 1.5))))
         moving = rng.random() < 0.35
@@ -359,6 +363,15 @@ def _sidewalk_life(b: _Builder, half, sidewalk, u_lo, u_hi, cross):
             sp = rng.uniform(0.9, 1.6) * (1 if rng.random() < 0.5 else -1)
             p = (cross[0] - cross[1] - rng.uniform(0.5, 2.0), rng.uniform(-20, 20))
             _pedestrian(b, p, np.pi / 2 if sp > 0 else -np.pi / 2, (0.0, sp), "pedestrian.moving")
+    # barrier lines along the kerb (footpath works, event fences)
+    for _ in range(rng.poisson(0.35 * b.density)):
+        side = 1 if rng.random() < 0.5 else -1
+        u = rng.uniform(u_lo + 20, u_hi - 20)
+        for _ in range(int(rng.integers(3, 11))):
+            size = catalog.sample_size(rng, "movable_object.barrier")
+            b.add("movable_object.barrier", (u + 0.5 * size[1], side * (half[side] + 0.35)),
+                  np.pi / 2 + rng.normal(0, 0.03), size=size)
+            u += size[1] + rng.uniform(0.0, 0.3)
     # bins and carts at the kerb, sometimes two touching
     for _ in range(rng.poisson(0.6 * b.density * (u_hi - u_lo) / 60.0)):
         side = 1 if rng.random() < 0.5 else -1
@@ -386,7 +399,8 @@ def _construction_zone(b: _Builder, half, u0, lanes):
         x += rng.uniform(1.2, 3.0)
     inside = v_line + side * 0.5 * (half[side] - abs(v_line))
     if rng.random() < 0.6:
-        b.add("vehicle.construction", (0.5 * (u0 + u), inside), rng.normal(0, 0.2), attribute="vehicle.parked")
+        b.add("vehicle.construction", (0.5 * (u0 + u), inside), rng.normal(0, 0.2),
+              attribute="vehicle.parked")
     for _ in range(int(rng.integers(1, 5))):
         b.add("human.pedestrian.construction_worker", (rng.uniform(u0, u), inside + rng.normal(0, 0.5)),
               rng.uniform(-np.pi, np.pi), attribute="pedestrian.standing")

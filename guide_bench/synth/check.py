@@ -1,0 +1,280 @@
+"""Validate a synthetic dataset: devkit round trip (GT-copy scores) and dataset statistics.
+
+The statistics are computed from the written files only (tables, infos, labels.npz), not from
+the generator's internals, so they also describe a dataset someone else wrote.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import os
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from guide_bench.occ3d import read_occ3d_labels
+from guide_bench.protocol import load_protocol
+from guide_bench.safe_pickle import safe_load
+
+log = logging.getLogger(__name__)
+
+VERSION = "v1.0-trainval"
+REAL_FRAME = Path(__file__).resolve().parents[2] / "tests" / "data" / "occ3d_real_frame" / "labels.npz"
+
+
+def _yaw_of_quat(q) -> float:
+    w, x, y, z = q
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def _rot_of_quat(q) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def infos_boxes_in_ego(info: dict) -> np.ndarray:
+    """The info's gt_boxes (LIDAR_TOP frame, yaw only) in the ego frame: (N, 7) x, y, z, l, w, h, yaw."""
+    boxes = np.asarray(info["gt_boxes"], np.float64).reshape(-1, 7)
+    r = _rot_of_quat(info["lidar2ego_rotation"])
+    t = np.asarray(info["lidar2ego_translation"], np.float64)
+    out = boxes.copy()
+    out[:, :3] = boxes[:, :3] @ r.T + t
+    out[:, 6] = boxes[:, 6] + _yaw_of_quat(info["lidar2ego_rotation"])
+    return out
+
+
+def box_voxel_mask(box, grid) -> tuple[tuple[slice, slice, slice], np.ndarray]:
+    """Voxels whose centre is inside an ego-frame box (inclusive): a window and a boolean mask in it."""
+    lo = np.asarray(grid.range_min)
+    vs = grid.voxel_size
+    shape = np.asarray(grid.shape)
+    cx, cy, cz, ln, w, h, yaw = box
+    r = 0.5 * np.hypot(ln, w)
+    a = np.clip(np.floor((np.array([cx - r, cy - r, cz - 0.5 * h]) - lo) / vs).astype(int), 0, shape)
+    b = np.clip(np.floor((np.array([cx + r, cy + r, cz + 0.5 * h]) - lo) / vs).astype(int) + 1, 0, shape)
+    xs = lo[0] + (np.arange(a[0], b[0]) + 0.5) * vs - cx
+    ys = lo[1] + (np.arange(a[1], b[1]) + 0.5) * vs - cy
+    zs = lo[2] + (np.arange(a[2], b[2]) + 0.5) * vs - cz
+    c, s = np.cos(yaw), np.sin(yaw)
+    u = c * xs[:, None] + s * ys[None, :]
+    v = -s * xs[:, None] + c * ys[None, :]
+    inside_xy = (np.abs(u) <= 0.5 * ln) & (np.abs(v) <= 0.5 * w)
+    inside = inside_xy[:, :, None] & (np.abs(zs) <= 0.5 * h)[None, None, :]
+    return (slice(a[0], b[0]), slice(a[1], b[1]), slice(a[2], b[2])), inside
+
+
+def _voxel_fractions(sem, mask_lidar, mask_camera) -> dict:
+    p = load_protocol()
+    n = sem.size
+    ground_classes = ("driveable_surface", "other_flat", "sidewalk", "terrain")
+    ground = np.isin(sem, [p.occ3d_index(c) for c in ground_classes])
+    background = np.isin(sem, [p.occ3d_index("manmade"), p.occ3d_index("vegetation")])
+    objects = sem < p.occ3d_index("driveable_surface")
+    free = sem == p.occ3d_index("free")
+    out = {"free": free.sum() / n, "ground": ground.sum() / n, "background": background.sum() / n,
+           "objects": objects.sum() / n, "mask_camera": mask_camera.sum() / n,
+           "mask_lidar": mask_lidar.sum() / n,
+           "occupied_in_mask_camera": (mask_camera.astype(bool) & ~free).sum() / max((~free).sum(), 1)}
+    for c in ("driveable_surface", "sidewalk", "terrain", "other_flat", "manmade", "vegetation"):
+        out[c] = (sem == p.occ3d_index(c)).sum() / n
+    return {k: float(v) for k, v in out.items()}
+
+
+def dataset_statistics(root, progress: bool = False) -> dict:
+    """Statistics of a dataset from its infos pickles and labels (all splits)."""
+    from tqdm import tqdm
+
+    p = load_protocol()
+    grid = p.grid
+    root = Path(root)
+    infos = []
+    for split in ("train", "val"):
+        path = root / f"nuscenes_infos_{split}.pkl"
+        if path.exists():
+            infos += safe_load(path)["infos"]
+    if not infos:
+        raise ValueError(f"{root}: no nuscenes_infos_train.pkl / nuscenes_infos_val.pkl with samples")
+    det = set(p.detection_classes)
+    per_sample, levels, per_class, per_class_eval = [], Counter(), Counter(), Counter()
+    frac_keys = None
+    frac_sum = {}
+    obj_vox = obj_out = 0
+    hidden = partly = n_eval_total = 0
+    zero_pts = n_ann = 0
+    for info in tqdm(infos, desc="check samples", unit="sample", disable=not progress):
+        labels = read_occ3d_labels(root / "gts" / info["scene_name"] / info["token"] / "labels.npz",
+                                   sample=info["token"])
+        sem, mc = labels.semantics, labels.mask_camera.astype(bool)
+        fr = _voxel_fractions(sem, labels.mask_lidar, labels.mask_camera)
+        frac_keys = list(fr)
+        for k, v in fr.items():
+            frac_sum[k] = frac_sum.get(k, 0.0) + v
+        boxes = infos_boxes_in_ego(info)
+        in_any = np.zeros(sem.shape, bool)
+        n_eval = 0
+        for j, name in enumerate(info["gt_names"]):
+            name = str(name)
+            per_class[name] += 1
+            n_ann += 1
+            zero_pts += int(info["num_lidar_pts"][j] == 0)
+            win, inside = box_voxel_mask(boxes[j], grid)
+            in_any[win] |= inside
+            if name not in det or info["num_lidar_pts"][j] <= 0:
+                continue
+            own = inside & (sem[win] == p.occ3d_index(name))
+            if not own.any():
+                continue
+            n_eval += 1
+            per_class_eval[name] += 1
+            seen = (own & mc[win]).sum()
+            hidden += int(seen == 0)
+            partly += int(0 < seen < own.sum())
+        objects = sem < p.occ3d_index("driveable_surface")
+        obj_vox += int(objects.sum())
+        obj_out += int((objects & ~in_any).sum())
+        n_eval_total += n_eval
+        per_sample.append(n_eval)
+        levels[p.crowding.level(n_eval)] += 1
+    n = len(infos)
+    ps = np.array(per_sample)
+    stats = {
+        "samples": n, "annotations": n_ann,
+        "eval_instances_per_sample": {"mean": float(ps.mean()), "min": int(ps.min()),
+                                      "median": float(np.median(ps)), "max": int(ps.max())},
+        "crowding_levels": {lv: int(levels[lv]) for lv in ("low", "medium", "high")},
+        "annotations_per_class": dict(sorted(per_class.items(), key=lambda kv: -kv[1])),
+        "eval_instances_per_class": {c: int(per_class_eval[c]) for c in p.detection_classes},
+        "annotations_with_zero_lidar_pts": zero_pts / max(n_ann, 1),
+        "object_voxels_outside_boxes": obj_out / max(obj_vox, 1),
+        "eval_instances_hidden_from_cameras": hidden / max(n_eval_total, 1),
+        "eval_instances_partly_hidden": partly / max(n_eval_total, 1),
+        "voxel_fractions": {k: frac_sum[k] / n for k in frac_keys},
+    }
+    if REAL_FRAME.exists():
+        real = read_occ3d_labels(REAL_FRAME)
+        stats["real_occ3d_frame"] = _voxel_fractions(real.semantics, real.mask_lidar, real.mask_camera)
+    return stats
+
+
+def _gt_copy_results(nusc, split_scenes: list[str], tracking: bool) -> dict:
+    """Results that copy the GT boxes the devkit will evaluate (annotations with points)."""
+    from nuscenes.eval.detection.utils import category_to_detection_name
+    from nuscenes.eval.tracking.utils import category_to_tracking_name
+
+    attr = {a["token"]: a["name"] for a in nusc.attribute}
+    scenes = {s["token"] for s in nusc.scene if s["name"] in set(split_scenes)}
+    results = {}
+    for sample in nusc.sample:
+        if sample["scene_token"] not in scenes:
+            continue
+        boxes = []
+        for at in sample["anns"]:
+            a = nusc.get("sample_annotation", at)
+            if a["num_lidar_pts"] + a["num_radar_pts"] == 0:
+                continue
+            name = (category_to_tracking_name if tracking else category_to_detection_name)(a["category_name"])
+            if name is None:
+                continue
+            vel = np.nan_to_num(nusc.box_velocity(at)[:2], nan=0.0).tolist()
+            box = {"sample_token": sample["token"], "translation": a["translation"], "size": a["size"],
+                   "rotation": a["rotation"], "velocity": vel}
+            if tracking:
+                box.update(tracking_name=name, tracking_score=1.0, tracking_id=a["instance_token"])
+            else:
+                box.update(detection_name=name, detection_score=1.0,
+                           attribute_name=attr[a["attribute_tokens"][0]] if a["attribute_tokens"] else "")
+            boxes.append(box)
+        results[sample["token"]] = boxes
+    meta = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
+            "use_external": False}
+    return {"meta": meta, "results": results}
+
+
+def devkit_gt_copy_scores(root, eval_set: str = "val", verbose: bool = False) -> dict:
+    """Load ``root`` with the devkit and score GT-copy results with DetectionEval and TrackingEval."""
+    from nuscenes import NuScenes
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.detection.evaluate import DetectionEval
+    from nuscenes.eval.tracking.evaluate import TrackingEval
+    from nuscenes.eval.tracking.utils import print_final_metrics  # noqa: F401  (import check: motmetrics)
+
+    p = load_protocol()
+    root = str(root)
+    splits = json.loads((Path(root) / VERSION / "splits.json").read_text())
+    if not splits.get(eval_set):
+        raise ValueError(f"{root}: split {eval_set!r} has no scenes (splits.json: "
+                         f"{ {k: len(v) for k, v in splits.items()} })")
+    sink = io.StringIO()
+    out = {}
+    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(sink)
+    with tempfile.TemporaryDirectory() as tmp, quiet:
+        nusc = NuScenes(VERSION, root, verbose=False)
+        det_path = os.path.join(tmp, "det.json")
+        with open(det_path, "w") as f:
+            json.dump(_gt_copy_results(nusc, splits[eval_set], tracking=False), f)
+        de = DetectionEval(nusc, config_factory(p.detection.eval_config), det_path, eval_set=eval_set,
+                           output_dir=os.path.join(tmp, "det"), verbose=verbose)
+        summary = de.main(plot_examples=0, render_curves=False)
+        out["mAP"] = float(summary["mean_ap"])
+        out["NDS"] = float(summary["nd_score"])
+        out["detection_tp_errors"] = {k: float(v) for k, v in summary["tp_errors"].items()}
+        trk_path = os.path.join(tmp, "trk.json")
+        with open(trk_path, "w") as f:
+            json.dump(_gt_copy_results(nusc, splits[eval_set], tracking=True), f)
+        te = TrackingEval(config_factory(p.detection.tracking_config), trk_path, eval_set=eval_set,
+                          output_dir=os.path.join(tmp, "trk"), nusc_version=VERSION, nusc_dataroot=root,
+                          verbose=verbose)
+        tsum = te.main(render_curves=False)
+        out["AMOTA"] = float(tsum["amota"])
+        out["AMOTP"] = float(tsum["amotp"])
+        out["IDS"] = int(tsum["ids"])
+    return out
+
+
+def check(out_dir, devkit: bool = True, progress: bool = False) -> dict:
+    """Validate a synthetic dataset; ``report['ok']`` is True when GT-copy scores are all 1.0."""
+    root = Path(out_dir)
+    if not (root / VERSION).is_dir():
+        raise FileNotFoundError(f"{root}: no {VERSION}/ tables directory; not a synth dataset")
+    report = {"dir": str(root), "version": VERSION, "statistics": dataset_statistics(root, progress)}
+    if devkit:
+        scores = devkit_gt_copy_scores(root)
+        report["devkit_gt_copy"] = scores
+        report["ok"] = bool(all(abs(scores[k] - 1.0) < 1e-9 for k in ("mAP", "NDS", "AMOTA")))
+    return report
+
+
+def format_report(report: dict) -> str:
+    s = report["statistics"]
+    lines = [f"synthetic dataset {report['dir']} ({report['version']})"]
+    if "devkit_gt_copy" in report:
+        d = report["devkit_gt_copy"]
+        lines.append(f"devkit GT-copy: mAP {d['mAP']:.4f}  NDS {d['NDS']:.4f}  AMOTA {d['AMOTA']:.4f}  "
+                     f"AMOTP {d['AMOTP']:.4f}  IDS {d['IDS']}  -> {'OK' if report['ok'] else 'FAILED'}")
+    e = s["eval_instances_per_sample"]
+    lines.append(f"samples {s['samples']}, annotations {s['annotations']}; evaluation instances per sample: "
+                 f"mean {e['mean']:.1f}, min {e['min']}, median {e['median']:.0f}, max {e['max']}")
+    lines.append("crowding levels (<=20 / 21-39 / >=40): " + " / ".join(
+        str(s["crowding_levels"][k]) for k in ("low", "medium", "high")))
+    lines.append("evaluation instances per class: " + ", ".join(
+        f"{k} {v}" for k, v in s["eval_instances_per_class"].items()))
+    lines.append("annotations per category: " + ", ".join(
+        f"{k} {v}" for k, v in s["annotations_per_class"].items()))
+    lines.append(f"annotations with 0 lidar points: {100 * s['annotations_with_zero_lidar_pts']:.1f}%")
+    lines.append(f"object voxels outside every box: {100 * s['object_voxels_outside_boxes']:.1f}%")
+    lines.append(f"evaluation instances wholly hidden from the cameras: "
+                 f"{100 * s['eval_instances_hidden_from_cameras']:.1f}%, partly hidden: "
+                 f"{100 * s['eval_instances_partly_hidden']:.1f}%")
+    real = s.get("real_occ3d_frame", {})
+    lines.append(f"{'voxel fraction (%)':28s} {'synthetic':>10s} {'real Occ3D':>10s}")
+    for k, v in s["voxel_fractions"].items():
+        r = f"{100 * real[k]:10.2f}" if k in real else ""
+        lines.append(f"  {k:26s} {100 * v:10.2f} {r}")
+    return "\n".join(lines)
