@@ -1,0 +1,394 @@
+"""Sample inputs for build-gt: boxes, names and poses from mmdet3d infos or the nuScenes tables.
+
+Both sources end in the same record, :class:`SampleInput`, whose boxes are in the LIDAR_TOP
+sensor frame as mmdet3d infos carry them (``[x, y, z, l, w, h, yaw]``, pitch and roll
+dropped). :func:`ego_box_geometry` then takes them into the ego frame the way the released
+GUIDE tool does (a devkit ``Box`` of size ``(l, w, h)`` turned by ``yaw + pi/2``, rotated and
+shifted by lidar2ego), as closed-form float64 arithmetic over all boxes at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from guide_bench.protocol import Grid, Protocol
+from guide_bench.safe_pickle import safe_load
+
+log = logging.getLogger(__name__)
+
+INFO_KEYS = (
+    "token", "lidar_token", "timestamp", "scene_token", "gt_boxes", "gt_names", "instance_inds",
+    "num_lidar_pts", "lidar2ego_translation", "lidar2ego_rotation",
+    "ego2global_translation", "ego2global_rotation",
+)
+
+
+@dataclass(frozen=True)
+class SampleInput:
+    """One keyframe: its identity, poses and annotations in the order the sample lists them."""
+
+    token: str
+    lidar_token: str
+    scene_name: str
+    scene_token: str
+    timestamp: int
+    ego2global_translation: np.ndarray  # (3,)
+    ego2global_rotation: np.ndarray  # (4,) w, x, y, z
+    lidar2ego_translation: np.ndarray  # (3,)
+    lidar2ego_rotation: np.ndarray  # (4,)
+    gt_boxes: np.ndarray  # (N, 7) LIDAR frame [x, y, z, l, w, h, yaw]
+    names: np.ndarray  # (N,) detection name, else the raw nuScenes category
+    instance_inds: np.ndarray  # (N,) int64, index of the instance token in the instance table
+    num_lidar_pts: np.ndarray  # (N,) int64
+    ann_tokens: np.ndarray  # (N,) str ("" when the infos do not carry them)
+    labels_path: str  # the Occ3D labels.npz of this sample
+    where: str  # the file the record came from, for messages
+
+
+# ----------------------------------------------------------------------------- classes
+
+
+@dataclass(frozen=True)
+class BoxClasses:
+    """Per box: Occ3D class it claims, general-object code (-1: none), detection label (-1: none)."""
+
+    occ_class: np.ndarray
+    general_code: np.ndarray
+    det_label: np.ndarray
+
+
+def box_classes(names: np.ndarray, protocol: Protocol, where: str) -> BoxClasses:
+    """Section 2 step 2: a detection name (or its raw category) claims its Occ3D class; one of
+    the general categories claims class 0 with code 18 + k; any other name is an error."""
+    bg = protocol.build_gt
+    det = protocol.detection_classes
+    occ_class = np.empty(len(names), np.int64)
+    code = np.full(len(names), -1, np.int64)
+    label = np.full(len(names), -1, np.int64)
+    for n, name in enumerate(names.tolist()):
+        det_name = name if name in det else protocol.category_to_detection.get(name)
+        if det_name is not None:
+            occ_class[n] = protocol.occ3d_index(det_name)
+            label[n] = det.index(det_name)
+        elif name in bg.general_categories:
+            occ_class[n] = bg.general_occ3d_class
+            code[n] = bg.general_code_base + bg.general_categories.index(name)
+        else:
+            raise ValueError(
+                f"{where}: annotation {n} has unknown category name {name!r}; expected one of the "
+                f"detection classes, their nuScenes categories or the general categories "
+                f"{list(bg.general_categories)}"
+            )
+    return BoxClasses(occ_class, code, label)
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def voxel_centres(g: Grid, centres_dtype: str = "float32") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxel centres per axis as the released tool computes them: ``(i + 0.5) / n * size + lo``
+    with every term float32 (torch.linspace then float32 arithmetic)."""
+    if centres_dtype != "float32":
+        raise ValueError(f"build_gt.centres_dtype {centres_dtype!r}: only float32 voxel centres are implemented")
+    f = np.float32
+    out = []
+    for lo, hi, n in zip(g.range_min, g.range_max, g.shape):
+        t = (np.arange(n, dtype=f) + f(0.5)) / f(n)
+        out.append(np.ascontiguousarray(t * f(hi - lo) + f(lo), dtype=f))
+    return tuple(out)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def rotation_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation of (..., 4) quaternions, normalised first (as pyquaternion does)."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], axis=-2)
+
+
+@dataclass(frozen=True)
+class EgoBoxes:
+    """Boxes in the ego frame, ready for the kernels.
+
+    ``geo[b]`` = ``p1 (3), i (3), j (3), k (3), i.i, j.j, k.k`` of the nuScenes points_in_box
+    test (p1 the corner the edges i, j, k start from); ``box7`` = ``[x, y, z, l, w, h, yaw]``.
+    """
+
+    centre: np.ndarray  # (N, 3)
+    rotation: np.ndarray  # (N, 3, 3) of the devkit Box (yaw + pi/2, then lidar2ego)
+    half: np.ndarray  # (N, 3) half extents along the Box's own x, y, z
+    box7: np.ndarray  # (N, 7)
+
+    def geometry(self, enlarge: float = 0.0) -> np.ndarray:
+        """(N, 15) float64 points_in_box parameters; ``enlarge`` is added to each of w, l, h."""
+        half = self.half + enlarge / 2.0 if enlarge else self.half
+        R, c = self.rotation, self.centre
+        hx, hy, hz = half[:, 0:1], half[:, 1:2], half[:, 2:3]
+
+        def corner(sx, sy, sz):  # R @ (sx hx, sy hy, sz hz) + c, written out
+            return (R[:, :, 0] * (sx * hx) + R[:, :, 1] * (sy * hy) + R[:, :, 2] * (sz * hz)) + c
+
+        p1 = corner(1, 1, 1)
+        i = corner(-1, 1, 1) - p1
+        j = corner(1, -1, 1) - p1
+        k = corner(1, 1, -1) - p1
+        dots = [(e * e).sum(axis=1, keepdims=True) for e in (i, j, k)]
+        return np.ascontiguousarray(np.concatenate([p1, i, j, k, *dots], axis=1), dtype=np.float64)
+
+    def index_ranges(self, protocol: Protocol, enlarge: float = 0.0) -> np.ndarray:
+        """(N, 3, 2) inclusive voxel index range per axis that holds every voxel a box can
+        contain (its axis-aligned hull, padded by one voxel against rounding), clipped."""
+        g = protocol.grid
+        half = self.half + enlarge / 2.0 if enlarge else self.half
+        ext = np.einsum("nij,nj->ni", np.abs(self.rotation), half)
+        lo, vs = np.asarray(g.range_min), g.voxel_size
+        shape = np.asarray(g.shape)
+        first = np.floor((self.centre - ext - lo) / vs - 0.5).astype(np.int64) - 1
+        last = np.ceil((self.centre + ext - lo) / vs - 0.5).astype(np.int64) + 1
+        first = np.clip(first, 0, shape - 1)
+        last = np.clip(last, -1, shape - 1)
+        bad = ~np.isfinite(self.centre).all(axis=1)
+        last[bad] = -1  # a non-finite box visits nothing (and is rejected earlier anyway)
+        return np.ascontiguousarray(np.stack([first, last], axis=2))
+
+
+def ego_box_geometry(sample: SampleInput) -> EgoBoxes:
+    """Boxes of ``sample`` (LIDAR frame, infos layout) in the ego frame of its LIDAR_TOP keyframe."""
+    gt = np.asarray(sample.gt_boxes, dtype=np.float64).reshape(-1, 7)
+    n = len(gt)
+    # The released tool builds Box(centre, size=(l, w, h), Quaternion(z, -yaw - pi/2).inverse):
+    # its own x axis points at yaw + pi/2 and carries the box width.
+    theta = -gt[:, 6] - np.pi / 2
+    q_box = np.stack([np.cos(theta / 2), np.zeros(n), np.zeros(n), -np.sin(theta / 2)], axis=1)
+    q_l2e = np.broadcast_to(np.asarray(sample.lidar2ego_rotation, np.float64), (n, 4))
+    R_l2e = rotation_matrix(np.asarray(sample.lidar2ego_rotation, np.float64))
+    centre = gt[:, :3] @ R_l2e.T + np.asarray(sample.lidar2ego_translation, np.float64)
+    rotation = rotation_matrix(quat_mul(q_l2e, q_box))
+    half = np.stack([gt[:, 4], gt[:, 3], gt[:, 5]], axis=1) / 2.0
+    heading = np.stack([np.cos(gt[:, 6]), np.sin(gt[:, 6]), np.zeros(n)], axis=1) @ R_l2e.T
+    yaw = np.arctan2(heading[:, 1], heading[:, 0])
+    box7 = np.concatenate([centre, gt[:, 3:6], yaw[:, None]], axis=1)
+    return EgoBoxes(centre.reshape(n, 3), rotation.reshape(n, 3, 3), half.reshape(n, 3), box7.reshape(n, 7))
+
+
+# ----------------------------------------------------------------------------- infos
+
+
+def _arr(info: dict, key: str, where: str, dtype, shape_tail: tuple | None, n: int | None = None):
+    try:
+        a = np.asarray(info[key], dtype=dtype)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: field {key} cannot be read as {np.dtype(dtype).name} ({e})") from None
+    if shape_tail is not None:
+        want = (n if n is not None else a.shape[0] if a.ndim else -1, *shape_tail)
+        if a.ndim == 0 or a.shape != want:
+            if not (n == 0 and a.size == 0):
+                raise ValueError(f"{where}: field {key} has shape {a.shape}, expected {want}")
+            a = a.reshape(want)
+    return a
+
+
+def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None) -> SampleInput:
+    """Check one infos entry and turn it into a :class:`SampleInput`."""
+    if not isinstance(info, dict):
+        raise ValueError(f"{where}: expected a dict per sample, got {type(info).__name__}")
+    token = info.get("token", "?")
+    where = f"{where} (sample {token})"
+    missing = [k for k in INFO_KEYS if k not in info]
+    if missing:
+        raise ValueError(f"{where}: infos entry lacks {missing}")
+    if not info["lidar_token"]:
+        raise ValueError(f"{where}: sample has no LIDAR_TOP (empty lidar_token)")
+    gt = _arr(info, "gt_boxes", where, np.float64, None)
+    if gt.size == 0:
+        gt = gt.reshape(0, 7)
+    if gt.ndim != 2 or gt.shape[1] < 7:
+        raise ValueError(f"{where}: field gt_boxes has shape {gt.shape}, expected (N, 7)")
+    gt = gt[:, :7]  # infos with velocities carry (N, 9); the builder uses the first 7
+    if not np.isfinite(gt).all():
+        raise ValueError(f"{where}: field gt_boxes has non-finite values")
+    n = len(gt)
+    names = _arr(info, "gt_names", where, str, (), n)
+    inst = _arr(info, "instance_inds", where, np.int64, (), n)
+    npts = _arr(info, "num_lidar_pts", where, np.int64, (), n)
+    anns = _arr(info, "ann_tokens", where, str, (), n) if "ann_tokens" in info else np.full(n, "")
+    scene_name = info.get("scene_name")
+    if scene_name:
+        labels = occ3d_dir / scene_name / str(token) / "labels.npz"
+    else:  # GUIDE's own infos carry no scene name: find the sample in the Occ3D tree
+        found = (token_index or {}).get(str(token))
+        if found is None:
+            raise FileNotFoundError(f"{where}: no Occ3D labels for this sample under {occ3d_dir}")
+        labels = found
+        scene_name = found.parent.parent.name
+    return SampleInput(
+        token=str(token),
+        lidar_token=str(info["lidar_token"]),
+        scene_name=str(scene_name),
+        scene_token=str(info["scene_token"]),
+        timestamp=int(info["timestamp"]),
+        ego2global_translation=_arr(info, "ego2global_translation", where, np.float64, (), 3),
+        ego2global_rotation=_arr(info, "ego2global_rotation", where, np.float64, (), 4),
+        lidar2ego_translation=_arr(info, "lidar2ego_translation", where, np.float64, (), 3),
+        lidar2ego_rotation=_arr(info, "lidar2ego_rotation", where, np.float64, (), 4),
+        gt_boxes=np.ascontiguousarray(gt),
+        names=names,
+        instance_inds=inst,
+        num_lidar_pts=npts,
+        ann_tokens=anns,
+        labels_path=str(labels),
+        where=where,
+    )
+
+
+def occ3d_token_index(occ3d_dir: Path) -> dict[str, Path]:
+    """sample token -> labels.npz for an Occ3D tree ``<scene>/<token>/labels.npz``."""
+    index = {}
+    if not occ3d_dir.is_dir():
+        raise FileNotFoundError(f"Occ3D directory {occ3d_dir} does not exist")
+    for scene in sorted(os.scandir(occ3d_dir), key=lambda e: e.name):
+        if scene.is_dir():
+            for tok in os.scandir(scene.path):
+                if tok.is_dir():
+                    index[tok.name] = Path(tok.path) / "labels.npz"
+    return index
+
+
+def load_infos(path: str | os.PathLike, occ3d_dir: str | os.PathLike) -> tuple[list[SampleInput], dict]:
+    """Samples of an mmdet3d / GUIDE infos pickle (restricted unpickler), checked."""
+    path, occ3d_dir = Path(path), Path(occ3d_dir)
+    data = safe_load(path)
+    infos = data.get("infos") if isinstance(data, dict) else data
+    if not isinstance(infos, list):
+        raise ValueError(f"{path}: expected a dict with an 'infos' list (mmdet3d infos), got "
+                         f"{type(data).__name__}")
+    index = None
+    if any(isinstance(i, dict) and not i.get("scene_name") for i in infos):
+        index = occ3d_token_index(occ3d_dir)
+    samples = [sample_from_info(info, occ3d_dir, f"{path}: infos[{n}]", index) for n, info in enumerate(infos)]
+    meta = data.get("metadata", {}) if isinstance(data, dict) else {}
+    return samples, (meta if isinstance(meta, dict) else {})
+
+
+def split_from_infos_name(path: str | os.PathLike) -> str:
+    m = re.search(r"infos_([A-Za-z0-9]+)", Path(path).stem)
+    return m.group(1) if m else Path(path).stem
+
+
+# ----------------------------------------------------------------------------- devkit
+
+
+def _split_scene_names(nusc, version: str, split: str) -> set[str] | None:
+    if split == "all":
+        return None
+    from nuscenes.utils.splits import create_splits_scenes
+
+    splits = create_splits_scenes()
+    key = f"mini_{split}" if version.endswith("mini") and split in ("train", "val") else split
+    if key not in splits:
+        raise ValueError(f"unknown split {split!r} for {version}; known: train, val, all")
+    return set(splits[key])
+
+
+def global_to_lidar(centre_g, wlh, q_g, pose_t, pose_q, cs_t, cs_q) -> np.ndarray:
+    """Global annotation boxes -> mmdet3d infos ``gt_boxes`` in the LIDAR_TOP frame, as
+    ``nusc.get_sample_data`` + the converter do: centre through the inverse ego pose and
+    inverse calibrated sensor, size reordered to (l, w, h), yaw = pyquaternion's
+    ``yaw_pitch_roll[0]`` of the sensor-frame orientation (pitch and roll dropped)."""
+    R_p, R_c = rotation_matrix(pose_q), rotation_matrix(cs_q)
+    c = ((centre_g - pose_t) @ R_p - cs_t) @ R_c  # row-vector form of R^T (x - t)
+    q = quat_mul(quat_conj(cs_q), quat_mul(quat_conj(pose_q), q_g))
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q.T
+    yaw = np.arctan2(2 * (w * z - x * y), 1 - 2 * (y ** 2 + z ** 2))  # pyquaternion's formula
+    return np.concatenate([c, wlh[:, [1, 0, 2]], yaw[:, None]], axis=1).reshape(-1, 7)
+
+
+def load_devkit(dataroot: str | os.PathLike, version: str, split: str,
+                occ3d_dir: str | os.PathLike) -> list[SampleInput]:
+    """Samples of ``split`` read through nuscenes-devkit tables (boxes global -> LIDAR frame)."""
+    from nuscenes.nuscenes import NuScenes
+
+    dataroot, occ3d_dir = Path(dataroot), Path(occ3d_dir)
+    if not (dataroot / version).is_dir():
+        raise FileNotFoundError(f"nuScenes tables {dataroot / version} do not exist")
+    try:
+        nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    except (AssertionError, KeyError, OSError) as e:
+        raise ValueError(f"{dataroot / version}: cannot load the nuScenes tables ({e!r})") from None
+    names = _split_scene_names(nusc, version, split)
+    where_tables = str(dataroot / version)
+    out = []
+    for scene in nusc.scene:
+        if names is not None and scene["name"] not in names:
+            continue
+        token = scene["first_sample_token"]
+        while token:
+            sample = nusc.get("sample", token)
+            out.append(_devkit_sample(nusc, sample, scene, occ3d_dir, where_tables))
+            token = sample["next"]
+    if names is not None and not out:
+        raise ValueError(f"{where_tables}: no scene of split {split!r} in the tables")
+    return out
+
+
+def _devkit_sample(nusc, sample, scene, occ3d_dir: Path, where_tables: str) -> SampleInput:
+    where = f"{where_tables} (sample {sample['token']})"
+    lidar = sample["data"].get("LIDAR_TOP")
+    if not lidar:
+        raise ValueError(f"{where}: sample has no LIDAR_TOP sample_data")
+    sd = nusc.get("sample_data", lidar)
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    pose = nusc.get("ego_pose", sd["ego_pose_token"])
+    anns = [nusc.get("sample_annotation", t) for t in sample["anns"]]
+    n = len(anns)
+    f = np.float64
+    centre = np.array([a["translation"] for a in anns], f).reshape(n, 3)
+    wlh = np.array([a["size"] for a in anns], f).reshape(n, 3)
+    q = np.array([a["rotation"] for a in anns], f).reshape(n, 4)
+    gt = global_to_lidar(centre, wlh, q, np.array(pose["translation"], f), np.array(pose["rotation"], f),
+                         np.array(cs["translation"], f), np.array(cs["rotation"], f))
+    return SampleInput(
+        token=sample["token"],
+        lidar_token=lidar,
+        scene_name=scene["name"],
+        scene_token=scene["token"],
+        timestamp=int(sample["timestamp"]),
+        ego2global_translation=np.array(pose["translation"], f),
+        ego2global_rotation=np.array(pose["rotation"], f),
+        lidar2ego_translation=np.array(cs["translation"], f),
+        lidar2ego_rotation=np.array(cs["rotation"], f),
+        gt_boxes=gt,
+        names=np.array([a["category_name"] for a in anns], dtype=str).reshape(n),
+        instance_inds=np.array([nusc.getind("instance", a["instance_token"]) for a in anns],
+                               np.int64).reshape(n),
+        num_lidar_pts=np.array([a["num_lidar_pts"] for a in anns], np.int64).reshape(n),
+        ann_tokens=np.array([a["token"] for a in anns], dtype=str).reshape(n),
+        labels_path=str(occ3d_dir / scene["name"] / sample["token"] / "labels.npz"),
+        where=where,
+    )
