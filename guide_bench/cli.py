@@ -15,7 +15,9 @@ import sys
 from guide_bench import __version__
 
 # command name -> module under guide_bench.commands
-COMMANDS: dict[str, str] = {}
+COMMANDS: dict[str, str] = {
+    "build-gt": "build_gt",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:

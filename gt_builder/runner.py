@@ -1,0 +1,205 @@
+"""Build the instance GT of many samples: parallel, resumable, deterministic.
+
+Each sample is independent: read its Occ3D labels, build the grid, write
+``labels.npz`` atomically (a killed run leaves no half-written file), and hand its part of
+the GT store back to the main process, which writes the store once every sample is done.
+A re-run rebuilds each sample in memory (cheap) and skips writing when the file already
+on disk holds exactly that grid, so an interrupted run resumes and ends with the same bytes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gt_builder.boxes import SampleInput
+from gt_builder.build import (
+    StorePart, build_sample, check_convention, output_path, read_built, store_part, write_labels,
+)
+from gt_builder.store import write_store
+from guide_bench import __version__
+from guide_bench.fileio import atomic_write
+from guide_bench.occ3d import read_occ3d_labels
+from guide_bench.protocol import Protocol, load_protocol, protocol_from_dict
+
+log = logging.getLogger(__name__)
+MANIFEST = "build_gt.json"
+_USER_ERRORS = (ValueError, TypeError, FileNotFoundError, OSError)
+
+
+@dataclass
+class BuildSummary:
+    built: int = 0
+    skipped: int = 0
+    failed: list[tuple[str, str]] = field(default_factory=list)  # (sample token, message)
+    store: Path | None = None
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+    def format(self, max_failures: int = 20) -> str:
+        lines = [f"built {self.built}, skipped {self.skipped} (already built), failed {len(self.failed)}"]
+        for token, msg in self.failed[:max_failures]:
+            lines.append(f"  failed {token}: {msg}")
+        if len(self.failed) > max_failures:
+            lines.append(f"  ... and {len(self.failed) - max_failures} more")
+        lines.append(f"GT store: {self.store}" if self.store else
+                     "GT store not written: fix the failed samples and re-run (finished samples are kept)")
+        return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- one sample
+
+
+def process_sample(sample: SampleInput, out_dir: Path, protocol: Protocol, convention: str,
+                   pass2_rule: str | None) -> tuple[str, StorePart]:
+    """Build one sample; returns ("built" | "skipped", its store part)."""
+    labels = read_occ3d_labels(sample.labels_path, sample=sample.token, shape=protocol.grid.shape)
+    built = build_sample(sample, labels, protocol, convention, pass2_rule)
+    path = output_path(out_dir, sample, convention)
+    status = "built"
+    if path.exists():
+        try:
+            old = read_built(path, convention, built.semantics.shape, sample.token)
+            if all(np.array_equal(v, getattr(built, k)) for k, v in old.items()):
+                status = "skipped"
+            else:
+                log.info("%s holds a different grid; rebuilding it", path)
+        except ValueError as e:
+            log.info("rebuilding %s", e)
+    if status == "built":
+        for stale in path.parent.glob(f".{path.name}.*.tmp"):  # litter of a killed run
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
+        write_labels(path, built, convention)
+    return status, store_part(sample, built, labels.semantics, protocol, convention)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(out_dir, protocol_dict, convention, pass2_rule):
+    _WORKER.update(out_dir=Path(out_dir), protocol=protocol_from_dict(protocol_dict),
+                   convention=convention, pass2_rule=pass2_rule)
+
+
+def _work(sample: SampleInput):
+    w = _WORKER
+    try:
+        status, part = process_sample(sample, w["out_dir"], w["protocol"], w["convention"], w["pass2_rule"])
+        return status, sample.token, part
+    except _USER_ERRORS as e:
+        return "failed", sample.token, str(e)
+
+
+# ----------------------------------------------------------------------------- many samples
+
+
+def check_manifest(out_dir: Path, convention: str, pass2_rule: str, protocol: Protocol) -> None:
+    """OUT holds one convention of one protocol; refuse to mix them in one directory."""
+    want = {"convention": convention, "pass2_rule": pass2_rule, "protocol": protocol.name}
+    path = out_dir / MANIFEST
+    if path.exists():
+        try:
+            have = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            have = {}
+        diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
+        if diff:
+            raise ValueError(
+                f"{out_dir} already holds GT built with other settings "
+                + ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
+                + "; choose another --out"
+            )
+        return
+    with atomic_write(path, "w") as f:
+        json.dump(dict(want, tool="guide-bench build-gt"), f, sort_keys=True, indent=1)
+
+
+def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, split: str, source: str,
+              convention: str = "guide", pass2_rule: str | None = None, protocol: Protocol | None = None,
+              workers: int | None = None, progress: bool = True, inputs: dict | None = None,
+              after_sample: Callable[[int], None] | None = None) -> BuildSummary:
+    """Build every sample, then the GT store ``OUT/gt_store_<split>.npz`` if none failed.
+
+    ``after_sample(k)`` is called in the main process after the k-th finished sample (tests
+    use it to interrupt a run)."""
+    protocol = protocol or load_protocol()
+    check_convention(convention, pass2_rule)
+    rule = "nearest" if convention == "sparseocc" else (pass2_rule or protocol.build_gt.pass2_rule)
+    out_dir = Path(out_dir)
+    tokens = [s.token for s in samples]
+    if len(set(tokens)) != len(tokens):
+        dup = sorted({t for t in tokens if tokens.count(t) > 1})[:5]
+        raise ValueError(f"duplicate sample tokens in the input: {dup}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    check_manifest(out_dir, convention, rule, protocol)
+    order = sorted(samples, key=lambda s: (s.timestamp, s.token))
+    workers = max(1, min(workers or os.cpu_count() or 1, len(order) or 1))
+    summary, parts = BuildSummary(), []
+    init = (str(out_dir), protocol.to_dict(), convention, pass2_rule)
+    with _results(order, workers, init) as results:
+        bar = _progress(len(order), progress)
+        for k, (status, token, payload) in enumerate(results, 1):
+            if status == "failed":
+                summary.failed.append((token, payload))
+            else:
+                parts.append(payload)
+                summary.built += status == "built"
+                summary.skipped += status == "skipped"
+            bar.update(1)
+            if after_sample is not None:
+                after_sample(k)
+        bar.close()
+    if summary.ok:
+        meta = {
+            "grid_shape": list(protocol.grid.shape),
+            "protocol": protocol.name,
+            "protocol_config": protocol.to_dict(),
+            "convention": convention,
+            "pass2_rule": rule,
+            "split": split,
+            "source": source,
+            "inputs": inputs or {},
+            "toolkit": f"guide-bench {__version__}",
+        }
+        summary.store = write_store(out_dir, split, parts, meta)
+    return summary
+
+
+@contextlib.contextmanager
+def _results(order, workers, init):
+    if workers == 1:
+        _init_worker(*init)
+        yield map(_work, order)
+        return
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    chunk = max(1, min(8, len(order) // (workers * 16)))
+    with mp.get_context(method).Pool(workers, initializer=_init_worker, initargs=init) as pool:
+        yield pool.imap(_work, order, chunksize=chunk)
+
+
+class _NoBar:
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="build-gt", unit="sample", file=sys.stderr, dynamic_ncols=True)
