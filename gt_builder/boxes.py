@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.protocol import Grid, Protocol
+from guide_bench.protocol import Grid, Protocol, load_protocol
 from guide_bench.safe_pickle import safe_load
 
 log = logging.getLogger(__name__)
@@ -91,11 +91,11 @@ def box_classes(names: np.ndarray, protocol: Protocol, where: str) -> BoxClasses
 # ----------------------------------------------------------------------------- geometry
 
 
-def voxel_centres(g: Grid, centres_dtype: str = "float32") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def voxel_centres(g: Grid, centres_dtype: str = "float32") -> tuple[np.ndarray, ...]:
     """Voxel centres per axis as the released tool computes them: ``(i + 0.5) / n * size + lo``
     with every term float32 (torch.linspace then float32 arithmetic)."""
     if centres_dtype != "float32":
-        raise ValueError(f"build_gt.centres_dtype {centres_dtype!r}: only float32 voxel centres are implemented")
+        raise ValueError(f"build_gt.centres_dtype {centres_dtype!r}: only float32 centres are implemented")
     f = np.float32
     out = []
     for lo, hi, n in zip(g.range_min, g.range_max, g.shape):
@@ -213,7 +213,8 @@ def _arr(info: dict, key: str, where: str, dtype, shape_tail: tuple | None, n: i
     return a
 
 
-def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None) -> SampleInput:
+def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None,
+                     protocol: Protocol | None = None) -> SampleInput:
     """Check one infos entry and turn it into a :class:`SampleInput`."""
     if not isinstance(info, dict):
         raise ValueError(f"{where}: expected a dict per sample, got {type(info).__name__}")
@@ -237,6 +238,7 @@ def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None
     inst = _arr(info, "instance_inds", where, np.int64, (), n)
     npts = _arr(info, "num_lidar_pts", where, np.int64, (), n)
     anns = _arr(info, "ann_tokens", where, str, (), n) if "ann_tokens" in info else np.full(n, "")
+    box_classes(names, protocol or load_protocol(), where)  # unknown names fail here, not per worker
     scene_name = info.get("scene_name")
     if scene_name:
         labels = occ3d_dir / scene_name / str(token) / "labels.npz"
@@ -279,7 +281,8 @@ def occ3d_token_index(occ3d_dir: Path) -> dict[str, Path]:
     return index
 
 
-def load_infos(path: str | os.PathLike, occ3d_dir: str | os.PathLike) -> tuple[list[SampleInput], dict]:
+def load_infos(path: str | os.PathLike, occ3d_dir: str | os.PathLike,
+               protocol: Protocol | None = None) -> tuple[list[SampleInput], dict]:
     """Samples of an mmdet3d / GUIDE infos pickle (restricted unpickler), checked."""
     path, occ3d_dir = Path(path), Path(occ3d_dir)
     data = safe_load(path)
@@ -290,7 +293,8 @@ def load_infos(path: str | os.PathLike, occ3d_dir: str | os.PathLike) -> tuple[l
     index = None
     if any(isinstance(i, dict) and not i.get("scene_name") for i in infos):
         index = occ3d_token_index(occ3d_dir)
-    samples = [sample_from_info(info, occ3d_dir, f"{path}: infos[{n}]", index) for n, info in enumerate(infos)]
+    samples = [sample_from_info(info, occ3d_dir, f"{path}: infos[{n}]", index, protocol)
+               for n, info in enumerate(infos)]
     meta = data.get("metadata", {}) if isinstance(data, dict) else {}
     return samples, (meta if isinstance(meta, dict) else {})
 
@@ -330,7 +334,7 @@ def global_to_lidar(centre_g, wlh, q_g, pose_t, pose_q, cs_t, cs_q) -> np.ndarra
 
 
 def load_devkit(dataroot: str | os.PathLike, version: str, split: str,
-                occ3d_dir: str | os.PathLike) -> list[SampleInput]:
+                occ3d_dir: str | os.PathLike, protocol: Protocol | None = None) -> list[SampleInput]:
     """Samples of ``split`` read through nuscenes-devkit tables (boxes global -> LIDAR frame)."""
     from nuscenes.nuscenes import NuScenes
 
@@ -351,6 +355,7 @@ def load_devkit(dataroot: str | os.PathLike, version: str, split: str,
         while token:
             sample = nusc.get("sample", token)
             out.append(_devkit_sample(nusc, sample, scene, occ3d_dir, where_tables))
+            box_classes(out[-1].names, protocol or load_protocol(), out[-1].where)
             token = sample["next"]
     if names is not None and not out:
         raise ValueError(f"{where_tables}: no scene of split {split!r} in the tables")

@@ -140,7 +140,8 @@ def read_built(path: Path, convention: str, shape: tuple, sample: str) -> dict[s
     try:
         with np.load(path, allow_pickle=False) as z:
             if sorted(z.files) != sorted(_KEYS[convention]):
-                raise ValueError(f"{where}: has fields {sorted(z.files)}, expected {sorted(_KEYS[convention])}")
+                want = sorted(_KEYS[convention])
+                raise ValueError(f"{where}: has fields {sorted(z.files)}, expected {want}")
             arrays = {k: z[k] for k in _KEYS[convention]}
     except (zipfile.BadZipFile, OSError, EOFError) as e:
         raise ValueError(f"{where}: unreadable ({e})") from None
@@ -189,7 +190,8 @@ def store_part(sample: SampleInput, built: BuiltSample, occ3d_semantics: np.ndar
     inst = np.where(built.semantics.reshape(-1) >= bg.free_semantics_from, none, inst)
     cls = box_classes(sample.names, protocol, sample.where)
     ids = np.where(np.isin(built.box_id, np.unique(inst)), built.box_id, none)
-    keep = np.flatnonzero((cls.det_label >= 0) & (sample.num_lidar_pts >= bg.eval_min_lidar_pts) & (ids != none))
+    enough_pts = sample.num_lidar_pts >= bg.eval_min_lidar_pts
+    keep = np.flatnonzero((cls.det_label >= 0) & enough_pts & (ids != none))
     visible = np.flatnonzero(cam & (inst != none))  # ascending
     order = np.argsort(inst[visible], kind="stable")  # stable: voxels stay ascending per id
     vis_ids, vis_vox = inst[visible][order], visible[order]

@@ -23,7 +23,13 @@ import numpy as np
 
 from gt_builder.boxes import SampleInput
 from gt_builder.build import (
-    StorePart, build_sample, check_convention, output_path, read_built, store_part, write_labels,
+    StorePart,
+    build_sample,
+    check_convention,
+    output_path,
+    read_built,
+    store_part,
+    write_labels,
 )
 from gt_builder.store import write_store
 from guide_bench import __version__

@@ -32,6 +32,10 @@ def _str(values) -> np.ndarray:
     return np.array(list(values), dtype=str) if len(values) else np.zeros(0, dtype="<U1")
 
 
+def _n_bytes(grid_shape) -> int:
+    return (int(np.prod(grid_shape)) + 7) // 8
+
+
 def assemble_store(parts: Sequence[StorePart], meta: dict) -> GTStore:
     """Samples in evaluation order (timestamp, then token so equal timestamps stay deterministic)."""
     parts = sorted(parts, key=lambda p: (p.timestamp, p.token))
@@ -53,7 +57,7 @@ def assemble_store(parts: Sequence[StorePart], meta: dict) -> GTStore:
         inst_num_lidar_pts=_cat([p.inst_num_lidar_pts for p in parts], np.int64),
         vox_offsets=_offsets(n_vox),
         vox_index=_cat([p.vox_index for p in parts], np.int64),
-        camera_bits=_cat([p.camera_bits for p in parts], np.uint8, ((int(np.prod(meta["grid_shape"])) + 7) // 8,)),
+        camera_bits=_cat([p.camera_bits for p in parts], np.uint8, (_n_bytes(meta["grid_shape"]),)),
         fg_offsets=_offsets([len(p.fg_index) for p in parts]),
         fg_index=_cat([p.fg_index for p in parts], np.int64),
         fg_class=_cat([p.fg_class for p in parts], np.uint8),

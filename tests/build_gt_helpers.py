@@ -77,7 +77,8 @@ def info_of(s: SampleInput) -> dict:
         "scene_token": s.scene_token, "scene_name": s.scene_name,
         "gt_boxes": s.gt_boxes, "gt_names": s.names, "instance_inds": s.instance_inds,
         "num_lidar_pts": s.num_lidar_pts, "ann_tokens": s.ann_tokens,
-        "lidar2ego_translation": list(s.lidar2ego_translation), "lidar2ego_rotation": list(s.lidar2ego_rotation),
+        "lidar2ego_translation": list(s.lidar2ego_translation),
+        "lidar2ego_rotation": list(s.lidar2ego_rotation),
         "ego2global_translation": list(s.ego2global_translation),
         "ego2global_rotation": list(s.ego2global_rotation),
     }

@@ -28,8 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_argument_group("boxes (one of)")
     src.add_argument("--nusc", metavar="DIR", help="nuScenes dataroot holding the VERSION tables")
     src.add_argument("--infos", metavar="PKL", help="mmdet3d / GUIDE infos pickle of one split")
-    p.add_argument("--version", default="v1.0-trainval", help="nuScenes version with --nusc (default %(default)s)")
-    p.add_argument("--occ3d", required=True, metavar="DIR", help="Occ3D gts directory: <scene>/<token>/labels.npz")
+    p.add_argument("--version", default="v1.0-trainval",
+                   help="nuScenes version with --nusc (default %(default)s)")
+    p.add_argument("--occ3d", required=True, metavar="DIR",
+                   help="Occ3D gts directory: <scene>/<token>/labels.npz")
     p.add_argument("--out", required=True, metavar="OUT", help="output directory")
     p.add_argument("--convention", choices=("guide", "sparseocc"), default="guide",
                    help="guide: the released GUIDE tool (default); sparseocc: SparseOcc's gen_instance_info")
@@ -55,16 +57,17 @@ def run(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.convention == "sparseocc" and args.pass2_rule == "last":
-        raise ValueError("--pass2-rule last applies to the guide convention; sparseocc uses the nearest centre")
+        raise ValueError("--pass2-rule last applies to the guide convention; "
+                         "sparseocc uses the nearest centre")
     protocol = load_protocol(args.protocol)
     t0 = time.perf_counter()
     if args.nusc:
         split = args.split or "val"
-        samples = load_devkit(args.nusc, args.version, split, args.occ3d)
+        samples = load_devkit(args.nusc, args.version, split, args.occ3d, protocol)
         source, inputs = "devkit", {"version": args.version}
     else:
         split = args.split or split_from_infos_name(args.infos)
-        samples, _ = load_infos(args.infos, args.occ3d)
+        samples, _ = load_infos(args.infos, args.occ3d, protocol)
         source, inputs = "infos", {"infos_sha256": sha256_file(args.infos)}
     print(f"build-gt: {len(samples)} samples of split {split!r} from {source}, convention {args.convention}")
     summary = run_build(
