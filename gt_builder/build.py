@@ -94,7 +94,7 @@ def build_sample(sample: SampleInput, labels: Occ3DLabels, protocol: Protocol,
                 f"sample needs {next_id - 1} ids (boxes plus stuff classes) > {UINT8_MAX_ID}; the "
                 "released SparseOcc tool would wrap them silently. Use --convention guide."
             )
-    instances = inst.astype(_INSTANCE_DTYPE[convention]).reshape(shape)
+    instances = inst.astype(_INSTANCE_DTYPE[convention], copy=False).reshape(shape)
     return BuiltSample(sem.reshape(shape), instances, labels.mask_lidar, labels.mask_camera, box_id)
 
 

@@ -29,11 +29,12 @@ def _inside(geo, b, px, py, pz):
 
 
 @njit(cache=True)
-def _pass1(sem, inst, cand, cx, cy, cz, geo, rng, box_cls, box_code, box_id, none_id, next_id, out_id):
-    """Pass 1, boxes in order: a candidate voxel inside box b, of the box's class and not yet
-    taken, gets the box's id (``box_id[b]``, or the running ``next_id`` when it is >= 0); a
-    general object (``box_code[b] >= 0``) also relabels it. ``out_id[b]`` gets the id of a
-    box that took a voxel, else ``none_id``. Returns the next running id."""
+def _pass1(sem, inst, open_, cx, cy, cz, geo, rng, box_cls, box_code, box_id, none_id, next_id, out_id):
+    """Pass 1, boxes in order: an open voxel (a candidate not yet taken) inside box b, of the
+    box's class, gets the box's id (``box_id[b]``, or the running ``next_id`` when it is >= 0)
+    and is closed; a general object (``box_code[b] >= 0``) also relabels it. ``out_id[b]``
+    gets the id of a box that took a voxel, else ``none_id``. Returns the next running id.
+    On return ``open_`` holds the voxels pass 2 may still give an id."""
     ny = cy.shape[0]
     nz = cz.shape[0]
     for b in range(geo.shape[0]):
@@ -48,10 +49,11 @@ def _pass1(sem, inst, cand, cx, cy, cz, geo, rng, box_cls, box_code, box_id, non
                 base = (x * ny + y) * nz
                 for z in range(rng[b, 2, 0], rng[b, 2, 1] + 1):
                     f = base + z
-                    if not cand[f] or inst[f] != none_id or sem[f] != cls:
+                    if not open_[f] or sem[f] != cls:
                         continue
                     if _inside(geo, b, px, py, np.float64(cz[z])):
                         inst[f] = ident
+                        open_[f] = False
                         if code >= 0:
                             sem[f] = code
                         taken += 1
@@ -102,16 +104,16 @@ def _pass2(sem, inst, open_, cx, cy, cz, geo, rng, centre, box_cls, box_code, bo
 
 def run_passes(sem, cand, centres, geo1, rng1, geo2, rng2, centre, box_cls, box_code, box_id,
                none_id: int, sequential: bool, nearest: bool):
-    """Both passes on a flat copy of the semantics; returns (semantics, instances, ids of the
-    boxes (none_id: took no voxel), next running id)."""
+    """Both passes on a flat copy of the semantics and a flat candidate mask (both modified);
+    returns (semantics, instances, ids of the boxes (none_id: took no voxel), next running id)."""
     n = sem.shape[0]
     inst = np.full(n, none_id, np.int64)
     out_id = np.empty(len(box_cls), np.int64)
     cx, cy, cz = centres
-    next_id = _pass1(sem, inst, cand, cx, cy, cz, geo1, rng1, box_cls, box_code, box_id,
+    open_ = cand
+    next_id = _pass1(sem, inst, open_, cx, cy, cz, geo1, rng1, box_cls, box_code, box_id,
                      none_id, 1 if sequential else -1, out_id)
     rec = np.flatnonzero(out_id != none_id)
-    open_ = cand & (inst == none_id)
     best = np.full(n if nearest else 1, 1e8)
     if len(rec):
         _pass2(sem, inst, open_, cx, cy, cz, np.ascontiguousarray(geo2[rec]), np.ascontiguousarray(rng2[rec]),
