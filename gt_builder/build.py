@@ -3,7 +3,6 @@ the labels.npz it writes, and the sample's part of the compact GT store."""
 
 from __future__ import annotations
 
-import io
 import zipfile
 from dataclasses import dataclass
 from functools import cache
@@ -26,6 +25,8 @@ _KEYS = {
 _INSTANCE_DTYPE = {"guide": np.int64, "sparseocc": np.uint8}
 NONE_ID = {"guide": -1, "sparseocc": 0}
 UINT8_MAX_ID = 255
+# ZipFile.open(info, "w") compresses at the info's level (python 3.13 renamed the slot).
+_LEVEL_ATTR = "compress_level" if "compress_level" in zipfile.ZipInfo.__slots__ else "_compresslevel"
 
 
 @dataclass(frozen=True)
@@ -125,13 +126,17 @@ def output_path(out_dir: Path, sample: SampleInput, convention: str) -> Path:
 def write_labels(path: Path, built: BuiltSample, convention: str, compresslevel: int = 1) -> None:
     """A labels.npz readable by ``np.load``, written atomically with fixed zip dates, so the
     same grid always gives the same bytes."""
-    with atomic_write(path) as f, zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    with atomic_write(path) as f, zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED,
+                                                  compresslevel=compresslevel) as zf:
         for key in _KEYS[convention]:
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(getattr(built, key)), allow_pickle=False)
+            arr = np.ascontiguousarray(getattr(built, key))
             info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
-            zf.writestr(info, buf.getvalue(), compresslevel=compresslevel)
+            setattr(info, _LEVEL_ATTR, compresslevel)  # open() takes the level from the info
+            info.file_size = arr.nbytes + 128  # a hint only: > 2 GiB would need zip64
+            with zf.open(info, "w") as out:  # stream the array: no copy of the grid
+                np.lib.format.write_array_header_1_0(out, np.lib.format.header_data_from_array_1_0(arr))
+                out.write(memoryview(arr.reshape(-1)).cast("B"))
 
 
 def read_built(path: Path, convention: str, shape: tuple, sample: str) -> dict[str, np.ndarray]:
@@ -185,21 +190,24 @@ def store_part(sample: SampleInput, built: BuiltSample, occ3d_semantics: np.ndar
     above are cleared; voxels = (instances == id) & mask_camera (empty for a hidden GT)."""
     bg = protocol.build_gt
     none = NONE_ID[convention]
-    inst = built.instances.reshape(-1).astype(np.int64)
+    inst = built.instances.reshape(-1)
     cam = built.mask_camera.reshape(-1).astype(bool)
-    inst = np.where(built.semantics.reshape(-1) >= bg.free_semantics_from, none, inst)
+    owned = np.flatnonzero(inst != none)  # few voxels: work on these, not on the grid
+    owned = owned[built.semantics.reshape(-1)[owned] < bg.free_semantics_from]  # free and above: cleared
+    owner = inst[owned].astype(np.int64)
     cls = box_classes(sample.names, protocol, sample.where)
-    ids = np.where(np.isin(built.box_id, np.unique(inst)), built.box_id, none)
+    ids = np.where(np.isin(built.box_id, np.unique(owner)), built.box_id, none)
     enough_pts = sample.num_lidar_pts >= bg.eval_min_lidar_pts
     keep = np.flatnonzero((cls.det_label >= 0) & enough_pts & (ids != none))
-    visible = np.flatnonzero(cam & (inst != none))  # ascending
-    order = np.argsort(inst[visible], kind="stable")  # stable: voxels stay ascending per id
-    vis_ids, vis_vox = inst[visible][order], visible[order]
+    seen = cam[owned]
+    order = np.argsort(owner[seen], kind="stable")  # stable: voxels stay ascending per id
+    vis_ids, vis_vox = owner[seen][order], owned[seen][order]
     lo = np.searchsorted(vis_ids, ids[keep], side="left")
     hi = np.searchsorted(vis_ids, ids[keep], side="right")
-    fg_codes = np.array([protocol.occ3d_index(c) for c in protocol.miou.classes], np.int64)
+    is_fg = np.zeros(256, bool)
+    is_fg[[protocol.occ3d_index(c) for c in protocol.miou.classes]] = True
     occ = occ3d_semantics.reshape(-1)
-    fg = np.flatnonzero(cam & np.isin(occ, fg_codes))
+    fg = np.flatnonzero(cam & is_fg[occ])
     return StorePart(
         token=sample.token, scene_name=sample.scene_name, scene_token=sample.scene_token,
         lidar_token=sample.lidar_token, timestamp=sample.timestamp,
