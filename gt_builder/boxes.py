@@ -248,12 +248,16 @@ def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None
             raise FileNotFoundError(f"{where}: no Occ3D labels for this sample under {occ3d_dir}")
         labels = found
         scene_name = found.parent.parent.name
+    try:
+        timestamp = int(info["timestamp"])
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: field timestamp {info['timestamp']!r} is not an integer") from None
     return SampleInput(
         token=str(token),
         lidar_token=str(info["lidar_token"]),
         scene_name=str(scene_name),
         scene_token=str(info["scene_token"]),
-        timestamp=int(info["timestamp"]),
+        timestamp=timestamp,
         ego2global_translation=_arr(info, "ego2global_translation", where, np.float64, (), 3),
         ego2global_rotation=_arr(info, "ego2global_rotation", where, np.float64, (), 4),
         lidar2ego_translation=_arr(info, "lidar2ego_translation", where, np.float64, (), 3),

@@ -202,6 +202,18 @@ def test_rotated_lidar2ego_matches_axis_aligned_ego_box():
     assert np.allclose(ego_box_geometry(s_lidar).box7, ego_box_geometry(s_ego).box7)
 
 
+@pytest.mark.parametrize("convention", ["guide", "sparseocc"])
+def test_sample_without_annotations(convention):
+    sem = grid()
+    sem[5, 5, 5] = CAR
+    s = sample([], [])
+    built = build_sample(s, labels(sem), P, convention)
+    assert built.instances.max() == (0 if convention == "sparseocc" else -1) and built.box_id.size == 0
+    part = store_part(s, built, sem, P, convention)
+    assert part.inst_label.size == 0 and part.inst_box.shape == (0, 7) and list(part.fg_index) == [
+        (5 * SHAPE[1] + 5) * SHAPE[2] + 5]
+
+
 def test_unknown_category_name_names_the_sample():
     s = sample([box_on_bounds((1, 2), (1, 2), (1, 2))], ["vehicle.spaceship"], token="odd")
     with pytest.raises(ValueError, match=r"odd.*vehicle\.spaceship"):

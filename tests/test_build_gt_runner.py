@@ -111,6 +111,7 @@ def test_infos_errors_name_the_file_sample_and_field(tmp_path):
         ({k: v for k, v in good.items() if k != "instance_inds"}, r"tokA.*lacks \['instance_inds'\]"),
         (dict(good, lidar_token=""), r"tokA.*no LIDAR_TOP"),
         (dict(good, gt_boxes=np.zeros((1, 5))), r"tokA.*gt_boxes has shape \(1, 5\)"),
+        (dict(good, timestamp="noon"), r"tokA.*timestamp 'noon' is not an integer"),
         (dict(good, gt_names=np.array(["car", "car"])), r"tokA.*gt_names has shape \(2,\)"),
         (dict(good, gt_names=np.array(["vehicle.hovercraft"])),
          r"tokA.*unknown category name 'vehicle.hovercraft'"),
