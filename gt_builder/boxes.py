@@ -382,6 +382,8 @@ def _devkit_sample(nusc, sample, scene, occ3d_dir: Path, where_tables: str) -> S
     q = np.array([a["rotation"] for a in anns], f).reshape(n, 4)
     gt = global_to_lidar(centre, wlh, q, np.array(pose["translation"], f), np.array(pose["rotation"], f),
                          np.array(cs["translation"], f), np.array(cs["rotation"], f))
+    if not np.isfinite(gt).all():
+        raise ValueError(f"{where}: an annotation or pose has non-finite values")
     return SampleInput(
         token=sample["token"],
         lidar_token=lidar,
