@@ -1,0 +1,24 @@
+"""Foreground semantic occupancy mIoU (PROTOCOL.md section 4): a ratio of sums over the split."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def iou_per_class(tp: np.ndarray, pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """IoU_k = TP / (TP + FP + FN) from split-wide counts; NaN where the class is never seen.
+
+    ``tp``, ``pred`` (voxels predicted k), ``gt`` (voxels of GT k) are (K,) sums over samples;
+    FP = pred - TP, FN = gt - TP.
+    """
+    tp, pred, gt = (np.asarray(a, dtype=np.int64) for a in (tp, pred, gt))
+    denom = pred + gt - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(denom > 0, tp / np.maximum(denom, 1), np.nan)
+
+
+def mean_iou(ious: dict[str, float], classes) -> float:
+    """Mean over ``classes``, leaving out NaN (a class neither predicted nor present)."""
+    vals = np.array([ious[c] for c in classes], dtype=float)
+    vals = vals[~np.isnan(vals)]
+    return float(vals.mean()) if len(vals) else float("nan")

@@ -1,0 +1,201 @@
+"""Instance occupancy mAP (mAP_occ), foreground mIoU and crowding levels over a GT store.
+
+``accumulate`` turns (GT store, predictions) into sufficient statistics per sample,
+``OccupancyStats.merge`` combines shards, ``compute`` turns statistics into every number.
+``evaluate_occupancy`` does all three.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from collections.abc import Iterable
+
+import numpy as np
+from tqdm import tqdm
+
+from metrics import crowding as crowding_mod
+from metrics.ap import average_precision
+from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats, SamplePrediction
+from metrics.matching import _semantic_counts, match_sample
+from metrics.miou import iou_per_class, mean_iou
+
+log = logging.getLogger(__name__)
+
+
+def evaluate_occupancy(store, predictions, protocol, samples: Iterable[int] | None = None,
+                       progress: bool = False) -> OccupancyResult:
+    """Score ``predictions`` (``.get(token) -> SamplePrediction | None``, or a dict) against ``store``."""
+    return compute(accumulate(store, predictions, protocol, samples, progress), protocol)
+
+
+def _get(predictions, token: str) -> SamplePrediction:
+    pred = predictions.get(token)
+    return SamplePrediction.empty() if pred is None else pred
+
+
+def accumulate(store, predictions, protocol, samples: Iterable[int] | None = None,
+               progress: bool = False) -> OccupancyStats:
+    """Match every sample's predictions against its GT; keep per-prediction and per-sample counts.
+
+    ``samples``: store positions to score (default all). A sample absent from ``predictions``
+    counts as one with no predictions; checking coverage is the caller's job.
+    """
+    occ = protocol.occupancy_map
+    if not occ.mask_predictions_with_camera:
+        raise ValueError(f"protocol {protocol.name}: scoring without the camera mask is not implemented")
+    classes = tuple(protocol.detection_classes)
+    C = len(classes)
+    thresholds = np.asarray(occ.iou_thresholds, dtype=np.float64)
+    later_first = occ.tie_order == "later_first"
+    miou_classes = tuple(protocol.miou.classes)
+    K = len(miou_classes)
+    label_to_k = np.array([miou_classes.index(c) if c in miou_classes else K for c in classes], np.int64)
+    occ3d_to_k = np.full(256, K, np.int64)
+    for k, c in enumerate(miou_classes):
+        occ3d_to_k[protocol.occ3d_index(c)] = k
+    V = int(np.prod(store.grid_shape))
+    if tuple(store.grid_shape) != tuple(protocol.grid.shape):
+        raise ValueError(f"GT store grid {store.grid_shape} is not the protocol grid {protocol.grid.shape}")
+
+    idx = np.arange(store.n_samples) if samples is None else np.asarray(list(samples), dtype=np.int64)
+    S = len(idx)
+    owner = np.full(V, -1, np.int64)
+    paint = np.full(V, -1, np.int64)
+    gt_map = np.full(V, -1, np.int64)
+    n_gt = np.zeros((S, C), np.int64)
+    m_tp, m_pred, m_gt = (np.zeros((S, K), np.int64) for _ in range(3))
+    parts = []
+    vo = store.vox_offsets
+    for row, s in enumerate(tqdm(idx, desc="score", unit="sample", disable=not progress)):
+        s = int(s)
+        pred = _get(predictions, str(store.sample_token[s]))
+        a, b = int(store.inst_offsets[s]), int(store.inst_offsets[s + 1])
+        g_label = np.ascontiguousarray(store.inst_label[a:b], dtype=np.int64)
+        g_off = np.ascontiguousarray(vo[a : b + 1] - vo[a], dtype=np.int64)
+        g_vox = np.ascontiguousarray(store.vox_index[vo[a] : vo[b]], dtype=np.int64)
+        n_gt[row] = np.bincount(g_label, minlength=C)[:C]
+        cam = store.camera_bits[s]
+        tp, iou, _, order = match_sample(pred.labels, pred.scores, pred.vox_offsets, pred.vox_index,
+                                         g_label, g_off, g_vox, cam, thresholds, owner, later_first)
+        fg_idx, fg_cls = store.foreground(s)
+        _semantic_counts(label_to_k[pred.labels], order, pred.vox_offsets, pred.vox_index, cam,
+                         np.ascontiguousarray(fg_idx, dtype=np.int64), occ3d_to_k[fg_cls], K,
+                         paint, gt_map, m_tp[row], m_pred[row], m_gt[row])
+        n = len(pred)
+        parts.append((np.full(n, s, np.int64), np.arange(n, dtype=np.int64), pred.labels,
+                      pred.scores, tp, iou))
+    T = len(thresholds)
+    cols = [np.concatenate(c) for c in zip(*parts)] if parts else \
+        [np.zeros(0, np.int64)] * 3 + [np.zeros(0), np.zeros((0, T), bool), np.zeros((0, T))]
+    return OccupancyStats(
+        class_names=classes, thresholds=tuple(float(t) for t in thresholds), miou_classes=miou_classes,
+        sample_index=idx.astype(np.int64), sample_scene=np.asarray(store.scene_name)[idx], n_gt=n_gt,
+        pred_sample=cols[0].astype(np.int64), pred_inst=cols[1].astype(np.int64),
+        pred_label=cols[2].astype(np.int64), pred_score=cols[3].astype(np.float64),
+        pred_tp=cols[4].astype(bool).reshape(-1, T), pred_iou=cols[5].astype(np.float64).reshape(-1, T),
+        miou_tp=m_tp, miou_pred=m_pred, miou_gt=m_gt,
+    )
+
+
+def pooled_order(score: np.ndarray, sample: np.ndarray, inst: np.ndarray, later_first: bool) -> np.ndarray:
+    """Pooled score order: descending score; ties later-first (or earlier-first) in (sample, instance)."""
+    if later_first:
+        return np.lexsort((inst, sample, score))[::-1]
+    return np.lexsort((inst, sample, -score))
+
+
+def class_results(stats: OccupancyStats, protocol,
+                  t_indices=None) -> dict[str, dict[float, ClassThresholdResult]]:
+    """AP and curve of every class at every threshold (or the thresholds at ``t_indices``)."""
+    occ = protocol.occupancy_map
+    n_pts = occ.ap_recall_points
+    later_first = occ.tie_order == "later_first"
+    t_indices = range(len(stats.thresholds)) if t_indices is None else t_indices
+    out = {}
+    recall = np.linspace(0, 1, n_pts)
+    for c, name in enumerate(stats.class_names):
+        sel = np.flatnonzero(stats.pred_label == c)
+        order = sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel], stats.pred_inst[sel],
+                                 later_first)]
+        npos = int(stats.n_gt[:, c].sum())
+        out[name] = {}
+        for t in t_indices:
+            tp = stats.pred_tp[order, t]
+            ap, curve = average_precision(tp, npos, n_pts, occ.ap_min_recall, occ.ap_min_precision)
+            n_tp = int(tp.sum())
+            out[name][stats.thresholds[t]] = ClassThresholdResult(
+                npos=npos, n_pred=len(order), tp=n_tp, fp=len(order) - n_tp, ap=ap,
+                precision=curve, recall=recall, matched_iou=stats.pred_iou[order, t][tp])
+    return out
+
+
+def nanmean(values) -> float:
+    vals = np.asarray(list(values), dtype=float)
+    vals = vals[~np.isnan(vals)]
+    return float(vals.mean()) if len(vals) else float("nan")
+
+
+def set_means(per_class, protocol, thresholds) -> tuple[dict, dict]:
+    """mAP_t per class set (NaN classes left out) and mAP_occ = mean of mAP_t over thresholds."""
+    mAP, mAP_occ = {}, {}
+    for key, names in protocol.occupancy_map.class_sets.items():
+        mAP[key] = {t: nanmean(per_class[c][t].ap for c in names) for t in thresholds}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            vals = np.array(list(mAP[key].values()), dtype=float)
+            mAP_occ[key] = float(np.mean(vals))
+    return mAP, mAP_occ
+
+
+def crowding_results(stats: OccupancyStats, protocol) -> dict[str, dict]:
+    """mAP at the crowding threshold over the crowding class set, per level, on that level's samples."""
+    cr = protocol.crowding
+    t_idx = [i for i, t in enumerate(stats.thresholds) if abs(t - cr.iou_threshold) < 1e-12]
+    if not t_idx:
+        raise ValueError(f"protocol {protocol.name}: crowding threshold {cr.iou_threshold} "
+                         "is not one of the IoU thresholds")
+    levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), cr)
+    names = protocol.class_set(cr.class_set)
+    out = {}
+    for lvl in crowding_mod.LEVELS:
+        keep = stats.sample_index[levels == lvl]
+        sub = stats.subset(keep)
+        per = class_results(sub, protocol, t_idx)
+        thr = stats.thresholds[t_idx[0]]
+        out[lvl] = {"n_samples": int(len(keep)),
+                    "AP": {c: per[c][thr].ap for c in names},
+                    "npos": {c: per[c][thr].npos for c in names},
+                    "mAP": nanmean(per[c][thr].ap for c in names)}
+    return out
+
+
+def miou_results(stats: OccupancyStats, protocol) -> tuple[dict, dict, dict]:
+    tp, pred, gt = stats.miou_tp.sum(0), stats.miou_pred.sum(0), stats.miou_gt.sum(0)
+    ious = iou_per_class(tp, pred, gt)
+    per_class = {c: float(ious[k]) for k, c in enumerate(stats.miou_classes)}
+    counts = {c: {"tp": int(tp[k]), "fp": int(pred[k] - tp[k]), "fn": int(gt[k] - tp[k])}
+              for k, c in enumerate(stats.miou_classes)}
+    mi = protocol.miou
+    summary = {f"mIoU_{len(mi.classes)}": mean_iou(per_class, mi.classes),
+               "general": mean_iou(per_class, mi.general_classes)}
+    return per_class, counts, summary
+
+
+def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
+    """Every occupancy number from sufficient statistics."""
+    if tuple(protocol.detection_classes) != stats.class_names or \
+            tuple(protocol.occupancy_map.iou_thresholds) != stats.thresholds:
+        raise ValueError("occupancy statistics were accumulated under another protocol")
+    per_class = class_results(stats, protocol)
+    mAP, mAP_occ = set_means(per_class, protocol, stats.thresholds)
+    without = [c for c in stats.class_names if per_class[c][stats.thresholds[0]].npos == 0]
+    if without:
+        log.info("classes without GT (AP NaN, left out of the means): %s", ", ".join(without))
+    miou_pc, miou_counts, miou = miou_results(stats, protocol)
+    return OccupancyResult(
+        protocol_name=protocol.name, n_samples=stats.n_samples, class_names=stats.class_names,
+        thresholds=stats.thresholds, per_class=per_class, mAP=mAP, mAP_occ=mAP_occ,
+        classes_without_gt=without, miou_per_class=miou_pc, miou_counts=miou_counts, miou=miou,
+        crowding=crowding_results(stats, protocol), crowding_threshold=protocol.crowding.iou_threshold,
+    )
