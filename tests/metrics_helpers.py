@@ -69,7 +69,8 @@ def random_case(seed: int, n_samples: int = 12, gt_classes=(0, 1, 3, 5, 6, 8, 9)
     samples, preds = [], {}
     for s in range(n_samples):
         cam = np.ones(V, bool)
-        cam[rng.integers(0, V // 2): V // 2 + rng.integers(0, V // 2)] = False  # a blind band
+        a = int(rng.integers(0, V))
+        cam[a : a + int(rng.integers(0, V // 4))] = False  # a blind band
         taken = np.zeros(V, bool)
         gts = []
         n_gt = int(rng.integers(0, max_gt + 1)) if not crowd else int(rng.choice([3, 25, 45]))
@@ -78,7 +79,7 @@ def random_case(seed: int, n_samples: int = 12, gt_classes=(0, 1, 3, 5, 6, 8, 9)
             v = _blob(rng, rng.integers(0, SHAPE), size)
             v = v[~taken[v]]  # GT instances are disjoint (one instance id per voxel)
             taken[v] = True
-            if rng.random() < 0.1:
+            if rng.random() < 0.15:
                 v = v[~cam[v]]  # hidden: every voxel outside the camera mask
             gts.append((int(rng.choice(gt_classes)), v))
         fg_extra = rng.integers(0, V, size=200)
@@ -91,8 +92,8 @@ def random_case(seed: int, n_samples: int = 12, gt_classes=(0, 1, 3, 5, 6, 8, 9)
         plist = []
         for label, v in gts:
             for _ in range(int(rng.integers(0, 3))):
-                keep = v[rng.random(len(v)) < rng.uniform(0.3, 1.0)]
-                extra = _blob(rng, rng.integers(0, SHAPE), rng.integers(1, 4, size=3)) \
+                keep = v[rng.random(len(v)) < rng.uniform(0.1, 1.0)]
+                extra = _blob(rng, rng.integers(0, SHAPE), rng.integers(1, 5, size=3)) \
                     if rng.random() < 0.5 else np.zeros(0, np.int64)
                 lab = label if rng.random() < 0.8 else int(rng.integers(0, 10))
                 plist.append((lab, float(rng.integers(1, 8)) / 8, np.concatenate([keep, extra])))

@@ -37,3 +37,50 @@ def test_truncated_pickle(tmp_path):
     p.write_bytes(pickle.dumps({"a": np.zeros(100)})[:50])
     with pytest.raises(ValueError, match="t.pkl: not a readable pickle"):
         safe_load(p)
+
+
+# --- torch tensors (the released GUIDE dump), without torch -----------------------------------
+
+def test_torch_tensors_rebuilt_as_numpy(tmp_path):
+    from tests.torch_pickle_helpers import FakeTensor, dumps_with_fake_torch
+
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    ids = np.array([5, 7, 9], np.int64)
+
+    def make(m):
+        return [{"img_bbox": {"boxes_3d": FakeTensor(a, m), "ids": FakeTensor(ids, m, offset=2),
+                              "t": FakeTensor(a, m, transpose=True), "w": FakeTensor(a, m, wrapped=True),
+                              "np": np.ones(2)}}]
+
+    p = tmp_path / "results.pkl"
+    p.write_bytes(dumps_with_fake_torch(make))
+    with pytest.raises(UnsafePickleError, match="torch._utils._rebuild_tensor_v2"):
+        safe_load(p)  # torch globals are refused unless asked for
+    r = safe_load(p, torch_tensors=True)[0]["img_bbox"]
+    np.testing.assert_array_equal(r["boxes_3d"], a)
+    assert r["boxes_3d"].dtype == np.float32
+    np.testing.assert_array_equal(r["ids"], ids)
+    np.testing.assert_array_equal(r["t"], a.T)
+    np.testing.assert_array_equal(r["w"], a)
+
+
+def test_command_hidden_in_a_torch_storage_is_refused(tmp_path, monkeypatch):
+    from tests.torch_pickle_helpers import FakeTensor, dumps_with_fake_torch
+
+    monkeypatch.chdir(tmp_path)
+    p = tmp_path / "evil_dump.pkl"
+    p.write_bytes(dumps_with_fake_torch(lambda m: [FakeTensor(np.zeros(3, np.float32), m, payload=_RunsCommand())]))
+    with pytest.raises(UnsafePickleError, match=r"refused to load (posix|os)\.system"):
+        safe_load(p, torch_tensors=True)
+    assert not (tmp_path / "pwned.txt").exists()
+
+
+def test_truncated_torch_storage(tmp_path):
+    from tests.torch_pickle_helpers import FakeTensor, dumps_with_fake_torch
+
+    # the embedded torch.save stream declares 1000 elements but holds 990
+    data = dumps_with_fake_torch(lambda m: [FakeTensor(np.arange(1000, dtype=np.float64), m, truncate=80)])
+    p = tmp_path / "cut.pkl"
+    p.write_bytes(data)
+    with pytest.raises(ValueError, match="cut.pkl: truncated or inconsistent torch storage"):
+        safe_load(p, torch_tensors=True)
