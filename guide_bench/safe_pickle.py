@@ -23,6 +23,8 @@ _ALLOWED = {
     ("numpy", "dtype"),
     ("numpy.core.numeric", "_frombuffer"),
     ("numpy._core.numeric", "_frombuffer"),
+    ("builtins", "bytes"),  # protocol-2 pickles rebuild empty bytes (e.g. of an empty array) this way
+    ("builtins", "bytearray"),
     ("builtins", "set"),
     ("builtins", "frozenset"),
     ("builtins", "complex"),
@@ -31,6 +33,9 @@ _ALLOWED = {
     ("collections", "OrderedDict"),
     ("_codecs", "encode"),
 }
+
+
+_PY2_MODULES = {"__builtin__": "builtins", "copy_reg": "copyreg"}
 
 
 class UnsafePickleError(ValueError):
@@ -44,6 +49,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
         self._extra = extra or {}
 
     def find_class(self, module: str, name: str):
+        module = _PY2_MODULES.get(module, module)  # protocol <= 2 pickles name Python 2 modules
         if (module, name) in self._extra:
             return self._extra[(module, name)]
         if (module, name) in _ALLOWED:
