@@ -1,0 +1,51 @@
+"""metrics_summary.json / metrics_details.json: the layout the report stage reads (schema version 1).
+
+Values are raw fractions; NaN (undefined, e.g. a class without GT) is written as JSON null.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from guide_bench import __version__
+from guide_bench.fileio import atomic_write
+from metrics.data_classes import OccupancyResult
+
+SCHEMA = "guide-bench-metrics-summary"
+DETAILS_SCHEMA = "guide-bench-metrics-details"
+SCHEMA_VERSION = 1
+
+
+def build_summary(result: OccupancyResult, protocol, inputs: dict, bootstrap: dict | None = None,
+                  **extra) -> dict:
+    """The summary dict; ``inputs``: {"predictions": {"path", "sha256"}, "gt_store": {...}}."""
+    return {
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
+        "protocol": protocol.to_dict(), "inputs": inputs, "voxel_size": protocol.grid.voxel_size,
+        "n_samples": result.n_samples, "occupancy": result.summary(),
+        "detection": None, "tracking": None, "bootstrap": bootstrap, **extra,
+    }
+
+
+def build_details(result: OccupancyResult, protocol) -> dict:
+    return {"schema": DETAILS_SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
+            "protocol": protocol.name, "n_samples": result.n_samples, "occupancy": result.details()}
+
+
+def _nan_to_null(x):
+    if isinstance(x, float) and math.isnan(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _nan_to_null(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nan_to_null(v) for v in x]
+    return x
+
+
+def write_json(path: str | Path, data: dict) -> None:
+    """Atomic, strict JSON (a NaN that slipped through becomes null, never the invalid token NaN)."""
+    text = json.dumps(_nan_to_null(data), indent=1, allow_nan=False)
+    with atomic_write(path, "w") as f:
+        f.write(text + "\n")
