@@ -46,7 +46,8 @@ def test_tp_fp_tp_tp_curve():
 
 
 def test_one_perfect_prediction_gives_ap_one():
-    res = _score([{"gts": [(CAR, [10, 11, 12, 13])], "cam": ALL}], {"tok0000": [(CAR, 0.9, [10, 11, 12, 13])]})
+    res = _score([{"gts": [(CAR, [10, 11, 12, 13])], "cam": ALL}],
+                 {"tok0000": [(CAR, 0.9, [10, 11, 12, 13])]})
     assert res.per_class["car"][0.3].ap == pytest.approx(1.0)
     assert res.per_class["car"][0.3].matched_iou.tolist() == [1.0]
     # every other class has no GT: NaN, left out of the means, listed
@@ -70,7 +71,8 @@ def test_prediction_is_masked_with_camera_before_iou():
     cam = ALL.copy()
     cam[20:30] = False
     # pred {0..9} U {20..29}: after the mask {0..9}, IoU with GT {0..9} = 1 (else 10/20)
-    res = _score([{"gts": [(CAR, range(10))], "cam": cam}], {"tok0000": [(CAR, 0.5, [*range(10), *range(20, 30)])]})
+    res = _score([{"gts": [(CAR, range(10))], "cam": cam}],
+                 {"tok0000": [(CAR, 0.5, [*range(10), *range(20, 30)])]})
     assert res.per_class["car"][0.3].matched_iou.tolist() == [1.0]
 
 

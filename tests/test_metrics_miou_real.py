@@ -43,7 +43,8 @@ def test_miou_on_real_occ3d_frame_equals_confusion_matrix():
     box = ((xs * SHAPE[1] + ys) * SHAPE[2] + zs).ravel()
     preds = [
         (0, 0.8, car[: len(car) // 2]),  # half the cars, right class
-        (1, 0.6, np.unique(np.clip(car + SHAPE[1] * SHAPE[2], 0, flat.size - 1))),  # cars shifted one x: truck
+        # the cars shifted by one in x, as a truck
+        (1, 0.6, np.unique(np.clip(car + SHAPE[1] * SHAPE[2], 0, flat.size - 1))),
         (3, 0.6, bus[rng.random(len(bus)) < 0.7]),  # most of the bus; ties with the truck above
         (5, 0.7, np.concatenate([barrier, rng.integers(0, flat.size, 500)])),  # barrier + clutter
         (8, 0.9, box),  # a pedestrian box over everything it covers

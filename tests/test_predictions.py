@@ -70,10 +70,14 @@ def test_index_triplets_and_instance_grid_equal_linear(tmp_path):
     (_entry(scores=np.array([0.9, np.inf])), "sample s0: field scores has NaN or infinite values"),
     (_entry(scores=np.array([0.9])), r"sample s0: fields labels \(2\) and scores \(1\) differ in length"),
     (_entry(voxels=[np.array([1])]), "sample s0: field voxels has 1 entries but labels has 2"),
-    (_entry(voxels=[np.array([1]), np.array([V])]), r"sample s0: field voxels\[1\] has voxel indices outside"),
-    (_entry(voxels=[np.array([-1]), np.array([2])]), r"sample s0: field voxels\[0\] has voxel indices outside"),
-    (_entry(voxels=[np.array([[0, 0, 16]]), np.zeros((0, 3), int)]), r"field voxels\[0\] has voxel indices outside"),
-    (_entry(voxels=[np.array([1.5]), np.array([2])]), "sample s0: field voxels must hold integer voxel indices"),
+    (_entry(voxels=[np.array([1]), np.array([V])]),
+     r"sample s0: field voxels\[1\] has voxel indices outside"),
+    (_entry(voxels=[np.array([-1]), np.array([2])]),
+     r"sample s0: field voxels\[0\] has voxel indices outside"),
+    (_entry(voxels=[np.array([[0, 0, 16]]), np.zeros((0, 3), int)]),
+     r"field voxels\[0\] has voxel indices outside"),
+    (_entry(voxels=[np.array([1.5]), np.array([2])]),
+     "sample s0: field voxels must hold integer voxel indices"),
     (_entry(voxels=[np.array([1]), np.array([[0, 0, 1]])]), "mixes linear indices and"),
     (_entry(extra=1), r"sample s0: unknown field\(s\) \['extra'\]"),
     (_entry(voxels=None), "sample s0: give exactly one of"),
@@ -91,7 +95,8 @@ def test_validation_errors_name_sample_and_field(tmp_path, entry, message):
 def test_instance_grid_index_beyond_labels(tmp_path):
     grid = np.full((200, 200, 16), -1)
     grid[0, 0, 0] = 2
-    preds = read_predictions(_write(tmp_path, {"s0": {"labels": [0, 1], "scores": [1.0, 1.0], "instance_grid": grid}}))
+    entry = {"labels": [0, 1], "scores": [1.0, 1.0], "instance_grid": grid}
+    preds = read_predictions(_write(tmp_path, {"s0": entry}))
     with pytest.raises(ValueError, match="instance_grid has instance index 2 but only 2 labels"):
         preds.get("s0")
 
@@ -118,7 +123,8 @@ def test_coverage_unknown_and_missing(tmp_path):
 
 
 def test_gaussians_materialized_by_a_pluggable_voxelizer(tmp_path):
-    g = {"means": np.zeros((1, 2, 3)), "scales": np.ones((1, 2, 3)), "rotations": np.tile([1.0, 0, 0, 0], (1, 2, 1))}
+    g = {"means": np.zeros((1, 2, 3)), "scales": np.ones((1, 2, 3)),
+         "rotations": np.tile([1.0, 0, 0, 0], (1, 2, 1))}
     preds = read_predictions(_write(tmp_path, {"s0": {"labels": [3], "scores": [0.7], "gaussians": g}}))
     assert preds.has_gaussians
 
@@ -168,7 +174,8 @@ def test_released_guide_dump_with_torch_tensors_and_infos(tmp_path):
     dump = tmp_path / "results.pkl"
     dump.write_bytes(dumps_with_fake_torch(make))
     infos = tmp_path / "infos.pkl"
-    infos.write_bytes(pickle.dumps({"infos": [{"token": "late", "timestamp": 2}, {"token": "early", "timestamp": 1}],
+    infos.write_bytes(pickle.dumps({"infos": [{"token": "late", "timestamp": 2},
+                                              {"token": "early", "timestamp": 1}],
                                     "metadata": {"version": "v1.0-trainval"}}))
     with pytest.raises(ValueError, match="pass --infos"):
         read_predictions(dump)

@@ -69,7 +69,8 @@ def test_command_hidden_in_a_torch_storage_is_refused(tmp_path, monkeypatch):
 
     monkeypatch.chdir(tmp_path)
     p = tmp_path / "evil_dump.pkl"
-    p.write_bytes(dumps_with_fake_torch(lambda m: [FakeTensor(np.zeros(3, np.float32), m, payload=_RunsCommand())]))
+    evil = dumps_with_fake_torch(lambda m: [FakeTensor(np.zeros(3, np.float32), m, payload=_RunsCommand())])
+    p.write_bytes(evil)
     with pytest.raises(UnsafePickleError, match=r"refused to load (posix|os)\.system"):
         safe_load(p, torch_tensors=True)
     assert not (tmp_path / "pwned.txt").exists()

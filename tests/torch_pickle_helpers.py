@@ -36,7 +36,8 @@ def _modules():
     def _rebuild_from_type_v2(*a):
         raise AssertionError("never called")
 
-    for fn, mod in ((_rebuild_tensor_v2, utils), (_load_from_bytes, storage), (_rebuild_from_type_v2, tensor_mod)):
+    pairs = ((_rebuild_tensor_v2, utils), (_load_from_bytes, storage), (_rebuild_from_type_v2, tensor_mod))
+    for fn, mod in pairs:
         fn.__module__, fn.__qualname__ = mod.__name__, fn.__name__
         setattr(mod, fn.__name__, fn)
     for name in _NAMES.values():
@@ -59,7 +60,8 @@ class FakeStorage:
             pickle.dump(obj, b, protocol=2)
         stype = getattr(self.mods["torch"], _NAMES[self.flat.dtype])
         p = pickle.Pickler(b, protocol=2)
-        p.persistent_id = lambda o: ("storage", stype, "140", "cpu", len(self.flat), None) if o is self else None
+        pid = ("storage", stype, "140", "cpu", len(self.flat), None)
+        p.persistent_id = lambda o: pid if o is self else None
         p.dump(self if self.payload is None else self.payload)
         pickle.dump(["140"], b, protocol=2)
         b.write(np.int64(len(self.flat)).tobytes())
@@ -68,11 +70,12 @@ class FakeStorage:
 
 
 class FakeTensor:
-    """Pickles like ``torch.from_numpy(arr)`` (or a strided view of it, or wrapped in _rebuild_from_type_v2)."""
+    """Pickles like ``torch.from_numpy(arr)`` (or a strided view, or wrapped in _rebuild_from_type_v2)."""
 
     def __init__(self, arr: np.ndarray, mods, transpose=False, wrapped=False, offset=0, payload=None,
                  truncate=0):
-        self.arr, self.mods, self.transpose, self.wrapped = np.ascontiguousarray(arr), mods, transpose, wrapped
+        self.arr, self.mods = np.ascontiguousarray(arr), mods
+        self.transpose, self.wrapped = transpose, wrapped
         self.offset, self.payload, self.truncate = offset, payload, truncate
 
     def __reduce_ex__(self, proto):
@@ -84,7 +87,8 @@ class FakeTensor:
                 collections.OrderedDict())
         rebuild = self.mods["torch._utils"]._rebuild_tensor_v2
         if self.wrapped:
-            return (self.mods["torch._tensor"]._rebuild_from_type_v2, (rebuild, self.mods["torch"].Tensor, args, {}))
+            wrap = self.mods["torch._tensor"]._rebuild_from_type_v2
+            return (wrap, (rebuild, self.mods["torch"].Tensor, args, {}))
         return (rebuild, args)
 
 

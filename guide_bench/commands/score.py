@@ -86,7 +86,9 @@ def run(args) -> int:
         print(f"note: {n_missing} of {store.n_samples} samples have no predictions; scored as empty")
     stats = accumulate(store, preds, protocol, progress=not args.no_progress)
     result = compute(stats, protocol)
-    boot = bootstrap(stats, protocol, args.bootstrap, args.seed, not args.no_progress) if args.bootstrap else None
+    boot = None
+    if args.bootstrap:
+        boot = bootstrap(stats, protocol, args.bootstrap, args.seed, not args.no_progress)
     inputs = {"predictions": {"path": str(Path(args.preds).resolve()), "sha256": sha256_file(args.preds),
                               "source": preds.source},
               "gt_store": {"path": str(store_path.resolve()), "sha256": sha256_file(store_path)}}
@@ -131,5 +133,6 @@ def format_table(result, classes: str, boot: dict | None = None) -> str:
                   for lvl, d in s["crowding"].items())
     lines.append(f"  crowding mAP@{result.crowding_threshold:g}: {cr}")
     if s["classes_without_gt"]:
-        lines.append(f"  classes without GT (AP n/a, left out of the means): {', '.join(s['classes_without_gt'])}")
+        lines.append("  classes without GT (AP n/a, left out of the means): "
+                     + ", ".join(s["classes_without_gt"]))
     return "\n".join(lines)
