@@ -27,8 +27,26 @@ def _intersections(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner
     psize = np.zeros(P, np.int64)
     gsize = np.zeros(G, np.int64)
     inter = np.zeros((P, G), np.int64)
+    overlap = _claim(g_off, g_vox, owner, gsize)
+    for p in range(P):
+        for k in range(p_off[p], p_off[p + 1]):
+            v = p_vox[k]
+            if _in_camera(cam_bits, v):
+                psize[p] += 1
+                g = owner[v]
+                if g >= 0 and g_label[g] == p_label[p]:
+                    inter[p, g] += 1
+    _release(g_vox, owner)
+    if overlap:
+        _pairwise(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner, inter)
+    return psize, gsize, inter
+
+
+@njit(cache=True)
+def _claim(g_off, g_vox, owner, gsize):
+    """owner[v] = the GT holding v; True if two GT sets share a voxel (then counts need _pairwise)."""
     overlap = False
-    for g in range(G):
+    for g in range(len(g_off) - 1):
         gsize[g] = g_off[g + 1] - g_off[g]
         for k in range(g_off[g], g_off[g + 1]):
             v = g_vox[k]
@@ -36,30 +54,31 @@ def _intersections(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner
                 overlap = True
             else:
                 owner[v] = g
-    for p in range(P):
-        for k in range(p_off[p], p_off[p + 1]):
-            v = p_vox[k]
-            if _in_camera(cam_bits, v):
-                psize[p] += 1
-                g = owner[v]
-                if not overlap and g >= 0 and g_label[g] == p_label[p]:
-                    inter[p, g] += 1
+    return overlap
+
+
+@njit(cache=True)
+def _release(g_vox, owner):
     for k in range(len(g_vox)):
         owner[g_vox[k]] = -1
-    if overlap:  # GT sets share voxels (not in a well-formed store): count pair by pair
-        for g in range(G):
-            for k in range(g_off[g], g_off[g + 1]):
-                owner[g_vox[k]] = 1
-            for p in range(P):
-                if p_label[p] != g_label[g]:
-                    continue
-                for k in range(p_off[p], p_off[p + 1]):
-                    v = p_vox[k]
-                    if owner[v] == 1 and _in_camera(cam_bits, v):
-                        inter[p, g] += 1
-            for k in range(g_off[g], g_off[g + 1]):
-                owner[g_vox[k]] = -1
-    return psize, gsize, inter
+
+
+@njit(cache=True)
+def _pairwise(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner, inter):
+    """Exact counts when GT sets overlap (not in a well-formed store): GT by GT."""
+    inter[:, :] = 0
+    for g in range(len(g_label)):
+        for k in range(g_off[g], g_off[g + 1]):
+            owner[g_vox[k]] = 1
+        for p in range(len(p_label)):
+            if p_label[p] != g_label[g]:
+                continue
+            for k in range(p_off[p], p_off[p + 1]):
+                v = p_vox[k]
+                if owner[v] == 1 and _in_camera(cam_bits, v):
+                    inter[p, g] += 1
+        for k in range(g_off[g], g_off[g + 1]):
+            owner[g_vox[k]] = -1
 
 
 @njit(cache=True)

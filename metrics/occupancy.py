@@ -60,9 +60,13 @@ def accumulate(store, predictions, protocol, samples: Iterable[int] | None = Non
 
     idx = np.arange(store.n_samples) if samples is None else np.asarray(list(samples), dtype=np.int64)
     S = len(idx)
-    owner = np.full(V, -1, np.int64)
-    paint = np.full(V, -1, np.int64)
-    gt_map = np.full(V, -1, np.int64)
+    # small scratch buffers stay in cache: the kernels touch them at random voxels
+    max_gt = int(np.diff(store.inst_offsets).max()) if store.n_samples else 0
+    owner = np.full(V, -1, np.int16 if max_gt < 2**15 else np.int64)
+    if K >= 127:
+        raise ValueError(f"protocol {protocol.name}: too many mIoU classes ({K})")
+    paint = np.full(V, -1, np.int8)
+    gt_map = np.full(V, -1, np.int8)
     n_gt = np.zeros((S, C), np.int64)
     m_tp, m_pred, m_gt = (np.zeros((S, K), np.int64) for _ in range(3))
     parts = []
