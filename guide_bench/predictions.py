@@ -8,6 +8,8 @@ Format ``guide-bench-preds`` version 1 (docs/score.md)::
      "results": {sample_token: {"labels": (N,) int, "scores": (N,) float,
                                 "voxels": [N int arrays of linear C-order indices]
                                           (or N (M, 3) index arrays),
+                                # or packed (what PredictionWriter writes): "voxel_offsets" (N+1,),
+                                #    "voxel_index" (M,): instance i owns index[off[i]:off[i+1]]
                                 # or "instance_grid": (X, Y, Z) int, -1 none, else instance index
                                 # or "gaussians": {"means": (N,K,3), "scales": (N,K,3), "rotations": (N,K,4)}
                                 "detections": {"boxes": (D, 9), "labels": (D,), "scores": (D,),
@@ -38,8 +40,9 @@ log = logging.getLogger(__name__)
 
 FORMAT = "guide-bench-preds"
 VERSION = 1
-_SAMPLE_KEYS = {"labels", "scores", "voxels", "instance_grid", "gaussians", "detections"}
-_VOXEL_KEYS = ("voxels", "instance_grid", "gaussians")
+_SAMPLE_KEYS = {"labels", "scores", "voxels", "voxel_index", "voxel_offsets", "instance_grid", "gaussians",
+                "detections"}
+_VOXEL_KEYS = ("voxels", "voxel_index", "instance_grid", "gaussians")
 _DET_KEYS = {"boxes", "labels", "scores", "cls_scores", "track_ids"}
 
 # name -> voxelizer(gaussians: dict, labels: (N,) int, protocol) -> list of N voxel index arrays
@@ -253,6 +256,8 @@ def sample_from_entry(entry, protocol: Protocol, at: str,
     given = [k for k in _VOXEL_KEYS if entry.get(k) is not None]
     if len(given) != 1:
         raise ValueError(f"{at}: give exactly one of {list(_VOXEL_KEYS)} (got {given})")
+    if "voxel_offsets" in entry and given[0] != "voxel_index":
+        raise ValueError(f"{at}: field voxel_offsets goes with voxel_index only")
     labels, scores = _labels_scores(entry, len(protocol.detection_classes), at)
     shape = protocol.grid.shape
     if given[0] == "gaussians":
@@ -262,6 +267,8 @@ def sample_from_entry(entry, protocol: Protocol, at: str,
         off, vox = _from_voxel_list(voxels, len(labels), shape, at, "gaussians (splatted)")
     elif given[0] == "voxels":
         off, vox = _from_voxel_list(entry["voxels"], len(labels), shape, at, "voxels")
+    elif given[0] == "voxel_index":
+        off, vox = _from_packed(entry["voxel_index"], entry.get("voxel_offsets"), len(labels), shape, at)
     else:
         off, vox = _from_instance_grid(entry["instance_grid"], len(labels), shape, at)
     return SamplePrediction(labels, scores, off, vox)
@@ -308,6 +315,24 @@ def _from_voxel_list(voxels, n: int, shape, at: str, field: str) -> tuple[np.nda
     if not _segments_strictly_increasing(off, flat):
         off, flat = _sort_unique_segments(off, flat)
     return off, flat
+
+
+def _from_packed(index, offsets, n: int, shape, at: str) -> tuple[np.ndarray, np.ndarray]:
+    """The writer's compact form: instance i owns ``voxel_index[voxel_offsets[i]:voxel_offsets[i+1]]``."""
+    if offsets is None:
+        raise ValueError(f"{at}: field voxel_index needs voxel_offsets")
+    off = _int_array(offsets, at, "voxel_offsets")
+    vox = _int_array(index, at, "voxel_index")
+    if off.shape != (n + 1,) or off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] != len(vox):
+        raise ValueError(f"{at}: field voxel_offsets must be {n + 1} non-decreasing offsets from 0 to "
+                         f"len(voxel_index) = {len(vox)}")
+    V = int(np.prod(shape))
+    if len(vox) and (vox.min() < 0 or vox.max() >= V):
+        inst = _instance_of_bad(off, (vox < 0) | (vox >= V))
+        raise ValueError(f"{at}: field voxel_index (instance {inst}) has voxel indices outside 0..{V - 1}")
+    if not _segments_strictly_increasing(off, vox):
+        off, vox = _sort_unique_segments(off, vox)
+    return off, vox
 
 
 def _instance_of_bad(off: np.ndarray, bad: np.ndarray) -> int:
@@ -405,7 +430,8 @@ class PredictionWriter:
                 w.add(token, labels, scores, voxels)
 
     ``voxels``: a list of N index arrays (linear C-order or (M, 3)); they are checked and
-    stored as sorted unique int32 linear indices. An exception inside the block writes nothing.
+    stored packed (``voxel_offsets`` + ``voxel_index``, sorted unique int32 linear indices).
+    An exception inside the block writes nothing.
     """
 
     def __init__(self, path: str | os.PathLike, protocol: Protocol | str | None = None):
@@ -421,9 +447,10 @@ class PredictionWriter:
             raise ValueError(f"{at}: added twice")
         raw = {"labels": labels, "scores": scores, "voxels": list(voxels)}
         pred = sample_from_entry(raw, self.protocol, at)
-        off = pred.vox_offsets
+        # packed (one index array per sample): a million small arrays would cost 3x in memory
         entry = {"labels": pred.labels.astype(np.int64), "scores": pred.scores.astype(np.float64),
-                 "voxels": [pred.vox_index[off[i]:off[i + 1]].astype(np.int32) for i in range(len(pred))]}
+                 "voxel_offsets": pred.vox_offsets.astype(np.int64),
+                 "voxel_index": pred.vox_index.astype(np.int32)}
         if detections is not None:
             entry["detections"] = validate_detections(detections, self.protocol, at)
         self.results[token] = entry

@@ -56,9 +56,11 @@ def test_index_triplets_and_instance_grid_equal_linear(tmp_path):
         "a": {"labels": [0, 1], "scores": [0.5, 0.5], "voxels": [lin[:2], lin[2:]]},
         "b": {"labels": [0, 1], "scores": [0.5, 0.5], "voxels": [xyz[:2], xyz[2:]]},
         "c": {"labels": [0, 1], "scores": [0.5, 0.5], "instance_grid": grid},
+        "d": {"labels": [0, 1], "scores": [0.5, 0.5], "voxel_index": lin[[1, 0, 2]],
+              "voxel_offsets": [0, 2, 3]},
     })
     preds = read_predictions(path)
-    for t in "abc":
+    for t in "abcd":
         assert preds.get(t).vox_index.tolist() == lin.tolist(), t
         assert preds.get(t).vox_offsets.tolist() == [0, 2, 3], t
 
@@ -79,6 +81,12 @@ def test_index_triplets_and_instance_grid_equal_linear(tmp_path):
     (_entry(voxels=[np.array([1.5]), np.array([2])]),
      "sample s0: field voxels must hold integer voxel indices"),
     (_entry(voxels=[np.array([1]), np.array([[0, 0, 1]])]), "mixes linear indices and"),
+    (_entry(voxels=None, voxel_index=np.array([1, 2]), voxel_offsets=np.array([0, 1])),
+     r"sample s0: field voxel_offsets must be 3 non-decreasing offsets from 0 to len\(voxel_index\) = 2"),
+    (_entry(voxels=None, voxel_index=np.array([1, V]), voxel_offsets=np.array([0, 1, 2])),
+     r"sample s0: field voxel_index \(instance 1\) has voxel indices outside"),
+    (_entry(voxels=None, voxel_index=np.array([1, 2])), "field voxel_index needs voxel_offsets"),
+    (_entry(voxel_offsets=np.array([0, 1, 2])), "field voxel_offsets goes with voxel_index only"),
     (_entry(extra=1), r"sample s0: unknown field\(s\) \['extra'\]"),
     (_entry(voxels=None), "sample s0: give exactly one of"),
     ({"labels": [0], "scores": [1.0], "gaussians": {"means": np.zeros((1, 4, 3))}},
