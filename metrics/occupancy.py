@@ -29,9 +29,19 @@ def evaluate_occupancy(store, predictions, protocol, samples: Iterable[int] | No
     return compute(accumulate(store, predictions, protocol, samples, progress), protocol)
 
 
-def _get(predictions, token: str) -> SamplePrediction:
+def _get(predictions, token: str, n_classes: int, n_voxels: int) -> SamplePrediction:
+    """The sample's predictions, checked enough that the kernels cannot index out of bounds."""
     pred = predictions.get(token)
-    return SamplePrediction.empty() if pred is None else pred
+    if pred is None:
+        return SamplePrediction.empty()
+    n = len(pred.labels)
+    if len(pred.scores) != n or len(pred.vox_offsets) != n + 1 or pred.vox_offsets[-1] != len(pred.vox_index):
+        raise ValueError(f"sample {token}: prediction arrays have inconsistent lengths")
+    if n and (pred.labels.min() < 0 or pred.labels.max() >= n_classes):
+        raise ValueError(f"sample {token}: prediction label outside the {n_classes} detection classes")
+    if len(pred.vox_index) and (pred.vox_index.min() < 0 or pred.vox_index.max() >= n_voxels):
+        raise ValueError(f"sample {token}: predicted voxel index outside the grid")
+    return pred
 
 
 def accumulate(store, predictions, protocol, samples: Iterable[int] | None = None,
@@ -73,7 +83,7 @@ def accumulate(store, predictions, protocol, samples: Iterable[int] | None = Non
     vo = store.vox_offsets
     for row, s in enumerate(tqdm(idx, desc="score", unit="sample", disable=not progress)):
         s = int(s)
-        pred = _get(predictions, str(store.sample_token[s]))
+        pred = _get(predictions, str(store.sample_token[s]), C, V)
         a, b = int(store.inst_offsets[s]), int(store.inst_offsets[s + 1])
         g_label = np.ascontiguousarray(store.inst_label[a:b], dtype=np.int64)
         g_off = np.ascontiguousarray(vo[a : b + 1] - vo[a], dtype=np.int64)
