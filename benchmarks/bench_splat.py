@@ -94,7 +94,8 @@ def numpy_exact(means, scales, rotations, grid, threshold=0.1, tolerance=None):
         g = np.repeat(np.arange(k), n)
         local = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
         e = (i1 - i0)[g]
-        vox = np.stack([local // (e[:, 1] * e[:, 2]), (local // e[:, 2]) % e[:, 1], local % e[:, 2]], 1) + i0[g]
+        vox = np.stack([local // (e[:, 1] * e[:, 2]), (local // e[:, 2]) % e[:, 1], local % e[:, 2]], 1)
+        vox += i0[g]
         d = lo + (vox + 0.5) * vs - means[i][g]
         q = np.einsum("na,nab,nb->n", d, prec[i][g], d)
         keep = q < qc

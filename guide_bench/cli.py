@@ -20,6 +20,7 @@ COMMANDS: dict[str, str] = {
     "build-gt": "build_gt",
     "score": "score",
     "compare": "compare",
+    "ceiling": "ceiling",
 }
 
 

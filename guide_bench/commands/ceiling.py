@@ -1,0 +1,266 @@
+"""``guide-bench ceiling``: how much instance occupancy a representation can express at all.
+
+Predictions are made from the GT itself and scored like any prediction (docs/splat.md):
+
+- ``box``: each GT instance predicted as the voxels whose (float32) centres are inside its
+  annotated box ``[x, y, z, l, w, h, yaw]`` (the nuScenes points_in_box test, inclusive);
+- ``gaussians``: K Gaussians fitted to the instance's (camera-visible) GT voxels
+  (guide_bench.gaussian_fit), splatted back with ``exact`` at the protocol's default
+  threshold, optionally with the one scale factor that maximizes the instance's IoU.
+
+Every prediction has score 1.0 and its GT's label. GTs with no camera-visible voxel get no
+prediction (they stay positives that nothing can match). Besides mAP_occ, the mean IoU of
+each GT with its own prediction (both AND-ed with mask_camera) is reported per class.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from guide_bench.fileio import atomic_write, sha256_file
+from guide_bench.gaussian_fit import fit_gaussians
+from guide_bench.gt_store import read_gt_store
+from guide_bench.protocol import DEFAULT_PROTOCOL, Grid, load_protocol
+from guide_bench.splat import splat_instances
+
+log = logging.getLogger(__name__)
+
+HELP = "representation ceiling: score boxes / K fitted Gaussians made from the GT itself"
+DESCRIPTION = """\
+Predict every GT instance from the GT itself and score it (score 1.0 for every instance):
+  --repr box         the voxels whose centres are inside the annotated box
+  --repr gaussians   K Gaussians fitted to the instance's voxels (k-means init + EM), splatted
+                     back with the exact convention (one run per K in --k)
+so AP measures how well the representation can reproduce instance occupancy. Writes
+OUT/<run>/metrics_summary.json per run, OUT/ceiling_summary.json and OUT/ceiling.md
+(mAP_occ and the mean IoU per class of each GT with its own prediction).
+
+example:
+  guide-bench ceiling --gt gt/gt_store_val.npz --repr box gaussians --k 16,32,48 --out runs/ceiling
+"""
+
+# Scale factors tried per instance when calibrating the fitted Gaussians (first best wins).
+CALIBRATION_FACTORS = tuple(round(0.4 + 0.1 * i, 1) for i in range(9))
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--gt", required=True, help="GT store file, or the directory holding it")
+    p.add_argument("--repr", nargs="+", choices=("box", "gaussians"), default=["box", "gaussians"],
+                   help="representations to evaluate (default both)")
+    p.add_argument("--k", default="16,32,48",
+                   help="Gaussians per instance, comma separated (default 16,32,48)")
+    p.add_argument("--voxel-size", type=float, default=None,
+                   help="voxel size in m (default: the protocol grid's, 0.4; the only one the GT has)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="splat the fitted Gaussians as fitted (no per-instance scale factor)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+# ------------------------------------------------------------------------------------ predictions
+
+
+def box_voxels(boxes: np.ndarray, grid: Grid, centres: tuple | None = None) -> list[np.ndarray]:
+    """Sorted linear indices of the voxels whose float32 centres are inside each box
+    ``[x, y, z, l, w, h, yaw]`` (points_in_box: 0 <= i.(p - p1) <= i.i for the three edges
+    i, j, k from a corner p1, inclusive), as build-gt tests voxels."""
+    from gt_builder.boxes import EgoBoxes, voxel_centres  # noqa: PLC0415 (the CLI wires stages)
+
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    centres = centres or voxel_centres(grid)
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    rot = np.zeros((len(boxes), 3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+    eb = EgoBoxes(boxes[:, :3], rot, boxes[:, 3:6] / 2.0, boxes)
+    geo = eb.geometry()
+    ext = np.einsum("nij,nj->ni", np.abs(rot), boxes[:, 3:6] / 2.0)  # half extents of the hull
+    lo, vs, shape = np.asarray(grid.range_min), grid.voxel_size, np.asarray(grid.shape)
+    first = np.clip(np.floor((boxes[:, :3] - ext - lo) / vs - 0.5).astype(int) - 1, 0, shape)
+    last = np.clip(np.ceil((boxes[:, :3] + ext - lo) / vs - 0.5).astype(int) + 2, 0, shape)
+    out = []
+    for b in range(len(boxes)):
+        ax = [np.arange(first[b, a], last[b, a]) for a in range(3)]
+        if any(len(a) == 0 for a in ax):
+            out.append(np.zeros(0, dtype=np.int64))
+            continue
+        ix, iy, iz = np.meshgrid(*ax, indexing="ij")
+        p = [centres[0][ix].astype(np.float64), centres[1][iy].astype(np.float64),
+             centres[2][iz].astype(np.float64)]
+        v = [p[a] - geo[b, a] for a in range(3)]
+        inside = np.ones(ix.shape, dtype=bool)
+        for e in range(3):  # edges i, j, k: columns 3..11, squared lengths 12..14
+            d = geo[b, 3 + 3 * e] * v[0] + geo[b, 4 + 3 * e] * v[1] + geo[b, 5 + 3 * e] * v[2]
+            inside &= (d >= 0.0) & (d <= geo[b, 12 + e])
+        out.append(np.ravel_multi_index((ix[inside], iy[inside], iz[inside]), grid.shape).astype(np.int64))
+    return out
+
+
+def voxel_centres_of(index: np.ndarray, grid: Grid) -> np.ndarray:
+    xyz = np.stack(np.unravel_index(index, grid.shape), axis=1)
+    return np.asarray(grid.range_min) + (xyz + 0.5) * grid.voxel_size
+
+
+def gaussian_voxels(gt_voxels: list[np.ndarray], k: int, grid: Grid, cam: np.ndarray,
+                    calibrate: bool) -> list[np.ndarray]:
+    """Fit K Gaussians to each GT voxel set and splat them back (exact, default threshold).
+    With ``calibrate``, all scales of an instance are multiplied by the factor of
+    CALIBRATION_FACTORS whose splat has the highest IoU with the GT (first best wins)."""
+    if not gt_voxels:
+        return []
+    fits = [fit_gaussians(voxel_centres_of(v, grid), k, grid.voxel_size) for v in gt_voxels]
+    means = np.stack([f[0] for f in fits])
+    scales = np.stack([f[1] for f in fits])
+    rots = np.stack([f[2] for f in fits])
+    if not calibrate:
+        return splat_instances(means, scales, rots, grid)
+    nf = len(CALIBRATION_FACTORS)
+    fac = np.repeat(np.asarray(CALIBRATION_FACTORS)[None, :], len(fits), 0).reshape(-1)
+    cand = splat_instances(np.repeat(means, nf, 0), np.repeat(scales, nf, 0) * fac[:, None, None],
+                           np.repeat(rots, nf, 0), grid)
+    out = []
+    for n, gt in enumerate(gt_voxels):
+        ious = [iou(cand[n * nf + j], gt, cam) for j in range(nf)]
+        out.append(cand[n * nf + int(np.argmax(ious))])
+    return out
+
+
+def iou(pred: np.ndarray, gt: np.ndarray, cam: np.ndarray) -> float:
+    """IoU of a prediction (AND-ed with the camera mask) with a camera-visible GT voxel set."""
+    p = pred[cam[pred]]
+    inter = len(np.intersect1d(p, gt, assume_unique=True))
+    union = len(p) + len(gt) - inter
+    return inter / union if union else 0.0
+
+
+def ceiling_predictions(store, protocol, representation: str, k: int | None, calibrate: bool,
+                        progress: bool = True):
+    """Per sample token a SamplePrediction made from the GT; and per visible GT (label, IoU)."""
+    from metrics.data_classes import SamplePrediction  # noqa: PLC0415
+
+    grid = protocol.grid
+    centres = None
+    if representation == "box":
+        from gt_builder.boxes import voxel_centres  # noqa: PLC0415
+
+        centres = voxel_centres(grid)
+    preds, labels_out, ious_out = {}, [], []
+    desc = representation if k is None else f"{representation} K={k}"
+    for s in tqdm(range(store.n_samples), desc=desc, unit="sample", disable=not progress):
+        sl = store.instances(s)
+        ids = [n for n in range(sl.start, sl.stop) if len(store.voxels(n))]
+        gts = [store.voxels(n) for n in ids]
+        cam = store.camera_mask(s)
+        if representation == "box":
+            vox = box_voxels(store.inst_box[ids], grid, centres) if ids else []
+        else:
+            vox = gaussian_voxels(gts, k, grid, cam, calibrate)
+        labels = store.inst_label[ids].astype(np.int64)
+        off = np.zeros(len(ids) + 1, dtype=np.int64)
+        np.cumsum([len(v) for v in vox], out=off[1:])
+        flat = np.concatenate(vox).astype(np.int64) if vox else np.zeros(0, np.int64)
+        preds[str(store.sample_token[s])] = SamplePrediction(labels, np.ones(len(ids)), off, flat)
+        labels_out.extend(labels.tolist())
+        ious_out.extend(iou(v, g, cam) for v, g in zip(vox, gts))
+    return preds, np.asarray(labels_out, dtype=np.int64), np.asarray(ious_out)
+
+
+def mean_iou_per_class(labels: np.ndarray, ious: np.ndarray, protocol) -> dict:
+    out = {}
+    for c, name in enumerate(protocol.detection_classes):
+        sel = labels == c
+        out[name] = {"mean_iou": float(ious[sel].mean()) if sel.any() else None, "n_gt": int(sel.sum())}
+    return out
+
+
+# ------------------------------------------------------------------------------------ command
+
+
+def parse_ks(text: str) -> list[int]:
+    try:
+        ks = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ValueError(f"--k must be comma-separated positive integers, got {text!r}") from None
+    if not ks or min(ks) < 1:
+        raise ValueError(f"--k must be comma-separated positive integers, got {text!r}")
+    return ks
+
+
+def run(args) -> int:
+    from metrics import evaluate_occupancy  # noqa: PLC0415
+    from metrics.summary import build_details, build_summary, write_json  # noqa: PLC0415
+
+    protocol = load_protocol(args.protocol)
+    vs = protocol.grid.voxel_size if args.voxel_size is None else args.voxel_size
+    if not math.isclose(vs, protocol.grid.voxel_size):
+        raise ValueError(f"--voxel-size {vs}: the GT store holds the {protocol.grid.voxel_size} m grid only; "
+                         "finer ceilings need GT at that size (not implemented)")
+    ks = parse_ks(args.k)
+    store_path = Path(args.gt)
+    store = read_gt_store(store_path)
+    store_file = store_path if store_path.is_file() else sorted(store_path.glob("gt_store*.npz"))[0]
+    inputs = {"gt_store": {"path": str(store_file.resolve()), "sha256": sha256_file(store_file)}}
+    out = Path(args.out)
+    runs = [("box", None)] if "box" in args.repr else []
+    runs += [("gaussians", k) for k in ks] if "gaussians" in args.repr else []
+    table = {}
+    for rep, k in runs:
+        t0 = time.perf_counter()
+        name = rep if k is None else f"{rep}_k{k}"
+        preds, labels, ious = ceiling_predictions(store, protocol, rep, k, not args.no_calibrate,
+                                                  progress=not args.no_progress)
+        result = evaluate_occupancy(store, preds, protocol)
+        cfg = {"representation": rep, "k": k, "voxel_size": vs, "calibrate": not args.no_calibrate,
+               "calibration_factors": list(CALIBRATION_FACTORS) if rep == "gaussians" else None,
+               "splat": "exact" if rep == "gaussians" else None}
+        per_class = mean_iou_per_class(labels, ious, protocol)
+        summary = build_summary(result, protocol, {**inputs, "predictions": {"source": f"ceiling {name}"}},
+                                ceiling={**cfg, "mean_iou_per_class": per_class,
+                                         "mean_iou_all": float(ious.mean()) if len(ious) else None},
+                                eval_time_s=round(time.perf_counter() - t0, 3))
+        write_json(out / name / "metrics_summary.json", summary)
+        write_json(out / name / "metrics_details.json", build_details(result, protocol))
+        s = result.summary()
+        table[name] = {**cfg, "mAP_occ": s["mAP_occ"], "mAP": s["mAP"], "mean_iou_per_class": per_class,
+                       "mean_iou_all": float(ious.mean()) if len(ious) else None, "n_gt_visible": len(ious),
+                       "n_samples": store.n_samples}
+        print(f"{name}: mAP_occ^10 {_pct(s['mAP_occ']['10'])}  mean IoU {_pct(table[name]['mean_iou_all'])}"
+              f"  ({time.perf_counter() - t0:.1f} s)", flush=True)
+    write_json(out / "ceiling_summary.json", {"schema": "guide-bench-ceiling", "schema_version": 1,
+                                              "protocol": protocol.name, "inputs": inputs, "runs": table})
+    text = format_markdown(table, protocol, vs)
+    with atomic_write(out / "ceiling.md", "w") as f:
+        f.write(text)
+    print(text)
+    return 0
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}"
+
+
+def format_markdown(table: dict, protocol, vs: float) -> str:
+    """Two tables (x100): mAP_occ per run and class set; mean IoU per class per run."""
+    names = list(table)
+    sets = list(protocol.occupancy_map.class_sets)
+    lines = [f"# Representation ceiling (voxel size {vs} m, GT from the store; x100)", "",
+             "| run | " + " | ".join(f"mAP_occ^{k}" for k in sets) + " | mAP^10 @0.1/0.2/0.3 | mean IoU |",
+             "|---|" + "---|" * (len(sets) + 2)]
+    for n in names:
+        r = table[n]
+        thr = " / ".join(_pct(v) for v in r["mAP"]["10"].values())
+        lines.append(f"| {n} | " + " | ".join(_pct(r["mAP_occ"][k]) for k in sets)
+                     + f" | {thr} | {_pct(r['mean_iou_all'])} |")
+    lines += ["", "Mean IoU of each camera-visible GT with its own prediction, per class (x100; n GT):", "",
+              "| class | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for c in protocol.detection_classes:
+        n_gt = table[names[0]]["mean_iou_per_class"][c]["n_gt"] if names else 0
+        lines.append(f"| {c} ({n_gt}) | "
+                     + " | ".join(_pct(table[n]["mean_iou_per_class"][c]["mean_iou"]) for n in names) + " |")
+    return "\n".join(lines) + "\n"
