@@ -353,3 +353,45 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
                 win[a:b], reg[a:b], ev[a:b], fill[a:b], r_off, thr32[a:b])
 
     return _run_batches(_k._splat_cuda_batch, per_inst, (lut, pts, vs, shape), sizes, want_probs, n)
+
+
+# ---------------------------------------------------------------- score --splat
+
+
+def _voxelizer(convention: str):
+    """``score --splat NAME``: splat a sample's ``gaussians`` entry on the scoring protocol's
+    grid. The entry is ``{"means", "scales", "rotations"}`` (N, K, ...) plus, for guide-cuda,
+    ``"boxes"`` (N, 7) ego ``[x, y, z, l, w, h, yaw]``; optional ``"valid"`` (N, K) bool.
+    Thresholds are the protocol's (default, or per class for guide-cuda)."""
+
+    def voxelize(gaussians, labels, protocol):
+        if not isinstance(gaussians, dict):
+            raise ValueError(f"field gaussians must be a dict, got {type(gaussians).__name__}")
+        allowed = {"means", "scales", "rotations", "boxes", "valid"}
+        unknown = sorted(set(gaussians) - allowed)
+        missing = sorted({"means", "scales", "rotations"} - set(gaussians))
+        if unknown or missing:
+            raise ValueError(f"field gaussians: unknown keys {unknown}, missing keys {missing} "
+                             f"(allowed {sorted(allowed)})")
+        n = len(labels)
+        means = np.asarray(gaussians["means"], dtype=np.float64)
+        if means.ndim != 3 or len(means) != n:
+            raise ValueError(f"field gaussians.means must be (N={n}, K, 3), got shape {means.shape}")
+        valid = gaussians.get("valid")
+        return splat_instances(means, gaussians["scales"], gaussians["rotations"], protocol.grid,
+                               convention=convention, labels=labels if convention != "exact" else None,
+                               boxes=gaussians.get("boxes") if convention != "exact" else None,
+                               valid=None if valid is None else np.asarray(valid, dtype=bool),
+                               protocol=protocol)
+
+    return voxelize
+
+
+def _register() -> None:
+    from guide_bench.predictions import register_voxelizer  # noqa: PLC0415 (avoid an import cycle)
+
+    for name in CONVENTIONS:
+        register_voxelizer(name, _voxelizer(name))
+
+
+_register()

@@ -41,6 +41,9 @@ def add_arguments(p) -> None:
                    help="95%% confidence intervals from N scene resamples")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--splat", help="voxelize Gaussian predictions with this registered splat convention")
+    p.add_argument("--voxel-size", type=float, default=None,
+                   help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
+                        "with each voxel split into its sub-voxels (docs/splat.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -82,6 +85,12 @@ def run(args) -> int:
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
     preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat)
+    vs = getattr(args, "voxel_size", None)
+    if vs is not None and not math.isclose(vs, protocol.grid.voxel_size):
+        from guide_bench.fine_gt import at_voxel_size  # noqa: PLC0415
+
+        protocol, store = at_voxel_size(preds, store, protocol, vs)
+        print(f"note: scoring at {vs:g} m; {store.meta['fine_gt']}")
     if n_missing:
         print(f"note: {n_missing} of {store.n_samples} samples have no predictions; scored as empty")
     stats = accumulate(store, preds, protocol, progress=not args.no_progress)
