@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 CONVENTIONS = ("exact", "guide-cuda")
 # Scratch voxels per kernel call (each costs 8 bytes of output capacity, 16 with probs).
 _BATCH_VOXELS = 8_000_000
+# Below this many region voxels in a call, the exact splat runs on one thread.
+_PARALLEL_MIN_VOXELS = 1_000_000
 
 
 def splat_instances(
@@ -247,6 +249,8 @@ def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, paral
     lo, vs, shape = _grid_args(grid)
     reg = _k._exact_regions(gauss, g_off, qcut, lo, vs, shape)
     sizes = _region_sizes(reg)
+    # Threads pay off only with enough work (waking them costs more than a small frame).
+    parallel = parallel and sizes.sum() >= _PARALLEL_MIN_VOXELS and n >= 8
     kernel = _k._splat_exact_batch if parallel else _k._splat_exact_serial
 
     def per_inst(a, b, r_off):

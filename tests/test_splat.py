@@ -183,7 +183,8 @@ def test_padding_and_valid_mask_equal_the_unpadded_instance():
     np.testing.assert_array_equal(splat_instances(*junk, SMALL, valid=valid)[0], base)
 
 
-def test_parallel_equals_serial():
+def test_parallel_equals_serial(monkeypatch):
+    monkeypatch.setattr("guide_bench.splat._PARALLEL_MIN_VOXELS", 0)  # small input, threads anyway
     rng = np.random.default_rng(4)
     means, scales, rots = random_instances(rng, 20, 8, centre_box=30.0)
     a = splat_instances(means, scales, rots, GRID, parallel=True)
