@@ -160,7 +160,7 @@ def test_calibration_never_lowers_the_iou():
 def test_ceiling_command_writes_summaries(tmp_path, capsys):
     write_gt_store(tmp_path / "gt_store_test.npz", hand_store())
     rc = main(["ceiling", "--gt", str(tmp_path), "--repr", "box", "gaussians", "--k", "1,8",
-               "--out", str(tmp_path / "out"), "--no-progress"])
+               "--out", str(tmp_path / "out"), "--no-progress", "--write-preds"])
     assert rc == 0
     summary = json.loads((tmp_path / "out" / "ceiling_summary.json").read_text())
     assert list(summary["runs"]) == ["box", "gaussians_k1", "gaussians_k8"]
@@ -168,6 +168,16 @@ def test_ceiling_command_writes_summaries(tmp_path, capsys):
     per_run = json.loads((tmp_path / "out" / "gaussians_k8" / "metrics_summary.json").read_text())
     assert per_run["ceiling"]["k"] == 8 and per_run["voxel_size"] == 0.4
     assert "| box |" in (tmp_path / "out" / "ceiling.md").read_text()
+    # The written Gaussians, scored by `score --splat exact`, give the ceiling's numbers.
+    preds = tmp_path / "out" / "gaussians_k8" / "predictions.pkl"
+    gt = ["--gt", str(tmp_path), "--no-progress"]
+    assert main(["score", str(preds), *gt, "--out", str(tmp_path / "s8"), "--splat", "exact"]) == 0
+    scored = json.loads((tmp_path / "s8" / "metrics_summary.json").read_text())["occupancy"]
+    assert scored["mAP_occ"] == per_run["occupancy"]["mAP_occ"]
+    assert main(["score", str(preds), *gt, "--out", str(tmp_path / "s2"), "--splat", "exact",
+                 "--voxel-size", "0.2"]) == 0
+    boxes = tmp_path / "out" / "box" / "predictions.pkl"
+    assert main(["score", str(boxes), *gt, "--out", str(tmp_path / "sb")]) == 0
     assert main(["ceiling", "--gt", str(tmp_path), "--k", "0", "--out", str(tmp_path / "o2")]) == 1
     assert main(["ceiling", "--gt", str(tmp_path), "--voxel-size", "0.2", "--out", str(tmp_path / "o3")]) == 1
     assert "--voxel-size 0.2" in capsys.readouterr().err

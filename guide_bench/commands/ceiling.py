@@ -61,6 +61,9 @@ def add_arguments(p) -> None:
     p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
     p.add_argument("--no-calibrate", action="store_true",
                    help="splat the fitted Gaussians as fitted (no per-instance scale factor)")
+    p.add_argument("--write-preds", action="store_true",
+                   help="also write each run's predictions as OUT/<run>/predictions.pkl (Gaussians for the "
+                        "gaussians runs: score them with --splat exact [--voxel-size 0.2])")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -108,27 +111,29 @@ def voxel_centres_of(index: np.ndarray, grid: Grid) -> np.ndarray:
 
 
 def gaussian_voxels(gt_voxels: list[np.ndarray], k: int, grid: Grid, cam: np.ndarray,
-                    calibrate: bool) -> list[np.ndarray]:
+                    calibrate: bool):
     """Fit K Gaussians to each GT voxel set and splat them back (exact, default threshold).
     With ``calibrate``, all scales of an instance are multiplied by the factor of
-    CALIBRATION_FACTORS whose splat has the highest IoU with the GT (first best wins)."""
+    CALIBRATION_FACTORS whose splat has the highest IoU with the GT (first best wins).
+    Returns the voxel sets and the Gaussians (means, scales, rotations: (N, K, ...), NaN padded)."""
     if not gt_voxels:
-        return []
+        return [], (np.zeros((0, k, 3)), np.zeros((0, k, 3)), np.zeros((0, k, 4)))
     fits = [fit_gaussians(voxel_centres_of(v, grid), k, grid.voxel_size) for v in gt_voxels]
     means = np.stack([f[0] for f in fits])
     scales = np.stack([f[1] for f in fits])
     rots = np.stack([f[2] for f in fits])
     if not calibrate:
-        return splat_instances(means, scales, rots, grid)
+        return splat_instances(means, scales, rots, grid), (means, scales, rots)
     nf = len(CALIBRATION_FACTORS)
     fac = np.repeat(np.asarray(CALIBRATION_FACTORS)[None, :], len(fits), 0).reshape(-1)
     cand = splat_instances(np.repeat(means, nf, 0), np.repeat(scales, nf, 0) * fac[:, None, None],
                            np.repeat(rots, nf, 0), grid)
     out = []
     for n, gt in enumerate(gt_voxels):
-        ious = [iou(cand[n * nf + j], gt, cam) for j in range(nf)]
-        out.append(cand[n * nf + int(np.argmax(ious))])
-    return out
+        best = int(np.argmax([iou(cand[n * nf + j], gt, cam) for j in range(nf)]))
+        out.append(cand[n * nf + best])
+        scales[n] *= CALIBRATION_FACTORS[best]
+    return out, (means, scales, rots)
 
 
 def iou(pred: np.ndarray, gt: np.ndarray, cam: np.ndarray) -> float:
@@ -140,8 +145,9 @@ def iou(pred: np.ndarray, gt: np.ndarray, cam: np.ndarray) -> float:
 
 
 def ceiling_predictions(store, protocol, representation: str, k: int | None, calibrate: bool,
-                        progress: bool = True):
-    """Per sample token a SamplePrediction made from the GT; and per visible GT (label, IoU)."""
+                        progress: bool = True, raw: dict | None = None):
+    """Per sample token a SamplePrediction made from the GT; and per visible GT (label, IoU).
+    ``raw``, if given, receives per token the prediction-file entry (voxels, or Gaussians)."""
     from metrics.data_classes import SamplePrediction  # noqa: PLC0415
 
     grid = protocol.grid
@@ -157,18 +163,33 @@ def ceiling_predictions(store, protocol, representation: str, k: int | None, cal
         ids = [n for n in range(sl.start, sl.stop) if len(store.voxels(n))]
         gts = [store.voxels(n) for n in ids]
         cam = store.camera_mask(s)
+        labels = store.inst_label[ids].astype(np.int64)
+        token = str(store.sample_token[s])
         if representation == "box":
             vox = box_voxels(store.inst_box[ids], grid, centres) if ids else []
+            entry = {"voxels": vox}
         else:
-            vox = gaussian_voxels(gts, k, grid, cam, calibrate)
-        labels = store.inst_label[ids].astype(np.int64)
+            vox, (m, sc, r) = gaussian_voxels(gts, k, grid, cam, calibrate)
+            entry = {"gaussians": {"means": m, "scales": sc, "rotations": r}}
+        if raw is not None:
+            raw[token] = {"labels": labels, "scores": np.ones(len(ids)), **entry}
         off = np.zeros(len(ids) + 1, dtype=np.int64)
         np.cumsum([len(v) for v in vox], out=off[1:])
         flat = np.concatenate(vox).astype(np.int64) if vox else np.zeros(0, np.int64)
-        preds[str(store.sample_token[s])] = SamplePrediction(labels, np.ones(len(ids)), off, flat)
+        preds[token] = SamplePrediction(labels, np.ones(len(ids)), off, flat)
         labels_out.extend(labels.tolist())
         ious_out.extend(iou(v, g, cam) for v, g in zip(vox, gts))
     return preds, np.asarray(labels_out, dtype=np.int64), np.asarray(ious_out)
+
+
+def write_prediction_file(path: Path, results: dict, protocol) -> None:
+    """A guide-bench prediction file (docs/score.md) of plain data, written atomically."""
+    import pickle  # noqa: PLC0415
+
+    from guide_bench.predictions import file_meta  # noqa: PLC0415
+
+    with atomic_write(path) as f:
+        pickle.dump({"meta": file_meta(protocol), "results": results}, f, protocol=4)
 
 
 def mean_iou_per_class(labels: np.ndarray, ious: np.ndarray, protocol) -> dict:
@@ -213,8 +234,11 @@ def run(args) -> int:
     for rep, k in runs:
         t0 = time.perf_counter()
         name = rep if k is None else f"{rep}_k{k}"
+        raw = {} if args.write_preds else None
         preds, labels, ious = ceiling_predictions(store, protocol, rep, k, not args.no_calibrate,
-                                                  progress=not args.no_progress)
+                                                  progress=not args.no_progress, raw=raw)
+        if raw is not None:
+            write_prediction_file(out / name / "predictions.pkl", raw, protocol)
         result = evaluate_occupancy(store, preds, protocol)
         cfg = {"representation": rep, "k": k, "voxel_size": vs, "calibrate": not args.no_calibrate,
                "calibration_factors": list(CALIBRATION_FACTORS) if rep == "gaussians" else None,
