@@ -5,8 +5,11 @@ All arrays are C-contiguous float64/int64. A Gaussian is one row of ``gauss``:
 precision matrix (inverse covariance) and S the covariance. Instance i owns rows
 ``g_off[i]:g_off[i+1]``. Grids are C-order ``[x, y, z]``: linear index ``(x*ny + y)*nz + z``.
 
-Every instance accumulates ``prod (1 - p_k)`` in its own slice of a scratch buffer that
-covers only the instance's region (an axis-aligned voxel box), never the whole grid.
+An instance's work is confined to its region (the axis-aligned voxel box of its Gaussians'
+supports). ``exact`` sweeps the region x plane by x plane, accumulating ``prod (1 - p_k)`` in
+a scratch of one (y, z) plane; ``guide-cuda`` uses a scratch of the box footprint. Members
+are written, in C order (so sorted), into the caller's output slice of the instance (whose
+capacity is the region size). Nothing is ever the size of the grid.
 """
 
 from __future__ import annotations
@@ -235,7 +238,6 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
             yc[a * nz + b] = lo[1] + (y0 + a + 0.5) * vs
             zc[a * nz + b] = lo[2] + (z0 + b + 0.5) * vs
     tab = _support_table(gauss, g0, g1, qc, lo, inv_vs, shape[0])
-    keep = 1.0 - thr
     c = 0
     for ix in range(x0, x1):
         plane[:] = 1.0
@@ -249,7 +251,7 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
             row = (ix * shape[1] + iy) * shape[2]
             k = (iy - y0) * nz
             for iz in range(z0, z1):
-                if plane[k] <= keep:
+                if 1.0 - plane[k] >= thr:
                     out_idx[o + c] = row + iz
                     if want_probs:
                         out_p[o + c] = 1.0 - plane[k]
@@ -285,14 +287,13 @@ def _emit(buf, reg, shape, thr, want_probs, out_idx, out_p, o):
     """Write the global linear indices of region voxels with p = 1 - buf >= thr (sorted,
     since the region is scanned in C order) at out_idx[o:]; return how many."""
     x0, x1, y0, y1, z0, z1 = reg[0], reg[1], reg[2], reg[3], reg[4], reg[5]
-    keep = 1.0 - thr
     c = 0
     k = 0
     for ix in range(x0, x1):
         for iy in range(y0, y1):
             row = (ix * shape[1] + iy) * shape[2]
             for iz in range(z0, z1):
-                if buf[k] <= keep:
+                if 1.0 - buf[k] >= thr:
                     out_idx[o + c] = row + iz
                     if want_probs:
                         out_p[o + c] = 1.0 - buf[k]

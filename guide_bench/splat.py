@@ -156,8 +156,8 @@ def _check_threshold(threshold, n, default):
 
 def _check_tolerance(tol):
     tol = float(tol)
-    if not 0 < tol < 1:
-        raise ValueError(f"splat: tolerance must be in (0, 1), got {tol}")
+    if not 1e-9 <= tol < 1:  # the kernels' exp is accurate for q_cut = 2 ln(K / tol) < 80
+        raise ValueError(f"splat: tolerance must be in [1e-9, 1), got {tol}")
     return tol
 
 
