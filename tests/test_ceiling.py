@@ -179,5 +179,19 @@ def test_ceiling_command_writes_summaries(tmp_path, capsys):
     boxes = tmp_path / "out" / "box" / "predictions.pkl"
     assert main(["score", str(boxes), *gt, "--out", str(tmp_path / "sb")]) == 0
     assert main(["ceiling", "--gt", str(tmp_path), "--k", "0", "--out", str(tmp_path / "o2")]) == 1
-    assert main(["ceiling", "--gt", str(tmp_path), "--voxel-size", "0.2", "--out", str(tmp_path / "o3")]) == 1
-    assert "--voxel-size 0.2" in capsys.readouterr().err
+    assert main(["ceiling", "--gt", str(tmp_path), "--voxel-size", "0.3", "--out", str(tmp_path / "o3")]) == 1
+    assert "voxel size 0.3 m must divide" in capsys.readouterr().err
+
+
+def test_ceiling_at_02m_against_the_split_gt(tmp_path):
+    # The car's box faces are 0.6 m from its centre: at 0.2 m, 6 fine centres per axis are
+    # inside (+-0.1, +-0.3, +-0.5), exactly the 8 sub-voxels of each of its 27 voxels.
+    write_gt_store(tmp_path / "gt_store_test.npz", hand_store())
+    assert main(["ceiling", "--gt", str(tmp_path), "--repr", "box", "gaussians", "--k", "64",
+                 "--voxel-size", "0.2", "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    runs = json.loads((tmp_path / "out" / "ceiling_summary.json").read_text())["runs"]
+    assert runs["box"]["voxel_size"] == 0.2
+    assert runs["box"]["mean_iou_per_class"]["car"]["mean_iou"] == 1.0
+    assert runs["gaussians_k64"]["mean_iou_per_class"]["pedestrian"]["mean_iou"] == 1.0
+    per_run = json.loads((tmp_path / "out" / "box" / "metrics_summary.json").read_text())
+    assert per_run["voxel_size"] == 0.2 and per_run["protocol"]["grid"]["shape"] == [400, 400, 32]

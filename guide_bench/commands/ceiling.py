@@ -24,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from guide_bench.fileio import atomic_write, sha256_file
+from guide_bench.fine_gt import FineGTStore, protocol_at, split_factor
 from guide_bench.gaussian_fit import fit_gaussians
 from guide_bench.gt_store import read_gt_store
 from guide_bench.protocol import DEFAULT_PROTOCOL, Grid, load_protocol
@@ -56,7 +57,8 @@ def add_arguments(p) -> None:
     p.add_argument("--k", default="16,32,48",
                    help="Gaussians per instance, comma separated (default 16,32,48)")
     p.add_argument("--voxel-size", type=float, default=None,
-                   help="voxel size in m (default: the protocol grid's, 0.4; the only one the GT has)")
+                   help="voxel size in m (default: the protocol grid's, 0.4); 0.2 or 0.1 score against "
+                        "the GT with each 0.4 m voxel split into its sub-voxels")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
     p.add_argument("--no-calibrate", action="store_true",
@@ -219,14 +221,17 @@ def run(args) -> int:
 
     protocol = load_protocol(args.protocol)
     vs = protocol.grid.voxel_size if args.voxel_size is None else args.voxel_size
-    if not math.isclose(vs, protocol.grid.voxel_size):
-        raise ValueError(f"--voxel-size {vs}: the GT store holds the {protocol.grid.voxel_size} m grid only; "
-                         "finer ceilings need GT at that size (not implemented)")
     ks = parse_ks(args.k)
+    split_factor(protocol.grid.voxel_size, vs)  # fail early on a size that does not divide 0.4 m
     store_path = Path(args.gt)
     store = read_gt_store(store_path)
     store_file = store_path if store_path.is_file() else sorted(store_path.glob("gt_store*.npz"))[0]
     inputs = {"gt_store": {"path": str(store_file.resolve()), "sha256": sha256_file(store_file)}}
+    if not math.isclose(vs, protocol.grid.voxel_size):
+        store = FineGTStore(store, protocol.grid.voxel_size, vs)
+        protocol = protocol_at(protocol, vs)
+        inputs["fine_gt"] = store.meta["fine_gt"]
+        print(f"note: {store.meta['fine_gt']}")
     out = Path(args.out)
     runs = [("box", None)] if "box" in args.repr else []
     runs += [("gaussians", k) for k in ks] if "gaussians" in args.repr else []
