@@ -29,7 +29,7 @@ from guide_bench.protocol import Grid, Protocol, load_protocol
 log = logging.getLogger(__name__)
 
 CONVENTIONS = ("exact", "guide-cuda")
-# Scratch voxels per kernel call (each costs 8 bytes of output capacity, 16 with probs).
+# Region voxels per kernel call (each reserves 8 bytes of output capacity, 16 with probs).
 _BATCH_VOXELS = 8_000_000
 # Below this many region voxels in a call, the exact splat runs on one thread.
 _PARALLEL_MIN_VOXELS = 1_000_000
@@ -211,7 +211,8 @@ def _region_sizes(reg):
 
 
 def _batches(sizes):
-    """Consecutive instance ranges whose scratch regions total at most _BATCH_VOXELS."""
+    """Consecutive instance ranges whose regions (the output capacity reserved for them,
+    ``np.empty``, so pages never written cost nothing) total at most _BATCH_VOXELS."""
     start, acc = 0, 0
     for i, s in enumerate(sizes):
         if acc and acc + s > _BATCH_VOXELS:
@@ -245,7 +246,7 @@ def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, paral
     if n == 0:
         return ([], []) if want_probs else []
     gauss, g_off, counts = _compact(means, scales, rotations, ok, conjugate=False)
-    qcut = 2.0 * np.log(np.maximum(counts, 1) / tol)
+    qcut = 2.0 * np.log(np.maximum(counts, 1) / tol)  # support_qcut per instance
     lo, vs, shape = _grid_args(grid)
     reg = _k._exact_regions(gauss, g_off, qcut, lo, vs, shape)
     sizes = _region_sizes(reg)
