@@ -96,6 +96,7 @@ class Splat:
     guide_cuda_fill_classes: tuple[str, ...]
     guide_cuda_fill_scale: float
     guide_cuda_crop_voxels: tuple[int, int, int]
+    guide_cuda_decoder_range: tuple[float, float, float, float, float, float]
     guide_cuda_mean_clamp_margin: float
     exact_tolerance: float
 

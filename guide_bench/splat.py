@@ -268,10 +268,11 @@ def guide_cuda_geometry(grid: Grid, protocol: Protocol):
     """The released decoder's crop at this voxel size: cells per axis, half cells, half size
     (m), and per axis the float32 crop points and the cell the kernel assigns to each point.
 
-    The crop is ``guide_cuda_crop_voxels`` cells of ``guide_cuda_support_voxel`` m (30 x 30 x
-    10 of 0.4 m); at another voxel size the same metric crop is used (docs/splat.md). The
-    kernel's cell of point j is ``int((p_j - pc_min) / vs)`` in float32, which is j - 1 for
-    a few j (e.g. j = 3, 4 on x at 0.4 m): reproduced exactly by this table.
+    The crop is ``guide_cuda_crop_voxels`` cells of ``guide_cuda_support_voxel`` m (the
+    released config: 50 x 50 x 20 of 0.4 m); at another voxel size the same metric crop is
+    used (docs/splat.md). The kernel's cell of point j is ``int((p_j - pc_min) / vs)`` in
+    float32, which is j - 1 for a few j (j = 1, 3, 8 on x at 0.4 m): reproduced exactly by
+    this table.
     """
     sp = protocol.splat
     vs = float(grid.voxel_size)
@@ -286,6 +287,22 @@ def guide_cuda_geometry(grid: Grid, protocol: Protocol):
         pts[a, : nc[a]] = p
         lut[a, : nc[a]] = ((p - f32(-half_m[a])) * inv).astype(np.int32)
     return nc, nc // 2, half_m, pts, lut
+
+
+def guide_cuda_centre_voxel(centres, grid: Grid, protocol: Protocol) -> np.ndarray:
+    """Grid voxel the crop is anchored at, as the decoder computes it: the box centre's cell
+    ``int((c - pc_min) / vs)`` (float32) in its padded range ``guide_cuda_decoder_range``,
+    clamped to that range's cells, minus the grid's offset in it (28, 28, 5 at 0.4 m). May
+    lie outside the grid (the crop is then partly outside and clipped)."""
+    f32 = np.float32
+    vs = float(grid.voxel_size)
+    rng = protocol.splat.guide_cuda_decoder_range
+    pc_min, pc_max = np.asarray(rng[:3]), np.asarray(rng[3:])
+    pad_shape = np.round((pc_max - pc_min) / vs).astype(np.int64)
+    offset = np.array([int((lo - m) / vs) for lo, m in zip(grid.range_min, pc_min)])  # python trunc
+    idx = ((np.asarray(centres, dtype=np.float64).astype(f32) - pc_min.astype(f32)) * (f32(1.0) / f32(vs)))
+    idx = np.clip(idx.astype(np.int64), 0, pad_shape - 1)
+    return idx - offset
 
 
 def box_footprint(boxes, grid: Grid, scale: float = 1.0):
@@ -325,11 +342,8 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
     inv = f32(1.0) / f32(vs)
     nc, half, half_m, pts, lut = guide_cuda_geometry(grid, protocol)
     shape = np.asarray(grid.shape, dtype=np.int64)
-    # Box centre voxel: int((c - lo) / vs) in float32, clamped to the grid.
-    c32 = boxes[:, :3].astype(f32)
-    vc = ((c32 - np.asarray(grid.range_min, dtype=f32)) * inv).astype(np.int64)
-    vc = np.clip(vc, 0, shape - 1)
-    win = vc - half  # first grid voxel of the crop
+    vc = guide_cuda_centre_voxel(boxes[:, :3], grid, protocol)
+    win = vc - half  # first grid voxel of the crop (may be outside the grid)
     # Local means (model output, float32), clamped inside the crop; their crop cell.
     clamp = (half_m - sp.guide_cuda_mean_clamp_margin).astype(f32)
     local = np.where(ok[..., None], means - boxes[:, None, :3], 0.0).astype(f32)

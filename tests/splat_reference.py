@@ -100,14 +100,18 @@ def guide_cuda_restated(means, scales, rotations, label, box, grid, protocol, th
         d = local.astype(ft) - pts[inside].astype(ft)
         keep[inside] *= ft(1.0) - np.exp(ft(-0.5) * np.einsum("ni,ij,nj->n", d, prec, d))
     vx = ((ft(1.0) - keep) >= ft(f32(thr))).reshape(n)
-    # Place the crop at the box-centre voxel (clamped), in a padded grid, then crop.
-    idx = ((centre.astype(f32) - np.asarray(grid.range_min, dtype=f32)) * inv).astype(np.int64)
-    idx = np.clip(idx, 0, np.asarray(grid.shape) - 1)
+    # Place the crop at the box centre's cell of the decoder's padded range (clamped), in a
+    # grid padded by the crop, then cut the protocol grid out of it.
+    pc_min = np.asarray(sp.guide_cuda_decoder_range[:3])
+    pad_shape = [int(round((sp.guide_cuda_decoder_range[3 + a] - pc_min[a]) / vs)) for a in range(3)]
+    occ_pad = [int((grid.range_min[a] - pc_min[a]) / vs) for a in range(3)]
+    idx = ((centre.astype(f32) - pc_min.astype(f32)) * inv).astype(np.int64)
+    idx = np.clip(idx, 0, np.asarray(pad_shape) - 1)
     half = [c // 2 for c in n]
-    padded = np.zeros([grid.shape[a] + n[a] for a in range(3)], dtype=bool)
+    padded = np.zeros([pad_shape[a] + n[a] for a in range(3)], dtype=bool)
     padded[idx[0]:idx[0] + n[0], idx[1]:idx[1] + n[1], idx[2]:idx[2] + n[2]] = vx
-    occ = padded[half[0]:half[0] + grid.shape[0], half[1]:half[1] + grid.shape[1],
-                 half[2]:half[2] + grid.shape[2]]
+    s0 = [occ_pad[a] + half[a] for a in range(3)]
+    occ = padded[s0[0]:s0[0] + grid.shape[0], s0[1]:s0[1] + grid.shape[1], s0[2]:s0[2] + grid.shape[2]]
     occ = occ & _bbox_to_voxels(box, grid)
     if cls in sp.guide_cuda_fill_classes:
         scaled = np.array(box, dtype=np.float64).astype(f32)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from guide_bench.protocol import Grid, load_protocol
-from guide_bench.splat import guide_cuda_geometry, splat_instances, support_qcut
+from guide_bench.splat import guide_cuda_centre_voxel, guide_cuda_geometry, splat_instances, support_qcut
 from tests.splat_reference import exact_dense, guide_cuda_restated, voxel_centres
 
 PROTO = load_protocol()
@@ -218,12 +218,20 @@ def test_validation_errors(kwargs, match):
 
 
 def test_guide_cuda_float32_point_index_table():
-    # The kernel files crop point j under int((j*0.4 - 6 + 6) / 0.4) in float32: j = 3, 4 -> 2, 3.
+    # The released config's crop is 50 x 50 x 20 cells; the kernel files crop point j under
+    # int((j*0.4 - 10 + 10) / 0.4) in float32: j = 1, 3, 8 -> 0, 2, 7 on x; 2, 4 -> 1, 3 on z.
     nc, half, half_m, pts, lut = guide_cuda_geometry(GRID, PROTO)
-    assert list(nc) == [30, 30, 10] and list(half) == [15, 15, 5]
-    assert lut[0, :6].tolist() == [0, 1, 2, 2, 3, 5]
-    assert lut[2, :4].tolist() == [0, 0, 1, 3]
-    assert (lut[0, :30] == np.arange(30)).sum() == 28
+    assert list(nc) == [50, 50, 20] and list(half) == [25, 25, 10] and list(half_m) == [10, 10, 4]
+    assert lut[0, :9].tolist() == [0, 0, 2, 2, 4, 5, 6, 7, 7]
+    assert lut[2, :6].tolist() == [0, 1, 1, 3, 3, 5]
+    assert (lut[0, :50] == np.arange(50)).sum() == 47
+
+
+def test_guide_cuda_centre_voxel_in_the_decoder_range():
+    # int((c + 51.2) / 0.4) clamped to 0..255, minus 28 (x, y); int((z + 3) / 0.4) to 0..25, minus 5.
+    c = np.array([[0.2, -39.9, 0.4], [-60.0, 70.0, -9.0], [-42.1, 40.3, 7.0]])
+    np.testing.assert_array_equal(guide_cuda_centre_voxel(c, GRID, PROTO),
+                                  [[100, 0, 3], [-28, 227, -5], [-6, 200, 20]])
 
 
 def cuda_cases(rng, n, k):
