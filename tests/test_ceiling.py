@@ -178,6 +178,14 @@ def test_ceiling_command_writes_summaries(tmp_path, capsys):
                  "--voxel-size", "0.2"]) == 0
     boxes = tmp_path / "out" / "box" / "predictions.pkl"
     assert main(["score", str(boxes), *gt, "--out", str(tmp_path / "sb")]) == 0
+    # Run again: every run is found done and not recomputed (resume).
+    stamp = (tmp_path / "out" / "box" / "metrics_summary.json").stat().st_mtime_ns
+    assert main(["ceiling", "--gt", str(tmp_path), "--repr", "box", "gaussians", "--k", "1,8",
+                 "--out", str(tmp_path / "out"), "--no-progress", "--write-preds"]) == 0
+    assert "already done" in capsys.readouterr().out
+    assert (tmp_path / "out" / "box" / "metrics_summary.json").stat().st_mtime_ns == stamp
+    again = json.loads((tmp_path / "out" / "ceiling_summary.json").read_text())
+    assert again["runs"] == summary["runs"]
     assert main(["ceiling", "--gt", str(tmp_path), "--k", "0", "--out", str(tmp_path / "o2")]) == 1
     assert main(["ceiling", "--gt", str(tmp_path), "--voxel-size", "0.3", "--out", str(tmp_path / "o3")]) == 1
     assert "voxel size 0.3 m must divide" in capsys.readouterr().err

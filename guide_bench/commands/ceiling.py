@@ -15,6 +15,7 @@ each GT with its own prediction (both AND-ed with mask_camera) is reported per c
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -66,6 +67,7 @@ def add_arguments(p) -> None:
     p.add_argument("--write-preds", action="store_true",
                    help="also write each run's predictions as OUT/<run>/predictions.pkl (Gaussians for the "
                         "gaussians runs: score them with --splat exact [--voxel-size 0.2])")
+    p.add_argument("--force", action="store_true", help="redo runs already written in OUT (default: resume)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -239,27 +241,31 @@ def run(args) -> int:
     for rep, k in runs:
         t0 = time.perf_counter()
         name = rep if k is None else f"{rep}_k{k}"
+        cfg = {"representation": rep, "k": k, "voxel_size": vs, "calibrate": not args.no_calibrate,
+               "calibration_factors": list(CALIBRATION_FACTORS) if rep == "gaussians" else None,
+               "splat": "exact" if rep == "gaussians" else None}
+        done = _finished_run(out / name, inputs, cfg, args)
+        if done is not None:
+            table[name] = done
+            print(f"{name}: already done ({out / name / 'metrics_summary.json'}); --force to redo")
+            continue
         raw = {} if args.write_preds else None
         preds, labels, ious = ceiling_predictions(store, protocol, rep, k, not args.no_calibrate,
                                                   progress=not args.no_progress, raw=raw)
         if raw is not None:
             write_prediction_file(out / name / "predictions.pkl", raw, protocol)
         result = evaluate_occupancy(store, preds, protocol)
-        cfg = {"representation": rep, "k": k, "voxel_size": vs, "calibrate": not args.no_calibrate,
-               "calibration_factors": list(CALIBRATION_FACTORS) if rep == "gaussians" else None,
-               "splat": "exact" if rep == "gaussians" else None}
-        per_class = mean_iou_per_class(labels, ious, protocol)
-        summary = build_summary(result, protocol, {**inputs, "predictions": {"source": f"ceiling {name}"}},
-                                ceiling={**cfg, "mean_iou_per_class": per_class,
-                                         "mean_iou_all": float(ious.mean()) if len(ious) else None},
-                                eval_time_s=round(time.perf_counter() - t0, 3))
-        write_json(out / name / "metrics_summary.json", summary)
-        write_json(out / name / "metrics_details.json", build_details(result, protocol))
         s = result.summary()
-        table[name] = {**cfg, "mAP_occ": s["mAP_occ"], "mAP": s["mAP"], "mean_iou_per_class": per_class,
-                       "mean_iou_all": float(ious.mean()) if len(ious) else None, "n_gt_visible": len(ious),
-                       "n_samples": store.n_samples}
-        print(f"{name}: mAP_occ^10 {_pct(s['mAP_occ']['10'])}  mean IoU {_pct(table[name]['mean_iou_all'])}"
+        row = {**cfg, "mAP_occ": s["mAP_occ"], "mAP": s["mAP"],
+               "mean_iou_per_class": mean_iou_per_class(labels, ious, protocol),
+               "mean_iou_all": float(ious.mean()) if len(ious) else None, "n_gt_visible": len(ious),
+               "n_samples": store.n_samples}
+        summary = build_summary(result, protocol, {**inputs, "predictions": {"source": f"ceiling {name}"}},
+                                ceiling=row, eval_time_s=round(time.perf_counter() - t0, 3))
+        write_json(out / name / "metrics_details.json", build_details(result, protocol))
+        write_json(out / name / "metrics_summary.json", summary)  # last: marks the run done
+        table[name] = row
+        print(f"{name}: mAP_occ^10 {_pct(s['mAP_occ']['10'])}  mean IoU {_pct(row['mean_iou_all'])}"
               f"  ({time.perf_counter() - t0:.1f} s)", flush=True)
     write_json(out / "ceiling_summary.json", {"schema": "guide-bench-ceiling", "schema_version": 1,
                                               "protocol": protocol.name, "inputs": inputs, "runs": table})
@@ -268,6 +274,20 @@ def run(args) -> int:
         f.write(text)
     print(text)
     return 0
+
+
+def _finished_run(run_dir: Path, inputs: dict, cfg: dict, args) -> dict | None:
+    """The table row of a run already written with the same GT store and settings (resume)."""
+    path = run_dir / "metrics_summary.json"
+    if args.force or not path.is_file() or (args.write_preds and not (run_dir / "predictions.pkl").is_file()):
+        return None
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    row = old.get("ceiling") or {}
+    same = old.get("inputs", {}).get("gt_store", {}).get("sha256") == inputs["gt_store"]["sha256"]
+    return row if same and all(row.get(key) == val for key, val in cfg.items()) else None
 
 
 def _pct(x) -> str:
