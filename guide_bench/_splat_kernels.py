@@ -22,9 +22,6 @@ from numba import njit, prange
 # Columns of a Gaussian parameter row.
 MX, MY, MZ, PXX, PYY, PZZ, PXY, PYZ, PXZ, SXX, SYY, SZZ, SXY, SYZ, SXZ = range(15)
 N_PARAMS = 15
-# Matrix entries (a, b) of the six stored elements xx, yy, zz, xy, yz, xz.
-_PAIR_A = (0, 1, 2, 0, 1, 0)
-_PAIR_B = (0, 1, 2, 1, 2, 2)
 
 
 @njit(inline="always", fastmath=True)
@@ -63,17 +60,20 @@ def _gaussian_params(means, scales, quats, conjugate):
         out[g, MY] = means[g, 1]
         out[g, MZ] = means[g, 2]
         s0, s1, s2 = scales[g, 0] ** 2, scales[g, 1] ** 2, scales[g, 2] ** 2
+        i0, i1, i2 = 1.0 / s0, 1.0 / s1, 1.0 / s2
         # Sigma = R diag(s^2) R^T and P = R diag(s^-2) R^T: entry (a, b) = sum_k R_ak R_bk d_k.
-        for col in range(6):
-            a, b = _PAIR_A[col], _PAIR_B[col]
-            ra0 = r00 if a == 0 else (r10 if a == 1 else r20)
-            ra1 = r01 if a == 0 else (r11 if a == 1 else r21)
-            ra2 = r02 if a == 0 else (r12 if a == 1 else r22)
-            rb0 = r00 if b == 0 else (r10 if b == 1 else r20)
-            rb1 = r01 if b == 0 else (r11 if b == 1 else r21)
-            rb2 = r02 if b == 0 else (r12 if b == 1 else r22)
-            out[g, PXX + col] = ra0 * rb0 / s0 + ra1 * rb1 / s1 + ra2 * rb2 / s2
-            out[g, SXX + col] = ra0 * rb0 * s0 + ra1 * rb1 * s1 + ra2 * rb2 * s2
+        out[g, SXX] = r00 * r00 * s0 + r01 * r01 * s1 + r02 * r02 * s2
+        out[g, SYY] = r10 * r10 * s0 + r11 * r11 * s1 + r12 * r12 * s2
+        out[g, SZZ] = r20 * r20 * s0 + r21 * r21 * s1 + r22 * r22 * s2
+        out[g, SXY] = r00 * r10 * s0 + r01 * r11 * s1 + r02 * r12 * s2
+        out[g, SYZ] = r10 * r20 * s0 + r11 * r21 * s1 + r12 * r22 * s2
+        out[g, SXZ] = r00 * r20 * s0 + r01 * r21 * s1 + r02 * r22 * s2
+        out[g, PXX] = r00 * r00 * i0 + r01 * r01 * i1 + r02 * r02 * i2
+        out[g, PYY] = r10 * r10 * i0 + r11 * r11 * i1 + r12 * r12 * i2
+        out[g, PZZ] = r20 * r20 * i0 + r21 * r21 * i1 + r22 * r22 * i2
+        out[g, PXY] = r00 * r10 * i0 + r01 * r11 * i1 + r02 * r12 * i2
+        out[g, PYZ] = r10 * r20 * i0 + r11 * r21 * i1 + r12 * r22 * i2
+        out[g, PXZ] = r00 * r20 * i0 + r01 * r21 * i1 + r02 * r22 * i2
     return out
 
 
