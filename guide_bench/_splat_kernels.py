@@ -302,55 +302,72 @@ def _emit(buf, reg, shape, thr, want_probs, out_idx, out_p, o):
     return c
 
 
-@njit(cache=True, parallel=True)
-def _splat_cuda_batch(gauss, g_off, gvox, radius, dloc, win, reg, ev, fill, r_off, thr, lut, pts,
-                      vs, shape, want_probs, out_idx, out_p, counts):
-    """The released kernel's rule, per instance (see docs/splat.md):
+@njit
+def _splat_cuda_one(gauss, g0, g1, gvox, radius, dloc, win, rg, e, fl, lut, pts, shape, thr, want_probs,
+                    out_idx, out_p, o):
+    """The released kernel's rule for one instance (see docs/splat.md):
 
-    - ``reg`` is the box footprint (the scratch region); p is evaluated only in ``ev``
+    - ``rg`` is the box footprint (the scratch region); p is evaluated only in ``e``
       (footprint AND the instance's crop window, whose first voxel is ``win``), at the crop
       point ``pts[a][u - win_a]`` (about ``(u - vc) * vs``) relative to the box centre,
       Gaussian k at local mean ``dloc[k]``;
-    - Gaussian k counts at voxel u when the crop cell ``lut[a][u - win_a0]`` (the cell the
+    - Gaussian k counts at voxel u when the crop cell ``lut[a][u - win_a]`` (the cell the
       kernel's float32 index of that point falls in) is within ``radius[k]`` of ``gvox[k]``
       on every axis (the cube support);
-    - members: p >= thr, OR-ed with the fill box ``fill`` (empty when x0 = x1).
+    - members: p >= thr, OR-ed with the fill box ``fl`` (empty when x0 = x1).
+    Writes the members at out_idx[o:] in C order; returns how many.
     """
-    for i in prange(len(g_off) - 1):
-        n = r_off[i + 1] - r_off[i]
-        if n == 0:
-            counts[i] = 0
-            continue
-        rg = reg[i]
-        x0, y0, y1, z0, z1 = rg[0], rg[2], rg[3], rg[4], rg[5]
-        ny = y1 - y0
-        nz = z1 - z0
-        e = ev[i]
-        buf = np.ones(n)
-        for g in range(g_off[i], g_off[i + 1]):
-            gp = gauss[g]
-            pxx, pyy, pzz, pxy, pyz, pxz = gp[PXX], gp[PYY], gp[PZZ], gp[PXY], gp[PYZ], gp[PXZ]
-            r = radius[g]
-            for ix in range(e[0], e[1]):
-                if abs(lut[0, ix - win[i, 0]] - gvox[g, 0]) > r:
+    x0, y0, y1, z0, z1 = rg[0], rg[2], rg[3], rg[4], rg[5]
+    ny = y1 - y0
+    nz = z1 - z0
+    buf = np.ones((rg[1] - x0) * ny * nz)
+    for g in range(g0, g1):
+        pxx, pyy, pzz = gauss[g, PXX], gauss[g, PYY], gauss[g, PZZ]
+        pxy, pyz, pxz = gauss[g, PXY], gauss[g, PYZ], gauss[g, PXZ]
+        r = radius[g]
+        for ix in range(e[0], e[1]):
+            if abs(lut[0, ix - win[0]] - gvox[g, 0]) > r:
+                continue
+            dx = dloc[g, 0] - pts[0, ix - win[0]]
+            for iy in range(e[2], e[3]):
+                if abs(lut[1, iy - win[1]] - gvox[g, 1]) > r:
                     continue
-                dx = dloc[g, 0] - pts[0, ix - win[i, 0]]
-                for iy in range(e[2], e[3]):
-                    if abs(lut[1, iy - win[i, 1]] - gvox[g, 1]) > r:
-                        continue
-                    dy = dloc[g, 1] - pts[1, iy - win[i, 1]]
-                    base = ((ix - x0) * ny + (iy - y0)) * nz - z0
-                    for iz in range(e[4], e[5]):
-                        if abs(lut[2, iz - win[i, 2]] - gvox[g, 2]) > r:
-                            continue
-                        dz = dloc[g, 2] - pts[2, iz - win[i, 2]]
-                        q = (pxx * dx * dx + pyy * dy * dy + pzz * dz * dz
-                             + 2.0 * (pxy * dx * dy + pyz * dy * dz + pxz * dx * dz))
-                        buf[base + iz] *= 1.0 - math.exp(-0.5 * q)
-        fl = fill[i]
-        for ix in range(fl[0], fl[1]):
-            for iy in range(fl[2], fl[3]):
+                dy = dloc[g, 1] - pts[1, iy - win[1]]
                 base = ((ix - x0) * ny + (iy - y0)) * nz - z0
-                for iz in range(fl[4], fl[5]):
-                    buf[base + iz] = 0.0  # p = 1: inside the fill box
-        counts[i] = _emit(buf, rg, shape, thr[i], want_probs, out_idx, out_p, r_off[i])
+                for iz in range(e[4], e[5]):
+                    if abs(lut[2, iz - win[2]] - gvox[g, 2]) > r:
+                        continue
+                    dz = dloc[g, 2] - pts[2, iz - win[2]]
+                    q = (pxx * dx * dx + pyy * dy * dy + pzz * dz * dz
+                         + 2.0 * (pxy * dx * dy + pyz * dy * dz + pxz * dx * dz))
+                    buf[base + iz] *= 1.0 - math.exp(-0.5 * q)
+    for ix in range(fl[0], fl[1]):
+        for iy in range(fl[2], fl[3]):
+            base = ((ix - x0) * ny + (iy - y0)) * nz - z0
+            for iz in range(fl[4], fl[5]):
+                buf[base + iz] = 0.0  # p = 1: inside the fill box
+    return _emit(buf, rg, shape, thr, want_probs, out_idx, out_p, o)
+
+
+@njit(cache=True, parallel=True)
+def _splat_cuda_batch(gauss, g_off, gvox, radius, dloc, win, reg, ev, fill, r_off, thr, lut, pts,
+                      vs, shape, want_probs, out_idx, out_p, counts):
+    """guide-cuda for the instances of one batch in parallel (_splat_cuda_one each)."""
+    for i in prange(len(g_off) - 1):
+        counts[i] = 0
+        if r_off[i + 1] > r_off[i]:
+            counts[i] = _splat_cuda_one(gauss, g_off[i], g_off[i + 1], gvox, radius, dloc, win[i], reg[i],
+                                        ev[i], fill[i], lut, pts, shape, thr[i], want_probs, out_idx,
+                                        out_p, r_off[i])
+
+
+@njit(cache=True)
+def _splat_cuda_serial(gauss, g_off, gvox, radius, dloc, win, reg, ev, fill, r_off, thr, lut, pts,
+                       vs, shape, want_probs, out_idx, out_p, counts):
+    """Same as _splat_cuda_batch on one thread."""
+    for i in range(len(g_off) - 1):
+        counts[i] = 0
+        if r_off[i + 1] > r_off[i]:
+            counts[i] = _splat_cuda_one(gauss, g_off[i], g_off[i + 1], gvox, radius, dloc, win[i], reg[i],
+                                        ev[i], fill[i], lut, pts, shape, thr[i], want_probs, out_idx,
+                                        out_p, r_off[i])

@@ -88,7 +88,7 @@ def splat_instances(
     else:
         thr = _check_threshold(threshold, n, None)
     return _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, protocol,
-                             return_probs)
+                             return_probs, parallel)
 
 
 # ---------------------------------------------------------------- validation
@@ -332,7 +332,8 @@ def box_footprint(boxes, grid: Grid, scale: float = 1.0):
     return out
 
 
-def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, protocol, want_probs):
+def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, protocol, want_probs,
+                      parallel=True):
     n = means.shape[0]
     if n == 0:
         return ([], []) if want_probs else []
@@ -371,7 +372,9 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
         return (gauss[g0:g1], g_off[a:b + 1] - g0, gvox[g0:g1], radius[g0:g1], dloc[g0:g1],
                 win[a:b], reg[a:b], ev[a:b], fill[a:b], r_off, thr32[a:b])
 
-    return _run_batches(_k._splat_cuda_batch, per_inst, (lut, pts, vs, shape), sizes, want_probs, n)
+    parallel = parallel and sizes.sum() >= _PARALLEL_MIN_VOXELS and n >= 8
+    kernel = _k._splat_cuda_batch if parallel else _k._splat_cuda_serial
+    return _run_batches(kernel, per_inst, (lut, pts, vs, shape), sizes, want_probs, n)
 
 
 # ---------------------------------------------------------------- score --splat

@@ -191,6 +191,13 @@ def test_parallel_equals_serial(monkeypatch):
     b = splat_instances(means, scales, rots, GRID, parallel=False)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
+    means, scales, rots, labels, boxes = cuda_cases(rng, 20, 6)
+    kw = dict(convention="guide-cuda", labels=labels, boxes=boxes)
+    a = splat_instances(means, scales, rots, GRID, parallel=True, **kw)
+    b = splat_instances(means, scales, rots, GRID, parallel=False, **kw)
+    assert sum(len(x) for x in a) > 0
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
 
 
 @pytest.mark.parametrize("kwargs, match", [
