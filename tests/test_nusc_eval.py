@@ -1,0 +1,217 @@
+"""Detection / tracking wrappers around the nuScenes devkit (metrics/nusc_eval.py)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import defaultdict
+
+import numpy as np
+import pytest
+from nuscenes.eval.common.config import config_factory
+from nuscenes.eval.common.data_classes import EvalBoxes
+from nuscenes.eval.detection.data_classes import DetectionBox
+from nuscenes.eval.detection.evaluate import DetectionEval
+from nuscenes.eval.tracking.data_classes import TrackingBox
+from nuscenes.eval.tracking.evaluate import TrackingEval
+from nuscenes.utils.data_classes import Box
+from pyquaternion import Quaternion
+
+from guide_bench.protocol import load_protocol
+from metrics import nusc_eval as ne
+
+P = load_protocol()
+
+
+def _pose(rng):
+    q = Quaternion(axis=rng.normal(size=3), angle=rng.uniform(-0.2, 0.2)) * Quaternion(
+        axis=[0, 0, 1], angle=rng.uniform(-np.pi, np.pi))
+    return rng.uniform(-500, 500, 3), q
+
+
+def test_ego_to_global_matches_devkit_box_transform():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        t, q = _pose(rng)
+        boxes = np.column_stack([rng.uniform(-40, 40, (5, 3)), rng.uniform(0.5, 10, (5, 3)),
+                                 rng.uniform(-np.pi, np.pi, 5), rng.normal(size=(5, 2))])
+        g = ne.ego_boxes_to_global(boxes, t, q.elements)
+        for i, b in enumerate(boxes):
+            # devkit: a box in the ego frame, rotated then translated by the ego pose.
+            box = Box(b[:3], [b[4], b[3], b[5]], Quaternion(axis=[0, 0, 1], angle=b[6]),
+                      velocity=(b[7], b[8], 0.0))
+            box.rotate(q)
+            box.translate(t)
+            np.testing.assert_allclose(g["translation"][i], box.center, atol=1e-9)
+            np.testing.assert_allclose(g["size"][i], box.wlh)
+            np.testing.assert_allclose(g["velocity"][i], box.velocity[:2], atol=1e-12)
+            # same rotation (q and -q are one rotation)
+            assert abs(abs(np.dot(g["rotation"][i], box.orientation.elements)) - 1) < 1e-12
+            assert g["rotation"][i][0] >= 0
+
+
+def _samples(n, scene="sc", t0=1_532_402_927_647_951, dt=500_000):
+    q = np.array([1.0, 0, 0, 0])
+    return [ne.SampleInfo(f"s{i}", scene, t0 + i * dt, np.zeros(3), q) for i in range(n)]
+
+
+def _dets(n, labels=None, **extra):
+    rng = np.random.default_rng(n)
+    boxes = np.column_stack([rng.uniform(-30, 30, (n, 3)), np.full((n, 3), 2.0), np.zeros((n, 3))])
+    d = {"boxes": boxes, "labels": np.zeros(n, int) if labels is None else np.asarray(labels),
+         "scores": np.linspace(0.9, 0.1, n)}
+    d.update(extra)
+    return d
+
+
+def test_results_every_sample_present_top_limit_and_default_attributes():
+    samples = _samples(3)
+    n = P.detection.max_boxes_per_sample + 7
+    det = _dets(n, labels=np.arange(n) % len(P.detection_classes))
+    det["scores"] = np.random.default_rng(1).permutation(n) / n
+    res = ne.build_results({"s1": det}, samples, "detection", P)["results"]
+    assert set(res) == {"s0", "s1", "s2"} and res["s0"] == [] and res["s2"] == []
+    assert len(res["s1"]) == P.detection.max_boxes_per_sample
+    kept = sorted(b["detection_score"] for b in res["s1"])
+    assert kept[0] == np.sort(det["scores"])[7]  # the 7 lowest scores dropped
+    for b in res["s1"]:
+        assert b["attribute_name"] == P.detection.default_attributes[b["detection_name"]]
+
+
+def test_tracking_results_filter_score_and_classes():
+    samples = _samples(1)
+    names = list(P.detection_classes)
+    labels = [names.index(c) for c in ("car", "barrier", "pedestrian", "car")]
+    det = _dets(4, labels=labels, scores=np.array([0.9, 0.9, 0.5, 0.9]),
+                cls_scores=np.array([0.5, 0.9, 0.5, 0.1]), track_ids=np.array([3, 4, 5, 6]))
+    res = ne.build_results({"s0": det}, samples, "tracking", P)["results"]["s0"]
+    # barrier is not a tracking class; the last car's classification score is below 0.2.
+    assert [(b["tracking_name"], b["tracking_id"]) for b in res] == [("car", "3"), ("pedestrian", "5")]
+    with pytest.raises(ValueError, match="track_ids"):
+        ne.build_results({"s0": _dets(2)}, samples, "tracking", P)
+
+
+def test_results_bad_input_named():
+    samples = _samples(2)
+    with pytest.raises(ValueError, match="not in the evaluated split"):
+        ne.build_results({"zz": _dets(1)}, samples, "detection", P)
+    bad = _dets(2)
+    bad["boxes"] = bad["boxes"][:, :7]
+    with pytest.raises(ValueError, match=r"sample s0.*\(D, 9\)"):
+        ne.build_results({"s0": bad}, samples, "detection", P)
+    with pytest.raises(ValueError, match="labels"):
+        ne.build_results({"s0": _dets(2, labels=[0, 10])}, samples, "detection", P)
+    with pytest.raises(ValueError, match="'scores' has 3 values for 2 boxes"):
+        ne.build_results({"s0": _dets(2, scores=np.ones(3))}, samples, "detection", P)
+
+
+@pytest.mark.parametrize("dt", [0.5, 500, 500_000_000])
+def test_timestamps_not_microseconds(dt):
+    with pytest.raises(ValueError, match="microseconds"):
+        ne.check_timestamps(_samples(4, t0=0, dt=dt), "db")
+    ne.check_timestamps(_samples(4), "db")  # real nuScenes spacing passes
+
+
+def test_results_file_missing_and_extra_samples(tmp_path):
+    samples = _samples(3)
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"meta": {}, "results": {"s0": [], "s1": []}}))
+    with pytest.raises(ValueError, match=r"1 of 3 samples .* missing.*s2"):
+        ne.check_results_file(path, samples, "detection", P)
+    path.write_text(json.dumps({"meta": {}, "results": {"s0": [], "s1": [], "s2": [], "x": []}}))
+    with pytest.raises(ValueError, match="not in the split"):
+        ne.check_results_file(path, samples, "detection", P)
+    path.write_text(json.dumps({"meta": {}, "results": {"s0": [{"tracking_name": "barrier"}], "s1": [],
+                                                        "s2": []}}))
+    with pytest.raises(ValueError, match="tracking_name 'barrier'"):
+        ne.check_results_file(path, samples, "tracking", P)
+
+
+# --------------------------------------------------------------------- devkit on hand-made boxes
+
+
+def _det_box(token, x, name, score=-1.0, attr="vehicle.parked", vel=(1.0, 0.0)):
+    return DetectionBox(sample_token=token, translation=(x, 5.0, 1.0), size=(2.0, 4.0, 1.5),
+                        rotation=(1.0, 0.0, 0.0, 0.0), velocity=vel, ego_translation=(x, 5.0, 1.0),
+                        num_pts=10, detection_name=name, detection_score=score, attribute_name=attr)
+
+
+def _detection_eval(gt, pred):
+    ev = object.__new__(DetectionEval)  # the devkit's evaluate() on our boxes, no database
+    ev.cfg, ev.gt_boxes, ev.pred_boxes, ev.verbose = config_factory("detection_cvpr_2019"), gt, pred, False
+    return ev
+
+
+def test_detection_gt_copy_scores_one_and_absent_classes_reported(caplog):
+    gt, pred = EvalBoxes(), EvalBoxes()
+    for s in range(4):
+        gt.add_boxes(f"s{s}", [_det_box(f"s{s}", 3.0 * k, "car") for k in range(3)])
+        pred.add_boxes(f"s{s}", [_det_box(f"s{s}", 3.0 * k, "car", score=0.9) for k in range(3)])
+    with caplog.at_level(logging.WARNING):
+        out = ne.detection_from_eval(_detection_eval(gt, pred))
+    assert out["per_class_AP"]["car"] == pytest.approx(1.0)
+    # the devkit's trap: 9 classes without GT score AP 0 and mAP averages over all 10
+    assert out["mAP"] == pytest.approx(1 / 10)
+    assert out["classes_without_gt"] == [c for c in config_factory("detection_cvpr_2019").class_names
+                                         if c != "car"]
+    assert "classes without GT" in caplog.text
+    car = out["per_class_tp_errors"]["car"]
+    assert car["ATE"] == 0 and car["AVE"] == 0 and car["AAE"] == 0 and car["ASE"] == pytest.approx(0)
+    # absent classes count as the worst TP error 1 in the devkit's means: mATE = (0 + 9 * 1) / 10
+    assert out["mATE"] == pytest.approx(9 / 10)
+    assert set(out["per_class_AP_dist"]["car"]) == {"0.5", "1.0", "2.0", "4.0"}
+
+
+def test_detection_perturbed_equals_direct_devkit():
+    rng = np.random.default_rng(3)
+    gt, pred = EvalBoxes(), EvalBoxes()
+    for s in range(6):
+        gt.add_boxes(f"s{s}", [_det_box(f"s{s}", 5.0 * k, name) for k, name in
+                               enumerate(["car", "truck", "pedestrian"])])
+        pred.add_boxes(f"s{s}", [
+            _det_box(f"s{s}", 5.0 * k + rng.normal(0, 1), name, score=float(rng.random()))
+            for k, name in enumerate(["car", "truck", "car"])])
+    out = ne.detection_from_eval(_detection_eval(gt, pred))
+    metrics, _ = _detection_eval(gt, pred).evaluate()
+    direct = metrics.serialize()
+    assert out["mAP"] == direct["mean_ap"] and out["NDS"] == direct["nd_score"]
+    assert out["mATE"] == direct["tp_errors"]["trans_err"]
+    assert 0 < out["per_class_AP"]["car"] < 1 and out["per_class_AP"]["pedestrian"] == 0
+
+
+def _tracks(gt, n_t=8, jitter=0.0, swap_at=None):
+    config_factory("tracking_nips_2019")  # the devkit's TrackingBox checks names against a global it sets
+    rng = np.random.default_rng(5)
+    tr = defaultdict(lambda: defaultdict(list))
+    for t in range(n_t):
+        for k in range(3):
+            tid = str(k)
+            if swap_at is not None and t >= swap_at and k < 2:
+                tid = str(1 - k)  # an identity switch between tracks 0 and 1
+            tr["scene"][t * 500_000].append(TrackingBox(
+                sample_token=f"s{t}", translation=(6.0 * k + 0.5 * t + jitter * rng.normal(), 0.0, 0.0),
+                size=(2.0, 4.0, 1.5), rotation=(1.0, 0.0, 0.0, 0.0), velocity=(1.0, 0.0), tracking_id=tid,
+                tracking_name="car", tracking_score=-1.0 if gt else 0.8))
+    return tr
+
+
+def _tracking_eval(gt, pred, tmp_path):
+    ev = object.__new__(TrackingEval)
+    ev.cfg, ev.tracks_gt, ev.tracks_pred = config_factory("tracking_nips_2019"), gt, pred
+    ev.verbose, ev.output_dir, ev.render_classes = False, str(tmp_path), None
+    return ev
+
+
+def test_tracking_gt_copy_and_identity_switch(tmp_path):
+    out = ne.tracking_from_eval(_tracking_eval(_tracks(True), _tracks(False), tmp_path))
+    assert out["AMOTA"] == 1.0 and out["IDS"] == 0 and out["MOTA"] == 1.0
+    assert out["per_class"]["car"]["AMOTA"] == 1.0
+    assert np.isnan(out["per_class"]["bus"]["AMOTA"]) and "bus" in out["classes_without_gt"]
+    switched = ne.tracking_from_eval(_tracking_eval(_tracks(True), _tracks(False, swap_at=4), tmp_path))
+    assert switched["IDS"] == 2  # both tracks change identity once
+    assert switched["MOTA"] == pytest.approx(1 - 2 / 24)  # 24 GT boxes, 2 switches, no FP / FN
+
+
+def test_json_safe():
+    got = ne.json_safe({"a": float("nan"), "b": [np.float32(0.5), np.int64(2)]})
+    assert got == {"a": None, "b": [0.5, 2]}
