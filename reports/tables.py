@@ -1,0 +1,302 @@
+"""Tables in the GUIDE paper's layout, built from metrics_summary.json files.
+
+A :class:`Table` holds raw values (fractions as stored in the summaries, counts as counts);
+only the renderers (:func:`to_markdown`, :func:`to_csv`) format them, x100 for fractions.
+Runs are rows; the paper's reference rows (reports/paper.py) can be added and are always
+marked as reported, not computed. Bootstrap 95% intervals are shown where the summary has
+them (``bootstrap.ci95`` keyed by the column's dotted path).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from guide_bench.protocol import Protocol, load_protocol
+from reports.paper import PAPER_ROWS, PAPER_SETTING
+
+SUMMARY_SCHEMA = "guide-bench-metrics-summary"
+SUMMARY_VERSIONS = (1,)
+REPORTED_MARK = "†"
+
+
+@dataclass(frozen=True)
+class Column:
+    path: tuple[str, ...]  # keys into the summary, e.g. ("occupancy", "mAP_occ", "10")
+    header: str
+    kind: str = "pct"  # "pct": a fraction shown x100; "count": an integer; "float": as is
+
+    @property
+    def key(self) -> str:
+        return ".".join(self.path)
+
+
+@dataclass
+class Row:
+    label: str
+    values: dict[str, float | None]  # column key -> raw value (None: not available)
+    ci: dict[str, tuple[float, float]] = field(default_factory=dict)
+    reported: bool = False  # a figure reported in the paper, not computed here
+
+
+@dataclass
+class Table:
+    name: str  # file stem
+    title: str
+    columns: list[Column]
+    rows: list[Row]
+    notes: list[str] = field(default_factory=list)
+
+    def value(self, row_label: str, column_key: str):
+        for r in self.rows:
+            if r.label == row_label:
+                return r.values.get(column_key)
+        raise KeyError(row_label)
+
+
+@dataclass(frozen=True)
+class Run:
+    name: str
+    summary: dict
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def load_summary(path: str | os.PathLike) -> dict:
+    """Read a metrics_summary.json (or the run directory holding it) and check its schema."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "metrics_summary.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist (run `guide-bench score` first)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict) or data.get("schema") != SUMMARY_SCHEMA:
+        raise ValueError(f"{path}: not a guide-bench metrics summary (schema {data.get('schema')!r})"
+                         if isinstance(data, dict) else f"{path}: not a guide-bench metrics summary")
+    if data.get("schema_version") not in SUMMARY_VERSIONS:
+        raise ValueError(f"{path}: metrics summary schema_version {data.get('schema_version')!r}; "
+                         f"this guide-bench reads {list(SUMMARY_VERSIONS)}")
+    if not isinstance(data.get("occupancy"), dict):
+        raise ValueError(f"{path}: field 'occupancy' missing or not an object")
+    return data
+
+
+def load_runs(run_dirs) -> list[Run]:
+    """Runs named by their directory; a clash of names falls back to the full path."""
+    paths = [Path(d) for d in run_dirs]
+    names = [p.name if p.is_dir() else p.parent.name for p in paths]
+    dup = {n for n in names if names.count(n) > 1}
+    return [Run(str(p) if n in dup else n, load_summary(p)) for p, n in zip(paths, names)]
+
+
+def lookup(summary: dict, path: tuple[str, ...]):
+    """A raw value from nested dicts; None where any level is missing or null."""
+    node = summary
+    for k in path:
+        if not isinstance(node, dict) or node.get(k) is None:
+            return None
+        node = node[k]
+    if isinstance(node, bool) or not isinstance(node, (int, float)):
+        return None
+    return float(node)
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def _rows(runs: list[Run], columns: list[Column], paper: bool) -> list[Row]:
+    rows = []
+    for run in runs:
+        ci = (run.summary.get("bootstrap") or {}).get("ci95") or {}
+        rows.append(Row(
+            run.name,
+            {c.key: lookup(run.summary, c.path) for c in columns},
+            {c.key: (float(ci[c.key][0]), float(ci[c.key][1])) for c in columns
+             if c.key in ci and ci[c.key] is not None and None not in ci[c.key]},
+        ))
+    if paper:
+        for method, figures in PAPER_ROWS.items():
+            values = {c.key: figures.get(c.key) for c in columns}
+            if any(v is not None for v in values.values()):
+                rows.append(Row(method, values, reported=True))
+    return rows
+
+
+def _notes(rows: list[Row], runs: list[Run], columns: list[Column]) -> list[str]:
+    notes = []
+    sections = {c.path[0] for c in columns}
+    if any(r.reported for r in rows):
+        notes.append(f"{REPORTED_MARK} reported in the paper ({PAPER_SETTING}), not computed by guide-bench.")
+    if any(r.ci for r in rows):
+        boots = [run.summary["bootstrap"] for run in runs if run.summary.get("bootstrap")]
+        n = {str(b.get("n")) for b in boots}
+        notes.append(f"[lo, hi]: bootstrap 95% interval over samples ({', '.join(sorted(n))} resamples).")
+    for run in runs:
+        missing = (run.summary.get("occupancy") or {}).get("classes_without_gt") or []
+        if missing and "occupancy" in sections:
+            notes.append(f"{run.name}: no GT for {', '.join(missing)} in the evaluated split; AP_occ is "
+                         "NaN there and left out of the mAP_occ means.")
+        det = run.summary.get("detection") or {}
+        if det.get("classes_without_gt") and "detection" in sections:
+            notes.append(f"{run.name}: detection classes without GT: {', '.join(det['classes_without_gt'])} "
+                         "(the devkit gives them AP 0 and still averages mAP over all 10 classes).")
+    return notes
+
+
+def _table(name, title, columns, runs, paper, extra_notes=()) -> Table:
+    rows = _rows(runs, columns, paper)
+    return Table(name, title, columns, rows, [*extra_notes, *_notes(rows, runs, columns)])
+
+
+def main_table(runs, paper=False) -> Table:
+    cols = [
+        Column(("detection", "mAP"), "mAP"),
+        Column(("detection", "NDS"), "NDS"),
+        Column(("tracking", "AMOTA"), "AMOTA"),
+        Column(("tracking", "IDS"), "IDS", "count"),
+        Column(("occupancy", "miou", "mIoU_10"), "mIoU^10"),
+        Column(("occupancy", "mAP_occ", "8"), "mAP_occ^8"),
+        Column(("occupancy", "mAP_occ", "10"), "mAP_occ^10"),
+    ]
+    return _table("main", "Main results (Table 1 layout)", cols, runs, paper)
+
+
+def general_obstacles_table(runs, p: Protocol, paper=False) -> Table:
+    cols = [Column(("occupancy", "miou", "per_class", c), f"{c} mIoU") for c in p.miou.general_classes]
+    cols += [Column(("occupancy", "miou", "general"), "mean mIoU"),
+             Column(("occupancy", "mAP_occ", "general"), "mAP_occ")]
+    return _table("general_obstacles", "General obstacles (Table 2 layout)", cols, runs, paper)
+
+
+def thresholds_table(runs, p: Protocol, class_set: str, paper=False) -> Table:
+    ths = p.occupancy_map.iou_thresholds
+    cols = [Column(("occupancy", "mAP", class_set, str(t)), f"IoU {t}") for t in ths]
+    cols.append(Column(("occupancy", "mAP_occ", class_set), "mAP_occ"))
+    n = len(p.class_set(class_set))
+    title = f"mAP_occ per IoU threshold, {class_set} class set ({n} classes)"
+    return _table(f"thresholds_{class_set}", title, cols, runs, paper)
+
+
+def crowding_table(runs, p: Protocol, paper=False) -> Table:
+    levels = ("low", "medium", "high")
+    t = p.crowding.iou_threshold
+    cols = [Column(("occupancy", "crowding", lv, f"mAP_{t:g}"), f"{lv.capitalize()} mAP@{t:g}")
+            for lv in levels]
+    cols += [Column(("occupancy", "crowding", lv, "n_samples"), f"{lv.capitalize()} n", "count")
+             for lv in levels]
+    lo, hi = p.crowding.low_max, p.crowding.high_min
+    note = (f"Crowding level of a sample = its number n of evaluation GT instances: low n <= {lo}, "
+            f"medium {lo} < n < {hi}, high n >= {hi}.")
+    return _table("crowding", "mAP_occ by crowding level", cols, runs, paper, [note])
+
+
+def per_class_occ_tables(runs, p: Protocol) -> list[Table]:
+    """AP_occ per class: one table per IoU threshold, classes as columns."""
+    out = []
+    for t in p.occupancy_map.iou_thresholds:
+        cols = [Column(("occupancy", "AP", c, str(t)), c) for c in p.detection_classes]
+        out.append(_table(f"per_class_ap_occ_{t}", f"Per-class AP_occ at IoU {t}", cols, runs, False))
+    return out
+
+
+def per_class_miou_table(runs, p: Protocol) -> Table:
+    cols = [Column(("occupancy", "miou", "per_class", c), c) for c in p.miou.classes]
+    return _table("per_class_miou", "Per-class IoU (semantic occupancy, foreground)", cols, runs, False)
+
+
+def detection_table(runs, p: Protocol) -> Table:
+    cols = [Column(("detection", k), k, "float" if k.startswith("mA") and k != "mAP" else "pct")
+            for k in ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE")]
+    cols += [Column(("detection", "per_class_AP", c), f"AP {c}") for c in p.detection_classes]
+    return _table("detection", f"nuScenes detection ({p.detection.eval_config})", cols, runs, False,
+                  ["TP errors (mATE ... mAAE) in metres / radians / m/s / 1-acc, as the devkit reports "
+                   "them."])
+
+
+def tracking_table(runs, p: Protocol) -> Table:
+    cols = [Column(("tracking", "AMOTA"), "AMOTA"), Column(("tracking", "AMOTP"), "AMOTP (m)", "float"),
+            Column(("tracking", "MOTA"), "MOTA"), Column(("tracking", "RECALL"), "Recall"),
+            Column(("tracking", "IDS"), "IDS", "count")]
+    cols += [Column(("tracking", "per_class", c, "AMOTA"), f"AMOTA {c}")
+             for c in p.detection.tracking_classes]
+    return _table("tracking", f"nuScenes tracking ({p.detection.tracking_config})", cols, runs, False)
+
+
+def all_tables(runs: list[Run], paper: bool = False, protocol: Protocol | None = None) -> list[Table]:
+    p = protocol or load_protocol()
+    tables = [main_table(runs, paper), general_obstacles_table(runs, p, paper)]
+    tables += [thresholds_table(runs, p, cs, paper) for cs in p.occupancy_map.class_sets]
+    tables += [crowding_table(runs, p, paper), *per_class_occ_tables(runs, p), per_class_miou_table(runs, p)]
+    if any(r.summary.get("detection") for r in runs):
+        tables.append(detection_table(runs, p))
+    if any(r.summary.get("tracking") for r in runs):
+        tables.append(tracking_table(runs, p))
+    return tables
+
+
+# ----------------------------------------------------------------------------- renderers
+
+
+def format_value(v, kind: str) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    if kind == "pct":
+        return f"{100 * v:.2f}"
+    if kind == "count":
+        return f"{int(round(v))}"
+    return f"{v:.3f}"
+
+
+def _cell(row: Row, col: Column) -> str:
+    text = format_value(row.values.get(col.key), col.kind)
+    if col.key in row.ci:
+        lo, hi = row.ci[col.key]
+        text += f" [{format_value(lo, col.kind)}, {format_value(hi, col.kind)}]"
+    return text
+
+
+def to_markdown(table: Table) -> str:
+    head = ["run", *(c.header for c in table.columns)]
+    lines = [f"### {table.title}", "", "| " + " | ".join(head) + " |",
+             "|" + "|".join(["---"] + ["---:"] * len(table.columns)) + "|"]
+    for r in table.rows:
+        label = f"{r.label} {REPORTED_MARK}" if r.reported else r.label
+        lines.append("| " + " | ".join([label, *(_cell(r, c) for c in table.columns)]) + " |")
+    if any(c.kind == "pct" for c in table.columns):
+        table_notes = ["Fractions shown x100.", *table.notes]
+    else:
+        table_notes = list(table.notes)
+    for n in table_notes:
+        lines += ["", n]
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(table: Table) -> str:
+    """Raw values (fractions, not x100), one column per metric plus _lo/_hi for intervals."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    ci_keys = [c.key for c in table.columns if any(c.key in r.ci for r in table.rows)]
+    w.writerow(["run", "reported_in_paper", *(c.key for c in table.columns),
+                *(f"{k}_{s}" for k in ci_keys for s in ("lo", "hi"))])
+    for r in table.rows:
+        vals = ["" if r.values.get(c.key) is None else repr(r.values[c.key]) for c in table.columns]
+        cis = [repr(r.ci[k][i]) if k in r.ci else "" for k in ci_keys for i in (0, 1)]
+        w.writerow([r.label, int(r.reported), *vals, *cis])
+    return buf.getvalue()
+
+
+def to_dict(table: Table) -> dict:
+    return {"name": table.name, "title": table.title,
+            "columns": [{"key": c.key, "header": c.header, "kind": c.kind} for c in table.columns],
+            "rows": [{"label": r.label, "reported_in_paper": r.reported, "values": r.values,
+                      "ci95": {k: list(v) for k, v in r.ci.items()}} for r in table.rows],
+            "notes": table.notes}
