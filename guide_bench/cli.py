@@ -15,7 +15,10 @@ import sys
 from guide_bench import __version__
 
 # command name -> module under guide_bench.commands
-COMMANDS: dict[str, str] = {}
+COMMANDS: dict[str, str] = {
+    "report": "report",
+    "demo": "demo",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,54 @@
+"""``guide-bench report``: tables and plots of one or more scored runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
+DESCRIPTION = """\
+Read RUN_DIR/metrics_summary.json (and metrics_details.json for PR curves) of each run and
+write, into --out: report.md (every table and plot), tables/*.md and *.csv (raw values),
+tables.json and plots/*.png. Runs are rows; --paper-rows adds the GUIDE paper's reported
+figures, marked as reported. --gt and --predictions add a bird's-eye view of one sample.
+
+Example:
+  guide-bench report runs/baseline runs/mymodel --out report --paper-rows
+"""
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("runs", nargs="+", metavar="RUN_DIR",
+                        help="directories written by `guide-bench score`")
+    parser.add_argument("--out", required=True, help="output directory of the report")
+    parser.add_argument("--paper-rows", action="store_true",
+                        help="add the paper's reported figures as reference rows (clearly marked)")
+    parser.add_argument("--gt",
+                        help="GT store (gt_store_<split>.npz or its directory) for the bird's-eye view")
+    parser.add_argument("--predictions", help="prediction file of the first run, for the bird's-eye view")
+    parser.add_argument("--sample", help="sample token of the bird's-eye view (default: the most crowded)")
+    parser.add_argument("--bev-min-score", type=float, default=0.3,
+                        help="predictions shown in the bird's-eye view need at least this score "
+                        "(default 0.3)")
+    parser.add_argument("--protocol", default="guide-occ-v1", help="protocol name or JSON path")
+
+
+def run(args) -> int:
+    from guide_bench.protocol import load_protocol
+    from reports.report import bev_sample_from, write_report
+
+    protocol = load_protocol(args.protocol)
+    for d in args.runs:
+        if not Path(d).exists():
+            raise FileNotFoundError(f"run directory {d} does not exist")
+    bev = None
+    if bool(args.gt) != bool(args.predictions):
+        raise ValueError("--gt and --predictions go together (both are needed for the bird's-eye view)")
+    if args.gt:
+        from guide_bench.gt_store import read_gt_store
+        from guide_bench.predictions import read_predictions
+
+        bev = bev_sample_from(read_gt_store(args.gt), read_predictions(args.predictions, protocol),
+                              args.sample, args.bev_min_score, protocol)
+    path = write_report(args.runs, args.out, args.paper_rows, bev, protocol)
+    print(f"report: {path}")
+    return 0
