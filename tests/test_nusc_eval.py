@@ -215,3 +215,85 @@ def test_tracking_gt_copy_and_identity_switch(tmp_path):
 def test_json_safe():
     got = ne.json_safe({"a": float("nan"), "b": [np.float32(0.5), np.int64(2)]})
     assert got == {"a": None, "b": [0.5, 2]}
+
+
+# --------------------------------------------------------------------- the synthetic nuScenes dataset
+
+
+@pytest.fixture(scope="module")
+def synth_nusc(tmp_path_factory):
+    synth = pytest.importorskip("guide_bench.synth")
+    root = tmp_path_factory.mktemp("synth")
+    synth.generate(root, "tiny", seed=0)
+    return ne.load_nusc(root, "v1.0-trainval")
+
+
+def _gt_copy(nusc, samples, jitter=0.0, seed=0):
+    """The split's GT boxes taken to the ego frame (inverse of the conversion under test),
+    with their devkit velocities, GT attributes and instance ids as track ids."""
+    rng = np.random.default_rng(seed)
+    names = list(P.detection_classes)
+    dets, attrs = {}, {}
+    attr_name = {a["token"]: a["name"] for a in nusc.attribute}
+    inst_index = {r["token"]: i for i, r in enumerate(nusc.instance)}
+    for s in samples:
+        R = Quaternion(s.rotation).rotation_matrix
+        q_inv = Quaternion(s.rotation).inverse
+        boxes, labels, tids, att = [], [], [], []
+        for tok in nusc.get("sample", s.token)["anns"]:
+            ann = nusc.get("sample_annotation", tok)
+            name = P.category_to_detection.get(ann["category_name"])
+            if name is None:
+                continue
+            c = R.T @ (np.asarray(ann["translation"]) - s.translation)
+            yaw = (q_inv * Quaternion(ann["rotation"])).yaw_pitch_roll[0]
+            v = nusc.box_velocity(tok)
+            v = np.zeros(3) if np.any(np.isnan(v)) else v
+            v_ego = (R.T @ np.array([v[0], v[1], 0.0]))[:2]
+            w, ln, h = ann["size"]
+            c = c + rng.normal(0, jitter, 3) * np.array([1, 1, 0])
+            boxes.append([*c, ln, w, h, yaw, *v_ego])
+            labels.append(names.index(name))
+            tids.append(inst_index[ann["instance_token"]])
+            att.append(attr_name[ann["attribute_tokens"][0]] if ann["attribute_tokens"] else "")
+        n = len(boxes)
+        dets[s.token] = {"boxes": np.asarray(boxes).reshape(n, 9), "labels": np.asarray(labels, int),
+                         "scores": np.linspace(0.9, 0.5, n) if n else np.zeros(0),
+                         "track_ids": np.asarray(tids, int)}
+        attrs[s.token] = att
+    return dets, attrs
+
+
+def test_synth_gt_copy_scores_one(synth_nusc, tmp_path):
+    samples = ne.split_samples(synth_nusc, "val")
+    dets, attrs = _gt_copy(synth_nusc, samples)
+    path = tmp_path / "det.json"
+    ne.write_results(path, ne.build_results(dets, samples, "detection", P, attributes=attrs))
+    det = ne.run_detection_eval(synth_nusc, path, "val", tmp_path / "d", P)
+    present = [c for c in P.detection_classes if c not in det["classes_without_gt"]]
+    assert present, "the synthetic split has GT"
+    for c in present:
+        assert det["per_class_AP"][c] == pytest.approx(1.0)
+    n_cls = len(P.detection_classes)
+    assert det["mAP"] == pytest.approx(len(present) / n_cls)
+    if not det["classes_without_gt"]:
+        assert det["NDS"] == pytest.approx(1.0, abs=1e-6)
+    res = ne.evaluate_boxes(dets, None, "v1.0-trainval", "val", tmp_path / "run", P, nusc=synth_nusc)
+    assert res["tracking"]["AMOTA"] == pytest.approx(1.0) and res["tracking"]["IDS"] == 0
+
+
+def test_synth_perturbed_equals_direct_devkit(synth_nusc, tmp_path):
+    from nuscenes.eval.detection.evaluate import DetectionEval
+
+    samples = ne.split_samples(synth_nusc, "val")
+    dets, _ = _gt_copy(synth_nusc, samples, jitter=0.8, seed=1)
+    res = ne.evaluate_boxes(dets, None, "v1.0-trainval", "val", tmp_path, P, nusc=synth_nusc)
+    direct = DetectionEval(synth_nusc, config_factory("detection_cvpr_2019"),
+                           str(tmp_path / "results_nusc_detection.json"), "val", str(tmp_path / "direct"),
+                           verbose=False).evaluate()[0].serialize()
+    assert res["detection"]["mAP"] == direct["mean_ap"] and res["detection"]["NDS"] == direct["nd_score"]
+    assert 0 < res["detection"]["mAP"] < 1
+    tr = TrackingEval(config_factory("tracking_nips_2019"), str(tmp_path / "results_nusc_tracking.json"),
+                      "val", str(tmp_path / "direct_t"), synth_nusc.version, synth_nusc.dataroot,
+                      verbose=False).evaluate()[0].serialize()
+    assert res["tracking"]["AMOTA"] == tr["amota"] and res["tracking"]["IDS"] == tr["ids"]
