@@ -500,3 +500,21 @@ def json_safe(obj):
     if isinstance(obj, np.integer):
         return int(obj)
     return obj
+
+
+def evaluate_prediction_file(preds, nusc_dir, version: str, split: str, out_dir,
+                             protocol: Protocol | None = None, detection_json=None,
+                             tracking_json=None) -> dict:
+    """``score --nusc``: the boxes of a prediction file (``preds.tokens``, ``preds.detections(t)``)
+    or the given results JSONs -> ``{"detection": ..., "tracking": ...}`` for metrics_summary.json."""
+    detections = None
+    if preds is not None:
+        found = {t: preds.detections(t) for t in preds.tokens}
+        found = {t: d for t, d in found.items() if d is not None}
+        if found:
+            detections = found
+    if detections is None and detection_json is None and tracking_json is None:
+        raise ValueError("--nusc given but the prediction file has no 'detections' (boxes) in any sample "
+                         "and no results JSON was passed: nothing to evaluate with the nuScenes devkit")
+    return evaluate_boxes(detections, nusc_dir, version, split, out_dir, protocol, detection_json,
+                          tracking_json)

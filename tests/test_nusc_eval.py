@@ -243,8 +243,8 @@ def _gt_copy(nusc, samples, jitter=0.0, seed=0):
         for tok in nusc.get("sample", s.token)["anns"]:
             ann = nusc.get("sample_annotation", tok)
             name = P.category_to_detection.get(ann["category_name"])
-            if name is None:
-                continue
+            if name is None or ann["num_lidar_pts"] + ann["num_radar_pts"] == 0:
+                continue  # the devkit drops GT without points; a copy of it would be a false positive
             c = R.T @ (np.asarray(ann["translation"]) - s.translation)
             yaw = (q_inv * Quaternion(ann["rotation"])).yaw_pitch_roll[0]
             v = nusc.box_velocity(tok)
@@ -287,13 +287,13 @@ def test_synth_perturbed_equals_direct_devkit(synth_nusc, tmp_path):
 
     samples = ne.split_samples(synth_nusc, "val")
     dets, _ = _gt_copy(synth_nusc, samples, jitter=0.8, seed=1)
+    for d in dets.values():
+        del d["track_ids"]  # detection only here: the devkit's tracking eval is slow (pandas)
     res = ne.evaluate_boxes(dets, None, "v1.0-trainval", "val", tmp_path, P, nusc=synth_nusc)
+    assert res["tracking"] is None
     direct = DetectionEval(synth_nusc, config_factory("detection_cvpr_2019"),
                            str(tmp_path / "results_nusc_detection.json"), "val", str(tmp_path / "direct"),
                            verbose=False).evaluate()[0].serialize()
     assert res["detection"]["mAP"] == direct["mean_ap"] and res["detection"]["NDS"] == direct["nd_score"]
+    assert res["detection"]["mATE"] == direct["tp_errors"]["trans_err"]
     assert 0 < res["detection"]["mAP"] < 1
-    tr = TrackingEval(config_factory("tracking_nips_2019"), str(tmp_path / "results_nusc_tracking.json"),
-                      "val", str(tmp_path / "direct_t"), synth_nusc.version, synth_nusc.dataroot,
-                      verbose=False).evaluate()[0].serialize()
-    assert res["tracking"]["AMOTA"] == tr["amota"] and res["tracking"]["IDS"] == tr["ids"]

@@ -1,12 +1,127 @@
-"""``guide-bench demo``: placeholder until the chain's stages land (replaced below)."""
-HELP = "the whole chain on the built-in synthetic dataset"
-DESCRIPTION = HELP
+"""``guide-bench demo``: the whole chain on the built-in synthetic dataset, in one command."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baseline, score, report"
+DESCRIPTION = """\
+Runs every stage in this process, as a user would run the commands one by one:
+
+  1. synth      a synthetic nuScenes + Occ3D dataset (version v1.0-trainval, val split)
+  2. build-gt   the instance occupancy GT store of the val split
+  3. baseline   predictions of the "degraded-gt" baseline (the GT degraded like a detector:
+                misses, false positives, box noise, shapes from boxes or perturbed GT voxels,
+                quality-correlated scores, velocities and track ids); NOT a model
+  4. score      mAP_occ, mIoU, crowding, nuScenes detection and tracking (devkit)
+  5. report     tables (markdown, CSV) and plots
+
+A stage whose outputs exist (same preset and seed) is skipped; --force redoes everything.
+The numbers measure the baseline on synthetic data: they say nothing about any method.
+
+example:
+  guide-bench demo --preset mini --out guide-bench-demo
+"""
+
+STATE_FILE = "demo_state.json"
+RUN_NAME = "degraded-gt"
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--preset", default="mini")
-    parser.add_argument("--out", default="guide-bench-demo")
+    parser.add_argument("--preset", default="mini", choices=("tiny", "mini"),
+                        help="synthetic dataset size: tiny (12 val samples, seconds) or mini (160, minutes)")
+    parser.add_argument("--out", default="guide-bench-demo",
+                        help="output directory (default guide-bench-demo)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the dataset and the baseline")
+    parser.add_argument("--workers", type=int, default=None, help="processes for synth and build-gt")
+    parser.add_argument("--force", action="store_true", help="redo every stage")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+class _Stages:
+    """Numbered stages with timing; a finished stage is recorded so a rerun skips it."""
+
+    def __init__(self, out: Path, params: dict, force: bool, total: int):
+        self.out, self.params, self.total, self.k = out, params, total, 0
+        self.path = out / STATE_FILE
+        state = json.loads(self.path.read_text()) if self.path.exists() and not force else {}
+        self.done = state.get("done", {}) if state.get("params") == params else {}
+
+    def run(self, name: str, what: str, outputs: list[Path], fn) -> None:
+        self.k += 1
+        head = f"[{self.k}/{self.total}] {name:<9} {what}"
+        if self.done.get(name) and all(p.exists() for p in outputs):
+            print(f"{head}: done before, skipped", flush=True)
+            return
+        print(f"{head} ...", flush=True)
+        t0 = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t0
+        print(f"[{self.k}/{self.total}] {name:<9} done in {dt:.1f} s", flush=True)
+        self.done[name] = round(dt, 2)
+        from guide_bench.fileio import atomic_write
+
+        with atomic_write(self.path, "w") as f:
+            json.dump({"params": self.params, "done": self.done}, f, indent=1)
 
 
 def run(args) -> int:
-    raise ValueError("demo: not wired yet")
+    from guide_bench.cli import build_parser
+
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    out = Path(args.out).resolve()
+    data, gt, run_dir, report_dir = out / "dataset", out / "gt", out / "runs" / RUN_NAME, out / "report"
+    preds = run_dir / "predictions.pkl"
+    store_path = gt / "gt_store_val.npz"
+    version, split = "v1.0-trainval", "val"
+    t0 = time.perf_counter()
+    print(f"guide-bench demo: preset {args.preset}, seed {args.seed}, output {out}", flush=True)
+    st = _Stages(out, {"preset": args.preset, "seed": args.seed}, args.force, 5)
+    progress = [] if not args.no_progress else ["--no-progress"]
+    workers = [] if args.workers is None else ["--workers", str(args.workers)]
+    parser = build_parser()
+
+    def command(argv: list[str]) -> None:
+        # the user's own command, in this process (same checks, outputs and messages)
+        a = parser.parse_args(argv)
+        code = a._run(a)
+        if code:
+            raise ValueError(f"`guide-bench {' '.join(argv)}` failed with exit code {code}")
+
+    def dataset():
+        from guide_bench.synth import generate
+
+        generate(data, args.preset, seed=args.seed, workers=args.workers or 1, progress=not args.no_progress)
+
+    def baseline():
+        from guide_bench.baseline import write_baseline
+        from guide_bench.gt_store import read_gt_store
+
+        write_baseline(read_gt_store(store_path), preds, seed=args.seed)
+
+    def report():
+        from guide_bench.gt_store import read_gt_store
+        from guide_bench.predictions import read_predictions
+        from reports.report import bev_sample_from, write_report
+
+        bev = bev_sample_from(read_gt_store(store_path), read_predictions(preds))
+        write_report([run_dir], report_dir, paper_rows=True, bev=bev)
+
+    st.run("synth", f"synthetic dataset ({args.preset}) -> {data}", [data / version / "sample.json"], dataset)
+    st.run("build-gt", f"instance GT of the {split} split -> {gt}", [store_path],
+           lambda: command(["build-gt", "--nusc", str(data), "--version", version,
+                            "--occ3d", str(data / "gts"), "--split", split, "--out", str(gt),
+                            *workers, *progress]))
+    st.run("baseline", f"'{RUN_NAME}' baseline predictions -> {preds}", [preds], baseline)
+    st.run("score", f"occupancy + nuScenes detection/tracking -> {run_dir}",
+           [run_dir / "metrics_summary.json"],
+           lambda: command(["score", str(preds), "--gt", str(store_path), "--out", str(run_dir),
+                            "--nusc", str(data), "--version", version, "--split", split, *progress]))
+    st.run("report", f"tables and plots -> {report_dir}", [report_dir / "report.md"], report)
+    main_md = (report_dir / "tables" / "main.md").read_text()
+    print(f"\n{main_md}\ndemo finished in {time.perf_counter() - t0:.1f} s", flush=True)
+    print(f"report: {report_dir / 'report.md'}")
+    return 0
