@@ -37,8 +37,8 @@ class BaselineConfig:
     miss_small_extra: float = 0.10  # extra for pedestrians, cones, bikes (objects under 1 m wide)
     miss_per_10m: float = 0.03  # extra per 10 m of distance
     fp_per_sample: float = 4.0  # Poisson mean of false positives per sample
-    centre_sigma: float = 0.25  # metres at the ego
-    centre_sigma_per_10m: float = 0.08
+    centre_sigma: float = 0.15  # metres at the ego
+    centre_sigma_per_10m: float = 0.04
     size_sigma: float = 0.08  # relative
     yaw_sigma: float = 0.08  # radians
     yaw_flip: float = 0.03  # probability of a 180 degree heading error
