@@ -178,6 +178,21 @@ def _match_colours(gt_vox, pred_vox, cmap, min_iou: float):
     return gt_col, pred_col
 
 
+def _view(shape, grid_range, instances, margin=4.0, min_size=30.0):
+    """Square window (metres) around every drawn voxel, so small objects stay visible."""
+    vox = [np.asarray(v, dtype=np.int64) for v in instances if len(v)]
+    if not vox:
+        return None
+    nx, ny, nz = shape
+    (x0, y0, _), (x1, y1, _) = grid_range
+    col = np.concatenate(vox) // nz
+    xs = x0 + (col // ny + 0.5) * (x1 - x0) / nx
+    ys = y0 + (col % ny + 0.5) * (y1 - y0) / ny
+    cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
+    half = max(xs.max() - xs.min(), ys.max() - ys.min(), min_size) / 2 + margin
+    return (max(cx - half, x0), min(cx + half, x1)), (max(cy - half, y0), min(cy + half, y1))
+
+
 def plot_bev_instances(
     shape: tuple[int, int, int],
     grid_range: tuple[tuple[float, float, float], tuple[float, float, float]],
@@ -202,6 +217,7 @@ def plot_bev_instances(
     pred_vox = [v for _, _, v in pred_instances]
     gt_col, pred_col = _match_colours(gt_vox, pred_vox, cmap, match_iou)
     n_fp = sum(c == (0.0, 0.0, 0.0, 1.0) for c in pred_col)
+    view = _view(shape, grid_range, gt_vox + pred_vox)
     fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
     panels = ((axes[0], gt_vox, gt_col, f"GT: {len(gt_vox)} instances"),
               (axes[1], pred_vox, pred_col,
@@ -218,6 +234,9 @@ def plot_bev_instances(
         ax.set_title(name)
         ax.plot([0], [0], marker="^", color="k", ms=8)
         ax.set_aspect("equal")
+        if view is not None:
+            ax.set_xlim(view[1][1], view[1][0])
+            ax.set_ylim(*view[0])
     fig.suptitle(title or "Instance occupancy, bird's-eye view (each GT instance its own colour; "
                  "a prediction takes its best-overlapping GT's colour)")
     fig.tight_layout()

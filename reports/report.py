@@ -64,9 +64,13 @@ def bev_sample_from(store, predictions, token: str | None = None, min_score: flo
             off = entry.vox_offsets
             items = ((entry.labels[i], entry.scores[i], entry.vox_index[off[i]:off[i + 1]])
                      for i in range(len(entry.labels)))
-        pred = [(names[int(lab)], float(sc), np.asarray(v)) for lab, sc, v in items if sc >= min_score]
+        pred = [(names[int(lab)], float(sc), np.asarray(v, dtype=np.int64)) for lab, sc, v in items
+                if sc >= min_score]
     shape = tuple(store.grid_shape)
-    cam = store.camera_mask(s).reshape(shape).any(axis=2)
+    camera = store.camera_mask(s)
+    # what the metric sees: predicted voxels AND-ed with mask_camera (PROTOCOL.md section 3)
+    pred = [(c, sc, v[camera[v]]) for c, sc, v in pred]
+    cam = camera.reshape(shape).any(axis=2)
     return BEVSample(token, shape, gt, pred, cam, min_score)
 
 
@@ -111,7 +115,7 @@ def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: 
     if bev is not None:
         g = p.grid
         title = (f"Sample {bev.token}: GT instances (left), predictions with score >= "
-                 f"{bev.min_score:g} (right); shaded: outside the camera view")
+                 f"{bev.min_score:g} AND-ed with mask_camera (right); shaded: outside the camera view")
         figures.append((f"Bird's-eye view of sample {bev.token}", plots.plot_bev_instances(
             bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred, plot_dir / "bev_sample.png", title,
             bev.camera_columns)))
