@@ -1,0 +1,62 @@
+"""The demo end to end on the tiny preset: every stage, the report, and resuming."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from guide_bench.cli import main
+from guide_bench.gt_store import read_gt_store
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", "--preset", "tiny", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_demo_writes_the_whole_chain(demo, capsys):
+    run = demo / "runs" / "degraded-gt"
+    s = json.loads((run / "metrics_summary.json").read_text())
+    assert s["schema"] == "guide-bench-metrics-summary" and s["n_samples"] == 12
+    # the baseline is neither perfect nor useless on any headline number
+    for value in (s["occupancy"]["mAP_occ"]["10"], s["occupancy"]["miou"]["mIoU_10"], s["detection"]["mAP"],
+                  s["detection"]["NDS"], s["tracking"]["AMOTA"]):
+        assert 0.02 < value < 0.98
+    assert s["tracking"]["IDS"] > 0  # the baseline switches identities now and then
+    assert s["inputs"]["nusc"]["split"] == "val"
+    for name in ("results_nusc_detection.json", "results_nusc_tracking.json", "metrics_details.json"):
+        assert (run / name).exists()
+    rep = demo / "report"
+    md = (rep / "report.md").read_text()
+    assert "| degraded-gt |" in md and "GUIDE †" in md
+    for png in ("bev_sample.png", "crowding.png", "per_class_ap.png", "pr_degraded-gt.png"):
+        assert (rep / "plots" / png).read_bytes()[:4] == b"\x89PNG"
+    main_csv = (rep / "tables" / "main.csv").read_text().splitlines()
+    row = dict(zip(main_csv[0].split(","), main_csv[1].split(",")))
+    assert float(row["detection.NDS"]) == s["detection"]["NDS"]  # raw values in CSV
+
+
+def test_demo_baseline_is_deterministic_and_boxes_match_the_gt(demo):
+    from guide_bench.baseline import degraded_gt_predictions
+
+    store = read_gt_store(demo / "gt")
+    a, b = degraded_gt_predictions(store, seed=0), degraded_gt_predictions(store, seed=0)
+    assert all(np.array_equal(a[t]["detections"]["boxes"], b[t]["detections"]["boxes"]) for t in a)
+    with open(demo / "runs" / "degraded-gt" / "predictions.pkl", "rb") as f:  # our own file
+        written = pickle.load(f)["results"]
+    t = next(iter(a))
+    np.testing.assert_allclose(written[t]["detections"]["boxes"], a[t]["detections"]["boxes"])
+    other = degraded_gt_predictions(store, seed=1)
+    assert any(not np.array_equal(a[t]["scores"], other[t]["scores"]) for t in a)
+
+
+def test_demo_rerun_skips_finished_stages(demo, capsys):
+    assert main(["demo", "--preset", "tiny", "--out", str(demo), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("done before, skipped") == 5
+    assert "report: " in out and "| degraded-gt |" in out
