@@ -42,6 +42,15 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--splat", help="voxelize Gaussian predictions with this registered splat convention")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
+    det.add_argument("--nusc", metavar="DIR",
+                     help="nuScenes dataroot: also score the boxes of the predictions with the devkit")
+    det.add_argument("--version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)")
+    det.add_argument("--split", default="val", help="devkit split name (default val)")
+    det.add_argument("--detection-json", metavar="JSON",
+                     help="a nuScenes detection results JSON to evaluate instead of the boxes")
+    det.add_argument("--tracking-json", metavar="JSON",
+                     help="a nuScenes tracking results JSON to evaluate instead of the boxes")
 
 
 def resolve_store_path(path: str) -> Path:
@@ -78,6 +87,8 @@ def run(args) -> int:
 
     t0 = time.perf_counter()
     protocol = load_protocol(args.protocol)
+    if (args.detection_json or args.tracking_json) and not args.nusc:
+        raise ValueError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
     protocol.class_set(args.classes)  # fail early on an unknown set
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
@@ -97,6 +108,13 @@ def run(args) -> int:
     summary = build_summary(result, protocol, inputs, boot, n_samples_without_predictions=n_missing,
                             eval_time_s=round(time.perf_counter() - t0, 3))
     out = Path(args.out)
+    if args.nusc:
+        from metrics.nusc_eval import evaluate_prediction_file
+
+        summary.update(evaluate_prediction_file(preds, args.nusc, args.version, args.split, out, protocol,
+                                                args.detection_json, args.tracking_json))
+        inputs["nusc"] = {"dataroot": str(Path(args.nusc).resolve()), "version": args.version,
+                          "split": args.split}
     write_json(out / "metrics_summary.json", summary)
     write_json(out / "metrics_details.json", build_details(result, protocol))
     print(format_table(result, args.classes, boot))
