@@ -297,3 +297,30 @@ def test_synth_perturbed_equals_direct_devkit(synth_nusc, tmp_path):
     assert res["detection"]["mAP"] == direct["mean_ap"] and res["detection"]["NDS"] == direct["nd_score"]
     assert res["detection"]["mATE"] == direct["tp_errors"]["trans_err"]
     assert 0 < res["detection"]["mAP"] < 1
+
+
+def test_synth_user_results_json_and_split_errors(synth_nusc, tmp_path):
+    samples = ne.split_samples(synth_nusc, "val")
+    assert [s.timestamp for s in samples] == sorted(s.timestamp for s in samples)
+    dets, _ = _gt_copy(synth_nusc, samples, jitter=0.5, seed=2)
+    path = tmp_path / "mine.json"
+    ne.write_results(path, ne.build_results(dets, samples, "detection", P))
+    given = ne.evaluate_boxes(None, None, "v1.0-trainval", "val", tmp_path / "a", P, detection_json=path,
+                              nusc=synth_nusc)
+    built = ne.evaluate_boxes({t: {k: v for k, v in d.items() if k != "track_ids"} for t, d in dets.items()},
+                              None, "v1.0-trainval", "val", tmp_path / "b", P, nusc=synth_nusc)
+    assert given["detection"]["NDS"] == built["detection"]["NDS"] and given["tracking"] is None
+    with pytest.raises(ValueError, match="needs a v1.0-mini dataset"):
+        ne.split_samples(synth_nusc, "mini_val")
+    with pytest.raises(ValueError, match="splits.json"):
+        ne.split_samples(synth_nusc, "my_split")
+    with pytest.raises(FileNotFoundError, match="sample.json not found"):
+        ne.load_nusc(tmp_path, "v1.0-trainval")
+
+
+def test_score_command_json_needs_nusc(tmp_path, capsys):
+    from guide_bench.cli import main
+
+    code = main(["score", str(tmp_path / "p.pkl"), "--gt", str(tmp_path), "--out", str(tmp_path / "o"),
+                 "--detection-json", str(tmp_path / "r.json")])
+    assert code == 1 and "need --nusc DIR" in capsys.readouterr().err
