@@ -443,9 +443,15 @@ def load_nusc(nusc_dir, version: str):
 
 
 def has_tracks(detections: dict) -> bool:
-    """Whether every sample with boxes also gives track ids (tracking is then evaluated)."""
-    dets = [d for d in detections.values() if d is not None and len(np.asarray(d.get("scores", []))) > 0]
-    return bool(dets) and all(d.get("track_ids") is not None for d in dets)
+    """Whether the boxes carry track ids (then tracking is evaluated). Track ids in some samples
+    but not in others are an error: tracking would silently lose those samples."""
+    with_boxes = {t: d for t, d in detections.items()
+                  if d is not None and len(np.asarray(d.get("scores", []))) > 0}
+    lacking = [t for t, d in with_boxes.items() if d.get("track_ids") is None]
+    if lacking and len(lacking) < len(with_boxes):
+        raise ValueError(f"detections of {len(lacking)} of {len(with_boxes)} samples with boxes lack "
+                         f"'track_ids' (e.g. sample {lacking[0]}); give track ids everywhere or nowhere")
+    return bool(with_boxes) and not lacking
 
 
 def evaluate_boxes(

@@ -324,3 +324,10 @@ def test_score_command_json_needs_nusc(tmp_path, capsys):
     code = main(["score", str(tmp_path / "p.pkl"), "--gt", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--detection-json", str(tmp_path / "r.json")])
     assert code == 1 and "need --nusc DIR" in capsys.readouterr().err
+
+
+def test_track_ids_everywhere_or_nowhere():
+    assert ne.has_tracks({"a": _dets(2, track_ids=np.arange(2)), "b": _dets(0)})
+    assert not ne.has_tracks({"a": _dets(2), "b": None})
+    with pytest.raises(ValueError, match="1 of 2 samples with boxes lack 'track_ids'"):
+        ne.has_tracks({"a": _dets(2, track_ids=np.arange(2)), "b": _dets(1)})
