@@ -115,9 +115,19 @@ def run(args) -> int:
                                                 args.detection_json, args.tracking_json))
         inputs["nusc"] = {"dataroot": str(Path(args.nusc).resolve()), "version": args.version,
                           "split": args.split}
+        for key in ("detection_json", "tracking_json"):
+            if getattr(args, key):
+                path = getattr(args, key)
+                inputs["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
     write_json(out / "metrics_summary.json", summary)
     write_json(out / "metrics_details.json", build_details(result, protocol))
     print(format_table(result, args.classes, boot))
+    if summary.get("detection"):
+        d = summary["detection"]
+        print(f"  nuScenes detection: mAP {_pct(d['mAP']).strip()}  NDS {_pct(d['NDS']).strip()}")
+    if summary.get("tracking"):
+        t = summary["tracking"]
+        print(f"  nuScenes tracking: AMOTA {_pct(t['AMOTA']).strip()}  IDS {t['IDS']:.0f}")
     print(f"wrote {out / 'metrics_summary.json'} and metrics_details.json "
           f"({time.perf_counter() - t0:.1f} s)")
     return 0
