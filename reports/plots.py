@@ -216,12 +216,12 @@ def plot_bev_instances(
     gt_vox = [v for _, v in gt_instances]
     pred_vox = [v for _, _, v in pred_instances]
     gt_col, pred_col = _match_colours(gt_vox, pred_vox, cmap, match_iou)
-    n_fp = sum(c == (0.0, 0.0, 0.0, 1.0) for c in pred_col)
+    n_fp = sum(c == (0.0, 0.0, 0.0, 1.0) and len(v) > 0 for c, v in zip(pred_col, pred_vox))
     view = _view(shape, grid_range, gt_vox + pred_vox)
     fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
     panels = ((axes[0], gt_vox, gt_col, f"GT: {len(gt_vox)} instances"),
               (axes[1], pred_vox, pred_col,
-               f"prediction: {len(pred_vox)} instances ({n_fp} unmatched, black)"))
+               f"prediction: {len(pred_vox)} instances ({n_fp} visible and unmatched, black)"))
     for ax, insts, colours, name in panels:
         img = _instance_image(shape, insts, colours)
         if camera_columns is not None:
@@ -238,6 +238,6 @@ def plot_bev_instances(
             ax.set_xlim(view[1][1], view[1][0])
             ax.set_ylim(*view[0])
     fig.suptitle(title or "Instance occupancy, bird's-eye view (each GT instance its own colour; "
-                 "a prediction takes its best-overlapping GT's colour)")
-    fig.tight_layout()
+                 "a prediction takes its best-overlapping GT's colour)", fontsize=11)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     return _save(fig, path)
