@@ -139,7 +139,9 @@ def _notes(rows: list[Row], runs: list[Run], columns: list[Column]) -> list[str]
     if any(r.ci for r in rows):
         boots = [run.summary["bootstrap"] for run in runs if run.summary.get("bootstrap")]
         n = {str(b.get("n")) for b in boots}
-        notes.append(f"[lo, hi]: bootstrap 95% interval over samples ({', '.join(sorted(n))} resamples).")
+        unit = {str(b.get("unit", "sample")) for b in boots}
+        notes.append(f"[lo, hi]: bootstrap 95% interval, resampling {'/'.join(sorted(unit))}s "
+                     f"({', '.join(sorted(n))} resamples).")
     for run in runs:
         missing = (run.summary.get("occupancy") or {}).get("classes_without_gt") or []
         if missing and "occupancy" in sections:

@@ -60,3 +60,10 @@ def test_demo_rerun_skips_finished_stages(demo, capsys):
     out = capsys.readouterr().out
     assert out.count("done before, skipped") == 5
     assert "report: " in out and "| degraded-gt |" in out
+
+
+def test_demo_report_shows_bootstrap_intervals(demo):
+    s = json.loads((demo / "runs" / "degraded-gt" / "metrics_summary.json").read_text())
+    lo, hi = s["bootstrap"]["ci95"]["occupancy.mAP_occ.10"]
+    assert lo <= s["occupancy"]["mAP_occ"]["10"] <= hi
+    assert f"[{100 * lo:.2f}, {100 * hi:.2f}]" in (demo / "report" / "tables" / "main.md").read_text()

@@ -15,7 +15,8 @@ Runs every stage in this process, as a user would run the commands one by one:
   3. baseline   predictions of the "degraded-gt" baseline (the GT degraded like a detector:
                 misses, false positives, box noise, shapes from boxes or perturbed GT voxels,
                 quality-correlated scores, velocities and track ids); NOT a model
-  4. score      mAP_occ, mIoU, crowding, nuScenes detection and tracking (devkit)
+  4. score      mAP_occ, mIoU, crowding (with scene-bootstrap 95% intervals), nuScenes
+                detection and tracking (devkit)
   5. report     tables (markdown, CSV) and plots
 
 A stage whose outputs exist (same preset and seed) is skipped; --force redoes everything.
@@ -27,6 +28,7 @@ example:
 
 STATE_FILE = "demo_state.json"
 RUN_NAME = "degraded-gt"
+BOOTSTRAP = 100  # scene resamples for the 95% intervals of the occupancy numbers
 
 
 def add_arguments(parser) -> None:
@@ -119,7 +121,8 @@ def run(args) -> int:
     st.run("score", f"occupancy + nuScenes detection/tracking -> {run_dir}",
            [run_dir / "metrics_summary.json"],
            lambda: command(["score", str(preds), "--gt", str(store_path), "--out", str(run_dir),
-                            "--nusc", str(data), "--version", version, "--split", split, *progress]))
+                            "--nusc", str(data), "--version", version, "--split", split,
+                            "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), *progress]))
     st.run("report", f"tables and plots -> {report_dir}", [report_dir / "report.md"], report)
     main_md = (report_dir / "tables" / "main.md").read_text()
     print(f"\n{main_md}\ndemo finished in {time.perf_counter() - t0:.1f} s", flush=True)
