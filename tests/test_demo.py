@@ -67,3 +67,11 @@ def test_demo_report_shows_bootstrap_intervals(demo):
     lo, hi = s["bootstrap"]["ci95"]["occupancy.mAP_occ.10"]
     assert lo <= s["occupancy"]["mAP_occ"]["10"] <= hi
     assert f"[{100 * lo:.2f}, {100 * hi:.2f}]" in (demo / "report" / "tables" / "main.md").read_text()
+
+
+def test_demo_redoes_stages_after_a_missing_output(demo, capsys):
+    (demo / "runs" / "degraded-gt" / "predictions.pkl").unlink()
+    assert main(["demo", "--preset", "tiny", "--out", str(demo), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("done before, skipped") == 2  # synth and build-gt; baseline, score, report rerun
+    assert "[5/5] report    done in" in out

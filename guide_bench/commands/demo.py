@@ -50,14 +50,16 @@ class _Stages:
         self.path = out / STATE_FILE
         state = json.loads(self.path.read_text()) if self.path.exists() and not force else {}
         self.done = state.get("done", {}) if state.get("params") == params else {}
+        self.redone = False  # once a stage reruns, every later stage reruns too (its inputs changed)
 
     def run(self, name: str, what: str, outputs: list[Path], fn) -> None:
         self.k += 1
         head = f"[{self.k}/{self.total}] {name:<9} {what}"
-        if self.done.get(name) and all(p.exists() for p in outputs):
+        if not self.redone and self.done.get(name) and all(p.exists() for p in outputs):
             print(f"{head}: done before, skipped", flush=True)
             return
         print(f"{head} ...", flush=True)
+        self.redone = True
         t0 = time.perf_counter()
         fn()
         dt = time.perf_counter() - t0
