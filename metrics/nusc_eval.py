@@ -19,6 +19,7 @@ m/s. nuScenes stores sizes as ``(w, l, h)``; the conversion takes care of the or
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -388,9 +389,99 @@ def detection_from_eval(ev) -> dict:
     return summarize_detection(metrics.serialize(), no_gt)
 
 
-def tracking_from_eval(ev) -> dict:
-    """Run an initialised devkit ``TrackingEval`` (its ``tracks_gt``, ``tracks_pred``, ``cfg``)."""
-    metrics, _ = ev.evaluate()
+# ----------------------------------------------------------------------------- faster TID / LGD / FRAG
+# The devkit's three custom tracking metrics filter the whole event table once per GT object
+# (quadratic; two thirds of TrackingEval's time on the mini demo, hours on a full val split).
+# These compute the same numbers from one grouping of the events; tests compare them with the
+# devkit's functions on random event tables and whole evaluations.
+
+
+def _object_rows(df, obj_frequencies):
+    """Per GT object of ``obj_frequencies`` (in its order): (frame ids, is-miss flags) of its
+    rows of ``df.noraw``, in row order."""
+    import pandas as pd
+
+    noraw = df.noraw
+    codes, uniques = pd.factorize(noraw["OId"])  # NaN (false positives) -> -1
+    frames = np.asarray(noraw.index.get_level_values(0))
+    miss = np.asarray(noraw["Type"] == "MISS")
+    order = np.argsort(codes, kind="stable")
+    sorted_codes = codes[order]
+    code_of = {u: i for i, u in enumerate(uniques)}
+    for o in obj_frequencies.index:
+        c = code_of[o]
+        rows = order[np.searchsorted(sorted_codes, c, "left"):np.searchsorted(sorted_codes, c, "right")]
+        yield frames[rows], miss[rows]
+
+
+def _track_initialization_duration(df, obj_frequencies) -> float:
+    tid, missed = 0, 0
+    for frames, miss in _object_rows(df, obj_frequencies):
+        hit = np.flatnonzero(~miss)
+        if len(hit) == 0:
+            missed += 1
+            continue
+        tid += (frames[hit[0]] - frames[0]) * 0.5
+    matched = len(obj_frequencies) - missed
+    return np.nan if matched == 0 else tid / matched
+
+
+def _longest_gap_duration(df, obj_frequencies) -> float:
+    if len(obj_frequencies.index) == 0:
+        return np.nan
+    lgd, missed = 0, 0
+    for frames, miss in _object_rows(df, obj_frequencies):
+        matched = np.unique(frames[~miss])
+        if len(matched) == 0:
+            missed += 1
+            gap = 0
+        else:
+            first, last = frames[0], frames[-1]
+            matched = matched[(matched >= first) & (matched <= last)]
+            gap = int(np.max(np.diff(np.concatenate([[first - 1], matched, [last + 1]])) - 1))
+        lgd += gap * 0.5
+    matched_tracks = len(obj_frequencies) - missed
+    return np.nan if matched_tracks == 0 else lgd / matched_tracks
+
+
+def _num_fragmentations(df, obj_frequencies) -> int:
+    fra = 0
+    for _, miss in _object_rows(df, obj_frequencies):
+        hit = np.flatnonzero(~miss)
+        if len(hit) == 0:
+            continue
+        span = miss[hit[0]:hit[-1] + 1].astype(np.int8)
+        fra += int(np.sum(np.diff(span) == 1))
+    return fra
+
+
+@contextlib.contextmanager
+def fast_tracking_metrics():
+    """Inside this block the devkit's TrackingEval uses the equivalent grouped versions of its
+    custom TID, LGD and FRAG metrics (same names, same values)."""
+    import nuscenes.eval.tracking.algo as algo
+
+    original = algo.create_motmetrics
+
+    def create():
+        mh = original()
+        for fn, name in ((_num_fragmentations, "num_fragmentations_custom"),
+                         (_track_initialization_duration, "tid"), (_longest_gap_duration, "lgd")):
+            mh.register(fn, ["obj_frequencies"], formatter=mh.metrics[name]["formatter"], name=name)
+        return mh
+
+    algo.create_motmetrics = create
+    try:
+        yield
+    finally:
+        algo.create_motmetrics = original
+
+
+def tracking_from_eval(ev, fast: bool = True) -> dict:
+    """Run an initialised devkit ``TrackingEval`` (its ``tracks_gt``, ``tracks_pred``, ``cfg``);
+    ``fast``: with :func:`fast_tracking_metrics` (identical numbers, linear time)."""
+    with fast_tracking_metrics() if fast else contextlib.nullcontext():
+        metrics, _ = ev.evaluate()
     gt_names = {b.tracking_name for scene in ev.tracks_gt.values() for boxes in scene.values() for b in boxes}
     no_gt = [c for c in ev.cfg.class_names if c not in gt_names]
     _warn_no_gt("tracking", no_gt, len(ev.cfg.class_names))

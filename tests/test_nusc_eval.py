@@ -331,3 +331,51 @@ def test_track_ids_everywhere_or_nowhere():
     assert not ne.has_tracks({"a": _dets(2), "b": None})
     with pytest.raises(ValueError, match="1 of 2 samples with boxes lack 'track_ids'"):
         ne.has_tracks({"a": _dets(2, track_ids=np.arange(2)), "b": _dets(1)})
+
+
+# --------------------------------------------------------------------- faster TID / LGD / FRAG
+
+
+def _random_events(seed, n_frames=30, n_obj=8, n_hyp=10):
+    from motmetrics.metrics import events_to_df_map
+    from nuscenes.eval.tracking.mot import MOTAccumulatorCustom
+
+    rng = np.random.default_rng(seed)
+    accs = []
+    for _scene in range(2):  # merged like the devkit does, frame ids and object ids renumbered
+        acc = MOTAccumulatorCustom()
+        alive = rng.random((n_frames, n_obj)) < 0.6
+        for f in range(n_frames):
+            oids = [f"o{k}" for k in np.flatnonzero(alive[f])]
+            hids = [f"h{k}" for k in rng.choice(n_hyp, int(rng.integers(0, n_hyp)), replace=False)]
+            d = rng.uniform(0, 3, (len(oids), len(hids)))
+            d[d > 2.0] = np.nan
+            acc.update(oids, hids, d, frameid=f)
+        accs.append(acc)
+    df = events_to_df_map(MOTAccumulatorCustom.merge_event_dataframes(accs))
+    return df, df.noraw.OId.value_counts()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_custom_tracking_metrics_equal_the_devkit(seed):
+    from nuscenes.eval.tracking import metrics as devkit
+
+    df, freq = _random_events(seed)
+    assert ne._num_fragmentations(df, freq) == devkit.num_fragmentations_custom(df, freq)
+    assert ne._track_initialization_duration(df, freq) == devkit.track_initialization_duration(df, freq)
+    assert ne._longest_gap_duration(df, freq) == devkit.longest_gap_duration(df, freq)
+
+
+def test_fast_tracking_eval_equals_devkit_eval(tmp_path):
+    gt = _tracks(True, n_t=12)
+    pred = _tracks(False, n_t=12, jitter=0.6, swap_at=5)
+    rng = np.random.default_rng(0)
+    for boxes in pred["scene"].values():  # drop boxes to make gaps and fragments
+        for b in [b for b in boxes if rng.random() < 0.3]:
+            boxes.remove(b)
+        for b in boxes:
+            b.tracking_score = float(rng.uniform(0.2, 1.0))
+    fast = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), fast=True)
+    slow = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), fast=False)
+    assert json.dumps(ne.json_safe(fast)) == json.dumps(ne.json_safe(slow))
+    assert 0 < fast["AMOTA"] < 1 and fast["FRAG"] > 0
