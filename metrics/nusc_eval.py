@@ -391,7 +391,7 @@ def detection_from_eval(ev) -> dict:
 
 # ----------------------------------------------------------------------------- faster TID / LGD / FRAG
 # The devkit's three custom tracking metrics filter the whole event table once per GT object
-# (quadratic; two thirds of TrackingEval's time on the mini demo, hours on a full val split).
+# (quadratic in the split size; two thirds of TrackingEval's time on the mini demo).
 # These compute the same numbers from one grouping of the events; tests compare them with the
 # devkit's functions on random event tables and whole evaluations.
 
