@@ -4,11 +4,11 @@
 mmdet3d-style infos; ``check(out_dir)`` validates them with the nuScenes devkit.
 """
 
-from guide_bench.synth.generate import PRESETS, VERSION, generate
+from guide_bench.synth.dataset import PRESETS, VERSION, generate
 
 
 def check(out_dir, **kwargs) -> dict:
-    from guide_bench.synth.check import check as _check
+    from guide_bench.synth.validate import check as _check
 
     return _check(out_dir, **kwargs)
 

@@ -105,11 +105,13 @@ def render(scene: Scene, k: int) -> Frame:
 
     # static world near the ego car
     sb = scene.static_boxes
+    static_ego = np.zeros((0, 7))
     if len(sb):
         near = np.hypot(sb[:, 0] - u_e, sb[:, 1] - v_e) < RENDER_RANGE + 0.5 * np.hypot(sb[:, 3], sb[:, 4])
         boxes = _ego_boxes(sb[near], scene, to_ego)
         boxes[:, 6] += scene.theta0 - ego[2]
         voxel.fill_boxes(sem, owner, boxes, scene.static_classes[near], np.full(int(near.sum()), -1), grid)
+        static_ego = boxes
 
     # objects: parts of every instance near the ego car; annotation boxes of the annotated ones
     ann = [i for i, inst in enumerate(scene.instances) if k in inst.samples]
@@ -143,18 +145,16 @@ def render(scene: Scene, k: int) -> Frame:
 
     _hollow(sem, owner, free)
 
-    # lidar: the mask from the dense rays; points of one real sweep = its rays that hit the object
+    # lidar: the mask from the dense rays through the voxels; num_lidar_pts from one real sweep
+    # traced against the true shapes (continuous, to 80 m), counted inside the annotated boxes
     occupied = sem != free
     lidar_origin = np.array(sensors.LIDAR_TRANSLATION)
-    mask_lidar, hits = voxel.cast_rays(occupied, lidar_origin, sensors.lidar_rays(), grid)
-    hit = hits[sensors.lidar_sweep_rays() & (hits >= 0)]
-    hit_owner = owner.ravel()[hit]
-    n_pts = np.bincount(hit_owner[hit_owner >= 0], minlength=len(ann))[: len(ann)].astype(np.int64)
+    mask_lidar, _ = voxel.cast_rays(occupied, lidar_origin, sensors.lidar_rays(), grid)
     ego_ann = ann_boxes.copy()
     if len(ann):
         ego_ann[:, 0], ego_ann[:, 1] = to_ego(ann_boxes[:, 0], ann_boxes[:, 1])
         ego_ann[:, 6] -= ego[2]
-    n_pts += _far_points(ego_ann, lidar_origin, grid, scene, k)
+    n_pts = _sweep_points(lidar_origin, np.concatenate([static_ego] + parts), ego_ann)
 
     cam = np.zeros(grid.shape, np.uint8)
     for camera in sensors.cameras():
@@ -190,21 +190,15 @@ def _hollow(sem, owner, free) -> None:
     owner[inner] = -1
 
 
-def _far_points(ego_boxes, origin, grid, scene, k) -> np.ndarray:
-    """Lidar points of objects whose centre lies outside the grid, from their angular size.
-
-    The voxel ray cast only sees inside the grid; beyond it a box of width w and height h at range
-    r gets about (w / r / d_azimuth) x (h / r / d_elevation) points (no occlusion modelled).
-    """
-    out = np.zeros(len(ego_boxes), np.int64)
-    lo, hi = np.asarray(grid.range_min), np.asarray(grid.range_max)
-    d_az = 2 * np.pi / sensors.LIDAR_AZIMUTHS
-    d_el = np.deg2rad(np.diff(sensors.LIDAR_ELEVATIONS_DEG).mean())
-    for j, b in enumerate(ego_boxes):
-        if lo[0] <= b[0] < hi[0] and lo[1] <= b[1] < hi[1]:
-            continue
-        r = np.hypot(b[0] - origin[0], b[1] - origin[1])
-        width = 0.5 * (b[3] + b[4])
-        n = (width / r / d_az) * (b[5] / r / d_el)
-        out[j] = int(n)
-    return out
+def _sweep_points(origin, shapes, ann_boxes) -> np.ndarray:
+    """num_lidar_pts: points of one 32-beam sweep (nearest hit on any shape or the ground) per box."""
+    elev = sensors.lidar_sweep_elevations()
+    n_az = sensors.LIDAR_AZIMUTHS
+    t = voxel.trace_sweep(origin, elev, n_az, shapes, GROUND_Z, sensors.LIDAR_MAX_RANGE)
+    az = (np.arange(n_az) + 0.5) * (2 * np.pi / n_az)
+    d = np.stack([np.cos(elev)[:, None] * np.cos(az), np.cos(elev)[:, None] * np.sin(az),
+                  np.sin(elev)[:, None] * np.ones(n_az)], -1).reshape(-1, 3)
+    hit = t < sensors.LIDAR_MAX_RANGE
+    points = origin + d[hit] * t[hit, None]
+    tol = np.array([0, 0, 0, 0.01, 0.01, 0.01, 0])  # a point on a face is inside its box
+    return voxel.count_in_boxes(points, ann_boxes + tol)

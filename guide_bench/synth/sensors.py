@@ -8,6 +8,7 @@ stays yaw-only in every sensor frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
@@ -91,12 +92,27 @@ def lidar_rotation() -> np.ndarray:
     return rot_z(LIDAR_YAW)
 
 
-def lidar_rays() -> np.ndarray:
-    """Unit ray directions (N, 3) in the ego frame, elevation-major (see ``lidar_sweep_rays``)."""
+@cache
+def _lidar_rays() -> np.ndarray:
     el = np.deg2rad(LIDAR_ELEVATIONS_DEG)[:, None]
     az = (np.arange(LIDAR_AZIMUTHS) + 0.5) * (2 * np.pi / LIDAR_AZIMUTHS)
     d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) * np.ones_like(az)], -1)
-    return np.ascontiguousarray(d.reshape(-1, 3))
+    d = np.ascontiguousarray(d.reshape(-1, 3))
+    d.flags.writeable = False
+    return d
+
+
+def lidar_rays() -> np.ndarray:
+    """Unit ray directions (N, 3) in the ego frame, elevation-major (see ``lidar_sweep_rays``)."""
+    return _lidar_rays()
+
+
+LIDAR_MAX_RANGE = 80.0
+
+
+def lidar_sweep_elevations() -> np.ndarray:
+    """Elevations (radians) of the 32 real beams."""
+    return np.deg2rad(LIDAR_ELEVATIONS_DEG[::LIDAR_DENSIFY])
 
 
 def lidar_sweep_rays() -> np.ndarray:
@@ -107,8 +123,16 @@ def lidar_sweep_rays() -> np.ndarray:
 
 def camera_rays(camera: Camera, stride: int = CAMERA_PIXEL_STRIDE) -> np.ndarray:
     """Unit directions (N, 3) in the ego frame of rays through every ``stride``-th pixel centre."""
+    return _camera_rays(camera.channel, stride)
+
+
+@cache
+def _camera_rays(channel: str, stride: int) -> np.ndarray:
+    camera = next(c for c in cameras() if c.channel == channel)
     w, h = IMAGE_SIZE
     u, v = np.meshgrid(np.arange(stride / 2, w, stride), np.arange(stride / 2, h, stride))
     pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 0)
     d = camera.rotation @ (np.linalg.inv(camera.intrinsic) @ pix)
-    return np.ascontiguousarray((d / np.linalg.norm(d, axis=0)).T)
+    d = np.ascontiguousarray((d / np.linalg.norm(d, axis=0)).T)
+    d.flags.writeable = False
+    return d

@@ -128,6 +128,71 @@ def _cast_rays(occupied, origin, dirs, lo, vs, side_exit_marks, mask, hits):
 
 
 @njit(cache=True)
+def _trace_sweep(origin, elev, n_az, boxes, ground_z, max_range, t_out):
+    """Range of each ray of a sweep to the nearest box (oriented, continuous) or the ground plane.
+
+    Rays are elevation-major: ray e * n_az + a has elevation elev[e] and azimuth (a + 0.5) 2 pi / n_az.
+    Each box is only tested against the azimuth bins its bounding circle covers.
+    """
+    n_el = elev.shape[0]
+    d_az = 2.0 * np.pi / n_az
+    ce = np.cos(elev)
+    se = np.sin(elev)
+    for e in range(n_el):
+        for a in range(n_az):
+            t = max_range
+            if se[e] < 0:
+                t = min(t, (ground_z - origin[2]) / se[e])
+            t_out[e * n_az + a] = t
+    for i in range(boxes.shape[0]):
+        cx, cy, cz, ln, w, h, yaw = boxes[i]
+        dx, dy = cx - origin[0], cy - origin[1]
+        dist = np.sqrt(dx * dx + dy * dy)
+        r = 0.5 * np.sqrt(ln * ln + w * w)
+        if dist - r > max_range:
+            continue
+        if dist <= r:
+            a0, a1 = 0, n_az
+        else:
+            phi = np.arctan2(dy, dx)
+            half = np.arcsin(r / dist)
+            a0 = int(np.floor((phi - half) / d_az - 0.5))
+            a1 = int(np.ceil((phi + half) / d_az - 0.5)) + 1
+        c, s = np.cos(yaw), np.sin(yaw)
+        # origin in the box frame
+        ox = c * (-dx) + s * (-dy)
+        oy = -s * (-dx) + c * (-dy)
+        oz = origin[2] - cz
+        for ab in range(a0, a1):
+            a = ab % n_az
+            az = (a + 0.5) * d_az
+            ca, sa = np.cos(az), np.sin(az)
+            for e in range(n_el):
+                gx, gy, gz = ce[e] * ca, ce[e] * sa, se[e]
+                lx = c * gx + s * gy
+                ly = -s * gx + c * gy
+                t0, t1 = 0.0, t_out[e * n_az + a]
+                ok = True
+                for o, d, half_ext in ((ox, lx, 0.5 * ln), (oy, ly, 0.5 * w), (oz, gz, 0.5 * h)):
+                    if abs(d) < 1e-12:
+                        if abs(o) > half_ext:
+                            ok = False
+                            break
+                    else:
+                        ta = (-half_ext - o) / d
+                        tb = (half_ext - o) / d
+                        if ta > tb:
+                            ta, tb = tb, ta
+                        t0 = max(t0, ta)
+                        t1 = min(t1, tb)
+                        if t0 > t1:
+                            ok = False
+                            break
+                if ok and t0 > 0.0:
+                    t_out[e * n_az + a] = t0
+
+
+@njit(cache=True)
 def _count_in_boxes(points, boxes, counts):
     """counts[j] += number of points inside box j (centre, l, w, h, yaw; inclusive faces)."""
     for j in range(boxes.shape[0]):
@@ -170,6 +235,15 @@ def cast_rays(occupied, origin, dirs, grid, mask=None, side_exit_marks=False):
     _cast_rays(occupied, origin, np.ascontiguousarray(dirs, np.float64), lo, float(grid.voxel_size),
                bool(side_exit_marks), mask, hits)
     return mask, hits
+
+
+def trace_sweep(origin, elevations, n_azimuths, boxes, ground_z, max_range) -> np.ndarray:
+    """Ranges (E * A,) of a lidar sweep against oriented boxes and a ground plane (max_range: no hit)."""
+    t = np.empty(len(elevations) * n_azimuths)
+    _trace_sweep(np.asarray(origin, np.float64), np.ascontiguousarray(elevations, np.float64),
+                 int(n_azimuths), np.ascontiguousarray(boxes, np.float64).reshape(-1, 7), float(ground_z),
+                 float(max_range), t)
+    return t
 
 
 def count_in_boxes(points, boxes) -> np.ndarray:

@@ -125,12 +125,22 @@ WALKER_MIX = {"human.pedestrian.adult": 0.93, "human.pedestrian.child": 0.02,
               "dog": 0.006, "human.pedestrian.construction_worker": 0.01}
 
 
-def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: float) -> Scene:
-    """Lay out one scene: street geometry, static world and all object instances."""
+# parked beside the ego car's start in a showcase scene, so a small dataset has every class
+SHOWCASE = ("vehicle.motorcycle", "vehicle.bicycle", "vehicle.construction", "vehicle.motorcycle",
+            "vehicle.truck", "vehicle.trailer", "vehicle.bus.rigid")
+
+
+def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: float,
+                showcase: bool = False) -> Scene:
+    """Lay out one scene: street geometry, static world and all object instances.
+
+    ``showcase``: park one of each rarer vehicle class near the start and open a construction zone
+    (the tiny preset uses it so that every detection class has ground truth).
+    """
     ego_speed = float(rng.choice([0.0, rng.uniform(2, 6), rng.uniform(6, 11)], p=[0.15, 0.35, 0.5]))
     lanes = int(rng.choice([1, 2], p=[0.45, 0.55]))
     p_park = float(np.clip(0.25 + 0.2 * density, 0.1, 0.9))
-    park = {1: rng.random() < p_park, -1: rng.random() < p_park}
+    park = {1: showcase or rng.random() < p_park, -1: showcase or rng.random() < p_park}
     half = {s: lanes * LANE_W + (PARK_W if park[s] else 0.0) for s in (1, -1)}
     sidewalk = float(rng.uniform(2.0, 4.5))
     length = ego_speed * 0.5 * (n_samples - 1)
@@ -141,11 +151,11 @@ def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: fl
     b = _Builder(rng, density)
     strips = {s: _roadside(b, s, half[s], sidewalk, u_lo, u_hi, cross) for s in (1, -1)}
     ego_v = -0.5 * LANE_W
-    _parked_rows(b, park, half, u_lo, u_hi, cross)
+    _parked_rows(b, park, half, u_lo, u_hi, cross, list(SHOWCASE) if showcase else [])
     _traffic(b, lanes, ego_speed, ego_v, u_lo, u_hi, length)
     _sidewalk_life(b, half, sidewalk, u_lo, u_hi, cross)
-    if rng.random() < min(0.9, 0.3 + 0.25 * density):
-        _construction_zone(b, half, rng.uniform(-20, length + 30), lanes)
+    if showcase or rng.random() < min(0.9, 0.3 + 0.25 * density):
+        _construction_zone(b, half, rng.uniform(-20, length + 30) if not showcase else 8.0, lanes)
     if rng.random() < 0.35:
         _bicycle_rack(b, half, sidewalk, rng.uniform(-30, length + 30))
     for _ in range(rng.poisson(0.4 * density)):
@@ -236,14 +246,14 @@ def _facade(b: _Builder, u0, u1, side, v_front, height):
 def _tree(b: _Builder, u, v):
     rng = b.rng
     veg = _cls("vegetation")
-    trunk = rng.uniform(1.8, 2.8)
+    trunk = rng.uniform(2.6, 4.0)  # crowns above the lidar (2.4 m): street trees are pruned high
     crown = rng.uniform(2.5, 5.5)
     b.add_static(u, v, 0, 0.5, 0.5, trunk + 0.2, veg)
     b.add_static(u, v, trunk, crown, crown * rng.uniform(0.8, 1.0), rng.uniform(2.5, 5.0), veg,
                  rng.uniform(0, np.pi / 2))
 
 
-def _parked_rows(b: _Builder, park, half, u_lo, u_hi, cross):
+def _parked_rows(b: _Builder, park, half, u_lo, u_hi, cross, forced):
     rng = b.rng
     fill = float(np.clip(0.15 + 0.3 * b.density, 0.1, 0.97))
     for side in (1, -1):
@@ -253,21 +263,24 @@ def _parked_rows(b: _Builder, park, half, u_lo, u_hi, cross):
         u = u_lo + rng.uniform(0, 5)
         while u < u_hi:
             cat = _choose(rng, PARKED_MIX)
-            if cross is not None and abs(u - cross[0]) < cross[1] + 6:
+            force = side == 1 and forced and u > 4.0
+            if force:
+                cat = forced.pop(0)
+            elif cross is not None and abs(u - cross[0]) < cross[1] + 6:
                 u += 4.0
                 continue
             if cat in ("vehicle.motorcycle", "vehicle.bicycle"):   # a few side by side
                 n = int(rng.integers(2, 5))
                 attr = "cycle.without_rider"
                 for _ in range(n):
-                    if rng.random() < fill:
+                    if force or rng.random() < fill:
                         b.add(cat, (u + 0.4, v + side * 0.3), side * np.pi / 2 + rng.normal(0, 0.1),
                               attribute=attr)
                     u += rng.uniform(0.8, 1.1)
                 u += rng.uniform(0.3, 1.5)
                 continue
             size = catalog.sample_size(rng, cat)
-            if rng.random() < fill:
+            if force or rng.random() < fill:
                 yaw = (0.0 if rng.random() < 0.8 else np.pi) + rng.normal(0, 0.03)
                 b.add(cat, (u + 0.5 * size[0], v + rng.normal(0, 0.1)), yaw, attribute="vehicle.parked",
                       size=size)

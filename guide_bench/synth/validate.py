@@ -225,6 +225,7 @@ def devkit_gt_copy_scores(root, eval_set: str = "val", verbose: bool = False) ->
         out["mAP"] = float(summary["mean_ap"])
         out["NDS"] = float(summary["nd_score"])
         out["detection_tp_errors"] = {k: float(v) for k, v in summary["tp_errors"].items()}
+        out["AP_per_class"] = {k: float(v) for k, v in summary["mean_dist_aps"].items()}
         trk_path = os.path.join(tmp, "trk.json")
         with open(trk_path, "w") as f:
             json.dump(_gt_copy_results(nusc, splits[eval_set], tracking=True), f)
@@ -258,6 +259,9 @@ def format_report(report: dict) -> str:
         d = report["devkit_gt_copy"]
         lines.append(f"devkit GT-copy: mAP {d['mAP']:.4f}  NDS {d['NDS']:.4f}  AMOTA {d['AMOTA']:.4f}  "
                      f"AMOTP {d['AMOTP']:.4f}  IDS {d['IDS']}  -> {'OK' if report['ok'] else 'FAILED'}")
+        missing = [k for k, v in d["AP_per_class"].items() if v < 1.0]
+        if missing:
+            lines.append(f"  classes with AP < 1 (no ground truth in the split?): {missing}")
     e = s["eval_instances_per_sample"]
     lines.append(f"samples {s['samples']}, annotations {s['annotations']}; evaluation instances per sample: "
                  f"mean {e['mean']:.1f}, min {e['min']}, median {e['median']:.0f}, max {e['max']}")

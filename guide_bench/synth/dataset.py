@@ -36,10 +36,11 @@ class Preset:
     samples_per_scene: int
     densities: tuple[float, ...]  # per-scene density, cycled; the knob for crowding levels
     density_jitter: float  # log-normal spread around the cycled values
+    showcase_first: bool = False  # the first scene holds every detection class
 
 
 PRESETS = {
-    "tiny": Preset("tiny", 0, 2, 6, (3.0, 0.6), 0.0),
+    "tiny": Preset("tiny", 0, 2, 6, (3.0, 0.6), 0.0, showcase_first=True),
     "mini": Preset("mini", 2, 8, 20, (0.5, 1.0, 1.6, 2.4, 3.2), 0.15),
     "val": Preset("val", 0, 150, 40, (0.4, 0.7, 1.0, 1.5, 2.2, 3.2), 0.2),
 }
@@ -77,9 +78,9 @@ def _visibility_token(n_vox: int, n_vis: int) -> str:
 
 def _scene_job(job):
     """Generate one scene: write its labels, return its table records and infos (plain data)."""
-    out_dir, seed, index, name, split, density, n_samples = job
+    out_dir, seed, index, name, split, density, n_samples, showcase = job
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
-    scene = build_scene(name, n_samples, rng, density)
+    scene = build_scene(name, n_samples, rng, density, showcase)
     st = token(seed, name, "scene")
     log_token = token(seed, name, "log")
     location = LOCATIONS[int(rng.integers(len(LOCATIONS)))]
@@ -259,7 +260,7 @@ def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, den
     names = scene_names(p)
     jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
     jobs = [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
-             p.samples_per_scene) for i, (n, s) in enumerate(names)]
+             p.samples_per_scene, p.showcase_first and i == 0) for i, (n, s) in enumerate(names)]
     results = _run_jobs(jobs, workers, progress)
     summary = _write_tables_and_infos(out, seed, results)
     summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2)})
