@@ -16,8 +16,8 @@ import numpy as np
 from guide_bench.fileio import atomic_write
 from guide_bench.synth import catalog, sensors
 from guide_bench.synth.files import write_json, write_npz, write_png_gray
-from guide_bench.synth.render import render
-from guide_bench.synth.world import build_scene
+from guide_bench.synth.render import render, sweep_counts
+from guide_bench.synth.world import annotate_seen, build_scene
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,12 @@ def _scene_job(job):
     out_dir, seed, index, name, split, density, n_samples, showcase = job
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
     scene = build_scene(name, n_samples, rng, density, showcase)
+    counts = {}
+    for k in range(n_samples):  # which candidates the lidar sees, with all candidates present
+        cand = [i for i, inst in enumerate(scene.instances) if k in inst.samples]
+        for i, c in zip(cand, sweep_counts(scene, k, cand)):
+            counts[(i, k)] = int(c)
+    annotate_seen(scene, counts)
     st = token(seed, name, "scene")
     log_token = token(seed, name, "log")
     location = LOCATIONS[int(rng.integers(len(LOCATIONS)))]

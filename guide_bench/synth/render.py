@@ -73,15 +73,74 @@ def _ego_boxes(boxes_road, scene, to_ego):
     return out
 
 
-def render(scene: Scene, k: int) -> Frame:
-    p = load_protocol()
-    grid = p.grid
-    free = p.occ3d_index("free")
+@dataclass
+class _Layout:
+    ego: tuple[float, float, float]
+    static_boxes: np.ndarray  # (S, 7) ego frame
+    static_classes: np.ndarray
+    parts: np.ndarray  # (P, 7) ego frame
+    part_classes: np.ndarray
+    part_owner: np.ndarray  # position of the part's instance in ``ann``
+    ann: list[int]
+    ann_boxes: np.ndarray  # (A, 7) global frame
+
+
+def _layout(scene: Scene, k: int, ann: list[int]) -> _Layout:
+    """Everything of sample k in its ego frame; only the instances in ``ann`` are present."""
+    from guide_bench.synth.catalog import occ3d_class
+
     u_e, v_e, yaw_e = scene.ego_road_pose(k)
     gx, gy = scene.to_global(u_e, v_e)
     ego = (float(gx), float(gy), float(scene.theta0 + yaw_e))
     to_ego = _ego_transform(ego)
     t = scene.time(k)
+    sb = scene.static_boxes
+    near = np.hypot(sb[:, 0] - u_e, sb[:, 1] - v_e) < RENDER_RANGE + 0.5 * np.hypot(sb[:, 3], sb[:, 4])
+    static = _ego_boxes(sb[near], scene, to_ego)
+    static[:, 6] += scene.theta0 - ego[2]
+    parts, part_cls, part_owner = [np.zeros((0, 7))], [], []
+    ann_boxes = np.zeros((len(ann), 7))
+    for j, i in enumerate(ann):
+        inst = scene.instances[i]
+        pu, pv = inst.position(t)
+        ox, oy = scene.to_global(pu, pv)
+        oyaw = scene.theta0 + inst.yaw
+        ln, w, h = inst.size
+        ann_boxes[j] = (ox, oy, GROUND_Z + inst.z0 + 0.5 * h, ln, w, h, oyaw)
+        pr = inst.parts
+        co, so = np.cos(oyaw), np.sin(oyaw)
+        px, py = ox + co * pr[:, 0] - so * pr[:, 1], oy + so * pr[:, 0] + co * pr[:, 1]
+        ex_, ey_ = to_ego(px, py)
+        parts.append(np.stack([ex_, ey_, GROUND_Z + inst.z0 + pr[:, 2], pr[:, 3], pr[:, 4], pr[:, 5],
+                               pr[:, 6] + oyaw - ego[2]], 1))
+        part_cls += [occ3d_class(inst.category)] * len(pr)
+        part_owner += [j] * len(pr)
+    return _Layout(ego, static, scene.static_classes[near], np.concatenate(parts),
+                   np.array(part_cls, np.uint8), np.array(part_owner, np.int32), ann, ann_boxes)
+
+
+def _ego_ann_boxes(lay: _Layout) -> np.ndarray:
+    out = lay.ann_boxes.copy()
+    if len(out):
+        out[:, 0], out[:, 1] = _ego_transform(lay.ego)(lay.ann_boxes[:, 0], lay.ann_boxes[:, 1])
+        out[:, 6] -= lay.ego[2]
+    return out
+
+
+def sweep_counts(scene: Scene, k: int, candidates: list[int]) -> np.ndarray:
+    """num_lidar_pts of the ``candidates`` at sample k if exactly they were present."""
+    lay = _layout(scene, k, candidates)
+    return _sweep_points(np.array(sensors.LIDAR_TRANSLATION), np.concatenate([lay.static_boxes, lay.parts]),
+                         _ego_ann_boxes(lay))
+
+
+def render(scene: Scene, k: int) -> Frame:
+    """Sample k: the annotated instances (``k in inst.samples``), ground and static world."""
+    p = load_protocol()
+    grid = p.grid
+    free = p.occ3d_index("free")
+    lay = _layout(scene, k, [i for i, inst in enumerate(scene.instances) if k in inst.samples])
+    ego = lay.ego
 
     # ground: every column gets its class in the lowest layer, terrain bumps reach the next one
     lo = np.asarray(grid.range_min)
@@ -103,46 +162,10 @@ def render(scene: Scene, k: int) -> Frame:
     sem[:, :, layers][bumps] = terrain
     owner = np.full(grid.shape, -1, np.int32)
 
-    # static world near the ego car
-    sb = scene.static_boxes
-    static_ego = np.zeros((0, 7))
-    if len(sb):
-        near = np.hypot(sb[:, 0] - u_e, sb[:, 1] - v_e) < RENDER_RANGE + 0.5 * np.hypot(sb[:, 3], sb[:, 4])
-        boxes = _ego_boxes(sb[near], scene, to_ego)
-        boxes[:, 6] += scene.theta0 - ego[2]
-        voxel.fill_boxes(sem, owner, boxes, scene.static_classes[near], np.full(int(near.sum()), -1), grid)
-        static_ego = boxes
-
-    # objects: parts of every instance near the ego car; annotation boxes of the annotated ones
-    ann = [i for i, inst in enumerate(scene.instances) if k in inst.samples]
-    parts, part_cls, part_owner = [], [], []
-    ann_boxes = np.zeros((len(ann), 7))
-    from guide_bench.synth.catalog import occ3d_class
-    ann_pos = {i: j for j, i in enumerate(ann)}
-    for i, inst in enumerate(scene.instances):
-        pu, pv = inst.position(t)
-        if np.hypot(pu - u_e, pv - v_e) > RENDER_RANGE and i not in ann_pos:
-            continue
-        ox, oy = scene.to_global(pu, pv)
-        oyaw = scene.theta0 + inst.yaw
-        ln, w, h = inst.size
-        if i in ann_pos:
-            ann_boxes[ann_pos[i]] = (ox, oy, GROUND_Z + inst.z0 + 0.5 * h, ln, w, h, oyaw)
-        if np.hypot(pu - u_e, pv - v_e) > RENDER_RANGE:
-            continue
-        pr = inst.parts
-        co, so = np.cos(oyaw), np.sin(oyaw)
-        px, py = ox + co * pr[:, 0] - so * pr[:, 1], oy + so * pr[:, 0] + co * pr[:, 1]
-        ex_, ey_ = to_ego(px, py)
-        part = np.stack([ex_, ey_, GROUND_Z + inst.z0 + pr[:, 2], pr[:, 3], pr[:, 4], pr[:, 5],
-                         pr[:, 6] + oyaw - ego[2]], 1)
-        parts.append(part)
-        part_cls += [occ3d_class(inst.category)] * len(pr)
-        part_owner += [ann_pos.get(i, -2)] * len(pr)
-    if parts:
-        voxel.fill_boxes(sem, owner, np.concatenate(parts), np.array(part_cls), np.array(part_owner), grid,
-                         overlap=True)
-
+    # static world (voxel centres inside), then objects (every voxel their parts overlap)
+    no_owner = np.full(len(lay.static_boxes), -1)
+    voxel.fill_boxes(sem, owner, lay.static_boxes, lay.static_classes, no_owner, grid)
+    voxel.fill_boxes(sem, owner, lay.parts, lay.part_classes, lay.part_owner, grid, overlap=True)
     _hollow(sem, owner, free)
 
     # lidar: the mask from the dense rays through the voxels; num_lidar_pts from one real sweep
@@ -150,25 +173,18 @@ def render(scene: Scene, k: int) -> Frame:
     occupied = sem != free
     lidar_origin = np.array(sensors.LIDAR_TRANSLATION)
     mask_lidar, _ = voxel.cast_rays(occupied, lidar_origin, sensors.lidar_rays(), grid)
-    ego_ann = ann_boxes.copy()
-    if len(ann):
-        ego_ann[:, 0], ego_ann[:, 1] = to_ego(ann_boxes[:, 0], ann_boxes[:, 1])
-        ego_ann[:, 6] -= ego[2]
-    n_pts = _sweep_points(lidar_origin, np.concatenate([static_ego] + parts), ego_ann)
+    n_pts = _sweep_points(lidar_origin, np.concatenate([lay.static_boxes, lay.parts]), _ego_ann_boxes(lay))
 
-    cam = np.zeros(grid.shape, np.uint8)
+    mask_camera = np.zeros(grid.shape, np.uint8)
     for camera in sensors.cameras():
-        voxel.cast_rays(occupied, camera.translation, sensors.camera_rays(camera), grid, cam)
-    mask_camera = cam
+        voxel.cast_rays(occupied, camera.translation, sensors.camera_rays(camera), grid, mask_camera)
 
-    n_vox = np.zeros(len(ann), np.int64)
-    n_vis = np.zeros(len(ann), np.int64)
+    n = len(lay.ann)
     own = owner.ravel()
     sel = own >= 0
-    if len(ann):
-        n_vox = np.bincount(own[sel], minlength=len(ann))[: len(ann)]
-        n_vis = np.bincount(own[sel], weights=mask_camera.ravel()[sel], minlength=len(ann))[: len(ann)]
-    return Frame(sem, mask_lidar, mask_camera, ego, ann, ann_boxes, n_pts,
+    n_vox = np.bincount(own[sel], minlength=n)[:n]
+    n_vis = np.bincount(own[sel], weights=mask_camera.ravel()[sel], minlength=n)[:n]
+    return Frame(sem, mask_lidar, mask_camera, ego, lay.ann, lay.ann_boxes, n_pts,
                  n_vox.astype(np.int64), n_vis.astype(np.int64))
 
 

@@ -255,7 +255,7 @@ def _tree(b: _Builder, u, v):
 
 def _parked_rows(b: _Builder, park, half, u_lo, u_hi, cross, forced):
     rng = b.rng
-    fill = float(np.clip(0.15 + 0.3 * b.density, 0.1, 0.97))
+    fill = float(np.clip(0.1 + 0.25 * b.density, 0.1, 0.85))
     for side in (1, -1):
         if not park[side]:
             continue
@@ -284,7 +284,7 @@ def _parked_rows(b: _Builder, park, half, u_lo, u_hi, cross, forced):
                 yaw = (0.0 if rng.random() < 0.8 else np.pi) + rng.normal(0, 0.03)
                 b.add(cat, (u + 0.5 * size[0], v + rng.normal(0, 0.1)), yaw, attribute="vehicle.parked",
                       size=size)
-            u += size[0] + rng.uniform(0.25, 1.5)
+            u += size[0] + rng.uniform(0.25, 2.5)
 
 
 def _traffic(b: _Builder, lanes, ego_speed, ego_v, u_lo, u_hi, length):
@@ -435,8 +435,28 @@ def _bicycle_rack(b: _Builder, half, sidewalk, u0):
         x += rng.uniform(0.55, 0.8)
 
 
+def annotate_seen(scene: Scene, counts: dict[tuple[int, int], int]) -> None:
+    """Keep the annotations of each instance from the first to the last sample the lidar saw it.
+
+    As in nuScenes, an object is labelled once it has lidar points, and through short occlusions
+    in between (those annotations have 0 points); an object never seen is not in the dataset at
+    all. ``counts[(i, k)]`` = points of instance i at sample k, for every (i, k in its candidates).
+    """
+    n = scene.n_samples
+    for i, inst in enumerate(scene.instances):
+        seen = [k for k in inst.samples if counts.get((i, k), 0) > 0]
+        if not seen:
+            inst.samples = []
+            continue
+        k0, k1 = seen[0], seen[-1]
+        if k0 == k1:  # a single annotation has no devkit velocity: extend to a neighbour
+            k1 = k0 + 1 if k0 + 1 < n else k0
+            k0 = k0 - 1 if k1 == k0 else k0
+        inst.samples = list(range(k0, k1 + 1))
+
+
 def _assign_samples(scene: Scene) -> None:
-    """Annotated samples of each instance: a contiguous run where it is near the ego car (>= 2)."""
+    """Candidate samples of each instance: the contiguous run where it is near the ego car."""
     n = scene.n_samples
     ego = np.array([scene.ego_road_pose(k)[:2] for k in range(n)])
     t = np.array([scene.time(k) for k in range(n)])
@@ -446,8 +466,4 @@ def _assign_samples(scene: Scene) -> None:
         if len(near) == 0:
             inst.samples = []
             continue
-        k0, k1 = int(near[0]), int(near[-1])
-        if k0 == k1:  # a single annotation has no devkit velocity: extend to a neighbour
-            k1 = k0 + 1 if k0 + 1 < n else k0
-            k0 = k0 - 1 if k1 == k0 else k0
-        inst.samples = list(range(k0, k1 + 1))
+        inst.samples = list(range(int(near[0]), int(near[-1]) + 1))
