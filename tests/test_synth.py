@@ -263,8 +263,15 @@ def test_object_shapes_stick_out_of_boxes():
 
 
 def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
+    from guide_bench.synth import dataset
+
     again = tmp_path / "again"
+    # an interrupted run left its first scene behind: the rerun reuses it, and the bytes are equal
+    first_job = dataset.scene_jobs(again, dataset.PRESETS["tiny"], 0, 1.0)[0]
+    dataset._scene_job_resumable(first_job)
+    assert dataset._part_path(first_job).exists()
     synth.generate(again, "tiny", seed=0)
+    assert not (again / dataset.PARTS_DIR).exists()
     first = _tree_digest(tiny[0])
     assert _tree_digest(again) == first
     other = tmp_path / "other"

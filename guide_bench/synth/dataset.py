@@ -7,6 +7,7 @@ import logging
 import multiprocessing
 import os
 import pickle
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,7 @@ VERSION = "v1.0-trainval"
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
 CHANNELS = ("LIDAR_TOP",) + tuple(sensors.CAMERAS)
 SAMPLE_PERIOD_US = 500_000
+SCHEMA = "synth-1"  # bump when the generator's output changes, so saved parts are not reused
 FIRST_TIMESTAMP_US = 1_531_883_530_449_377
 
 
@@ -74,6 +76,35 @@ def _static_tables(seed: int) -> dict[str, list[dict]]:
 def _visibility_token(n_vox: int, n_vis: int) -> str:
     f = n_vis / n_vox if n_vox else 0.0
     return "1" if f < 0.4 else "2" if f < 0.6 else "3" if f < 0.8 else "4"
+
+
+PARTS_DIR = ".synth_parts"  # finished scenes of an interrupted run; removed when the run completes
+
+
+def _part_path(job) -> Path:
+    out_dir, _, index, name = job[:4]
+    key = token(*job[1:], SCHEMA)
+    return Path(out_dir) / PARTS_DIR / f"{index:04d}-{name}-{key[:12]}.pkl"
+
+
+def _scene_job_resumable(job):
+    """A scene job that reuses the saved result of an interrupted run with the same parameters."""
+    from guide_bench.safe_pickle import safe_load
+
+    path = _part_path(job)
+    if path.exists():
+        return safe_load(path)
+    result = _scene_job(job)
+    with atomic_write(path) as f:
+        _dump(result, f)
+    return result
+
+
+def _dump(obj, f) -> None:
+    """Pickle without the memo, so the bytes depend on the values only, not on object identity."""
+    pickler = pickle.Pickler(f, protocol=4)
+    pickler.fast = True
+    pickler.dump(obj)
 
 
 def _scene_job(job):
@@ -262,17 +293,22 @@ def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, den
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 10**6]))
-    names = scene_names(p)
-    jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
-    jobs = [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
-             p.samples_per_scene, p.showcase_first and i == 0) for i, (n, s) in enumerate(names)]
-    results = _run_jobs(jobs, workers, progress)
+    results = _run_jobs(scene_jobs(out, p, seed, density), workers, progress)
     summary = _write_tables_and_infos(out, seed, results)
+    shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
     summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2)})
     log.info("synth %s: %d scenes, %d samples, %d annotations in %.1f s", preset, summary["scenes"],
              summary["samples"], summary["annotations"], summary["seconds"])
     return summary
+
+
+def scene_jobs(out: Path, p: Preset, seed: int, density: float) -> list[tuple]:
+    """One job per scene: (out_dir, seed, index, name, split, density, samples, showcase)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 10**6]))
+    names = scene_names(p)
+    jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
+    return [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
+             p.samples_per_scene, p.showcase_first and i == 0) for i, (n, s) in enumerate(names)]
 
 
 def _run_jobs(jobs, workers, progress):
@@ -282,13 +318,13 @@ def _run_jobs(jobs, workers, progress):
     if workers == 1 or len(jobs) == 1:
         results = []
         for job in jobs:
-            results.append(_scene_job(job))
+            results.append(_scene_job_resumable(job))
             bar.update()
     else:
         ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
         with ctx.Pool(workers) as pool:
             results = []
-            for r in pool.imap(_scene_job, jobs):
+            for r in pool.imap(_scene_job_resumable, jobs):
                 results.append(r)
                 bar.update()
     bar.close()
@@ -334,7 +370,7 @@ def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
     for split in ("train", "val"):
         data = {"infos": sorted(infos[split], key=lambda d: d["timestamp"]), "metadata": {"version": VERSION}}
         with atomic_write(out / f"nuscenes_infos_{split}.pkl") as f:
-            pickle.dump(data, f, protocol=4)
+            _dump(data, f)
     return {"out_dir": str(out), "version": VERSION, "tables": str(root),
             "infos": {s: str(out / f"nuscenes_infos_{s}.pkl") for s in ("train", "val")},
             "labels": str(out / "gts"), "scenes": len(tables["scene"]), "samples": len(tables["sample"]),
