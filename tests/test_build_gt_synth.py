@@ -89,3 +89,19 @@ def test_builder_equals_released_restatement_on_synthetic_samples(built, k):
     ref_sem, ref_inst = reference_sparseocc(s, labels.semantics, P)
     b = build_sample(s, labels, P, "sparseocc")
     assert np.array_equal(b.instances, ref_inst) and np.array_equal(b.semantics, ref_sem)
+
+
+def test_cli_devkit_path_with_two_workers(tiny, built, tmp_path, capsys):
+    from guide_bench.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["build-gt", "--nusc", str(tiny), "--version", "v1.0-trainval", "--occ3d", str(tiny / "gts"),
+                 "--out", str(out), "--split", "val", "--workers", "2", "--no-progress"]) == 0
+    assert "from devkit" in capsys.readouterr().out
+    a, b = tree_bytes(out), tree_bytes(built["devkit"][1])
+    a.pop("gt_store_val.npz"), b.pop("gt_store_val.npz")
+    assert a == b  # CLI with 2 workers == library with 1
+    sa, sb = read_gt_store(out), read_gt_store(built["devkit"][1])
+    assert sa.meta["inputs"] == {"version": "v1.0-trainval"} and sb.meta["inputs"] == {}
+    for k in ("vox_index", "inst_box", "camera_bits"):
+        assert np.array_equal(getattr(sa, k), getattr(sb, k)), k
