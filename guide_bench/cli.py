@@ -18,6 +18,8 @@ from guide_bench import __version__
 COMMANDS: dict[str, str] = {
     "synth": "synth",
     "build-gt": "build_gt",
+    "score": "score",
+    "compare": "compare",
 }
 
 
