@@ -7,14 +7,15 @@ with PredictionWriter. Both are cached under $GUIDE_BENCH_CACHE (default /tmp/gu
 If /work/data/val_gt holds a real store it is scored too.
 
 Reported: (1) the whole ``guide-bench score`` command in a subprocess (reading the predictions
-and the store included), wall time and peak RSS; (2) fast vs tests/reference_eval.py on a
-subset, same process, same inputs, with the numbers checked equal first.
+and the store included), median wall time of 3 runs and peak RSS (the child's VmHWM);
+(2) fast (accumulate + compute) vs tests/reference_eval.py on a subset, same process, same
+inputs, with every AP checked equal (1e-9) first.
 """
 
 from __future__ import annotations
 
 import os
-import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -158,18 +159,24 @@ def _inputs(n_samples: int) -> tuple[Path, Path]:
 def _score_command(preds_path: Path, store_path: Path, title: str) -> Comparison:
     """The whole command in a fresh process: wall time and that process's peak RSS."""
     out = Path(tempfile.mkdtemp(prefix="bench_score_"))
-    cmd = [sys.executable, "-m", "guide_bench", "score", str(preds_path), "--gt", str(store_path),
+    # VmHWM of the child's own address space: ru_maxrss of a child would include the pages of
+    # this (big) process it was forked from.
+    code = ("import sys; from guide_bench.cli import main; rc = main(sys.argv[1:]); "
+            "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0]; "
+            "print('PEAK_KB', hwm.split()[1]); sys.exit(rc)")
+    cmd = [sys.executable, "-c", code, "score", str(preds_path), "--gt", str(store_path),
            "--out", str(out), "--no-progress"]
-    runs, rss = [], 0.0
-    for _ in range(2):  # the first run may compile numba kernels into the cache; report the best
+    runs, peaks = [], []
+    for _ in range(3):
         t0 = time.perf_counter()
         r = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
         runs.append(time.perf_counter() - t0)
         if r.returncode != 0:
             raise RuntimeError(f"score failed: {r.stderr[-2000:]}")
-        rss = max(rss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
+        peaks.append(int(r.stdout.split("PEAK_KB")[1].split()[0]) / 1024)
     print(r.stdout.splitlines()[2] if len(r.stdout.splitlines()) > 2 else r.stdout, flush=True)
-    return Comparison(title, Timing("guide-bench score (subprocess)", min(runs), runs, rss), None)
+    return Comparison(title, Timing("guide-bench score (subprocess)", statistics.median(runs), runs,
+                                    max(peaks)), None)
 
 
 def _reference_subset(store, preds, protocol, subset):
@@ -190,7 +197,7 @@ def run(quick: bool = False) -> list[Comparison]:
     from metrics import accumulate, compute
 
     n_samples = 300 if quick else 6000
-    n_subset = 20 if quick else 100
+    n_subset = 20 if quick else 200
     protocol = load_protocol()
     store_path, preds_path = _inputs(n_samples)
     results = [_score_command(preds_path, store_path, f"score command, {n_samples} samples")]

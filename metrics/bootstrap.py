@@ -16,7 +16,7 @@ from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import OccupancyStats
 from metrics.miou import iou_per_class
-from metrics.occupancy import nanmean, pooled_order
+from metrics.occupancy import nanmean, pooled_orders, pred_rows
 
 
 class _Prepared:
@@ -24,15 +24,8 @@ class _Prepared:
 
     def __init__(self, stats: OccupancyStats, protocol):
         self.stats, self.protocol = stats, protocol
-        later_first = protocol.occupancy_map.tie_order == "later_first"
-        row_of = {int(p): r for r, p in enumerate(stats.sample_index)}
-        self.pred_row = np.array([row_of[int(p)] for p in stats.pred_sample], np.int64) \
-            if len(stats.pred_sample) else np.zeros(0, np.int64)
-        self.order = []
-        for c in range(len(stats.class_names)):
-            sel = np.flatnonzero(stats.pred_label == c)
-            self.order.append(sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel],
-                                               stats.pred_inst[sel], later_first)])
+        self.pred_row = pred_rows(stats)
+        self.order = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
         self.scenes, self.scene_of_row = np.unique(stats.sample_scene, return_inverse=True)
         self.levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), protocol.crowding)
 

@@ -74,16 +74,6 @@ class OccupancyStats:
         cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in _ARRAY_FIELDS}
         return OccupancyStats(self.class_names, self.thresholds, self.miou_classes, **cat)
 
-    def subset(self, keep_samples: np.ndarray) -> OccupancyStats:
-        """Statistics restricted to the samples at store positions ``keep_samples``."""
-        s_mask = np.isin(self.sample_index, keep_samples)
-        p_mask = np.isin(self.pred_sample, keep_samples)
-        cat = {}
-        for name in _ARRAY_FIELDS:
-            arr = getattr(self, name)
-            cat[name] = arr[p_mask] if name.startswith("pred_") else arr[s_mask]
-        return OccupancyStats(self.class_names, self.thresholds, self.miou_classes, **cat)
-
 
 _ARRAY_FIELDS = (
     "sample_index", "sample_scene", "n_gt", "pred_sample", "pred_inst", "pred_label", "pred_score",

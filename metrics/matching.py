@@ -21,28 +21,6 @@ def _in_camera(cam_bits, v):
 
 
 @njit(cache=True)
-def _intersections(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner):
-    """|P & cam|, |G| and |P & cam & G| for same-class pairs; ``owner`` is a -1-filled scratch buffer."""
-    P, G = len(p_label), len(g_label)
-    psize = np.zeros(P, np.int64)
-    gsize = np.zeros(G, np.int64)
-    inter = np.zeros((P, G), np.int64)
-    overlap = _claim(g_off, g_vox, owner, gsize)
-    for p in range(P):
-        for k in range(p_off[p], p_off[p + 1]):
-            v = p_vox[k]
-            if _in_camera(cam_bits, v):
-                psize[p] += 1
-                g = owner[v]
-                if g >= 0 and g_label[g] == p_label[p]:
-                    inter[p, g] += 1
-    _release(g_vox, owner)
-    if overlap:
-        _pairwise(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner, inter)
-    return psize, gsize, inter
-
-
-@njit(cache=True)
 def _claim(g_off, g_vox, owner, gsize):
     """owner[v] = the GT holding v; True if two GT sets share a voxel (then counts need _pairwise)."""
     overlap = False
@@ -114,50 +92,69 @@ def sample_order(scores: np.ndarray, later_first: bool) -> np.ndarray:
     return np.argsort(-scores, kind="stable").astype(np.int64)
 
 
-def match_sample(p_label, p_score, p_off, p_vox, g_label, g_off, g_vox, cam_bits, thresholds,
-                 owner, later_first=True):
-    """(tp (P,T) bool, max IoU (P,T), psize, order) of one sample's predictions."""
-    P, T = len(p_label), len(thresholds)
-    out_tp = np.zeros((P, T), np.bool_)
-    out_iou = np.zeros((P, T), np.float64)
-    order = sample_order(p_score, later_first)
-    psize, gsize, inter = _intersections(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner)
-    _greedy(p_label, order, g_label, psize, gsize, inter, thresholds, out_tp, out_iou)
-    return out_tp, out_iou, psize, order
-
-
 @njit(cache=True)
-def _semantic_counts(p_class, order, p_off, p_vox, cam_bits, fg_idx, fg_class, n_classes,
-                     paint, gt_map, out_tp, out_pred, out_gt):
-    """Foreground mIoU counts of one sample; the first instance in ``order`` owns a voxel.
+def _score_sample(p_label, p_class, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, fg_idx, fg_class,
+                  n_classes, thresholds, owner, paint, gt_map, out_tp, out_iou, m_tp, m_pred, m_gt):
+    """One pass over the predicted voxels: IoU counts, then greedy matching; and the mIoU counts.
 
-    ``p_class``/``fg_class`` are mIoU class indices (n_classes = not an mIoU class);
-    ``paint``/``gt_map`` are scratch buffers filled with -1 and left so.
+    Scratch buffers ``owner`` (GT of a voxel), ``paint`` (mIoU class of the voxel's owning
+    prediction) and ``gt_map`` come filled with -1 and are left so. Predictions are visited in
+    reverse ``order`` so the first-ranked instance paints a voxel last and owns it.
     """
+    P, G = len(p_label), len(g_label)
+    psize = np.zeros(P, np.int64)
+    gsize = np.zeros(G, np.int64)
+    inter = np.zeros((P, G), np.int64)
+    overlap = _claim(g_off, g_vox, owner, gsize)
     touched = np.empty(len(p_vox), np.int64)
     n_touched = 0
-    for k in range(len(order) - 1, -1, -1):  # lowest priority first, so the owner paints last
+    for k in range(P - 1, -1, -1):
         p = order[k]
+        label, cls = p_label[p], p_class[p]
         for j in range(p_off[p], p_off[p + 1]):
             v = p_vox[j]
             if not _in_camera(cam_bits, v):
                 continue
+            psize[p] += 1
+            g = owner[v]
+            if g >= 0 and g_label[g] == label:
+                inter[p, g] += 1
             if paint[v] < 0:
                 touched[n_touched] = v
                 n_touched += 1
-            paint[v] = p_class[p]
+            paint[v] = cls
+    _release(g_vox, owner)
+    if overlap:  # GT sets share voxels (not in a well-formed store): exact counts, pair by pair
+        _pairwise(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner, inter)
+    _greedy(p_label, order, g_label, psize, gsize, inter, thresholds, out_tp, out_iou)
     for j in range(len(fg_idx)):
         c = fg_class[j]
         gt_map[fg_idx[j]] = c
         if c < n_classes:
-            out_gt[c] += 1
+            m_gt[c] += 1
     for j in range(n_touched):
         v = touched[j]
         c = paint[v]
         if c < n_classes:
-            out_pred[c] += 1
+            m_pred[c] += 1
             if gt_map[v] == c:
-                out_tp[c] += 1
+                m_tp[c] += 1
         paint[v] = -1
     for j in range(len(fg_idx)):
         gt_map[fg_idx[j]] = -1
+
+
+def score_sample(p_label, p_class, p_score, p_off, p_vox, g_label, g_off, g_vox, cam_bits, fg_idx, fg_class,
+                 n_classes, thresholds, buffers, miou_rows, later_first=True):
+    """(tp (P,T) bool, best IoU (P,T)) of one sample's predictions; adds its mIoU counts to ``miou_rows``.
+
+    ``p_class``/``fg_class``: mIoU class indices (``n_classes`` = not an mIoU class);
+    ``buffers``: (owner, paint, gt_map) scratch arrays of the grid size, filled with -1.
+    """
+    P, T = len(p_label), len(thresholds)
+    out_tp = np.zeros((P, T), np.bool_)
+    out_iou = np.zeros((P, T), np.float64)
+    order = sample_order(p_score, later_first)
+    _score_sample(p_label, p_class, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, fg_idx, fg_class,
+                  n_classes, thresholds, *buffers, out_tp, out_iou, *miou_rows)
+    return out_tp, out_iou

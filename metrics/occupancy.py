@@ -17,7 +17,7 @@ from tqdm import tqdm
 from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats, SamplePrediction
-from metrics.matching import _semantic_counts, match_sample
+from metrics.matching import score_sample
 from metrics.miou import iou_per_class, mean_iou
 
 log = logging.getLogger(__name__)
@@ -75,8 +75,7 @@ def accumulate(store, predictions, protocol, samples: Iterable[int] | None = Non
     owner = np.full(V, -1, np.int16 if max_gt < 2**15 else np.int64)
     if K >= 127:
         raise ValueError(f"protocol {protocol.name}: too many mIoU classes ({K})")
-    paint = np.full(V, -1, np.int8)
-    gt_map = np.full(V, -1, np.int8)
+    buffers = (owner, np.full(V, -1, np.int8), np.full(V, -1, np.int8))  # owner, paint, gt_map
     n_gt = np.zeros((S, C), np.int64)
     m_tp, m_pred, m_gt = (np.zeros((S, K), np.int64) for _ in range(3))
     parts = []
@@ -89,13 +88,11 @@ def accumulate(store, predictions, protocol, samples: Iterable[int] | None = Non
         g_off = np.ascontiguousarray(vo[a : b + 1] - vo[a], dtype=np.int64)
         g_vox = np.ascontiguousarray(store.vox_index[vo[a] : vo[b]], dtype=np.int64)
         n_gt[row] = np.bincount(g_label, minlength=C)[:C]
-        cam = store.camera_bits[s]
-        tp, iou, _, order = match_sample(pred.labels, pred.scores, pred.vox_offsets, pred.vox_index,
-                                         g_label, g_off, g_vox, cam, thresholds, owner, later_first)
         fg_idx, fg_cls = store.foreground(s)
-        _semantic_counts(label_to_k[pred.labels], order, pred.vox_offsets, pred.vox_index, cam,
-                         np.ascontiguousarray(fg_idx, dtype=np.int64), occ3d_to_k[fg_cls], K,
-                         paint, gt_map, m_tp[row], m_pred[row], m_gt[row])
+        tp, iou = score_sample(pred.labels, label_to_k[pred.labels], pred.scores, pred.vox_offsets,
+                               pred.vox_index, g_label, g_off, g_vox, store.camera_bits[s],
+                               np.ascontiguousarray(fg_idx, dtype=np.int64), occ3d_to_k[fg_cls], K,
+                               thresholds, buffers, (m_tp[row], m_pred[row], m_gt[row]), later_first)
         n = len(pred)
         parts.append((np.full(n, s, np.int64), np.arange(n, dtype=np.int64), pred.labels,
                       pred.scores, tp, iou))
@@ -119,26 +116,45 @@ def pooled_order(score: np.ndarray, sample: np.ndarray, inst: np.ndarray, later_
     return np.lexsort((inst, sample, -score))
 
 
-def class_results(stats: OccupancyStats, protocol,
-                  t_indices=None) -> dict[str, dict[float, ClassThresholdResult]]:
-    """AP and curve of every class at every threshold (or the thresholds at ``t_indices``)."""
+def pooled_orders(stats: OccupancyStats, later_first: bool) -> list[np.ndarray]:
+    """Per class, the rows of its predictions in pooled score order."""
+    out = []
+    for c in range(len(stats.class_names)):
+        sel = np.flatnonzero(stats.pred_label == c)
+        out.append(sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel], stats.pred_inst[sel],
+                                    later_first)])
+    return out
+
+
+def pred_rows(stats: OccupancyStats) -> np.ndarray:
+    """Row (in ``stats.sample_index``) of every prediction's sample."""
+    if not len(stats.pred_sample):
+        return np.zeros(0, np.int64)
+    pos_to_row = np.full(int(max(stats.sample_index.max(), stats.pred_sample.max())) + 1, -1, np.int64)
+    pos_to_row[stats.sample_index] = np.arange(stats.n_samples)
+    rows = pos_to_row[stats.pred_sample]
+    if np.any(rows < 0):
+        raise ValueError("occupancy statistics hold predictions of samples they do not list")
+    return rows
+
+
+def class_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] | None = None
+                  ) -> dict[str, dict[float, ClassThresholdResult]]:
+    """AP, curve and counts of every class at every threshold."""
     occ = protocol.occupancy_map
     n_pts = occ.ap_recall_points
-    later_first = occ.tie_order == "later_first"
-    t_indices = range(len(stats.thresholds)) if t_indices is None else t_indices
-    out = {}
+    orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
     recall = np.linspace(0, 1, n_pts)
+    out = {}
     for c, name in enumerate(stats.class_names):
-        sel = np.flatnonzero(stats.pred_label == c)
-        order = sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel], stats.pred_inst[sel],
-                                 later_first)]
+        order = orders[c]
         npos = int(stats.n_gt[:, c].sum())
         out[name] = {}
-        for t in t_indices:
+        for t, thr in enumerate(stats.thresholds):
             tp = stats.pred_tp[order, t]
             ap, curve = average_precision(tp, npos, n_pts, occ.ap_min_recall, occ.ap_min_precision)
             n_tp = int(tp.sum())
-            out[name][stats.thresholds[t]] = ClassThresholdResult(
+            out[name][thr] = ClassThresholdResult(
                 npos=npos, n_pred=len(order), tp=n_tp, fp=len(order) - n_tp, ap=ap,
                 precision=curve, recall=recall, matched_iou=stats.pred_iou[order, t][tp])
     return out
@@ -162,25 +178,35 @@ def set_means(per_class, protocol, thresholds) -> tuple[dict, dict]:
     return mAP, mAP_occ
 
 
-def crowding_results(stats: OccupancyStats, protocol) -> dict[str, dict]:
-    """mAP at the crowding threshold over the crowding class set, per level, on that level's samples."""
+def crowding_results(stats: OccupancyStats, protocol,
+                     orders: list[np.ndarray] | None = None) -> dict[str, dict]:
+    """mAP at the crowding threshold over the crowding class set, per level, on that level's samples.
+
+    A sample's predictions only ever match its own GTs, so a level's pooled list is the full
+    pooled list restricted to the level's samples (same order, same TP flags).
+    """
     cr = protocol.crowding
-    t_idx = [i for i, t in enumerate(stats.thresholds) if abs(t - cr.iou_threshold) < 1e-12]
-    if not t_idx:
+    occ = protocol.occupancy_map
+    if cr.iou_threshold not in stats.thresholds:
         raise ValueError(f"protocol {protocol.name}: crowding threshold {cr.iou_threshold} "
                          "is not one of the IoU thresholds")
+    t = stats.thresholds.index(cr.iou_threshold)
+    orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
     levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), cr)
+    pred_level = levels[pred_rows(stats)]
     names = protocol.class_set(cr.class_set)
     out = {}
     for lvl in crowding_mod.LEVELS:
-        keep = stats.sample_index[levels == lvl]
-        sub = stats.subset(keep)
-        per = class_results(sub, protocol, t_idx)
-        thr = stats.thresholds[t_idx[0]]
-        out[lvl] = {"n_samples": int(len(keep)),
-                    "AP": {c: per[c][thr].ap for c in names},
-                    "npos": {c: per[c][thr].npos for c in names},
-                    "mAP": nanmean(per[c][thr].ap for c in names)}
+        rows = levels == lvl
+        ap, npos = {}, {}
+        for c, name in enumerate(stats.class_names):
+            if name not in names:
+                continue
+            o = orders[c][pred_level[orders[c]] == lvl]
+            npos[name] = int(stats.n_gt[rows, c].sum())
+            ap[name] = average_precision(stats.pred_tp[o, t], npos[name], occ.ap_recall_points,
+                                         occ.ap_min_recall, occ.ap_min_precision)[0]
+        out[lvl] = {"n_samples": int(rows.sum()), "AP": ap, "npos": npos, "mAP": nanmean(ap.values())}
     return out
 
 
@@ -201,7 +227,8 @@ def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
     if tuple(protocol.detection_classes) != stats.class_names or \
             tuple(protocol.occupancy_map.iou_thresholds) != stats.thresholds:
         raise ValueError("occupancy statistics were accumulated under another protocol")
-    per_class = class_results(stats, protocol)
+    orders = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
+    per_class = class_results(stats, protocol, orders)
     mAP, mAP_occ = set_means(per_class, protocol, stats.thresholds)
     without = [c for c in stats.class_names if per_class[c][stats.thresholds[0]].npos == 0]
     if without:
@@ -211,5 +238,6 @@ def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
         protocol_name=protocol.name, n_samples=stats.n_samples, class_names=stats.class_names,
         thresholds=stats.thresholds, per_class=per_class, mAP=mAP, mAP_occ=mAP_occ,
         classes_without_gt=without, miou_per_class=miou_pc, miou_counts=miou_counts, miou=miou,
-        crowding=crowding_results(stats, protocol), crowding_threshold=protocol.crowding.iou_threshold,
+        crowding=crowding_results(stats, protocol, orders),
+        crowding_threshold=protocol.crowding.iou_threshold,
     )

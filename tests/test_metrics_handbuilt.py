@@ -146,3 +146,15 @@ def test_crowding_levels_by_gt_count():
     assert {k: v["n_samples"] for k, v in res.crowding.items()} == {"low": 1, "medium": 2, "high": 1}
     # low: 1 TP of 20 GTs -> recall 1/20 < 0.1 -> AP 0 (precision is 0 beyond recall 1/20)
     assert res.crowding["low"]["mAP"] == 0.0 and res.crowding["medium"]["mAP"] == 0.0
+
+
+def test_caller_made_predictions_are_bounds_checked():
+    from metrics.data_classes import SamplePrediction
+
+    store = make_store([{"gts": [(CAR, range(10))], "cam": ALL}])
+    bad = SamplePrediction(np.array([10]), np.array([0.5]), np.array([0, 1]), np.array([3]))
+    with pytest.raises(ValueError, match="sample tok0000: prediction label outside the 10 detection classes"):
+        evaluate_occupancy(store, {"tok0000": bad}, P)
+    bad = SamplePrediction(np.array([0]), np.array([0.5]), np.array([0, 1]), np.array([V]))
+    with pytest.raises(ValueError, match="sample tok0000: predicted voxel index outside the grid"):
+        evaluate_occupancy(store, {"tok0000": bad}, P)
