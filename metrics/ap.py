@@ -10,8 +10,8 @@ def precision_recall(tp_sorted: np.ndarray, npos: int) -> tuple[np.ndarray, np.n
 
     ``tp_sorted`` may be bool or a weight-free 0/1 array; ``npos`` > 0.
     """
-    tp = np.cumsum(tp_sorted).astype(float)
-    fp = np.cumsum(1 - np.asarray(tp_sorted, dtype=np.int64)).astype(float)
+    tp = np.cumsum(tp_sorted, dtype=np.int64).astype(float)
+    fp = np.arange(1, len(tp) + 1, dtype=float) - tp
     prec = tp / (fp + tp)
     rec = tp / float(npos)
     return rec, prec

@@ -24,8 +24,12 @@ class _Prepared:
 
     def __init__(self, stats: OccupancyStats, protocol):
         self.stats, self.protocol = stats, protocol
-        self.pred_row = pred_rows(stats)
-        self.order = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
+        rows = pred_rows(stats)
+        orders = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
+        # gathered once: per class, the sample row and TP flags (per threshold) in pooled order
+        self.rows = [rows[o] for o in orders]
+        self.tp = [[np.ascontiguousarray(stats.pred_tp[o, t]) for t in range(len(stats.thresholds))]
+                   for o in orders]
         self.scenes, self.scene_of_row = np.unique(stats.sample_scene, return_inverse=True)
         self.levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), protocol.crowding)
 
@@ -35,11 +39,10 @@ class _Prepared:
         occ = pr.occupancy_map
         ap = {}
         for c, name in enumerate(st.class_names):
-            o = self.order[c]
-            reps = w_row[self.pred_row[o]]
+            reps = w_row[self.rows[c]]
             npos = int((st.n_gt[:, c] * w_row).sum())
             for t, thr in enumerate(st.thresholds):
-                tp = np.repeat(st.pred_tp[o, t], reps)
+                tp = np.repeat(self.tp[c][t], reps)
                 ap[name, thr] = average_precision(tp, npos, occ.ap_recall_points, occ.ap_min_recall,
                                                   occ.ap_min_precision)[0]
         out = {}
@@ -61,8 +64,7 @@ class _Prepared:
             for c, name in enumerate(st.class_names):
                 if name not in names:
                     continue
-                o = self.order[c]
-                tp = np.repeat(st.pred_tp[o, t_idx], w[self.pred_row[o]])
+                tp = np.repeat(self.tp[c][t_idx], w[self.rows[c]])
                 npos = int((st.n_gt[:, c] * w).sum())
                 aps.append(average_precision(tp, npos, occ.ap_recall_points, occ.ap_min_recall,
                                              occ.ap_min_precision)[0])
