@@ -16,6 +16,8 @@ from guide_bench import __version__
 
 # command name -> module under guide_bench.commands
 COMMANDS: dict[str, str] = {
+    "synth": "synth",
+    "build-gt": "build_gt",
     "score": "score",
     "compare": "compare",
 }
