@@ -16,7 +16,7 @@ from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import OccupancyStats
 from metrics.miou import iou_per_class
-from metrics.occupancy import nanmean, pooled_order
+from metrics.occupancy import nanmean, pooled_orders, pred_rows
 
 
 class _Prepared:
@@ -24,15 +24,12 @@ class _Prepared:
 
     def __init__(self, stats: OccupancyStats, protocol):
         self.stats, self.protocol = stats, protocol
-        later_first = protocol.occupancy_map.tie_order == "later_first"
-        row_of = {int(p): r for r, p in enumerate(stats.sample_index)}
-        self.pred_row = np.array([row_of[int(p)] for p in stats.pred_sample], np.int64) \
-            if len(stats.pred_sample) else np.zeros(0, np.int64)
-        self.order = []
-        for c in range(len(stats.class_names)):
-            sel = np.flatnonzero(stats.pred_label == c)
-            self.order.append(sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel],
-                                               stats.pred_inst[sel], later_first)])
+        rows = pred_rows(stats)
+        orders = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
+        # gathered once: per class, the sample row and TP flags (per threshold) in pooled order
+        self.rows = [rows[o] for o in orders]
+        self.tp = [[np.ascontiguousarray(stats.pred_tp[o, t]) for t in range(len(stats.thresholds))]
+                   for o in orders]
         self.scenes, self.scene_of_row = np.unique(stats.sample_scene, return_inverse=True)
         self.levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), protocol.crowding)
 
@@ -42,11 +39,10 @@ class _Prepared:
         occ = pr.occupancy_map
         ap = {}
         for c, name in enumerate(st.class_names):
-            o = self.order[c]
-            reps = w_row[self.pred_row[o]]
+            reps = w_row[self.rows[c]]
             npos = int((st.n_gt[:, c] * w_row).sum())
             for t, thr in enumerate(st.thresholds):
-                tp = np.repeat(st.pred_tp[o, t], reps)
+                tp = np.repeat(self.tp[c][t], reps)
                 ap[name, thr] = average_precision(tp, npos, occ.ap_recall_points, occ.ap_min_recall,
                                                   occ.ap_min_precision)[0]
         out = {}
@@ -68,8 +64,7 @@ class _Prepared:
             for c, name in enumerate(st.class_names):
                 if name not in names:
                     continue
-                o = self.order[c]
-                tp = np.repeat(st.pred_tp[o, t_idx], w[self.pred_row[o]])
+                tp = np.repeat(self.tp[c][t_idx], w[self.rows[c]])
                 npos = int((st.n_gt[:, c] * w).sum())
                 aps.append(average_precision(tp, npos, occ.ap_recall_points, occ.ap_min_recall,
                                              occ.ap_min_precision)[0])
