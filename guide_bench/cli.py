@@ -21,6 +21,8 @@ COMMANDS: dict[str, str] = {
     "score": "score",
     "compare": "compare",
     "ceiling": "ceiling",
+    "report": "report",
+    "demo": "demo",
 }
 
 

@@ -45,6 +45,15 @@ def add_arguments(p) -> None:
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
+    det.add_argument("--nusc", metavar="DIR",
+                     help="nuScenes dataroot: also score the boxes of the predictions with the devkit")
+    det.add_argument("--version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)")
+    det.add_argument("--split", default="val", help="devkit split name (default val)")
+    det.add_argument("--detection-json", metavar="JSON",
+                     help="a nuScenes detection results JSON to evaluate instead of the boxes")
+    det.add_argument("--tracking-json", metavar="JSON",
+                     help="a nuScenes tracking results JSON to evaluate instead of the boxes")
 
 
 def resolve_store_path(path: str) -> Path:
@@ -81,6 +90,8 @@ def run(args) -> int:
 
     t0 = time.perf_counter()
     protocol = load_protocol(args.protocol)
+    if (args.detection_json or args.tracking_json) and not args.nusc:
+        raise ValueError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
     protocol.class_set(args.classes)  # fail early on an unknown set
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
@@ -106,9 +117,26 @@ def run(args) -> int:
     summary = build_summary(result, protocol, inputs, boot, n_samples_without_predictions=n_missing,
                             eval_time_s=round(time.perf_counter() - t0, 3))
     out = Path(args.out)
+    if args.nusc:
+        from metrics.nusc_eval import evaluate_prediction_file
+
+        summary.update(evaluate_prediction_file(preds, args.nusc, args.version, args.split, out, protocol,
+                                                args.detection_json, args.tracking_json))
+        inputs["nusc"] = {"dataroot": str(Path(args.nusc).resolve()), "version": args.version,
+                          "split": args.split}
+        for key in ("detection_json", "tracking_json"):
+            if getattr(args, key):
+                path = getattr(args, key)
+                inputs["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
     write_json(out / "metrics_summary.json", summary)
     write_json(out / "metrics_details.json", build_details(result, protocol))
     print(format_table(result, args.classes, boot))
+    if summary.get("detection"):
+        d = summary["detection"]
+        print(f"  nuScenes detection: mAP {_pct(d['mAP']).strip()}  NDS {_pct(d['NDS']).strip()}")
+    if summary.get("tracking"):
+        t = summary["tracking"]
+        print(f"  nuScenes tracking: AMOTA {_pct(t['AMOTA']).strip()}  IDS {t['IDS']:.0f}")
     print(f"wrote {out / 'metrics_summary.json'} and metrics_details.json "
           f"({time.perf_counter() - t0:.1f} s)")
     return 0
