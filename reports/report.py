@@ -89,7 +89,8 @@ def write_report(run_dirs, out_dir, paper_rows: bool = False, bev: BEVSample | N
     for t in all_tables:
         _write_text(out / "tables" / f"{t.name}.md", tables.to_markdown(t))
         _write_text(out / "tables" / f"{t.name}.csv", tables.to_csv(t))
-    _write_text(out / "tables.json", json.dumps([tables.to_dict(t) for t in all_tables], indent=1) + "\n")
+    raw = json.dumps([tables.to_dict(t) for t in all_tables], indent=1, allow_nan=False)
+    _write_text(out / "tables.json", raw + "\n")
     figures = _plots(runs, run_dirs, out / "plots", bev, p)
     md = _markdown(runs, all_tables, figures, out)
     path = out / "report.md"

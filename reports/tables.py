@@ -296,9 +296,15 @@ def to_csv(table: Table) -> str:
     return buf.getvalue()
 
 
+def _finite_or_none(v):
+    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v
+
+
 def to_dict(table: Table) -> dict:
+    """Raw values as strict-JSON data (NaN -> None)."""
     return {"name": table.name, "title": table.title,
             "columns": [{"key": c.key, "header": c.header, "kind": c.kind} for c in table.columns],
-            "rows": [{"label": r.label, "reported_in_paper": r.reported, "values": r.values,
+            "rows": [{"label": r.label, "reported_in_paper": r.reported,
+                      "values": {k: _finite_or_none(v) for k, v in r.values.items()},
                       "ci95": {k: list(v) for k, v in r.ci.items()}} for r in table.rows],
             "notes": table.notes}
