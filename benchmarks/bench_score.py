@@ -112,8 +112,15 @@ def synthetic_store(n_samples: int, seed: int = 0, per_sample: int = 30) -> GTSt
     )
 
 
+def _perturbed(v: np.ndarray, rng) -> np.ndarray:
+    """A GT voxel set shifted by up to one voxel per axis, 10% of it dropped (works on any store)."""
+    xyz = np.stack(np.unravel_index(v, SHAPE), axis=1) + rng.integers(-1, 2, 3)
+    xyz = np.clip(xyz[rng.random(len(v)) > 0.1], 0, np.array(SHAPE) - 1)
+    return np.unique(np.ravel_multi_index(xyz.T, SHAPE))
+
+
 def write_synthetic_predictions(store: GTStore, path: Path, seed: int = 1) -> int:
-    """Perturbed GT boxes (TP candidates, some duplicated or mislabelled) plus small false positives."""
+    """Perturbed GT sets (TP candidates, some duplicated or mislabelled) plus small false positives."""
     rng = np.random.default_rng(seed)
     n_total = 0
     with PredictionWriter(path) as w:
@@ -122,16 +129,14 @@ def write_synthetic_predictions(store: GTStore, path: Path, seed: int = 1) -> in
             n_pred = int(rng.integers(100, 301))
             labels, scores, voxels = [], [], []
             for n in range(a, b):
+                v = store.voxels(n)
                 for _ in range(1 + (rng.random() < 0.2)):
-                    if rng.random() > 0.85 or len(labels) >= n_pred:
+                    if not len(v) or rng.random() > 0.85 or len(labels) >= n_pred:
                         continue
-                    box = store.inst_box[n]
-                    centre = box[:3].astype(int) + rng.integers(-1, 2, 3)
-                    dims = box[3:6].astype(int) + rng.integers(-1, 2, 3)
                     lab = int(store.inst_label[n]) if rng.random() < 0.9 else int(rng.choice(10, p=CLASS_P))
                     labels.append(lab)
                     scores.append(round(float(rng.uniform(0.3, 1.0)), 3))
-                    voxels.append(_box(centre, dims))
+                    voxels.append(_perturbed(v, rng))
             while len(labels) < n_pred:
                 dims = rng.integers(1, 6, 3)
                 centre = np.array([rng.integers(0, 200), rng.integers(0, 200), rng.integers(0, 16)])
@@ -143,13 +148,30 @@ def write_synthetic_predictions(store: GTStore, path: Path, seed: int = 1) -> in
     return n_total
 
 
+def _real_store_inputs() -> tuple[Path, Path] | None:
+    """The val GT store built from /work/data (if someone built it) and predictions for its tokens."""
+    real = Path("/work/data/val_gt")
+    found = sorted(real.glob("gt_store*.npz")) if real.exists() else []
+    if not found:
+        return None
+    cache = Path(os.environ.get("GUIDE_BENCH_CACHE", Path(tempfile.gettempdir()) / "guide_bench_bench"))
+    preds = cache / f"preds_{found[0].stem}_{found[0].stat().st_size}.pkl"
+    if not preds.exists():
+        write_synthetic_predictions(read_gt_store(found[0]), preds)
+    return found[0], preds
+
+
 def _inputs(n_samples: int) -> tuple[Path, Path]:
     cache = Path(os.environ.get("GUIDE_BENCH_CACHE", Path(tempfile.gettempdir()) / "guide_bench_bench"))
-    store_path, preds_path = cache / f"gt_store_bench{n_samples}.npz", cache / f"preds_bench{n_samples}.pkl"
+    store_path = cache / f"gt_store_bench{n_samples}.npz"
+    preds_path = cache / f"preds_bench{n_samples}_v2.pkl"  # v2: perturbed GT voxel sets
     if not (store_path.exists() and preds_path.exists()):
         t0 = time.perf_counter()
-        store = synthetic_store(n_samples)
-        write_gt_store(store_path, store)
+        if store_path.exists():
+            store = read_gt_store(store_path)
+        else:
+            store = synthetic_store(n_samples)
+            write_gt_store(store_path, store)
         n = write_synthetic_predictions(store, preds_path)
         print(f"generated {n_samples} samples, {len(store.inst_label)} GT, {n} predicted instances "
               f"in {time.perf_counter() - t0:.0f} s -> {cache}", flush=True)
@@ -229,9 +251,7 @@ def run(quick: bool = False) -> list[Comparison]:
     results.append(compare(f"mAP_occ on {n_subset} samples ({n_inst} predicted instances): fast vs reference",
                            fast, _reference_subset(store, preds, protocol, subset), check,
                            repeat=5, reference_repeat=1))
-    real = Path("/work/data/val_gt")
-    if not quick and real.exists():
-        found = sorted(real.glob("gt_store*.npz"))
-        if found:
-            print(f"note: {found[0]} exists; score it with predictions made for its tokens", flush=True)
+    real = None if quick else _real_store_inputs()
+    if real is not None:
+        results.append(_score_command(real[1], real[0], f"score command, {real[0]}"))
     return results

@@ -44,6 +44,58 @@ def _get(predictions, token: str, n_classes: int, n_voxels: int) -> SamplePredic
     return pred
 
 
+class _SampleScorer:
+    """Protocol lookups and scratch buffers shared by every sample of one ``accumulate`` call."""
+
+    def __init__(self, store, protocol):
+        occ = protocol.occupancy_map
+        if not occ.mask_predictions_with_camera:
+            raise ValueError(f"protocol {protocol.name}: scoring without the camera mask is not implemented")
+        if tuple(store.grid_shape) != tuple(protocol.grid.shape):
+            raise ValueError(f"GT store grid {tuple(store.grid_shape)} is not the protocol grid "
+                             f"{tuple(protocol.grid.shape)}")
+        C = len(protocol.detection_classes)
+        if len(store.inst_label) and (store.inst_label.min() < 0 or store.inst_label.max() >= C):
+            raise ValueError(f"GT store: instance labels outside the protocol's {C} detection classes")
+        self.store = store
+        self.classes = tuple(protocol.detection_classes)
+        self.thresholds = np.asarray(occ.iou_thresholds, dtype=np.float64)
+        self.later_first = occ.tie_order == "later_first"
+        self.miou_classes = tuple(protocol.miou.classes)
+        K = self.K = len(self.miou_classes)
+        if K >= 127:
+            raise ValueError(f"protocol {protocol.name}: too many mIoU classes ({K})")
+        # class index lookups: detection label -> mIoU class, Occ3D semantics -> mIoU class (K: none)
+        self.label_to_k = np.array([self.miou_classes.index(c) if c in self.miou_classes else K
+                                    for c in self.classes], np.int64)
+        self.occ3d_to_k = np.full(256, K, np.int64)
+        for k, c in enumerate(self.miou_classes):
+            self.occ3d_to_k[protocol.occ3d_index(c)] = k
+        self.V = int(np.prod(store.grid_shape))
+        # small scratch grids stay in cache: the kernel touches them at random voxels
+        max_gt = int(np.diff(store.inst_offsets).max()) if store.n_samples else 0
+        owner = np.full(self.V, -1, np.int16 if max_gt < 2**15 else np.int64)
+        self.buffers = (owner, np.full(self.V, -1, np.int8), np.full(self.V, -1, np.int8))
+
+    def gt(self, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Labels, voxel offsets (from 0) and voxels of sample s's evaluation GT instances."""
+        st, vo = self.store, self.store.vox_offsets
+        a, b = int(st.inst_offsets[s]), int(st.inst_offsets[s + 1])
+        return (np.ascontiguousarray(st.inst_label[a:b], dtype=np.int64),
+                np.ascontiguousarray(vo[a : b + 1] - vo[a], dtype=np.int64),
+                np.ascontiguousarray(st.vox_index[vo[a] : vo[b]], dtype=np.int64))
+
+    def __call__(self, s: int, pred: SamplePrediction, miou_rows) -> tuple[np.ndarray, ...]:
+        """(GT count per class, TP flags (P, T), best IoUs (P, T)); adds mIoU counts to ``miou_rows``."""
+        g_label, g_off, g_vox = self.gt(s)
+        fg_idx, fg_cls = self.store.foreground(s)
+        tp, iou = score_sample(pred.labels, self.label_to_k[pred.labels], pred.scores, pred.vox_offsets,
+                               pred.vox_index, g_label, g_off, g_vox, self.store.camera_bits[s],
+                               np.ascontiguousarray(fg_idx, dtype=np.int64), self.occ3d_to_k[fg_cls], self.K,
+                               self.thresholds, self.buffers, miou_rows, self.later_first)
+        return np.bincount(g_label, minlength=len(self.classes)), tp, iou
+
+
 def accumulate(store, predictions, protocol, samples: Iterable[int] | None = None,
                progress: bool = False) -> OccupancyStats:
     """Match every sample's predictions against its GT; keep per-prediction and per-sample counts.
@@ -51,58 +103,26 @@ def accumulate(store, predictions, protocol, samples: Iterable[int] | None = Non
     ``samples``: store positions to score (default all). A sample absent from ``predictions``
     counts as one with no predictions; checking coverage is the caller's job.
     """
-    occ = protocol.occupancy_map
-    if not occ.mask_predictions_with_camera:
-        raise ValueError(f"protocol {protocol.name}: scoring without the camera mask is not implemented")
-    classes = tuple(protocol.detection_classes)
-    C = len(classes)
-    thresholds = np.asarray(occ.iou_thresholds, dtype=np.float64)
-    later_first = occ.tie_order == "later_first"
-    miou_classes = tuple(protocol.miou.classes)
-    K = len(miou_classes)
-    label_to_k = np.array([miou_classes.index(c) if c in miou_classes else K for c in classes], np.int64)
-    occ3d_to_k = np.full(256, K, np.int64)
-    for k, c in enumerate(miou_classes):
-        occ3d_to_k[protocol.occ3d_index(c)] = k
-    V = int(np.prod(store.grid_shape))
-    if tuple(store.grid_shape) != tuple(protocol.grid.shape):
-        raise ValueError(f"GT store grid {store.grid_shape} is not the protocol grid {protocol.grid.shape}")
-
+    scorer = _SampleScorer(store, protocol)
     idx = np.arange(store.n_samples) if samples is None else np.asarray(list(samples), dtype=np.int64)
-    S = len(idx)
-    # small scratch buffers stay in cache: the kernels touch them at random voxels
-    max_gt = int(np.diff(store.inst_offsets).max()) if store.n_samples else 0
-    owner = np.full(V, -1, np.int16 if max_gt < 2**15 else np.int64)
-    if K >= 127:
-        raise ValueError(f"protocol {protocol.name}: too many mIoU classes ({K})")
-    buffers = (owner, np.full(V, -1, np.int8), np.full(V, -1, np.int8))  # owner, paint, gt_map
+    if len(idx) and (idx.min() < 0 or idx.max() >= store.n_samples or len(np.unique(idx)) != len(idx)):
+        raise ValueError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
+    S, C, K, T = len(idx), len(scorer.classes), scorer.K, len(scorer.thresholds)
     n_gt = np.zeros((S, C), np.int64)
     m_tp, m_pred, m_gt = (np.zeros((S, K), np.int64) for _ in range(3))
     parts = []
-    vo = store.vox_offsets
-    for row, s in enumerate(tqdm(idx, desc="score", unit="sample", disable=not progress)):
-        s = int(s)
-        pred = _get(predictions, str(store.sample_token[s]), C, V)
-        a, b = int(store.inst_offsets[s]), int(store.inst_offsets[s + 1])
-        g_label = np.ascontiguousarray(store.inst_label[a:b], dtype=np.int64)
-        g_off = np.ascontiguousarray(vo[a : b + 1] - vo[a], dtype=np.int64)
-        g_vox = np.ascontiguousarray(store.vox_index[vo[a] : vo[b]], dtype=np.int64)
-        n_gt[row] = np.bincount(g_label, minlength=C)[:C]
-        fg_idx, fg_cls = store.foreground(s)
-        tp, iou = score_sample(pred.labels, label_to_k[pred.labels], pred.scores, pred.vox_offsets,
-                               pred.vox_index, g_label, g_off, g_vox, store.camera_bits[s],
-                               np.ascontiguousarray(fg_idx, dtype=np.int64), occ3d_to_k[fg_cls], K,
-                               thresholds, buffers, (m_tp[row], m_pred[row], m_gt[row]), later_first)
+    for row, s in enumerate(tqdm(idx.tolist(), desc="score", unit="sample", disable=not progress)):
+        pred = _get(predictions, str(store.sample_token[s]), C, scorer.V)
+        n_gt[row], tp, iou = scorer(s, pred, (m_tp[row], m_pred[row], m_gt[row]))
         n = len(pred)
-        parts.append((np.full(n, s, np.int64), np.arange(n, dtype=np.int64), pred.labels,
-                      pred.scores, tp, iou))
-    T = len(thresholds)
+        parts.append((np.full(n, s, np.int64), np.arange(n, dtype=np.int64), pred.labels, pred.scores,
+                      tp, iou))
     cols = [np.concatenate(c) for c in zip(*parts)] if parts else \
         [np.zeros(0, np.int64)] * 3 + [np.zeros(0), np.zeros((0, T), bool), np.zeros((0, T))]
     return OccupancyStats(
-        class_names=classes, thresholds=tuple(float(t) for t in thresholds), miou_classes=miou_classes,
-        sample_index=idx.astype(np.int64), sample_scene=np.asarray(store.scene_name)[idx], n_gt=n_gt,
-        pred_sample=cols[0].astype(np.int64), pred_inst=cols[1].astype(np.int64),
+        class_names=scorer.classes, thresholds=tuple(float(t) for t in scorer.thresholds),
+        miou_classes=scorer.miou_classes, sample_index=idx, sample_scene=np.asarray(store.scene_name)[idx],
+        n_gt=n_gt, pred_sample=cols[0].astype(np.int64), pred_inst=cols[1].astype(np.int64),
         pred_label=cols[2].astype(np.int64), pred_score=cols[3].astype(np.float64),
         pred_tp=cols[4].astype(bool).reshape(-1, T), pred_iou=cols[5].astype(np.float64).reshape(-1, T),
         miou_tp=m_tp, miou_pred=m_pred, miou_gt=m_gt,
