@@ -125,7 +125,9 @@ class OccupancyResult:
     miou: dict[str, float]  # "mIoU_10", "general"
     crowding: dict[str, dict]  # level -> n_samples, mAP_<thr>, per-class AP
     crowding_threshold: float = 0.1
-    extra: dict = field(default_factory=dict)
+    sample_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # store positions
+    sample_n_gt: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # GT instances
+    sample_level: np.ndarray = field(default_factory=lambda: np.zeros(0, "<U6"))  # crowding level
 
     def summary(self) -> dict:
         """The ``occupancy`` block of metrics_summary.json (NaN -> None)."""
@@ -143,10 +145,16 @@ class OccupancyResult:
             },
         }
 
-    def details(self) -> dict:
-        """Per class, threshold and level detail (metrics_details.json's occupancy part)."""
+    def details(self, sample_tokens=None) -> dict:
+        """Per class, threshold and level detail (metrics_details.json's occupancy part).
+
+        ``sample_tokens`` (the store's, by position) names the samples of the per-sample levels.
+        """
         t = _thr_key
+        names = [str(sample_tokens[i]) if sample_tokens is not None else int(i) for i in self.sample_index]
         return {
+            "samples": {"id": names, "n_gt": self.sample_n_gt.tolist(),
+                        "crowding_level": self.sample_level.tolist()},
             "per_class": {c: {t(th): r.to_dict() for th, r in d.items()} for c, d in self.per_class.items()},
             "crowding": {
                 lvl: {"n_samples": d["n_samples"], "iou_threshold": self.crowding_threshold,

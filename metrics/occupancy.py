@@ -260,4 +260,6 @@ def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
         classes_without_gt=without, miou_per_class=miou_pc, miou_counts=miou_counts, miou=miou,
         crowding=crowding_results(stats, protocol, orders),
         crowding_threshold=protocol.crowding.iou_threshold,
+        sample_index=stats.sample_index, sample_n_gt=stats.n_gt.sum(axis=1),
+        sample_level=crowding_mod.sample_levels(stats.n_gt.sum(axis=1), protocol.crowding),
     )

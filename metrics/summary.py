@@ -29,9 +29,10 @@ def build_summary(result: OccupancyResult, protocol, inputs: dict, bootstrap: di
     }
 
 
-def build_details(result: OccupancyResult, protocol) -> dict:
+def build_details(result: OccupancyResult, protocol, sample_tokens=None) -> dict:
     return {"schema": DETAILS_SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
-            "protocol": protocol.name, "n_samples": result.n_samples, "occupancy": result.details()}
+            "protocol": protocol.name, "n_samples": result.n_samples,
+            "occupancy": result.details(sample_tokens)}
 
 
 def _nan_to_null(x):

@@ -57,6 +57,9 @@ def test_score_writes_summary_in_the_agreed_layout(case, capsys):
     car = det["occupancy"]["per_class"]["car"]["0.1"]
     assert len(car["precision"]) == 101 and car["tp"] + car["fp"] == car["n_pred"]
     assert set(det["occupancy"]["miou"]["car"]) == {"tp", "fp", "fn", "IoU"}
+    smp = det["occupancy"]["samples"]
+    assert smp["id"] == store.sample_token.tolist() and smp["n_gt"] == np.diff(store.inst_offsets).tolist()
+    assert all(lvl == P.crowding.level(n) for lvl, n in zip(smp["crowding_level"], smp["n_gt"]))
 
 
 def test_missing_samples_error_or_allowed(case, capsys):

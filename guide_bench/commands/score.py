@@ -98,7 +98,7 @@ def run(args) -> int:
                             eval_time_s=round(time.perf_counter() - t0, 3))
     out = Path(args.out)
     write_json(out / "metrics_summary.json", summary)
-    write_json(out / "metrics_details.json", build_details(result, protocol))
+    write_json(out / "metrics_details.json", build_details(result, protocol, store.sample_token))
     print(format_table(result, args.classes, boot))
     print(f"wrote {out / 'metrics_summary.json'} and metrics_details.json "
           f"({time.perf_counter() - t0:.1f} s)")
