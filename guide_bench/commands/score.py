@@ -129,7 +129,7 @@ def run(args) -> int:
                 path = getattr(args, key)
                 inputs["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
     write_json(out / "metrics_summary.json", summary)
-    write_json(out / "metrics_details.json", build_details(result, protocol))
+    write_json(out / "metrics_details.json", build_details(result, protocol, store.sample_token))
     print(format_table(result, args.classes, boot))
     if summary.get("detection"):
         d = summary["detection"]
