@@ -17,7 +17,7 @@ from tqdm import tqdm
 from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats, SamplePrediction
-from metrics.matching import _semantic_counts, match_sample
+from metrics.matching import score_sample
 from metrics.miou import iou_per_class, mean_iou
 
 log = logging.getLogger(__name__)
@@ -44,6 +44,58 @@ def _get(predictions, token: str, n_classes: int, n_voxels: int) -> SamplePredic
     return pred
 
 
+class _SampleScorer:
+    """Protocol lookups and scratch buffers shared by every sample of one ``accumulate`` call."""
+
+    def __init__(self, store, protocol):
+        occ = protocol.occupancy_map
+        if not occ.mask_predictions_with_camera:
+            raise ValueError(f"protocol {protocol.name}: scoring without the camera mask is not implemented")
+        if tuple(store.grid_shape) != tuple(protocol.grid.shape):
+            raise ValueError(f"GT store grid {tuple(store.grid_shape)} is not the protocol grid "
+                             f"{tuple(protocol.grid.shape)}")
+        C = len(protocol.detection_classes)
+        if len(store.inst_label) and (store.inst_label.min() < 0 or store.inst_label.max() >= C):
+            raise ValueError(f"GT store: instance labels outside the protocol's {C} detection classes")
+        self.store = store
+        self.classes = tuple(protocol.detection_classes)
+        self.thresholds = np.asarray(occ.iou_thresholds, dtype=np.float64)
+        self.later_first = occ.tie_order == "later_first"
+        self.miou_classes = tuple(protocol.miou.classes)
+        K = self.K = len(self.miou_classes)
+        if K >= 127:
+            raise ValueError(f"protocol {protocol.name}: too many mIoU classes ({K})")
+        # class index lookups: detection label -> mIoU class, Occ3D semantics -> mIoU class (K: none)
+        self.label_to_k = np.array([self.miou_classes.index(c) if c in self.miou_classes else K
+                                    for c in self.classes], np.int64)
+        self.occ3d_to_k = np.full(256, K, np.int64)
+        for k, c in enumerate(self.miou_classes):
+            self.occ3d_to_k[protocol.occ3d_index(c)] = k
+        self.V = int(np.prod(store.grid_shape))
+        # small scratch grids stay in cache: the kernel touches them at random voxels
+        max_gt = int(np.diff(store.inst_offsets).max()) if store.n_samples else 0
+        owner = np.full(self.V, -1, np.int16 if max_gt < 2**15 else np.int64)
+        self.buffers = (owner, np.full(self.V, -1, np.int8), np.full(self.V, -1, np.int8))
+
+    def gt(self, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Labels, voxel offsets (from 0) and voxels of sample s's evaluation GT instances."""
+        st, vo = self.store, self.store.vox_offsets
+        a, b = int(st.inst_offsets[s]), int(st.inst_offsets[s + 1])
+        return (np.ascontiguousarray(st.inst_label[a:b], dtype=np.int64),
+                np.ascontiguousarray(vo[a : b + 1] - vo[a], dtype=np.int64),
+                np.ascontiguousarray(st.vox_index[vo[a] : vo[b]], dtype=np.int64))
+
+    def __call__(self, s: int, pred: SamplePrediction, miou_rows) -> tuple[np.ndarray, ...]:
+        """(GT count per class, TP flags (P, T), best IoUs (P, T)); adds mIoU counts to ``miou_rows``."""
+        g_label, g_off, g_vox = self.gt(s)
+        fg_idx, fg_cls = self.store.foreground(s)
+        tp, iou = score_sample(pred.labels, self.label_to_k[pred.labels], pred.scores, pred.vox_offsets,
+                               pred.vox_index, g_label, g_off, g_vox, self.store.camera_bits[s],
+                               np.ascontiguousarray(fg_idx, dtype=np.int64), self.occ3d_to_k[fg_cls], self.K,
+                               self.thresholds, self.buffers, miou_rows, self.later_first)
+        return np.bincount(g_label, minlength=len(self.classes)), tp, iou
+
+
 def accumulate(store, predictions, protocol, samples: Iterable[int] | None = None,
                progress: bool = False) -> OccupancyStats:
     """Match every sample's predictions against its GT; keep per-prediction and per-sample counts.
@@ -51,61 +103,26 @@ def accumulate(store, predictions, protocol, samples: Iterable[int] | None = Non
     ``samples``: store positions to score (default all). A sample absent from ``predictions``
     counts as one with no predictions; checking coverage is the caller's job.
     """
-    occ = protocol.occupancy_map
-    if not occ.mask_predictions_with_camera:
-        raise ValueError(f"protocol {protocol.name}: scoring without the camera mask is not implemented")
-    classes = tuple(protocol.detection_classes)
-    C = len(classes)
-    thresholds = np.asarray(occ.iou_thresholds, dtype=np.float64)
-    later_first = occ.tie_order == "later_first"
-    miou_classes = tuple(protocol.miou.classes)
-    K = len(miou_classes)
-    label_to_k = np.array([miou_classes.index(c) if c in miou_classes else K for c in classes], np.int64)
-    occ3d_to_k = np.full(256, K, np.int64)
-    for k, c in enumerate(miou_classes):
-        occ3d_to_k[protocol.occ3d_index(c)] = k
-    V = int(np.prod(store.grid_shape))
-    if tuple(store.grid_shape) != tuple(protocol.grid.shape):
-        raise ValueError(f"GT store grid {store.grid_shape} is not the protocol grid {protocol.grid.shape}")
-
+    scorer = _SampleScorer(store, protocol)
     idx = np.arange(store.n_samples) if samples is None else np.asarray(list(samples), dtype=np.int64)
-    S = len(idx)
-    # small scratch buffers stay in cache: the kernels touch them at random voxels
-    max_gt = int(np.diff(store.inst_offsets).max()) if store.n_samples else 0
-    owner = np.full(V, -1, np.int16 if max_gt < 2**15 else np.int64)
-    if K >= 127:
-        raise ValueError(f"protocol {protocol.name}: too many mIoU classes ({K})")
-    paint = np.full(V, -1, np.int8)
-    gt_map = np.full(V, -1, np.int8)
+    if len(idx) and (idx.min() < 0 or idx.max() >= store.n_samples or len(np.unique(idx)) != len(idx)):
+        raise ValueError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
+    S, C, K, T = len(idx), len(scorer.classes), scorer.K, len(scorer.thresholds)
     n_gt = np.zeros((S, C), np.int64)
     m_tp, m_pred, m_gt = (np.zeros((S, K), np.int64) for _ in range(3))
     parts = []
-    vo = store.vox_offsets
-    for row, s in enumerate(tqdm(idx, desc="score", unit="sample", disable=not progress)):
-        s = int(s)
-        pred = _get(predictions, str(store.sample_token[s]), C, V)
-        a, b = int(store.inst_offsets[s]), int(store.inst_offsets[s + 1])
-        g_label = np.ascontiguousarray(store.inst_label[a:b], dtype=np.int64)
-        g_off = np.ascontiguousarray(vo[a : b + 1] - vo[a], dtype=np.int64)
-        g_vox = np.ascontiguousarray(store.vox_index[vo[a] : vo[b]], dtype=np.int64)
-        n_gt[row] = np.bincount(g_label, minlength=C)[:C]
-        cam = store.camera_bits[s]
-        tp, iou, _, order = match_sample(pred.labels, pred.scores, pred.vox_offsets, pred.vox_index,
-                                         g_label, g_off, g_vox, cam, thresholds, owner, later_first)
-        fg_idx, fg_cls = store.foreground(s)
-        _semantic_counts(label_to_k[pred.labels], order, pred.vox_offsets, pred.vox_index, cam,
-                         np.ascontiguousarray(fg_idx, dtype=np.int64), occ3d_to_k[fg_cls], K,
-                         paint, gt_map, m_tp[row], m_pred[row], m_gt[row])
+    for row, s in enumerate(tqdm(idx.tolist(), desc="score", unit="sample", disable=not progress)):
+        pred = _get(predictions, str(store.sample_token[s]), C, scorer.V)
+        n_gt[row], tp, iou = scorer(s, pred, (m_tp[row], m_pred[row], m_gt[row]))
         n = len(pred)
-        parts.append((np.full(n, s, np.int64), np.arange(n, dtype=np.int64), pred.labels,
-                      pred.scores, tp, iou))
-    T = len(thresholds)
+        parts.append((np.full(n, s, np.int64), np.arange(n, dtype=np.int64), pred.labels, pred.scores,
+                      tp, iou))
     cols = [np.concatenate(c) for c in zip(*parts)] if parts else \
         [np.zeros(0, np.int64)] * 3 + [np.zeros(0), np.zeros((0, T), bool), np.zeros((0, T))]
     return OccupancyStats(
-        class_names=classes, thresholds=tuple(float(t) for t in thresholds), miou_classes=miou_classes,
-        sample_index=idx.astype(np.int64), sample_scene=np.asarray(store.scene_name)[idx], n_gt=n_gt,
-        pred_sample=cols[0].astype(np.int64), pred_inst=cols[1].astype(np.int64),
+        class_names=scorer.classes, thresholds=tuple(float(t) for t in scorer.thresholds),
+        miou_classes=scorer.miou_classes, sample_index=idx, sample_scene=np.asarray(store.scene_name)[idx],
+        n_gt=n_gt, pred_sample=cols[0].astype(np.int64), pred_inst=cols[1].astype(np.int64),
         pred_label=cols[2].astype(np.int64), pred_score=cols[3].astype(np.float64),
         pred_tp=cols[4].astype(bool).reshape(-1, T), pred_iou=cols[5].astype(np.float64).reshape(-1, T),
         miou_tp=m_tp, miou_pred=m_pred, miou_gt=m_gt,
@@ -119,26 +136,45 @@ def pooled_order(score: np.ndarray, sample: np.ndarray, inst: np.ndarray, later_
     return np.lexsort((inst, sample, -score))
 
 
-def class_results(stats: OccupancyStats, protocol,
-                  t_indices=None) -> dict[str, dict[float, ClassThresholdResult]]:
-    """AP and curve of every class at every threshold (or the thresholds at ``t_indices``)."""
+def pooled_orders(stats: OccupancyStats, later_first: bool) -> list[np.ndarray]:
+    """Per class, the rows of its predictions in pooled score order."""
+    out = []
+    for c in range(len(stats.class_names)):
+        sel = np.flatnonzero(stats.pred_label == c)
+        out.append(sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel], stats.pred_inst[sel],
+                                    later_first)])
+    return out
+
+
+def pred_rows(stats: OccupancyStats) -> np.ndarray:
+    """Row (in ``stats.sample_index``) of every prediction's sample."""
+    if not len(stats.pred_sample):
+        return np.zeros(0, np.int64)
+    pos_to_row = np.full(int(max(stats.sample_index.max(), stats.pred_sample.max())) + 1, -1, np.int64)
+    pos_to_row[stats.sample_index] = np.arange(stats.n_samples)
+    rows = pos_to_row[stats.pred_sample]
+    if np.any(rows < 0):
+        raise ValueError("occupancy statistics hold predictions of samples they do not list")
+    return rows
+
+
+def class_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] | None = None
+                  ) -> dict[str, dict[float, ClassThresholdResult]]:
+    """AP, curve and counts of every class at every threshold."""
     occ = protocol.occupancy_map
     n_pts = occ.ap_recall_points
-    later_first = occ.tie_order == "later_first"
-    t_indices = range(len(stats.thresholds)) if t_indices is None else t_indices
-    out = {}
+    orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
     recall = np.linspace(0, 1, n_pts)
+    out = {}
     for c, name in enumerate(stats.class_names):
-        sel = np.flatnonzero(stats.pred_label == c)
-        order = sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel], stats.pred_inst[sel],
-                                 later_first)]
+        order = orders[c]
         npos = int(stats.n_gt[:, c].sum())
         out[name] = {}
-        for t in t_indices:
+        for t, thr in enumerate(stats.thresholds):
             tp = stats.pred_tp[order, t]
             ap, curve = average_precision(tp, npos, n_pts, occ.ap_min_recall, occ.ap_min_precision)
             n_tp = int(tp.sum())
-            out[name][stats.thresholds[t]] = ClassThresholdResult(
+            out[name][thr] = ClassThresholdResult(
                 npos=npos, n_pred=len(order), tp=n_tp, fp=len(order) - n_tp, ap=ap,
                 precision=curve, recall=recall, matched_iou=stats.pred_iou[order, t][tp])
     return out
@@ -162,25 +198,35 @@ def set_means(per_class, protocol, thresholds) -> tuple[dict, dict]:
     return mAP, mAP_occ
 
 
-def crowding_results(stats: OccupancyStats, protocol) -> dict[str, dict]:
-    """mAP at the crowding threshold over the crowding class set, per level, on that level's samples."""
+def crowding_results(stats: OccupancyStats, protocol,
+                     orders: list[np.ndarray] | None = None) -> dict[str, dict]:
+    """mAP at the crowding threshold over the crowding class set, per level, on that level's samples.
+
+    A sample's predictions only ever match its own GTs, so a level's pooled list is the full
+    pooled list restricted to the level's samples (same order, same TP flags).
+    """
     cr = protocol.crowding
-    t_idx = [i for i, t in enumerate(stats.thresholds) if abs(t - cr.iou_threshold) < 1e-12]
-    if not t_idx:
+    occ = protocol.occupancy_map
+    if cr.iou_threshold not in stats.thresholds:
         raise ValueError(f"protocol {protocol.name}: crowding threshold {cr.iou_threshold} "
                          "is not one of the IoU thresholds")
+    t = stats.thresholds.index(cr.iou_threshold)
+    orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
     levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), cr)
+    pred_level = levels[pred_rows(stats)]
     names = protocol.class_set(cr.class_set)
     out = {}
     for lvl in crowding_mod.LEVELS:
-        keep = stats.sample_index[levels == lvl]
-        sub = stats.subset(keep)
-        per = class_results(sub, protocol, t_idx)
-        thr = stats.thresholds[t_idx[0]]
-        out[lvl] = {"n_samples": int(len(keep)),
-                    "AP": {c: per[c][thr].ap for c in names},
-                    "npos": {c: per[c][thr].npos for c in names},
-                    "mAP": nanmean(per[c][thr].ap for c in names)}
+        rows = levels == lvl
+        ap, npos = {}, {}
+        for c, name in enumerate(stats.class_names):
+            if name not in names:
+                continue
+            o = orders[c][pred_level[orders[c]] == lvl]
+            npos[name] = int(stats.n_gt[rows, c].sum())
+            ap[name] = average_precision(stats.pred_tp[o, t], npos[name], occ.ap_recall_points,
+                                         occ.ap_min_recall, occ.ap_min_precision)[0]
+        out[lvl] = {"n_samples": int(rows.sum()), "AP": ap, "npos": npos, "mAP": nanmean(ap.values())}
     return out
 
 
@@ -201,7 +247,8 @@ def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
     if tuple(protocol.detection_classes) != stats.class_names or \
             tuple(protocol.occupancy_map.iou_thresholds) != stats.thresholds:
         raise ValueError("occupancy statistics were accumulated under another protocol")
-    per_class = class_results(stats, protocol)
+    orders = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
+    per_class = class_results(stats, protocol, orders)
     mAP, mAP_occ = set_means(per_class, protocol, stats.thresholds)
     without = [c for c in stats.class_names if per_class[c][stats.thresholds[0]].npos == 0]
     if without:
@@ -211,5 +258,8 @@ def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
         protocol_name=protocol.name, n_samples=stats.n_samples, class_names=stats.class_names,
         thresholds=stats.thresholds, per_class=per_class, mAP=mAP, mAP_occ=mAP_occ,
         classes_without_gt=without, miou_per_class=miou_pc, miou_counts=miou_counts, miou=miou,
-        crowding=crowding_results(stats, protocol), crowding_threshold=protocol.crowding.iou_threshold,
+        crowding=crowding_results(stats, protocol, orders),
+        crowding_threshold=protocol.crowding.iou_threshold,
+        sample_index=stats.sample_index, sample_n_gt=stats.n_gt.sum(axis=1),
+        sample_level=crowding_mod.sample_levels(stats.n_gt.sum(axis=1), protocol.crowding),
     )
