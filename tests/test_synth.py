@@ -297,3 +297,14 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a synth dataset"):
         synth.check(tmp_path)
     assert cli.main(["synth"]) == 1  # neither --out nor --check: one clear error line
+
+
+def test_cli_check_statistics_json(tiny, tmp_path, capsys):
+    out = tmp_path / "stats.json"
+    assert cli.main(["synth", "--check", str(tiny[0]), "--no-devkit", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "crowding levels" in printed and "real Occ3D" in printed
+    stats = json.loads(out.read_text())["statistics"]
+    assert stats["samples"] == 12
+    per_sample = stats["eval_instances_per_sample"]["mean"]
+    assert sum(stats["eval_instances_per_class"].values()) == round(per_sample * 12)

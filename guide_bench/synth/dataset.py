@@ -123,29 +123,17 @@ def _scene_job(job):
     location = LOCATIONS[int(rng.integers(len(LOCATIONS)))]
     t0 = FIRST_TIMESTAMP_US + index * 40_000_000 + int(rng.integers(0, 1_000_000))
     cams = sensors.cameras()
-    calib = {}
+    calib = {c: token(seed, name, "calibrated_sensor", c) for c in CHANNELS}
     recs = {k: [] for k in ("calibrated_sensor", "sample", "sample_data", "ego_pose", "instance",
                             "sample_annotation")}
-    l2e_t = list(sensors.LIDAR_TRANSLATION)
-    l2e_q = sensors.quat_z(sensors.LIDAR_YAW)
-    for c in CHANNELS:
-        calib[c] = token(seed, name, "calibrated_sensor", c)
-    recs["calibrated_sensor"].append({
-        "token": calib["LIDAR_TOP"], "sensor_token": token("sensor", "LIDAR_TOP"),
-        "translation": l2e_t, "rotation": l2e_q, "camera_intrinsic": []})
-    for cam in cams:
-        recs["calibrated_sensor"].append({
-            "token": calib[cam.channel], "sensor_token": token("sensor", cam.channel),
-            "translation": cam.translation.tolist(), "rotation": sensors.quat_from_matrix(cam.rotation),
-            "camera_intrinsic": cam.intrinsic.tolist()})
-
+    recs["calibrated_sensor"] = _calibration_records(calib, cams)
     inst_ids = [i for i, inst in enumerate(scene.instances) if inst.samples]
     local = {i: j for j, i in enumerate(inst_ids)}
     ann_tok = {(i, k): token(seed, name, "ann", i, k) for i in inst_ids for k in scene.instances[i].samples}
     sample_tokens = [token(seed, name, "sample", k) for k in range(n_samples)]
     timestamps = [t0 + k * SAMPLE_PERIOD_US for k in range(n_samples)]
     ann_records: dict[tuple[int, int], dict] = {}
-    infos, frames_stats = [], []
+    items = []
     for k in range(n_samples):
         frame = render(scene, k)
         stok = sample_tokens[k]
@@ -157,39 +145,21 @@ def _scene_job(job):
                                "next": sample_tokens[k + 1] if k + 1 < n_samples else "", "scene_token": st})
         ex, ey, eyaw = frame.ego
         pose = {"translation": [ex, ey, 0.0], "rotation": sensors.quat_z(eyaw)}
-        sd = {}
+        sd = {c: token(seed, name, "sample_data", c, k) for c in CHANNELS}
         for c in CHANNELS:
-            sd[c] = token(seed, name, "sample_data", c, k)
-            is_lidar = c == "LIDAR_TOP"
-            ext = "pcd.bin" if is_lidar else "jpg"
             recs["ego_pose"].append({"token": sd[c], "timestamp": timestamps[k], **pose})
-            recs["sample_data"].append({
-                "token": sd[c], "sample_token": stok, "ego_pose_token": sd[c],
-                "calibrated_sensor_token": calib[c], "timestamp": timestamps[k],
-                "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
-                "height": 0 if is_lidar else sensors.IMAGE_SIZE[1],
-                "width": 0 if is_lidar else sensors.IMAGE_SIZE[0],
-                "filename": f"samples/{c}/{name}__{c}__{timestamps[k]}.{ext}",
-                "prev": token(seed, name, "sample_data", c, k - 1) if k else "",
-                "next": token(seed, name, "sample_data", c, k + 1) if k + 1 < n_samples else ""})
+            recs["sample_data"].append(_sample_data_record(seed, name, c, k, n_samples, stok, calib[c],
+                                                           timestamps[k]))
         anns = []
         for j, i in enumerate(frame.ann):
             inst = scene.instances[i]
-            x, y, z, ln, w, h, yaw = frame.boxes_global[j]
-            rec = {"token": ann_tok[(i, k)], "sample_token": stok,
-                   "instance_token": token(seed, name, "instance", i),
-                   "visibility_token": _visibility_token(int(frame.n_voxels[j]), int(frame.n_visible[j])),
-                   "attribute_tokens": [token("attribute", inst.attribute)] if inst.attribute else [],
-                   "translation": [float(x), float(y), float(z)], "size": [float(w), float(ln), float(h)],
-                   "rotation": sensors.quat_z(float(yaw)),
-                   "prev": ann_tok.get((i, k - 1), ""), "next": ann_tok.get((i, k + 1), ""),
-                   "num_lidar_pts": int(frame.num_lidar_pts[j]), "num_radar_pts": 0}
+            rec = _annotation_record(frame, j, inst, ann_tok[(i, k)], stok, token(seed, name, "instance", i),
+                                     ann_tok.get((i, k - 1), ""), ann_tok.get((i, k + 1), ""))
             ann_records[(i, k)] = rec
             recs["sample_annotation"].append(rec)
-            anns.append((i, rec, float(yaw), inst.category))
-        infos.append(dict(
-            token=stok, frame=frame, anns=anns, sd=sd, timestamp=timestamps[k], pose=pose, k=k))
-        frames_stats.append({"n_voxels": frame.n_voxels, "n_visible": frame.n_visible})
+            anns.append((i, rec, float(frame.boxes_global[j][6]), inst.category))
+        items.append({"token": stok, "frame": frame, "anns": anns, "sd": sd, "timestamp": timestamps[k],
+                      "pose": pose, "k": k})
     for i in inst_ids:
         inst = scene.instances[i]
         recs["instance"].append({"token": token(seed, name, "instance", i),
@@ -197,8 +167,8 @@ def _scene_job(job):
                                  "nbr_annotations": len(inst.samples),
                                  "first_annotation_token": ann_tok[(i, inst.samples[0])],
                                  "last_annotation_token": ann_tok[(i, inst.samples[-1])]})
-    infos = [_info(seed, name, st, split, rec, ann_records, timestamps, sample_tokens, cams, local, out_dir)
-             for rec in infos]
+    infos = [_info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, local)
+             for item in items]
     scene_rec = {"token": st, "log_token": log_token, "nbr_samples": n_samples,
                  "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
                  "name": name, "description": f"synthetic street, density {density:.2f}"}
@@ -206,6 +176,42 @@ def _scene_job(job):
                "date_captured": "2018-07-18", "location": location}
     return {"scene": scene_rec, "log": log_rec, "split": split, "records": recs, "infos": infos,
             "n_local_instances": len(inst_ids)}
+
+
+def _calibration_records(calib: dict[str, str], cams) -> list[dict]:
+    recs = [{"token": calib["LIDAR_TOP"], "sensor_token": token("sensor", "LIDAR_TOP"),
+             "translation": list(sensors.LIDAR_TRANSLATION), "rotation": sensors.quat_z(sensors.LIDAR_YAW),
+             "camera_intrinsic": []}]
+    for cam in cams:
+        recs.append({"token": calib[cam.channel], "sensor_token": token("sensor", cam.channel),
+                     "translation": cam.translation.tolist(),
+                     "rotation": sensors.quat_from_matrix(cam.rotation),
+                     "camera_intrinsic": cam.intrinsic.tolist()})
+    return recs
+
+
+def _sample_data_record(seed, name, channel, k, n_samples, sample_token, calib_token, timestamp) -> dict:
+    is_lidar = channel == "LIDAR_TOP"
+    ext = "pcd.bin" if is_lidar else "jpg"
+    sd = token(seed, name, "sample_data", channel, k)
+    return {"token": sd, "sample_token": sample_token, "ego_pose_token": sd,
+            "calibrated_sensor_token": calib_token, "timestamp": timestamp,
+            "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
+            "height": 0 if is_lidar else sensors.IMAGE_SIZE[1],
+            "width": 0 if is_lidar else sensors.IMAGE_SIZE[0],
+            "filename": f"samples/{channel}/{name}__{channel}__{timestamp}.{ext}",
+            "prev": token(seed, name, "sample_data", channel, k - 1) if k else "",
+            "next": token(seed, name, "sample_data", channel, k + 1) if k + 1 < n_samples else ""}
+
+
+def _annotation_record(frame, j, inst, ann_token, sample_token, instance_token, prev, nxt) -> dict:
+    x, y, z, ln, w, h, yaw = frame.boxes_global[j]
+    return {"token": ann_token, "sample_token": sample_token, "instance_token": instance_token,
+            "visibility_token": _visibility_token(int(frame.n_voxels[j]), int(frame.n_visible[j])),
+            "attribute_tokens": [token("attribute", inst.attribute)] if inst.attribute else [],
+            "translation": [float(x), float(y), float(z)], "size": [float(w), float(ln), float(h)],
+            "rotation": sensors.quat_z(float(yaw)), "prev": prev, "next": nxt,
+            "num_lidar_pts": int(frame.num_lidar_pts[j]), "num_radar_pts": 0}
 
 
 def _velocity(ann_records, timestamps, i, k):
@@ -220,7 +226,7 @@ def _velocity(ann_records, timestamps, i, k):
     return (np.array(b["translation"]) - np.array(a["translation"])) / dt
 
 
-def _info(seed, name, st, split, item, ann_records, timestamps, sample_tokens, cams, local, out_dir):
+def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, local):
     """One mmdet3d-style info dict (boxes, velocities in the LIDAR_TOP frame)."""
     k, frame, pose = item["k"], item["frame"], item["pose"]
     r_e = sensors.rot_z(frame.ego[2])
