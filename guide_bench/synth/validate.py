@@ -213,8 +213,10 @@ def devkit_gt_copy_scores(root, eval_set: str = "val", verbose: bool = False) ->
                          f"{ {k: len(v) for k, v in splits.items()} })")
     sink = io.StringIO()
     out = {}
-    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(sink)
-    with tempfile.TemporaryDirectory() as tmp, quiet:
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as quiet:
+        if not verbose:  # the devkit prints and draws progress bars; keep the report readable
+            quiet.enter_context(contextlib.redirect_stdout(sink))
+            quiet.enter_context(contextlib.redirect_stderr(sink))
         nusc = NuScenes(VERSION, root, verbose=False)
         det_path = os.path.join(tmp, "det.json")
         with open(det_path, "w") as f:
