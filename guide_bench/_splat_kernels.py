@@ -115,49 +115,80 @@ def _quad_roots(a, b, c):
     return (-b - r) / a, (-b + r) / a
 
 
-# A Gaussian whose support is at least this many voxels tall is splatted column by column
-# (exact z range per (x, y) column); shorter ones cover the plane's whole (y, z) slab.
-_COLUMN_MIN_VOXELS = 12
+# q (Mahalanobis^2) above which the recurrence is not used for a slab: exp(-q/2) and the
+# ratios of neighbouring voxels stay within 1e-217..1e217, far from float64 under/overflow.
+_Q_RECURRENCE_MAX = 1000.0
 
 
 @njit(fastmath=True, inline="always")
-def _mul_slab(b, yc, zc, t0, t1, cxx, bxy, bxz, pyy, pzz, pyz, my, mz, qc):
-    """b[t] *= 1 - p(t), t in [t0, t1) of a plane's (y, z) slab with voxel-centre coordinates
-    yc, zc; p = exp(-q/2) where q < qc, else 0. Branch-free over local slices (min, mask
-    multiply; unsigned indices skip numba's negative-index check) so that LLVM vectorizes it."""
-    u0 = np.uint64(t0)
-    for t in range(t1 - t0):
-        k = u0 + np.uint64(t)
-        dy = yc[k] - my
-        dz = zc[k] - mz
-        q = cxx + bxy * dy + bxz * dz + pyy * dy * dy + pzz * dz * dz + 2.0 * pyz * dy * dz
-        qq = min(q, qc)
-        b[k] = b[k] * (1.0 - _exp_neg(-0.5 * qq) * (q < qc))
+def _init_row(lanes, n, nw, q0, rz, sz, ry, cyz):
+    """Row 0 of a slab: per lane k < n, E = exp(-q(0, k)/2) and Ry = E(1, k) / E(0, k), by
+    recurrence along k from k = 0 (E = e^{-q0/2}, Ry = ry): E's ratio rz grows by sz, Ry by
+    cyz. Padding lanes n <= k < nw get E = Ry = 0 (masked out, and no denormals)."""
+    e = math.exp(-0.5 * q0)
+    for k in range(n):
+        lanes[0, k] = e
+        lanes[1, k] = ry
+        if k + 1 < n:
+            e = e * rz
+            rz = rz * sz
+            ry = ry * cyz
+    for k in range(n, nw):
+        lanes[0, k] = 0.0
+        lanes[1, k] = 0.0
+
+
+# Lane counts are rounded up to a multiple of W (one AVX2 vector of float64) so the loops
+# have no scalar remainder; plane rows and the lane scratch are padded for it.
+W = 4
 
 
 @njit(fastmath=True, inline="always")
-def _mul_column(b, t0, t1, qa, qb, qcc, qc):
-    """b[t] *= 1 - exp(-q/2) along a column where q(t) = (qa (t - t0) + qb) (t - t0) + qcc."""
-    u0 = np.uint64(t0)
-    for t in range(t1 - t0):
-        q = (qa * t + qb) * t + qcc
+def _mul_step_rows(plane, o, stride, lanes, n, ny, ecut, sy):
+    """For rows j < ny: plane[o + j stride + k] *= 1 - E_k where E_k >= ecut = e^{-qc/2}
+    (inside the support), then advance every lane one row: E *= Ry, Ry *= sy (one pass,
+    vectorized along k). No step after the last row (values past the box could be denormal,
+    which is slow)."""
+    for j in range(ny - 1):
+        base = np.uint64(o + j * stride)
+        for k in range(n):
+            t = base + np.uint64(k)
+            e = lanes[0, k]
+            r = lanes[1, k]
+            plane[t] = plane[t] * (1.0 - (e if e >= ecut else 0.0))
+            lanes[0, k] = e * r
+            lanes[1, k] = r * sy
+    base = np.uint64(o + (ny - 1) * stride)
+    for k in range(n):
+        t = base + np.uint64(k)
+        e = lanes[0, k]
+        plane[t] = plane[t] * (1.0 - (e if e >= ecut else 0.0))
+
+
+@njit(fastmath=True, inline="always")
+def _mul_row_direct(plane, o, n, q0, qk, akk, qc):
+    """plane[o + k] *= 1 - exp(-q_k / 2) where q_k = q0 + qk k + akk k^2 <= qc (direct exp)."""
+    u0 = np.uint64(o)
+    for k in range(n):
+        q = q0 + (qk + akk * k) * k
         qq = min(q, qc)
-        k = u0 + np.uint64(t)
-        b[k] = b[k] * (1.0 - _exp_neg(-0.5 * qq) * (q < qc))
+        t = u0 + np.uint64(k)
+        plane[t] = plane[t] * (1.0 - _exp_neg(-0.5 * qq) * (q <= qc))
 
 
 # Per-instance table of a Gaussian's support (built by _support_table).
-T_X0, T_X1, T_SLOPE, T_VAR, T_ISXX, T_IPZZ, T_COLS = range(7)
+T_X0, T_X1, T_SLOPE, T_VAR, T_ZSLOPE, T_ZVAR, T_ISXX, T_SY, T_SZ, T_CYZ = range(10)
 
 
 @njit(inline="always")
-def _support_table(gauss, g0, g1, qc, lo, inv_vs, nx):
-    """Per Gaussian of one instance: x index range of the support, and the terms that give
-    the y range of its section at a given x without divisions: y | x has mean
-    slope * dx and variance var, so dy = slope dx +- sqrt(var (qc - dx^2 / Sxx)). T_COLS
-    marks supports tall enough to go column by column."""
-    tab = np.empty((g1 - g0, 7))
+def _support_table(gauss, g0, g1, qc, lo, vs, inv_vs, nx, tab):
+    """Per Gaussian of one instance (into tab): x index range of the support, and the terms
+    that give the (y, z) box of its section at a given x without divisions: (y, z) | x has
+    mean (slope, zslope) * dx and variances var, zvar, so dy = slope dx +- sqrt(var (qc -
+    dx^2 / Sxx)); and the constant ratios of the slab recurrence, e^{-Pyy vs^2},
+    e^{-Pzz vs^2}, e^{-Pyz vs^2}."""
     sq = math.sqrt(qc)
+    h2 = vs * vs
     for g in range(g0, g1):
         gp = gauss[g]
         k = g - g0
@@ -166,58 +197,64 @@ def _support_table(gauss, g0, g1, qc, lo, inv_vs, nx):
         tab[k, T_X1] = min(math.floor((gp[MX] + half - lo[0]) * inv_vs - 0.5) + 1, nx)
         tab[k, T_SLOPE] = gp[SXY] / gp[SXX]
         tab[k, T_VAR] = gp[SYY] - gp[SXY] * gp[SXY] / gp[SXX]
+        tab[k, T_ZSLOPE] = gp[SXZ] / gp[SXX]
+        tab[k, T_ZVAR] = gp[SZZ] - gp[SXZ] * gp[SXZ] / gp[SXX]
         tab[k, T_ISXX] = 1.0 / gp[SXX]
-        tab[k, T_IPZZ] = 1.0 / gp[PZZ]
-        tab[k, T_COLS] = 2.0 * sq * math.sqrt(gp[SZZ]) * inv_vs >= _COLUMN_MIN_VOXELS
-    return tab
+        tab[k, T_SY] = math.exp(-gp[PYY] * h2)
+        tab[k, T_SZ] = math.exp(-gp[PZZ] * h2)
+        tab[k, T_CYZ] = math.exp(-gp[PYZ] * h2)
+
+
+@njit(inline="always")
+def _section_range(c, w, lo_a, inv_vs, i_min, i_max):
+    """Voxel indices in [i_min, i_max) whose centres lie in [c - w, c + w] (c relative to lo)."""
+    return (max(math.ceil((c - w - lo_a) * inv_vs - 0.5), i_min),
+            min(math.floor((c + w - lo_a) * inv_vs - 0.5) + 1, i_max))
 
 
 @njit(fastmath=True, inline="always")
-def _accumulate_plane(plane, yc, zc, gauss, g, tab, k, qc, ix, reg, lo, vs, inv_vs):
-    """plane (the region's (y, z) slab at x index ix, C order) *= 1 - p of Gaussian
-    gauss[g] (support terms tab[k]), at true voxel centres inside its support d^T P d < qc.
-    Returns the y rows touched."""
+def _accumulate_plane(plane, nz, lanes, gauss, g, tab, k, qc, ecut, ix, reg, lo, vs, inv_vs):
+    """plane (the region's (y, z) slab at x index ix, C order) *= 1 - p of Gaussian gauss[g]
+    (support terms tab[k]) at the voxel centres inside its support d^T P d <= qc, over the
+    (y, z) box of the support's section at this x. q is a quadratic in the box's (row j,
+    lane k) indices, so p = exp(-q/2) follows from row to row by two multiplications per
+    voxel (E *= Ry, Ry *= e^{-Pyy vs^2}); the box's first row by recurrence along z; direct
+    exp when q in the box is too large for the recurrence. Returns the y rows touched."""
     y0, y1, z0, z1 = reg[2], reg[3], reg[4], reg[5]
-    nz = z1 - z0
     mx, my, mz = gauss[g, MX], gauss[g, MY], gauss[g, MZ]
     dx = lo[0] + (ix + 0.5) * vs - mx
     w2 = qc - dx * dx * tab[k, T_ISXX]
     if w2 < 0.0:
         return y0, y0
-    w = math.sqrt(tab[k, T_VAR] * w2)
-    cy = my + tab[k, T_SLOPE] * dx - lo[1]
-    iy0 = max(math.ceil((cy - w) * inv_vs - 0.5), y0)
-    iy1 = min(math.floor((cy + w) * inv_vs - 0.5) + 1, y1)
-    if iy0 >= iy1:
+    iy0, iy1 = _section_range(my + tab[k, T_SLOPE] * dx, math.sqrt(tab[k, T_VAR] * w2), lo[1],
+                              inv_vs, y0, y1)
+    iz0, iz1 = _section_range(mz + tab[k, T_ZSLOPE] * dx, math.sqrt(tab[k, T_ZVAR] * w2), lo[2],
+                              inv_vs, z0, z1)
+    if iy0 >= iy1 or iz0 >= iz1:
         return y0, y0
-    pyy, pzz, pyz = gauss[g, PYY], gauss[g, PZZ], gauss[g, PYZ]
-    cxx = gauss[g, PXX] * dx * dx
-    bxy = 2.0 * gauss[g, PXY] * dx
-    bxz = 2.0 * gauss[g, PXZ] * dx
-    if not tab[k, T_COLS]:
-        _mul_slab(plane, yc, zc, (iy0 - y0) * nz, (iy1 - y0) * nz, cxx, bxy, bxz, pyy, pzz, pyz,
-                  my, mz, qc)
+    pxx, pyy, pzz = gauss[g, PXX], gauss[g, PYY], gauss[g, PZZ]
+    pxy, pyz, pxz = gauss[g, PXY], gauss[g, PYZ], gauss[g, PXZ]
+    dy = lo[1] + (iy0 + 0.5) * vs - my
+    dz = lo[2] + (iz0 + 0.5) * vs - mz
+    h2 = vs * vs
+    ajj, akk, ajk = pyy * h2, pzz * h2, pyz * h2
+    by = pxy * dx + pyy * dy + pyz * dz  # half the gradient of q along y at the box corner
+    bz = pxz * dx + pyz * dy + pzz * dz
+    q0 = pxx * dx * dx + pyy * dy * dy + pzz * dz * dz + 2.0 * (pxy * dx * dy + pyz * dy * dz + pxz * dx * dz)
+    qj, qk = 2.0 * vs * by, 2.0 * vs * bz  # q(j, k) = q0 + qj j + qk k + ajj j^2 + akk k^2 + 2 ajk j k
+    ny, n = iy1 - iy0, iz1 - iz0
+    o = (iy0 - y0) * nz + (iz0 - z0)
+    jm, km = ny - 1, n - 1
+    qy = q0 + (qj + ajj * jm) * jm  # q is convex: its maximum over the box is at a corner
+    qmax = max(max(q0, q0 + (qk + akk * km) * km), max(qy, qy + (qk + akk * km + 2.0 * ajk * jm) * km))
+    if qmax > _Q_RECURRENCE_MAX:
+        for j in range(ny):
+            _mul_row_direct(plane, o + j * nz, n, q0 + (qj + ajj * j) * j, qk + 2.0 * ajk * j, akk, qc)
         return iy0, iy1
-    ipzz = tab[k, T_IPZZ]
-    for iy in range(iy0, iy1):
-        dy = lo[1] + (iy + 0.5) * vs - my
-        bz = 0.5 * bxz + pyz * dy
-        c0 = cxx + bxy * dy + pyy * dy * dy
-        # z range: pzz dz^2 + 2 bz dz + c0 <= qc.
-        m = bz * ipzz
-        disc = m * m + (qc - c0) * ipzz
-        if disc < 0.0:
-            continue
-        r = math.sqrt(disc)
-        cz = mz - m - lo[2]
-        iz0 = max(math.ceil((cz - r) * inv_vs - 0.5), z0)
-        iz1 = min(math.floor((cz + r) * inv_vs - 0.5) + 1, z1)
-        if iz0 >= iz1:
-            continue
-        dz0 = lo[2] + (iz0 + 0.5) * vs - mz
-        t = (iy - y0) * nz - z0
-        _mul_column(plane, t + iz0, t + iz1, pzz * vs * vs, 2.0 * (pzz * dz0 + bz) * vs,
-                    pzz * dz0 * dz0 + 2.0 * bz * dz0 + c0, qc)
+    nw = (n + W - 1) // W * W
+    _init_row(lanes, n, nw, q0, math.exp(-0.5 * (qk + akk)), tab[k, T_SZ], math.exp(-0.5 * (qj + ajj)),
+              tab[k, T_CYZ])
+    _mul_step_rows(plane, o, nz, lanes, nw, ny, ecut, tab[k, T_SY])
     return iy0, iy1
 
 
@@ -228,23 +265,21 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
     Returns how many."""
     x0, x1, y0, y1, z0, z1 = reg[0], reg[1], reg[2], reg[3], reg[4], reg[5]
     ny = y1 - y0
-    nz = z1 - z0
+    nz = z1 - z0 + W - 1  # plane row stride: room for a lane block started at the row's end
     inv_vs = 1.0 / vs
     plane = np.empty(ny * nz)
-    yc = np.empty(ny * nz)
-    zc = np.empty(ny * nz)
-    for a in range(ny):
-        for b in range(nz):
-            yc[a * nz + b] = lo[1] + (y0 + a + 0.5) * vs
-            zc[a * nz + b] = lo[2] + (z0 + b + 0.5) * vs
-    tab = _support_table(gauss, g0, g1, qc, lo, inv_vs, shape[0])
+    lanes = np.empty((2, nz))
+    ecut = math.exp(-0.5 * qc)
+    tab = np.empty((g1 - g0, 10))
+    _support_table(gauss, g0, g1, qc, lo, vs, inv_vs, shape[0], tab)
     c = 0
     for ix in range(x0, x1):
         plane[:] = 1.0
         r0, r1 = y1, y0
         for g in range(g0, g1):
             if tab[g - g0, T_X0] <= ix < tab[g - g0, T_X1]:
-                a, b = _accumulate_plane(plane, yc, zc, gauss, g, tab, g - g0, qc, ix, reg, lo, vs, inv_vs)
+                a, b = _accumulate_plane(plane, nz, lanes, gauss, g, tab, g - g0, qc, ecut, ix, reg, lo, vs,
+                                         inv_vs)
                 if a < b:
                     r0, r1 = min(r0, a), max(r1, b)
         for iy in range(r0, r1):
