@@ -120,7 +120,7 @@ def _quad_roots(a, b, c):
 _Q_RECURRENCE_MAX = 1000.0
 
 
-@njit(fastmath=True, inline="always")
+@njit(fastmath=True)
 def _init_row(lanes, n, nw, q0, rz, sz, ry, cyz):
     """Row 0 of a slab: per lane k < n, E = exp(-q(0, k)/2) and Ry = E(1, k) / E(0, k), by
     recurrence along k from k = 0 (E = e^{-q0/2}, Ry = ry): E's ratio rz grows by sz, Ry by
@@ -143,7 +143,7 @@ def _init_row(lanes, n, nw, q0, rz, sz, ry, cyz):
 W = 4
 
 
-@njit(fastmath=True, inline="always")
+@njit(fastmath=True)
 def _mul_step_rows(plane, o, stride, lanes, n, ny, ecut, sy):
     """For rows j < ny: plane[o + j stride + k] *= 1 - E_k where E_k >= ecut = e^{-qc/2}
     (inside the support), then advance every lane one row: E *= Ry, Ry *= sy (one pass,
@@ -165,7 +165,7 @@ def _mul_step_rows(plane, o, stride, lanes, n, ny, ecut, sy):
         plane[t] = plane[t] * (1.0 - (e if e >= ecut else 0.0))
 
 
-@njit(fastmath=True, inline="always")
+@njit(fastmath=True)
 def _mul_row_direct(plane, o, n, q0, qk, akk, qc):
     """plane[o + k] *= 1 - exp(-q_k / 2) where q_k = q0 + qk k + akk k^2 <= qc (direct exp)."""
     u0 = np.uint64(o)
@@ -180,7 +180,7 @@ def _mul_row_direct(plane, o, n, q0, qk, akk, qc):
 T_X0, T_X1, T_SLOPE, T_VAR, T_ZSLOPE, T_ZVAR, T_ISXX, T_SY, T_SZ, T_CYZ = range(10)
 
 
-@njit(inline="always")
+@njit
 def _support_table(gauss, g0, g1, qc, lo, vs, inv_vs, nx, tab):
     """Per Gaussian of one instance (into tab): x index range of the support, and the terms
     that give the (y, z) box of its section at a given x without divisions: (y, z) | x has
@@ -212,62 +212,24 @@ def _section_range(c, w, lo_a, inv_vs, i_min, i_max):
             min(math.floor((c + w - lo_a) * inv_vs - 0.5) + 1, i_max))
 
 
-@njit(fastmath=True, inline="always")
-def _accumulate_plane(plane, nz, lanes, gauss, g, tab, k, qc, ecut, ix, reg, lo, vs, inv_vs):
-    """plane (the region's (y, z) slab at x index ix, C order) *= 1 - p of Gaussian gauss[g]
-    (support terms tab[k]) at the voxel centres inside its support d^T P d <= qc, over the
-    (y, z) box of the support's section at this x. q is a quadratic in the box's (row j,
-    lane k) indices, so p = exp(-q/2) follows from row to row by two multiplications per
-    voxel (E *= Ry, Ry *= e^{-Pyy vs^2}); the box's first row by recurrence along z; direct
-    exp when q in the box is too large for the recurrence. Returns the y rows touched."""
-    y0, y1, z0, z1 = reg[2], reg[3], reg[4], reg[5]
-    mx, my, mz = gauss[g, MX], gauss[g, MY], gauss[g, MZ]
-    dx = lo[0] + (ix + 0.5) * vs - mx
-    w2 = qc - dx * dx * tab[k, T_ISXX]
-    if w2 < 0.0:
-        return y0, y0
-    iy0, iy1 = _section_range(my + tab[k, T_SLOPE] * dx, math.sqrt(tab[k, T_VAR] * w2), lo[1],
-                              inv_vs, y0, y1)
-    iz0, iz1 = _section_range(mz + tab[k, T_ZSLOPE] * dx, math.sqrt(tab[k, T_ZVAR] * w2), lo[2],
-                              inv_vs, z0, z1)
-    if iy0 >= iy1 or iz0 >= iz1:
-        return y0, y0
-    pxx, pyy, pzz = gauss[g, PXX], gauss[g, PYY], gauss[g, PZZ]
-    pxy, pyz, pxz = gauss[g, PXY], gauss[g, PYZ], gauss[g, PXZ]
-    dy = lo[1] + (iy0 + 0.5) * vs - my
-    dz = lo[2] + (iz0 + 0.5) * vs - mz
-    h2 = vs * vs
-    ajj, akk, ajk = pyy * h2, pzz * h2, pyz * h2
-    by = pxy * dx + pyy * dy + pyz * dz  # half the gradient of q along y at the box corner
-    bz = pxz * dx + pyz * dy + pzz * dz
-    q0 = pxx * dx * dx + pyy * dy * dy + pzz * dz * dz + 2.0 * (pxy * dx * dy + pyz * dy * dz + pxz * dx * dz)
-    qj, qk = 2.0 * vs * by, 2.0 * vs * bz  # q(j, k) = q0 + qj j + qk k + ajj j^2 + akk k^2 + 2 ajk j k
-    ny, n = iy1 - iy0, iz1 - iz0
-    o = (iy0 - y0) * nz + (iz0 - z0)
-    jm, km = ny - 1, n - 1
-    qy = q0 + (qj + ajj * jm) * jm  # q is convex: its maximum over the box is at a corner
-    qmax = max(max(q0, q0 + (qk + akk * km) * km), max(qy, qy + (qk + akk * km + 2.0 * ajk * jm) * km))
-    if qmax > _Q_RECURRENCE_MAX:
-        for j in range(ny):
-            _mul_row_direct(plane, o + j * nz, n, q0 + (qj + ajj * j) * j, qk + 2.0 * ajk * j, akk, qc)
-        return iy0, iy1
-    nw = (n + W - 1) // W * W
-    _init_row(lanes, n, nw, q0, math.exp(-0.5 * (qk + akk)), tab[k, T_SZ], math.exp(-0.5 * (qj + ajj)),
-              tab[k, T_CYZ])
-    _mul_step_rows(plane, o, nz, lanes, nw, ny, ecut, tab[k, T_SY])
-    return iy0, iy1
-
-
 @njit(fastmath=True)
 def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out_idx, out_p, o):
     """One instance, swept x plane by x plane with a (y, z) scratch the size of one region
-    plane (so it stays in cache); members (p >= thr) are written at out_idx[o:] in C order.
-    Returns how many."""
+    plane (so it stays in cache): plane *= 1 - p_g for each Gaussian g at the voxel centres
+    inside its support d^T P d <= qc, over the (y, z) box of the support's section at this x.
+    q is a quadratic in the box's (row j, lane k) indices, so p = exp(-q/2) follows from row
+    to row by two multiplications per voxel (E *= Ry, Ry *= e^{-Pyy vs^2}), the box's first
+    row by recurrence along z (_init_row); direct exp when q in the box is too large for the
+    recurrence. Members (p >= thr) are written at out_idx[o:] in C order; returns how many.
+
+    (The per-plane work is written out here, not in a helper: numba increfs and decrefs
+    every array argument of a call, atomically, which cost more than the arithmetic.)"""
     x0, x1, y0, y1, z0, z1 = reg[0], reg[1], reg[2], reg[3], reg[4], reg[5]
-    ny = y1 - y0
+    ny_r = y1 - y0
     nz = z1 - z0 + W - 1  # plane row stride: room for a lane block started at the row's end
     inv_vs = 1.0 / vs
-    plane = np.empty(ny * nz)
+    h2 = vs * vs
+    plane = np.empty(ny_r * nz)
     lanes = np.empty((2, nz))
     ecut = math.exp(-0.5 * qc)
     tab = np.empty((g1 - g0, 10))
@@ -277,21 +239,57 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
         plane[:] = 1.0
         r0, r1 = y1, y0
         for g in range(g0, g1):
-            if tab[g - g0, T_X0] <= ix < tab[g - g0, T_X1]:
-                a, b = _accumulate_plane(plane, nz, lanes, gauss, g, tab, g - g0, qc, ecut, ix, reg, lo, vs,
-                                         inv_vs)
-                if a < b:
-                    r0, r1 = min(r0, a), max(r1, b)
+            k = g - g0
+            if not (tab[k, T_X0] <= ix < tab[k, T_X1]):
+                continue
+            mx, my, mz = gauss[g, MX], gauss[g, MY], gauss[g, MZ]
+            dx = lo[0] + (ix + 0.5) * vs - mx
+            w2 = qc - dx * dx * tab[k, T_ISXX]
+            if w2 < 0.0:
+                continue
+            iy0, iy1 = _section_range(my + tab[k, T_SLOPE] * dx, math.sqrt(tab[k, T_VAR] * w2), lo[1],
+                                      inv_vs, y0, y1)
+            iz0, iz1 = _section_range(mz + tab[k, T_ZSLOPE] * dx, math.sqrt(tab[k, T_ZVAR] * w2), lo[2],
+                                      inv_vs, z0, z1)
+            if iy0 >= iy1 or iz0 >= iz1:
+                continue
+            r0, r1 = min(r0, iy0), max(r1, iy1)
+            pxx, pyy, pzz = gauss[g, PXX], gauss[g, PYY], gauss[g, PZZ]
+            pxy, pyz, pxz = gauss[g, PXY], gauss[g, PYZ], gauss[g, PXZ]
+            dy = lo[1] + (iy0 + 0.5) * vs - my
+            dz = lo[2] + (iz0 + 0.5) * vs - mz
+            ajj, akk, ajk = pyy * h2, pzz * h2, pyz * h2
+            by = pxy * dx + pyy * dy + pyz * dz  # half the gradient of q along y at the box corner
+            bz = pxz * dx + pyz * dy + pzz * dz
+            q0 = (pxx * dx * dx + pyy * dy * dy + pzz * dz * dz
+                  + 2.0 * (pxy * dx * dy + pyz * dy * dz + pxz * dx * dz))
+            # q(j, k) = q0 + qj j + qk k + ajj j^2 + akk k^2 + 2 ajk j k over the box.
+            qj, qk = 2.0 * vs * by, 2.0 * vs * bz
+            ny, n = iy1 - iy0, iz1 - iz0
+            off = (iy0 - y0) * nz + (iz0 - z0)
+            jm, km = ny - 1, n - 1
+            qy = q0 + (qj + ajj * jm) * jm  # q is convex: its maximum over the box is at a corner
+            qmax = max(max(q0, q0 + (qk + akk * km) * km),
+                       max(qy, qy + (qk + akk * km + 2.0 * ajk * jm) * km))
+            if qmax > _Q_RECURRENCE_MAX:
+                for j in range(ny):
+                    _mul_row_direct(plane, off + j * nz, n, q0 + (qj + ajj * j) * j, qk + 2.0 * ajk * j,
+                                    akk, qc)
+                continue
+            nw = (n + W - 1) // W * W
+            _init_row(lanes, n, nw, q0, math.exp(-0.5 * (qk + akk)), tab[k, T_SZ],
+                      math.exp(-0.5 * (qj + ajj)), tab[k, T_CYZ])
+            _mul_step_rows(plane, off, nz, lanes, nw, ny, ecut, tab[k, T_SY])
         for iy in range(r0, r1):
             row = (ix * shape[1] + iy) * shape[2]
-            k = (iy - y0) * nz
+            t = (iy - y0) * nz
             for iz in range(z0, z1):
-                if 1.0 - plane[k] >= thr:
+                if 1.0 - plane[t] >= thr:
                     out_idx[o + c] = row + iz
                     if want_probs:
-                        out_p[o + c] = 1.0 - plane[k]
+                        out_p[o + c] = 1.0 - plane[t]
                     c += 1
-                k += 1
+                t += 1
     return c
 
 
