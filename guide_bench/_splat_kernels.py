@@ -42,6 +42,69 @@ def _exp_neg(x):
 
 
 @njit(cache=True)
+def _scan_gaussians(means, scales, quats, ok, derive_ok):
+    """One pass over (N, K) Gaussians: with derive_ok, ok = not all 10 numbers NaN (padding);
+    returns, as flat indices i * K + k (-1: none), the first Gaussian of ok that is partly
+    NaN (derive_ok only), has a non-finite number, a scale <= 0, a quaternion of norm < 1e-12."""
+    first = np.full(4, -1, dtype=np.int64)
+    n, kk = means.shape[0], means.shape[1]
+    for i in range(n):
+        for k in range(kk):
+            n_nan = 0
+            finite = True
+            for a in range(3):
+                for v in (means[i, k, a], scales[i, k, a]):
+                    n_nan += math.isnan(v)
+                    finite = finite and math.isfinite(v)
+            qn = 0.0
+            for a in range(4):
+                v = quats[i, k, a]
+                n_nan += math.isnan(v)
+                finite = finite and math.isfinite(v)
+                qn += v * v
+            if derive_ok:
+                ok[i, k] = n_nan < 10
+                if 0 < n_nan < 10 and first[0] < 0:
+                    first[0] = i * kk + k
+            if not ok[i, k]:
+                continue
+            if not finite:
+                if first[1] < 0:
+                    first[1] = i * kk + k
+                continue
+            if first[2] < 0 and not (scales[i, k, 0] > 0 and scales[i, k, 1] > 0 and scales[i, k, 2] > 0):
+                first[2] = i * kk + k
+            if first[3] < 0 and math.sqrt(qn) < 1e-12:
+                first[3] = i * kk + k
+    return first
+
+
+@njit(cache=True)
+def _gaussian_params_masked(means, scales, quats, ok, conjugate):
+    """_gaussian_params of the Gaussians with ok[i, k] of (N, K) arrays, in C order (so
+    instance i owns consecutive rows), without copying them out first."""
+    n, kk = ok.shape
+    m = 0
+    for i in range(n):
+        for k in range(kk):
+            m += ok[i, k]
+    sel_m = np.empty((m, 3))
+    sel_s = np.empty((m, 3))
+    sel_q = np.empty((m, 4))
+    g = 0
+    for i in range(n):
+        for k in range(kk):
+            if ok[i, k]:
+                for a in range(3):
+                    sel_m[g, a] = means[i, k, a]
+                    sel_s[g, a] = scales[i, k, a]
+                for a in range(4):
+                    sel_q[g, a] = quats[i, k, a]
+                g += 1
+    return _gaussian_params(sel_m, sel_s, sel_q, conjugate)
+
+
+@njit(cache=True)
 def _gaussian_params(means, scales, quats, conjugate):
     """Per Gaussian: mean, precision and covariance (float64). ``conjugate`` selects the
     released kernel's Sigma = R^T S^2 R instead of the paper's Sigma = R S^2 R^T."""

@@ -112,32 +112,32 @@ def _check_gaussians(means, scales, rotations, valid):
     if not (means.shape[:2] == scales.shape[:2] == rotations.shape[:2]):
         raise ValueError(f"splat: means {means.shape}, scales {scales.shape} and rotations "
                          f"{rotations.shape} disagree on (N, K)")
-    allnum = np.concatenate([means, scales, rotations], axis=2)
-    nan = np.isnan(allnum)
+    means, scales, rotations = (np.ascontiguousarray(x) for x in (means, scales, rotations))
     if valid is None:
-        ok = ~nan.all(axis=2)
-        partial = nan.any(axis=2) & ok
-        if partial.any():
-            i, k = np.argwhere(partial)[0]
-            raise ValueError(f"splat: instance {i}, Gaussian {k} is partly NaN (padding must be "
-                             f"all NaN): {allnum[i, k].tolist()}")
+        ok = np.empty(means.shape[:2], dtype=bool)
     else:
         ok = np.asarray(valid)
         if ok.dtype != bool or ok.shape != means.shape[:2]:
             raise ValueError(f"splat: valid must be a bool array of shape {means.shape[:2]}")
-    bad = ok & ~np.isfinite(allnum).all(axis=2)
-    if bad.any():
-        i, k = np.argwhere(bad)[0]
-        raise ValueError(f"splat: instance {i}, Gaussian {k} has non-finite values {allnum[i, k].tolist()}")
-    bad = ok & ~(scales > 0).all(axis=2)
-    if bad.any():
-        i, k = np.argwhere(bad)[0]
-        raise ValueError(f"splat: instance {i}, Gaussian {k}: scales must be > 0, "
-                         f"got {scales[i, k].tolist()}")
-    bad = ok & (np.linalg.norm(np.where(ok[..., None], rotations, 1.0), axis=2) < 1e-12)
-    if bad.any():
-        i, k = np.argwhere(bad)[0]
-        raise ValueError(f"splat: instance {i}, Gaussian {k}: rotation quaternion is zero")
+        ok = np.ascontiguousarray(ok)
+    # One compiled pass (numpy's dozen passes cost as much as a small splat): the first
+    # offending Gaussian of each kind, reported in this order.
+    first = _k._scan_gaussians(means, scales, rotations, ok, valid is None)
+    what = ["is partly NaN (padding must be all NaN)", "has non-finite values", "scales must be > 0",
+            "rotation quaternion is zero"]
+    for code in range(4):
+        if first[code] >= 0:
+            i, k = divmod(int(first[code]), means.shape[1])
+            vals = np.concatenate([means[i, k], scales[i, k], rotations[i, k]]).tolist()
+            if code == 0:
+                raise ValueError(f"splat: instance {i}, Gaussian {k} is partly NaN (padding must be "
+                                 f"all NaN): {vals}")
+            if code == 1:
+                raise ValueError(f"splat: instance {i}, Gaussian {k} has non-finite values {vals}")
+            if code == 2:
+                raise ValueError(f"splat: instance {i}, Gaussian {k}: scales must be > 0, "
+                                 f"got {scales[i, k].tolist()}")
+            raise ValueError(f"splat: instance {i}, Gaussian {k}: {what[code]}")
     return means, scales, rotations, ok
 
 
@@ -196,8 +196,8 @@ def _compact(means, scales, rotations, ok, conjugate):
     counts = ok.sum(axis=1)
     g_off = np.zeros(len(counts) + 1, dtype=np.int64)
     np.cumsum(counts, out=g_off[1:])
-    gauss = _k._gaussian_params(np.ascontiguousarray(means[ok]), np.ascontiguousarray(scales[ok]),
-                                np.ascontiguousarray(rotations[ok]), conjugate)
+    gauss = _k._gaussian_params_masked(np.ascontiguousarray(means), np.ascontiguousarray(scales),
+                                       np.ascontiguousarray(rotations), np.ascontiguousarray(ok), conjugate)
     return gauss, g_off, counts
 
 
