@@ -226,11 +226,16 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
     """Call ``kernel`` batch by batch; per_inst are arrays indexed by instance (g_off-like
     offsets are sliced and rebased), shared the arguments after them."""
     idx_out, p_out = [None] * n, [None] * n
-    for a, b in _batches(sizes):
+    batches = list(_batches(sizes))
+    cap = max(int(sizes[a:b].sum()) for a, b in batches)
+    # One output buffer for all batches: its pages are faulted in once, not per batch.
+    buf_idx = np.empty(cap, dtype=np.int64)
+    buf_p = np.empty(cap if want_probs else 0)
+    for a, b in batches:
         r_off = np.zeros(b - a + 1, dtype=np.int64)
         np.cumsum(sizes[a:b], out=r_off[1:])
-        out_idx = np.empty(r_off[-1], dtype=np.int64)
-        out_p = np.empty(r_off[-1] if want_probs else 0)
+        out_idx = buf_idx[: r_off[-1]]
+        out_p = buf_p[: r_off[-1] if want_probs else 0]
         counts = np.zeros(b - a, dtype=np.int64)
         kernel(*per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
         for j in range(b - a):
