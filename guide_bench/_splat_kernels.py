@@ -378,6 +378,16 @@ def _splat_exact_serial(gauss, g_off, qcut, reg, r_off, thr, lo, vs, shape, want
                                          thr[i], want_probs, out_idx, out_p, r_off[i])
 
 
+@njit(cache=True, parallel=True)
+def _pack(buf, r_off, counts, c_off, out):
+    """out[c_off[i]:c_off[i] + counts[i]] = buf[r_off[i]:r_off[i] + counts[i]] for every i, in
+    parallel (the members of each instance, moved together from its capacity slice)."""
+    for i in prange(len(counts)):
+        a, b = r_off[i], c_off[i]
+        for t in range(counts[i]):
+            out[b + t] = buf[a + t]
+
+
 @njit(inline="always")
 def _emit(buf, reg, shape, thr, want_probs, out_idx, out_p, o):
     """Write the global linear indices of region voxels with p = 1 - buf >= thr (sorted,

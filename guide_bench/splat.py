@@ -32,7 +32,7 @@ CONVENTIONS = ("exact", "guide-cuda")
 # Region voxels per kernel call (each reserves 8 bytes of output capacity, 16 with probs).
 _BATCH_VOXELS = 8_000_000
 # Below this many region voxels in a call, the exact splat runs on one thread.
-_PARALLEL_MIN_VOXELS = 1_000_000
+_PARALLEL_MIN_VOXELS = 100_000
 
 
 def splat_instances(
@@ -238,11 +238,19 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
         out_p = buf_p[: r_off[-1] if want_probs else 0]
         counts = np.zeros(b - a, dtype=np.int64)
         kernel(*per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
+        # Members packed into one array per batch (in parallel), each instance a view of it.
+        c_off = np.zeros(b - a + 1, dtype=np.int64)
+        np.cumsum(counts, out=c_off[1:])
+        packed = np.empty(c_off[-1], dtype=np.int64)
+        _k._pack(out_idx, r_off, counts, c_off, packed)
+        if want_probs:
+            packed_p = np.empty(c_off[-1])
+            _k._pack(out_p, r_off, counts, c_off, packed_p)
         for j in range(b - a):
-            s = slice(r_off[j], r_off[j] + counts[j])
-            idx_out[a + j] = out_idx[s].copy()
+            s = slice(c_off[j], c_off[j + 1])
+            idx_out[a + j] = packed[s]
             if want_probs:
-                p_out[a + j] = out_p[s].copy()
+                p_out[a + j] = packed_p[s]
     return (idx_out, p_out) if want_probs else idx_out
 
 

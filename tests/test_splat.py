@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from guide_bench import _splat_kernels as _k
 from guide_bench.protocol import Grid, load_protocol
 from guide_bench.splat import guide_cuda_centre_voxel, guide_cuda_geometry, splat_instances, support_qcut
-from tests.splat_reference import exact_dense, guide_cuda_restated, voxel_centres
+from tests.splat_reference import exact_dense, guide_cuda_restated, rotation_matrix, voxel_centres
 
 PROTO = load_protocol()
 GRID = PROTO.grid  # 200 x 200 x 16 at 0.4 m
@@ -87,6 +88,70 @@ def test_exact_on_the_protocol_01m_grid_sparse():
         ref = exact_dense(means[i], scales[i], rots[i], grid, np.asarray(grid.range_min) + (sub + 0.5) * 0.1)
         want = np.ravel_multi_index(sub[ref >= 0.2 + TOL].T, grid.shape)
         assert np.isin(want, idx[i]).all() and len(want) > 100
+
+
+def _random_precision(rng, lo_scale=0.05, hi_scale=2.0):
+    r = rotation_matrix(rng.normal(size=4))
+    return r @ np.diag(rng.uniform(lo_scale, hi_scale, 3) ** -2.0) @ r.T
+
+
+def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
+    """The exact kernel's slab recurrence (_init_row: first row along z; _mul_step_rows:
+    E *= Ry, Ry *= e^{-Pyy h^2} row to row) against exp(-q/2) evaluated directly, on random
+    3D quadratics and boxes up to 64 x 64 voxels whose q stays below the kernel's switch to
+    direct exp (_Q_RECURRENCE_MAX). Stated bound: |E - exp(-q/2)| <= 1e-12 exp(-q/2) + 1e-15
+    (the 1e-15: E is read back as 1 - plane)."""
+    rng = np.random.default_rng(7)
+    tested = 0
+    while tested < 60:
+        prec = _random_precision(rng)
+        vs = rng.choice([0.4, 0.2, 0.1])
+        ny, n = rng.integers(1, 65, 2)
+        d0 = rng.normal(0, 1.0, 3)  # offset of the box corner from the mean, metres
+        jj, kk = np.meshgrid(np.arange(ny), np.arange(n), indexing="ij")
+        d = np.stack([np.full(jj.shape, d0[0]), d0[1] + jj * vs, d0[2] + kk * vs], -1)
+        q = np.einsum("...a,ab,...b->...", d, prec, d)
+        if q.max() > _k._Q_RECURRENCE_MAX:
+            continue
+        tested += 1
+        h2 = vs * vs
+        pyy, pzz, pyz = prec[1, 1], prec[2, 2], prec[1, 2]
+        qj = 2 * vs * (prec[0, 1] * d0[0] + pyy * d0[1] + pyz * d0[2])
+        qk = 2 * vs * (prec[0, 2] * d0[0] + pyz * d0[1] + pzz * d0[2])
+        nw = (n + _k.W - 1) // _k.W * _k.W
+        stride = n + _k.W - 1
+        lanes = np.empty((2, stride))
+        plane = np.ones(ny * stride)
+        _k._init_row(lanes, n, nw, q[0, 0], math.exp(-0.5 * (qk + pzz * h2)), math.exp(-pzz * h2),
+                     math.exp(-0.5 * (qj + pyy * h2)), math.exp(-pyz * h2))
+        _k._mul_step_rows(plane, 0, stride, lanes, nw, ny, 0.0, math.exp(-pyy * h2))
+        e = 1.0 - plane.reshape(ny, stride)[:, :n]
+        want = np.exp(-0.5 * q)
+        err = np.abs(e - want)
+        assert np.all(err <= 1e-12 * want + 1e-15), (err.max(), vs, ny, n)
+        # Padding lanes (past the box, up to the vector width) contribute nothing.
+        assert np.all(plane.reshape(ny, stride)[:, n:nw] == 1.0)
+
+
+def test_thin_tilted_gaussian_uses_direct_exp_and_stays_within_tolerance():
+    """A flat Gaussian (3 cm thick) tilted 45 degrees: q at the corners of its section's
+    (y, z) box exceeds the recurrence's range (checked below), so the kernel evaluates exp
+    directly there; the result is still within tolerance of the dense reference."""
+    s = math.sin(math.pi / 8)
+    rot = [math.cos(math.pi / 8), s, 0.0, 0.0]  # 45 degrees about x: the thin axis leans in y-z
+    means, scales, rots = [[[0.2, 0.2, 0.4]]], [[[0.5, 0.5, 0.03]]], [[rot]]
+    r = rotation_matrix(rot)
+    cov = r @ np.diag(np.square(scales[0][0])) @ r.T
+    cond = cov[1:, 1:] - np.outer(cov[1:, 0], cov[0, 1:]) / cov[0, 0]  # (y, z) | x
+    half = np.sqrt(np.diag(cond) * support_qcut(1, TOL))  # the section box at the mean's x
+    q_corner = max(d @ np.linalg.inv(cond) @ d for d in (half, half * [1, -1]))
+    assert q_corner > _k._Q_RECURRENCE_MAX
+    for voxel in (0.4, 0.1):
+        grid = SMALL.scaled(voxel)
+        idx, probs = splat_instances(means, scales, rots, grid, threshold=1e-300, return_probs=True)
+        diff = exact_dense(means[0], scales[0], rots[0], grid) - dense_from_sparse(idx[0], probs[0],
+                                                                                     grid.n_voxels)
+        assert diff.max() <= TOL and diff.min() >= -1e-9 and len(idx[0]) > 10
 
 
 def test_hand_values_single_isotropic_gaussian():
