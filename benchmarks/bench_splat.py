@@ -215,6 +215,10 @@ def run(quick: bool = False):
                                   lambda: sp.splat_instances(m6, s6, r6, grid04),
                                   lambda: numpy_exact(m6, s6, r6, grid04), same_sets, repeat=20,
                                   reference_repeat=2), pairs6))
+    out.append(_with_rate(compare("exact 0.4 m, realistic frame 60 x 32: numba 2 threads vs 1 thread",
+                                  lambda: sp.splat_instances(m6, s6, r6, grid04),
+                                  lambda: sp.splat_instances(m6, s6, r6, grid04, parallel=False), same_sets,
+                                  repeat=20), pairs6))
     out.append(compare(f"guide-cuda 0.4 m, {n_big} x 48 (no reference: the rules are checked in tests)",
                        lambda: sp.splat_instances(m, s, r, grid04, convention="guide-cuda", labels=labels,
                                                   boxes=boxes), repeat=5))
