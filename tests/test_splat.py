@@ -99,8 +99,9 @@ def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
     """The exact kernel's slab recurrence (_init_row: first row along z; _mul_step_rows:
     E *= Ry, Ry *= e^{-Pyy h^2} row to row) against exp(-q/2) evaluated directly, on random
     3D quadratics and boxes up to 64 x 64 voxels whose q stays below the kernel's switch to
-    direct exp (_Q_RECURRENCE_MAX). Stated bound: |E - exp(-q/2)| <= 1e-12 exp(-q/2) + 1e-15
-    (the 1e-15: E is read back as 1 - plane)."""
+    direct exp (_Q_RECURRENCE_MAX). Stated bound: |E - exp(-q/2)| <= 2e-12 exp(-q/2) + 1e-15:
+    each multiplication adds ~1 ulp, E after j rows and k lanes carries ~(j + k)^2 / 2 ulp,
+    < 8192 ulp = 1.8e-12 on a 64 x 64 box (the 1e-15: E is read back as 1 - plane)."""
     rng = np.random.default_rng(7)
     tested = 0
     while tested < 60:
@@ -128,7 +129,7 @@ def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
         e = 1.0 - plane.reshape(ny, stride)[:, :n]
         want = np.exp(-0.5 * q)
         err = np.abs(e - want)
-        assert np.all(err <= 1e-12 * want + 1e-15), (err.max(), vs, ny, n)
+        assert np.all(err <= 2e-12 * want + 1e-15), (err.max(), vs, ny, n)
         # Padding lanes (past the box, up to the vector width) contribute nothing.
         assert np.all(plane.reshape(ny, stride)[:, n:nw] == 1.0)
 
