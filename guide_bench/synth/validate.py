@@ -261,7 +261,7 @@ def format_report(report: dict) -> str:
         d = report["devkit_gt_copy"]
         lines.append(f"devkit GT-copy: mAP {d['mAP']:.4f}  NDS {d['NDS']:.4f}  AMOTA {d['AMOTA']:.4f}  "
                      f"AMOTP {d['AMOTP']:.4f}  IDS {d['IDS']}  -> {'OK' if report['ok'] else 'FAILED'}")
-        missing = [k for k, v in d["AP_per_class"].items() if v < 1.0]
+        missing = [k for k, v in d["AP_per_class"].items() if v < 1.0 - 1e-9]
         if missing:
             lines.append(f"  classes with AP < 1 (no ground truth in the split?): {missing}")
     e = s["eval_instances_per_sample"]
@@ -271,7 +271,7 @@ def format_report(report: dict) -> str:
         str(s["crowding_levels"][k]) for k in ("low", "medium", "high")))
     lines.append("evaluation instances per class: " + ", ".join(
         f"{k} {v}" for k, v in s["eval_instances_per_class"].items()))
-    lines.append("annotations per category: " + ", ".join(
+    lines.append("annotations per name (detection name, else category): " + ", ".join(
         f"{k} {v}" for k, v in s["annotations_per_class"].items()))
     lines.append(f"annotations with 0 lidar points: {100 * s['annotations_with_zero_lidar_pts']:.1f}%")
     lines.append(f"object voxels outside every box: {100 * s['object_voxels_outside_boxes']:.1f}%")
