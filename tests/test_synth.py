@@ -116,6 +116,10 @@ def test_annotations_valid(nusc):
             t = a["next"]
         assert len(chain) == inst["nbr_annotations"] >= 2 and chain[-1] == inst["last_annotation_token"]
         assert not np.isnan(nusc.box_velocity(chain[0])).any()
+        # nuScenes's rule: labelled from the first to the last sample with lidar points (a single
+        # seen sample is extended by one neighbour so that the velocity is defined)
+        pts = [nusc.get("sample_annotation", t)["num_lidar_pts"] for t in chain]
+        assert (pts[0] > 0 and pts[-1] > 0) or (len(pts) == 2 and max(pts) > 0), pts
 
 
 def test_infos_agree_with_tables(nusc, infos):
