@@ -283,6 +283,9 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     digest = _tree_digest(other)
     assert digest.keys() != first.keys() or digest != first
     assert digest["v1.0-trainval/sample_annotation.json"] != first["v1.0-trainval/sample_annotation.json"]
+    # writing seed 0 over the seed-1 dataset leaves exactly the seed-0 dataset (stale labels removed)
+    synth.generate(other, "tiny", seed=0)
+    assert _tree_digest(other) == first
 
 
 def test_real_occ3d_fixture_reads():

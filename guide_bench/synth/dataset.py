@@ -301,11 +301,26 @@ def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, den
     start = time.time()
     results = _run_jobs(scene_jobs(out, p, seed, density), workers, progress)
     summary = _write_tables_and_infos(out, seed, results)
+    _remove_stale_labels(out, results)
     shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
     summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2)})
     log.info("synth %s: %d scenes, %d samples, %d annotations in %.1f s", preset, summary["scenes"],
              summary["samples"], summary["annotations"], summary["seconds"])
     return summary
+
+
+def _remove_stale_labels(out: Path, results: list[dict]) -> None:
+    """Delete labels of an earlier dataset written into the same directory (other seed or preset)."""
+    keep = {(r["scene"]["name"], info["token"]) for r in results for info in r["infos"]}
+    for labels in sorted((out / "gts").glob("*/*/labels.npz")):
+        sample_dir = labels.parent
+        if (sample_dir.parent.name, sample_dir.name) in keep:
+            continue
+        if {p.name for p in sample_dir.iterdir()} == {"labels.npz"}:
+            labels.unlink()
+            sample_dir.rmdir()
+            if not any(sample_dir.parent.iterdir()):
+                sample_dir.parent.rmdir()
 
 
 def scene_jobs(out: Path, p: Preset, seed: int, density: float) -> list[tuple]:
