@@ -53,7 +53,7 @@ def run(args) -> int:
               f"{summary['instances']} instances ({summary['seconds']} s)")
         return 0
     report = synth.check(args.check, devkit=not args.no_devkit, progress=True)
-    from guide_bench.synth.check import format_report
+    from guide_bench.synth.validate import format_report
 
     print(format_report(report))
     if args.json:
