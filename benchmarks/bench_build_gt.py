@@ -13,13 +13,15 @@ GT store) with 2 workers, on the whole preset unless ``quick``.
 from __future__ import annotations
 
 import os
+import resource
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.harness import compare
+from benchmarks.harness import Comparison, Timing, compare
 from gt_builder.boxes import load_infos
 from gt_builder.build import build_sample
 from gt_builder.runner import run_build
@@ -52,31 +54,49 @@ def run(quick: bool = False):
     labels = [read_occ3d_labels(s.labels_path, sample=s.token) for s in picked]
     n_boxes = int(np.mean([len(s.names) for s in picked]))
 
+    for s, lab in zip(picked, labels):  # identical output first
+        b = build_sample(s, lab, protocol)
+        sem, inst = reference_guide(s, lab.semantics, protocol)
+        if not (np.array_equal(b.instances, inst) and np.array_equal(b.semantics, sem)):
+            raise AssertionError(f"builder and released restatement differ on sample {s.token}")
+
+    # Timed as a build uses them: one sample's grids are dropped before the next is built.
     def fast():
-        return [build_sample(s, lab, protocol) for s, lab in zip(picked, labels)]
+        for s, lab in zip(picked, labels):
+            build_sample(s, lab, protocol)
 
     def reference():
-        return [reference_guide(s, lab.semantics, protocol) for s, lab in zip(picked, labels)]
-
-    def check(got, want):
-        for s, b, (sem, inst) in zip(picked, got, want):
-            if not (np.array_equal(b.instances, inst) and np.array_equal(b.semantics, sem)):
-                raise AssertionError(f"builder and released restatement differ on sample {s.token}")
+        for s, lab in zip(picked, labels):
+            reference_guide(s, lab.semantics, protocol)
 
     out = [compare(f"build-gt per sample, {len(picked)} samples of {name} (~{n_boxes} boxes each), "
-                   "1 core, compute only", fast, reference, check, repeat=3, reference_repeat=1)]
+                   "1 core, compute only", fast, reference, repeat=5, reference_repeat=3)]
     whole = samples if not quick else samples[:12]
-    work = Path(tempfile.mkdtemp(prefix="bench-build-gt-", dir=CACHE if CACHE.exists() else None))
+    out.append(_whole_run(whole, name))
+    return out
 
-    def build_all():
-        shutil.rmtree(work, ignore_errors=True)
+
+def _whole_run(whole, name: str) -> Comparison:
+    """One timed build of every sample (read, build, write, store) with 2 workers; CPU time of
+    the main process and the workers is reported next to the wall time (the machine is shared)."""
+    work = Path(tempfile.mkdtemp(prefix="bench-build-gt-", dir=CACHE if CACHE.exists() else None))
+    shutil.rmtree(work)
+    cpu0 = _cpu_s()
+    t0 = time.perf_counter()
+    try:
         summary = run_build(whole, work, split="val", source="infos", workers=2, progress=False)
+        wall = time.perf_counter() - t0
         if not summary.ok or summary.built != len(whole):
             raise AssertionError(summary.format())
-
-    try:
-        out.append(compare(f"build-gt whole run, {len(whole)} samples of {name}, 2 workers, with I/O",
-                           build_all, repeat=1))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return out
+    cpu = _cpu_s() - cpu0
+    title = (f"build-gt whole run, {len(whole)} samples of {name}, 2 workers, with I/O "
+             f"({wall / len(whole) * 1e3:.1f} ms wall and {cpu / len(whole) * 1e3:.1f} ms CPU per sample; "
+             f"{cpu / 2:.0f} s if both cores were free)")
+    return Comparison(title, Timing("fast", wall, [wall], float("nan")), None)
+
+
+def _cpu_s() -> float:
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
