@@ -56,10 +56,10 @@ def assemble_store(parts: Sequence[StorePart], meta: dict) -> GTStore:
         inst_box=_cat([p.inst_box for p in parts], np.float64, (7,)),
         inst_num_lidar_pts=_cat([p.inst_num_lidar_pts for p in parts], np.int64),
         vox_offsets=_offsets(n_vox),
-        vox_index=_cat([p.vox_index for p in parts], np.int64),
+        vox_index=_cat([p.vox_index for p in parts], np.int32),  # grid indices fit int32: half the memory
         camera_bits=_cat([p.camera_bits for p in parts], np.uint8, (_n_bytes(meta["grid_shape"]),)),
         fg_offsets=_offsets([len(p.fg_index) for p in parts]),
-        fg_index=_cat([p.fg_index for p in parts], np.int64),
+        fg_index=_cat([p.fg_index for p in parts], np.int32),
         fg_class=_cat([p.fg_class for p in parts], np.uint8),
     )
 
