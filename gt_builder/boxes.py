@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.geometry import quat_conj, quat_mul, quat_to_matrix
 from guide_bench.protocol import Grid, Protocol, load_protocol
 from guide_bench.safe_pickle import safe_load
 
@@ -104,33 +105,6 @@ def voxel_centres(g: Grid, centres_dtype: str = "float32") -> tuple[np.ndarray, 
     return tuple(out)
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def rotation_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation of (..., 4) quaternions, normalised first (as pyquaternion does)."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=-2)
-
-
 @dataclass(frozen=True)
 class EgoBoxes:
     """Boxes in the ego frame, ready for the kernels.
@@ -186,9 +160,9 @@ def ego_box_geometry(sample: SampleInput) -> EgoBoxes:
     theta = -gt[:, 6] - np.pi / 2
     q_box = np.stack([np.cos(theta / 2), np.zeros(n), np.zeros(n), -np.sin(theta / 2)], axis=1)
     q_l2e = np.broadcast_to(np.asarray(sample.lidar2ego_rotation, np.float64), (n, 4))
-    R_l2e = rotation_matrix(np.asarray(sample.lidar2ego_rotation, np.float64))
+    R_l2e = quat_to_matrix(np.asarray(sample.lidar2ego_rotation, np.float64))
     centre = gt[:, :3] @ R_l2e.T + np.asarray(sample.lidar2ego_translation, np.float64)
-    rotation = rotation_matrix(quat_mul(q_l2e, q_box))
+    rotation = quat_to_matrix(quat_mul(q_l2e, q_box))
     half = np.stack([gt[:, 4], gt[:, 3], gt[:, 5]], axis=1) / 2.0
     heading = np.stack([np.cos(gt[:, 6]), np.sin(gt[:, 6]), np.zeros(n)], axis=1) @ R_l2e.T
     yaw = np.arctan2(heading[:, 1], heading[:, 0])
@@ -328,7 +302,7 @@ def global_to_lidar(centre_g, wlh, q_g, pose_t, pose_q, cs_t, cs_q) -> np.ndarra
     ``nusc.get_sample_data`` + the converter do: centre through the inverse ego pose and
     inverse calibrated sensor, size reordered to (l, w, h), yaw = pyquaternion's
     ``yaw_pitch_roll[0]`` of the sensor-frame orientation (pitch and roll dropped)."""
-    R_p, R_c = rotation_matrix(pose_q), rotation_matrix(cs_q)
+    R_p, R_c = quat_to_matrix(pose_q), quat_to_matrix(cs_q)
     c = ((centre_g - pose_t) @ R_p - cs_t) @ R_c  # row-vector form of R^T (x - t)
     q = quat_mul(quat_conj(cs_q), quat_mul(quat_conj(pose_q), q_g))
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)

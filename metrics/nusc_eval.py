@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from guide_bench.fileio import atomic_write
+from guide_bench.geometry import quat_mul, quat_to_matrix
 from guide_bench.protocol import Protocol, load_protocol
 
 log = logging.getLogger(__name__)
@@ -73,37 +74,16 @@ class SampleInfo:
 # ----------------------------------------------------------------------------- geometry
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) quaternions w, x, y, z."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def ego_boxes_to_global(boxes: np.ndarray, translation, rotation) -> dict[str, np.ndarray]:
     """Ego-frame boxes (D, 9) -> global ``translation`` (D,3), ``size`` (D,3) as nuScenes
     (w, l, h), ``rotation`` (D,4) w,x,y,z and ``velocity`` (D,2), through the ego pose."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, _BOX_COLUMNS)
-    R = _quat_to_matrix(rotation)
+    R = quat_to_matrix(rotation)
     centre = boxes[:, :3] @ R.T + np.asarray(translation, dtype=np.float64)
     half = boxes[:, 6] / 2
     q_yaw = np.stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)], axis=-1)
     q_pose = np.asarray(rotation, dtype=np.float64) / np.linalg.norm(rotation)
-    q = _quat_mul(np.broadcast_to(q_pose, q_yaw.shape), q_yaw)
+    q = quat_mul(np.broadcast_to(q_pose, q_yaw.shape), q_yaw)
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)  # one sign per rotation: w >= 0
     vel = np.zeros((len(boxes), 3))
     vel[:, :2] = boxes[:, 7:9]

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.geometry import quat_to_matrix, yaw_of_quat
 from guide_bench.occ3d import read_occ3d_labels
 from guide_bench.protocol import load_protocol
 from guide_bench.safe_pickle import safe_load
@@ -27,26 +28,14 @@ VERSION = "v1.0-trainval"
 REAL_FRAME = Path(__file__).resolve().parents[2] / "tests" / "data" / "occ3d_real_frame" / "labels.npz"
 
 
-def _yaw_of_quat(q) -> float:
-    w, x, y, z = q
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-
-def _rot_of_quat(q) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def infos_boxes_in_ego(info: dict) -> np.ndarray:
     """The info's gt_boxes (LIDAR_TOP frame, yaw only) in the ego frame: (N, 7) x, y, z, l, w, h, yaw."""
     boxes = np.asarray(info["gt_boxes"], np.float64).reshape(-1, 7)
-    r = _rot_of_quat(info["lidar2ego_rotation"])
+    r = quat_to_matrix(info["lidar2ego_rotation"])
     t = np.asarray(info["lidar2ego_translation"], np.float64)
     out = boxes.copy()
     out[:, :3] = boxes[:, :3] @ r.T + t
-    out[:, 6] = boxes[:, 6] + _yaw_of_quat(info["lidar2ego_rotation"])
+    out[:, 6] = boxes[:, 6] + yaw_of_quat(info["lidar2ego_rotation"])
     return out
 
 
