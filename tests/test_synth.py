@@ -116,6 +116,10 @@ def test_annotations_valid(nusc):
             t = a["next"]
         assert len(chain) == inst["nbr_annotations"] >= 2 and chain[-1] == inst["last_annotation_token"]
         assert not np.isnan(nusc.box_velocity(chain[0])).any()
+        # nuScenes's rule: labelled from the first to the last sample with lidar points (a single
+        # seen sample is extended by one neighbour so that the velocity is defined)
+        pts = [nusc.get("sample_annotation", t)["num_lidar_pts"] for t in chain]
+        assert (pts[0] > 0 and pts[-1] > 0) or (len(pts) == 2 and max(pts) > 0), pts
 
 
 def test_infos_agree_with_tables(nusc, infos):
@@ -279,6 +283,9 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     digest = _tree_digest(other)
     assert digest.keys() != first.keys() or digest != first
     assert digest["v1.0-trainval/sample_annotation.json"] != first["v1.0-trainval/sample_annotation.json"]
+    # writing seed 0 over the seed-1 dataset leaves exactly the seed-0 dataset (stale labels removed)
+    synth.generate(other, "tiny", seed=0)
+    assert _tree_digest(other) == first
 
 
 def test_real_occ3d_fixture_reads():

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.geometry import quat_to_matrix, yaw_of_quat
 from guide_bench.occ3d import read_occ3d_labels
 from guide_bench.protocol import load_protocol
 from guide_bench.safe_pickle import safe_load
@@ -27,26 +28,14 @@ VERSION = "v1.0-trainval"
 REAL_FRAME = Path(__file__).resolve().parents[2] / "tests" / "data" / "occ3d_real_frame" / "labels.npz"
 
 
-def _yaw_of_quat(q) -> float:
-    w, x, y, z = q
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-
-def _rot_of_quat(q) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def infos_boxes_in_ego(info: dict) -> np.ndarray:
     """The info's gt_boxes (LIDAR_TOP frame, yaw only) in the ego frame: (N, 7) x, y, z, l, w, h, yaw."""
     boxes = np.asarray(info["gt_boxes"], np.float64).reshape(-1, 7)
-    r = _rot_of_quat(info["lidar2ego_rotation"])
+    r = quat_to_matrix(info["lidar2ego_rotation"])
     t = np.asarray(info["lidar2ego_translation"], np.float64)
     out = boxes.copy()
     out[:, :3] = boxes[:, :3] @ r.T + t
-    out[:, 6] = boxes[:, 6] + _yaw_of_quat(info["lidar2ego_rotation"])
+    out[:, 6] = boxes[:, 6] + yaw_of_quat(info["lidar2ego_rotation"])
     return out
 
 
@@ -261,7 +250,7 @@ def format_report(report: dict) -> str:
         d = report["devkit_gt_copy"]
         lines.append(f"devkit GT-copy: mAP {d['mAP']:.4f}  NDS {d['NDS']:.4f}  AMOTA {d['AMOTA']:.4f}  "
                      f"AMOTP {d['AMOTP']:.4f}  IDS {d['IDS']}  -> {'OK' if report['ok'] else 'FAILED'}")
-        missing = [k for k, v in d["AP_per_class"].items() if v < 1.0]
+        missing = [k for k, v in d["AP_per_class"].items() if v < 1.0 - 1e-9]
         if missing:
             lines.append(f"  classes with AP < 1 (no ground truth in the split?): {missing}")
     e = s["eval_instances_per_sample"]
@@ -271,7 +260,7 @@ def format_report(report: dict) -> str:
         str(s["crowding_levels"][k]) for k in ("low", "medium", "high")))
     lines.append("evaluation instances per class: " + ", ".join(
         f"{k} {v}" for k, v in s["eval_instances_per_class"].items()))
-    lines.append("annotations per category: " + ", ".join(
+    lines.append("annotations per name (detection name, else category): " + ", ".join(
         f"{k} {v}" for k, v in s["annotations_per_class"].items()))
     lines.append(f"annotations with 0 lidar points: {100 * s['annotations_with_zero_lidar_pts']:.1f}%")
     lines.append(f"object voxels outside every box: {100 * s['object_voxels_outside_boxes']:.1f}%")
