@@ -168,16 +168,6 @@ def _exact_regions(gauss, g_off, qcut, lo, vs, shape):
     return reg
 
 
-@njit(inline="always")
-def _quad_roots(a, b, c):
-    """Interval of t with a t^2 + 2 b t + c <= 0 (a > 0); lo > hi when empty."""
-    disc = b * b - a * c
-    if disc < 0.0:
-        return 1.0, 0.0
-    r = math.sqrt(disc)
-    return (-b - r) / a, (-b + r) / a
-
-
 # q (Mahalanobis^2) above which the recurrence is not used for a slab: exp(-q/2) and the
 # ratios of neighbouring voxels stay within 1e-217..1e217, far from float64 under/overflow.
 _Q_RECURRENCE_MAX = 1000.0
