@@ -18,8 +18,10 @@ grid per instance.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import threading
 
 import numpy as np
 
@@ -228,30 +230,59 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
     idx_out, p_out = [None] * n, [None] * n
     batches = list(_batches(sizes))
     cap = max(int(sizes[a:b].sum()) for a, b in batches)
-    # One output buffer for all batches: its pages are faulted in once, not per batch.
-    buf_idx = np.empty(cap, dtype=np.int64)
-    buf_p = np.empty(cap if want_probs else 0)
-    for a, b in batches:
-        r_off = np.zeros(b - a + 1, dtype=np.int64)
-        np.cumsum(sizes[a:b], out=r_off[1:])
-        out_idx = buf_idx[: r_off[-1]]
-        out_p = buf_p[: r_off[-1] if want_probs else 0]
-        counts = np.zeros(b - a, dtype=np.int64)
-        kernel(*per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
-        # Members packed into one array per batch (in parallel), each instance a view of it.
-        c_off = np.zeros(b - a + 1, dtype=np.int64)
-        np.cumsum(counts, out=c_off[1:])
-        packed = np.empty(c_off[-1], dtype=np.int64)
-        _k._pack(out_idx, r_off, counts, c_off, packed)
-        if want_probs:
-            packed_p = np.empty(c_off[-1])
-            _k._pack(out_p, r_off, counts, c_off, packed_p)
-        for j in range(b - a):
-            s = slice(c_off[j], c_off[j + 1])
-            idx_out[a + j] = packed[s]
-            if want_probs:
-                p_out[a + j] = packed_p[s]
+    with _scratch(cap, want_probs) as (buf_idx, buf_p):
+        for a, b in batches:
+            _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p, idx_out, p_out)
     return (idx_out, p_out) if want_probs else idx_out
+
+
+# Capacity buffers kept between calls (the kernel writes members there before they are
+# packed): a fresh one costs its page faults and zeroing on every call, 6 ms of a 900 x 48
+# frame at 0.4 m. At most _BATCH_VOXELS entries each (64 MB; 128 MB with probs) are kept.
+_SCRATCH_LOCK = threading.Lock()
+_SCRATCH = {"idx": np.empty(0, dtype=np.int64), "p": np.empty(0)}
+
+
+@contextlib.contextmanager
+def _scratch(cap, want_probs):
+    """Output capacity buffers of at least cap entries: the kept ones, grown if needed; fresh
+    ones if another thread is using them (the lock is not waited for)."""
+    if not _SCRATCH_LOCK.acquire(blocking=False):
+        yield np.empty(cap, dtype=np.int64), np.empty(cap if want_probs else 0)
+        return
+    try:
+        if len(_SCRATCH["idx"]) < cap:
+            _SCRATCH["idx"] = np.empty(cap, dtype=np.int64)
+        if want_probs and len(_SCRATCH["p"]) < cap:
+            _SCRATCH["p"] = np.empty(cap)
+        yield _SCRATCH["idx"], _SCRATCH["p"] if want_probs else np.empty(0)
+        if cap > _BATCH_VOXELS:  # one instance larger than a batch: do not keep that much
+            _SCRATCH["idx"], _SCRATCH["p"] = np.empty(0, dtype=np.int64), np.empty(0)
+    finally:
+        _SCRATCH_LOCK.release()
+
+
+def _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p, idx_out, p_out):
+    """Instances a:b into idx_out[a:b] (and p_out), through the capacity buffers."""
+    r_off = np.zeros(b - a + 1, dtype=np.int64)
+    np.cumsum(sizes[a:b], out=r_off[1:])
+    out_idx = buf_idx[: r_off[-1]]
+    out_p = buf_p[: r_off[-1] if want_probs else 0]
+    counts = np.zeros(b - a, dtype=np.int64)
+    kernel(*per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
+    # Members packed into one array per batch (in parallel), each instance a view of it.
+    c_off = np.zeros(b - a + 1, dtype=np.int64)
+    np.cumsum(counts, out=c_off[1:])
+    packed = np.empty(c_off[-1], dtype=np.int64)
+    _k._pack(out_idx, r_off, counts, c_off, packed)
+    if want_probs:
+        packed_p = np.empty(c_off[-1])
+        _k._pack(out_p, r_off, counts, c_off, packed_p)
+    for j in range(b - a):
+        s = slice(c_off[j], c_off[j + 1])
+        idx_out[a + j] = packed[s]
+        if want_probs:
+            p_out[a + j] = packed_p[s]
 
 
 def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, parallel):
