@@ -32,7 +32,9 @@ log = logging.getLogger(__name__)
 
 CONVENTIONS = ("exact", "guide-cuda")
 # Region voxels per kernel call (each reserves 8 bytes of output capacity, 16 with probs).
-_BATCH_VOXELS = 8_000_000
+_BATCH_VOXELS = 32_000_000
+# Capacity buffers up to this many entries are kept between calls (64 MB of int64).
+_KEEP_VOXELS = 8_000_000
 # Below this many region voxels in a call, the exact splat runs on one thread.
 _PARALLEL_MIN_VOXELS = 100_000
 
@@ -238,7 +240,7 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
 
 # Capacity buffers kept between calls (the kernel writes members there before they are
 # packed): a fresh one costs its page faults and zeroing on every call, 6 ms of a 900 x 48
-# frame at 0.4 m. At most _BATCH_VOXELS entries each (64 MB; 128 MB with probs) are kept.
+# frame at 0.4 m. At most _KEEP_VOXELS entries each (64 MB; 128 MB with probs) are kept.
 _SCRATCH_LOCK = threading.Lock()
 _SCRATCH = {"idx": np.empty(0, dtype=np.int64), "p": np.empty(0)}
 
@@ -256,7 +258,7 @@ def _scratch(cap, want_probs):
         if want_probs and len(_SCRATCH["p"]) < cap:
             _SCRATCH["p"] = np.empty(cap)
         yield _SCRATCH["idx"], _SCRATCH["p"] if want_probs else np.empty(0)
-        if cap > _BATCH_VOXELS:  # one instance larger than a batch: do not keep that much
+        if cap > _KEEP_VOXELS:  # do not hold on to more
             _SCRATCH["idx"], _SCRATCH["p"] = np.empty(0, dtype=np.int64), np.empty(0)
     finally:
         _SCRATCH_LOCK.release()

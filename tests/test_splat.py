@@ -266,6 +266,23 @@ def test_parallel_equals_serial(monkeypatch):
         np.testing.assert_array_equal(x, y)
 
 
+def test_batches_and_kept_buffers_give_the_same_sets(monkeypatch):
+    """Many small batches through the kept capacity buffers (grown, reused, and released
+    when over _KEEP_VOXELS) equal one batch; a stale kept buffer must not leak members."""
+    rng = np.random.default_rng(7)
+    means, scales, rots = random_instances(rng, 20, 8, centre_box=30.0)
+    one, p_one = splat_instances(means, scales, rots, GRID, return_probs=True)
+    monkeypatch.setattr("guide_bench.splat._BATCH_VOXELS", 1)  # one instance per batch
+    for keep in (10**9, 0):
+        monkeypatch.setattr("guide_bench.splat._KEEP_VOXELS", keep)
+        for _ in range(2):
+            many, p_many = splat_instances(means, scales, rots, GRID, return_probs=True)
+            assert sum(len(x) for x in many) > 0
+            for x, y, px, py in zip(one, many, p_one, p_many):
+                np.testing.assert_array_equal(x, y)
+                np.testing.assert_array_equal(px, py)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(means=np.zeros((2, 3))), "shape"),
     (dict(scales=-np.ones((1, 2, 3))), "scales must be > 0"),
