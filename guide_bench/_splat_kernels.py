@@ -347,10 +347,12 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
 
 
 @njit(cache=True, parallel=True)
-def _splat_exact_batch(gauss, g_off, qcut, reg, r_off, thr, lo, vs, shape, want_probs,
+def _splat_exact_batch(gauss, g_off, qcut, reg, r_off, thr, order, lo, vs, shape, want_probs,
                        out_idx, out_p, counts):
-    """Instances of one batch in parallel; instance i writes at out_idx[r_off[i]:r_off[i+1]]."""
-    for i in prange(len(g_off) - 1):
+    """Instances of one batch in parallel, in ``order`` (prange gives each thread a contiguous
+    share of it); instance i writes at out_idx[r_off[i]:r_off[i+1]]."""
+    for t in prange(len(g_off) - 1):
+        i = order[t]
         counts[i] = 0
         if r_off[i + 1] > r_off[i]:
             counts[i] = _splat_exact_one(gauss, g_off[i], g_off[i + 1], qcut[i], reg[i], lo, vs, shape,
@@ -358,9 +360,9 @@ def _splat_exact_batch(gauss, g_off, qcut, reg, r_off, thr, lo, vs, shape, want_
 
 
 @njit(cache=True)
-def _splat_exact_serial(gauss, g_off, qcut, reg, r_off, thr, lo, vs, shape, want_probs,
+def _splat_exact_serial(gauss, g_off, qcut, reg, r_off, thr, order, lo, vs, shape, want_probs,
                         out_idx, out_p, counts):
-    """Same as _splat_exact_batch on one thread."""
+    """Same as _splat_exact_batch on one thread (in instance order; ``order`` is unused)."""
     for i in range(len(g_off) - 1):
         counts[i] = 0
         if r_off[i + 1] > r_off[i]:

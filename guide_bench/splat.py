@@ -23,6 +23,7 @@ import logging
 import math
 import threading
 
+import numba
 import numpy as np
 
 from guide_bench import _splat_kernels as _k
@@ -287,6 +288,19 @@ def _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p
             p_out[a + j] = packed_p[s]
 
 
+def _balanced_order(sizes, parallel):
+    """An order of the instances whose contiguous equal-count shares (how prange splits it
+    over the threads) have about equal total region size: by size, dealt out snake-wise."""
+    n = len(sizes)
+    threads = numba.get_num_threads() if parallel else 1
+    if threads <= 1 or n <= threads:
+        return np.arange(n, dtype=np.int64)
+    ranked = np.argsort(-sizes, kind="stable")
+    cycle = np.concatenate([np.arange(threads), np.arange(threads)[::-1]])
+    group = cycle[np.arange(n) % (2 * threads)]
+    return ranked[np.argsort(group, kind="stable")].astype(np.int64)
+
+
 def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, parallel):
     n = means.shape[0]
     if n == 0:
@@ -302,7 +316,8 @@ def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, paral
 
     def per_inst(a, b, r_off):
         g0 = g_off[a]
-        return (gauss[g0:g_off[b]], g_off[a:b + 1] - g0, qcut[a:b], reg[a:b], r_off, thr[a:b])
+        return (gauss[g0:g_off[b]], g_off[a:b + 1] - g0, qcut[a:b], reg[a:b], r_off, thr[a:b],
+                _balanced_order(sizes[a:b], parallel))
 
     return _run_batches(kernel, per_inst, (lo, vs, shape), sizes, want_probs, n)
 
