@@ -14,43 +14,6 @@ from guide_bench.synth.render import render
 from guide_bench.synth.world import build_scene
 
 
-def _cast_numpy(occupied, origin, dirs, grid):
-    """Lock-step numpy voxel walk of all rays (the reference for ``voxel.cast_rays``)."""
-    lo, vs, shape = np.asarray(grid.range_min), grid.voxel_size, np.array(grid.shape)
-    n = len(dirs)
-    idx = np.tile(np.floor((origin - lo) / vs).astype(np.int64), (n, 1))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        step = np.sign(dirs).astype(np.int64)
-        t_step = np.where(dirs != 0, vs / np.abs(dirs), np.inf)
-        t_next = np.where(dirs != 0, (lo + (idx + (step > 0)) * vs - origin) / dirs, np.inf)
-    path, active = [idx.copy()], np.ones(n, bool)
-    hit = np.zeros(n, bool)
-    length = np.zeros(n, np.int64)
-    for _ in range(int(shape.sum()) + 3):
-        cur = path[-1]
-        now = active & occupied[cur[:, 0], cur[:, 1], cur[:, 2]]
-        hit |= now
-        length[active] += 1
-        active &= ~now
-        if not active.any():
-            break
-        tx, ty, tz = t_next.T
-        axis = np.where((tx <= ty) & (tx <= tz), 0, np.where(ty <= tz, 1, 2))
-        rows = np.flatnonzero(active)
-        nxt = cur.copy()
-        nxt[rows, axis[rows]] += step[rows, axis[rows]]
-        t_next[rows, axis[rows]] += t_step[rows, axis[rows]]
-        out = ((nxt < 0) | (nxt >= shape)).any(1)
-        active &= ~out
-        nxt[out] = cur[out]
-        path.append(nxt)
-    mask = np.zeros(occupied.shape, np.uint8)
-    for k, vox in enumerate(path):
-        sel = hit & (length > k)
-        mask[vox[sel, 0], vox[sel, 1], vox[sel, 2]] = 1
-    return mask
-
-
 def _fill_numpy(boxes, grid):
     lo = np.asarray(grid.range_min)
     c = [lo[a] + (np.arange(grid.shape[a]) + 0.5) * grid.voxel_size for a in range(3)]
@@ -64,6 +27,8 @@ def _fill_numpy(boxes, grid):
 
 
 def run(quick: bool = False):
+    from tests.synth_reference import cast_rays_reference  # bench-only import
+
     grid = load_protocol().grid
     scene = build_scene("bench", 4, np.random.default_rng(0), 1.5)
     frame = render(scene, 1)
@@ -79,7 +44,7 @@ def run(quick: bool = False):
 
     out = [compare(f"cast {len(dirs)} lidar rays (numba vs numpy lock-step)",
                    lambda: voxel.cast_rays(occupied, origin, dirs, grid)[0],
-                   lambda: _cast_numpy(occupied, origin, dirs, grid), check_mask,
+                   lambda: cast_rays_reference(occupied, origin, dirs, grid), check_mask,
                    repeat=5, reference_repeat=2)]
     rng = np.random.default_rng(1)
     n = 20 if quick else 100

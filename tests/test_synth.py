@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pyquaternion import Quaternion
 
 from guide_bench import cli, synth
 from guide_bench.occ3d import read_occ3d_labels
@@ -13,6 +14,7 @@ from guide_bench.protocol import load_protocol
 from guide_bench.safe_pickle import safe_load
 from guide_bench.synth import catalog, sensors
 from guide_bench.synth.validate import infos_boxes_in_ego
+from tests.synth_reference import cast_rays_reference
 
 REAL = Path(__file__).parent / "data" / "occ3d_real_frame" / "labels.npz"
 
@@ -163,65 +165,13 @@ def test_infos_agree_with_tables(nusc, infos):
             cs_cam = nusc.get("calibrated_sensor", nusc.get("sample_data", cam["sample_data_token"])[
                 "calibrated_sensor_token"])
             p_cam = np.array([0.3, -0.2, 5.0])
-            r_c = _rot(cs_cam["rotation"])
+            r_c = Quaternion(cs_cam["rotation"]).rotation_matrix
             ego_pt = r_c @ p_cam + np.array(cs_cam["translation"])
-            lidar_pt = _rot(cs["rotation"]).T @ (ego_pt - np.array(cs["translation"]))
+            lidar_pt = Quaternion(cs["rotation"]).rotation_matrix.T @ (ego_pt - np.array(cs["translation"]))
             np.testing.assert_allclose(cam["sensor2lidar_rotation"] @ p_cam + cam["sensor2lidar_translation"],
                                        lidar_pt, atol=1e-9)
             np.testing.assert_allclose(cam["cam_intrinsic"], cs_cam["camera_intrinsic"])
             assert cam["type"] == channel
-
-
-def _rot(q):
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def _cast_vectorized(occupied, origin, dirs, grid):
-    """All rays in lock step (numpy): the voxels each ray crosses up to its first occupied voxel.
-
-    An independent re-implementation of the visibility rule: a ray that ends on an occupied voxel
-    inside the grid marks every voxel it crossed and that one; a ray that leaves the grid marks nothing.
-    """
-    lo = np.asarray(grid.range_min)
-    vs = grid.voxel_size
-    shape = np.array(grid.shape)
-    n = len(dirs)
-    idx = np.tile(np.floor((origin - lo) / vs).astype(np.int64), (n, 1))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        step = np.sign(dirs).astype(np.int64)
-        t_step = np.where(dirs != 0, vs / np.abs(dirs), np.inf)
-        bound = lo + (idx + (step > 0)) * vs
-        t_next = np.where(dirs != 0, (bound - origin) / dirs, np.inf)
-    path = [idx.copy()]
-    active = np.ones(n, bool)
-    ended_hit = np.zeros(n, bool)
-    length = np.zeros(n, np.int64)  # voxels crossed while active
-    for _ in range(int(shape.sum()) + 3):
-        cur = path[-1]
-        occ_now = active & occupied[cur[:, 0], cur[:, 1], cur[:, 2]]
-        ended_hit |= occ_now
-        length[active] += 1
-        active &= ~occ_now
-        if not active.any():
-            break
-        tx, ty, tz = t_next.T
-        axis = np.where((tx <= ty) & (tx <= tz), 0, np.where(ty <= tz, 1, 2))
-        nxt = cur.copy()
-        rows = np.flatnonzero(active)
-        nxt[rows, axis[rows]] += step[rows, axis[rows]]
-        t_next[rows, axis[rows]] += t_step[rows, axis[rows]]
-        out = ((nxt < 0) | (nxt >= shape)).any(1)
-        active &= ~out
-        nxt[out] = cur[out]
-        path.append(nxt)
-    mask = np.zeros(occupied.shape, np.uint8)
-    for k, vox in enumerate(path):
-        sel = ended_hit & (length > k)
-        mask[vox[sel, 0], vox[sel, 1], vox[sel, 2]] = 1
-    return mask
 
 
 def test_masks_are_ray_casts_to_the_first_occupied_voxel(tiny, infos):
@@ -231,11 +181,11 @@ def test_masks_are_ray_casts_to_the_first_occupied_voxel(tiny, infos):
     info = infos["infos"][3]
     labels = read_occ3d_labels(tiny[0] / "gts" / info["scene_name"] / info["token"] / "labels.npz")
     occupied = labels.semantics != free
-    lidar = _cast_vectorized(occupied, np.array(sensors.LIDAR_TRANSLATION), sensors.lidar_rays(), grid)
+    lidar = cast_rays_reference(occupied, np.array(sensors.LIDAR_TRANSLATION), sensors.lidar_rays(), grid)
     np.testing.assert_array_equal(lidar, labels.mask_lidar)
     cam = np.zeros_like(lidar)
     for camera in sensors.cameras():
-        cam |= _cast_vectorized(occupied, camera.translation, sensors.camera_rays(camera), grid)
+        cam |= cast_rays_reference(occupied, camera.translation, sensors.camera_rays(camera), grid)
     np.testing.assert_array_equal(cam, labels.mask_camera)
     # and the definition itself: an occupied voxel in a mask is the end of some ray, never crossed
     assert labels.mask_camera.sum() > 0.02 * labels.mask_camera.size
