@@ -233,7 +233,10 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
     idx_out, p_out = [None] * n, [None] * n
     batches = list(_batches(sizes))
     cap = max(int(sizes[a:b].sum()) for a, b in batches)
-    with _scratch(cap, want_probs) as (buf_idx, buf_p):
+    # Members are written as int32 when every linear index fits (half the bytes to write and
+    # fault in: 0.1 m grids have 41 M voxels) and widened to int64 when packed.
+    idx_dtype = np.int32 if int(np.prod(shared[-1], dtype=np.int64)) < 2**31 else np.int64
+    with _scratch(cap, want_probs, idx_dtype) as (buf_idx, buf_p):
         for a, b in batches:
             _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p, idx_out, p_out)
     return (idx_out, p_out) if want_probs else idx_out
@@ -243,24 +246,24 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
 # packed): a fresh one costs its page faults and zeroing on every call, 6 ms of a 900 x 48
 # frame at 0.4 m. At most _KEEP_VOXELS entries each (64 MB; 128 MB with probs) are kept.
 _SCRATCH_LOCK = threading.Lock()
-_SCRATCH = {"idx": np.empty(0, dtype=np.int64), "p": np.empty(0)}
+_SCRATCH = {"idx": np.empty(0, dtype=np.int32), "p": np.empty(0)}
 
 
 @contextlib.contextmanager
-def _scratch(cap, want_probs):
+def _scratch(cap, want_probs, idx_dtype):
     """Output capacity buffers of at least cap entries: the kept ones, grown if needed; fresh
     ones if another thread is using them (the lock is not waited for)."""
     if not _SCRATCH_LOCK.acquire(blocking=False):
-        yield np.empty(cap, dtype=np.int64), np.empty(cap if want_probs else 0)
+        yield np.empty(cap, dtype=idx_dtype), np.empty(cap if want_probs else 0)
         return
     try:
-        if len(_SCRATCH["idx"]) < cap:
-            _SCRATCH["idx"] = np.empty(cap, dtype=np.int64)
+        if len(_SCRATCH["idx"]) < cap or _SCRATCH["idx"].dtype != idx_dtype:
+            _SCRATCH["idx"] = np.empty(cap, dtype=idx_dtype)
         if want_probs and len(_SCRATCH["p"]) < cap:
             _SCRATCH["p"] = np.empty(cap)
         yield _SCRATCH["idx"], _SCRATCH["p"] if want_probs else np.empty(0)
         if cap > _KEEP_VOXELS:  # do not hold on to more
-            _SCRATCH["idx"], _SCRATCH["p"] = np.empty(0, dtype=np.int64), np.empty(0)
+            _SCRATCH["idx"], _SCRATCH["p"] = np.empty(0, dtype=idx_dtype), np.empty(0)
     finally:
         _SCRATCH_LOCK.release()
 
