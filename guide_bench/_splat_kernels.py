@@ -79,29 +79,37 @@ def _scan_gaussians(means, scales, quats, ok, derive_ok):
     return first
 
 
-@njit(cache=True)
-def _gaussian_params_masked(means, scales, quats, ok, conjugate):
-    """_gaussian_params of the Gaussians with ok[i, k] of (N, K) arrays, in C order (so
-    instance i owns consecutive rows), without copying them out first."""
+@njit(cache=True, parallel=True)
+def _gaussian_params_masked(means, scales, quats, ok, g_off, conjugate):
+    """_gaussian_params of the Gaussians with ok[i, k] of (N, K) arrays, in C order (instance
+    i owns rows g_off[i]:g_off[i+1]), straight from the inputs, instances in parallel."""
     n, kk = ok.shape
-    m = 0
-    for i in range(n):
+    out = np.empty((g_off[n], N_PARAMS))
+    for i in prange(n):
+        g = g_off[i]
         for k in range(kk):
-            m += ok[i, k]
-    sel_m = np.empty((m, 3))
-    sel_s = np.empty((m, 3))
-    sel_q = np.empty((m, 4))
+            if ok[i, k]:
+                _params_row(out, g, means[i, k, 0], means[i, k, 1], means[i, k, 2], scales[i, k, 0],
+                            scales[i, k, 1], scales[i, k, 2], quats[i, k, 0], quats[i, k, 1],
+                            quats[i, k, 2], quats[i, k, 3], conjugate)
+                g += 1
+    return out
+
+
+@njit(cache=True)
+def _gaussian_params_masked_serial(means, scales, quats, ok, g_off, conjugate):
+    """_gaussian_params_masked on one thread."""
+    n, kk = ok.shape
+    out = np.empty((g_off[n], N_PARAMS))
     g = 0
     for i in range(n):
         for k in range(kk):
             if ok[i, k]:
-                for a in range(3):
-                    sel_m[g, a] = means[i, k, a]
-                    sel_s[g, a] = scales[i, k, a]
-                for a in range(4):
-                    sel_q[g, a] = quats[i, k, a]
+                _params_row(out, g, means[i, k, 0], means[i, k, 1], means[i, k, 2], scales[i, k, 0],
+                            scales[i, k, 1], scales[i, k, 2], quats[i, k, 0], quats[i, k, 1],
+                            quats[i, k, 2], quats[i, k, 3], conjugate)
                 g += 1
-    return _gaussian_params(sel_m, sel_s, sel_q, conjugate)
+    return out
 
 
 @njit(cache=True)
@@ -111,33 +119,39 @@ def _gaussian_params(means, scales, quats, conjugate):
     m = means.shape[0]
     out = np.empty((m, N_PARAMS))
     for g in range(m):
-        w, x, y, z = quats[g, 0], quats[g, 1], quats[g, 2], quats[g, 3]
-        n = math.sqrt(w * w + x * x + y * y + z * z)
-        w, x, y, z = w / n, x / n, y / n, z / n
-        if conjugate:
-            w = -w  # q* (w, -x, -y, -z) ~ (-w, x, y, z): R(q*) = R(q)^T
-        r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
-        r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
-        r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-        out[g, MX] = means[g, 0]
-        out[g, MY] = means[g, 1]
-        out[g, MZ] = means[g, 2]
-        s0, s1, s2 = scales[g, 0] ** 2, scales[g, 1] ** 2, scales[g, 2] ** 2
-        i0, i1, i2 = 1.0 / s0, 1.0 / s1, 1.0 / s2
-        # Sigma = R diag(s^2) R^T and P = R diag(s^-2) R^T: entry (a, b) = sum_k R_ak R_bk d_k.
-        out[g, SXX] = r00 * r00 * s0 + r01 * r01 * s1 + r02 * r02 * s2
-        out[g, SYY] = r10 * r10 * s0 + r11 * r11 * s1 + r12 * r12 * s2
-        out[g, SZZ] = r20 * r20 * s0 + r21 * r21 * s1 + r22 * r22 * s2
-        out[g, SXY] = r00 * r10 * s0 + r01 * r11 * s1 + r02 * r12 * s2
-        out[g, SYZ] = r10 * r20 * s0 + r11 * r21 * s1 + r12 * r22 * s2
-        out[g, SXZ] = r00 * r20 * s0 + r01 * r21 * s1 + r02 * r22 * s2
-        out[g, PXX] = r00 * r00 * i0 + r01 * r01 * i1 + r02 * r02 * i2
-        out[g, PYY] = r10 * r10 * i0 + r11 * r11 * i1 + r12 * r12 * i2
-        out[g, PZZ] = r20 * r20 * i0 + r21 * r21 * i1 + r22 * r22 * i2
-        out[g, PXY] = r00 * r10 * i0 + r01 * r11 * i1 + r02 * r12 * i2
-        out[g, PYZ] = r10 * r20 * i0 + r11 * r21 * i1 + r12 * r22 * i2
-        out[g, PXZ] = r00 * r20 * i0 + r01 * r21 * i1 + r02 * r22 * i2
+        _params_row(out, g, means[g, 0], means[g, 1], means[g, 2], scales[g, 0], scales[g, 1],
+                    scales[g, 2], quats[g, 0], quats[g, 1], quats[g, 2], quats[g, 3], conjugate)
     return out
+
+
+@njit(inline="always")
+def _params_row(out, g, m0, m1, m2, sc0, sc1, sc2, w, x, y, z, conjugate):
+    """Row g of the parameter table from one Gaussian's mean, scales and quaternion w, x, y, z."""
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    if conjugate:
+        w = -w  # q* (w, -x, -y, -z) ~ (-w, x, y, z): R(q*) = R(q)^T
+    r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    out[g, MX] = m0
+    out[g, MY] = m1
+    out[g, MZ] = m2
+    s0, s1, s2 = sc0 * sc0, sc1 * sc1, sc2 * sc2
+    i0, i1, i2 = 1.0 / s0, 1.0 / s1, 1.0 / s2
+    # Sigma = R diag(s^2) R^T and P = R diag(s^-2) R^T: entry (a, b) = sum_k R_ak R_bk d_k.
+    out[g, SXX] = r00 * r00 * s0 + r01 * r01 * s1 + r02 * r02 * s2
+    out[g, SYY] = r10 * r10 * s0 + r11 * r11 * s1 + r12 * r12 * s2
+    out[g, SZZ] = r20 * r20 * s0 + r21 * r21 * s1 + r22 * r22 * s2
+    out[g, SXY] = r00 * r10 * s0 + r01 * r11 * s1 + r02 * r12 * s2
+    out[g, SYZ] = r10 * r20 * s0 + r11 * r21 * s1 + r12 * r22 * s2
+    out[g, SXZ] = r00 * r20 * s0 + r01 * r21 * s1 + r02 * r22 * s2
+    out[g, PXX] = r00 * r00 * i0 + r01 * r01 * i1 + r02 * r02 * i2
+    out[g, PYY] = r10 * r10 * i0 + r11 * r11 * i1 + r12 * r12 * i2
+    out[g, PZZ] = r20 * r20 * i0 + r21 * r21 * i1 + r22 * r22 * i2
+    out[g, PXY] = r00 * r10 * i0 + r01 * r11 * i1 + r02 * r12 * i2
+    out[g, PYZ] = r10 * r20 * i0 + r11 * r21 * i1 + r12 * r22 * i2
+    out[g, PXZ] = r00 * r20 * i0 + r01 * r21 * i1 + r02 * r22 * i2
 
 
 @njit(inline="always")

@@ -196,13 +196,16 @@ def support_qcut(k: int, tolerance: float) -> float:
     return 2.0 * math.log(max(k, 1) / tolerance)
 
 
-def _compact(means, scales, rotations, ok, conjugate):
-    """Valid Gaussians as one parameter table, instance i owning rows g_off[i]:g_off[i+1]."""
+def _compact(means, scales, rotations, ok, conjugate, parallel=True):
+    """Valid Gaussians as one parameter table, instance i owning rows g_off[i]:g_off[i+1]
+    (computed straight from the (N, K) inputs: the old copy-then-compute took 3.8 ms at 900 x 48)."""
     counts = ok.sum(axis=1)
     g_off = np.zeros(len(counts) + 1, dtype=np.int64)
     np.cumsum(counts, out=g_off[1:])
-    gauss = _k._gaussian_params_masked(np.ascontiguousarray(means), np.ascontiguousarray(scales),
-                                       np.ascontiguousarray(rotations), np.ascontiguousarray(ok), conjugate)
+    parallel = parallel and ok.size >= 1024  # waking the threads costs more for a few Gaussians
+    params = _k._gaussian_params_masked if parallel else _k._gaussian_params_masked_serial
+    gauss = params(np.ascontiguousarray(means), np.ascontiguousarray(scales), np.ascontiguousarray(rotations),
+                   np.ascontiguousarray(ok), g_off, conjugate)
     return gauss, g_off, counts
 
 
@@ -308,7 +311,7 @@ def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, paral
     n = means.shape[0]
     if n == 0:
         return ([], []) if want_probs else []
-    gauss, g_off, counts = _compact(means, scales, rotations, ok, conjugate=False)
+    gauss, g_off, counts = _compact(means, scales, rotations, ok, conjugate=False, parallel=parallel)
     qcut = 2.0 * np.log(np.maximum(counts, 1) / tol)  # support_qcut per instance
     lo, vs, shape = _grid_args(grid)
     reg = _k._exact_regions(gauss, g_off, qcut, lo, vs, shape)
@@ -416,7 +419,7 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
     gvox = ((local - (-half_m).astype(f32)) * inv).astype(np.int64)
     max_scale = np.where(ok, scales.max(axis=2), 0.0).astype(f32)
     radius = np.maximum(np.ceil(max_scale * inv).astype(np.int64), 1)
-    gauss, g_off, _ = _compact(means, scales, rotations, ok, conjugate=True)
+    gauss, g_off, _ = _compact(means, scales, rotations, ok, conjugate=True, parallel=parallel)
     gvox, radius = gvox[ok], radius[ok]
     # Evaluation point of grid voxel u: the float32 crop point of cell u - win.
     dloc = local[ok].astype(np.float64)
