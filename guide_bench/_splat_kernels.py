@@ -162,24 +162,42 @@ def _index_range(centre, half, lo, vs, n):
     return max(i0, 0), min(i1, n)
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _exact_regions(gauss, g_off, qcut, lo, vs, shape):
     """Per instance, the voxel box [x0, x1) x [y0, y1) x [z0, z1) covering the support
-    ellipsoids d^T P d <= qcut of all its Gaussians, clipped to the grid (empty: x0 = x1)."""
-    n_inst = len(g_off) - 1
-    reg = np.zeros((n_inst, 6), dtype=np.int64)
-    for i in range(n_inst):
-        b = np.array([shape[0], 0, shape[1], 0, shape[2], 0])
-        for g in range(g_off[i], g_off[i + 1]):
-            for a in range(3):
-                half = math.sqrt(qcut[i] * gauss[g, SXX + a])
-                i0, i1 = _index_range(gauss[g, MX + a], half, lo[a], vs, shape[a])
-                if i0 < i1:
-                    b[2 * a] = min(b[2 * a], i0)
-                    b[2 * a + 1] = max(b[2 * a + 1], i1)
-        if b[0] < b[1] and b[2] < b[3] and b[4] < b[5]:
-            reg[i, :] = b
+    ellipsoids d^T P d <= qcut of all its Gaussians, clipped to the grid (empty: x0 = x1);
+    instances in parallel."""
+    reg = np.zeros((len(g_off) - 1, 6), dtype=np.int64)
+    for i in prange(len(g_off) - 1):
+        _region_of(gauss, g_off[i], g_off[i + 1], qcut[i], lo, vs, shape, reg, i)
     return reg
+
+
+@njit(cache=True)
+def _exact_regions_serial(gauss, g_off, qcut, lo, vs, shape):
+    """_exact_regions on one thread."""
+    reg = np.zeros((len(g_off) - 1, 6), dtype=np.int64)
+    for i in range(len(g_off) - 1):
+        _region_of(gauss, g_off[i], g_off[i + 1], qcut[i], lo, vs, shape, reg, i)
+    return reg
+
+
+@njit(inline="always")
+def _region_of(gauss, g0, g1, qc, lo, vs, shape, reg, i):
+    """reg[i] = the region of the Gaussians g0:g1 (left zero when empty)."""
+    b0, b1, b2, b3, b4, b5 = shape[0], 0, shape[1], 0, shape[2], 0
+    for g in range(g0, g1):
+        i0, i1 = _index_range(gauss[g, MX], math.sqrt(qc * gauss[g, SXX]), lo[0], vs, shape[0])
+        j0, j1 = _index_range(gauss[g, MY], math.sqrt(qc * gauss[g, SYY]), lo[1], vs, shape[1])
+        k0, k1 = _index_range(gauss[g, MZ], math.sqrt(qc * gauss[g, SZZ]), lo[2], vs, shape[2])
+        if i0 < i1:
+            b0, b1 = min(b0, i0), max(b1, i1)
+        if j0 < j1:
+            b2, b3 = min(b2, j0), max(b3, j1)
+        if k0 < k1:
+            b4, b5 = min(b4, k0), max(b5, k1)
+    if b0 < b1 and b2 < b3 and b4 < b5:
+        reg[i, 0], reg[i, 1], reg[i, 2], reg[i, 3], reg[i, 4], reg[i, 5] = b0, b1, b2, b3, b4, b5
 
 
 # q (Mahalanobis^2) above which the recurrence is not used for a slab: exp(-q/2) and the

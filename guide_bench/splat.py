@@ -314,7 +314,8 @@ def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, paral
     gauss, g_off, counts = _compact(means, scales, rotations, ok, conjugate=False, parallel=parallel)
     qcut = 2.0 * np.log(np.maximum(counts, 1) / tol)  # support_qcut per instance
     lo, vs, shape = _grid_args(grid)
-    reg = _k._exact_regions(gauss, g_off, qcut, lo, vs, shape)
+    regions = _k._exact_regions if parallel and n >= 8 else _k._exact_regions_serial
+    reg = regions(gauss, g_off, qcut, lo, vs, shape)
     sizes = _region_sizes(reg)
     # Threads pay off only with enough work (waking them costs more than a small frame).
     parallel = parallel and sizes.sum() >= _PARALLEL_MIN_VOXELS and n >= 8
