@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.geometry import quat_conj, quat_mul, quat_to_matrix
+from guide_bench.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times
 from guide_bench.protocol import Grid, Protocol, load_protocol
 from guide_bench.safe_pickle import safe_load
 
@@ -161,10 +161,10 @@ def ego_box_geometry(sample: SampleInput) -> EgoBoxes:
     q_box = np.stack([np.cos(theta / 2), np.zeros(n), np.zeros(n), -np.sin(theta / 2)], axis=1)
     q_l2e = np.broadcast_to(np.asarray(sample.lidar2ego_rotation, np.float64), (n, 4))
     R_l2e = quat_to_matrix(np.asarray(sample.lidar2ego_rotation, np.float64))
-    centre = gt[:, :3] @ R_l2e.T + np.asarray(sample.lidar2ego_translation, np.float64)
+    centre = rows_times(gt[:, :3], R_l2e.T) + np.asarray(sample.lidar2ego_translation, np.float64)
     rotation = quat_to_matrix(quat_mul(q_l2e, q_box))
     half = np.stack([gt[:, 4], gt[:, 3], gt[:, 5]], axis=1) / 2.0
-    heading = np.stack([np.cos(gt[:, 6]), np.sin(gt[:, 6]), np.zeros(n)], axis=1) @ R_l2e.T
+    heading = rows_times(np.stack([np.cos(gt[:, 6]), np.sin(gt[:, 6]), np.zeros(n)], axis=1), R_l2e.T)
     yaw = np.arctan2(heading[:, 1], heading[:, 0])
     box7 = np.concatenate([centre, gt[:, 3:6], yaw[:, None]], axis=1)
     return EgoBoxes(centre.reshape(n, 3), rotation.reshape(n, 3, 3), half.reshape(n, 3), box7.reshape(n, 7))
@@ -303,7 +303,7 @@ def global_to_lidar(centre_g, wlh, q_g, pose_t, pose_q, cs_t, cs_q) -> np.ndarra
     inverse calibrated sensor, size reordered to (l, w, h), yaw = pyquaternion's
     ``yaw_pitch_roll[0]`` of the sensor-frame orientation (pitch and roll dropped)."""
     R_p, R_c = quat_to_matrix(pose_q), quat_to_matrix(cs_q)
-    c = ((centre_g - pose_t) @ R_p - cs_t) @ R_c  # row-vector form of R^T (x - t)
+    c = rows_times(rows_times(centre_g - pose_t, R_p) - cs_t, R_c)  # row-vector form of R^T (x - t)
     q = quat_mul(quat_conj(cs_q), quat_mul(quat_conj(pose_q), q_g))
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q.T

@@ -37,3 +37,15 @@ def yaw_of_quat(q) -> float:
     """Heading (rotation about z) of a quaternion, as nuScenes' ``quaternion_yaw``."""
     w, x, y, z = q
     return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def rows_times(x: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``x @ m`` for (n, 3) rows and a 3x3 matrix, as three products summed in a fixed order.
+
+    BLAS's ``@`` may round differently with the batch size, the memory alignment or the
+    process (seen: 1e-16 m box differences between worker processes), which would make GT
+    files depend on how a run was split; elementwise numpy arithmetic does not.
+    """
+    x = np.asarray(x, np.float64)
+    m = np.asarray(m, np.float64)
+    return x[:, 0:1] * m[0] + x[:, 1:2] * m[1] + x[:, 2:3] * m[2]
