@@ -12,7 +12,7 @@ import numpy as np
 
 from gt_builder.boxes import SampleInput, box_classes, ego_box_geometry, voxel_centres
 from gt_builder.kernels import run_passes
-from guide_bench.fileio import atomic_write
+from guide_bench.fileio import write_npz
 from guide_bench.occ3d import Occ3DLabels
 from guide_bench.protocol import Protocol
 
@@ -25,8 +25,6 @@ _KEYS = {
 _INSTANCE_DTYPE = {"guide": np.int64, "sparseocc": np.uint8}
 NONE_ID = {"guide": -1, "sparseocc": 0}
 UINT8_MAX_ID = 255
-# ZipFile.open(info, "w") compresses at the info's level (python 3.13 renamed the slot).
-_LEVEL_ATTR = "compress_level" if "compress_level" in zipfile.ZipInfo.__slots__ else "_compresslevel"
 
 
 @dataclass(frozen=True)
@@ -124,19 +122,8 @@ def output_path(out_dir: Path, sample: SampleInput, convention: str) -> Path:
 
 
 def write_labels(path: Path, built: BuiltSample, convention: str, compresslevel: int = 1) -> None:
-    """A labels.npz readable by ``np.load``, written atomically with fixed zip dates, so the
-    same grid always gives the same bytes."""
-    with atomic_write(path) as f, zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED,
-                                                  compresslevel=compresslevel) as zf:
-        for key in _KEYS[convention]:
-            arr = np.ascontiguousarray(getattr(built, key))
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            setattr(info, _LEVEL_ATTR, compresslevel)  # open() takes the level from the info
-            info.file_size = arr.nbytes + 128  # a hint only: > 2 GiB would need zip64
-            with zf.open(info, "w") as out:  # stream the array: no copy of the grid
-                np.lib.format.write_array_header_1_0(out, np.lib.format.header_data_from_array_1_0(arr))
-                out.write(memoryview(arr.reshape(-1)).cast("B"))
+    """A labels.npz readable by ``np.load``, atomic and byte-reproducible (fileio.write_npz)."""
+    write_npz(path, {key: getattr(built, key) for key in _KEYS[convention]}, compresslevel)
 
 
 def read_built(path: Path, convention: str, shape: tuple, sample: str) -> dict[str, np.ndarray]:

@@ -6,7 +6,15 @@ import contextlib
 import hashlib
 import os
 import tempfile
+import zipfile
 from pathlib import Path
+
+import numpy as np
+
+# Zip member date used by every writer: equal data gives equal bytes, whenever it is written.
+FIXED_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+# ZipFile.open(info, "w") compresses at the info's level (python 3.13 renamed the slot).
+_LEVEL_ATTR = "compress_level" if "compress_level" in zipfile.ZipInfo.__slots__ else "_compresslevel"
 
 
 @contextlib.contextmanager
@@ -41,3 +49,32 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def zip_add_bytes(zf: zipfile.ZipFile, name: str, data: bytes, compresslevel: int = 1) -> None:
+    """Add a member with the fixed date."""
+    info = zipfile.ZipInfo(name, date_time=FIXED_ZIP_TIME)
+    info.compress_type = zipfile.ZIP_DEFLATED
+    zf.writestr(info, data, compresslevel=compresslevel)
+
+
+def zip_add_array(zf: zipfile.ZipFile, name: str, arr: np.ndarray, compresslevel: int = 1) -> None:
+    """Stream ``arr`` as the ``.npy`` member ``name`` (no copy of a large grid), fixed date."""
+    arr = np.ascontiguousarray(arr)
+    if arr.dtype.hasobject:
+        raise TypeError(f"zip member {name}: object arrays are not written (they would need pickle)")
+    info = zipfile.ZipInfo(name, date_time=FIXED_ZIP_TIME)
+    info.compress_type = zipfile.ZIP_DEFLATED
+    setattr(info, _LEVEL_ATTR, compresslevel)
+    info.file_size = arr.nbytes + 128  # a hint only: > 2 GiB would need zip64
+    with zf.open(info, "w") as out:
+        np.lib.format.write_array_header_1_0(out, np.lib.format.header_data_from_array_1_0(arr))
+        out.write(arr.reshape(-1).view(np.uint8).data)
+
+
+def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], compresslevel: int = 1) -> None:
+    """An ``np.load``-readable .npz, written atomically, byte-identical for equal arrays
+    (``np.savez_compressed`` stamps the current time into every member)."""
+    with atomic_write(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, arr in arrays.items():
+            zip_add_array(zf, f"{name}.npy", arr, compresslevel)

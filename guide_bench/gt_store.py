@@ -11,6 +11,7 @@ Voxel indices are linear C-order indices into the grid ``[x, y, z]``:
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import zipfile
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.fileio import atomic_write
+from guide_bench.fileio import atomic_write, zip_add_array, zip_add_bytes
 
 FORMAT = "guide-bench-gt-store"
 VERSION = 1
@@ -116,12 +117,10 @@ def write_gt_store(path: str | os.PathLike, store: GTStore) -> None:
     _validate(store, str(path))
     arrays = {f.name: getattr(store, f.name) for f in fields(store) if f.name != "meta"}
     meta = dict(store.meta, format=FORMAT, version=VERSION)
-    with atomic_write(path) as f:
-        # zipfile with a fixed date so identical stores are identical bytes.
-        with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-            _zip_add(zf, "meta.json", json.dumps(meta, sort_keys=True).encode())
-            for name, arr in arrays.items():
-                _zip_add(zf, f"{name}.npy", _npy_bytes(np.ascontiguousarray(arr)))
+    with atomic_write(path) as f, zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zip_add_bytes(zf, "meta.json", json.dumps(meta, sort_keys=True).encode())
+        for name, arr in arrays.items():
+            zip_add_array(zf, f"{name}.npy", arr)
 
 
 def read_gt_store(path: str | os.PathLike) -> GTStore:
@@ -202,21 +201,5 @@ def _check_offsets(where, name, off, n) -> int:
     return int(off[-1])
 
 
-def _zip_add(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
-    info = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
-    info.compress_type = zipfile.ZIP_DEFLATED
-    zf.writestr(info, data, compresslevel=1)
-
-
-def _npy_bytes(arr: np.ndarray) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    np.lib.format.write_array(buf, arr, allow_pickle=False)
-    return buf.getvalue()
-
-
 def _npy_load(data: bytes) -> np.ndarray:
-    import io
-
     return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)

@@ -2,29 +2,21 @@
 
 from __future__ import annotations
 
-import io
 import json
 import struct
-import zipfile
 import zlib
 
 import numpy as np
 
+from guide_bench import fileio
 from guide_bench.fileio import atomic_write
 
 _FIXED_TIME = (1980, 1, 1, 0, 0, 0)
 
 
 def write_npz(path, arrays: dict[str, np.ndarray]) -> None:
-    """Like ``np.savez_compressed`` but with fixed member timestamps, so equal data gives equal bytes."""
-    with atomic_write(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
-        for name, a in arrays.items():
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=_FIXED_TIME)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o600 << 16
-            z.writestr(info, buf.getvalue(), compresslevel=6)
+    """Occ3D labels: ``fileio.write_npz`` (fixed member dates) at deflate level 6."""
+    fileio.write_npz(path, arrays, compresslevel=6)
 
 
 def write_png_gray(path, image: np.ndarray) -> None:
