@@ -16,8 +16,11 @@ from __future__ import annotations
 
 import math
 
+import llvmlite.ir
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 # Columns of a Gaussian parameter row.
 MX, MY, MZ, PXX, PYY, PZZ, PXY, PYZ, PXZ, SXX, SYY, SZZ, SXY, SYZ, SXZ = range(15)
@@ -205,49 +208,100 @@ def _region_of(gauss, g0, g1, qc, lo, vs, shape, reg, i):
 _Q_RECURRENCE_MAX = 1000.0
 
 
-@njit(fastmath=True)
-def _init_row(lanes, n, nw, q0, rz, sz, ry, cyz):
-    """Row 0 of a slab: per lane k < n, E = exp(-q(0, k)/2) and Ry = E(1, k) / E(0, k), by
-    recurrence along k from k = 0 (E = e^{-q0/2}, Ry = ry): E's ratio rz grows by sz, Ry by
-    cyz. Padding lanes n <= k < nw get E = Ry = 0 (masked out, and no denormals)."""
-    e = math.exp(-0.5 * q0)
-    for k in range(n):
-        lanes[0, k] = e
-        lanes[1, k] = ry
-        if k + 1 < n:
-            e = e * rz
-            rz = rz * sz
-            ry = ry * cyz
-    for k in range(n, nw):
-        lanes[0, k] = 0.0
-        lanes[1, k] = 0.0
-
-
-# Lane counts are rounded up to a multiple of W (one AVX2 vector of float64) so the loops
-# have no scalar remainder; plane rows and the lane scratch are padded for it.
+# Lanes are taken in blocks of W (one AVX2 vector of float64); plane rows are padded so a
+# block started at a row's last lane stays inside the scratch.
 W = 4
 
 
-@njit(fastmath=True)
-def _mul_step_rows(plane, o, stride, lanes, n, ny, ecut, sy):
-    """For rows j < ny: plane[o + j stride + k] *= 1 - E_k where E_k >= ecut = e^{-qc/2}
-    (inside the support), then advance every lane one row: E *= Ry, Ry *= sy (one pass,
-    vectorized along k). No step after the last row (values past the box could be denormal,
-    which is slow)."""
-    for j in range(ny - 1):
-        base = np.uint64(o + j * stride)
-        for k in range(n):
-            t = base + np.uint64(k)
-            e = lanes[0, k]
-            r = lanes[1, k]
-            plane[t] = plane[t] * (1.0 - (e if e >= ecut else 0.0))
-            lanes[0, k] = e * r
-            lanes[1, k] = r * sy
-    base = np.uint64(o + (ny - 1) * stride)
-    for k in range(n):
-        t = base + np.uint64(k)
-        e = lanes[0, k]
-        plane[t] = plane[t] * (1.0 - (e if e >= ecut else 0.0))
+@njit(fastmath=True, inline="always")
+def _mul_box(plane, off, stride, n, ny, q0, qj, qk, ajj, akk, ajk, ecut, sz, sy, cyz):
+    """plane[off + j stride + k] *= 1 - E(j, k) for rows j < ny and lanes k < n of a box where
+    E = exp(-q/2) >= ecut, q(j, k) = q0 + qj j + qk k + ajj j^2 + akk k^2 + 2 ajk j k; sz, sy,
+    cyz are e^{-akk}, e^{-ajj}, e^{-ajk}. Three exps: the first row follows by recurrence
+    along the lanes (E *= Rz, Rz *= sz, Ry *= cyz, Ry = E(j+1, k) / E(j, k)), each block of W
+    lanes then row to row in vector registers (_block_rows). Padding lanes (k >= n) get
+    E = Ry = 0, so they multiply by 1."""
+    e = math.exp(-0.5 * q0)
+    rz = math.exp(-0.5 * (qk + akk))
+    ry = math.exp(-0.5 * (qj + ajj))
+    for b in range(0, n, W):
+        e0, y0 = e, ry
+        e1, y1 = e0 * rz, y0 * cyz
+        rz = rz * sz
+        e2, y2 = e1 * rz, y1 * cyz
+        rz = rz * sz
+        e3, y3 = e2 * rz, y2 * cyz
+        rz = rz * sz
+        if b + W > n:  # the last block: lanes past the box
+            e1, y1 = (e1, y1) if b + 1 < n else (0.0, 0.0)
+            e2, y2 = (e2, y2) if b + 2 < n else (0.0, 0.0)
+            e3, y3 = (e3, y3) if b + 3 < n else (0.0, 0.0)
+        _block_rows(plane, off + b, stride, ny, ecut, sy, (e0, e1, e2, e3), (y0, y1, y2, y3))
+        e, ry = e3 * rz, y3 * cyz
+        rz = rz * sz
+
+
+@intrinsic
+def _block_rows(typingctx, plane, t, stride, ny, ecut, sy, e, r):
+    """W lanes of a box, rows 0..ny-1 at plane[t + j stride :][:W]: plane *= 1 - E where
+    E >= ecut; then, except after the last row (past the box E could be denormal, which is
+    slow), E *= R and R *= sy. E and R stay in one vector register each. (Written in LLVM IR
+    because numba's loop vectorizer keeps them in memory, and its SLP vectorizer, which
+    would do this, is off by default for miscompiling other code: numba PR 8852.)"""
+    if not (isinstance(plane, types.Array) and plane.dtype == types.float64 and plane.ndim == 1
+            and all(isinstance(x, types.Integer) for x in (t, stride, ny))
+            and e == types.UniTuple(types.float64, W) and r == types.UniTuple(types.float64, W)):
+        return None
+    sig = types.void(plane, t, stride, ny, ecut, sy, e, r)
+
+    def codegen(context, builder, signature, args):
+        ir = llvmlite.ir
+        vec = ir.VectorType(ir.DoubleType(), W)
+        i64 = ir.IntType(64)
+
+        def arg(i, ty):
+            return context.cast(builder, args[i], signature.args[i], ty)
+
+        def vector(values):
+            v = ir.Constant(vec, ir.Undefined)
+            for k, x in enumerate(values):
+                v = builder.insert_element(v, x, i64(k))
+            return v
+
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        t0, st, rows = arg(1, types.int64), arg(2, types.int64), arg(3, types.int64)
+        ecut_v = vector([arg(4, types.float64)] * W)
+        sy_v = vector([arg(5, types.float64)] * W)
+        neg_zero = ir.Constant(vec, [-0.0] * W)
+        fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec] * 3),
+                                             f"llvm.fma.v{W}f64")
+        e0 = vector([builder.extract_value(args[6], k) for k in range(W)])
+        r0 = vector([builder.extract_value(args[7], k) for k in range(W)])
+        entry = builder.block
+        body = builder.append_basic_block("rows.body")
+        step = builder.append_basic_block("rows.step")
+        done = builder.append_basic_block("rows.done")
+        builder.branch(body)
+        builder.position_at_end(body)
+        j, ev, rv = builder.phi(i64), builder.phi(vec), builder.phi(vec)
+        for phi, init in ((j, i64(0)), (ev, e0), (rv, r0)):
+            phi.add_incoming(init, entry)
+        ptr = builder.bitcast(builder.gep(data, [builder.add(t0, builder.mul(j, st))]), vec.as_pointer())
+        p = builder.load(ptr, align=8)
+        inside = builder.fcmp_ordered(">=", ev, ecut_v)
+        p_new = builder.call(fma, [builder.fsub(neg_zero, ev), p, p])  # p - E p, one rounding
+        builder.store(builder.select(inside, p_new, p), ptr, align=8)
+        j1 = builder.add(j, i64(1))
+        builder.cbranch(builder.icmp_signed("<", j1, rows), step, done)
+        builder.position_at_end(step)
+        j.add_incoming(j1, step)
+        ev.add_incoming(builder.fmul(ev, rv), step)
+        rv.add_incoming(builder.fmul(rv, sy_v), step)
+        builder.branch(body)
+        builder.position_at_end(done)
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 @njit(fastmath=True)
@@ -304,7 +358,7 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
     inside its support d^T P d <= qc, over the (y, z) box of the support's section at this x.
     q is a quadratic in the box's (row j, lane k) indices, so p = exp(-q/2) follows from row
     to row by two multiplications per voxel (E *= Ry, Ry *= e^{-Pyy vs^2}), the box's first
-    row by recurrence along z (_init_row); direct exp when q in the box is too large for the
+    row by recurrence along z (_mul_box); direct exp when q in the box is too large for the
     recurrence. Members (p >= thr) are written at out_idx[o:] in C order; returns how many.
 
     (The per-plane work is written out here, not in a helper: numba increfs and decrefs
@@ -315,7 +369,6 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
     inv_vs = 1.0 / vs
     h2 = vs * vs
     plane = np.empty(ny_r * nz)
-    lanes = np.empty((2, nz))
     ecut = math.exp(-0.5 * qc)
     tab = np.empty((g1 - g0, 10))
     _support_table(gauss, g0, g1, qc, lo, vs, inv_vs, shape[0], tab)
@@ -361,10 +414,8 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
                     _mul_row_direct(plane, off + j * nz, n, q0 + (qj + ajj * j) * j, qk + 2.0 * ajk * j,
                                     akk, qc)
                 continue
-            nw = (n + W - 1) // W * W
-            _init_row(lanes, n, nw, q0, math.exp(-0.5 * (qk + akk)), tab[k, T_SZ],
-                      math.exp(-0.5 * (qj + ajj)), tab[k, T_CYZ])
-            _mul_step_rows(plane, off, nz, lanes, nw, ny, ecut, tab[k, T_SY])
+            _mul_box(plane, off, nz, n, ny, q0, qj, qk, ajj, akk, ajk, ecut, tab[k, T_SZ], tab[k, T_SY],
+                     tab[k, T_CYZ])
         for iy in range(r0, r1):
             row = (ix * shape[1] + iy) * shape[2]
             t = (iy - y0) * nz

@@ -96,7 +96,7 @@ def _random_precision(rng, lo_scale=0.05, hi_scale=2.0):
 
 
 def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
-    """The exact kernel's slab recurrence (_init_row: first row along z; _mul_step_rows:
+    """The exact kernel's box recurrence (_mul_box: first row along z, then blocks of lanes
     E *= Ry, Ry *= e^{-Pyy h^2} row to row) against exp(-q/2) evaluated directly, on random
     3D quadratics and boxes up to 64 x 64 voxels whose q stays below the kernel's switch to
     direct exp (_Q_RECURRENCE_MAX). Stated bound: |E - exp(-q/2)| <= 2e-12 exp(-q/2) + 1e-15:
@@ -121,11 +121,9 @@ def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
         qk = 2 * vs * (prec[0, 2] * d0[0] + pyz * d0[1] + pzz * d0[2])
         nw = (n + _k.W - 1) // _k.W * _k.W
         stride = n + _k.W - 1
-        lanes = np.empty((2, stride))
         plane = np.ones(ny * stride)
-        _k._init_row(lanes, n, nw, q[0, 0], math.exp(-0.5 * (qk + pzz * h2)), math.exp(-pzz * h2),
-                     math.exp(-0.5 * (qj + pyy * h2)), math.exp(-pyz * h2))
-        _k._mul_step_rows(plane, 0, stride, lanes, nw, ny, 0.0, math.exp(-pyy * h2))
+        _k._mul_box(plane, 0, stride, n, ny, q[0, 0], qj, qk, pyy * h2, pzz * h2, pyz * h2, 0.0,
+                    math.exp(-pzz * h2), math.exp(-pyy * h2), math.exp(-pyz * h2))
         e = 1.0 - plane.reshape(ny, stride)[:, :n]
         want = np.exp(-0.5 * q)
         err = np.abs(e - want)
