@@ -368,14 +368,14 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
     nz = z1 - z0 + W - 1  # plane row stride: room for a lane block started at the row's end
     inv_vs = 1.0 / vs
     h2 = vs * vs
-    plane = np.empty(ny_r * nz)
+    plane = np.ones(ny_r * nz)
     ecut = math.exp(-0.5 * qc)
     tab = np.empty((g1 - g0, 10))
     _support_table(gauss, g0, g1, qc, lo, vs, inv_vs, shape[0], tab)
     c = 0
     for ix in range(x0, x1):
-        plane[:] = 1.0
         r0, r1 = y1, y0
+        c0, c1 = z1, z0
         for g in range(g0, g1):
             k = g - g0
             if not (tab[k, T_X0] <= ix < tab[k, T_X1]):
@@ -392,6 +392,7 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
             if iy0 >= iy1 or iz0 >= iz1:
                 continue
             r0, r1 = min(r0, iy0), max(r1, iy1)
+            c0, c1 = min(c0, iz0), max(c1, iz1)
             pxx, pyy, pzz = gauss[g, PXX], gauss[g, PYY], gauss[g, PZZ]
             pxy, pyz, pxz = gauss[g, PXY], gauss[g, PYZ], gauss[g, PXZ]
             dy = lo[1] + (iy0 + 0.5) * vs - my
@@ -416,15 +417,18 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
                 continue
             _mul_box(plane, off, nz, n, ny, q0, qj, qk, ajj, akk, ajk, ecut, tab[k, T_SZ], tab[k, T_SY],
                      tab[k, T_CYZ])
+        # Members of the plane's touched rectangle (boxes change nothing else), which is then
+        # reset to 1 for the next plane.
         for iy in range(r0, r1):
             row = (ix * shape[1] + iy) * shape[2]
-            t = (iy - y0) * nz
-            for iz in range(z0, z1):
+            t = (iy - y0) * nz + (c0 - z0)
+            for iz in range(c0, c1):
                 if 1.0 - plane[t] >= thr:
                     out_idx[o + c] = row + iz
                     if want_probs:
                         out_p[o + c] = 1.0 - plane[t]
                     c += 1
+                plane[t] = 1.0
                 t += 1
     return c
 
