@@ -81,10 +81,14 @@ def compare(
     repeat: int = 5,
     reference_repeat: int | None = None,
 ) -> Comparison:
-    """Time ``fast`` and ``reference`` on the same inputs; ``check(fast(), ref())`` first."""
+    """Time ``fast`` and ``reference`` on the same inputs, and ``check(fast(), ref())``.
+
+    ``fast`` is timed before the reference first runs: a slow reference (seconds of one busy
+    core and a large heap) left the second vCPU of this VM slow to wake for a while after, so
+    multi-threaded ``fast`` timings taken right after it measured the host, not the code."""
+    t_fast = time_call("fast", fast, repeat=repeat)
     if reference is not None and check is not None:
         check(fast(), reference())
-    t_fast = time_call("fast", fast, repeat=repeat)
     t_ref = None
     if reference is not None:
         t_ref = time_call("reference", reference, repeat=reference_repeat or repeat, warmup=0)
