@@ -351,12 +351,46 @@ def _section_range(c, w, lo_a, inv_vs, i_min, i_max):
             min(math.floor((c + w - lo_a) * inv_vs - 0.5) + 1, i_max))
 
 
+@njit
+def _plane_boxes(gauss, g0, g1, qc, tab, lo, vs, inv_vs, reg):
+    """The (y, z) box of each Gaussian's support section at each x plane of the region that it
+    crosses, as rows [k, iy0, iy1, iz0, iz1] of ``box`` (empty: iy0 >= iy1 or iz0 >= iz1),
+    plane ix owning rows start[ix - x0]:start[ix - x0 + 1] in Gaussian order (so products are
+    taken in the order of the Gaussians). Computed up front in one loop of independent
+    iterations: their square roots overlap, and the plane sweep needs no test per (plane,
+    Gaussian) pair (0.4 m: 32 -> 28 ms a frame on one thread)."""
+    x0, x1, y0, y1, z0, z1 = reg[0], reg[1], reg[2], reg[3], reg[4], reg[5]
+    nxp = x1 - x0
+    start = np.zeros(nxp + 1, dtype=np.int64)
+    for k in range(g1 - g0):
+        for ix in range(max(int(tab[k, T_X0]), x0), min(int(tab[k, T_X1]), x1)):
+            start[ix - x0 + 1] += 1
+    for p in range(nxp):
+        start[p + 1] += start[p]
+    fill = start[:nxp].copy()
+    box = np.empty((start[nxp], 5), dtype=np.int64)
+    for k in range(g1 - g0):
+        g = g0 + k
+        for ix in range(max(int(tab[k, T_X0]), x0), min(int(tab[k, T_X1]), x1)):
+            dx = lo[0] + (ix + 0.5) * vs - gauss[g, MX]
+            w2 = qc - dx * dx * tab[k, T_ISXX]
+            wy, wz = math.sqrt(max(tab[k, T_VAR] * w2, 0.0)), math.sqrt(max(tab[k, T_ZVAR] * w2, 0.0))
+            iy0, iy1 = _section_range(gauss[g, MY] + tab[k, T_SLOPE] * dx, wy, lo[1], inv_vs, y0, y1)
+            iz0, iz1 = _section_range(gauss[g, MZ] + tab[k, T_ZSLOPE] * dx, wz, lo[2], inv_vs, z0, z1)
+            if w2 < 0.0:  # the plane misses the support
+                iy1 = iy0
+            s = fill[ix - x0]
+            fill[ix - x0] = s + 1
+            box[s, 0], box[s, 1], box[s, 2], box[s, 3], box[s, 4] = k, iy0, iy1, iz0, iz1
+    return start, box
+
+
 @njit(fastmath=True)
 def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out_idx, out_p, o):
     """One instance, swept x plane by x plane with a (y, z) scratch the size of one region
     plane (so it stays in cache): plane *= 1 - p_g for each Gaussian g at the voxel centres
-    inside its support d^T P d <= qc, over the (y, z) box of the support's section at this x.
-    q is a quadratic in the box's (row j, lane k) indices, so p = exp(-q/2) follows from row
+    inside its support d^T P d <= qc, over the (y, z) box of the support's section at this x
+    (_plane_boxes). q is a quadratic in the box's (row j, lane k) indices, so p = exp(-q/2) follows from row
     to row by two multiplications per voxel (E *= Ry, Ry *= e^{-Pyy vs^2}), the box's first
     row by recurrence along z (_mul_box); direct exp when q in the box is too large for the
     recurrence. Members (p >= thr) are written at out_idx[o:] in C order; returns how many.
@@ -372,25 +406,18 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
     ecut = math.exp(-0.5 * qc)
     tab = np.empty((g1 - g0, 10))
     _support_table(gauss, g0, g1, qc, lo, vs, inv_vs, shape[0], tab)
+    start, box = _plane_boxes(gauss, g0, g1, qc, tab, lo, vs, inv_vs, reg)
     c = 0
     for ix in range(x0, x1):
         r0, r1 = y1, y0
         c0, c1 = z1, z0
-        for g in range(g0, g1):
-            k = g - g0
-            if not (tab[k, T_X0] <= ix < tab[k, T_X1]):
-                continue
-            mx, my, mz = gauss[g, MX], gauss[g, MY], gauss[g, MZ]
-            dx = lo[0] + (ix + 0.5) * vs - mx
-            w2 = qc - dx * dx * tab[k, T_ISXX]
-            if w2 < 0.0:
-                continue
-            iy0, iy1 = _section_range(my + tab[k, T_SLOPE] * dx, math.sqrt(tab[k, T_VAR] * w2), lo[1],
-                                      inv_vs, y0, y1)
-            iz0, iz1 = _section_range(mz + tab[k, T_ZSLOPE] * dx, math.sqrt(tab[k, T_ZVAR] * w2), lo[2],
-                                      inv_vs, z0, z1)
+        for s in range(start[ix - x0], start[ix - x0 + 1]):
+            k, iy0, iy1, iz0, iz1 = box[s, 0], box[s, 1], box[s, 2], box[s, 3], box[s, 4]
             if iy0 >= iy1 or iz0 >= iz1:
                 continue
+            g = g0 + k
+            mx, my, mz = gauss[g, MX], gauss[g, MY], gauss[g, MZ]
+            dx = lo[0] + (ix + 0.5) * vs - mx
             r0, r1 = min(r0, iy0), max(r1, iy1)
             c0, c1 = min(c0, iz0), max(c1, iz1)
             pxx, pyy, pzz = gauss[g, PXX], gauss[g, PYY], gauss[g, PZZ]
