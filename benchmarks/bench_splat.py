@@ -202,10 +202,10 @@ def run(quick: bool = False):
     fast = lambda: sp.splat_instances(m, s, r, grid04)  # noqa: E731
     out.append(_with_rate(compare(f"exact 0.4 m, {n_big} x 48: numba (2 threads) vs vectorised numpy",
                                   fast, lambda: numpy_exact(m, s, r, grid04), same_sets,
-                                  repeat=7, reference_repeat=1), pairs))
+                                  repeat=21, reference_repeat=1), pairs))
     out.append(_with_rate(compare(f"exact 0.4 m, {n_big} x 48: numba 2 threads vs 1 thread", fast,
                                   lambda: sp.splat_instances(m, s, r, grid04, parallel=False), same_sets,
-                                  repeat=7), pairs))
+                                  repeat=21), pairs))
     ok = np.ones(m.shape[:2], dtype=bool)
     out.append(compare(f"precision matrices for {n_big} x 48 (precompute) vs the whole exact splat",
                        lambda: sp._compact(m, s, r, ok, conjugate=False), fast, repeat=7))
@@ -213,12 +213,12 @@ def run(quick: bool = False):
     pairs6 = count_pairs(m6, s6, r6, grid04)
     out.append(_with_rate(compare("exact 0.4 m, realistic frame 60 x 32: numba vs vectorised numpy",
                                   lambda: sp.splat_instances(m6, s6, r6, grid04),
-                                  lambda: numpy_exact(m6, s6, r6, grid04), same_sets, repeat=20,
+                                  lambda: numpy_exact(m6, s6, r6, grid04), same_sets, repeat=41,
                                   reference_repeat=2), pairs6))
     out.append(_with_rate(compare("exact 0.4 m, realistic frame 60 x 32: numba 2 threads vs 1 thread",
                                   lambda: sp.splat_instances(m6, s6, r6, grid04),
                                   lambda: sp.splat_instances(m6, s6, r6, grid04, parallel=False), same_sets,
-                                  repeat=20), pairs6))
+                                  repeat=41), pairs6))
     out.append(compare(f"guide-cuda 0.4 m, {n_big} x 48 (no reference: the rules are checked in tests)",
                        lambda: sp.splat_instances(m, s, r, grid04, convention="guide-cuda", labels=labels,
                                                   boxes=boxes), repeat=5))
