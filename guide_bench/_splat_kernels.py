@@ -281,7 +281,7 @@ def _block_rows(typingctx, plane, t, stride, ny, ecut, sy, e, r):
         body = builder.append_basic_block("rows.body")
         step = builder.append_basic_block("rows.step")
         done = builder.append_basic_block("rows.done")
-        builder.branch(body)
+        builder.cbranch(builder.icmp_signed(">", rows, i64(0)), body, done)
         builder.position_at_end(body)
         j, ev, rv = builder.phi(i64), builder.phi(vec), builder.phi(vec)
         for phi, init in ((j, i64(0)), (ev, e0), (rv, r0)):

@@ -132,6 +132,22 @@ def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
         assert np.all(plane.reshape(ny, stride)[:, n:nw] == 1.0)
 
 
+def test_box_recurrence_touches_only_its_box():
+    """_mul_box on a plane of sentinel values: rows and lanes outside the box (before it,
+    past its last lane within the vector padding, past its last row) keep their values
+    exactly; an empty box (0 rows or 0 lanes) changes nothing."""
+    stride, ny, n, off = 11, 3, 5, 2 * 11 + 1
+    for rows, lanes in ((ny, n), (0, n), (ny, 0)):
+        plane = np.full(8 * stride, 0.75)
+        _k._mul_box(plane, off, stride, lanes, rows, 0.5, 0.1, -0.2, 0.05, 0.08, 0.01, 0.0,
+                    math.exp(-0.08), math.exp(-0.05), math.exp(-0.01))
+        touched = np.zeros(plane.shape, dtype=bool)
+        for j in range(rows):
+            touched[off + j * stride: off + j * stride + lanes] = True
+        assert np.all(plane[~touched] == 0.75)
+        assert np.all(plane[touched] < 0.75)
+
+
 def test_thin_tilted_gaussian_uses_direct_exp_and_stays_within_tolerance():
     """A flat Gaussian (3 cm thick) tilted 45 degrees: q at the corners of its section's
     (y, z) box exceeds the recurrence's range (checked below), so the kernel evaluates exp
