@@ -14,6 +14,7 @@ from numba import njit
 from benchmarks.harness import compare
 from guide_bench import _splat_kernels as _k
 from guide_bench import splat as sp
+from guide_bench.geometry import quat_mul
 from guide_bench.protocol import load_protocol
 
 # nuScenes val class mix (fractions) and mean box sizes (l, w, h), GUIDE class order.
@@ -27,13 +28,6 @@ MEAN_LWH = {
     "motorcycle": (2.11, 0.77, 1.47), "bicycle": (1.70, 0.60, 1.28), "pedestrian": (0.73, 0.67, 1.77),
     "traffic_cone": (0.41, 0.41, 1.07),
 }
-
-
-def quat_mul(a, b):
-    w1, x1, y1, z1 = np.moveaxis(a, -1, 0)
-    w2, x2, y2, z2 = np.moveaxis(b, -1, 0)
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
 
 
 def nuscenes_like_frame(n, k, seed=0):
