@@ -221,12 +221,15 @@ def _region_sizes(reg):
 def _batches(sizes):
     """Consecutive instance ranges whose regions (the output capacity reserved for them,
     ``np.empty``, so pages never written cost nothing) total at most _BATCH_VOXELS."""
+    if int(sizes.sum()) <= _BATCH_VOXELS:
+        yield 0, len(sizes)
+        return
     start, acc = 0, 0
-    for i, s in enumerate(sizes):
+    for i, s in enumerate(sizes.tolist()):
         if acc and acc + s > _BATCH_VOXELS:
             yield start, i
             start, acc = i, 0
-        acc += int(s)
+        acc += s
     yield start, len(sizes)
 
 
@@ -287,11 +290,11 @@ def _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p
     if want_probs:
         packed_p = np.empty(c_off[-1])
         _k._pack(out_p, r_off, counts, c_off, packed_p)
+    c = c_off.tolist()  # python ints slice faster than numpy ones (900 views: 0.40 -> 0.15 ms)
     for j in range(b - a):
-        s = slice(c_off[j], c_off[j + 1])
-        idx_out[a + j] = packed[s]
+        idx_out[a + j] = packed[c[j]:c[j + 1]]
         if want_probs:
-            p_out[a + j] = packed_p[s]
+            p_out[a + j] = packed_p[c[j]:c[j + 1]]
 
 
 def _balanced_order(sizes, parallel):

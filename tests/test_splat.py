@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from guide_bench import _splat_kernels as _k
+from guide_bench import splat as _sp
 from guide_bench.protocol import Grid, load_protocol
 from guide_bench.splat import guide_cuda_centre_voxel, guide_cuda_geometry, splat_instances, support_qcut
 from tests.splat_reference import exact_dense, guide_cuda_restated, rotation_matrix, voxel_centres
@@ -278,6 +279,16 @@ def test_parallel_equals_serial(monkeypatch):
     assert sum(len(x) for x in a) > 0
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
+
+
+def test_batches_are_consecutive_ranges_within_the_budget(monkeypatch):
+    """_batches: consecutive instance ranges of at most _BATCH_VOXELS region voxels (an
+    instance over the budget alone in its batch); one range when everything fits."""
+    monkeypatch.setattr("guide_bench.splat._BATCH_VOXELS", 10)
+    sizes = np.array([5, 5, 5, 20, 1, 0, 9])
+    # 5 + 5 = 10 fits; + 5 would be 15; 20 alone; 1 + 0 + 9 = 10 fits
+    assert list(_sp._batches(sizes)) == [(0, 2), (2, 3), (3, 4), (4, 7)]
+    assert list(_sp._batches(np.array([3, 3, 4]))) == [(0, 3)]
 
 
 def test_batches_and_kept_buffers_give_the_same_sets(monkeypatch):
