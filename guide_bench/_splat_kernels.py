@@ -84,8 +84,10 @@ def _scan_gaussians(means, scales, quats, ok, derive_ok):
 
 @njit(cache=True, parallel=True)
 def _gaussian_params_masked(means, scales, quats, ok, g_off, conjugate):
-    """_gaussian_params of the Gaussians with ok[i, k] of (N, K) arrays, in C order (instance
-    i owns rows g_off[i]:g_off[i+1]), straight from the inputs, instances in parallel."""
+    """Per Gaussian with ok[i, k] of (N, K) arrays, in C order (instance i owns rows
+    g_off[i]:g_off[i+1]): mean, precision and covariance (float64), straight from the inputs,
+    instances in parallel. ``conjugate`` selects the released kernel's Sigma = R^T S^2 R
+    instead of the paper's Sigma = R S^2 R^T."""
     n, kk = ok.shape
     out = np.empty((g_off[n], N_PARAMS))
     for i in prange(n):
@@ -96,34 +98,6 @@ def _gaussian_params_masked(means, scales, quats, ok, g_off, conjugate):
                             scales[i, k, 1], scales[i, k, 2], quats[i, k, 0], quats[i, k, 1],
                             quats[i, k, 2], quats[i, k, 3], conjugate)
                 g += 1
-    return out
-
-
-@njit(cache=True)
-def _gaussian_params_masked_serial(means, scales, quats, ok, g_off, conjugate):
-    """_gaussian_params_masked on one thread."""
-    n, kk = ok.shape
-    out = np.empty((g_off[n], N_PARAMS))
-    g = 0
-    for i in range(n):
-        for k in range(kk):
-            if ok[i, k]:
-                _params_row(out, g, means[i, k, 0], means[i, k, 1], means[i, k, 2], scales[i, k, 0],
-                            scales[i, k, 1], scales[i, k, 2], quats[i, k, 0], quats[i, k, 1],
-                            quats[i, k, 2], quats[i, k, 3], conjugate)
-                g += 1
-    return out
-
-
-@njit(cache=True)
-def _gaussian_params(means, scales, quats, conjugate):
-    """Per Gaussian: mean, precision and covariance (float64). ``conjugate`` selects the
-    released kernel's Sigma = R^T S^2 R instead of the paper's Sigma = R S^2 R^T."""
-    m = means.shape[0]
-    out = np.empty((m, N_PARAMS))
-    for g in range(m):
-        _params_row(out, g, means[g, 0], means[g, 1], means[g, 2], scales[g, 0], scales[g, 1],
-                    scales[g, 2], quats[g, 0], quats[g, 1], quats[g, 2], quats[g, 3], conjugate)
     return out
 
 
@@ -172,15 +146,6 @@ def _exact_regions(gauss, g_off, qcut, lo, vs, shape):
     instances in parallel."""
     reg = np.zeros((len(g_off) - 1, 6), dtype=np.int64)
     for i in prange(len(g_off) - 1):
-        _region_of(gauss, g_off[i], g_off[i + 1], qcut[i], lo, vs, shape, reg, i)
-    return reg
-
-
-@njit(cache=True)
-def _exact_regions_serial(gauss, g_off, qcut, lo, vs, shape):
-    """_exact_regions on one thread."""
-    reg = np.zeros((len(g_off) - 1, 6), dtype=np.int64)
-    for i in range(len(g_off) - 1):
         _region_of(gauss, g_off[i], g_off[i + 1], qcut[i], lo, vs, shape, reg, i)
     return reg
 
@@ -473,17 +438,6 @@ def _splat_exact_batch(gauss, g_off, qcut, reg, r_off, thr, order, lo, vs, shape
                                          thr[i], want_probs, out_idx, out_p, r_off[i])
 
 
-@njit(cache=True)
-def _splat_exact_serial(gauss, g_off, qcut, reg, r_off, thr, order, lo, vs, shape, want_probs,
-                        out_idx, out_p, counts):
-    """Same as _splat_exact_batch on one thread (in instance order; ``order`` is unused)."""
-    for i in range(len(g_off) - 1):
-        counts[i] = 0
-        if r_off[i + 1] > r_off[i]:
-            counts[i] = _splat_exact_one(gauss, g_off[i], g_off[i + 1], qcut[i], reg[i], lo, vs, shape,
-                                         thr[i], want_probs, out_idx, out_p, r_off[i])
-
-
 @njit(cache=True, parallel=True)
 def _pack(buf, r_off, counts, c_off, out):
     """out[c_off[i]:c_off[i] + counts[i]] = buf[r_off[i]:r_off[i] + counts[i]] for every i, in
@@ -566,18 +520,6 @@ def _splat_cuda_batch(gauss, g_off, gvox, radius, dloc, win, reg, ev, fill, r_of
                       vs, shape, want_probs, out_idx, out_p, counts):
     """guide-cuda for the instances of one batch in parallel (_splat_cuda_one each)."""
     for i in prange(len(g_off) - 1):
-        counts[i] = 0
-        if r_off[i + 1] > r_off[i]:
-            counts[i] = _splat_cuda_one(gauss, g_off[i], g_off[i + 1], gvox, radius, dloc, win[i], reg[i],
-                                        ev[i], fill[i], lut, pts, shape, thr[i], want_probs, out_idx,
-                                        out_p, r_off[i])
-
-
-@njit(cache=True)
-def _splat_cuda_serial(gauss, g_off, gvox, radius, dloc, win, reg, ev, fill, r_off, thr, lut, pts,
-                       vs, shape, want_probs, out_idx, out_p, counts):
-    """Same as _splat_cuda_batch on one thread."""
-    for i in range(len(g_off) - 1):
         counts[i] = 0
         if r_off[i + 1] > r_off[i]:
             counts[i] = _splat_cuda_one(gauss, g_off[i], g_off[i + 1], gvox, radius, dloc, win[i], reg[i],

@@ -203,10 +203,24 @@ def _compact(means, scales, rotations, ok, conjugate, parallel=True):
     g_off = np.zeros(len(counts) + 1, dtype=np.int64)
     np.cumsum(counts, out=g_off[1:])
     parallel = parallel and ok.size >= 1024  # waking the threads costs more for a few Gaussians
-    params = _k._gaussian_params_masked if parallel else _k._gaussian_params_masked_serial
-    gauss = params(np.ascontiguousarray(means), np.ascontiguousarray(scales), np.ascontiguousarray(rotations),
-                   np.ascontiguousarray(ok), g_off, conjugate)
+    gauss = _on_threads(parallel, _k._gaussian_params_masked, np.ascontiguousarray(means),
+                        np.ascontiguousarray(scales), np.ascontiguousarray(rotations),
+                        np.ascontiguousarray(ok), g_off, conjugate)
     return gauss, g_off, counts
+
+
+def _on_threads(parallel, kernel, *args):
+    """``kernel(*args)``, a ``prange`` kernel, on numba's threads, or with ``parallel`` False
+    on the calling thread alone (numba's thread count is per calling thread, so this does not
+    affect other threads): waking the threads costs more than a small job."""
+    if parallel:
+        return kernel(*args)
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        return kernel(*args)
+    finally:
+        numba.set_num_threads(threads)
 
 
 def _grid_args(grid):
@@ -233,9 +247,10 @@ def _batches(sizes):
     yield start, len(sizes)
 
 
-def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
-    """Call ``kernel`` batch by batch; per_inst are arrays indexed by instance (g_off-like
-    offsets are sliced and rebased), shared the arguments after them."""
+def _run_batches(kernel, per_inst, shared, sizes, want_probs, n, parallel):
+    """Call ``kernel`` batch by batch (on the threads if ``parallel``); per_inst are arrays
+    indexed by instance (g_off-like offsets are sliced and rebased), shared the arguments
+    after them."""
     idx_out, p_out = [None] * n, [None] * n
     batches = list(_batches(sizes))
     cap = max(int(sizes[a:b].sum()) for a, b in batches)
@@ -244,7 +259,8 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n):
     idx_dtype = np.int32 if int(np.prod(shared[-1], dtype=np.int64)) < 2**31 else np.int64
     with _scratch(cap, want_probs, idx_dtype) as (buf_idx, buf_p):
         for a, b in batches:
-            _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p, idx_out, p_out)
+            _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p, idx_out, p_out,
+                       parallel)
     return (idx_out, p_out) if want_probs else idx_out
 
 
@@ -274,22 +290,22 @@ def _scratch(cap, want_probs, idx_dtype):
         _SCRATCH_LOCK.release()
 
 
-def _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p, idx_out, p_out):
+def _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p, idx_out, p_out, parallel):
     """Instances a:b into idx_out[a:b] (and p_out), through the capacity buffers."""
     r_off = np.zeros(b - a + 1, dtype=np.int64)
     np.cumsum(sizes[a:b], out=r_off[1:])
     out_idx = buf_idx[: r_off[-1]]
     out_p = buf_p[: r_off[-1] if want_probs else 0]
     counts = np.zeros(b - a, dtype=np.int64)
-    kernel(*per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
-    # Members packed into one array per batch (in parallel), each instance a view of it.
+    _on_threads(parallel, kernel, *per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
+    # Members packed into one array per batch, each instance a view of it.
     c_off = np.zeros(b - a + 1, dtype=np.int64)
     np.cumsum(counts, out=c_off[1:])
     packed = np.empty(c_off[-1], dtype=np.int64)
-    _k._pack(out_idx, r_off, counts, c_off, packed)
+    _on_threads(parallel, _k._pack, out_idx, r_off, counts, c_off, packed)
     if want_probs:
         packed_p = np.empty(c_off[-1])
-        _k._pack(out_p, r_off, counts, c_off, packed_p)
+        _on_threads(parallel, _k._pack, out_p, r_off, counts, c_off, packed_p)
     c = c_off.tolist()  # python ints slice faster than numpy ones (900 views: 0.40 -> 0.15 ms)
     for j in range(b - a):
         idx_out[a + j] = packed[c[j]:c[j + 1]]
@@ -317,19 +333,17 @@ def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, paral
     gauss, g_off, counts = _compact(means, scales, rotations, ok, conjugate=False, parallel=parallel)
     qcut = 2.0 * np.log(np.maximum(counts, 1) / tol)  # support_qcut per instance
     lo, vs, shape = _grid_args(grid)
-    regions = _k._exact_regions if parallel and n >= 8 else _k._exact_regions_serial
-    reg = regions(gauss, g_off, qcut, lo, vs, shape)
+    reg = _on_threads(parallel and n >= 8, _k._exact_regions, gauss, g_off, qcut, lo, vs, shape)
     sizes = _region_sizes(reg)
     # Threads pay off only with enough work (waking them costs more than a small frame).
     parallel = parallel and sizes.sum() >= _PARALLEL_MIN_VOXELS and n >= 8
-    kernel = _k._splat_exact_batch if parallel else _k._splat_exact_serial
 
     def per_inst(a, b, r_off):
         g0 = g_off[a]
         return (gauss[g0:g_off[b]], g_off[a:b + 1] - g0, qcut[a:b], reg[a:b], r_off, thr[a:b],
                 _balanced_order(sizes[a:b], parallel))
 
-    return _run_batches(kernel, per_inst, (lo, vs, shape), sizes, want_probs, n)
+    return _run_batches(_k._splat_exact_batch, per_inst, (lo, vs, shape), sizes, want_probs, n, parallel)
 
 
 # ---------------------------------------------------------------- guide-cuda
@@ -444,8 +458,8 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
                 win[a:b], reg[a:b], ev[a:b], fill[a:b], r_off, thr32[a:b])
 
     parallel = parallel and sizes.sum() >= _PARALLEL_MIN_VOXELS and n >= 8
-    kernel = _k._splat_cuda_batch if parallel else _k._splat_cuda_serial
-    return _run_batches(kernel, per_inst, (lut, pts, vs, shape), sizes, want_probs, n)
+    return _run_batches(_k._splat_cuda_batch, per_inst, (lut, pts, vs, shape), sizes, want_probs, n,
+                        parallel)
 
 
 # ---------------------------------------------------------------- score --splat

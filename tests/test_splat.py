@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import pytest
 
@@ -279,6 +280,33 @@ def test_parallel_equals_serial(monkeypatch):
     assert sum(len(x) for x in a) > 0
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
+
+
+def test_on_threads_false_runs_a_prange_kernel_on_the_calling_thread_alone():
+    """_on_threads(False, ...) runs every iteration of a prange kernel on one thread and
+    restores numba's thread count afterwards, also when the kernel raises."""
+    threads = numba.get_num_threads()
+    ids = np.full(4096, -1, dtype=np.int64)
+    _sp._on_threads(False, _thread_ids, ids)
+    assert set(ids.tolist()) == {0}
+    assert numba.get_num_threads() == threads
+    with pytest.raises(ValueError, match="probe"):
+        _sp._on_threads(False, _thread_ids_or_raise, ids)
+    assert numba.get_num_threads() == threads
+
+
+@numba.njit(parallel=True)
+def _thread_ids(out):
+    for i in numba.prange(len(out)):
+        out[i] = numba.get_thread_id()
+
+
+@numba.njit(parallel=True)
+def _thread_ids_or_raise(out):
+    if len(out) > 0:
+        raise ValueError("probe")
+    for i in numba.prange(len(out)):
+        out[i] = numba.get_thread_id()
 
 
 def test_batches_are_consecutive_ranges_within_the_budget(monkeypatch):
