@@ -164,8 +164,9 @@ def ceiling_predictions(store, protocol, representation: str, k: int | None, cal
     desc = representation if k is None else f"{representation} K={k}"
     for s in tqdm(range(store.n_samples), desc=desc, unit="sample", disable=not progress):
         sl = store.instances(s)
-        ids = [n for n in range(sl.start, sl.stop) if len(store.voxels(n))]
-        gts = [store.voxels(n) for n in ids]
+        visible = [(n, v) for n in range(sl.start, sl.stop) if len(v := store.voxels(n))]
+        ids = [n for n, _ in visible]
+        gts = [v for _, v in visible]
         cam = store.camera_mask(s)
         labels = store.inst_label[ids].astype(np.int64)
         token = str(store.sample_token[s])
