@@ -125,7 +125,7 @@ def write_gt_store(path: str | os.PathLike, store: GTStore) -> None:
 
 def read_gt_store(path: str | os.PathLike) -> GTStore:
     """Read and check a GT store; a directory holding exactly one store is accepted."""
-    path = _resolve(Path(path))
+    path = resolve_store_path(path)
     try:
         with zipfile.ZipFile(path) as zf:
             meta = json.loads(zf.read("meta.json"))
@@ -147,7 +147,10 @@ def read_gt_store(path: str | os.PathLike) -> GTStore:
     return store
 
 
-def _resolve(path: Path) -> Path:
+def resolve_store_path(path: str | os.PathLike) -> Path:
+    """The GT store file ``path`` names: the file itself, or the one ``gt_store*.npz`` of a
+    directory (ValueError if it holds none or several; FileNotFoundError if nothing is there)."""
+    path = Path(path)
     if path.is_dir():
         found = sorted(path.glob("gt_store*.npz"))
         if len(found) != 1:

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from guide_bench.gt_store import GTStore, read_gt_store, write_gt_store
+from guide_bench.gt_store import GTStore, read_gt_store, resolve_store_path, write_gt_store
 
 
 def tiny_store(**override) -> GTStore:
@@ -47,6 +47,19 @@ def test_round_trip_and_same_bytes(tmp_path):
     assert back.instances(1) == slice(2, 2)
     assert back.camera_mask(0).sum() == 100 and back.camera_mask(1).sum() == 0
     assert list(back.n_instances_per_sample()) == [2, 0]
+
+
+def test_resolve_store_path(tmp_path):
+    write_gt_store(tmp_path / "a" / "gt_store_val.npz", tiny_store())
+    assert resolve_store_path(tmp_path / "a") == tmp_path / "a" / "gt_store_val.npz"
+    assert resolve_store_path(str(tmp_path / "a" / "gt_store_val.npz")) == tmp_path / "a" / "gt_store_val.npz"
+    with pytest.raises(ValueError, match="expected one gt_store\\*.npz in the directory, found 0"):
+        resolve_store_path(tmp_path)
+    write_gt_store(tmp_path / "a" / "gt_store_train.npz", tiny_store())
+    with pytest.raises(ValueError, match="found 2"):
+        read_gt_store(tmp_path / "a")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        resolve_store_path(tmp_path / "nope.npz")
 
 
 def test_bad_offsets_rejected(tmp_path):

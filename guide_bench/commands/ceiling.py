@@ -27,7 +27,7 @@ from tqdm import tqdm
 from guide_bench.fileio import atomic_write, sha256_file
 from guide_bench.fine_gt import FineGTStore, protocol_at, split_factor
 from guide_bench.gaussian_fit import fit_gaussians
-from guide_bench.gt_store import read_gt_store
+from guide_bench.gt_store import read_gt_store, resolve_store_path
 from guide_bench.protocol import DEFAULT_PROTOCOL, Grid, load_protocol
 from guide_bench.splat import splat_instances
 
@@ -226,9 +226,8 @@ def run(args) -> int:
     vs = protocol.grid.voxel_size if args.voxel_size is None else args.voxel_size
     ks = parse_ks(args.k)
     split_factor(protocol.grid.voxel_size, vs)  # fail early on a size that does not divide 0.4 m
-    store_path = Path(args.gt)
-    store = read_gt_store(store_path)
-    store_file = store_path if store_path.is_file() else sorted(store_path.glob("gt_store*.npz"))[0]
+    store_file = resolve_store_path(args.gt)
+    store = read_gt_store(store_file)
     inputs = {"gt_store": {"path": str(store_file.resolve()), "sha256": sha256_file(store_file)}}
     if not math.isclose(vs, protocol.grid.voxel_size):
         store = FineGTStore(store, protocol.grid.voxel_size, vs)

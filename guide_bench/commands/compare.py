@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from guide_bench.commands.score import load_run, resolve_store_path
-from guide_bench.gt_store import read_gt_store
+from guide_bench.commands.score import load_run
+from guide_bench.gt_store import read_gt_store, resolve_store_path
 from guide_bench.protocol import DEFAULT_PROTOCOL, load_protocol
 
 HELP = "paired bootstrap over scenes: does run A beat run B on mAP_occ?"

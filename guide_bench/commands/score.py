@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from guide_bench.fileio import sha256_file
-from guide_bench.gt_store import read_gt_store
+from guide_bench.gt_store import read_gt_store, resolve_store_path
 from guide_bench.predictions import VOXELIZERS, read_predictions
 from guide_bench.protocol import DEFAULT_PROTOCOL, load_protocol
 
@@ -54,15 +54,6 @@ def add_arguments(p) -> None:
                      help="a nuScenes detection results JSON to evaluate instead of the boxes")
     det.add_argument("--tracking-json", metavar="JSON",
                      help="a nuScenes tracking results JSON to evaluate instead of the boxes")
-
-
-def resolve_store_path(path: str) -> Path:
-    p = Path(path)
-    if p.is_dir():
-        found = sorted(p.glob("gt_store*.npz"))
-        if len(found) == 1:
-            return found[0]
-    return p
 
 
 def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None):
