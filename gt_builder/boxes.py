@@ -134,10 +134,9 @@ class EgoBoxes:
         dots = [(e * e).sum(axis=1, keepdims=True) for e in (i, j, k)]
         return np.ascontiguousarray(np.concatenate([p1, i, j, k, *dots], axis=1), dtype=np.float64)
 
-    def index_ranges(self, protocol: Protocol, enlarge: float = 0.0) -> np.ndarray:
-        """(N, 3, 2) inclusive voxel index range per axis that holds every voxel a box can
-        contain (its axis-aligned hull, padded by one voxel against rounding), clipped."""
-        g = protocol.grid
+    def index_ranges(self, g: Grid, enlarge: float = 0.0) -> np.ndarray:
+        """(N, 3, 2) inclusive voxel index range per axis of grid ``g`` that holds every voxel a
+        box can contain (its axis-aligned hull, padded by one voxel against rounding), clipped."""
         half = self.half + enlarge / 2.0 if enlarge else self.half
         ext = np.einsum("nij,nj->ni", np.abs(self.rotation), half)
         lo, vs = np.asarray(g.range_min), g.voxel_size

@@ -79,8 +79,8 @@ def build_sample(sample: SampleInput, labels: Occ3DLabels, protocol: Protocol,
     sel = lambda a: np.ascontiguousarray(a[use])  # noqa: E731
     sem, inst, ids, next_id = run_passes(
         sem, cand, _centres(protocol),
-        sel(boxes.geometry()), sel(boxes.index_ranges(protocol)),
-        sel(boxes.geometry(enlarge)), sel(boxes.index_ranges(protocol, enlarge)),
+        sel(boxes.geometry()), sel(boxes.index_ranges(protocol.grid)),
+        sel(boxes.geometry(enlarge)), sel(boxes.index_ranges(protocol.grid, enlarge)),
         sel(boxes.centre), sel(cls.occ_class), sel(code), sel(sample.instance_inds),
         none, sequential, nearest,
     )

@@ -138,7 +138,8 @@ def test_face_exactly_on_a_float32_centre_is_inside_and_float64_centre_face_is_n
         eb = ego_box_geometry(s)
         out = np.empty(1, np.int64)
         _pass1(sem.reshape(-1).copy(), inst, np.ones(sem.size, np.bool_), *voxel_centres(P.grid),
-               eb.geometry(), eb.index_ranges(P), np.array([CAR]), np.array([-1]), np.array([1]), -1, -1, out)
+               eb.geometry(), eb.index_ranges(P.grid), np.array([CAR]), np.array([-1]), np.array([1]),
+               -1, -1, out)
         assert list(inst.reshape(SHAPE)[8:11, 20, Z]) == want
 
 

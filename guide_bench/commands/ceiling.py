@@ -86,14 +86,10 @@ def box_voxels(boxes: np.ndarray, grid: Grid, centres: tuple | None = None) -> l
     rot = np.zeros((len(boxes), 3, 3))
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
     eb = EgoBoxes(boxes[:, :3], rot, boxes[:, 3:6] / 2.0, boxes)
-    geo = eb.geometry()
-    ext = np.einsum("nij,nj->ni", np.abs(rot), boxes[:, 3:6] / 2.0)  # half extents of the hull
-    lo, vs, shape = np.asarray(grid.range_min), grid.voxel_size, np.asarray(grid.shape)
-    first = np.clip(np.floor((boxes[:, :3] - ext - lo) / vs - 0.5).astype(int) - 1, 0, shape)
-    last = np.clip(np.ceil((boxes[:, :3] + ext - lo) / vs - 0.5).astype(int) + 2, 0, shape)
+    geo, ranges = eb.geometry(), eb.index_ranges(grid)  # ranges: inclusive, per axis
     out = []
     for b in range(len(boxes)):
-        ax = [np.arange(first[b, a], last[b, a]) for a in range(3)]
+        ax = [np.arange(ranges[b, a, 0], ranges[b, a, 1] + 1) for a in range(3)]
         if any(len(a) == 0 for a in ax):
             out.append(np.zeros(0, dtype=np.int64))
             continue
