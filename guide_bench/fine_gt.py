@@ -152,5 +152,5 @@ def at_voxel_size(preds, store: GTStore, protocol: Protocol, voxel_size: float):
                          "on its grid)")
     fine = protocol_at(protocol, voxel_size)
     fine_store = FineGTStore(store, protocol.grid.voxel_size, voxel_size)
-    preds.protocol, preds._V = fine, fine.grid.n_voxels
+    preds.protocol = fine
     return fine, fine_store

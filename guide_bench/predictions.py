@@ -63,7 +63,6 @@ class PredictionFile:
         self.meta = meta or {}
         self.source = source
         self._voxelizer: Callable | None = None
-        self._V = protocol.grid.n_voxels
 
     def __len__(self) -> int:
         return len(self.results)
