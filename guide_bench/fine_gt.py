@@ -60,9 +60,9 @@ class _SplitIndex:
     fine ones, so fine offsets are coarse offsets times f^3; each instance's segment of a
     slice comes back sorted (as the GT store's are)."""
 
-    def __init__(self, coarse: np.ndarray, coarse_offsets: np.ndarray, coarse_shape, f: int):
+    def __init__(self, coarse: np.ndarray, fine_offsets: np.ndarray, coarse_shape, f: int):
         self.coarse, self.shape, self.f, self.f3 = coarse, coarse_shape, f, f**3
-        self.bounds = np.asarray(coarse_offsets, dtype=np.int64) * self.f3
+        self.bounds = fine_offsets  # the instances' offsets into the fine index
 
     def __len__(self) -> int:
         return len(self.coarse) * self.f3
@@ -107,8 +107,7 @@ class FineGTStore:
                      "inst_id", "inst_ann_token", "inst_box", "inst_num_lidar_pts"):
             setattr(self, name, getattr(store, name))
         self.vox_offsets = store.vox_offsets * f3
-        self.fg_offsets = store.fg_offsets * f3
-        self.vox_index = _SplitIndex(store.vox_index, store.vox_offsets, cs, f)
+        self.vox_index = _SplitIndex(store.vox_index, self.vox_offsets, cs, f)
         self.camera_bits = _SplitCamera(store, f)
 
     @property
