@@ -34,6 +34,8 @@ class BuiltSample:
     mask_lidar: np.ndarray
     mask_camera: np.ndarray
     box_id: np.ndarray  # (N,) per annotation: its id in the grid, NONE_ID if it took no voxel
+    det_label: np.ndarray  # (N,) per annotation: detection label, -1 none (BoxClasses.det_label)
+    box7: np.ndarray  # (N, 7) per annotation: [x, y, z, l, w, h, yaw] in the ego frame
 
 
 def _centres(protocol: Protocol):
@@ -94,7 +96,8 @@ def build_sample(sample: SampleInput, labels: Occ3DLabels, protocol: Protocol,
                 "released SparseOcc tool would wrap them silently. Use --convention guide."
             )
     instances = inst.astype(_INSTANCE_DTYPE[convention], copy=False).reshape(shape)
-    return BuiltSample(sem.reshape(shape), instances, labels.mask_lidar, labels.mask_camera, box_id)
+    return BuiltSample(sem.reshape(shape), instances, labels.mask_lidar, labels.mask_camera, box_id,
+                       cls.det_label, boxes.box7)
 
 
 def _sparseocc_stuff(sem, inst, protocol: Protocol, next_id: int):
@@ -182,10 +185,9 @@ def store_part(sample: SampleInput, built: BuiltSample, occ3d_semantics: np.ndar
     owned = np.flatnonzero(inst != none)  # few voxels: work on these, not on the grid
     owned = owned[built.semantics.reshape(-1)[owned] < bg.free_semantics_from]  # free and above: cleared
     owner = inst[owned].astype(np.int64)
-    cls = box_classes(sample.names, protocol, sample.where)
     ids = np.where(np.isin(built.box_id, np.unique(owner)), built.box_id, none)
     enough_pts = sample.num_lidar_pts >= bg.eval_min_lidar_pts
-    keep = np.flatnonzero((cls.det_label >= 0) & enough_pts & (ids != none))
+    keep = np.flatnonzero((built.det_label >= 0) & enough_pts & (ids != none))
     seen = cam[owned]
     order = np.argsort(owner[seen], kind="stable")  # stable: voxels stay ascending per id
     vis_ids, vis_vox = owner[seen][order], owned[seen][order]
@@ -200,8 +202,8 @@ def store_part(sample: SampleInput, built: BuiltSample, occ3d_semantics: np.ndar
         lidar_token=sample.lidar_token, timestamp=sample.timestamp,
         ego2global_translation=np.asarray(sample.ego2global_translation, np.float64),
         ego2global_rotation=np.asarray(sample.ego2global_rotation, np.float64),
-        inst_label=cls.det_label[keep], inst_id=ids[keep], inst_ann_token=sample.ann_tokens[keep],
-        inst_box=ego_box_geometry(sample).box7[keep],
+        inst_label=built.det_label[keep], inst_id=ids[keep], inst_ann_token=sample.ann_tokens[keep],
+        inst_box=built.box7[keep],
         inst_num_lidar_pts=sample.num_lidar_pts[keep].astype(np.int64),
         vox_counts=(hi - lo).astype(np.int64),
         vox_index=np.concatenate([vis_vox[a:b] for a, b in zip(lo, hi)] + [np.zeros(0, np.int64)]),
