@@ -172,17 +172,17 @@ def ego_box_geometry(sample: SampleInput) -> EgoBoxes:
 # ----------------------------------------------------------------------------- infos
 
 
-def _arr(info: dict, key: str, where: str, dtype, shape_tail: tuple | None, n: int | None = None):
+def _arr(info: dict, key: str, where: str, dtype, n: int | None = None):
+    """Field ``key`` as an array of ``dtype``; with ``n``, it must have shape (n,) (any empty
+    array passes for n = 0)."""
     try:
         a = np.asarray(info[key], dtype=dtype)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{where}: field {key} cannot be read as {np.dtype(dtype).name} ({e})") from None
-    if shape_tail is not None:
-        want = (n if n is not None else a.shape[0] if a.ndim else -1, *shape_tail)
-        if a.ndim == 0 or a.shape != want:
-            if not (n == 0 and a.size == 0):
-                raise ValueError(f"{where}: field {key} has shape {a.shape}, expected {want}")
-            a = a.reshape(want)
+    if n is not None and a.shape != (n,):
+        if not (n == 0 and a.size == 0):
+            raise ValueError(f"{where}: field {key} has shape {a.shape}, expected {(n,)}")
+        a = a.reshape(n)
     return a
 
 
@@ -198,7 +198,7 @@ def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None
         raise ValueError(f"{where}: infos entry lacks {missing}")
     if not info["lidar_token"]:
         raise ValueError(f"{where}: sample has no LIDAR_TOP (empty lidar_token)")
-    gt = _arr(info, "gt_boxes", where, np.float64, None)
+    gt = _arr(info, "gt_boxes", where, np.float64)
     if gt.size == 0:
         gt = gt.reshape(0, 7)
     if gt.ndim != 2 or gt.shape[1] < 7:
@@ -207,10 +207,10 @@ def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None
     if not np.isfinite(gt).all():
         raise ValueError(f"{where}: field gt_boxes has non-finite values")
     n = len(gt)
-    names = _arr(info, "gt_names", where, str, (), n)
-    inst = _arr(info, "instance_inds", where, np.int64, (), n)
-    npts = _arr(info, "num_lidar_pts", where, np.int64, (), n)
-    anns = _arr(info, "ann_tokens", where, str, (), n) if "ann_tokens" in info else np.full(n, "")
+    names = _arr(info, "gt_names", where, str, n)
+    inst = _arr(info, "instance_inds", where, np.int64, n)
+    npts = _arr(info, "num_lidar_pts", where, np.int64, n)
+    anns = _arr(info, "ann_tokens", where, str, n) if "ann_tokens" in info else np.full(n, "")
     box_classes(names, protocol or load_protocol(), where)  # unknown names fail here, not per worker
     scene_name = info.get("scene_name")
     if scene_name:
@@ -231,10 +231,10 @@ def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None
         scene_name=str(scene_name),
         scene_token=str(info["scene_token"]),
         timestamp=timestamp,
-        ego2global_translation=_arr(info, "ego2global_translation", where, np.float64, (), 3),
-        ego2global_rotation=_arr(info, "ego2global_rotation", where, np.float64, (), 4),
-        lidar2ego_translation=_arr(info, "lidar2ego_translation", where, np.float64, (), 3),
-        lidar2ego_rotation=_arr(info, "lidar2ego_rotation", where, np.float64, (), 4),
+        ego2global_translation=_arr(info, "ego2global_translation", where, np.float64, 3),
+        ego2global_rotation=_arr(info, "ego2global_rotation", where, np.float64, 4),
+        lidar2ego_translation=_arr(info, "lidar2ego_translation", where, np.float64, 3),
+        lidar2ego_rotation=_arr(info, "lidar2ego_rotation", where, np.float64, 4),
         gt_boxes=np.ascontiguousarray(gt),
         names=names,
         instance_inds=inst,
