@@ -118,9 +118,8 @@ def test_infos_errors_name_the_file_sample_and_field(tmp_path):
     ]:
         path = _write_infos(tmp_path / "nuscenes_infos_val.pkl", [broken])
         with pytest.raises(ValueError, match=pattern) as e:
-            samples, _ = load_infos(path, tmp_path)
-            build(samples, tmp_path / "out")
-        assert str(path) in str(e.value) or "test sample" in str(e.value) or "infos[0]" in str(e.value)
+            load_infos(path, tmp_path)
+        assert f"{path}: infos[0]" in str(e.value)
     with pytest.raises(ValueError, match="expected a dict with an 'infos' list"):
         (tmp_path / "x.pkl").write_bytes(pickle.dumps(3))
         load_infos(tmp_path / "x.pkl", tmp_path)
