@@ -80,7 +80,6 @@ def _whole_run(whole, name: str) -> Comparison:
     """One timed build of every sample (read, build, write, store) with 2 workers; CPU time of
     the main process and the workers is reported next to the wall time (the machine is shared)."""
     work = Path(tempfile.mkdtemp(prefix="bench-build-gt-", dir=CACHE if CACHE.exists() else None))
-    shutil.rmtree(work)
     cpu0 = _cpu_s()
     t0 = time.perf_counter()
     try:
