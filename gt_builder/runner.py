@@ -39,7 +39,7 @@ from guide_bench.protocol import Protocol, load_protocol, protocol_from_dict
 
 log = logging.getLogger(__name__)
 MANIFEST = "build_gt.json"
-_USER_ERRORS = (ValueError, TypeError, FileNotFoundError, OSError)
+_USER_ERRORS = (ValueError, TypeError, OSError)  # OSError covers FileNotFoundError
 
 
 @dataclass
