@@ -118,3 +118,14 @@ def to_sample_predictions(preds):
                  "voxels": [np.asarray(x[2], np.int64) for x in plist]}
         out[token] = sample_from_entry(entry, p, token)
     return out
+
+
+def lin(x, y, z, shape=SHAPE):
+    """Linear C-order index of voxel (x, y, z) of a grid of ``shape`` (default the protocol's)."""
+    return (np.asarray(x) * shape[1] + np.asarray(y)) * shape[2] + np.asarray(z)
+
+
+def block(x0, x1, y0, y1, z0, z1):
+    """Sorted linear indices of the voxels [x0, x1) x [y0, y1) x [z0, z1) of the protocol grid."""
+    xs, ys, zs = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1), np.arange(z0, z1), indexing="ij")
+    return np.sort(lin(xs, ys, zs).ravel())

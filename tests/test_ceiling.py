@@ -15,20 +15,11 @@ from guide_bench.gt_store import write_gt_store
 from guide_bench.protocol import load_protocol
 from guide_bench.splat import splat_instances
 from metrics import evaluate_occupancy
-from tests.metrics_helpers import SHAPE, V, make_store
+from tests.metrics_helpers import V, block, lin, make_store
 from tests.splat_reference import rotation_matrix
 
 PROTO = load_protocol()
 GRID = PROTO.grid
-
-
-def lin(x, y, z):
-    return (np.asarray(x) * SHAPE[1] + np.asarray(y)) * SHAPE[2] + np.asarray(z)
-
-
-def block(x0, x1, y0, y1, z0, z1):
-    xs, ys, zs = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1), np.arange(z0, z1), indexing="ij")
-    return np.sort(lin(xs, ys, zs).ravel())
 
 
 # ------------------------------------------------------------------ the fit
