@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -564,19 +563,6 @@ def evaluate_boxes(
         log.info("nuScenes tracking eval (%s) on %d samples", p.detection.tracking_config, len(samples))
         result["tracking"] = run_tracking_eval(nusc, tracking_json, split, out_dir / "nusc_tracking", p)
     return result
-
-
-def json_safe(obj):
-    """NaN/inf -> None, numpy scalars -> Python, recursively (summaries are strict JSON)."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
 
 
 def evaluate_prediction_file(preds, nusc_dir, version: str, split: str, out_dir,

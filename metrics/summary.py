@@ -9,6 +9,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from guide_bench import __version__
 from guide_bench.fileio import atomic_write
 from metrics.data_classes import OccupancyResult
@@ -35,18 +37,26 @@ def build_details(result: OccupancyResult, protocol, sample_tokens=None) -> dict
             "occupancy": result.details(sample_tokens)}
 
 
-def _nan_to_null(x):
-    if isinstance(x, float) and math.isnan(x):
-        return None
+def nan_to_null(x):
+    """NaN -> None and numpy scalars -> Python numbers, recursively through dicts, lists and tuples.
+
+    Infinity is left as it is, so the strict ``json.dumps(..., allow_nan=False)`` of
+    :func:`write_json` still refuses it rather than writing it as null.
+    """
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        x = float(x)
+        return None if math.isnan(x) else x
     if isinstance(x, dict):
-        return {k: _nan_to_null(v) for k, v in x.items()}
+        return {k: nan_to_null(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_nan_to_null(v) for v in x]
+        return [nan_to_null(v) for v in x]
     return x
 
 
 def write_json(path: str | Path, data: dict) -> None:
     """Atomic, strict JSON (a NaN that slipped through becomes null, never the invalid token NaN)."""
-    text = json.dumps(_nan_to_null(data), indent=1, allow_nan=False)
+    text = json.dumps(nan_to_null(data), indent=1, allow_nan=False)
     with atomic_write(path, "w") as f:
         f.write(text + "\n")

@@ -19,6 +19,7 @@ from pyquaternion import Quaternion
 
 from guide_bench.protocol import load_protocol
 from metrics import nusc_eval as ne
+from metrics.summary import nan_to_null
 
 P = load_protocol()
 
@@ -212,9 +213,10 @@ def test_tracking_gt_copy_and_identity_switch(tmp_path):
     assert switched["MOTA"] == pytest.approx(1 - 2 / 24)  # 24 GT boxes, 2 switches, no FP / FN
 
 
-def test_json_safe():
-    got = ne.json_safe({"a": float("nan"), "b": [np.float32(0.5), np.int64(2)]})
+def test_nan_to_null():
+    got = nan_to_null({"a": float("nan"), "b": [np.float32(0.5), np.int64(2)]})
     assert got == {"a": None, "b": [0.5, 2]}
+    assert nan_to_null((np.float64("inf"),)) == [float("inf")]  # left for the strict dump to refuse
 
 
 # --------------------------------------------------------------------- the synthetic nuScenes dataset
@@ -377,5 +379,5 @@ def test_fast_tracking_eval_equals_devkit_eval(tmp_path):
             b.tracking_score = float(rng.uniform(0.2, 1.0))
     fast = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), fast=True)
     slow = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), fast=False)
-    assert json.dumps(ne.json_safe(fast)) == json.dumps(ne.json_safe(slow))
+    assert json.dumps(nan_to_null(fast)) == json.dumps(nan_to_null(slow))
     assert 0 < fast["AMOTA"] < 1 and fast["FRAG"] > 0
