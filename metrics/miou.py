@@ -16,9 +16,3 @@ def iou_per_class(tp: np.ndarray, pred: np.ndarray, gt: np.ndarray) -> np.ndarra
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(denom > 0, tp / np.maximum(denom, 1), np.nan)
 
-
-def mean_iou(ious: dict[str, float], classes) -> float:
-    """Mean over ``classes``, leaving out NaN (a class neither predicted nor present)."""
-    vals = np.array([ious[c] for c in classes], dtype=float)
-    vals = vals[~np.isnan(vals)]
-    return float(vals.mean()) if len(vals) else float("nan")

@@ -18,7 +18,7 @@ from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats, SamplePrediction
 from metrics.matching import score_sample
-from metrics.miou import iou_per_class, mean_iou
+from metrics.miou import iou_per_class
 
 log = logging.getLogger(__name__)
 
@@ -237,8 +237,8 @@ def miou_results(stats: OccupancyStats, protocol) -> tuple[dict, dict, dict]:
     counts = {c: {"tp": int(tp[k]), "fp": int(pred[k] - tp[k]), "fn": int(gt[k] - tp[k])}
               for k, c in enumerate(stats.miou_classes)}
     mi = protocol.miou
-    summary = {f"mIoU_{len(mi.classes)}": mean_iou(per_class, mi.classes),
-               "general": mean_iou(per_class, mi.general_classes)}
+    summary = {f"mIoU_{len(mi.classes)}": nanmean(per_class[c] for c in mi.classes),
+               "general": nanmean(per_class[c] for c in mi.general_classes)}
     return per_class, counts, summary
 
 
