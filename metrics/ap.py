@@ -47,8 +47,5 @@ def average_precision(
     """(AP, interpolated precision curve); AP is NaN when there is no GT (npos == 0)."""
     if npos == 0:
         return float("nan"), np.full(n_points, np.nan)
-    if len(tp_sorted) == 0:
-        curve = np.zeros(n_points)
-    else:
-        curve = interpolated_precision(*precision_recall(tp_sorted, npos), n_points)
+    curve = interpolated_precision(*precision_recall(tp_sorted, npos), n_points)  # no predictions: zeros
     return calc_ap(curve, min_recall, min_precision), curve
