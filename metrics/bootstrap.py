@@ -50,7 +50,7 @@ class _Prepared:
             per_t = [nanmean(ap[c, thr] for c in names) for thr in st.thresholds]
             for thr, v in zip(st.thresholds, per_t):
                 out[f"occupancy.mAP.{key}.{thr:g}"] = v
-            out[f"occupancy.mAP_occ.{key}"] = float(np.mean(per_t)) if not np.isnan(per_t).any() else np.nan
+            out[f"occupancy.mAP_occ.{key}"] = float(np.mean(per_t))
         ious = iou_per_class(*((a * w_row[:, None]).sum(0) for a in (st.miou_tp, st.miou_pred, st.miou_gt)))
         iou = dict(zip(st.miou_classes, ious))
         out[f"occupancy.miou.mIoU_{len(pr.miou.classes)}"] = nanmean(iou[c] for c in pr.miou.classes)

@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import logging
-import warnings
 from collections.abc import Iterable
 
 import numpy as np
@@ -191,10 +190,7 @@ def set_means(per_class, protocol, thresholds) -> tuple[dict, dict]:
     mAP, mAP_occ = {}, {}
     for key, names in protocol.occupancy_map.class_sets.items():
         mAP[key] = {t: nanmean(per_class[c][t].ap for c in names) for t in thresholds}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            vals = np.array(list(mAP[key].values()), dtype=float)
-            mAP_occ[key] = float(np.mean(vals))
+        mAP_occ[key] = float(np.mean(list(mAP[key].values())))  # NaN if any mAP_t is NaN
     return mAP, mAP_occ
 
 
