@@ -70,11 +70,6 @@ def _load(file, where: str, extra: dict | None):
         raise ValueError(f"{where}: not a readable pickle ({type(e).__name__}: {e})") from None
 
 
-def safe_loads(data: bytes, where: str = "<bytes>", extra: dict | None = None):
-    """Unpickle ``data`` admitting only plain data; ``extra`` maps (module, name) to stand-ins."""
-    return _load(io.BytesIO(data), where, extra)
-
-
 def safe_load(path: str | os.PathLike, extra: dict | None = None, torch_tensors: bool = False):
     """Load a pickle file through the restricted unpickler (streamed, not read whole).
 
