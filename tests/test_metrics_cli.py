@@ -84,7 +84,9 @@ def test_compare_paired_bootstrap(case, capsys):
     rc = main(["compare", str(d / "preds.pkl"), str(d / "worse.pkl"), "--gt", str(d / "gt"), "--n", "30",
                "--no-progress", "--allow-missing"])
     assert rc == 0
-    assert "occupancy.mAP_occ.10: A" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "occupancy.mAP_occ.10: A 7.54  B 2.52  A-B +5.02 (95% CI [+4.11, +10.11]" in out
+    assert "A beats B" in out
 
 
 def test_bootstrap_identity_weights_reproduce_the_point_estimate(case):
@@ -100,6 +102,33 @@ def test_bootstrap_identity_weights_reproduce_the_point_estimate(case):
     assert vals["occupancy.miou.mIoU_10"] == pytest.approx(res["miou"]["mIoU_10"], abs=1e-12)
     got = vals["occupancy.crowding.low.mAP_0.1"]
     assert got == pytest.approx(res["crowding"]["low"]["mAP_0.1"], abs=1e-12)
-    # doubling every scene doubles every TP/FP/GT count; precision is unchanged at the original points
+    # doubling every scene doubles every mIoU count (tp, pred and gt alike): mIoU unchanged
     twice = _Prepared(stats, P).values(np.full(stats.n_samples, 2, np.int64))
     assert twice["occupancy.miou.mIoU_10"] == pytest.approx(res["miou"]["mIoU_10"], abs=1e-12)
+
+
+def test_bootstrap_weight_two_is_the_split_taken_twice(case):
+    """Weights of 2 give the APs of the split with every sample duplicated; the AP curve is not
+    invariant under doubling, so this compares with compute() on the duplicated statistics.
+    Scores are made distinct so each copy sits next to its original in the pooled order, as
+    the bootstrap assumes (random_case's scores tie)."""
+    import dataclasses
+
+    from metrics import accumulate, compute
+    from metrics.bootstrap import _Prepared
+    from tests.metrics_helpers import to_sample_predictions
+
+    d, store, preds = case
+    stats = accumulate(store, to_sample_predictions(preds), P)
+    n_pred = len(stats.pred_score)
+    stats = dataclasses.replace(stats, pred_score=np.random.default_rng(0).permutation(n_pred) / n_pred)
+    shift = int(stats.sample_index.max()) + 1
+    copy = dataclasses.replace(stats, sample_index=stats.sample_index + shift,
+                               pred_sample=stats.pred_sample + shift)
+    doubled = compute(stats.merge(copy), P).summary()
+    once = _Prepared(stats, P).values(np.ones(stats.n_samples, np.int64))
+    twice = _Prepared(stats, P).values(np.full(stats.n_samples, 2, np.int64))
+    assert twice["occupancy.mAP_occ.10"] == pytest.approx(doubled["mAP_occ"]["10"], abs=1e-12)
+    assert twice["occupancy.mAP_occ.10"] != pytest.approx(once["occupancy.mAP_occ.10"], abs=1e-6)
+    got = twice["occupancy.crowding.low.mAP_0.1"]
+    assert got == pytest.approx(doubled["crowding"]["low"]["mAP_0.1"], abs=1e-12)
