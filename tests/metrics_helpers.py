@@ -51,7 +51,7 @@ def make_store(samples: list[dict]) -> GTStore:
     )
 
 
-def _blob(rng, centre, size):
+def _blob(centre, size):
     """Voxels of a small axis-aligned box around ``centre`` (linear indices, clipped to the grid)."""
     lo = np.clip(np.asarray(centre) - size // 2, 0, np.asarray(SHAPE) - 1)
     hi = np.clip(lo + size, 1, SHAPE)
@@ -67,6 +67,7 @@ def random_case(seed: int, n_samples: int = 12, gt_classes=(0, 1, 3, 5, 6, 8, 9)
     """
     rng = np.random.default_rng(seed)
     samples, preds = [], {}
+    occ3d_of = {0: 4, 1: 10, 2: 5, 3: 3, 4: 9, 5: 1, 6: 6, 7: 2, 8: 7, 9: 8}  # detection -> Occ3D index
     for s in range(n_samples):
         cam = np.ones(V, bool)
         a = int(rng.integers(0, V))
@@ -76,7 +77,7 @@ def random_case(seed: int, n_samples: int = 12, gt_classes=(0, 1, 3, 5, 6, 8, 9)
         n_gt = int(rng.integers(0, max_gt + 1)) if not crowd else int(rng.choice([3, 25, 45]))
         for _ in range(n_gt):
             size = rng.integers(1, 6, size=3)
-            v = _blob(rng, rng.integers(0, SHAPE), size)
+            v = _blob(rng.integers(0, SHAPE), size)
             v = v[~taken[v]]  # GT instances are disjoint (one instance id per voxel)
             taken[v] = True
             if rng.random() < 0.15:
@@ -84,7 +85,6 @@ def random_case(seed: int, n_samples: int = 12, gt_classes=(0, 1, 3, 5, 6, 8, 9)
             gts.append((int(rng.choice(gt_classes)), v))
         fg_extra = rng.integers(0, V, size=200)
         fg_idx = np.concatenate([g[1] for g in gts] + [fg_extra])
-        occ3d_of = {0: 4, 1: 10, 2: 5, 3: 3, 4: 9, 5: 1, 6: 6, 7: 2, 8: 7, 9: 8}  # detection -> Occ3D index
         fg_cls = np.concatenate([np.full(len(g[1]), occ3d_of[g[0]]) for g in gts]
                                 + [rng.integers(1, 11, size=200)]).astype(np.uint8)
         fg_idx, first = np.unique(fg_idx, return_index=True)
@@ -93,12 +93,12 @@ def random_case(seed: int, n_samples: int = 12, gt_classes=(0, 1, 3, 5, 6, 8, 9)
         for label, v in gts:
             for _ in range(int(rng.integers(0, 3))):
                 keep = v[rng.random(len(v)) < rng.uniform(0.1, 1.0)]
-                extra = _blob(rng, rng.integers(0, SHAPE), rng.integers(1, 5, size=3)) \
+                extra = _blob(rng.integers(0, SHAPE), rng.integers(1, 5, size=3)) \
                     if rng.random() < 0.5 else np.zeros(0, np.int64)
                 lab = label if rng.random() < 0.8 else int(rng.integers(0, 10))
                 plist.append((lab, float(rng.integers(1, 8)) / 8, np.concatenate([keep, extra])))
         for _ in range(int(rng.integers(0, 8))):  # false positives, some empty
-            v = _blob(rng, rng.integers(0, SHAPE), rng.integers(0, 4, size=3))
+            v = _blob(rng.integers(0, SHAPE), rng.integers(0, 4, size=3))
             plist.append((int(rng.integers(0, 10)), float(rng.integers(1, 8)) / 8, v))
         rng.shuffle(plist)
         preds[f"tok{s:04d}"] = plist
