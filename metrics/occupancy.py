@@ -194,12 +194,13 @@ def set_means(per_class, protocol, thresholds) -> tuple[dict, dict]:
     return mAP, mAP_occ
 
 
-def crowding_results(stats: OccupancyStats, protocol,
-                     orders: list[np.ndarray] | None = None) -> dict[str, dict]:
+def crowding_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] | None = None,
+                     levels: np.ndarray | None = None) -> dict[str, dict]:
     """mAP at the crowding threshold over the crowding class set, per level, on that level's samples.
 
     A sample's predictions only ever match its own GTs, so a level's pooled list is the full
-    pooled list restricted to the level's samples (same order, same TP flags).
+    pooled list restricted to the level's samples (same order, same TP flags). ``orders`` and
+    ``levels`` (per sample row) are computed here when not given.
     """
     cr = protocol.crowding
     occ = protocol.occupancy_map
@@ -208,7 +209,8 @@ def crowding_results(stats: OccupancyStats, protocol,
                          "is not one of the IoU thresholds")
     t = stats.thresholds.index(cr.iou_threshold)
     orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
-    levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), cr)
+    if levels is None:
+        levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), cr)
     pred_level = levels[pred_rows(stats)]
     names = protocol.class_set(cr.class_set)
     out = {}
@@ -250,12 +252,13 @@ def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
     if without:
         log.info("classes without GT (AP NaN, left out of the means): %s", ", ".join(without))
     miou_pc, miou_counts, miou = miou_results(stats, protocol)
+    n_gt = stats.n_gt.sum(axis=1)
+    levels = crowding_mod.sample_levels(n_gt, protocol.crowding)
     return OccupancyResult(
         protocol_name=protocol.name, n_samples=stats.n_samples, class_names=stats.class_names,
         thresholds=stats.thresholds, per_class=per_class, mAP=mAP, mAP_occ=mAP_occ,
         classes_without_gt=without, miou_per_class=miou_pc, miou_counts=miou_counts, miou=miou,
-        crowding=crowding_results(stats, protocol, orders),
+        crowding=crowding_results(stats, protocol, orders, levels),
         crowding_threshold=protocol.crowding.iou_threshold,
-        sample_index=stats.sample_index, sample_n_gt=stats.n_gt.sum(axis=1),
-        sample_level=crowding_mod.sample_levels(stats.n_gt.sum(axis=1), protocol.crowding),
+        sample_index=stats.sample_index, sample_n_gt=n_gt, sample_level=levels,
     )
