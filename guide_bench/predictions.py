@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from guide_bench.fileio import atomic_write
-from guide_bench.protocol import Protocol, load_protocol
+from guide_bench.protocol import DEFAULT_PROTOCOL, Protocol, load_protocol
 from guide_bench.safe_pickle import safe_load
 from metrics.data_classes import SamplePrediction
 
@@ -436,8 +436,8 @@ class PredictionWriter:
 
     def __init__(self, path: str | os.PathLike, protocol: Protocol | str | None = None):
         self.path = Path(path)
-        self.protocol = protocol if isinstance(protocol, Protocol) else load_protocol(protocol or
-                                                                                     "guide-occ-v1")
+        self.protocol = protocol if isinstance(protocol, Protocol) else \
+            load_protocol(protocol or DEFAULT_PROTOCOL)
         self.results: dict = {}
 
     def add(self, sample_token: str, labels, scores, voxels, detections: dict | None = None) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from guide_bench.protocol import DEFAULT_PROTOCOL
+
 HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
 DESCRIPTION = """\
 Read RUN_DIR/metrics_summary.json (and metrics_details.json for PR curves) of each run and
@@ -29,7 +31,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--bev-min-score", type=float, default=0.3,
                         help="predictions shown in the bird's-eye view need at least this score "
                         "(default 0.3)")
-    parser.add_argument("--protocol", default="guide-occ-v1", help="protocol name or JSON path")
+    parser.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
 
 
 def run(args) -> int:
