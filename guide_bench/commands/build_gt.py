@@ -6,6 +6,8 @@ import argparse
 import logging
 import time
 
+from guide_bench.protocol import DEFAULT_PROTOCOL
+
 HELP = "build instance occupancy GT (GUIDE or SparseOcc convention) and the compact GT store"
 DESCRIPTION = """\
 Build instance occupancy ground truth from Occ3D labels and nuScenes boxes (PROTOCOL.md
@@ -41,7 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pass2-rule", choices=("last", "nearest"), default=None,
                    help="guide convention, pass 2: last box wins (the released behaviour, protocol "
                    "default) or nearest box centre")
-    p.add_argument("--protocol", default="guide-occ-v1", help="protocol config name or JSON path")
+    p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol config name or JSON path")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
