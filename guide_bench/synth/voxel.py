@@ -2,9 +2,9 @@
 
 A ray (Amanatides-Woo voxel walk) starts at a sensor inside the grid and visits voxels until the
 first occupied one, which it visits too (Occ3D's visibility: free space up to the first
-surface, and that surface). A ray that leaves the grid through a side (x or y face) saw free
-space up to something farther away and marks what it crossed; a ray that leaves through the top
-saw the sky (no return) and marks nothing.
+surface, and that surface). A ray that leaves the grid without hitting anything marks nothing:
+through the top it saw the sky (no return), through a side (x or y face) its return lies outside
+the grid.
 """
 
 from __future__ import annotations
@@ -53,8 +53,9 @@ def _fill_boxes(sem, owner, boxes, classes, owners, lo, vs, pad):
 
 
 @njit(cache=True)
-def _cast_rays(occupied, origin, dirs, lo, vs, side_exit_marks, mask, hits):
-    """Mark in ``mask`` the voxels each ray crosses; hits[i] = flat index of the voxel it hit or -1."""
+def _cast_rays(occupied, origin, dirs, lo, vs, mask, hits):
+    """Mark in ``mask`` the voxels a ray crosses up to the voxel it hits (none if it hits nothing);
+    hits[i] = flat index of the voxel ray i hit or -1."""
     nx, ny, nz = occupied.shape
     n = np.array([nx, ny, nz])
     start = np.empty(3, np.int64)
@@ -96,13 +97,11 @@ def _cast_rays(occupied, origin, dirs, lo, vs, side_exit_marks, mask, hits):
                 ix += step[0]
                 tx += t_delta[0]
                 if ix < 0 or ix >= nx:
-                    keep = side_exit_marks
                     break
             elif ty <= tz:
                 iy += step[1]
                 ty += t_delta[1]
                 if iy < 0 or iy >= ny:
-                    keep = side_exit_marks
                     break
             else:
                 iz += step[2]
@@ -221,7 +220,7 @@ def fill_boxes(sem, owner, boxes, classes, owners, grid, overlap: bool = False) 
                 float(grid.voxel_size), 0.5 * float(grid.voxel_size) * (1 - 1e-6) if overlap else 0.0)
 
 
-def cast_rays(occupied, origin, dirs, grid, mask=None, side_exit_marks=False):
+def cast_rays(occupied, origin, dirs, grid, mask=None):
     """Cast rays from ``origin`` (inside the grid) along ``dirs`` (N, 3); returns (mask, hits)."""
     occupied = np.ascontiguousarray(occupied, np.bool_)
     if mask is None:
@@ -233,7 +232,7 @@ def cast_rays(occupied, origin, dirs, grid, mask=None, side_exit_marks=False):
         raise ValueError(f"ray origin {origin.tolist()} is outside the grid")
     hits = np.full(len(dirs), -1, np.int64)
     _cast_rays(occupied, origin, np.ascontiguousarray(dirs, np.float64), lo, float(grid.voxel_size),
-               bool(side_exit_marks), mask, hits)
+               mask, hits)
     return mask, hits
 
 
