@@ -211,9 +211,7 @@ def _sweep_points(origin, shapes, ann_boxes) -> np.ndarray:
     elev = sensors.lidar_sweep_elevations()
     n_az = sensors.LIDAR_AZIMUTHS
     t = voxel.trace_sweep(origin, elev, n_az, shapes, GROUND_Z, sensors.LIDAR_MAX_RANGE)
-    az = (np.arange(n_az) + 0.5) * (2 * np.pi / n_az)
-    d = np.stack([np.cos(elev)[:, None] * np.cos(az), np.cos(elev)[:, None] * np.sin(az),
-                  np.sin(elev)[:, None] * np.ones(n_az)], -1).reshape(-1, 3)
+    d = sensors.lidar_rays()[sensors.lidar_sweep_rays()]  # the sweep's rays, in trace_sweep's order
     hit = t < sensors.LIDAR_MAX_RANGE
     points = origin + d[hit] * t[hit, None]
     tol = np.array([0, 0, 0, 0.01, 0.01, 0.01, 0])  # a point on a face is inside its box
