@@ -62,7 +62,7 @@ def scene_names(preset: Preset) -> list[tuple[str, str]]:
         (n, "val") for n in splits["val"][: preset.n_val]]
 
 
-def _static_tables(seed: int) -> dict[str, list[dict]]:
+def _static_tables() -> dict[str, list[dict]]:
     cats = [{"token": token("category", n), "name": n, "description": d}
             for n, (d, _) in catalog.CATEGORIES.items()]
     attrs = [{"token": token("attribute", n), "name": n, "description": d}
@@ -300,7 +300,7 @@ def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, den
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
     results = _run_jobs(scene_jobs(out, p, seed, density), workers, progress)
-    summary = _write_tables_and_infos(out, seed, results)
+    summary = _write_tables_and_infos(out, results)
     _remove_stale_labels(out, results)
     shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
     summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2)})
@@ -352,8 +352,8 @@ def _run_jobs(jobs, workers, progress):
     return results
 
 
-def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
-    tables = _static_tables(seed)
+def _write_tables_and_infos(out: Path, results: list[dict]) -> dict:
+    tables = _static_tables()
     for key in ("instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene", "sample",
                 "sample_data", "sample_annotation", "map"):
         tables.setdefault(key, [])
@@ -361,7 +361,6 @@ def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
     splits = {"train": [], "val": []}
     offset = 0
     map_logs: dict[str, list[str]] = {loc: [] for loc in LOCATIONS}
-    cat_of_instance = {}
     for r in results:
         for key, recs in r["records"].items():
             tables[key].extend(recs)
@@ -373,8 +372,6 @@ def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
             info["instance_inds"] = info["instance_inds"] + offset
             infos[r["split"]].append(info)
         offset += r["n_local_instances"]
-    for inst in tables["instance"]:
-        cat_of_instance[inst["token"]] = inst["category_token"]
     for loc, logs in map_logs.items():
         if logs:
             mt = token("map", loc)

@@ -11,8 +11,6 @@ import numpy as np
 from guide_bench import fileio
 from guide_bench.fileio import atomic_write
 
-_FIXED_TIME = (1980, 1, 1, 0, 0, 0)
-
 
 def write_npz(path, arrays: dict[str, np.ndarray]) -> None:
     """Occ3D labels: ``fileio.write_npz`` (fixed member dates) at deflate level 6."""

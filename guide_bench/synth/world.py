@@ -49,7 +49,6 @@ class Scene:
     ego_speed: float
     ego_v: float
     wobble: tuple[float, float, float]  # amplitude (rad), period (s), phase
-    road_half: float
     left_half: float  # road extent on the v > 0 side (travel lanes + parking)
     right_half: float
     sidewalk: float
@@ -59,7 +58,6 @@ class Scene:
     static_boxes: np.ndarray  # (M, 7) road frame: u, v, z centre, l, w, h, yaw
     static_classes: np.ndarray  # (M,) uint8 Occ3D class
     instances: list[Instance]
-    density: float
 
     def time(self, k: int) -> float:
         return 0.5 * k
@@ -167,11 +165,10 @@ def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: fl
         origin=(float(rng.uniform(300, 2500)), float(rng.uniform(300, 2500))), ego_speed=ego_speed,
         ego_v=ego_v, wobble=(float(rng.uniform(0, 0.03)), float(rng.uniform(8, 20)),
                              float(rng.uniform(0, 2 * np.pi))),
-        road_half=max(half.values()), left_half=half[1], right_half=half[-1], sidewalk=sidewalk,
+        left_half=half[1], right_half=half[-1], sidewalk=sidewalk,
         median=bool(lanes == 2 and rng.random() < 0.3), cross=cross, strips=strips,
         static_boxes=np.array(b.static, float).reshape(-1, 7),
-        static_classes=np.array(b.static_cls, np.uint8), instances=[b.instances[i] for i in order],
-        density=density)
+        static_classes=np.array(b.static_cls, np.uint8), instances=[b.instances[i] for i in order])
     _assign_samples(scene)
     return scene
 
