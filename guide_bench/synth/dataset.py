@@ -148,7 +148,7 @@ def _scene_job(job):
         sd = {c: token(seed, name, "sample_data", c, k) for c in CHANNELS}
         for c in CHANNELS:
             recs["ego_pose"].append({"token": sd[c], "timestamp": timestamps[k], **pose})
-            recs["sample_data"].append(_sample_data_record(seed, name, c, k, n_samples, stok, calib[c],
+            recs["sample_data"].append(_sample_data_record(seed, name, c, k, n_samples, sd[c], stok, calib[c],
                                                            timestamps[k]))
         anns = []
         for j, i in enumerate(frame.ann):
@@ -190,16 +190,20 @@ def _calibration_records(calib: dict[str, str], cams) -> list[dict]:
     return recs
 
 
-def _sample_data_record(seed, name, channel, k, n_samples, sample_token, calib_token, timestamp) -> dict:
+def _sample_filename(name: str, channel: str, timestamp: int) -> str:
+    """Path of a sample's sensor file, relative to the dataset root (the files are not written)."""
+    ext = "pcd.bin" if channel == "LIDAR_TOP" else "jpg"
+    return f"samples/{channel}/{name}__{channel}__{timestamp}.{ext}"
+
+
+def _sample_data_record(seed, name, channel, k, n_samples, sd, sample_token, calib_token, timestamp) -> dict:
     is_lidar = channel == "LIDAR_TOP"
-    ext = "pcd.bin" if is_lidar else "jpg"
-    sd = token(seed, name, "sample_data", channel, k)
     return {"token": sd, "sample_token": sample_token, "ego_pose_token": sd,
             "calibrated_sensor_token": calib_token, "timestamp": timestamp,
             "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
             "height": 0 if is_lidar else sensors.IMAGE_SIZE[1],
             "width": 0 if is_lidar else sensors.IMAGE_SIZE[0],
-            "filename": f"samples/{channel}/{name}__{channel}__{timestamp}.{ext}",
+            "filename": _sample_filename(name, channel, timestamp),
             "prev": token(seed, name, "sample_data", channel, k - 1) if k else "",
             "next": token(seed, name, "sample_data", channel, k + 1) if k + 1 < n_samples else ""}
 
@@ -251,7 +255,7 @@ def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, l
     cam_infos = {}
     for cam in cams:
         cam_infos[cam.channel] = {
-            "data_path": f"samples/{cam.channel}/{name}__{cam.channel}__{item['timestamp']}.jpg",
+            "data_path": _sample_filename(name, cam.channel, item["timestamp"]),
             "type": cam.channel, "sample_data_token": item["sd"][cam.channel],
             "sensor2ego_translation": cam.translation.tolist(),
             "sensor2ego_rotation": sensors.quat_from_matrix(cam.rotation),
@@ -263,7 +267,7 @@ def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, l
     n = len(boxes)
     return {
         "token": item["token"], "lidar_token": item["sd"]["LIDAR_TOP"],
-        "lidar_path": f"samples/LIDAR_TOP/{name}__LIDAR_TOP__{item['timestamp']}.pcd.bin",
+        "lidar_path": _sample_filename(name, "LIDAR_TOP", item["timestamp"]),
         "sweeps": [], "timestamp": item["timestamp"], "scene_token": st, "scene_name": name, "split": split,
         "frame_idx": k, "prev": sample_tokens[k - 1] if k else "",
         "next": sample_tokens[k + 1] if k + 1 < len(sample_tokens) else "",
