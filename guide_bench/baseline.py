@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from guide_bench.geometry import quat_to_matrix, rows_times
 from guide_bench.gt_store import GTStore
 from guide_bench.protocol import Protocol, load_protocol
 
@@ -51,15 +52,6 @@ class BaselineConfig:
 
 
 # ----------------------------------------------------------------------------- geometry
-
-
-def _rot(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def box_voxels(box: np.ndarray, protocol: Protocol) -> np.ndarray:
@@ -109,10 +101,10 @@ def gt_velocities(store: GTStore) -> np.ndarray:
     N = len(store.inst_label)
     centres = np.zeros((N, 3))
     sample_of = np.zeros(N, dtype=np.int64)
-    rots = [_rot(q) for q in store.ego2global_rotation]
+    rots = [quat_to_matrix(q) for q in store.ego2global_rotation]
     for s in range(store.n_samples):
         sl = store.instances(s)
-        centres[sl] = store.inst_box[sl, :3] @ rots[s].T + store.ego2global_translation[s]
+        centres[sl] = rows_times(store.inst_box[sl, :3], rots[s].T) + store.ego2global_translation[s]
         sample_of[sl] = s
     t = store.timestamp.astype(np.float64) * 1e-6
     track: dict[tuple[str, int], list[int]] = {}
