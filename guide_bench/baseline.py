@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from guide_bench.geometry import quat_to_matrix, rows_times
+from guide_bench.geometry import box_voxel_mask, quat_to_matrix, rows_times
 from guide_bench.gt_store import GTStore
 from guide_bench.protocol import Protocol, load_protocol
 
@@ -56,23 +56,9 @@ class BaselineConfig:
 
 def box_voxels(box: np.ndarray, protocol: Protocol) -> np.ndarray:
     """Linear indices of the voxels whose centres lie inside ``box`` [x,y,z,l,w,h,yaw] (ego)."""
-    g = protocol.grid
-    lo, vs, shape = np.asarray(g.range_min), g.voxel_size, np.asarray(g.shape)
-    x, y, z, length, width, height, yaw = box[:7]
-    r = 0.5 * np.hypot(length, width)
-    bmin = np.floor((np.array([x - r, y - r, z - height / 2]) - lo) / vs).astype(int)
-    bmax = np.ceil((np.array([x + r, y + r, z + height / 2]) - lo) / vs).astype(int)
-    bmin, bmax = np.clip(bmin, 0, shape), np.clip(bmax, 0, shape)
-    if np.any(bmax <= bmin):
-        return np.zeros(0, dtype=np.int64)
-    axes = [np.arange(a, b) for a, b in zip(bmin, bmax)]
-    ii = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    c = lo + (ii + 0.5) * vs - np.array([x, y, z])
-    cs, sn = np.cos(yaw), np.sin(yaw)
-    u = cs * c[:, 0] + sn * c[:, 1]  # along the length axis
-    v = -sn * c[:, 0] + cs * c[:, 1]
-    inside = (np.abs(u) <= length / 2) & (np.abs(v) <= width / 2) & (np.abs(c[:, 2]) <= height / 2)
-    ii = ii[inside]
+    shape = protocol.grid.shape
+    win, inside = box_voxel_mask(box[:7], protocol.grid)
+    ii = np.argwhere(inside) + np.array([w.start for w in win])
     return np.sort((ii[:, 0] * shape[1] + ii[:, 1]) * shape[2] + ii[:, 2])
 
 

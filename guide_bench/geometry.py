@@ -1,4 +1,5 @@
-"""Quaternion helpers (w, x, y, z; Hamilton convention, as nuScenes and pyquaternion)."""
+"""Quaternion helpers (w, x, y, z; Hamilton convention, as nuScenes and pyquaternion) and the
+voxels of an oriented box."""
 
 from __future__ import annotations
 
@@ -49,3 +50,23 @@ def rows_times(x: np.ndarray, m: np.ndarray) -> np.ndarray:
     x = np.asarray(x, np.float64)
     m = np.asarray(m, np.float64)
     return x[:, 0:1] * m[0] + x[:, 1:2] * m[1] + x[:, 2:3] * m[2]
+
+
+def box_voxel_mask(box, grid) -> tuple[tuple[slice, slice, slice], np.ndarray]:
+    """Voxels whose centre is inside an ego-frame box (inclusive): a window and a boolean mask in it."""
+    lo = np.asarray(grid.range_min)
+    vs = grid.voxel_size
+    shape = np.asarray(grid.shape)
+    cx, cy, cz, ln, w, h, yaw = box
+    r = 0.5 * np.hypot(ln, w)
+    a = np.clip(np.floor((np.array([cx - r, cy - r, cz - 0.5 * h]) - lo) / vs).astype(int), 0, shape)
+    b = np.clip(np.floor((np.array([cx + r, cy + r, cz + 0.5 * h]) - lo) / vs).astype(int) + 1, 0, shape)
+    xs = lo[0] + (np.arange(a[0], b[0]) + 0.5) * vs - cx
+    ys = lo[1] + (np.arange(a[1], b[1]) + 0.5) * vs - cy
+    zs = lo[2] + (np.arange(a[2], b[2]) + 0.5) * vs - cz
+    c, s = np.cos(yaw), np.sin(yaw)
+    u = c * xs[:, None] + s * ys[None, :]
+    v = -s * xs[:, None] + c * ys[None, :]
+    inside_xy = (np.abs(u) <= 0.5 * ln) & (np.abs(v) <= 0.5 * w)
+    inside = inside_xy[:, :, None] & (np.abs(zs) <= 0.5 * h)[None, None, :]
+    return (slice(a[0], b[0]), slice(a[1], b[1]), slice(a[2], b[2])), inside

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.geometry import quat_to_matrix, yaw_of_quat
+from guide_bench.geometry import box_voxel_mask, quat_to_matrix, yaw_of_quat
 from guide_bench.occ3d import read_occ3d_labels
 from guide_bench.protocol import load_protocol
 from guide_bench.safe_pickle import safe_load
@@ -37,26 +37,6 @@ def infos_boxes_in_ego(info: dict) -> np.ndarray:
     out[:, :3] = boxes[:, :3] @ r.T + t
     out[:, 6] = boxes[:, 6] + yaw_of_quat(info["lidar2ego_rotation"])
     return out
-
-
-def box_voxel_mask(box, grid) -> tuple[tuple[slice, slice, slice], np.ndarray]:
-    """Voxels whose centre is inside an ego-frame box (inclusive): a window and a boolean mask in it."""
-    lo = np.asarray(grid.range_min)
-    vs = grid.voxel_size
-    shape = np.asarray(grid.shape)
-    cx, cy, cz, ln, w, h, yaw = box
-    r = 0.5 * np.hypot(ln, w)
-    a = np.clip(np.floor((np.array([cx - r, cy - r, cz - 0.5 * h]) - lo) / vs).astype(int), 0, shape)
-    b = np.clip(np.floor((np.array([cx + r, cy + r, cz + 0.5 * h]) - lo) / vs).astype(int) + 1, 0, shape)
-    xs = lo[0] + (np.arange(a[0], b[0]) + 0.5) * vs - cx
-    ys = lo[1] + (np.arange(a[1], b[1]) + 0.5) * vs - cy
-    zs = lo[2] + (np.arange(a[2], b[2]) + 0.5) * vs - cz
-    c, s = np.cos(yaw), np.sin(yaw)
-    u = c * xs[:, None] + s * ys[None, :]
-    v = -s * xs[:, None] + c * ys[None, :]
-    inside_xy = (np.abs(u) <= 0.5 * ln) & (np.abs(v) <= 0.5 * w)
-    inside = inside_xy[:, :, None] & (np.abs(zs) <= 0.5 * h)[None, None, :]
-    return (slice(a[0], b[0]), slice(a[1], b[1]), slice(a[2], b[2])), inside
 
 
 def _voxel_fractions(sem, mask_lidar, mask_camera) -> dict:
