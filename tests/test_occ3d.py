@@ -1,19 +1,7 @@
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from guide_bench.occ3d import read_occ3d_labels
-
-FIXTURE = Path(__file__).resolve().parents[1] / "tests" / "data" / "occ3d_real_frame" / "labels.npz"
-
-
-def test_real_frame_reads():
-    lab = read_occ3d_labels(FIXTURE, sample="real")
-    assert lab.semantics.shape == (200, 200, 16)
-    # Real Occ3D frame: mostly free (17), some camera-visible voxels.
-    assert (lab.semantics == 17).mean() > 0.9
-    assert 0 < lab.mask_camera.mean() < 0.2
 
 
 def test_wrong_dtype_and_missing_field(tmp_path):

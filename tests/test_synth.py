@@ -187,7 +187,7 @@ def test_masks_are_ray_casts_to_the_first_occupied_voxel(tiny, infos):
     for camera in sensors.cameras():
         cam |= cast_rays_reference(occupied, camera.translation, sensors.camera_rays(camera), grid)
     np.testing.assert_array_equal(cam, labels.mask_camera)
-    # and the definition itself: an occupied voxel in a mask is the end of some ray, never crossed
+    # and the comparison is not vacuous: the camera mask covers more than 2% of the grid
     assert labels.mask_camera.sum() > 0.02 * labels.mask_camera.size
 
 
@@ -231,7 +231,6 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     other = tmp_path / "other"
     synth.generate(other, "tiny", seed=1)
     digest = _tree_digest(other)
-    assert digest.keys() != first.keys() or digest != first
     assert digest["v1.0-trainval/sample_annotation.json"] != first["v1.0-trainval/sample_annotation.json"]
     # writing seed 0 over the seed-1 dataset leaves exactly the seed-0 dataset (stale labels removed)
     synth.generate(other, "tiny", seed=0)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from guide_bench.geometry import quat_to_matrix
 from guide_bench.protocol import Grid
 from guide_bench.synth import sensors, voxel
 
@@ -169,10 +170,7 @@ def test_sensor_rays():
 
 def test_quaternion_round_trip():
     for cam in sensors.cameras():
-        w, x, y, z = sensors.quat_from_matrix(cam.rotation)
-        r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        r = quat_to_matrix(sensors.quat_from_matrix(cam.rotation))
         np.testing.assert_allclose(r, cam.rotation, atol=1e-12)
 
 
