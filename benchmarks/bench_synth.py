@@ -14,20 +14,8 @@ from guide_bench.synth.render import render
 from guide_bench.synth.world import build_scene
 
 
-def _fill_numpy(boxes, grid):
-    lo = np.asarray(grid.range_min)
-    c = [lo[a] + (np.arange(grid.shape[a]) + 0.5) * grid.voxel_size for a in range(3)]
-    xs, ys, zs = np.meshgrid(*c, indexing="ij")
-    out = np.zeros(grid.shape, np.uint8)
-    for i, (cx, cy, cz, ln, w, h, yaw) in enumerate(boxes):
-        dx, dy = xs - cx, ys - cy
-        u, v = np.cos(yaw) * dx + np.sin(yaw) * dy, -np.sin(yaw) * dx + np.cos(yaw) * dy
-        out[(np.abs(u) <= ln / 2) & (np.abs(v) <= w / 2) & (np.abs(zs - cz) <= h / 2)] = i + 1
-    return out
-
-
 def run(quick: bool = False):
-    from tests.synth_reference import cast_rays_reference  # bench-only import
+    from tests.synth_reference import cast_rays_reference, fill_reference  # bench-only import
 
     grid = load_protocol().grid
     scene = build_scene("bench", 4, np.random.default_rng(0), 1.5)
@@ -52,16 +40,17 @@ def run(quick: bool = False):
                              rng.uniform(0.3, 5.0, (n, 3)), rng.uniform(-np.pi, np.pi, n)])
 
     def fill():
-        sem = np.zeros(grid.shape, np.uint8)
-        voxel.fill_boxes(sem, np.zeros(grid.shape, np.int32), boxes, np.arange(1, n + 1), np.arange(n), grid)
+        sem = np.full(grid.shape, 255, np.uint8)
+        voxel.fill_boxes(sem, np.zeros(grid.shape, np.int32), boxes, np.arange(n), np.arange(n), grid)
         return sem
 
     def check_fill(fast, ref):
         if not np.array_equal(fast, ref):
             raise AssertionError("box fills differ")
 
-    out.append(compare(f"fill {n} oriented boxes (numba vs numpy)", fill, lambda: _fill_numpy(boxes, grid),
-                       check_fill, repeat=5, reference_repeat=2))
+    out.append(compare(f"fill {n} oriented boxes (numba vs numpy)", fill,
+                       lambda: fill_reference(boxes, grid, overlap=False), check_fill,
+                       repeat=5, reference_repeat=2))
     out.append(compare("render one sample (ground, shapes, lidar + 6 camera masks, sweep)",
                        lambda: render(scene, 2), repeat=3 if quick else 5))
     return out

@@ -48,3 +48,30 @@ def cast_rays_reference(occupied, origin, dirs, grid):
         sel = ended_hit & (length > k)
         mask[vox[sel, 0], vox[sel, 1], vox[sel, 2]] = 1
     return mask
+
+
+def _centres(grid):
+    lo = np.asarray(grid.range_min)
+    return [lo[a] + (np.arange(grid.shape[a]) + 0.5) * grid.voxel_size for a in range(3)]
+
+
+def fill_reference(boxes, grid, overlap):
+    """Per voxel and box, brute force: centre inside (inclusive), or square/rectangle separating axes.
+
+    Voxel = index of the last box that covers it, 255 if none (``voxel.fill_boxes`` with classes
+    0..N-1 into a grid of 255).
+    """
+    xs, ys, zs = np.meshgrid(*_centres(grid), indexing="ij")
+    out = np.full(grid.shape, 255, np.uint8)
+    hv = 0.5 * grid.voxel_size * (1 - 1e-6) if overlap else 0.0
+    for i, (cx, cy, cz, ln, w, h, yaw) in enumerate(boxes):
+        dx, dy, dz = xs - cx, ys - cy, zs - cz
+        c, s = np.cos(yaw), np.sin(yaw)
+        u, v = c * dx + s * dy, -s * dx + c * dy
+        grow = hv * (abs(c) + abs(s))
+        ok = (np.abs(u) <= 0.5 * ln + grow) & (np.abs(v) <= 0.5 * w + grow)
+        ok &= np.abs(dx) <= 0.5 * (ln * abs(c) + w * abs(s)) + hv
+        ok &= np.abs(dy) <= 0.5 * (ln * abs(s) + w * abs(c)) + hv
+        ok &= np.abs(dz) <= 0.5 * h + hv
+        out[ok] = i
+    return out

@@ -6,6 +6,7 @@ import pytest
 from guide_bench.geometry import quat_to_matrix
 from guide_bench.protocol import Grid
 from guide_bench.synth import sensors, voxel
+from tests.synth_reference import fill_reference
 
 SMALL = Grid((-4.0, -4.0, -1.0), (4.0, 4.0, 2.2), 0.4, (20, 20, 8))
 
@@ -99,29 +100,6 @@ def test_cast_rays_matches_reference(seed):
 def test_cast_rays_rejects_origin_outside():
     with pytest.raises(ValueError, match="outside the grid"):
         voxel.cast_rays(np.zeros(SMALL.shape, bool), [10.0, 0, 0], np.array([[1.0, 0, 0]]), SMALL)
-
-
-def _centres(grid):
-    lo = np.asarray(grid.range_min)
-    return [lo[a] + (np.arange(grid.shape[a]) + 0.5) * grid.voxel_size for a in range(3)]
-
-
-def fill_reference(boxes, grid, overlap):
-    """Per voxel and box, brute force: centre inside (inclusive), or square/rectangle separating axes."""
-    xs, ys, zs = np.meshgrid(*_centres(grid), indexing="ij")
-    out = np.full(grid.shape, 255, np.uint8)
-    hv = 0.5 * grid.voxel_size * (1 - 1e-6) if overlap else 0.0
-    for i, (cx, cy, cz, ln, w, h, yaw) in enumerate(boxes):
-        dx, dy, dz = xs - cx, ys - cy, zs - cz
-        c, s = np.cos(yaw), np.sin(yaw)
-        u, v = c * dx + s * dy, -s * dx + c * dy
-        grow = hv * (abs(c) + abs(s))
-        ok = (np.abs(u) <= 0.5 * ln + grow) & (np.abs(v) <= 0.5 * w + grow)
-        ok &= np.abs(dx) <= 0.5 * (ln * abs(c) + w * abs(s)) + hv
-        ok &= np.abs(dy) <= 0.5 * (ln * abs(s) + w * abs(c)) + hv
-        ok &= np.abs(dz) <= 0.5 * h + hv
-        out[ok] = i
-    return out
 
 
 @pytest.mark.parametrize("overlap", [False, True])
