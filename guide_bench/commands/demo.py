@@ -6,6 +6,8 @@ import json
 import time
 from pathlib import Path
 
+from guide_bench.baseline import NAME as RUN_NAME
+
 HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baseline, score, report"
 DESCRIPTION = """\
 Runs every stage in this process, as a user would run the commands one by one:
@@ -27,13 +29,13 @@ example:
 """
 
 STATE_FILE = "demo_state.json"
-RUN_NAME = "degraded-gt"
 BOOTSTRAP = 100  # scene resamples for the 95% intervals of the occupancy numbers
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--preset", default="mini", choices=("tiny", "mini"),
-                        help="synthetic dataset size: tiny (12 val samples, seconds) or mini (160, minutes)")
+                        help="synthetic dataset size: tiny (12 val samples, seconds) "
+                        "or mini (160, about a minute)")
     parser.add_argument("--out", default="guide-bench-demo",
                         help="output directory (default guide-bench-demo)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the dataset and the baseline")
