@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from guide_bench.geometry import box_voxel_mask, quat_to_matrix, rows_times
 from guide_bench.gt_store import GTStore
 from guide_bench.protocol import Protocol, load_protocol
 
@@ -53,34 +54,11 @@ class BaselineConfig:
 # ----------------------------------------------------------------------------- geometry
 
 
-def _rot(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def box_voxels(box: np.ndarray, protocol: Protocol) -> np.ndarray:
     """Linear indices of the voxels whose centres lie inside ``box`` [x,y,z,l,w,h,yaw] (ego)."""
-    g = protocol.grid
-    lo, vs, shape = np.asarray(g.range_min), g.voxel_size, np.asarray(g.shape)
-    x, y, z, length, width, height, yaw = box[:7]
-    r = 0.5 * np.hypot(length, width)
-    bmin = np.floor((np.array([x - r, y - r, z - height / 2]) - lo) / vs).astype(int)
-    bmax = np.ceil((np.array([x + r, y + r, z + height / 2]) - lo) / vs).astype(int)
-    bmin, bmax = np.clip(bmin, 0, shape), np.clip(bmax, 0, shape)
-    if np.any(bmax <= bmin):
-        return np.zeros(0, dtype=np.int64)
-    axes = [np.arange(a, b) for a, b in zip(bmin, bmax)]
-    ii = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    c = lo + (ii + 0.5) * vs - np.array([x, y, z])
-    cs, sn = np.cos(yaw), np.sin(yaw)
-    u = cs * c[:, 0] + sn * c[:, 1]  # along the length axis
-    v = -sn * c[:, 0] + cs * c[:, 1]
-    inside = (np.abs(u) <= length / 2) & (np.abs(v) <= width / 2) & (np.abs(c[:, 2]) <= height / 2)
-    ii = ii[inside]
+    shape = protocol.grid.shape
+    win, inside = box_voxel_mask(box[:7], protocol.grid)
+    ii = np.argwhere(inside) + np.array([w.start for w in win])
     return np.sort((ii[:, 0] * shape[1] + ii[:, 1]) * shape[2] + ii[:, 2])
 
 
@@ -109,10 +87,10 @@ def gt_velocities(store: GTStore) -> np.ndarray:
     N = len(store.inst_label)
     centres = np.zeros((N, 3))
     sample_of = np.zeros(N, dtype=np.int64)
-    rots = [_rot(q) for q in store.ego2global_rotation]
+    rots = [quat_to_matrix(q) for q in store.ego2global_rotation]
     for s in range(store.n_samples):
         sl = store.instances(s)
-        centres[sl] = store.inst_box[sl, :3] @ rots[s].T + store.ego2global_translation[s]
+        centres[sl] = rows_times(store.inst_box[sl, :3], rots[s].T) + store.ego2global_translation[s]
         sample_of[sl] = s
     t = store.timestamp.astype(np.float64) * 1e-6
     track: dict[tuple[str, int], list[int]] = {}

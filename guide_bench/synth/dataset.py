@@ -62,7 +62,7 @@ def scene_names(preset: Preset) -> list[tuple[str, str]]:
         (n, "val") for n in splits["val"][: preset.n_val]]
 
 
-def _static_tables(seed: int) -> dict[str, list[dict]]:
+def _static_tables() -> dict[str, list[dict]]:
     cats = [{"token": token("category", n), "name": n, "description": d}
             for n, (d, _) in catalog.CATEGORIES.items()]
     attrs = [{"token": token("attribute", n), "name": n, "description": d}
@@ -148,7 +148,7 @@ def _scene_job(job):
         sd = {c: token(seed, name, "sample_data", c, k) for c in CHANNELS}
         for c in CHANNELS:
             recs["ego_pose"].append({"token": sd[c], "timestamp": timestamps[k], **pose})
-            recs["sample_data"].append(_sample_data_record(seed, name, c, k, n_samples, stok, calib[c],
+            recs["sample_data"].append(_sample_data_record(seed, name, c, k, n_samples, sd[c], stok, calib[c],
                                                            timestamps[k]))
         anns = []
         for j, i in enumerate(frame.ann):
@@ -190,16 +190,20 @@ def _calibration_records(calib: dict[str, str], cams) -> list[dict]:
     return recs
 
 
-def _sample_data_record(seed, name, channel, k, n_samples, sample_token, calib_token, timestamp) -> dict:
+def _sample_filename(name: str, channel: str, timestamp: int) -> str:
+    """Path of a sample's sensor file, relative to the dataset root (the files are not written)."""
+    ext = "pcd.bin" if channel == "LIDAR_TOP" else "jpg"
+    return f"samples/{channel}/{name}__{channel}__{timestamp}.{ext}"
+
+
+def _sample_data_record(seed, name, channel, k, n_samples, sd, sample_token, calib_token, timestamp) -> dict:
     is_lidar = channel == "LIDAR_TOP"
-    ext = "pcd.bin" if is_lidar else "jpg"
-    sd = token(seed, name, "sample_data", channel, k)
     return {"token": sd, "sample_token": sample_token, "ego_pose_token": sd,
             "calibrated_sensor_token": calib_token, "timestamp": timestamp,
             "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
             "height": 0 if is_lidar else sensors.IMAGE_SIZE[1],
             "width": 0 if is_lidar else sensors.IMAGE_SIZE[0],
-            "filename": f"samples/{channel}/{name}__{channel}__{timestamp}.{ext}",
+            "filename": _sample_filename(name, channel, timestamp),
             "prev": token(seed, name, "sample_data", channel, k - 1) if k else "",
             "next": token(seed, name, "sample_data", channel, k + 1) if k + 1 < n_samples else ""}
 
@@ -251,7 +255,7 @@ def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, l
     cam_infos = {}
     for cam in cams:
         cam_infos[cam.channel] = {
-            "data_path": f"samples/{cam.channel}/{name}__{cam.channel}__{item['timestamp']}.jpg",
+            "data_path": _sample_filename(name, cam.channel, item["timestamp"]),
             "type": cam.channel, "sample_data_token": item["sd"][cam.channel],
             "sensor2ego_translation": cam.translation.tolist(),
             "sensor2ego_rotation": sensors.quat_from_matrix(cam.rotation),
@@ -263,7 +267,7 @@ def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, l
     n = len(boxes)
     return {
         "token": item["token"], "lidar_token": item["sd"]["LIDAR_TOP"],
-        "lidar_path": f"samples/LIDAR_TOP/{name}__LIDAR_TOP__{item['timestamp']}.pcd.bin",
+        "lidar_path": _sample_filename(name, "LIDAR_TOP", item["timestamp"]),
         "sweeps": [], "timestamp": item["timestamp"], "scene_token": st, "scene_name": name, "split": split,
         "frame_idx": k, "prev": sample_tokens[k - 1] if k else "",
         "next": sample_tokens[k + 1] if k + 1 < len(sample_tokens) else "",
@@ -300,7 +304,7 @@ def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, den
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
     results = _run_jobs(scene_jobs(out, p, seed, density), workers, progress)
-    summary = _write_tables_and_infos(out, seed, results)
+    summary = _write_tables_and_infos(out, results)
     _remove_stale_labels(out, results)
     shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
     summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2)})
@@ -352,8 +356,8 @@ def _run_jobs(jobs, workers, progress):
     return results
 
 
-def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
-    tables = _static_tables(seed)
+def _write_tables_and_infos(out: Path, results: list[dict]) -> dict:
+    tables = _static_tables()
     for key in ("instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene", "sample",
                 "sample_data", "sample_annotation", "map"):
         tables.setdefault(key, [])
@@ -361,7 +365,6 @@ def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
     splits = {"train": [], "val": []}
     offset = 0
     map_logs: dict[str, list[str]] = {loc: [] for loc in LOCATIONS}
-    cat_of_instance = {}
     for r in results:
         for key, recs in r["records"].items():
             tables[key].extend(recs)
@@ -373,8 +376,6 @@ def _write_tables_and_infos(out: Path, seed: int, results: list[dict]) -> dict:
             info["instance_inds"] = info["instance_inds"] + offset
             infos[r["split"]].append(info)
         offset += r["n_local_instances"]
-    for inst in tables["instance"]:
-        cat_of_instance[inst["token"]] = inst["category_token"]
     for loc, logs in map_logs.items():
         if logs:
             mt = token("map", loc)
