@@ -114,21 +114,25 @@ def _params_row(out, g, m0, m1, m2, sc0, sc1, sc2, w, x, y, z, conjugate):
     out[g, MX] = m0
     out[g, MY] = m1
     out[g, MZ] = m2
-    s0, s1, s2 = sc0 * sc0, sc1 * sc1, sc2 * sc2
-    i0, i1, i2 = 1.0 / s0, 1.0 / s1, 1.0 / s2
-    # Sigma = R diag(s^2) R^T and P = R diag(s^-2) R^T: entry (a, b) = sum_k R_ak R_bk d_k.
-    out[g, SXX] = r00 * r00 * s0 + r01 * r01 * s1 + r02 * r02 * s2
-    out[g, SYY] = r10 * r10 * s0 + r11 * r11 * s1 + r12 * r12 * s2
-    out[g, SZZ] = r20 * r20 * s0 + r21 * r21 * s1 + r22 * r22 * s2
-    out[g, SXY] = r00 * r10 * s0 + r01 * r11 * s1 + r02 * r12 * s2
-    out[g, SYZ] = r10 * r20 * s0 + r11 * r21 * s1 + r12 * r22 * s2
-    out[g, SXZ] = r00 * r20 * s0 + r01 * r21 * s1 + r02 * r22 * s2
-    out[g, PXX] = r00 * r00 * i0 + r01 * r01 * i1 + r02 * r02 * i2
-    out[g, PYY] = r10 * r10 * i0 + r11 * r11 * i1 + r12 * r12 * i2
-    out[g, PZZ] = r20 * r20 * i0 + r21 * r21 * i1 + r22 * r22 * i2
-    out[g, PXY] = r00 * r10 * i0 + r01 * r11 * i1 + r02 * r12 * i2
-    out[g, PYZ] = r10 * r20 * i0 + r11 * r21 * i1 + r12 * r22 * i2
-    out[g, PXZ] = r00 * r20 * i0 + r01 * r21 * i1 + r02 * r22 * i2
+    r0, r1, r2 = (r00, r01, r02), (r10, r11, r12), (r20, r21, r22)
+    s = (sc0 * sc0, sc1 * sc1, sc2 * sc2)
+    inv = (1.0 / s[0], 1.0 / s[1], 1.0 / s[2])
+    # Sigma = R diag(s^2) R^T and P = R diag(s^-2) R^T.
+    out[g, SXX], out[g, SYY], out[g, SZZ], out[g, SXY], out[g, SYZ], out[g, SXZ] = _r_diag_rt(r0, r1, r2, s)
+    out[g, PXX], out[g, PYY], out[g, PZZ], out[g, PXY], out[g, PYZ], out[g, PXZ] = _r_diag_rt(r0, r1, r2, inv)
+
+
+@njit(inline="always")
+def _r_diag_rt(r0, r1, r2, d):
+    """Entries xx, yy, zz, xy, yz, xz of R diag(d) R^T, R with rows r0, r1, r2: entry (a, b)
+    is sum_k R_ak R_bk d_k."""
+    return (_wdot(r0, r0, d), _wdot(r1, r1, d), _wdot(r2, r2, d), _wdot(r0, r1, d), _wdot(r1, r2, d),
+            _wdot(r0, r2, d))
+
+
+@njit(inline="always")
+def _wdot(a, b, d):
+    return a[0] * b[0] * d[0] + a[1] * b[1] * d[1] + a[2] * b[2] * d[2]
 
 
 @njit(inline="always")
