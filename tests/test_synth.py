@@ -265,3 +265,27 @@ def test_cli_check_statistics_json(tiny, tmp_path, capsys):
     assert stats["samples"] == 12
     per_sample = stats["eval_instances_per_sample"]["mean"]
     assert sum(stats["eval_instances_per_class"].values()) == round(per_sample * 12)
+
+
+@pytest.mark.parametrize("seed", [22, 30])  # a median without (22) and with (30) a cross street
+def test_median_island_is_other_flat(seed):
+    from guide_bench.synth.render import ground_classes, render
+    from guide_bench.synth.world import build_scene
+
+    p = load_protocol()
+    other_flat = p.occ3d_index("other_flat")
+    scene = build_scene("t", 3, np.random.default_rng(seed), 1.0)
+    assert scene.median and (scene.cross is None) == (seed == 22)
+    # on the road, where the roadside strips (some of them other_flat) do not reach
+    u, v = np.meshgrid(np.arange(-40, 40, 0.4) + 0.2, np.arange(-2, 2, 0.4) + 0.2, indexing="ij")
+    island = np.abs(v) < 0.8
+    if scene.cross is not None:
+        island &= np.abs(u - scene.cross[0]) >= scene.cross[1]
+    ground = ground_classes(scene, u, v)
+    assert ground.shape == u.shape
+    np.testing.assert_array_equal(ground == other_flat, island)
+    # the rendered ground layer: the median is a strip along the road (the ego car drives at
+    # v = -1.75 m, so the strip lies near y = +1.75 m, columns 102-107), not the grid's first rows
+    sem = render(scene, 0).semantics[:, :, 0]
+    assert (sem[:, 102:108] == other_flat).any(axis=1).mean() > 0.5
+    assert (sem[:2] == other_flat).mean() < 0.5

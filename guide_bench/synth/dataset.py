@@ -26,7 +26,7 @@ VERSION = "v1.0-trainval"
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
 CHANNELS = ("LIDAR_TOP",) + tuple(sensors.CAMERAS)
 SAMPLE_PERIOD_US = 500_000
-SCHEMA = "synth-1"  # bump when the generator's output changes, so saved parts are not reused
+SCHEMA = "synth-2"  # bump when the generator's output changes, so saved parts are not reused
 FIRST_TIMESTAMP_US = 1_531_883_530_449_377
 
 

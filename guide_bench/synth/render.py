@@ -59,7 +59,9 @@ def ground_classes(scene: Scene, u, v) -> np.ndarray:
     out[walk] = p.occ3d_index("sidewalk")
     out[road] = p.occ3d_index("driveable_surface")
     if scene.median:
-        island = (av < 0.8) & ~(np.abs(u - scene.cross[0]) < scene.cross[1] if scene.cross else False)
+        island = av < 0.8
+        if scene.cross is not None:  # the median stops at the cross street
+            island &= np.abs(u - scene.cross[0]) >= scene.cross[1]
         out[island] = p.occ3d_index("other_flat")
     return out
 
