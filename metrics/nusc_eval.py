@@ -467,13 +467,15 @@ def tracking_from_eval(ev, fast: bool = True) -> dict:
     return summarize_tracking(metrics.serialize(), no_gt)
 
 
-def run_detection_eval(nusc, result_path, split: str, out_dir, protocol: Protocol | None = None) -> dict:
-    """The devkit's DetectionEval on a results JSON; returns our ``detection`` dict."""
+def run_detection_eval(nusc, result_path, split: str, out_dir, protocol: Protocol | None = None,
+                       samples: list[SampleInfo] | None = None) -> dict:
+    """The devkit's DetectionEval on a results JSON; returns our ``detection`` dict.
+    ``samples``: the split's :func:`split_samples`, if the caller has them already."""
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.detection.evaluate import DetectionEval
 
     p = protocol or load_protocol()
-    samples = split_samples(nusc, split)
+    samples = split_samples(nusc, split) if samples is None else samples
     check_results_file(result_path, samples, "detection", p)
     cfg = config_factory(p.detection.eval_config)
     ev = DetectionEval(nusc, config=cfg, result_path=str(result_path), eval_set=split,
@@ -484,13 +486,15 @@ def run_detection_eval(nusc, result_path, split: str, out_dir, protocol: Protoco
     return out
 
 
-def run_tracking_eval(nusc, result_path, split: str, out_dir, protocol: Protocol | None = None) -> dict:
-    """The devkit's TrackingEval on a tracking results JSON; returns our ``tracking`` dict."""
+def run_tracking_eval(nusc, result_path, split: str, out_dir, protocol: Protocol | None = None,
+                      samples: list[SampleInfo] | None = None) -> dict:
+    """The devkit's TrackingEval on a tracking results JSON; returns our ``tracking`` dict.
+    ``samples``: the split's :func:`split_samples`, if the caller has them already."""
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.tracking.evaluate import TrackingEval
 
     p = protocol or load_protocol()
-    samples = split_samples(nusc, split)
+    samples = split_samples(nusc, split) if samples is None else samples
     check_results_file(result_path, samples, "tracking", p)
     cfg = config_factory(p.detection.tracking_config)
     ev = TrackingEval(config=cfg, result_path=str(result_path), eval_set=split, output_dir=str(out_dir),
@@ -558,10 +562,12 @@ def evaluate_boxes(
     result = {"detection": None, "tracking": None}
     if detection_json is not None:
         log.info("nuScenes detection eval (%s) on %d samples", p.detection.eval_config, len(samples))
-        result["detection"] = run_detection_eval(nusc, detection_json, split, out_dir / "nusc_detection", p)
+        result["detection"] = run_detection_eval(nusc, detection_json, split, out_dir / "nusc_detection", p,
+                                                 samples)
     if tracking_json is not None:
         log.info("nuScenes tracking eval (%s) on %d samples", p.detection.tracking_config, len(samples))
-        result["tracking"] = run_tracking_eval(nusc, tracking_json, split, out_dir / "nusc_tracking", p)
+        result["tracking"] = run_tracking_eval(nusc, tracking_json, split, out_dir / "nusc_tracking", p,
+                                               samples)
     return result
 
 
