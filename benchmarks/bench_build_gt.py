@@ -1,6 +1,6 @@
 """build-gt: the numba builder against the released algorithm restated plainly.
 
-Reference: tests/released_gt_reference.py (the released GUIDE tool's steps: float32 centres
+Reference: benchmarks/reference/released_gt.py (the released GUIDE tool's steps: float32 centres
 of the whole grid per sample, a python loop over boxes, devkit ``Box`` objects and
 ``points_in_box`` over all candidate voxels). Fast: ``gt_builder.build.build_sample``. Both
 run on the same samples of the synthetic `val` preset (``/work/data/val``, or
@@ -25,8 +25,8 @@ from benchmarks.harness import Comparison, Timing, compare
 from gt_builder.boxes import load_infos
 from gt_builder.build import build_sample
 from gt_builder.runner import run_build
-from guide_bench.occ3d import read_occ3d_labels
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.occ3d import read_occ3d_labels
 
 VAL = Path(os.environ.get("GUIDE_BENCH_VAL", "/work/data/val"))
 CACHE = Path(os.environ.get("GUIDE_BENCH_CACHE", Path(tempfile.gettempdir()) / "guide-bench-bench"))
@@ -45,7 +45,7 @@ def dataset(quick: bool) -> tuple[str, Path]:
 
 
 def run(quick: bool = False):
-    from tests.released_gt_reference import reference_guide
+    from benchmarks.reference.released_gt import reference_guide
 
     protocol = load_protocol()
     name, root = dataset(quick)

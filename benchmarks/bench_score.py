@@ -8,7 +8,7 @@ If /work/data/val_gt holds a real store it is scored too.
 
 Reported: (1) the whole ``guide-bench score`` command in a subprocess (reading the predictions
 and the store included), median wall time of 3 runs and peak RSS (the child's VmHWM);
-(2) fast (accumulate + compute) vs tests/reference_eval.py on a subset, same process, same
+(2) fast (accumulate + compute) vs benchmarks/reference/occupancy_eval.py on a subset, same process, same
 inputs, with every AP checked equal (1e-9) first.
 """
 
@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.harness import Comparison, Timing, compare
-from guide_bench.gt_store import GTStore, read_gt_store, write_gt_store
-from guide_bench.predictions import PredictionWriter, read_predictions
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.gt_store import GTStore, read_gt_store, write_gt_store
+from guide_bench.formats.predictions import PredictionWriter, read_predictions
 
 SHAPE = (200, 200, 16)
 V = SHAPE[0] * SHAPE[1] * SHAPE[2]
@@ -203,7 +203,7 @@ def _score_command(preds_path: Path, store_path: Path, title: str) -> Comparison
 
 def _reference_subset(store, preds, protocol, subset):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from tests.reference_eval import reference_map
+    from benchmarks.reference.occupancy_eval import reference_map
 
     plain = {}
     for s in subset:

@@ -12,10 +12,10 @@ import numpy as np
 from numba import njit
 
 from benchmarks.harness import compare
-from guide_bench import _splat_kernels as _k
-from guide_bench import splat as sp
-from guide_bench.geometry import quat_mul
-from guide_bench.protocol import load_protocol
+from guide_bench.core.geometry import quat_mul
+from guide_bench.core.protocol import load_protocol
+from guide_bench.splat import _kernels as _k
+from guide_bench.splat import splatting as sp
 
 # nuScenes val class mix (fractions) and mean box sizes (l, w, h), GUIDE class order.
 CLASS_MIX = {
@@ -149,7 +149,7 @@ def guide_cuda_float32_effect(n=200, k=32, seed=1):
     """How many voxels change (i) when p is evaluated in float32 as the CUDA kernel does
     (covariance, inverse, offsets, exp and product in float32) instead of float64, and
     (ii) when the float32 crop-point index table is replaced by the intended index j."""
-    from tests.splat_reference import guide_cuda_restated  # noqa: PLC0415 (bench-only import)
+    from benchmarks.reference.splat import guide_cuda_restated  # noqa: PLC0415 (bench-only import)
 
     proto = load_protocol()
     grid = proto.grid

@@ -8,14 +8,14 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.harness import compare
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 from guide_bench.synth import sensors, voxel
 from guide_bench.synth.render import render
 from guide_bench.synth.world import build_scene
 
 
 def run(quick: bool = False):
-    from tests.synth_reference import cast_rays_reference, fill_reference  # bench-only import
+    from benchmarks.reference.synth import cast_rays_reference, fill_reference  # bench-only import
 
     grid = load_protocol().grid
     scene = build_scene("bench", 4, np.random.default_rng(0), 1.5)

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times
-from guide_bench.protocol import Grid, Protocol, load_protocol
-from guide_bench.safe_pickle import safe_load
+from guide_bench.core.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times
+from guide_bench.core.protocol import Grid, Protocol, load_protocol
+from guide_bench.core.safe_pickle import safe_load
 
 log = logging.getLogger(__name__)
 

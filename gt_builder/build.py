@@ -12,9 +12,9 @@ import numpy as np
 
 from gt_builder.boxes import SampleInput, box_classes, ego_box_geometry, voxel_centres
 from gt_builder.kernels import run_passes
-from guide_bench.fileio import write_npz
-from guide_bench.occ3d import Occ3DLabels
-from guide_bench.protocol import Protocol
+from guide_bench.core.fileio import write_npz
+from guide_bench.core.protocol import Protocol
+from guide_bench.formats.occ3d import Occ3DLabels
 
 CONVENTIONS = ("guide", "sparseocc")
 # Key order of the files each released tool writes.

@@ -33,9 +33,9 @@ from gt_builder.build import (
 )
 from gt_builder.store import write_store
 from guide_bench import __version__
-from guide_bench.fileio import atomic_write
-from guide_bench.occ3d import read_occ3d_labels
-from guide_bench.protocol import Protocol, load_protocol, protocol_from_dict
+from guide_bench.core.fileio import atomic_write
+from guide_bench.core.protocol import Protocol, load_protocol, protocol_from_dict
+from guide_bench.formats.occ3d import read_occ3d_labels
 
 log = logging.getLogger(__name__)
 MANIFEST = "build_gt.json"

@@ -1,4 +1,4 @@
-"""Assemble the compact GT store (guide_bench.gt_store, docs/formats.md) from per-sample parts."""
+"""Assemble the compact GT store (guide_bench.formats.gt_store, docs/formats.md) from per-sample parts."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from gt_builder.build import StorePart
-from guide_bench.gt_store import GTStore, write_gt_store
+from guide_bench.formats.gt_store import GTStore, write_gt_store
 
 
 def store_path(out_dir: str | os.PathLike, split: str) -> Path:

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from guide_bench.geometry import box_voxel_mask, quat_to_matrix, rows_times
-from guide_bench.gt_store import GTStore
-from guide_bench.protocol import Protocol, load_protocol
+from guide_bench.core.geometry import box_voxel_mask, quat_to_matrix, rows_times
+from guide_bench.core.protocol import Protocol, load_protocol
+from guide_bench.formats.gt_store import GTStore
 
 log = logging.getLogger(__name__)
 
@@ -203,7 +203,7 @@ def write_baseline(store: GTStore, path, seed: int = 0, config: BaselineConfig |
     """Write the baseline's predictions as a guide-bench prediction file; returns them too."""
     p = protocol or load_protocol()
     preds = degraded_gt_predictions(store, seed, config, p)
-    from guide_bench.predictions import PredictionWriter
+    from guide_bench.formats.predictions import PredictionWriter
 
     with PredictionWriter(path, p) as w:
         for token, e in preds.items():

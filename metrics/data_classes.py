@@ -7,29 +7,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-@dataclass(frozen=True, eq=False)
-class SamplePrediction:
-    """One sample's predicted instances as flat arrays (what the kernels read).
-
-    Instance n has label ``labels[n]`` (index into the protocol's detection classes), score
-    ``scores[n]`` and voxels ``vox_index[vox_offsets[n]:vox_offsets[n+1]]`` (linear C-order
-    indices, sorted and unique, not yet masked with mask_camera).
-    """
-
-    labels: np.ndarray  # (N,) int64
-    scores: np.ndarray  # (N,) float64
-    vox_offsets: np.ndarray  # (N+1,) int64
-    vox_index: np.ndarray  # (M,) int64
-
-    @staticmethod
-    def empty() -> SamplePrediction:
-        z = np.zeros(0, np.int64)
-        return SamplePrediction(z, np.zeros(0), np.zeros(1, np.int64), z)
-
-    def __len__(self) -> int:
-        return len(self.labels)
-
-
 @dataclass(eq=False)
 class OccupancyStats:
     """Sufficient statistics of a set of samples; shards merge by concatenation.

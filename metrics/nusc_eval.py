@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.fileio import atomic_write
-from guide_bench.geometry import quat_mul, quat_to_matrix
-from guide_bench.protocol import Protocol, load_protocol
+from guide_bench.core.fileio import atomic_write
+from guide_bench.core.geometry import quat_mul, quat_to_matrix
+from guide_bench.core.protocol import Protocol, load_protocol
 
 log = logging.getLogger(__name__)
 

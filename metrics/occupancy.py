@@ -13,9 +13,10 @@ from collections.abc import Iterable
 import numpy as np
 from tqdm import tqdm
 
+from guide_bench.formats.predictions import SamplePrediction
 from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
-from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats, SamplePrediction
+from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats
 from metrics.matching import score_sample
 from metrics.miou import iou_per_class
 

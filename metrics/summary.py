@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from guide_bench import __version__
-from guide_bench.fileio import atomic_write
+from guide_bench.core.fileio import atomic_write
 from metrics.data_classes import OccupancyResult
 
 SCHEMA = "guide-bench-metrics-summary"

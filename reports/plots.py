@@ -19,14 +19,14 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from guide_bench.protocol import Protocol, load_protocol  # noqa: E402
+from guide_bench.core.protocol import Protocol, load_protocol  # noqa: E402
 from reports.tables import Run, lookup  # noqa: E402
 
 _DPI = 110
 
 
 def _save(fig, path: str | os.PathLike) -> Path:
-    from guide_bench.fileio import atomic_write
+    from guide_bench.core.fileio import atomic_write
 
     path = Path(path)
     with atomic_write(path) as f:

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.fileio import atomic_write
-from guide_bench.protocol import Protocol, load_protocol
+from guide_bench.core.fileio import atomic_write
+from guide_bench.core.protocol import Protocol, load_protocol
 from reports import plots, tables
 from reports.tables import Run
 

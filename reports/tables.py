@@ -17,7 +17,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from guide_bench.protocol import Protocol, load_protocol
+from guide_bench.core.protocol import Protocol, load_protocol
 from reports.paper import PAPER_ROWS, PAPER_SETTING
 
 SUMMARY_SCHEMA = "guide-bench-metrics-summary"

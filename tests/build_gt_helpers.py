@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from gt_builder.boxes import SampleInput, voxel_centres
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 
 P = load_protocol()
 CX, CY, CZ = voxel_centres(P.grid)

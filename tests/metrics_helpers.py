@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from guide_bench.gt_store import GTStore
+from guide_bench.formats.gt_store import GTStore
 
 SHAPE = (200, 200, 16)
 V = SHAPE[0] * SHAPE[1] * SHAPE[2]
@@ -107,8 +107,8 @@ def random_case(seed: int, n_samples: int = 12, gt_classes=(0, 1, 3, 5, 6, 8, 9)
 
 def to_sample_predictions(preds):
     """The reference's prediction lists as SamplePrediction objects (via the real reader path)."""
-    from guide_bench.predictions import sample_from_entry
-    from guide_bench.protocol import load_protocol
+    from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.predictions import sample_from_entry
 
     p = load_protocol()
     out = {}

@@ -7,7 +7,7 @@ import pytest
 from gt_builder.boxes import ego_box_geometry, voxel_centres
 from gt_builder.build import build_sample, store_part
 from gt_builder.kernels import _pass1
-from guide_bench.occ3d import Occ3DLabels
+from guide_bench.formats.occ3d import Occ3DLabels
 from tests.build_gt_helpers import CX, OCC, SHAPE, P, box_on_bounds, box_on_centres, grid, sample
 
 Z = 3  # every hand-built box here is one voxel layer thick, at z = 3

@@ -7,11 +7,11 @@ import pytest
 from nuscenes.utils.data_classes import Box
 from pyquaternion import Quaternion
 
+from benchmarks.reference.released_gt import ego_boxes, reference_guide, reference_sparseocc
 from gt_builder.boxes import ego_box_geometry, global_to_lidar
 from gt_builder.build import build_sample
-from guide_bench.occ3d import Occ3DLabels
+from guide_bench.formats.occ3d import Occ3DLabels
 from tests.build_gt_helpers import OCC, SHAPE, P, sample
-from tests.released_gt_reference import ego_boxes, reference_guide, reference_sparseocc
 
 NAMES = list(P.detection_classes) + list(P.build_gt.general_categories) + ["vehicle.car", "vehicle.bus.rigid"]
 

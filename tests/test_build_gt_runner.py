@@ -9,7 +9,7 @@ import pytest
 from gt_builder.boxes import _devkit_sample, load_infos
 from gt_builder.runner import run_build
 from guide_bench.cli import main
-from guide_bench.gt_store import read_gt_store
+from guide_bench.formats.gt_store import read_gt_store
 from tests.build_gt_helpers import SHAPE, info_of, sample, small_dataset, tree_bytes
 
 

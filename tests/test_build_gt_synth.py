@@ -5,12 +5,12 @@ restatement of the released tool on real-looking samples."""
 import numpy as np
 import pytest
 
+from benchmarks.reference.released_gt import reference_guide, reference_sparseocc
 from gt_builder.boxes import load_devkit, load_infos
 from gt_builder.runner import run_build
-from guide_bench.gt_store import read_gt_store
-from guide_bench.occ3d import read_occ3d_labels
+from guide_bench.formats.gt_store import read_gt_store
+from guide_bench.formats.occ3d import read_occ3d_labels
 from tests.build_gt_helpers import P, tree_bytes
-from tests.released_gt_reference import reference_guide, reference_sparseocc
 
 synth = pytest.importorskip("guide_bench.synth")
 

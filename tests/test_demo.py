@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.gt_store import read_gt_store
+from guide_bench.formats.gt_store import read_gt_store
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@ import stat
 
 import pytest
 
-from guide_bench.fileio import atomic_write
+from guide_bench.core.fileio import atomic_write
 
 
 def test_atomic_write_renames_on_success_with_normal_mode(tmp_path):
@@ -33,7 +33,7 @@ def test_write_npz_reads_back_and_is_byte_reproducible(tmp_path):
 
     import numpy as np
 
-    from guide_bench.fileio import write_npz
+    from guide_bench.core.fileio import write_npz
 
     arrays = {"grid": np.arange(24, dtype=np.uint8).reshape(2, 3, 4), "names": np.array(["a", "bcd"]),
               "empty": np.zeros(0, np.int32), "flags": np.array([True, False]),

@@ -1,7 +1,7 @@
 import numpy as np
 from pyquaternion import Quaternion
 
-from guide_bench.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times, yaw_of_quat
+from guide_bench.core.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times, yaw_of_quat
 
 
 def _random_quats(n, seed=0):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from guide_bench.gt_store import GTStore, read_gt_store, resolve_store_path, write_gt_store
+from guide_bench.formats.gt_store import GTStore, read_gt_store, resolve_store_path, write_gt_store
 
 
 def tiny_store(**override) -> GTStore:

@@ -1,14 +1,14 @@
-"""mAP_occ, mIoU and crowding against the plain restatement (tests/reference_eval.py)."""
+"""mAP_occ, mIoU and crowding against the plain restatement (benchmarks/reference/occupancy_eval.py)."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 
-from guide_bench.protocol import load_protocol
+from benchmarks.reference.occupancy_eval import reference_crowding, reference_map, reference_miou
+from guide_bench.core.protocol import load_protocol
 from metrics import accumulate, compute, evaluate_occupancy
 from tests.metrics_helpers import random_case, to_sample_predictions
-from tests.reference_eval import reference_crowding, reference_map, reference_miou
 
 P = load_protocol()
 

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
+from benchmarks.reference.occupancy_eval import reference_map, reference_miou
 from guide_bench.cli import main
-from guide_bench.gt_store import write_gt_store
-from guide_bench.predictions import PredictionWriter
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.gt_store import write_gt_store
+from guide_bench.formats.predictions import PredictionWriter
 from tests.metrics_helpers import random_case
-from tests.reference_eval import reference_map, reference_miou
 
 P = load_protocol()
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.gt_store import read_gt_store
-from guide_bench.predictions import PredictionWriter
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.gt_store import read_gt_store
+from guide_bench.formats.predictions import PredictionWriter
 
 P = load_protocol()
 

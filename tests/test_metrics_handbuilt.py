@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 from metrics import evaluate_occupancy
 from metrics.ap import average_precision, calc_ap
 from tests.metrics_helpers import V, make_store, to_sample_predictions
@@ -149,7 +149,7 @@ def test_crowding_levels_by_gt_count():
 
 
 def test_caller_made_predictions_are_bounds_checked():
-    from metrics.data_classes import SamplePrediction
+    from guide_bench.formats.predictions import SamplePrediction
 
     store = make_store([{"gts": [(CAR, range(10))], "cam": ALL}])
     bad = SamplePrediction(np.array([10]), np.array([0.5]), np.array([0, 1]), np.array([3]))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from guide_bench.occ3d import read_occ3d_labels
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.occ3d import read_occ3d_labels
 from metrics import evaluate_occupancy
 from tests.metrics_helpers import SHAPE, make_store, to_sample_predictions
 

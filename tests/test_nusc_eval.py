@@ -17,7 +17,7 @@ from nuscenes.eval.tracking.evaluate import TrackingEval
 from nuscenes.utils.data_classes import Box
 from pyquaternion import Quaternion
 
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 from metrics import nusc_eval as ne
 from metrics.summary import nan_to_null
 

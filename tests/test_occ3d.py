@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from guide_bench.occ3d import read_occ3d_labels
+from guide_bench.formats.occ3d import read_occ3d_labels
 
 
 def test_wrong_dtype_and_missing_field(tmp_path):

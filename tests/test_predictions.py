@@ -5,12 +5,12 @@ import pickle
 import numpy as np
 import pytest
 
-from guide_bench.predictions import (
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.predictions import (
     PredictionWriter,
     file_meta,
     read_predictions,
 )
-from guide_bench.protocol import load_protocol
 
 P = load_protocol()
 V = 200 * 200 * 16
@@ -136,7 +136,7 @@ def test_gaussians_materialized_by_a_pluggable_voxelizer(tmp_path):
     preds = read_predictions(_write(tmp_path, {"s0": {"labels": [3], "scores": [0.7], "gaussians": g}}))
     assert preds.has_gaussians
 
-    def voxelizer(gaussians, labels, protocol):
+    def voxelizer(gaussians, labels):
         assert gaussians["means"].shape == (1, 2, 3) and labels.tolist() == [3]
         return [np.array([9, 4])]
 

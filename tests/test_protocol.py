@@ -3,11 +3,11 @@ from importlib import resources
 
 import pytest
 
-from guide_bench.protocol import load_protocol, protocol_from_dict
+from guide_bench.core.protocol import load_protocol, protocol_from_dict
 
 
 def _raw():
-    return json.loads((resources.files("guide_bench.protocols") / "guide-occ-v1.json").read_text())
+    return json.loads((resources.files("guide_bench.core.protocols") / "guide-occ-v1.json").read_text())
 
 
 def test_shipped_protocol_loads_and_round_trips():

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.gt_store import GTStore
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.gt_store import GTStore
 from reports import plots, tables
 from reports.paper import PAPER_ROWS
 from reports.report import bev_sample_from

@@ -4,7 +4,7 @@ import pickle
 import numpy as np
 import pytest
 
-from guide_bench.safe_pickle import UnsafePickleError, safe_load
+from guide_bench.core.safe_pickle import UnsafePickleError, safe_load
 
 
 class _RunsCommand:

@@ -1,4 +1,4 @@
-"""guide_bench.splat against float64 references (tests/splat_reference.py) and hand cases."""
+"""guide_bench.splat against float64 references (benchmarks/reference/splat.py) and hand cases."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import numba
 import numpy as np
 import pytest
 
-from guide_bench import _splat_kernels as _k
-from guide_bench import splat as _sp
-from guide_bench.protocol import Grid, load_protocol
+from benchmarks.reference.splat import exact_dense, guide_cuda_restated, rotation_matrix, voxel_centres
+from guide_bench.core.protocol import Grid, load_protocol
+from guide_bench.splat import _kernels as _k
 from guide_bench.splat import guide_cuda_centre_voxel, guide_cuda_geometry, splat_instances, support_qcut
-from tests.splat_reference import exact_dense, guide_cuda_restated, rotation_matrix, voxel_centres
+from guide_bench.splat import splatting as _sp
 
 PROTO = load_protocol()
 GRID = PROTO.grid  # 200 x 200 x 16 at 0.4 m
@@ -266,7 +266,7 @@ def test_padding_and_valid_mask_equal_the_unpadded_instance():
 
 
 def test_parallel_equals_serial(monkeypatch):
-    monkeypatch.setattr("guide_bench.splat._PARALLEL_MIN_VOXELS", 0)  # small input, threads anyway
+    monkeypatch.setattr("guide_bench.splat.splatting._PARALLEL_MIN_VOXELS", 0)  # small input, threads anyway
     rng = np.random.default_rng(4)
     means, scales, rots = random_instances(rng, 20, 8, centre_box=30.0)
     a = splat_instances(means, scales, rots, GRID, parallel=True)
@@ -312,7 +312,7 @@ def _thread_ids_or_raise(out):
 def test_batches_are_consecutive_ranges_within_the_budget(monkeypatch):
     """_batches: consecutive instance ranges of at most _BATCH_VOXELS region voxels (an
     instance over the budget alone in its batch); one range when everything fits."""
-    monkeypatch.setattr("guide_bench.splat._BATCH_VOXELS", 10)
+    monkeypatch.setattr("guide_bench.splat.splatting._BATCH_VOXELS", 10)
     sizes = np.array([5, 5, 5, 20, 1, 0, 9])
     # 5 + 5 = 10 fits; + 5 would be 15; 20 alone; 1 + 0 + 9 = 10 fits
     assert list(_sp._batches(sizes)) == [(0, 2), (2, 3), (3, 4), (4, 7)]
@@ -325,9 +325,9 @@ def test_batches_and_kept_buffers_give_the_same_sets(monkeypatch):
     rng = np.random.default_rng(7)
     means, scales, rots = random_instances(rng, 20, 8, centre_box=30.0)
     one, p_one = splat_instances(means, scales, rots, GRID, return_probs=True)
-    monkeypatch.setattr("guide_bench.splat._BATCH_VOXELS", 1)  # one instance per batch
+    monkeypatch.setattr("guide_bench.splat.splatting._BATCH_VOXELS", 1)  # one instance per batch
     for keep in (10**9, 0):
-        monkeypatch.setattr("guide_bench.splat._KEEP_VOXELS", keep)
+        monkeypatch.setattr("guide_bench.splat.splatting._KEEP_VOXELS", keep)
         for _ in range(2):
             many, p_many = splat_instances(means, scales, rots, GRID, return_probs=True)
             assert sum(len(x) for x in many) > 0

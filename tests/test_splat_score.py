@@ -1,4 +1,4 @@
-"""Gaussian predictions in score: the registered voxelizers and GT split to finer voxel sizes."""
+"""Gaussian predictions in score: the splat module's voxelizers and GT split to finer voxel sizes."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.fine_gt import FineGTStore, split_mask, split_voxels, sub_voxels
-from guide_bench.gt_store import write_gt_store
-from guide_bench.predictions import VOXELIZERS, file_meta
-from guide_bench.protocol import load_protocol
-from guide_bench.splat import splat_instances
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.gt_store import write_gt_store
+from guide_bench.formats.predictions import file_meta
+from guide_bench.splat import CONVENTIONS, splat_instances, voxelizer
+from guide_bench.splat.fine_gt import FineGTStore, split_mask, split_voxels, sub_voxels
 from tests.metrics_helpers import SHAPE, V, block, lin, make_store
 
 PROTO = load_protocol()
@@ -88,16 +88,18 @@ def test_score_gaussians_at_04_and_02(tmp_path):
                  "--voxel-size", "0.2"]) == 1
 
 
-def test_voxelizers_registered_and_checked():
-    assert {"exact", "guide-cuda"} <= set(VOXELIZERS)
+def test_voxelizers_of_the_splat_module_checked():
+    assert set(CONVENTIONS) == {"exact", "guide-cuda"}
+    with pytest.raises(ValueError, match="no such splat convention"):
+        voxelizer("nearest", PROTO)
     g = per_voxel_gaussians(np.array([lin(100, 100, 3)]))
-    assert VOXELIZERS["exact"](g, np.array([0]), PROTO)[0].tolist() == [lin(100, 100, 3)]
+    assert voxelizer("exact", PROTO)(g, np.array([0]))[0].tolist() == [lin(100, 100, 3)]
     with pytest.raises(ValueError, match="needs labels"):
-        VOXELIZERS["guide-cuda"](g, np.array([0]), PROTO)
+        voxelizer("guide-cuda", PROTO)(g, np.array([0]))
     box = np.array([[*g["means"][0, 0], 2.0, 2.0, 2.0, 0.0]])
-    got = VOXELIZERS["guide-cuda"]({**g, "boxes": box}, np.array([0]), PROTO)[0]
+    got = voxelizer("guide-cuda", PROTO)({**g, "boxes": box}, np.array([0]))[0]
     want = splat_instances(g["means"], g["scales"], g["rotations"], GRID, convention="guide-cuda",
                            labels=[0], boxes=box)[0]
     np.testing.assert_array_equal(got, want)
     with pytest.raises(ValueError, match="unknown keys"):
-        VOXELIZERS["exact"]({**g, "opacity": 1}, np.array([0]), PROTO)
+        voxelizer("exact", PROTO)({**g, "opacity": 1}, np.array([0]))

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
+from benchmarks.reference.synth import cast_rays_reference
 from guide_bench import cli, synth
-from guide_bench.occ3d import read_occ3d_labels
-from guide_bench.protocol import load_protocol
-from guide_bench.safe_pickle import safe_load
+from guide_bench.core.protocol import load_protocol
+from guide_bench.core.safe_pickle import safe_load
+from guide_bench.formats.occ3d import read_occ3d_labels
 from guide_bench.synth import catalog, sensors
 from guide_bench.synth.validate import infos_boxes_in_ego
-from tests.synth_reference import cast_rays_reference
 
 REAL = Path(__file__).parent / "data" / "occ3d_real_frame" / "labels.npz"
 

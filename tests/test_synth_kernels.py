@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from guide_bench.geometry import quat_to_matrix
-from guide_bench.protocol import Grid
+from benchmarks.reference.synth import fill_reference
+from guide_bench.core.geometry import quat_to_matrix
+from guide_bench.core.protocol import Grid
 from guide_bench.synth import sensors, voxel
-from tests.synth_reference import fill_reference
 
 SMALL = Grid((-4.0, -4.0, -1.0), (4.0, 4.0, 2.2), 0.4, (20, 20, 8))
 

@@ -6,7 +6,7 @@ import argparse
 import logging
 import time
 
-from guide_bench.protocol import DEFAULT_PROTOCOL
+from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "build instance occupancy GT (GUIDE or SparseOcc convention) and the compact GT store"
 DESCRIPTION = """\
@@ -51,8 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from gt_builder.boxes import load_devkit, load_infos, split_from_infos_name
     from gt_builder.runner import run_build
-    from guide_bench.fileio import sha256_file
-    from guide_bench.protocol import load_protocol
+    from guide_bench.core.fileio import sha256_file
+    from guide_bench.core.protocol import load_protocol
 
     if bool(args.nusc) == bool(args.infos):
         raise ValueError("give exactly one of --nusc DIR or --infos PKL")

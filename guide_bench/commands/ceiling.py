@@ -5,7 +5,7 @@ Predictions are made from the GT itself and scored like any prediction (docs/spl
 - ``box``: each GT instance predicted as the voxels whose (float32) centres are inside its
   annotated box ``[x, y, z, l, w, h, yaw]`` (the nuScenes points_in_box test, inclusive);
 - ``gaussians``: K Gaussians fitted to the instance's (camera-visible) GT voxels
-  (guide_bench.gaussian_fit), splatted back with ``exact`` at the protocol's default
+  (guide_bench.splat.gaussian_fit), splatted back with ``exact`` at the protocol's default
   threshold, optionally with the one scale factor that maximizes the instance's IoU.
 
 Every prediction has score 1.0 and its GT's label. GTs with no camera-visible voxel get no
@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from guide_bench.fileio import atomic_write, sha256_file
-from guide_bench.fine_gt import FineGTStore, protocol_at, split_factor
-from guide_bench.gaussian_fit import fit_gaussians
-from guide_bench.gt_store import read_gt_store, resolve_store_path
-from guide_bench.protocol import DEFAULT_PROTOCOL, Grid, load_protocol
+from guide_bench.core.fileio import atomic_write, sha256_file
+from guide_bench.core.protocol import DEFAULT_PROTOCOL, Grid, load_protocol
+from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
 from guide_bench.splat import splat_instances
+from guide_bench.splat.fine_gt import FineGTStore, protocol_at, split_factor
+from guide_bench.splat.gaussian_fit import fit_gaussians
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +148,7 @@ def ceiling_predictions(store, protocol, representation: str, k: int | None, cal
                         progress: bool = True, raw: dict | None = None):
     """Per sample token a SamplePrediction made from the GT; and per visible GT (label, IoU).
     ``raw``, if given, receives per token the prediction-file entry (voxels, or Gaussians)."""
-    from metrics.data_classes import SamplePrediction  # noqa: PLC0415
+    from guide_bench.formats.predictions import SamplePrediction  # noqa: PLC0415
 
     grid = protocol.grid
     centres = None
@@ -187,7 +187,7 @@ def write_prediction_file(path: Path, results: dict, protocol) -> None:
     """A guide-bench prediction file (docs/score.md) of plain data, written atomically."""
     import pickle  # noqa: PLC0415
 
-    from guide_bench.predictions import file_meta  # noqa: PLC0415
+    from guide_bench.formats.predictions import file_meta  # noqa: PLC0415
 
     with atomic_write(path) as f:
         pickle.dump({"meta": file_meta(protocol), "results": results}, f, protocol=4)

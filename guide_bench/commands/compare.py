@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from guide_bench.commands.score import load_run
-from guide_bench.gt_store import read_gt_store, resolve_store_path
-from guide_bench.protocol import DEFAULT_PROTOCOL, load_protocol
+from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
+from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
 
 HELP = "paired bootstrap over scenes: does run A beat run B on mAP_occ?"
 DESCRIPTION = """\

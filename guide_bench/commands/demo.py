@@ -67,7 +67,7 @@ class _Stages:
         dt = time.perf_counter() - t0
         print(f"[{self.k}/{self.total}] {name:<9} done in {dt:.1f} s", flush=True)
         self.done[name] = round(dt, 2)
-        from guide_bench.fileio import atomic_write
+        from guide_bench.core.fileio import atomic_write
 
         with atomic_write(self.path, "w") as f:
             json.dump({"params": self.params, "done": self.done}, f, indent=1)
@@ -104,13 +104,13 @@ def run(args) -> int:
 
     def baseline():
         from guide_bench.baseline import write_baseline
-        from guide_bench.gt_store import read_gt_store
+        from guide_bench.formats.gt_store import read_gt_store
 
         write_baseline(read_gt_store(store_path), preds, seed=args.seed)
 
     def report():
-        from guide_bench.gt_store import read_gt_store
-        from guide_bench.predictions import read_predictions
+        from guide_bench.formats.gt_store import read_gt_store
+        from guide_bench.formats.predictions import read_predictions
         from reports.report import bev_sample_from, write_report
 
         bev = bev_sample_from(read_gt_store(store_path), read_predictions(preds))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from guide_bench.protocol import DEFAULT_PROTOCOL
+from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
 DESCRIPTION = """\
@@ -35,7 +35,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from guide_bench.protocol import load_protocol
+    from guide_bench.core.protocol import load_protocol
     from reports.report import bev_sample_from, write_report
 
     protocol = load_protocol(args.protocol)
@@ -46,8 +46,8 @@ def run(args) -> int:
     if bool(args.gt) != bool(args.predictions):
         raise ValueError("--gt and --predictions go together (both are needed for the bird's-eye view)")
     if args.gt:
-        from guide_bench.gt_store import read_gt_store
-        from guide_bench.predictions import read_predictions
+        from guide_bench.formats.gt_store import read_gt_store
+        from guide_bench.formats.predictions import read_predictions
 
         bev = bev_sample_from(read_gt_store(args.gt), read_predictions(args.predictions, protocol),
                               args.sample, args.bev_min_score, protocol)

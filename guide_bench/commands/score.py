@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import importlib
 import logging
 import math
 import time
 from pathlib import Path
 
-from guide_bench.fileio import sha256_file
-from guide_bench.gt_store import read_gt_store, resolve_store_path
-from guide_bench.predictions import VOXELIZERS, read_predictions
-from guide_bench.protocol import DEFAULT_PROTOCOL, load_protocol
+from guide_bench.core.fileio import sha256_file
+from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
+from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
+from guide_bench.formats.predictions import read_predictions
 
 log = logging.getLogger(__name__)
 
@@ -56,20 +55,18 @@ def add_arguments(p) -> None:
                      help="a nuScenes tracking results JSON to evaluate instead of the boxes")
 
 
-def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None):
-    """Read, check and (if Gaussian) materialize one prediction file; returns (preds, n_missing)."""
+def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None, grid=None):
+    """Read, check and (if Gaussian) materialize one prediction file; returns (preds, n_missing).
+
+    Gaussians are splatted on ``grid`` (default the protocol's; a finer one for --voxel-size)."""
     preds = read_predictions(preds_path, protocol, infos)
     if preds.has_gaussians:
         if splat is None:
             raise ValueError(f"{preds_path}: this prediction carries Gaussians; pass --splat")
-        if splat not in VOXELIZERS:
-            try:
-                importlib.import_module("guide_bench.splat")  # registers its conventions
-            except ImportError:
-                pass
-        if splat not in VOXELIZERS:
-            raise ValueError(f"--splat {splat!r}: no such splat convention (known: {sorted(VOXELIZERS)})")
-        preds.materialize(VOXELIZERS[splat])
+        from guide_bench.splat import voxelizer  # noqa: PLC0415 (numba compile only when needed)
+
+        grid = grid or protocol.grid
+        preds.materialize(voxelizer(splat, protocol, grid), grid)
     n_missing = preds.check_coverage(store.sample_token.tolist(), allow_missing)
     return preds, n_missing
 
@@ -86,10 +83,12 @@ def run(args) -> int:
     protocol.class_set(args.classes)  # fail early on an unknown set
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
-    preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat)
     vs = getattr(args, "voxel_size", None)
-    if vs is not None and not math.isclose(vs, protocol.grid.voxel_size):
-        from guide_bench.fine_gt import at_voxel_size  # noqa: PLC0415
+    fine = vs is not None and not math.isclose(vs, protocol.grid.voxel_size)
+    grid = protocol.grid.scaled(vs) if fine else protocol.grid
+    preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat, grid)
+    if fine:
+        from guide_bench.splat.fine_gt import at_voxel_size  # noqa: PLC0415
 
         protocol, store = at_voxel_size(preds, store, protocol, vs)
         print(f"note: scoring at {vs:g} m; {store.meta['fine_gt']}")

@@ -57,7 +57,7 @@ def run(args) -> int:
 
     print(format_report(report))
     if args.json:
-        from guide_bench.fileio import atomic_write
+        from guide_bench.core.fileio import atomic_write
 
         with atomic_write(args.json, "w") as f:
             json.dump(report, f, indent=1)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 
 # category name -> (description, nuScenes trainval annotation count in thousands)
 CATEGORIES: dict[str, tuple[str, float]] = {

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.fileio import atomic_write
+from guide_bench.core.fileio import atomic_write
 from guide_bench.synth import catalog, sensors
 from guide_bench.synth.files import write_json, write_npz, write_png_gray
 from guide_bench.synth.render import render, sweep_counts
@@ -89,7 +89,7 @@ def _part_path(job) -> Path:
 
 def _scene_job_resumable(job):
     """A scene job that reuses the saved result of an interrupted run with the same parameters."""
-    from guide_bench.safe_pickle import safe_load
+    from guide_bench.core.safe_pickle import safe_load
 
     path = _part_path(job)
     if path.exists():

@@ -9,7 +9,7 @@ import zlib
 import numpy as np
 
 from guide_bench import fileio
-from guide_bench.fileio import atomic_write
+from guide_bench.core.fileio import atomic_write
 
 
 def write_npz(path, arrays: dict[str, np.ndarray]) -> None:

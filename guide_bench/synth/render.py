@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 from guide_bench.synth import sensors, voxel
 from guide_bench.synth.world import GROUND_Z, RENDER_RANGE, Scene
 

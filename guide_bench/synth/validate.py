@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.geometry import box_voxel_mask, quat_to_matrix, yaw_of_quat
-from guide_bench.occ3d import read_occ3d_labels
-from guide_bench.protocol import load_protocol
-from guide_bench.safe_pickle import safe_load
+from guide_bench.core.geometry import box_voxel_mask, quat_to_matrix, yaw_of_quat
+from guide_bench.core.protocol import load_protocol
+from guide_bench.core.safe_pickle import safe_load
+from guide_bench.formats.occ3d import read_occ3d_labels
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 from guide_bench.synth import catalog
 
 # Height of the ground surface in the global and ego frames. Occ3D's nuScenes labels put the

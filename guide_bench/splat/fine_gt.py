@@ -17,8 +17,8 @@ import dataclasses
 
 import numpy as np
 
-from guide_bench.gt_store import GTStore
-from guide_bench.protocol import Protocol
+from guide_bench.core.protocol import Protocol
+from guide_bench.formats.gt_store import GTStore
 
 
 def protocol_at(protocol: Protocol, voxel_size: float) -> Protocol:
@@ -143,13 +143,12 @@ def fine_gt_label(voxel_size: float, coarse: float) -> str:
 
 
 def at_voxel_size(preds, store: GTStore, protocol: Protocol, voxel_size: float):
-    """(protocol, store) for scoring Gaussian ``preds`` (a PredictionFile) at ``voxel_size``:
-    the splat runs on the finer grid and the GT is split (score --voxel-size)."""
+    """(protocol, store) for scoring Gaussian ``preds`` (a PredictionFile materialized on the grid
+    at ``voxel_size``) at ``voxel_size``: the GT is split (score --voxel-size)."""
     if not preds.has_gaussians:
         raise ValueError(f"--voxel-size {voxel_size}: only Gaussian predictions can be scored at a "
                          f"voxel size other than the GT's {protocol.grid.voxel_size} m (voxel sets are "
                          "on its grid)")
     fine = protocol_at(protocol, voxel_size)
     fine_store = FineGTStore(store, protocol.grid.voxel_size, voxel_size)
-    preds.protocol = fine
     return fine, fine_store

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 
 KEYS = ("semantics", "mask_lidar", "mask_camera")
 

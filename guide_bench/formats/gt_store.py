@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.fileio import atomic_write, zip_add_array, zip_add_bytes
+from guide_bench.core.fileio import atomic_write, zip_add_array, zip_add_bytes
 
 FORMAT = "guide-bench-gt-store"
 VERSION = 1

@@ -26,15 +26,15 @@ import logging
 import os
 import pickle
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numba import njit
 
-from guide_bench.fileio import atomic_write
-from guide_bench.protocol import DEFAULT_PROTOCOL, Protocol, load_protocol
-from guide_bench.safe_pickle import safe_load
-from metrics.data_classes import SamplePrediction
+from guide_bench.core.fileio import atomic_write
+from guide_bench.core.protocol import DEFAULT_PROTOCOL, Grid, Protocol, load_protocol
+from guide_bench.core.safe_pickle import safe_load
 
 log = logging.getLogger(__name__)
 
@@ -45,13 +45,29 @@ _SAMPLE_KEYS = {"labels", "scores", "voxels", "voxel_index", "voxel_offsets", "i
 _VOXEL_KEYS = ("voxels", "voxel_index", "instance_grid", "gaussians")
 _DET_KEYS = {"boxes", "labels", "scores", "cls_scores", "track_ids"}
 
-# name -> voxelizer(gaussians: dict, labels: (N,) int, protocol) -> list of N voxel index arrays
-VOXELIZERS: dict[str, Callable] = {}
 
 
-def register_voxelizer(name: str, fn: Callable) -> None:
-    """Make ``fn`` available to ``score --splat NAME`` (the splat module registers itself)."""
-    VOXELIZERS[name] = fn
+@dataclass(frozen=True, eq=False)
+class SamplePrediction:
+    """One sample's predicted instances as flat arrays (what the scoring kernels read).
+
+    Instance n has label ``labels[n]`` (index into the protocol's detection classes), score
+    ``scores[n]`` and voxels ``vox_index[vox_offsets[n]:vox_offsets[n+1]]`` (linear C-order
+    indices, sorted and unique, not yet masked with mask_camera).
+    """
+
+    labels: np.ndarray  # (N,) int64
+    scores: np.ndarray  # (N,) float64
+    vox_offsets: np.ndarray  # (N+1,) int64
+    vox_index: np.ndarray  # (M,) int64
+
+    @staticmethod
+    def empty() -> SamplePrediction:
+        z = np.zeros(0, np.int64)
+        return SamplePrediction(z, np.zeros(0), np.zeros(1, np.int64), z)
+
+    def __len__(self) -> int:
+        return len(self.labels)
 
 
 class PredictionFile:
@@ -63,6 +79,7 @@ class PredictionFile:
         self.meta = meta or {}
         self.source = source
         self._voxelizer: Callable | None = None
+        self._grid: Grid = protocol.grid
 
     def __len__(self) -> int:
         return len(self.results)
@@ -76,9 +93,10 @@ class PredictionFile:
         return any(isinstance(e, dict) and "gaussians" in e and "voxels" not in e
                    and "instance_grid" not in e for e in self.results.values())
 
-    def materialize(self, voxelizer: Callable) -> PredictionFile:
-        """Turn Gaussian instances into voxel sets with ``voxelizer`` when samples are read."""
-        self._voxelizer = voxelizer
+    def materialize(self, voxelizer: Callable, grid: Grid | None = None) -> PredictionFile:
+        """Turn Gaussian instances into voxel sets of ``grid`` (default the protocol's) when samples
+        are read: ``voxelizer(gaussians, labels) -> N voxel index arrays`` (guide_bench.splat)."""
+        self._voxelizer, self._grid = voxelizer, grid or self.protocol.grid
         return self
 
     def check_coverage(self, sample_tokens, allow_missing: bool = False) -> int:
@@ -98,7 +116,8 @@ class PredictionFile:
         entry = self.results.get(token)
         if entry is None:
             return None
-        return sample_from_entry(entry, self.protocol, f"{self.where}: sample {token}", self._voxelizer)
+        return sample_from_entry(entry, self.protocol, f"{self.where}: sample {token}", self._voxelizer,
+                                 self._grid)
 
     def detections(self, token: str) -> dict | None:
         """The sample's validated boxes (for the nuScenes detection/tracking wrapper), or None."""
@@ -241,9 +260,11 @@ def _labels_scores(entry, n_classes: int, at: str) -> tuple[np.ndarray, np.ndarr
     return labels, scores
 
 
-def sample_from_entry(entry, protocol: Protocol, at: str,
-                      voxelizer: Callable | None = None) -> SamplePrediction:
-    """Validate one sample's raw entry and convert it to flat, sorted, unique voxel arrays."""
+def sample_from_entry(entry, protocol: Protocol, at: str, voxelizer: Callable | None = None,
+                      grid: Grid | None = None) -> SamplePrediction:
+    """Validate one sample's raw entry and convert it to flat, sorted, unique voxel arrays.
+
+    Voxel indices are into ``grid`` (default the protocol's; a finer one for splatted Gaussians)."""
     if not isinstance(entry, dict):
         raise ValueError(f"{at}: expected a dict with labels, scores and voxels")
     unknown = sorted(set(entry) - _SAMPLE_KEYS)
@@ -258,11 +279,11 @@ def sample_from_entry(entry, protocol: Protocol, at: str,
     if "voxel_offsets" in entry and given[0] != "voxel_index":
         raise ValueError(f"{at}: field voxel_offsets goes with voxel_index only")
     labels, scores = _labels_scores(entry, len(protocol.detection_classes), at)
-    shape = protocol.grid.shape
+    shape = (grid or protocol.grid).shape
     if given[0] == "gaussians":
         if voxelizer is None:
             raise ValueError(f"{at}: this prediction carries Gaussians; pass --splat")
-        voxels = voxelizer(entry["gaussians"], labels, protocol)
+        voxels = voxelizer(entry["gaussians"], labels)
         off, vox = _from_voxel_list(voxels, len(labels), shape, at, "gaussians (splatted)")
     elif given[0] == "voxels":
         off, vox = _from_voxel_list(entry["voxels"], len(labels), shape, at, "voxels")

@@ -1,7 +1,7 @@
 """The evaluation protocol: one frozen, versioned config (PROTOCOL.md), loaded from JSON.
 
 Every constant of the protocol (grid, class lists, thresholds, crowding bins, splat rules)
-lives in ``guide_bench/protocols/<name>.json`` and is read through :func:`load_protocol`.
+lives in ``guide_bench/core/protocols/<name>.json`` and is read through :func:`load_protocol`.
 Code never hard-codes them.
 """
 
@@ -227,10 +227,10 @@ def load_protocol(name_or_path: str = DEFAULT_PROTOCOL) -> Protocol:
     if path.suffix == ".json" and path.exists():
         text, where = path.read_text(), str(path)
     else:
-        res = resources.files("guide_bench.protocols") / f"{name_or_path}.json"
+        res = resources.files("guide_bench.core.protocols") / f"{name_or_path}.json"
         if not res.is_file():
             shipped = sorted(
-                p.name[:-5] for p in resources.files("guide_bench.protocols").iterdir()
+                p.name[:-5] for p in resources.files("guide_bench.core.protocols").iterdir()
                 if p.name.endswith(".json")
             )
             raise ValueError(f"unknown protocol {name_or_path!r}; shipped: {shipped}")

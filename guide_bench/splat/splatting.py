@@ -26,8 +26,8 @@ import threading
 import numba
 import numpy as np
 
-from guide_bench import _splat_kernels as _k
-from guide_bench.protocol import Grid, Protocol, load_protocol
+from guide_bench.core.protocol import Grid, Protocol, load_protocol
+from guide_bench.splat import _kernels as _k
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ def splat_instances(
     """
     protocol = protocol or load_protocol()
     if not isinstance(grid, Grid):
-        raise TypeError(f"splat: grid must be a guide_bench.protocol.Grid, got {type(grid).__name__}")
+        raise TypeError(f"splat: grid must be a guide_bench.core.protocol.Grid, got {type(grid).__name__}")
     if convention not in CONVENTIONS:
         raise ValueError(f"splat: unknown convention {convention!r}; use one of {list(CONVENTIONS)}")
     means, scales, rotations, ok = _check_gaussians(means, scales, rotations, valid)
@@ -465,13 +465,17 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
 # ---------------------------------------------------------------- score --splat
 
 
-def _voxelizer(convention: str):
-    """``score --splat NAME``: splat a sample's ``gaussians`` entry on the scoring protocol's
-    grid. The entry is ``{"means", "scales", "rotations"}`` (N, K, ...) plus, for guide-cuda,
-    ``"boxes"`` (N, 7) ego ``[x, y, z, l, w, h, yaw]``; optional ``"valid"`` (N, K) bool.
-    Thresholds are the protocol's (default, or per class for guide-cuda)."""
+def voxelizer(convention: str, protocol: Protocol, grid: Grid | None = None):
+    """``score --splat NAME``: a function ``(gaussians, labels) -> N voxel index arrays`` that
+    splats a sample's ``gaussians`` entry on ``grid`` (default the protocol's; a finer one for
+    ``--voxel-size``). The entry is ``{"means", "scales", "rotations"}`` (N, K, ...) plus, for
+    guide-cuda, ``"boxes"`` (N, 7) ego ``[x, y, z, l, w, h, yaw]``; optional ``"valid"`` (N, K)
+    bool. Thresholds are the protocol's (default, or per class for guide-cuda)."""
+    if convention not in CONVENTIONS:
+        raise ValueError(f"--splat {convention!r}: no such splat convention (known: {sorted(CONVENTIONS)})")
+    grid = grid or protocol.grid
 
-    def voxelize(gaussians, labels, protocol):
+    def voxelize(gaussians, labels):
         if not isinstance(gaussians, dict):
             raise ValueError(f"field gaussians must be a dict, got {type(gaussians).__name__}")
         allowed = {"means", "scales", "rotations", "boxes", "valid"}
@@ -485,20 +489,10 @@ def _voxelizer(convention: str):
         if means.ndim != 3 or len(means) != n:
             raise ValueError(f"field gaussians.means must be (N={n}, K, 3), got shape {means.shape}")
         valid = gaussians.get("valid")
-        return splat_instances(means, gaussians["scales"], gaussians["rotations"], protocol.grid,
+        return splat_instances(means, gaussians["scales"], gaussians["rotations"], grid,
                                convention=convention, labels=labels if convention != "exact" else None,
                                boxes=gaussians.get("boxes") if convention != "exact" else None,
                                valid=None if valid is None else np.asarray(valid, dtype=bool),
                                protocol=protocol)
 
     return voxelize
-
-
-def _register() -> None:
-    from guide_bench.predictions import register_voxelizer  # noqa: PLC0415 (avoid an import cycle)
-
-    for name in CONVENTIONS:
-        register_voxelizer(name, _voxelizer(name))
-
-
-_register()

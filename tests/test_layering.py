@@ -1,0 +1,120 @@
+"""Pins the package layers (docs/architecture.md): no module imports a package above its own layer."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("guide_bench", "gt_builder", "metrics", "reports")
+
+# (module prefix, layer); the longest matching prefix wins.
+LAYER_OF = (
+    ("guide_bench", "core"),  # the bare package: __version__ only
+    ("guide_bench.core", "core"),
+    ("guide_bench.formats", "formats"),
+    ("guide_bench.splat", "splat"),
+    ("guide_bench.synth", "synth"),
+    ("guide_bench.baseline", "baseline"),
+    ("gt_builder", "gt_builder"),
+    ("metrics", "metrics"),
+    ("guide_bench.model", "model"),
+    ("reports", "reports"),
+    ("guide_bench.commands", "cli"),
+    ("guide_bench.cli", "cli"),
+    ("guide_bench.__main__", "cli"),
+)
+# What each layer may import: foundations < file formats < engines (independent of each other)
+# < the model and the reports < the CLI.
+ENGINES = ("splat", "synth", "baseline", "gt_builder", "metrics")
+ALLOWED = {
+    "core": {"core"},
+    "formats": {"core", "formats"},
+    **{e: {"core", "formats", e} for e in ENGINES},
+    "model": {"core", "formats", "splat", "model"},
+    "reports": {"core", "formats", "metrics", "reports"},
+    "cli": {"core", "formats", *ENGINES, "model", "reports", "cli"},
+}
+# Third-party packages only some layers may import.
+RESTRICTED = {"torch": {"model", "cli"}}
+
+
+def layer_of(module: str) -> str | None:
+    best = None
+    for prefix, layer in LAYER_OF:
+        if (module == prefix or module.startswith(prefix + ".")) and (best is None or len(prefix) > len(best[0])):
+            best = (prefix, layer)
+    return best and best[1]
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _exists(module: str) -> bool:
+    p = ROOT.joinpath(*module.split("."))
+    return p.with_suffix(".py").is_file() or (p / "__init__.py").is_file()
+
+
+def imported_modules(source: str, module: str, is_package: bool) -> list[str]:
+    """Every module a source imports, at any depth (function-level imports included)."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: resolve against this module's package
+                pkg = module.split(".") if is_package else module.split(".")[:-1]
+                pkg = pkg[: len(pkg) - (node.level - 1)]
+                base = ".".join(pkg + ([base] if base else []))
+            for a in node.names:  # `from pkg import submodule` imports the submodule
+                out.append(f"{base}.{a.name}" if _exists(f"{base}.{a.name}") else base)
+    return out
+
+
+def violations(source: str, module: str, is_package: bool = False) -> list[str]:
+    own = layer_of(module)
+    bad = []
+    for imp in imported_modules(source, module, is_package):
+        top = imp.split(".")[0]
+        if top in RESTRICTED and own not in RESTRICTED[top]:
+            bad.append(f"{module} ({own}) imports {imp}")
+        other = layer_of(imp) if top in PACKAGES else None
+        if other is not None and other not in ALLOWED[own]:
+            bad.append(f"{module} ({own}) imports {imp} ({other})")
+    return bad
+
+
+def project_modules() -> list[Path]:
+    return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+
+
+def test_every_module_has_a_layer():
+    missing = [module_name(p) for p in project_modules() if layer_of(module_name(p)) is None]
+    assert not missing
+
+
+def test_no_module_imports_a_layer_above_or_beside_its_own():
+    bad = []
+    for p in project_modules():
+        bad += violations(p.read_text(), module_name(p), p.name == "__init__.py")
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("module, source, n_bad", [
+    ("metrics.occupancy", "from guide_bench.formats.predictions import SamplePrediction", 0),
+    ("guide_bench.formats.predictions", "from metrics.data_classes import OccupancyStats", 1),
+    ("metrics.occupancy", "def f():\n    from guide_bench.splat import splat_instances", 1),
+    ("gt_builder.build", "import torch", 1),
+    ("reports.tables", "from guide_bench.model import net", 1),
+    ("guide_bench.model.net", "import torch\nfrom guide_bench.splat import splatting", 0),
+    ("guide_bench.core.protocol", "from guide_bench import __version__", 0),
+    ("guide_bench.splat.fine_gt", "from . import splatting\nfrom ..formats import gt_store", 0),
+    ("guide_bench.splat.fine_gt", "from ..synth import world", 1),
+])
+def test_the_checker_sees_violations(module, source, n_bad):
+    assert len(violations(source, module)) == n_bad
