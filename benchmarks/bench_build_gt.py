@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.harness import Comparison, Timing, compare
-from gt_builder.boxes import load_infos
 from gt_builder.build import build_sample
+from gt_builder.loaders import load_infos
 from gt_builder.runner import run_build
 from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.occ3d import read_occ3d_labels
@@ -72,18 +72,19 @@ def run(quick: bool = False):
     out = [compare(f"build-gt per sample, {len(picked)} samples of {name} (~{n_boxes} boxes each), "
                    "1 core, compute only", fast, reference, repeat=5, reference_repeat=3)]
     whole = samples if not quick else samples[:12]
-    out.append(_whole_run(whole, name))
+    out.append(_whole_run(whole, name, protocol))
     return out
 
 
-def _whole_run(whole, name: str) -> Comparison:
+def _whole_run(whole, name: str, protocol) -> Comparison:
     """One timed build of every sample (read, build, write, store) with 2 workers; CPU time of
     the main process and the workers is reported next to the wall time (the machine is shared)."""
     work = Path(tempfile.mkdtemp(prefix="bench-build-gt-", dir=CACHE if CACHE.exists() else None))
     cpu0 = _cpu_s()
     t0 = time.perf_counter()
     try:
-        summary = run_build(whole, work, split="val", source="infos", workers=2, progress=False)
+        summary = run_build(whole, work, split="val", source="infos", protocol=protocol, workers=2,
+                            progress=False)
         wall = time.perf_counter() - t0
         if not summary.ok or summary.built != len(whole):
             raise AssertionError(summary.format())

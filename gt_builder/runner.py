@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-from gt_builder.boxes import SampleInput
 from gt_builder.build import (
     StorePart,
     build_sample,
@@ -31,10 +30,11 @@ from gt_builder.build import (
     store_part,
     write_labels,
 )
+from gt_builder.loaders import SampleInput
 from gt_builder.store import write_store
 from guide_bench import __version__
 from guide_bench.core.fileio import atomic_write
-from guide_bench.core.protocol import Protocol, load_protocol, protocol_from_dict
+from guide_bench.core.protocol import Protocol, protocol_from_dict
 from guide_bench.formats.occ3d import read_occ3d_labels
 
 log = logging.getLogger(__name__)
@@ -133,14 +133,13 @@ def check_manifest(out_dir: Path, convention: str, pass2_rule: str, protocol: Pr
 
 
 def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, split: str, source: str,
-              convention: str = "guide", pass2_rule: str | None = None, protocol: Protocol | None = None,
+              protocol: Protocol, convention: str = "guide", pass2_rule: str | None = None,
               workers: int | None = None, progress: bool = True, inputs: dict | None = None,
               after_sample: Callable[[int], None] | None = None) -> BuildSummary:
     """Build every sample, then the GT store ``OUT/gt_store_<split>.npz`` if none failed.
 
     ``after_sample(k)`` is called in the main process after the k-th finished sample (tests
     use it to interrupt a run)."""
-    protocol = protocol or load_protocol()
     check_convention(convention, pass2_rule)
     rule = "nearest" if convention == "sparseocc" else (pass2_rule or protocol.build_gt.pass2_rule)
     out_dir = Path(out_dir)

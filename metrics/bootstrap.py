@@ -1,10 +1,12 @@
 """Confidence intervals by resampling scenes (samples of a scene are correlated, so scenes are the unit).
 
 A replicate draws scenes with replacement; a scene drawn k times contributes its predictions
-and GTs k times. Each AP is recomputed from the pooled order of the full run with every
-prediction repeated by its scene's count (copies adjacent), which is the pooled list of the
-resampled split. Numbers are the headline numbers of metrics_summary.json, keyed by their
-dotted path there (``occupancy.mAP_occ.10``).
+and GTs k times: the replicate is the run's statistics with every sample weighted by its
+scene's count (``OccupancyStats.reweighted``), scored by the same :func:`metrics.occupancy.compute`
+as the run itself (the pooled order of the full run with every prediction repeated by its
+weight, copies adjacent, is the pooled list of the resampled split). Numbers are the headline
+numbers of metrics_summary.json, keyed by their dotted path there (metrics.schema, e.g.
+``occupancy.mAP_occ.10``).
 """
 
 from __future__ import annotations
@@ -12,64 +14,21 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
-from metrics import crowding as crowding_mod
-from metrics.ap import average_precision
 from metrics.data_classes import OccupancyStats
-from metrics.miou import iou_per_class
-from metrics.occupancy import nanmean, pooled_orders, pred_rows
+from metrics.occupancy import compute
+from metrics.schema import headline_values
 
 
 class _Prepared:
-    """Per class: prediction rows in pooled order; per threshold: their TP flags."""
+    """The run's statistics and its scenes; :meth:`values` scores one re-weighting."""
 
     def __init__(self, stats: OccupancyStats, protocol):
         self.stats, self.protocol = stats, protocol
-        rows = pred_rows(stats)
-        orders = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
-        # gathered once: per class, the sample row and TP flags (per threshold) in pooled order
-        self.rows = [rows[o] for o in orders]
-        self.tp = [[np.ascontiguousarray(stats.pred_tp[o, t]) for t in range(len(stats.thresholds))]
-                   for o in orders]
         self.scenes, self.scene_of_row = np.unique(stats.sample_scene, return_inverse=True)
-        self.levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), protocol.crowding)
 
     def values(self, w_row: np.ndarray) -> dict[str, float]:
         """Headline numbers with sample rows weighted by ``w_row`` (integer counts)."""
-        st, pr = self.stats, self.protocol
-        occ = pr.occupancy_map
-        ap = {}
-        for c, name in enumerate(st.class_names):
-            reps = w_row[self.rows[c]]
-            npos = int((st.n_gt[:, c] * w_row).sum())
-            for t, thr in enumerate(st.thresholds):
-                tp = np.repeat(self.tp[c][t], reps)
-                ap[name, thr] = average_precision(tp, npos, occ.ap_recall_points, occ.ap_min_recall,
-                                                  occ.ap_min_precision)[0]
-        out = {}
-        for key, names in occ.class_sets.items():
-            per_t = [nanmean(ap[c, thr] for c in names) for thr in st.thresholds]
-            for thr, v in zip(st.thresholds, per_t):
-                out[f"occupancy.mAP.{key}.{thr:g}"] = v
-            out[f"occupancy.mAP_occ.{key}"] = float(np.mean(per_t))
-        ious = iou_per_class(*((a * w_row[:, None]).sum(0) for a in (st.miou_tp, st.miou_pred, st.miou_gt)))
-        iou = dict(zip(st.miou_classes, ious))
-        out[f"occupancy.miou.mIoU_{len(pr.miou.classes)}"] = nanmean(iou[c] for c in pr.miou.classes)
-        out["occupancy.miou.general"] = nanmean(iou[c] for c in pr.miou.general_classes)
-        cr = pr.crowding
-        t_idx = st.thresholds.index(cr.iou_threshold)
-        names = pr.class_set(cr.class_set)
-        for lvl in crowding_mod.LEVELS:
-            w = np.where(self.levels == lvl, w_row, 0)
-            aps = []
-            for c, name in enumerate(st.class_names):
-                if name not in names:
-                    continue
-                tp = np.repeat(self.tp[c][t_idx], w[self.rows[c]])
-                npos = int((st.n_gt[:, c] * w).sum())
-                aps.append(average_precision(tp, npos, occ.ap_recall_points, occ.ap_min_recall,
-                                             occ.ap_min_precision)[0])
-            out[f"occupancy.crowding.{lvl}.mAP_{cr.iou_threshold:g}"] = nanmean(aps)
-        return out
+        return headline_values(compute(self.stats.reweighted(w_row), self.protocol))
 
     def draw(self, rng: np.random.Generator) -> np.ndarray:
         """Per-row weights of one replicate: how often each row's scene was drawn."""

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from metrics.schema import crowding_map_name, thr_key
 
 
 @dataclass(eq=False)
@@ -15,6 +18,10 @@ class OccupancyStats:
     (sample index, instance index), which is all the tie order needs, so merged shards sort
     exactly like a single run. Axes: S samples, P predictions, C detection classes,
     T IoU thresholds, K mIoU classes.
+
+    ``sample_weight`` (S,) int64, None for all ones, counts each sample that many times: a scene
+    bootstrap replicate is the same statistics re-weighted (:meth:`reweighted`), and a crowding
+    level is the statistics weighted by the level's 0/1 mask, so one ``compute`` serves all.
     """
 
     class_names: tuple[str, ...]
@@ -32,10 +39,23 @@ class OccupancyStats:
     miou_tp: np.ndarray  # (S, K) int64
     miou_pred: np.ndarray  # (S, K) int64, voxels predicted as class k
     miou_gt: np.ndarray  # (S, K) int64, voxels of GT class k
+    sample_weight: np.ndarray | None = None  # (S,) int64; None: every sample once
+    # derived data that does not depend on the weights (pooled orders, levels), shared by
+    # re-weightings only (init=False: dataclasses.replace of other fields starts a new one)
+    cache: dict = field(default_factory=dict, init=False, repr=False)
 
     @property
     def n_samples(self) -> int:
         return len(self.sample_index)
+
+    def reweighted(self, weight: np.ndarray) -> OccupancyStats:
+        """The same statistics with sample row s counted ``weight[s]`` times (shares the arrays)."""
+        w = np.asarray(weight)
+        if w.shape != (self.n_samples,) or w.dtype.kind not in "iu" or (len(w) and w.min() < 0):
+            raise ValueError(f"sample weights must be {self.n_samples} non-negative integers")
+        out = dataclasses.replace(self, sample_weight=w.astype(np.int64))
+        out.cache = self.cache
+        return out
 
     def merge(self, *others: OccupancyStats) -> OccupancyStats:
         """Statistics of the union of disjoint sample sets."""
@@ -45,6 +65,8 @@ class OccupancyStats:
                 self.class_names, self.thresholds, self.miou_classes
             ):
                 raise ValueError("cannot merge occupancy statistics of different protocols")
+        if any(p.sample_weight is not None for p in parts):
+            raise ValueError("cannot merge re-weighted occupancy statistics")
         idx = np.concatenate([p.sample_index for p in parts])
         if len(np.unique(idx)) != len(idx):
             raise ValueError("cannot merge occupancy statistics: shards share samples")
@@ -108,7 +130,7 @@ class OccupancyResult:
 
     def summary(self) -> dict:
         """The ``occupancy`` block of metrics_summary.json (NaN -> None)."""
-        t = _thr_key
+        t = thr_key
         return {
             "mAP_occ": {k: _num(v) for k, v in self.mAP_occ.items()},
             "mAP": {k: {t(th): _num(v) for th, v in d.items()} for k, d in self.mAP.items()},
@@ -117,7 +139,7 @@ class OccupancyResult:
             "miou": {**{k: _num(v) for k, v in self.miou.items()},
                      "per_class": {c: _num(v) for c, v in self.miou_per_class.items()}},
             "crowding": {
-                lvl: {"n_samples": d["n_samples"], f"mAP_{t(self.crowding_threshold)}": _num(d["mAP"])}
+                lvl: {"n_samples": d["n_samples"], crowding_map_name(self.crowding_threshold): _num(d["mAP"])}
                 for lvl, d in self.crowding.items()
             },
         }
@@ -127,7 +149,7 @@ class OccupancyResult:
 
         ``sample_tokens`` (the store's, by position) names the samples of the per-sample levels.
         """
-        t = _thr_key
+        t = thr_key
         names = [str(sample_tokens[i]) if sample_tokens is not None else int(i) for i in self.sample_index]
         return {
             "samples": {"id": names, "n_gt": self.sample_n_gt.tolist(),
@@ -142,10 +164,6 @@ class OccupancyResult:
             "miou": {c: {**self.miou_counts[c], "IoU": _num(self.miou_per_class[c])}
                      for c in self.miou_per_class},
         }
-
-
-def _thr_key(t: float) -> str:
-    return f"{t:g}"
 
 
 def _num(x) -> float | None:

@@ -60,8 +60,9 @@ def _pairwise(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner, int
 
 
 @njit(cache=True)
-def _greedy(p_label, order, g_label, psize, gsize, inter, thresholds, out_tp, out_iou):
-    """Greedy matching in ``order`` for each threshold; running max from 0, strictly greater."""
+def _greedy(p_label, order, g_label, psize, gsize, inter, thresholds, strict, out_tp, out_iou):
+    """Greedy matching in ``order`` for each threshold: the best free GT by IoU (running max
+    from 0, so IoU 0 never matches) is a TP if its IoU > threshold (``strict``) or >= it."""
     G = len(g_label)
     for t in range(len(thresholds)):
         taken = np.zeros(G, np.bool_)
@@ -79,7 +80,7 @@ def _greedy(p_label, order, g_label, psize, gsize, inter, thresholds, out_tp, ou
                     best = iou
                     best_g = g
             out_iou[p, t] = best
-            if best > thresholds[t]:
+            if best_g >= 0 and (best > thresholds[t] if strict else best >= thresholds[t]):
                 taken[best_g] = True
                 out_tp[p, t] = True
 
@@ -94,7 +95,7 @@ def sample_order(scores: np.ndarray, later_first: bool) -> np.ndarray:
 
 @njit(cache=True)
 def _score_sample(p_label, p_class, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, fg_idx, fg_class,
-                  n_classes, thresholds, owner, paint, gt_map, out_tp, out_iou, m_tp, m_pred, m_gt):
+                  n_classes, thresholds, strict, owner, paint, gt_map, out_tp, out_iou, m_tp, m_pred, m_gt):
     """One pass over the predicted voxels: IoU counts, then greedy matching; and the mIoU counts.
 
     Scratch buffers ``owner`` (GT of a voxel), ``paint`` (mIoU class of the voxel's owning
@@ -126,7 +127,7 @@ def _score_sample(p_label, p_class, order, p_off, p_vox, g_label, g_off, g_vox, 
     _release(g_vox, owner)
     if overlap:  # GT sets share voxels (not in a well-formed store): exact counts, pair by pair
         _pairwise(p_label, p_off, p_vox, g_label, g_off, g_vox, cam_bits, owner, inter)
-    _greedy(p_label, order, g_label, psize, gsize, inter, thresholds, out_tp, out_iou)
+    _greedy(p_label, order, g_label, psize, gsize, inter, thresholds, strict, out_tp, out_iou)
     for j in range(len(fg_idx)):
         c = fg_class[j]
         gt_map[fg_idx[j]] = c
@@ -145,8 +146,11 @@ def _score_sample(p_label, p_class, order, p_off, p_vox, g_label, g_off, g_vox, 
 
 
 def score_sample(p_label, p_class, p_score, p_off, p_vox, g_label, g_off, g_vox, cam_bits, fg_idx, fg_class,
-                 n_classes, thresholds, buffers, miou_rows, later_first=True):
+                 n_classes, thresholds, buffers, miou_rows, later_first: bool, strict: bool):
     """(tp (P,T) bool, best IoU (P,T)) of one sample's predictions; adds its mIoU counts to ``miou_rows``.
+
+    ``later_first``: score ties ranked later instance first; ``strict``: TP needs IoU > threshold
+    (else >=); both from the protocol's occupancy_map.
 
     ``p_class``/``fg_class``: mIoU class indices (``n_classes`` = not an mIoU class);
     ``buffers``: (owner, paint, gt_map) scratch arrays of the grid size, filled with -1.
@@ -156,5 +160,5 @@ def score_sample(p_label, p_class, p_score, p_off, p_vox, g_label, g_off, g_vox,
     out_iou = np.zeros((P, T), np.float64)
     order = sample_order(p_score, later_first)
     _score_sample(p_label, p_class, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, fg_idx, fg_class,
-                  n_classes, thresholds, *buffers, out_tp, out_iou, *miou_rows)
+                  n_classes, thresholds, bool(strict), *buffers, out_tp, out_iou, *miou_rows)
     return out_tp, out_iou

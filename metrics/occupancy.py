@@ -19,6 +19,7 @@ from metrics.ap import average_precision
 from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats
 from metrics.matching import score_sample
 from metrics.miou import iou_per_class
+from metrics.schema import GENERAL_MIOU, miou_name
 
 log = logging.getLogger(__name__)
 
@@ -48,9 +49,7 @@ class _SampleScorer:
     """Protocol lookups and scratch buffers shared by every sample of one ``accumulate`` call."""
 
     def __init__(self, store, protocol):
-        occ = protocol.occupancy_map
-        if not occ.mask_predictions_with_camera:
-            raise ValueError(f"protocol {protocol.name}: scoring without the camera mask is not implemented")
+        occ = protocol.occupancy_map  # (mask_predictions_with_camera: the loader admits true only)
         if tuple(store.grid_shape) != tuple(protocol.grid.shape):
             raise ValueError(f"GT store grid {tuple(store.grid_shape)} is not the protocol grid "
                              f"{tuple(protocol.grid.shape)}")
@@ -61,6 +60,7 @@ class _SampleScorer:
         self.classes = tuple(protocol.detection_classes)
         self.thresholds = np.asarray(occ.iou_thresholds, dtype=np.float64)
         self.later_first = occ.tie_order == "later_first"
+        self.strict = occ.tp_iou_strictly_greater
         self.miou_classes = tuple(protocol.miou.classes)
         K = self.K = len(self.miou_classes)
         if K >= 127:
@@ -92,7 +92,8 @@ class _SampleScorer:
         tp, iou = score_sample(pred.labels, self.label_to_k[pred.labels], pred.scores, pred.vox_offsets,
                                pred.vox_index, g_label, g_off, g_vox, self.store.camera_bits[s],
                                np.ascontiguousarray(fg_idx, dtype=np.int64), self.occ3d_to_k[fg_cls], self.K,
-                               self.thresholds, self.buffers, miou_rows, self.later_first)
+                               self.thresholds, self.buffers, miou_rows, self.later_first,
+                               self.strict)
         return np.bincount(g_label, minlength=len(self.classes)), tp, iou
 
 
@@ -137,17 +138,23 @@ def pooled_order(score: np.ndarray, sample: np.ndarray, inst: np.ndarray, later_
 
 
 def pooled_orders(stats: OccupancyStats, later_first: bool) -> list[np.ndarray]:
-    """Per class, the rows of its predictions in pooled score order."""
-    out = []
-    for c in range(len(stats.class_names)):
-        sel = np.flatnonzero(stats.pred_label == c)
-        out.append(sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel], stats.pred_inst[sel],
-                                    later_first)])
-    return out
+    """Per class, the rows of its predictions in pooled score order (cached on the statistics:
+    re-weighting does not change it, a sample counted k times puts its k copies side by side)."""
+    key = ("orders", later_first)
+    if key not in stats.cache:
+        out = []
+        for c in range(len(stats.class_names)):
+            sel = np.flatnonzero(stats.pred_label == c)
+            out.append(sel[pooled_order(stats.pred_score[sel], stats.pred_sample[sel], stats.pred_inst[sel],
+                                        later_first)])
+        stats.cache[key] = out
+    return stats.cache[key]
 
 
 def pred_rows(stats: OccupancyStats) -> np.ndarray:
     """Row (in ``stats.sample_index``) of every prediction's sample."""
+    if "pred_rows" in stats.cache:
+        return stats.cache["pred_rows"]
     if not len(stats.pred_sample):
         return np.zeros(0, np.int64)
     pos_to_row = np.full(int(max(stats.sample_index.max(), stats.pred_sample.max())) + 1, -1, np.int64)
@@ -155,28 +162,54 @@ def pred_rows(stats: OccupancyStats) -> np.ndarray:
     rows = pos_to_row[stats.pred_sample]
     if np.any(rows < 0):
         raise ValueError("occupancy statistics hold predictions of samples they do not list")
+    stats.cache["pred_rows"] = rows
     return rows
 
 
-def class_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] | None = None
-                  ) -> dict[str, dict[float, ClassThresholdResult]]:
-    """AP, curve and counts of every class at every threshold."""
+def sample_levels(stats: OccupancyStats, protocol) -> np.ndarray:
+    """Crowding level of every sample row, from its evaluation GT count (a property of the
+    sample, not of its weight; cached)."""
+    key = ("levels", protocol.crowding)
+    if key not in stats.cache:
+        stats.cache[key] = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), protocol.crowding)
+    return stats.cache[key]
+
+
+def _pooled(stats: OccupancyStats, order: np.ndarray, t: int, weight: np.ndarray | None):
+    """TP flags and best IoUs at threshold t of predictions ``order`` (pooled order), each
+    repeated by its sample's weight (copies adjacent: the pooled list of the weighted split)."""
+    tp, iou = stats.pred_tp[order, t], stats.pred_iou[order, t]
+    if weight is None:
+        return tp, iou
+    reps = weight[pred_rows(stats)[order]]
+    return np.repeat(tp, reps), np.repeat(iou, reps)
+
+
+def _npos(stats: OccupancyStats, c: int, weight: np.ndarray | None) -> int:
+    return int(stats.n_gt[:, c].sum() if weight is None else (stats.n_gt[:, c] * weight).sum())
+
+
+def class_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] | None = None,
+                  weight: np.ndarray | None = None, thresholds: list[int] | None = None,
+                  classes: list[int] | None = None) -> dict[str, dict[float, ClassThresholdResult]]:
+    """AP, curve and counts of every class (or ``classes``) at every threshold (or the threshold
+    indices ``thresholds``), with sample rows counted ``weight`` times (None: once)."""
     occ = protocol.occupancy_map
     n_pts = occ.ap_recall_points
     orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
     recall = np.linspace(0, 1, n_pts)
     out = {}
-    for c, name in enumerate(stats.class_names):
-        order = orders[c]
-        npos = int(stats.n_gt[:, c].sum())
+    for c in range(len(stats.class_names)) if classes is None else classes:
+        name = stats.class_names[c]
+        npos = _npos(stats, c, weight)
         out[name] = {}
-        for t, thr in enumerate(stats.thresholds):
-            tp = stats.pred_tp[order, t]
+        for t in range(len(stats.thresholds)) if thresholds is None else thresholds:
+            tp, iou = _pooled(stats, orders[c], t, weight)
             ap, curve = average_precision(tp, npos, n_pts, occ.ap_min_recall, occ.ap_min_precision)
             n_tp = int(tp.sum())
-            out[name][thr] = ClassThresholdResult(
-                npos=npos, n_pred=len(order), tp=n_tp, fp=len(order) - n_tp, ap=ap,
-                precision=curve, recall=recall, matched_iou=stats.pred_iou[order, t][tp])
+            out[name][stats.thresholds[t]] = ClassThresholdResult(
+                npos=npos, n_pred=len(tp), tp=n_tp, fp=len(tp) - n_tp, ap=ap,
+                precision=curve, recall=recall, matched_iou=iou[tp])
     return out
 
 
@@ -199,9 +232,10 @@ def crowding_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] |
                      levels: np.ndarray | None = None) -> dict[str, dict]:
     """mAP at the crowding threshold over the crowding class set, per level, on that level's samples.
 
-    A sample's predictions only ever match its own GTs, so a level's pooled list is the full
-    pooled list restricted to the level's samples (same order, same TP flags). ``orders`` and
-    ``levels`` (per sample row) are computed here when not given.
+    Crowding is an axis of the statistics (as COCO keeps area ranges): a level is the
+    statistics with sample weights masked to the level's samples. A sample's predictions only
+    ever match its own GTs, so that is the level's own evaluation (same order, same TP flags).
+    ``orders`` and ``levels`` (per sample row) are computed here when not given.
     """
     cr = protocol.crowding
     occ = protocol.occupancy_map
@@ -211,52 +245,52 @@ def crowding_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] |
     t = stats.thresholds.index(cr.iou_threshold)
     orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
     if levels is None:
-        levels = crowding_mod.sample_levels(stats.n_gt.sum(axis=1), cr)
-    pred_level = levels[pred_rows(stats)]
+        levels = sample_levels(stats, protocol)
     names = protocol.class_set(cr.class_set)
+    classes = [c for c, name in enumerate(stats.class_names) if name in names]
+    w = stats.sample_weight
     out = {}
     for lvl in crowding_mod.LEVELS:
-        rows = levels == lvl
-        ap, npos = {}, {}
-        for c, name in enumerate(stats.class_names):
-            if name not in names:
-                continue
-            o = orders[c][pred_level[orders[c]] == lvl]
-            npos[name] = int(stats.n_gt[rows, c].sum())
-            ap[name] = average_precision(stats.pred_tp[o, t], npos[name], occ.ap_recall_points,
-                                         occ.ap_min_recall, occ.ap_min_precision)[0]
-        out[lvl] = {"n_samples": int(rows.sum()), "AP": ap, "npos": npos, "mAP": nanmean(ap.values())}
+        w_lvl = (levels == lvl).astype(np.int64) if w is None else np.where(levels == lvl, w, 0)
+        res = class_results(stats, protocol, orders, w_lvl, [t], classes)
+        ap = {name: r[cr.iou_threshold].ap for name, r in res.items()}
+        npos = {name: r[cr.iou_threshold].npos for name, r in res.items()}
+        out[lvl] = {"n_samples": int(w_lvl.sum()), "AP": ap, "npos": npos, "mAP": nanmean(ap.values())}
     return out
 
 
 def miou_results(stats: OccupancyStats, protocol) -> tuple[dict, dict, dict]:
-    tp, pred, gt = stats.miou_tp.sum(0), stats.miou_pred.sum(0), stats.miou_gt.sum(0)
+    w = stats.sample_weight
+    tp, pred, gt = ((a.sum(0) if w is None else (a * w[:, None]).sum(0))
+                    for a in (stats.miou_tp, stats.miou_pred, stats.miou_gt))
     ious = iou_per_class(tp, pred, gt)
     per_class = {c: float(ious[k]) for k, c in enumerate(stats.miou_classes)}
     counts = {c: {"tp": int(tp[k]), "fp": int(pred[k] - tp[k]), "fn": int(gt[k] - tp[k])}
               for k, c in enumerate(stats.miou_classes)}
     mi = protocol.miou
-    summary = {f"mIoU_{len(mi.classes)}": nanmean(per_class[c] for c in mi.classes),
-               "general": nanmean(per_class[c] for c in mi.general_classes)}
+    summary = {miou_name(len(mi.classes)): nanmean(per_class[c] for c in mi.classes),
+               GENERAL_MIOU: nanmean(per_class[c] for c in mi.general_classes)}
     return per_class, counts, summary
 
 
 def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
-    """Every occupancy number from sufficient statistics."""
+    """Every occupancy number from sufficient statistics (re-weighted ones too: the bootstrap)."""
     if tuple(protocol.detection_classes) != stats.class_names or \
             tuple(protocol.occupancy_map.iou_thresholds) != stats.thresholds:
         raise ValueError("occupancy statistics were accumulated under another protocol")
     orders = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
-    per_class = class_results(stats, protocol, orders)
+    w = stats.sample_weight
+    per_class = class_results(stats, protocol, orders, w)
     mAP, mAP_occ = set_means(per_class, protocol, stats.thresholds)
     without = [c for c in stats.class_names if per_class[c][stats.thresholds[0]].npos == 0]
-    if without:
+    if without and w is None:  # (not once per bootstrap replicate)
         log.info("classes without GT (AP NaN, left out of the means): %s", ", ".join(without))
     miou_pc, miou_counts, miou = miou_results(stats, protocol)
     n_gt = stats.n_gt.sum(axis=1)
-    levels = crowding_mod.sample_levels(n_gt, protocol.crowding)
+    levels = sample_levels(stats, protocol)
     return OccupancyResult(
-        protocol_name=protocol.name, n_samples=stats.n_samples, class_names=stats.class_names,
+        protocol_name=protocol.name, n_samples=stats.n_samples if w is None else int(w.sum()),
+        class_names=stats.class_names,
         thresholds=stats.thresholds, per_class=per_class, mAP=mAP, mAP_occ=mAP_occ,
         classes_without_gt=without, miou_per_class=miou_pc, miou_counts=miou_counts, miou=miou,
         crowding=crowding_results(stats, protocol, orders, levels),

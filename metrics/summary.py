@@ -1,4 +1,4 @@
-"""metrics_summary.json / metrics_details.json: the layout the report stage reads (schema version 1).
+"""metrics_summary.json / metrics_details.json: the layout the report stage reads (metrics.schema).
 
 Values are raw fractions; NaN (undefined, e.g. a class without GT) is written as JSON null.
 """
@@ -14,17 +14,14 @@ import numpy as np
 from guide_bench import __version__
 from guide_bench.core.fileio import atomic_write
 from metrics.data_classes import OccupancyResult
-
-SCHEMA = "guide-bench-metrics-summary"
-DETAILS_SCHEMA = "guide-bench-metrics-details"
-SCHEMA_VERSION = 1
+from metrics.schema import DETAILS_SCHEMA, SCHEMA_VERSION, SUMMARY_SCHEMA
 
 
 def build_summary(result: OccupancyResult, protocol, inputs: dict, bootstrap: dict | None = None,
                   **extra) -> dict:
     """The summary dict; ``inputs``: {"predictions": {"path", "sha256"}, "gt_store": {...}}."""
     return {
-        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
+        "schema": SUMMARY_SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
         "protocol": protocol.to_dict(), "inputs": inputs, "voxel_size": protocol.grid.voxel_size,
         "n_samples": result.n_samples, "occupancy": result.summary(),
         "detection": None, "tracking": None, "bootstrap": bootstrap, **extra,

@@ -19,7 +19,8 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from guide_bench.core.protocol import Protocol, load_protocol  # noqa: E402
+from guide_bench.core.protocol import Protocol  # noqa: E402
+from metrics import schema  # noqa: E402
 from reports.tables import Run, lookup  # noqa: E402
 
 _DPI = 110
@@ -46,8 +47,8 @@ def pr_curve(details: dict, class_name: str, threshold: str):
     return rec, prec, entry.get("AP"), entry.get("npos")
 
 
-def plot_pr_curves(details: dict, run_name: str, path, protocol: Protocol | None = None) -> Path:
-    p = protocol or load_protocol()
+def plot_pr_curves(details: dict, run_name: str, path, protocol: Protocol) -> Path:
+    p = protocol
     classes = p.detection_classes
     ths = [f"{t:g}" for t in p.occupancy_map.iou_thresholds]
     ncol = 5
@@ -102,9 +103,9 @@ def _grouped_bars(ax, labels, series: dict[str, list], ylabel: str):
     ax.legend(fontsize=8)
 
 
-def plot_per_class_ap(runs: list[Run], path, protocol: Protocol | None = None) -> Path:
+def plot_per_class_ap(runs: list[Run], path, protocol: Protocol) -> Path:
     """AP_occ per class (mean over the IoU thresholds) and, if scored, detection AP."""
-    p = protocol or load_protocol()
+    p = protocol
     classes = p.detection_classes
     ths = [f"{t:g}" for t in p.occupancy_map.iou_thresholds]
 
@@ -127,10 +128,10 @@ def plot_per_class_ap(runs: list[Run], path, protocol: Protocol | None = None) -
     return _save(fig, path)
 
 
-def plot_crowding(runs: list[Run], path, protocol: Protocol | None = None) -> Path:
-    p = protocol or load_protocol()
+def plot_crowding(runs: list[Run], path, protocol: Protocol) -> Path:
+    p = protocol
     levels = ("low", "medium", "high")
-    key = f"mAP_{p.crowding.iou_threshold:g}"
+    key = schema.crowding_map_name(p.crowding.iou_threshold)
     series = {r.name: [lookup(r.summary, ("occupancy", "crowding", lv, key)) for lv in levels] for r in runs}
     labels = []
     for lv in levels:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from guide_bench.core.fileio import atomic_write
-from guide_bench.core.protocol import Protocol, load_protocol
+from guide_bench.core.protocol import Protocol
 from reports import plots, tables
 from reports.tables import Run
 
@@ -38,12 +38,12 @@ class BEVSample:
     min_score: float = 0.0
 
 
-def bev_sample_from(store, predictions, token: str | None = None, min_score: float = 0.3,
-                    protocol: Protocol | None = None) -> BEVSample:
+def bev_sample_from(store, predictions, protocol: Protocol, token: str | None = None,
+                    min_score: float = 0.3) -> BEVSample:
     """Pick a sample (default: the one with the most GT instances) from a GT store and a
     mapping token -> {"labels", "scores", "voxels"} (or an object with ``get(token)``
     returning a prediction with labels, scores, vox_offsets, vox_index)."""
-    p = protocol or load_protocol()
+    p = protocol
     names = p.detection_classes
     if token is None:
         s = int(np.argmax(store.n_instances_per_sample()))
@@ -79,13 +79,13 @@ def _write_text(path: Path, text: str) -> None:
         f.write(text)
 
 
-def write_report(run_dirs, out_dir, paper_rows: bool = False, bev: BEVSample | None = None,
-                 protocol: Protocol | None = None) -> Path:
+def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False,
+                 bev: BEVSample | None = None) -> Path:
     """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md."""
-    p = protocol or load_protocol()
+    p = protocol
     out = Path(out_dir)
     runs = tables.load_runs(run_dirs)
-    all_tables = tables.all_tables(runs, paper=paper_rows, protocol=p)
+    all_tables = tables.all_tables(runs, p, paper=paper_rows)
     for t in all_tables:
         _write_text(out / "tables" / f"{t.name}.md", tables.to_markdown(t))
         _write_text(out / "tables" / f"{t.name}.csv", tables.to_csv(t))

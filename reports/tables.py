@@ -17,11 +17,11 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from guide_bench.core.protocol import Protocol, load_protocol
+from guide_bench.core.protocol import Protocol
+from metrics import schema
+from metrics.schema import READABLE_VERSIONS, SUMMARY_SCHEMA
 from reports.paper import PAPER_ROWS, PAPER_SETTING
 
-SUMMARY_SCHEMA = "guide-bench-metrics-summary"
-SUMMARY_VERSIONS = (1,)
 REPORTED_MARK = "†"
 
 
@@ -33,7 +33,7 @@ class Column:
 
     @property
     def key(self) -> str:
-        return ".".join(self.path)
+        return schema.key(self.path)
 
 
 @dataclass
@@ -82,9 +82,9 @@ def load_summary(path: str | os.PathLike) -> dict:
     if not isinstance(data, dict) or data.get("schema") != SUMMARY_SCHEMA:
         raise ValueError(f"{path}: not a guide-bench metrics summary (schema {data.get('schema')!r})"
                          if isinstance(data, dict) else f"{path}: not a guide-bench metrics summary")
-    if data.get("schema_version") not in SUMMARY_VERSIONS:
+    if data.get("schema_version") not in READABLE_VERSIONS:
         raise ValueError(f"{path}: metrics summary schema_version {data.get('schema_version')!r}; "
-                         f"this guide-bench reads {list(SUMMARY_VERSIONS)}")
+                         f"this guide-bench reads {list(READABLE_VERSIONS)}")
     if not isinstance(data.get("occupancy"), dict):
         raise ValueError(f"{path}: field 'occupancy' missing or not an object")
     return data
@@ -159,30 +159,31 @@ def _table(name, title, columns, runs, paper, extra_notes=()) -> Table:
     return Table(name, title, columns, rows, [*extra_notes, *_notes(rows, runs, columns)])
 
 
-def main_table(runs, paper=False) -> Table:
+def main_table(runs, p: Protocol, paper=False) -> Table:
+    n = len(p.miou.classes)
     cols = [
         Column(("detection", "mAP"), "mAP"),
         Column(("detection", "NDS"), "NDS"),
         Column(("tracking", "AMOTA"), "AMOTA"),
         Column(("tracking", "IDS"), "IDS", "count"),
-        Column(("occupancy", "miou", "mIoU_10"), "mIoU^10"),
-        Column(("occupancy", "mAP_occ", "8"), "mAP_occ^8"),
-        Column(("occupancy", "mAP_occ", "10"), "mAP_occ^10"),
+        Column(schema.miou_path(schema.miou_name(n)), f"mIoU^{n}"),
+        Column(schema.map_occ_path("8"), "mAP_occ^8"),
+        Column(schema.map_occ_path("10"), "mAP_occ^10"),
     ]
     return _table("main", "Main results (Table 1 layout)", cols, runs, paper)
 
 
 def general_obstacles_table(runs, p: Protocol, paper=False) -> Table:
-    cols = [Column(("occupancy", "miou", "per_class", c), f"{c} mIoU") for c in p.miou.general_classes]
-    cols += [Column(("occupancy", "miou", "general"), "mean mIoU"),
-             Column(("occupancy", "mAP_occ", "general"), "mAP_occ")]
+    cols = [Column(schema.miou_class_path(c), f"{c} mIoU") for c in p.miou.general_classes]
+    cols += [Column(schema.miou_path(schema.GENERAL_MIOU), "mean mIoU"),
+             Column(schema.map_occ_path("general"), "mAP_occ")]
     return _table("general_obstacles", "General obstacles (Table 2 layout)", cols, runs, paper)
 
 
 def thresholds_table(runs, p: Protocol, class_set: str, paper=False) -> Table:
     ths = p.occupancy_map.iou_thresholds
-    cols = [Column(("occupancy", "mAP", class_set, str(t)), f"IoU {t}") for t in ths]
-    cols.append(Column(("occupancy", "mAP_occ", class_set), "mAP_occ"))
+    cols = [Column(schema.map_path(class_set, t), f"IoU {t}") for t in ths]
+    cols.append(Column(schema.map_occ_path(class_set), "mAP_occ"))
     n = len(p.class_set(class_set))
     title = f"mAP_occ per IoU threshold, {class_set} class set ({n} classes)"
     return _table(f"thresholds_{class_set}", title, cols, runs, paper)
@@ -191,9 +192,9 @@ def thresholds_table(runs, p: Protocol, class_set: str, paper=False) -> Table:
 def crowding_table(runs, p: Protocol, paper=False) -> Table:
     levels = ("low", "medium", "high")
     t = p.crowding.iou_threshold
-    cols = [Column(("occupancy", "crowding", lv, f"mAP_{t:g}"), f"{lv.capitalize()} mAP@{t:g}")
+    cols = [Column(schema.crowding_path(lv, schema.crowding_map_name(t)), f"{lv.capitalize()} mAP@{t:g}")
             for lv in levels]
-    cols += [Column(("occupancy", "crowding", lv, "n_samples"), f"{lv.capitalize()} n", "count")
+    cols += [Column(schema.crowding_path(lv, "n_samples"), f"{lv.capitalize()} n", "count")
              for lv in levels]
     lo, hi = p.crowding.low_max, p.crowding.high_min
     note = (f"Crowding level of a sample = its number n of evaluation GT instances: low n <= {lo}, "
@@ -205,13 +206,13 @@ def per_class_occ_tables(runs, p: Protocol) -> list[Table]:
     """AP_occ per class: one table per IoU threshold, classes as columns."""
     out = []
     for t in p.occupancy_map.iou_thresholds:
-        cols = [Column(("occupancy", "AP", c, str(t)), c) for c in p.detection_classes]
+        cols = [Column(schema.ap_path(c, t), c) for c in p.detection_classes]
         out.append(_table(f"per_class_ap_occ_{t}", f"Per-class AP_occ at IoU {t}", cols, runs, False))
     return out
 
 
 def per_class_miou_table(runs, p: Protocol) -> Table:
-    cols = [Column(("occupancy", "miou", "per_class", c), c) for c in p.miou.classes]
+    cols = [Column(schema.miou_class_path(c), c) for c in p.miou.classes]
     return _table("per_class_miou", "Per-class IoU (semantic occupancy, foreground)", cols, runs, False)
 
 
@@ -233,9 +234,9 @@ def tracking_table(runs, p: Protocol) -> Table:
     return _table("tracking", f"nuScenes tracking ({p.detection.tracking_config})", cols, runs, False)
 
 
-def all_tables(runs: list[Run], paper: bool = False, protocol: Protocol | None = None) -> list[Table]:
-    p = protocol or load_protocol()
-    tables = [main_table(runs, paper), general_obstacles_table(runs, p, paper)]
+def all_tables(runs: list[Run], protocol: Protocol, paper: bool = False) -> list[Table]:
+    p = protocol
+    tables = [main_table(runs, p, paper), general_obstacles_table(runs, p, paper)]
     tables += [thresholds_table(runs, p, cs, paper) for cs in p.occupancy_map.class_sets]
     tables += [crowding_table(runs, p, paper), *per_class_occ_tables(runs, p), per_class_miou_table(runs, p)]
     if any(r.summary.get("detection") for r in runs):

@@ -4,7 +4,7 @@ written out voxel by voxel."""
 import numpy as np
 import pytest
 
-from gt_builder.boxes import ego_box_geometry, voxel_centres
+from gt_builder.box_geometry import ego_box_geometry, voxel_centres
 from gt_builder.build import build_sample, store_part
 from gt_builder.kernels import _pass1
 from guide_bench.formats.occ3d import Occ3DLabels

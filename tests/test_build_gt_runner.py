@@ -6,11 +6,11 @@ import pickle
 import numpy as np
 import pytest
 
-from gt_builder.boxes import _devkit_sample, load_infos
+from gt_builder.loaders import _devkit_sample, load_infos
 from gt_builder.runner import run_build
 from guide_bench.cli import main
 from guide_bench.formats.gt_store import read_gt_store
-from tests.build_gt_helpers import SHAPE, info_of, sample, small_dataset, tree_bytes
+from tests.build_gt_helpers import SHAPE, P, info_of, sample, small_dataset, tree_bytes
 
 
 class Interrupt(Exception):
@@ -26,7 +26,7 @@ def stop_after(k):
 
 def build(samples, out, **kw):
     kw.setdefault("workers", 1)
-    return run_build(samples, out, split="val", source="infos", progress=False, **kw)
+    return run_build(samples, out, split="val", source="infos", protocol=P, progress=False, **kw)
 
 
 def test_interrupted_run_resumes_to_the_same_bytes(tmp_path):
@@ -118,14 +118,14 @@ def test_infos_errors_name_the_file_sample_and_field(tmp_path):
     ]:
         path = _write_infos(tmp_path / "nuscenes_infos_val.pkl", [broken])
         with pytest.raises(ValueError, match=pattern) as e:
-            load_infos(path, tmp_path)
+            load_infos(path, tmp_path, P)
         assert f"{path}: infos[0]" in str(e.value)
     with pytest.raises(ValueError, match="expected a dict with an 'infos' list"):
         (tmp_path / "x.pkl").write_bytes(pickle.dumps(3))
-        load_infos(tmp_path / "x.pkl", tmp_path)
+        load_infos(tmp_path / "x.pkl", tmp_path, P)
     with pytest.raises(ValueError, match="refused to load posix.system"):
         (tmp_path / "evil.pkl").write_bytes(b"cposix\nsystem\n(S'true'\ntR.")
-        load_infos(tmp_path / "evil.pkl", tmp_path)
+        load_infos(tmp_path / "evil.pkl", tmp_path, P)
 
 
 def test_devkit_sample_without_lidar_top():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from benchmarks.reference.released_gt import reference_guide, reference_sparseocc
-from gt_builder.boxes import load_devkit, load_infos
+from gt_builder.loaders import load_devkit, load_infos
 from gt_builder.runner import run_build
 from guide_bench.formats.gt_store import read_gt_store
 from guide_bench.formats.occ3d import read_occ3d_labels
@@ -27,11 +27,11 @@ def built(tiny, tmp_path_factory):
     out = {}
     for source in ("infos", "devkit"):
         if source == "infos":
-            samples, _ = load_infos(tiny / "nuscenes_infos_val.pkl", tiny / "gts")
+            samples, _ = load_infos(tiny / "nuscenes_infos_val.pkl", tiny / "gts", P)
         else:
-            samples = load_devkit(tiny, "v1.0-trainval", "val", tiny / "gts")
+            samples = load_devkit(tiny, "v1.0-trainval", "val", tiny / "gts", P)
         d = tmp_path_factory.mktemp(source)
-        summary = run_build(samples, d, split="val", source=source, workers=1, progress=False)
+        summary = run_build(samples, d, split="val", source=source, protocol=P, workers=1, progress=False)
         assert summary.ok and summary.built == len(samples)
         out[source] = (samples, d)
     return out

@@ -42,11 +42,9 @@ RESTRICTED = {"torch": {"model", "cli"}}
 
 
 def layer_of(module: str) -> str | None:
-    best = None
-    for prefix, layer in LAYER_OF:
-        if (module == prefix or module.startswith(prefix + ".")) and (best is None or len(prefix) > len(best[0])):
-            best = (prefix, layer)
-    return best and best[1]
+    matches = [(len(prefix), layer) for prefix, layer in LAYER_OF
+               if module == prefix or module.startswith(prefix + ".")]
+    return max(matches)[1] if matches else None
 
 
 def module_name(path: Path) -> str:

@@ -1,4 +1,7 @@
-"""Hand-built scenes of a few voxels; expected values written as arithmetic."""
+"""Pins AP, matching (strictness, ties, camera mask), mIoU ownership and crowding on hand-built
+scenes of a few voxels, expected values written as arithmetic."""
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -18,9 +21,9 @@ def _ap_from(curve) -> float:
     return sum(max(curve(k / 100) - 0.1, 0.0) for k in range(11, 101)) / 90 / 0.9
 
 
-def _score(samples, preds):
+def _score(samples, preds, protocol=P):
     store = make_store(samples)
-    return evaluate_occupancy(store, to_sample_predictions(preds), P)
+    return evaluate_occupancy(store, to_sample_predictions(preds), protocol)
 
 
 def test_calc_ap_perfect_and_zero():
@@ -65,6 +68,20 @@ def test_iou_threshold_is_strictly_greater():
     res = _score([{"gts": [(CAR, gt)], "cam": ALL}], preds)
     assert [res.per_class["car"][t].tp for t in (0.1, 0.2, 0.3)] == [1, 0, 0]
     assert res.per_class["car"][0.1].ap == pytest.approx(1.0) and res.per_class["car"][0.2].ap == 0.0
+
+
+def test_iou_threshold_greater_or_equal_when_the_protocol_says_so():
+    # the same predictions under tp_iou_strictly_greater = false: IoU equal to a threshold is a TP
+    loose = dataclasses.replace(P, occupancy_map=dataclasses.replace(P.occupancy_map,
+                                                                     tp_iou_strictly_greater=False))
+    gt = list(range(100, 110))
+    for n_vox, want in ((1, [1, 0, 0]), (2, [1, 1, 0]), (3, [1, 1, 1])):  # IoU 1/10, 2/10, 3/10
+        res = _score([{"gts": [(CAR, gt)], "cam": ALL}], {"tok0000": [(CAR, 0.9, gt[:n_vox])]}, loose)
+        assert [res.per_class["car"][t].tp for t in (0.1, 0.2, 0.3)] == want
+        strict = _score([{"gts": [(CAR, gt)], "cam": ALL}], {"tok0000": [(CAR, 0.9, gt[:n_vox])]})
+        want_strict = [1] * (n_vox - 1) + [0] * (4 - n_vox)  # IoU equal to a threshold: FP
+        assert [strict.per_class["car"][t].tp for t in (0.1, 0.2, 0.3)] == want_strict
+    assert res.mAP_occ["10"] == pytest.approx(1.0) and strict.mAP_occ["10"] == pytest.approx(2 / 3)
 
 
 def test_prediction_is_masked_with_camera_before_iou():
@@ -141,11 +158,17 @@ def test_crowding_levels_by_gt_count():
         return {"gts": [(CAR, [i * 16]) for i in range(n)], "cam": ALL}
 
     samples = [sample(20), sample(21), sample(39), sample(40)]
-    preds = {"tok0000": [(CAR, 0.9, [0])], "tok0003": [(CAR, 0.9, [16])]}
+    preds = {"tok0000": [(CAR, 0.9, [0])], "tok0003": [(CAR, 0.9 - i / 100, [i * 16]) for i in range(9)]}
     res = _score(samples, preds)
     assert {k: v["n_samples"] for k, v in res.crowding.items()} == {"low": 1, "medium": 2, "high": 1}
-    # low: 1 TP of 20 GTs -> recall 1/20 < 0.1 -> AP 0 (precision is 0 beyond recall 1/20)
+    # low: 1 TP of 20 GTs -> recall 1/20 < 0.1 -> AP 0 (precision is 0 beyond recall 1/20);
+    # medium: no predictions -> AP 0
     assert res.crowding["low"]["mAP"] == 0.0 and res.crowding["medium"]["mAP"] == 0.0
+    # high: 9 TPs of 40 GTs -> precision 1 up to recall 0.225, 0 beyond: the 12 recall points
+    # 0.11 .. 0.22 count (1 - 0.1) each -> AP = 12 * 0.9 / 90 / 0.9 = 2/15 (car is the only class with GT)
+    assert res.crowding["high"]["mAP"] == pytest.approx(_ap_from(lambda r: 1.0 if r <= 0.225 else 0.0))
+    assert res.crowding["high"]["mAP"] == pytest.approx(2 / 15)
+    assert res.crowding["high"]["npos"]["car"] == 40
 
 
 def test_caller_made_predictions_are_bounds_checked():

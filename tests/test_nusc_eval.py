@@ -19,6 +19,8 @@ from pyquaternion import Quaternion
 
 from guide_bench.core.protocol import load_protocol
 from metrics import nusc_eval as ne
+from metrics import nusc_results as nr
+from metrics import nusc_tracking as nt
 from metrics.summary import nan_to_null
 
 P = load_protocol()
@@ -36,7 +38,7 @@ def test_ego_to_global_matches_devkit_box_transform():
         t, q = _pose(rng)
         boxes = np.column_stack([rng.uniform(-40, 40, (5, 3)), rng.uniform(0.5, 10, (5, 3)),
                                  rng.uniform(-np.pi, np.pi, 5), rng.normal(size=(5, 2))])
-        g = ne.ego_boxes_to_global(boxes, t, q.elements)
+        g = nr.ego_boxes_to_global(boxes, t, q.elements)
         for i, b in enumerate(boxes):
             # devkit: a box in the ego frame, rotated then translated by the ego pose.
             box = Box(b[:3], [b[4], b[3], b[5]], Quaternion(axis=[0, 0, 1], angle=b[6]),
@@ -53,7 +55,7 @@ def test_ego_to_global_matches_devkit_box_transform():
 
 def _samples(n, scene="sc", t0=1_532_402_927_647_951, dt=500_000):
     q = np.array([1.0, 0, 0, 0])
-    return [ne.SampleInfo(f"s{i}", scene, t0 + i * dt, np.zeros(3), q) for i in range(n)]
+    return [nr.SampleInfo(f"s{i}", scene, t0 + i * dt, np.zeros(3), q) for i in range(n)]
 
 
 def _dets(n, labels=None, **extra):
@@ -70,7 +72,7 @@ def test_results_every_sample_present_top_limit_and_default_attributes():
     n = P.detection.max_boxes_per_sample + 7
     det = _dets(n, labels=np.arange(n) % len(P.detection_classes))
     det["scores"] = np.random.default_rng(1).permutation(n) / n
-    res = ne.build_results({"s1": det}, samples, "detection", P)["results"]
+    res = nr.build_results({"s1": det}, samples, "detection", P)["results"]
     assert set(res) == {"s0", "s1", "s2"} and res["s0"] == [] and res["s2"] == []
     assert len(res["s1"]) == P.detection.max_boxes_per_sample
     kept = sorted(b["detection_score"] for b in res["s1"])
@@ -85,32 +87,32 @@ def test_tracking_results_filter_score_and_classes():
     labels = [names.index(c) for c in ("car", "barrier", "pedestrian", "car")]
     det = _dets(4, labels=labels, scores=np.array([0.9, 0.9, 0.5, 0.9]),
                 cls_scores=np.array([0.5, 0.9, 0.5, 0.1]), track_ids=np.array([3, 4, 5, 6]))
-    res = ne.build_results({"s0": det}, samples, "tracking", P)["results"]["s0"]
+    res = nr.build_results({"s0": det}, samples, "tracking", P)["results"]["s0"]
     # barrier is not a tracking class; the last car's classification score is below 0.2.
     assert [(b["tracking_name"], b["tracking_id"]) for b in res] == [("car", "3"), ("pedestrian", "5")]
     with pytest.raises(ValueError, match="track_ids"):
-        ne.build_results({"s0": _dets(2)}, samples, "tracking", P)
+        nr.build_results({"s0": _dets(2)}, samples, "tracking", P)
 
 
 def test_results_bad_input_named():
     samples = _samples(2)
     with pytest.raises(ValueError, match="not in the evaluated split"):
-        ne.build_results({"zz": _dets(1)}, samples, "detection", P)
+        nr.build_results({"zz": _dets(1)}, samples, "detection", P)
     bad = _dets(2)
     bad["boxes"] = bad["boxes"][:, :7]
     with pytest.raises(ValueError, match=r"sample s0.*\(D, 9\)"):
-        ne.build_results({"s0": bad}, samples, "detection", P)
+        nr.build_results({"s0": bad}, samples, "detection", P)
     with pytest.raises(ValueError, match="labels"):
-        ne.build_results({"s0": _dets(2, labels=[0, 10])}, samples, "detection", P)
+        nr.build_results({"s0": _dets(2, labels=[0, 10])}, samples, "detection", P)
     with pytest.raises(ValueError, match="'scores' has 3 values for 2 boxes"):
-        ne.build_results({"s0": _dets(2, scores=np.ones(3))}, samples, "detection", P)
+        nr.build_results({"s0": _dets(2, scores=np.ones(3))}, samples, "detection", P)
 
 
 @pytest.mark.parametrize("dt", [0.5, 500, 500_000_000])
 def test_timestamps_not_microseconds(dt):
     with pytest.raises(ValueError, match="microseconds"):
-        ne.check_timestamps(_samples(4, t0=0, dt=dt), "db")
-    ne.check_timestamps(_samples(4), "db")  # real nuScenes spacing passes
+        nr.check_timestamps(_samples(4, t0=0, dt=dt), "db")
+    nr.check_timestamps(_samples(4), "db")  # real nuScenes spacing passes
 
 
 def test_results_file_missing_and_extra_samples(tmp_path):
@@ -118,14 +120,14 @@ def test_results_file_missing_and_extra_samples(tmp_path):
     path = tmp_path / "r.json"
     path.write_text(json.dumps({"meta": {}, "results": {"s0": [], "s1": []}}))
     with pytest.raises(ValueError, match=r"1 of 3 samples .* missing.*s2"):
-        ne.check_results_file(path, samples, "detection", P)
+        nr.check_results_file(path, samples, "detection", P)
     path.write_text(json.dumps({"meta": {}, "results": {"s0": [], "s1": [], "s2": [], "x": []}}))
     with pytest.raises(ValueError, match="not in the split"):
-        ne.check_results_file(path, samples, "detection", P)
+        nr.check_results_file(path, samples, "detection", P)
     path.write_text(json.dumps({"meta": {}, "results": {"s0": [{"tracking_name": "barrier"}], "s1": [],
                                                         "s2": []}}))
     with pytest.raises(ValueError, match="tracking_name 'barrier'"):
-        ne.check_results_file(path, samples, "tracking", P)
+        nr.check_results_file(path, samples, "tracking", P)
 
 
 # --------------------------------------------------------------------- devkit on hand-made boxes
@@ -267,10 +269,10 @@ def _gt_copy(nusc, samples, jitter=0.0, seed=0):
 
 
 def test_synth_gt_copy_scores_one(synth_nusc, tmp_path):
-    samples = ne.split_samples(synth_nusc, "val")
+    samples = nr.split_samples(synth_nusc, "val")
     dets, attrs = _gt_copy(synth_nusc, samples)
     path = tmp_path / "det.json"
-    ne.write_results(path, ne.build_results(dets, samples, "detection", P, attributes=attrs))
+    nr.write_results(path, nr.build_results(dets, samples, "detection", P, attributes=attrs))
     det = ne.run_detection_eval(synth_nusc, path, "val", tmp_path / "d", P)
     present = [c for c in P.detection_classes if c not in det["classes_without_gt"]]
     assert present, "the synthetic split has GT"
@@ -287,7 +289,7 @@ def test_synth_gt_copy_scores_one(synth_nusc, tmp_path):
 def test_synth_perturbed_equals_direct_devkit(synth_nusc, tmp_path):
     from nuscenes.eval.detection.evaluate import DetectionEval
 
-    samples = ne.split_samples(synth_nusc, "val")
+    samples = nr.split_samples(synth_nusc, "val")
     dets, _ = _gt_copy(synth_nusc, samples, jitter=0.8, seed=1)
     for d in dets.values():
         del d["track_ids"]  # detection only here: the devkit's tracking eval is slow (pandas)
@@ -302,20 +304,20 @@ def test_synth_perturbed_equals_direct_devkit(synth_nusc, tmp_path):
 
 
 def test_synth_user_results_json_and_split_errors(synth_nusc, tmp_path):
-    samples = ne.split_samples(synth_nusc, "val")
+    samples = nr.split_samples(synth_nusc, "val")
     assert [s.timestamp for s in samples] == sorted(s.timestamp for s in samples)
     dets, _ = _gt_copy(synth_nusc, samples, jitter=0.5, seed=2)
     path = tmp_path / "mine.json"
-    ne.write_results(path, ne.build_results(dets, samples, "detection", P))
+    nr.write_results(path, nr.build_results(dets, samples, "detection", P))
     given = ne.evaluate_boxes(None, None, "v1.0-trainval", "val", tmp_path / "a", P, detection_json=path,
                               nusc=synth_nusc)
     built = ne.evaluate_boxes({t: {k: v for k, v in d.items() if k != "track_ids"} for t, d in dets.items()},
                               None, "v1.0-trainval", "val", tmp_path / "b", P, nusc=synth_nusc)
     assert given["detection"]["NDS"] == built["detection"]["NDS"] and given["tracking"] is None
     with pytest.raises(ValueError, match="needs a v1.0-mini dataset"):
-        ne.split_samples(synth_nusc, "mini_val")
+        nr.split_samples(synth_nusc, "mini_val")
     with pytest.raises(ValueError, match="splits.json"):
-        ne.split_samples(synth_nusc, "my_split")
+        nr.split_samples(synth_nusc, "my_split")
     with pytest.raises(FileNotFoundError, match="sample.json not found"):
         ne.load_nusc(tmp_path, "v1.0-trainval")
 
@@ -329,10 +331,10 @@ def test_score_command_json_needs_nusc(tmp_path, capsys):
 
 
 def test_track_ids_everywhere_or_nowhere():
-    assert ne.has_tracks({"a": _dets(2, track_ids=np.arange(2)), "b": _dets(0)})
-    assert not ne.has_tracks({"a": _dets(2), "b": None})
+    assert nr.has_tracks({"a": _dets(2, track_ids=np.arange(2)), "b": _dets(0)})
+    assert not nr.has_tracks({"a": _dets(2), "b": None})
     with pytest.raises(ValueError, match="1 of 2 samples with boxes lack 'track_ids'"):
-        ne.has_tracks({"a": _dets(2, track_ids=np.arange(2)), "b": _dets(1)})
+        nr.has_tracks({"a": _dets(2, track_ids=np.arange(2)), "b": _dets(1)})
 
 
 # --------------------------------------------------------------------- faster TID / LGD / FRAG
@@ -363,9 +365,9 @@ def test_fast_custom_tracking_metrics_equal_the_devkit(seed):
     from nuscenes.eval.tracking import metrics as devkit
 
     df, freq = _random_events(seed)
-    assert ne._num_fragmentations(df, freq) == devkit.num_fragmentations_custom(df, freq)
-    assert ne._track_initialization_duration(df, freq) == devkit.track_initialization_duration(df, freq)
-    assert ne._longest_gap_duration(df, freq) == devkit.longest_gap_duration(df, freq)
+    assert nt._num_fragmentations(df, freq) == devkit.num_fragmentations_custom(df, freq)
+    assert nt._track_initialization_duration(df, freq) == devkit.track_initialization_duration(df, freq)
+    assert nt._longest_gap_duration(df, freq) == devkit.longest_gap_duration(df, freq)
 
 
 def test_fast_tracking_eval_equals_devkit_eval(tmp_path):

@@ -1,3 +1,5 @@
+"""Pins the protocol loader: the shipped config round-trips, bad or unimplemented values are refused."""
+
 import json
 from importlib import resources
 
@@ -65,3 +67,33 @@ def test_scaled_grid():
 def test_unknown_protocol_name():
     with pytest.raises(ValueError, match="unknown protocol 'nope'"):
         load_protocol("nope")
+
+
+@pytest.mark.parametrize("section, key, value", [
+    ("occupancy_map", "no_gt_class", "zero"),
+    ("occupancy_map", "mask_predictions_with_camera", False),
+    ("miou", "pixel_owner", "last"),
+    ("build_gt", "centres_dtype", "float64"),
+])
+def test_unimplemented_values_refused(section, key, value):
+    raw = _raw()
+    raw[section][key] = value
+    with pytest.raises(ValueError, match=rf"{section}\.{key} .* is not implemented"):
+        protocol_from_dict(raw)
+
+
+def test_every_config_key_is_read_by_the_code_or_pinned_by_the_loader():
+    """A key nobody reads is a promise nobody keeps: each leaf key of the config appears in the
+    code outside the loader's dataclass declarations, or in the loader's IMPLEMENTED_ONLY table."""
+    from pathlib import Path
+
+    from guide_bench.core import protocol as proto
+
+    root = Path(__file__).resolve().parent.parent
+    code = "\n".join(p.read_text() for pkg in ("guide_bench", "gt_builder", "metrics", "reports")
+                     for p in (root / pkg).rglob("*.py") if p.name != "protocol.py")
+    pinned = {key for _, key in proto.IMPLEMENTED_ONLY}
+    sections = {k: v for k, v in _raw().items() if isinstance(v, dict)}
+    unread = [f"{s}.{k}" for s, d in sections.items() if s not in ("grid", "category_to_detection")
+              for k in d if k not in pinned and f".{k}" not in code]
+    assert not unread

@@ -58,7 +58,7 @@ def details():
 
 def test_main_table_values_raw_and_rendered_x100():
     runs = [Run("a", summary(0)), Run("b", summary(1, boxes=False, bootstrap=False))]
-    t = tables.main_table(runs, paper=True)
+    t = tables.main_table(runs, P, paper=True)
     s0 = runs[0].summary
     assert t.value("a", "occupancy.mAP_occ.10") == s0["occupancy"]["mAP_occ"]["10"]  # raw, not x100
     assert t.value("b", "detection.mAP") is None
@@ -77,7 +77,7 @@ def test_main_table_values_raw_and_rendered_x100():
 
 
 def test_csv_is_raw_with_interval_columns():
-    t = tables.main_table([Run("a", summary(0))], paper=True)
+    t = tables.main_table([Run("a", summary(0))], P, paper=True)
     rows = list(csv.DictReader(io.StringIO(tables.to_csv(t))))
     assert rows[0]["run"] == "a" and rows[0]["reported_in_paper"] == "0"
     assert float(rows[0]["occupancy.miou.mIoU_10"]) == 0.2539
@@ -100,7 +100,7 @@ def test_thresholds_and_paper_appendix_rows():
 
 def test_every_table_renders_and_runs_are_rows():
     runs = [Run("a", summary(0)), Run("b", summary(1))]
-    all_t = tables.all_tables(runs, paper=False)
+    all_t = tables.all_tables(runs, P, paper=False)
     names = {t.name for t in all_t}
     assert {"main", "general_obstacles", "thresholds_10", "thresholds_8", "thresholds_general", "crowding",
             "per_class_miou", "detection", "tracking"} <= names
@@ -151,7 +151,7 @@ def test_bev_sample_colours_follow_matches(tmp_path):
     store = _store()
     preds = {"t0": {"labels": [0, 0, 3], "scores": [0.9, 0.8, 0.1],
                     "voxels": [store.voxels(0), store.voxels(2)[:20], store.voxels(1)]}}
-    bev = bev_sample_from(store, preds, min_score=0.3)
+    bev = bev_sample_from(store, preds, P, min_score=0.3)
     assert bev.token == "t0" and len(bev.gt) == 3 and len(bev.pred) == 2  # the 0.1 score is not shown
     gt_col, pred_col = plots._match_colours([v for _, v in bev.gt], [v for _, _, v in bev.pred],
                                             plots.plt.get_cmap("tab20"), 0.1)

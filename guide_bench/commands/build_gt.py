@@ -49,7 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from gt_builder.boxes import load_devkit, load_infos, split_from_infos_name
+    from gt_builder.loaders import load_devkit, load_infos, split_from_infos_name
     from gt_builder.runner import run_build
     from guide_bench.core.fileio import sha256_file
     from guide_bench.core.protocol import load_protocol

@@ -74,37 +74,6 @@ def add_arguments(p) -> None:
 # ------------------------------------------------------------------------------------ predictions
 
 
-def box_voxels(boxes: np.ndarray, grid: Grid, centres: tuple | None = None) -> list[np.ndarray]:
-    """Sorted linear indices of the voxels whose float32 centres are inside each box
-    ``[x, y, z, l, w, h, yaw]`` (points_in_box: 0 <= i.(p - p1) <= i.i for the three edges
-    i, j, k from a corner p1, inclusive), as build-gt tests voxels."""
-    from gt_builder.boxes import EgoBoxes, voxel_centres  # noqa: PLC0415 (the CLI wires stages)
-
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    centres = centres or voxel_centres(grid)
-    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    rot = np.zeros((len(boxes), 3, 3))
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
-    eb = EgoBoxes(boxes[:, :3], rot, boxes[:, 3:6] / 2.0, boxes)
-    geo, ranges = eb.geometry(), eb.index_ranges(grid)  # ranges: inclusive, per axis
-    out = []
-    for b in range(len(boxes)):
-        ax = [np.arange(ranges[b, a, 0], ranges[b, a, 1] + 1) for a in range(3)]
-        if any(len(a) == 0 for a in ax):
-            out.append(np.zeros(0, dtype=np.int64))
-            continue
-        ix, iy, iz = np.meshgrid(*ax, indexing="ij")
-        p = [centres[0][ix].astype(np.float64), centres[1][iy].astype(np.float64),
-             centres[2][iz].astype(np.float64)]
-        v = [p[a] - geo[b, a] for a in range(3)]
-        inside = np.ones(ix.shape, dtype=bool)
-        for e in range(3):  # edges i, j, k: columns 3..11, squared lengths 12..14
-            d = geo[b, 3 + 3 * e] * v[0] + geo[b, 4 + 3 * e] * v[1] + geo[b, 5 + 3 * e] * v[2]
-            inside &= (d >= 0.0) & (d <= geo[b, 12 + e])
-        out.append(np.ravel_multi_index((ix[inside], iy[inside], iz[inside]), grid.shape).astype(np.int64))
-    return out
-
-
 def voxel_centres_of(index: np.ndarray, grid: Grid) -> np.ndarray:
     xyz = np.stack(np.unravel_index(index, grid.shape), axis=1)
     return np.asarray(grid.range_min) + (xyz + 0.5) * grid.voxel_size
@@ -153,7 +122,7 @@ def ceiling_predictions(store, protocol, representation: str, k: int | None, cal
     grid = protocol.grid
     centres = None
     if representation == "box":
-        from gt_builder.boxes import voxel_centres  # noqa: PLC0415
+        from gt_builder.box_geometry import box_voxels, voxel_centres  # noqa: PLC0415
 
         centres = voxel_centres(grid)
     preds, labels_out, ious_out = {}, [], []

@@ -33,7 +33,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from metrics import accumulate
+    from metrics import accumulate, schema
     from metrics.bootstrap import paired_bootstrap
 
     protocol = load_protocol(args.protocol)
@@ -43,7 +43,7 @@ def run(args) -> int:
     for path, infos in ((args.a, args.infos_a), (args.b, args.infos_b)):
         preds, _ = load_run(path, store, protocol, infos, args.allow_missing, args.splat)
         stats.append(accumulate(store, preds, protocol, progress=not args.no_progress))
-    key = args.metric or f"occupancy.mAP_occ.{args.classes}"
+    key = args.metric or schema.key(schema.map_occ_path(args.classes))
     r = paired_bootstrap(stats[0], stats[1], protocol, key, args.n, args.seed, not args.no_progress)
     lo, hi = r["ci95"]
     print(f"{key}: A {100 * r['a']:.2f}  B {100 * r['b']:.2f}  A-B {100 * r['diff']:+.2f} "

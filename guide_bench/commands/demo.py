@@ -109,12 +109,14 @@ def run(args) -> int:
         write_baseline(read_gt_store(store_path), preds, seed=args.seed)
 
     def report():
+        from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
         from guide_bench.formats.gt_store import read_gt_store
         from guide_bench.formats.predictions import read_predictions
         from reports.report import bev_sample_from, write_report
 
-        bev = bev_sample_from(read_gt_store(store_path), read_predictions(preds))
-        write_report([run_dir], report_dir, paper_rows=True, bev=bev)
+        protocol = load_protocol(DEFAULT_PROTOCOL)
+        bev = bev_sample_from(read_gt_store(store_path), read_predictions(preds, protocol), protocol)
+        write_report([run_dir], report_dir, protocol, paper_rows=True, bev=bev)
 
     st.run("synth", f"synthetic dataset ({args.preset}) -> {data}", [data / version / "sample.json"], dataset)
     st.run("build-gt", f"instance GT of the {split} split -> {gt}", [store_path],

@@ -50,7 +50,7 @@ def run(args) -> int:
         from guide_bench.formats.predictions import read_predictions
 
         bev = bev_sample_from(read_gt_store(args.gt), read_predictions(args.predictions, protocol),
-                              args.sample, args.bev_min_score, protocol)
-    path = write_report(args.runs, args.out, args.paper_rows, bev, protocol)
+                              protocol, args.sample, args.bev_min_score)
+    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev)
     print(f"report: {path}")
     return 0

@@ -138,6 +138,8 @@ def _pct(x) -> str:
 
 def format_table(result, classes: str, boot: dict | None = None) -> str:
     """A short terminal table (x100, as papers print them)."""
+    from metrics import schema  # noqa: PLC0415
+
     s = result.summary()
     occ_keys = list(s["mAP_occ"])
     lines = [f"guide-bench score: {result.n_samples} samples, protocol {result.protocol_name} (x100)"]
@@ -145,8 +147,8 @@ def format_table(result, classes: str, boot: dict | None = None) -> str:
     lines.append(f"  {'class set':<10} {'mAP_occ':>8} " + " ".join(f"{'@' + t:>7}" for t in thr))
     for k in [classes] + [k for k in occ_keys if k != classes]:
         ci = ""
-        if boot and boot["ci95"].get(f"occupancy.mAP_occ.{k}"):
-            lo, hi = boot["ci95"][f"occupancy.mAP_occ.{k}"]
+        if boot and boot["ci95"].get(schema.key(schema.map_occ_path(k))):
+            lo, hi = boot["ci95"][schema.key(schema.map_occ_path(k))]
             ci = f"   95% CI [{_pct(lo).strip()}, {_pct(hi).strip()}]"
         lines.append(f"  {k:<10} {_pct(s['mAP_occ'][k]):>8} "
                      + " ".join(f"{_pct(s['mAP'][k][t]):>7}" for t in thr) + ci)
@@ -154,10 +156,11 @@ def format_table(result, classes: str, boot: dict | None = None) -> str:
     for c, d in s["AP"].items():
         lines.append(f"    {c:<22}" + " ".join(_pct(v) for v in d.values()))
     mi = s["miou"]
-    mkey = next(k for k in mi if k.startswith("mIoU_"))
-    lines.append(f"  {mkey} {_pct(mi[mkey]).strip()}   general-obstacle mIoU {_pct(mi['general']).strip()}")
-    cr = " ".join(f"{lvl} {_pct(d[next(k for k in d if k.startswith('mAP'))]).strip()} (n={d['n_samples']})"
-                  for lvl, d in s["crowding"].items())
+    mkey = next(k for k in result.miou if k != schema.GENERAL_MIOU)
+    lines.append(f"  {mkey} {_pct(mi[mkey]).strip()}   general-obstacle mIoU "
+                 f"{_pct(mi[schema.GENERAL_MIOU]).strip()}")
+    ckey = schema.crowding_map_name(result.crowding_threshold)
+    cr = " ".join(f"{lvl} {_pct(d[ckey]).strip()} (n={d['n_samples']})" for lvl, d in s["crowding"].items())
     lines.append(f"  crowding mAP@{result.crowding_threshold:g}: {cr}")
     if s["classes_without_gt"]:
         lines.append("  classes without GT (AP n/a, left out of the means): "

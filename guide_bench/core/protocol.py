@@ -156,7 +156,22 @@ def _plain(obj):
     return obj
 
 
+# Config keys with one implemented value. The key is in the config so that a summary states the
+# rule; any other value is refused here rather than silently scored the implemented way.
+IMPLEMENTED_ONLY = {
+    ("occupancy_map", "no_gt_class"): "nan_excluded",  # AP NaN, left out of the means, listed
+    ("occupancy_map", "mask_predictions_with_camera"): True,
+    ("miou", "pixel_owner"): "highest_score",  # a voxel is the class of its top-ranked prediction
+    ("build_gt", "centres_dtype"): "float32",
+}
+
+
 def _check_protocol(p: Protocol) -> None:
+    for (section, key), only in IMPLEMENTED_ONLY.items():
+        got = getattr(getattr(p, section), key)
+        if got != only or type(got) is not type(only):
+            raise ValueError(f"protocol {p.name}: {section}.{key} {got!r} is not implemented "
+                             f"(guide-bench implements {only!r} only)")
     known = set(p.detection_classes)
     if not known <= set(p.occ3d_classes):
         raise ValueError(f"protocol {p.name}: detection classes must be Occ3D class names")

@@ -2,9 +2,7 @@
 
 Both sources end in the same record, :class:`SampleInput`, whose boxes are in the LIDAR_TOP
 sensor frame as mmdet3d infos carry them (``[x, y, z, l, w, h, yaw]``, pitch and roll
-dropped). :func:`ego_box_geometry` then takes them into the ego frame the way the released
-GUIDE tool does (a devkit ``Box`` of size ``(l, w, h)`` turned by ``yaw + pi/2``, rotated and
-shifted by lidar2ego), as closed-form float64 arithmetic over all boxes at once.
+dropped). The box geometry (ego frame, voxel tests) is in :mod:`gt_builder.box_geometry`.
 """
 
 from __future__ import annotations
@@ -17,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.core.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times
-from guide_bench.core.protocol import Grid, Protocol, load_protocol
+from gt_builder.box_geometry import global_to_lidar
+from guide_bench.core.protocol import Protocol
 from guide_bench.core.safe_pickle import safe_load
 
 log = logging.getLogger(__name__)
@@ -89,86 +87,6 @@ def box_classes(names: np.ndarray, protocol: Protocol, where: str) -> BoxClasses
     return BoxClasses(occ_class, code, label)
 
 
-# ----------------------------------------------------------------------------- geometry
-
-
-def voxel_centres(g: Grid, centres_dtype: str = "float32") -> tuple[np.ndarray, ...]:
-    """Voxel centres per axis as the released tool computes them: ``(i + 0.5) / n * size + lo``
-    with every term float32 (torch.linspace then float32 arithmetic)."""
-    if centres_dtype != "float32":
-        raise ValueError(f"build_gt.centres_dtype {centres_dtype!r}: only float32 centres are implemented")
-    f = np.float32
-    out = []
-    for lo, hi, n in zip(g.range_min, g.range_max, g.shape):
-        t = (np.arange(n, dtype=f) + f(0.5)) / f(n)
-        out.append(np.ascontiguousarray(t * f(hi - lo) + f(lo), dtype=f))
-    return tuple(out)
-
-
-@dataclass(frozen=True)
-class EgoBoxes:
-    """Boxes in the ego frame, ready for the kernels.
-
-    ``geo[b]`` = ``p1 (3), i (3), j (3), k (3), i.i, j.j, k.k`` of the nuScenes points_in_box
-    test (p1 the corner the edges i, j, k start from); ``box7`` = ``[x, y, z, l, w, h, yaw]``.
-    """
-
-    centre: np.ndarray  # (N, 3)
-    rotation: np.ndarray  # (N, 3, 3) of the devkit Box (yaw + pi/2, then lidar2ego)
-    half: np.ndarray  # (N, 3) half extents along the Box's own x, y, z
-    box7: np.ndarray  # (N, 7)
-
-    def geometry(self, enlarge: float = 0.0) -> np.ndarray:
-        """(N, 15) float64 points_in_box parameters; ``enlarge`` is added to each of w, l, h."""
-        half = self.half + enlarge / 2.0 if enlarge else self.half
-        R, c = self.rotation, self.centre
-        hx, hy, hz = half[:, 0:1], half[:, 1:2], half[:, 2:3]
-
-        def corner(sx, sy, sz):  # R @ (sx hx, sy hy, sz hz) + c, written out
-            return (R[:, :, 0] * (sx * hx) + R[:, :, 1] * (sy * hy) + R[:, :, 2] * (sz * hz)) + c
-
-        p1 = corner(1, 1, 1)
-        i = corner(-1, 1, 1) - p1
-        j = corner(1, -1, 1) - p1
-        k = corner(1, 1, -1) - p1
-        dots = [(e * e).sum(axis=1, keepdims=True) for e in (i, j, k)]
-        return np.ascontiguousarray(np.concatenate([p1, i, j, k, *dots], axis=1), dtype=np.float64)
-
-    def index_ranges(self, g: Grid, enlarge: float = 0.0) -> np.ndarray:
-        """(N, 3, 2) inclusive voxel index range per axis of grid ``g`` that holds every voxel a
-        box can contain (its axis-aligned hull, padded by one voxel against rounding), clipped."""
-        half = self.half + enlarge / 2.0 if enlarge else self.half
-        ext = np.einsum("nij,nj->ni", np.abs(self.rotation), half)
-        lo, vs = np.asarray(g.range_min), g.voxel_size
-        shape = np.asarray(g.shape)
-        first = np.floor((self.centre - ext - lo) / vs - 0.5).astype(np.int64) - 1
-        last = np.ceil((self.centre + ext - lo) / vs - 0.5).astype(np.int64) + 1
-        first = np.clip(first, 0, shape - 1)
-        last = np.clip(last, -1, shape - 1)
-        bad = ~np.isfinite(self.centre).all(axis=1)
-        last[bad] = -1  # a non-finite box visits nothing (and is rejected earlier anyway)
-        return np.ascontiguousarray(np.stack([first, last], axis=2))
-
-
-def ego_box_geometry(sample: SampleInput) -> EgoBoxes:
-    """Boxes of ``sample`` (LIDAR frame, infos layout) in the ego frame of its LIDAR_TOP keyframe."""
-    gt = np.asarray(sample.gt_boxes, dtype=np.float64).reshape(-1, 7)
-    n = len(gt)
-    # The released tool builds Box(centre, size=(l, w, h), Quaternion(z, -yaw - pi/2).inverse):
-    # its own x axis points at yaw + pi/2 and carries the box width.
-    theta = -gt[:, 6] - np.pi / 2
-    q_box = np.stack([np.cos(theta / 2), np.zeros(n), np.zeros(n), -np.sin(theta / 2)], axis=1)
-    q_l2e = np.broadcast_to(np.asarray(sample.lidar2ego_rotation, np.float64), (n, 4))
-    R_l2e = quat_to_matrix(np.asarray(sample.lidar2ego_rotation, np.float64))
-    centre = rows_times(gt[:, :3], R_l2e.T) + np.asarray(sample.lidar2ego_translation, np.float64)
-    rotation = quat_to_matrix(quat_mul(q_l2e, q_box))
-    half = np.stack([gt[:, 4], gt[:, 3], gt[:, 5]], axis=1) / 2.0
-    heading = rows_times(np.stack([np.cos(gt[:, 6]), np.sin(gt[:, 6]), np.zeros(n)], axis=1), R_l2e.T)
-    yaw = np.arctan2(heading[:, 1], heading[:, 0])
-    box7 = np.concatenate([centre, gt[:, 3:6], yaw[:, None]], axis=1)
-    return EgoBoxes(centre.reshape(n, 3), rotation.reshape(n, 3, 3), half.reshape(n, 3), box7.reshape(n, 7))
-
-
 # ----------------------------------------------------------------------------- infos
 
 
@@ -187,7 +105,7 @@ def _arr(info: dict, key: str, where: str, dtype, n: int | None = None):
 
 
 def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None,
-                     protocol: Protocol | None = None) -> SampleInput:
+                     protocol: Protocol) -> SampleInput:
     """Check one infos entry and turn it into a :class:`SampleInput`."""
     if not isinstance(info, dict):
         raise ValueError(f"{where}: expected a dict per sample, got {type(info).__name__}")
@@ -211,7 +129,7 @@ def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None
     inst = _arr(info, "instance_inds", where, np.int64, n)
     npts = _arr(info, "num_lidar_pts", where, np.int64, n)
     anns = _arr(info, "ann_tokens", where, str, n) if "ann_tokens" in info else np.full(n, "")
-    box_classes(names, protocol or load_protocol(), where)  # unknown names fail here, not per worker
+    box_classes(names, protocol, where)  # unknown names fail here, not per worker
     scene_name = info.get("scene_name")
     if scene_name:
         labels = occ3d_dir / scene_name / str(token) / "labels.npz"
@@ -259,7 +177,7 @@ def occ3d_token_index(occ3d_dir: Path) -> dict[str, Path]:
 
 
 def load_infos(path: str | os.PathLike, occ3d_dir: str | os.PathLike,
-               protocol: Protocol | None = None) -> tuple[list[SampleInput], dict]:
+               protocol: Protocol) -> tuple[list[SampleInput], dict]:
     """Samples of an mmdet3d / GUIDE infos pickle (restricted unpickler), checked."""
     path, occ3d_dir = Path(path), Path(occ3d_dir)
     data = safe_load(path)
@@ -296,22 +214,8 @@ def _split_scene_names(nusc, version: str, split: str) -> set[str] | None:
     return set(splits[key])
 
 
-def global_to_lidar(centre_g, wlh, q_g, pose_t, pose_q, cs_t, cs_q) -> np.ndarray:
-    """Global annotation boxes -> mmdet3d infos ``gt_boxes`` in the LIDAR_TOP frame, as
-    ``nusc.get_sample_data`` + the converter do: centre through the inverse ego pose and
-    inverse calibrated sensor, size reordered to (l, w, h), yaw = pyquaternion's
-    ``yaw_pitch_roll[0]`` of the sensor-frame orientation (pitch and roll dropped)."""
-    R_p, R_c = quat_to_matrix(pose_q), quat_to_matrix(cs_q)
-    c = rows_times(rows_times(centre_g - pose_t, R_p) - cs_t, R_c)  # row-vector form of R^T (x - t)
-    q = quat_mul(quat_conj(cs_q), quat_mul(quat_conj(pose_q), q_g))
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q.T
-    yaw = np.arctan2(2 * (w * z - x * y), 1 - 2 * (y ** 2 + z ** 2))  # pyquaternion's formula
-    return np.concatenate([c, wlh[:, [1, 0, 2]], yaw[:, None]], axis=1).reshape(-1, 7)
-
-
 def load_devkit(dataroot: str | os.PathLike, version: str, split: str,
-                occ3d_dir: str | os.PathLike, protocol: Protocol | None = None) -> list[SampleInput]:
+                occ3d_dir: str | os.PathLike, protocol: Protocol) -> list[SampleInput]:
     """Samples of ``split`` read through nuscenes-devkit tables (boxes global -> LIDAR frame)."""
     from nuscenes.nuscenes import NuScenes
 
@@ -332,7 +236,7 @@ def load_devkit(dataroot: str | os.PathLike, version: str, split: str,
         while token:
             sample = nusc.get("sample", token)
             out.append(_devkit_sample(nusc, sample, scene, occ3d_dir, where_tables))
-            box_classes(out[-1].names, protocol or load_protocol(), out[-1].where)
+            box_classes(out[-1].names, protocol, out[-1].where)
             token = sample["next"]
     if names is not None and not out:
         raise ValueError(f"{where_tables}: no scene of split {split!r} in the tables")
