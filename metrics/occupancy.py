@@ -175,16 +175,6 @@ def sample_levels(stats: OccupancyStats, protocol) -> np.ndarray:
     return stats.cache[key]
 
 
-def _pooled(stats: OccupancyStats, order: np.ndarray, t: int, weight: np.ndarray | None):
-    """TP flags and best IoUs at threshold t of predictions ``order`` (pooled order), each
-    repeated by its sample's weight (copies adjacent: the pooled list of the weighted split)."""
-    tp, iou = stats.pred_tp[order, t], stats.pred_iou[order, t]
-    if weight is None:
-        return tp, iou
-    reps = weight[pred_rows(stats)[order]]
-    return np.repeat(tp, reps), np.repeat(iou, reps)
-
-
 def _npos(stats: OccupancyStats, c: int, weight: np.ndarray | None) -> int:
     return int(stats.n_gt[:, c].sum() if weight is None else (stats.n_gt[:, c] * weight).sum())
 
@@ -193,23 +183,30 @@ def class_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] | No
                   weight: np.ndarray | None = None, thresholds: list[int] | None = None,
                   classes: list[int] | None = None) -> dict[str, dict[float, ClassThresholdResult]]:
     """AP, curve and counts of every class (or ``classes``) at every threshold (or the threshold
-    indices ``thresholds``), with sample rows counted ``weight`` times (None: once)."""
+    indices ``thresholds``), with sample rows counted ``weight`` times (None: once).
+
+    A sample counted k times puts k adjacent copies of each of its predictions in the pooled
+    list (the order does not change), so the weighted list is the pooled list with every
+    prediction repeated by its sample's weight."""
     occ = protocol.occupancy_map
     n_pts = occ.ap_recall_points
     orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
     recall = np.linspace(0, 1, n_pts)
     out = {}
     for c in range(len(stats.class_names)) if classes is None else classes:
-        name = stats.class_names[c]
+        name, order = stats.class_names[c], orders[c]
         npos = _npos(stats, c, weight)
+        reps = None if weight is None else weight[pred_rows(stats)[order]]
         out[name] = {}
         for t in range(len(stats.thresholds)) if thresholds is None else thresholds:
-            tp, iou = _pooled(stats, orders[c], t, weight)
+            tp0, iou0 = stats.pred_tp[order, t], stats.pred_iou[order, t]
+            tp = tp0 if reps is None else np.repeat(tp0, reps)
+            matched = iou0[tp0] if reps is None else np.repeat(iou0[tp0], reps[tp0])
             ap, curve = average_precision(tp, npos, n_pts, occ.ap_min_recall, occ.ap_min_precision)
             n_tp = int(tp.sum())
             out[name][stats.thresholds[t]] = ClassThresholdResult(
                 npos=npos, n_pred=len(tp), tp=n_tp, fp=len(tp) - n_tp, ap=ap,
-                precision=curve, recall=recall, matched_iou=iou[tp])
+                precision=curve, recall=recall, matched_iou=matched)
     return out
 
 

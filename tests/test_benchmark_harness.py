@@ -1,3 +1,5 @@
+"""Pins the benchmark harness: ratio = reference median / fast median, output checks, run order."""
+
 import time
 
 from benchmarks.harness import Comparison, Timing, compare

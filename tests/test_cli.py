@@ -1,3 +1,5 @@
+"""Pins the command line: every command is listed and has --help; `python -m guide_bench` runs."""
+
 import subprocess
 import sys
 

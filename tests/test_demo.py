@@ -1,4 +1,5 @@
-"""The demo end to end on the tiny preset: every stage, the report, and resuming."""
+"""Pins the demo end to end on the tiny preset: every stage, its golden headline numbers and
+main table row, the report, and resuming."""
 
 from __future__ import annotations
 
@@ -10,6 +11,38 @@ import pytest
 
 from guide_bench.cli import main
 from guide_bench.formats.gt_store import read_gt_store
+from metrics.schema import SUMMARY_SCHEMA
+
+# Golden numbers of `guide-bench demo --preset tiny` (seed 0), as raw fractions. A change of
+# any of them means the synthetic data, the GT, the baseline or a metric changed: if on
+# purpose, update them here with a line in the changelog below.
+# Changelog:
+# - 2026-12-16 (refactor, issue 10): pinned; values unchanged by the package layout move,
+#   the config checks, the bootstrap through compute and the module splits.
+GOLDEN = {
+    "occupancy.mAP_occ.10": 0.15688198278101026,
+    "occupancy.mAP_occ.8": 0.15754007342075835,
+    "occupancy.mAP_occ.general": 0.15424962022201794,
+    "occupancy.mAP.10.0.1": 0.22606155121627936,
+    "occupancy.mAP.10.0.2": 0.1460085631360255,
+    "occupancy.mAP.10.0.3": 0.09857583399072593,
+    "occupancy.miou.mIoU_10": 0.18896168925638962,
+    "occupancy.miou.general": 0.18859416965633516,
+    "occupancy.crowding.low.mAP_0.1": 0.7229276895943565,
+    "occupancy.crowding.medium.mAP_0.1": 0.21788200345138767,
+    "occupancy.crowding.high.mAP_0.1": 0.24887384068567608,
+    "detection.mAP": 0.6087239016222717,
+    "detection.NDS": 0.6694366579553328,
+    "tracking.AMOTA": 0.7071428571428572,
+    "tracking.IDS": 4.0,
+}
+GOLDEN_CI95 = {
+    "occupancy.mAP_occ.10": [0.15688198278101026, 0.16896658643428994],
+    "occupancy.mAP_occ.8": [0.15754007342075835, 0.19061479954394064],
+    "occupancy.miou.mIoU_10": [0.1580859005400989, 0.2073842355856498],
+}
+GOLDEN_MAIN_ROW = ("| degraded-gt | 60.87 | 66.94 | 70.71 | 4 | 18.90 [15.81, 20.74] | 15.75 [15.75, 19.06] "
+                   "| 15.69 [15.69, 16.90] |")
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +55,7 @@ def demo(tmp_path_factory):
 def test_demo_writes_the_whole_chain(demo, capsys):
     run = demo / "runs" / "degraded-gt"
     s = json.loads((run / "metrics_summary.json").read_text())
-    assert s["schema"] == "guide-bench-metrics-summary" and s["n_samples"] == 12
+    assert s["schema"] == SUMMARY_SCHEMA and s["n_samples"] == 12
     # the baseline is neither perfect nor useless on any headline number
     for value in (s["occupancy"]["mAP_occ"]["10"], s["occupancy"]["miou"]["mIoU_10"], s["detection"]["mAP"],
                   s["detection"]["NDS"], s["tracking"]["AMOTA"]):
@@ -39,6 +72,25 @@ def test_demo_writes_the_whole_chain(demo, capsys):
     main_csv = (rep / "tables" / "main.csv").read_text().splitlines()
     row = dict(zip(main_csv[0].split(","), main_csv[1].split(",")))
     assert float(row["detection.NDS"]) == s["detection"]["NDS"]  # raw values in CSV
+
+
+def test_demo_golden_numbers(demo):
+    s = json.loads((demo / "runs" / "degraded-gt" / "metrics_summary.json").read_text())
+
+    def at(key):  # a dotted summary key ("occupancy.mAP.10.0.1": keys may hold dots)
+        node = s
+        while key:
+            k = next(k for k in sorted(node, key=len, reverse=True) if key == k or key.startswith(k + "."))
+            node, key = node[k], key[len(k) + 1:]
+        return node
+
+    got = {k: at(k) for k in GOLDEN}
+    assert got == pytest.approx(GOLDEN, rel=1e-9, abs=1e-12)
+    ci = s["bootstrap"]["ci95"]
+    for k, want in GOLDEN_CI95.items():
+        assert ci[k] == pytest.approx(want, rel=1e-9, abs=1e-12), k
+    main_md = (demo / "report" / "tables" / "main.md").read_text()
+    assert GOLDEN_MAIN_ROW in main_md.splitlines()
 
 
 def test_demo_baseline_is_deterministic_and_boxes_match_the_gt(demo):

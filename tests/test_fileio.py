@@ -1,3 +1,5 @@
+"""Pins atomic writes (rename on success, nothing left on failure) and byte-reproducible npz files."""
+
 import os
 import stat
 

@@ -1,3 +1,5 @@
+"""Pins the quaternion and batched matrix helpers of guide_bench.core.geometry against pyquaternion."""
+
 import numpy as np
 from pyquaternion import Quaternion
 

@@ -1,3 +1,5 @@
+"""Pins the GT store format: byte-identical round trip, path resolution, refusal of bad files."""
+
 import numpy as np
 import pytest
 

@@ -116,3 +116,18 @@ def test_no_module_imports_a_layer_above_or_beside_its_own():
 ])
 def test_the_checker_sees_violations(module, source, n_bad):
     assert len(violations(source, module)) == n_bad
+
+
+def test_every_test_module_says_what_it_pins():
+    missing = [p.name for p in sorted((ROOT / "tests").glob("test_*.py"))
+               if not ast.get_docstring(ast.parse(p.read_text()))]
+    assert not missing
+
+
+def test_shipped_packages_never_import_tests_or_benchmarks():
+    bad = []
+    for p in project_modules():
+        for imp in imported_modules(p.read_text(), module_name(p), p.name == "__init__.py"):
+            if imp.split(".")[0] in ("tests", "benchmarks"):
+                bad.append(f"{module_name(p)} imports {imp}")
+    assert not bad

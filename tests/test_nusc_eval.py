@@ -1,4 +1,5 @@
-"""Detection / tracking wrappers around the nuScenes devkit (metrics/nusc_eval.py)."""
+"""Pins the nuScenes detection / tracking path: results JSON rules, the devkit wrappers and the
+faster tracking metrics (metrics/nusc_results.py, nusc_eval.py, nusc_tracking.py)."""
 
 from __future__ import annotations
 

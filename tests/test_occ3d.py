@@ -1,3 +1,5 @@
+"""Pins the Occ3D labels reader: a wrong dtype or a missing field is one clear error."""
+
 import numpy as np
 import pytest
 

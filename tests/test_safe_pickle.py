@@ -1,3 +1,5 @@
+"""Pins the restricted unpickler: plain data and arrays load, code and truncated files are refused."""
+
 import os
 import pickle
 
