@@ -131,3 +131,24 @@ def test_shipped_packages_never_import_tests_or_benchmarks():
             if imp.split(".")[0] in ("tests", "benchmarks"):
                 bad.append(f"{module_name(p)} imports {imp}")
     assert not bad
+
+
+def test_library_functions_take_the_protocol_explicitly():
+    """metrics/, reports/ and gt_builder/ never choose a protocol: a ``protocol`` parameter has
+    no default and nothing calls load_protocol (only the CLI picks the default)."""
+    bad = []
+    for p in project_modules():
+        if module_name(p).split(".")[0] not in ("metrics", "reports", "gt_builder"):
+            continue
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                a = node.args
+                pos = a.posonlyargs + a.args
+                defaults = dict(zip([x.arg for x in pos][len(pos) - len(a.defaults):], a.defaults))
+                defaults.update({x.arg: d for x, d in zip(a.kwonlyargs, a.kw_defaults) if d is not None})
+                if "protocol" in defaults:
+                    bad.append(f"{module_name(p)}.{node.name}: protocol has a default")
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) \
+                    == "load_protocol":
+                bad.append(f"{module_name(p)}: calls load_protocol")
+    assert not bad, "\n".join(bad)
