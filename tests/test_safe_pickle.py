@@ -1,10 +1,12 @@
+"""Pins the restricted unpickler: plain data and arrays load, code and truncated files are refused."""
+
 import os
 import pickle
 
 import numpy as np
 import pytest
 
-from guide_bench.safe_pickle import UnsafePickleError, safe_load
+from guide_bench.core.safe_pickle import UnsafePickleError, safe_load
 
 
 class _RunsCommand:

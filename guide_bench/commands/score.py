@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import importlib
 import logging
 import math
 import time
 from pathlib import Path
 
-from guide_bench.fileio import sha256_file
-from guide_bench.gt_store import read_gt_store, resolve_store_path
-from guide_bench.predictions import VOXELIZERS, read_predictions
-from guide_bench.protocol import DEFAULT_PROTOCOL, load_protocol
+from guide_bench.core.fileio import sha256_file
+from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
+from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
+from guide_bench.formats.predictions import read_predictions
 
 log = logging.getLogger(__name__)
 
@@ -56,20 +55,18 @@ def add_arguments(p) -> None:
                      help="a nuScenes tracking results JSON to evaluate instead of the boxes")
 
 
-def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None):
-    """Read, check and (if Gaussian) materialize one prediction file; returns (preds, n_missing)."""
+def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None, grid=None):
+    """Read, check and (if Gaussian) materialize one prediction file; returns (preds, n_missing).
+
+    Gaussians are splatted on ``grid`` (default the protocol's; a finer one for --voxel-size)."""
     preds = read_predictions(preds_path, protocol, infos)
     if preds.has_gaussians:
         if splat is None:
             raise ValueError(f"{preds_path}: this prediction carries Gaussians; pass --splat")
-        if splat not in VOXELIZERS:
-            try:
-                importlib.import_module("guide_bench.splat")  # registers its conventions
-            except ImportError:
-                pass
-        if splat not in VOXELIZERS:
-            raise ValueError(f"--splat {splat!r}: no such splat convention (known: {sorted(VOXELIZERS)})")
-        preds.materialize(VOXELIZERS[splat])
+        from guide_bench.splat import voxelizer  # noqa: PLC0415 (numba compile only when needed)
+
+        grid = grid or protocol.grid
+        preds.materialize(voxelizer(splat, protocol, grid), grid)
     n_missing = preds.check_coverage(store.sample_token.tolist(), allow_missing)
     return preds, n_missing
 
@@ -86,10 +83,12 @@ def run(args) -> int:
     protocol.class_set(args.classes)  # fail early on an unknown set
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
-    preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat)
     vs = getattr(args, "voxel_size", None)
-    if vs is not None and not math.isclose(vs, protocol.grid.voxel_size):
-        from guide_bench.fine_gt import at_voxel_size  # noqa: PLC0415
+    fine = vs is not None and not math.isclose(vs, protocol.grid.voxel_size)
+    grid = protocol.grid.scaled(vs) if fine else protocol.grid
+    preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat, grid)
+    if fine:
+        from guide_bench.splat.fine_gt import at_voxel_size  # noqa: PLC0415
 
         protocol, store = at_voxel_size(preds, store, protocol, vs)
         print(f"note: scoring at {vs:g} m; {store.meta['fine_gt']}")
@@ -139,6 +138,8 @@ def _pct(x) -> str:
 
 def format_table(result, classes: str, boot: dict | None = None) -> str:
     """A short terminal table (x100, as papers print them)."""
+    from metrics import schema  # noqa: PLC0415
+
     s = result.summary()
     occ_keys = list(s["mAP_occ"])
     lines = [f"guide-bench score: {result.n_samples} samples, protocol {result.protocol_name} (x100)"]
@@ -146,8 +147,8 @@ def format_table(result, classes: str, boot: dict | None = None) -> str:
     lines.append(f"  {'class set':<10} {'mAP_occ':>8} " + " ".join(f"{'@' + t:>7}" for t in thr))
     for k in [classes] + [k for k in occ_keys if k != classes]:
         ci = ""
-        if boot and boot["ci95"].get(f"occupancy.mAP_occ.{k}"):
-            lo, hi = boot["ci95"][f"occupancy.mAP_occ.{k}"]
+        if boot and boot["ci95"].get(schema.key(schema.map_occ_path(k))):
+            lo, hi = boot["ci95"][schema.key(schema.map_occ_path(k))]
             ci = f"   95% CI [{_pct(lo).strip()}, {_pct(hi).strip()}]"
         lines.append(f"  {k:<10} {_pct(s['mAP_occ'][k]):>8} "
                      + " ".join(f"{_pct(s['mAP'][k][t]):>7}" for t in thr) + ci)
@@ -155,10 +156,11 @@ def format_table(result, classes: str, boot: dict | None = None) -> str:
     for c, d in s["AP"].items():
         lines.append(f"    {c:<22}" + " ".join(_pct(v) for v in d.values()))
     mi = s["miou"]
-    mkey = next(k for k in mi if k.startswith("mIoU_"))
-    lines.append(f"  {mkey} {_pct(mi[mkey]).strip()}   general-obstacle mIoU {_pct(mi['general']).strip()}")
-    cr = " ".join(f"{lvl} {_pct(d[next(k for k in d if k.startswith('mAP'))]).strip()} (n={d['n_samples']})"
-                  for lvl, d in s["crowding"].items())
+    mkey = next(k for k in result.miou if k != schema.GENERAL_MIOU)
+    lines.append(f"  {mkey} {_pct(mi[mkey]).strip()}   general-obstacle mIoU "
+                 f"{_pct(mi[schema.GENERAL_MIOU]).strip()}")
+    ckey = schema.crowding_map_name(result.crowding_threshold)
+    cr = " ".join(f"{lvl} {_pct(d[ckey]).strip()} (n={d['n_samples']})" for lvl, d in s["crowding"].items())
     lines.append(f"  crowding mAP@{result.crowding_threshold:g}: {cr}")
     if s["classes_without_gt"]:
         lines.append("  classes without GT (AP n/a, left out of the means): "
