@@ -9,6 +9,7 @@ shifted by lidar2ego), as closed-form float64 arithmetic over all boxes at once.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import re
@@ -331,12 +332,20 @@ def load_devkit(dataroot: str | os.PathLike, version: str, split: str,
         token = scene["first_sample_token"]
         while token:
             sample = nusc.get("sample", token)
-            out.append(_devkit_sample(nusc, sample, scene, occ3d_dir, where_tables))
+            out.append(_infos_names(_devkit_sample(nusc, sample, scene, occ3d_dir, where_tables),
+                                    protocol or load_protocol()))
             box_classes(out[-1].names, protocol or load_protocol(), out[-1].where)
             token = sample["next"]
     if names is not None and not out:
         raise ValueError(f"{where_tables}: no scene of split {split!r} in the tables")
     return out
+
+
+def _infos_names(s: SampleInput, protocol: Protocol) -> SampleInput:
+    """Names as the mmdet3d converter writes them into infos: the detection name where the
+    category has one, else the raw category (SparseOcc's tool skips raw names)."""
+    names = [protocol.category_to_detection.get(n, n) for n in s.names.tolist()]
+    return dataclasses.replace(s, names=np.array(names, dtype=str).reshape(len(names)))
 
 
 def _devkit_sample(nusc, sample, scene, occ3d_dir: Path, where_tables: str) -> SampleInput:

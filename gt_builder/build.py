@@ -71,11 +71,13 @@ def build_sample(sample: SampleInput, labels: Occ3DLabels, protocol: Protocol,
         cand = sem < bg.candidate_semantics_below
         enlarge, nearest, sequential = bg.pass2_enlarge_m, (pass2_rule or bg.pass2_rule) == "nearest", False
         code = cls.general_code
+        best_dtype = np.float64
     else:  # SparseOcc: only the detection classes get boxes; stuff gets one id per class
-        use = np.flatnonzero(cls.det_label >= 0)
+        use = np.flatnonzero(sparseocc_box_mask(sample.names, protocol))
         cand = sem < bg.free_semantics_from
         enlarge, nearest, sequential = bg.sparseocc_pass2_enlarge_m, True, True
         code = np.full(n, -1, np.int64)
+        best_dtype = np.float32  # its tool keeps the best distance in a float32 array
     none = NONE_ID[convention]
     box_id = np.full(n, none, np.int64)
     sel = lambda a: np.ascontiguousarray(a[use])  # noqa: E731
@@ -84,7 +86,7 @@ def build_sample(sample: SampleInput, labels: Occ3DLabels, protocol: Protocol,
         sel(boxes.geometry()), sel(boxes.index_ranges(protocol.grid)),
         sel(boxes.geometry(enlarge)), sel(boxes.index_ranges(protocol.grid, enlarge)),
         sel(boxes.centre), sel(cls.occ_class), sel(code), sel(sample.instance_inds),
-        none, sequential, nearest,
+        none, sequential, nearest, best_dtype,
     )
     box_id[use] = ids
     if convention == "sparseocc":
@@ -98,6 +100,20 @@ def build_sample(sample: SampleInput, labels: Occ3DLabels, protocol: Protocol,
     instances = inst.astype(_INSTANCE_DTYPE[convention], copy=False).reshape(shape)
     return BuiltSample(sem.reshape(shape), instances, labels.mask_lidar, labels.mask_camera, box_id,
                        cls.det_label, boxes.box7)
+
+
+def sparseocc_box_mask(names: np.ndarray, protocol: Protocol) -> np.ndarray:
+    """Boxes SparseOcc's tool uses: it looks each name up among Occ3D's class names, so only the
+    detection names count; raw nuScenes categories (``vehicle.car``) and the general
+    categories are skipped."""
+    return np.isin(np.asarray(names, dtype=str), list(protocol.detection_classes))
+
+
+def sparseocc_skipped_raw(samples, protocol: Protocol) -> int:
+    """Boxes with a raw nuScenes category of a detection class, which the sparseocc convention
+    skips (the general categories are never boxes there)."""
+    raw = list(protocol.category_to_detection)
+    return int(sum(np.isin(np.asarray(s.names, dtype=str), raw).sum() for s in samples))
 
 
 def _sparseocc_stuff(sem, inst, protocol: Protocol, next_id: int):

@@ -71,7 +71,10 @@ def _pass2(sem, inst, open_, cx, cy, cz, geo, rng, centre, box_cls, box_code, bo
     """Pass 2 over the voxels still open after pass 1, for each recorded (enlarged) box in
     order: an open voxel inside it whose current semantics equal the box's class gets its id
     (later boxes overwrite: last wins) unless ``nearest``, where it goes to the box whose centre
-    is strictly closest (ties: the earlier box). General objects relabel what they take."""
+    is strictly closest (ties: the earlier box). General objects relabel what they take.
+    The squared distance is float64; ``best`` keeps it in its own dtype (float32 for SparseOcc,
+    whose tool stores the best distance in a float32 array), and the next box compares its
+    float64 distance with ``>=`` against that stored value."""
     ny = cy.shape[0]
     nz = cz.shape[0]
     for b in range(geo.shape[0]):
@@ -103,9 +106,10 @@ def _pass2(sem, inst, open_, cx, cy, cz, geo, rng, centre, box_cls, box_code, bo
 
 
 def run_passes(sem, cand, centres, geo1, rng1, geo2, rng2, centre, box_cls, box_code, box_id,
-               none_id: int, sequential: bool, nearest: bool):
+               none_id: int, sequential: bool, nearest: bool, best_dtype=np.float64):
     """Both passes on a flat copy of the semantics and a flat candidate mask (both modified);
-    returns (semantics, instances, ids of the boxes (none_id: took no voxel), next running id)."""
+    returns (semantics, instances, ids of the boxes (none_id: took no voxel), next running id).
+    ``best_dtype``: what the nearest rule stores its best distance in (float32: SparseOcc)."""
     n = sem.shape[0]
     inst = np.full(n, none_id, np.int64)
     out_id = np.empty(len(box_cls), np.int64)
@@ -114,7 +118,7 @@ def run_passes(sem, cand, centres, geo1, rng1, geo2, rng2, centre, box_cls, box_
     next_id = _pass1(sem, inst, open_, cx, cy, cz, geo1, rng1, box_cls, box_code, box_id,
                      none_id, 1 if sequential else -1, out_id)
     rec = np.flatnonzero(out_id != none_id)
-    best = np.full(n if nearest else 1, 1e8)
+    best = np.full(n if nearest else 1, 1e8, best_dtype)
     if len(rec):
         _pass2(sem, inst, open_, cx, cy, cz, np.ascontiguousarray(geo2[rec]), np.ascontiguousarray(rng2[rec]),
                np.ascontiguousarray(centre[rec]), np.ascontiguousarray(box_cls[rec]),

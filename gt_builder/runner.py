@@ -28,6 +28,7 @@ from gt_builder.build import (
     check_convention,
     output_path,
     read_built,
+    sparseocc_skipped_raw,
     store_part,
     write_labels,
 )
@@ -150,6 +151,9 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
         raise ValueError(f"duplicate sample tokens in the input: {dup}")
     out_dir.mkdir(parents=True, exist_ok=True)
     check_manifest(out_dir, convention, rule, protocol)
+    if convention == "sparseocc" and (raw := sparseocc_skipped_raw(samples, protocol)):
+        log.warning("sparseocc convention: skipping %d boxes named by a raw nuScenes category (e.g. "
+                    "vehicle.car), as SparseOcc's tool does (it only knows Occ3D's class names)", raw)
     order = sorted(samples, key=lambda s: (s.timestamp, s.token))
     workers = max(1, min(workers or os.cpu_count() or 1, len(order) or 1))
     summary, parts = BuildSummary(), []

@@ -70,11 +70,12 @@ def reference_guide(sample, semantics: np.ndarray, protocol, nearest: bool = Fal
     return sem, inst
 
 
-def _pass2(f_sem, f_inst, f_pts, recorded, none, nearest):
+def _pass2(f_sem, f_inst, f_pts, recorded, none, nearest, best_dtype=np.float64):
+    """Pass 2; SparseOcc's tool keeps ``best`` as ``ones_like(float32 centres) * 1e8``, float32."""
     open_ = np.where(f_inst == none)
     o_pts, o_sem = f_pts[open_], f_sem[open_]
     o_inst = np.full(len(o_pts), none, np.int64)
-    best = np.full(len(o_pts), 1e8)
+    best = np.full(len(o_pts), 1e8, best_dtype)
     for big, occ, code, ident in recorded:
         m = points_in_box(big, o_pts.T)
         m[o_sem != occ] = False
@@ -98,9 +99,9 @@ def reference_sparseocc(sample, semantics: np.ndarray, protocol):
     f_sem, f_inst, f_pts = sem[where], inst[where], pts[where]
     recorded, next_id = [], 1
     for n, box in enumerate(ego_boxes(sample)):
-        occ, _, is_det = _name_class(str(sample.names[n]), protocol)
-        if not is_det:
-            continue
+        if str(sample.names[n]) not in protocol.detection_classes:
+            continue  # its tool looks names up among Occ3D's classes: raw categories are skipped
+        occ, _, _ = _name_class(str(sample.names[n]), protocol)
         m = points_in_box(box, f_pts.T)
         m &= f_sem == occ
         m &= f_inst == 0
@@ -115,6 +116,6 @@ def reference_sparseocc(sample, semantics: np.ndarray, protocol):
         if c not in det and (semantics == c).any():
             f_inst[f_sem == c] = next_id
             next_id += 1
-    _pass2(f_sem, f_inst, f_pts, recorded, 0, True)
+    _pass2(f_sem, f_inst, f_pts, recorded, 0, True, np.float32)
     sem[where], inst[where] = f_sem, f_inst
     return sem, inst
