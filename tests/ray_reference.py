@@ -29,30 +29,30 @@ def reference_cast(occ: np.ndarray, shape, origins_vox: np.ndarray, ends_vox: np
         t_max = np.where(d != 0, (v + (step > 0) - o) / d, np.finfo(np.float64).max)
         t_delta = np.where(d != 0, step / d, np.finfo(np.float64).max)
     n = len(o)
-    rows = np.arange(n)
-    alive = np.ones(n, bool)
     was_inside = np.zeros(n, bool)
     hit = np.zeros(n, bool)
     out_d = np.full(n, -1.0)
     out_f = np.zeros(n, np.int64)
+    live = np.arange(n)  # rays still walking
     for _ in range(MAX_STEP + 1):
-        inside = ((v >= 0) & (v < [nx, ny, nz])).all(axis=1)
-        alive &= inside | ~was_inside  # left the grid after being in it: the walk is over
-        if not alive.any():
+        vl = v[live]
+        inside = ((vl >= 0) & (vl < [nx, ny, nz])).all(axis=1)
+        keep = inside | ~was_inside[live]  # left the grid after being in it: the walk is over
+        live, vl, inside = live[keep], vl[keep], inside[keep]
+        if not len(live):
             break
-        f = (v[:, 0] * ny + v[:, 1]) * nz + v[:, 2]
-        tx, ty, tz = t_max[:, 0], t_max[:, 1], t_max[:, 2]
+        f = (vl[:, 0] * ny + vl[:, 1]) * nz + vl[:, 2]
+        tx, ty, tz = t_max[live, 0], t_max[live, 1], t_max[live, 2]
         axis = np.where(tx < ty, np.where(tx < tz, 0, 2), np.where(ty < tz, 1, 2))
-        exit_d = t_max[rows, axis]
-        move = alive.copy()
-        v[rows[move], axis[move]] += step[rows[move], axis[move]]
-        t_max[rows[move], axis[move]] += t_delta[rows[move], axis[move]]
-        rec = alive & inside
-        was_inside |= rec
+        exit_d = t_max[live, axis]
+        v[live, axis] += step[live, axis]
+        t_max[live, axis] += t_delta[live, axis]
+        rec = live[inside]
+        was_inside[rec] = True
         # the recorded path: the last inside voxel so far, unless an occupied one came first
-        take = rec & ~hit
-        out_d[take] = exit_d[take]
-        out_f[take] = f[take]
-        hit |= take & (occ[np.where(take, f, 0)] != 0)
+        take = inside & ~hit[live]
+        out_d[live[take]] = exit_d[take]
+        out_f[live[take]] = f[take]
+        hit[live[take]] = occ[f[take]] != 0
     dist = (out_d.astype(np.float32) * np.float32(voxel_size)).astype(np.float32)
     return dist, out_f
