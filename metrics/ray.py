@@ -17,10 +17,12 @@ from metrics.ray_cast import cast_rays, lidar_rays, ray_endpoints, to_voxel_unit
 
 THRESHOLDS = (1.0, 2.0, 4.0)  # metres, on |d_pred - d_gt|
 # PQ "things": each GT instance of these is a segment; every other class is one segment per sample
-THING_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle", "pedestrian")
+THING_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle",
+                 "pedestrian")
 MIN_SEGMENT_RAYS = 10  # an unmatched segment with fewer rays is neither FP nor FN
 PQ_EPS = 1e-5
-_CODE = 1 << 32  # segment code = class * _CODE + id
+_CODE = 1 << 32  # (id, class) pair code = id * _CODE + class
+_DENSE = 1 << 22  # codes below this are counted with a bincount
 
 
 @dataclass(frozen=True)
@@ -168,37 +170,60 @@ def relabel_gt_segments(cfg: RayConfig, gt_label: np.ndarray, gt_inst: np.ndarra
         return ids.copy()
     if ids.min() < 0:
         raise ValueError("GT instance ids must be >= 0 (0: none)")
-    n_classes = np.bincount(np.unique(ids * _CODE + gt_label) // _CODE)  # distinct classes per id
-    known = (gt_label >= 0) & (gt_label < len(cfg.class_names))
+    C = len(cfg.class_names)
+    known = (gt_label >= 0) & (gt_label < C)
+    K = int(ids.max()) + 1
+    if known.all() and K * C < _DENSE:
+        n_classes = (np.bincount(ids * C + gt_label, minlength=K * C).reshape(K, C) > 0).sum(axis=1)
+    else:
+        n_classes = np.bincount(np.unique(ids * _CODE + gt_label) // _CODE)  # distinct classes per id
     thing = np.zeros(len(ids), bool)
-    thing[known] = cfg.things[gt_label[known]]
+    thing[known] = cfg.things[gt_label[known]]  # (a label outside the classes is no thing)
     return np.where(thing & (ids > 0) & (n_classes[ids] == 1), ids, 0)
 
 
+def _segments(codes: np.ndarray):
+    """np.unique(codes, return_inverse=True, return_counts=True) for non-negative codes, by a
+    bincount when they are small (they are: per-sample ids), else by sorting."""
+    if not len(codes) or codes.max() >= _DENSE:
+        u, inv, cnt = np.unique(codes, return_inverse=True, return_counts=True)
+        return u, inv.reshape(-1), cnt
+    counts = np.bincount(codes)
+    present = np.flatnonzero(counts)
+    lut = np.zeros(len(counts), np.int64)
+    lut[present] = np.arange(len(present))
+    return present, lut[codes], counts[present]
+
+
 def pq_counts(cfg: RayConfig, gt_label, gt_inst, pred_label, pred_inst, l1):
-    """One sample's (TP, sum of TP IoUs, FP, FN) per (threshold, class), classes 0..free-1."""
-    J, C = len(cfg.thresholds), len(cfg.class_names)
+    """One sample's (TP, sum of TP IoUs, FP, FN) per (threshold, class), classes 0..free-1.
+
+    Segments are (class, id) pairs with their ray counts; intersections count the rays of a
+    GT and a predicted segment of the same class within the distance threshold."""
+    C = len(cfg.class_names)
     tp, iou_sum, fp, fn = _zeros(cfg), _zeros(cfg, np.float64), _zeros(cfg), _zeros(cfg)
     free = cfg.free
+    gt_label, pred_label = np.asarray(gt_label, np.int64), np.asarray(pred_label, np.int64)
     g_seg = relabel_gt_segments(cfg, gt_label, gt_inst)
     p_id = np.asarray(pred_inst, np.int64) + 1  # the released code shifts ids by one; <= 0: no segment
     g_ok = (gt_label >= 0) & (gt_label < free)
     p_ok = (pred_label >= 0) & (pred_label < free) & (p_id > 0)
-    g_code, g_idx, g_area = np.unique(gt_label[g_ok] * _CODE + g_seg[g_ok], return_inverse=True,
-                                      return_counts=True)
-    p_code, p_idx, p_area = np.unique(pred_label[p_ok] * _CODE + p_id[p_ok], return_inverse=True,
-                                      return_counts=True)
-    g_cls, p_cls = g_code // _CODE, p_code // _CODE
+    kg = int(g_seg.max()) + 1 if len(g_seg) else 1
+    kp = int(p_id[p_ok].max()) + 1 if p_ok.any() else 1
+    g_code, g_idx, g_area = _segments(gt_label[g_ok] * kg + g_seg[g_ok])
+    p_code, p_idx, p_area = _segments(pred_label[p_ok] * kp + p_id[p_ok])
+    g_cls, p_cls = g_code // kg, p_code // kp
     g_of_ray = np.full(len(gt_label), -1, np.int64)
-    g_of_ray[g_ok] = g_idx.reshape(-1)
+    g_of_ray[g_ok] = g_idx
     p_of_ray = np.full(len(pred_label), -1, np.int64)
-    p_of_ray[p_ok] = p_idx.reshape(-1)
+    p_of_ray[p_ok] = p_idx
     both = (g_of_ray >= 0) & (p_of_ray >= 0) & (gt_label == pred_label)
     big_g, big_p = g_area >= MIN_SEGMENT_RAYS, p_area >= MIN_SEGMENT_RAYS
+    n_p = max(len(p_code), 1)
     for j, thr in enumerate(cfg.thresholds):
         m = both & (l1 < thr)
-        pair, inter = np.unique(g_of_ray[m] * len(p_code) + p_of_ray[m], return_counts=True)
-        gi, pi = pair // max(len(p_code), 1), pair % max(len(p_code), 1)
+        pair, _, inter = _segments(g_of_ray[m] * n_p + p_of_ray[m])
+        gi, pi = pair // n_p, pair % n_p
         iou = inter / (g_area[gi] + p_area[pi] - inter)
         hit = iou > 0.5
         tp[j] = np.bincount(g_cls[gi[hit]], minlength=C)[:C]
@@ -235,7 +260,8 @@ def compute(stats: RayStats) -> dict:
         "n_rays_kept": stats.n_rays, "thresholds_m": list(cfg.thresholds),
         "RayIoU": _nanmean(iou),
         **{f"RayIoU@{k}": _nanmean(iou[j]) for j, k in enumerate(thr_keys)},
-        "RayIoU_per_class": {c: {k: float(iou[j, i]) for j, k in enumerate(thr_keys)} for i, c in enumerate(names)},
+        "RayIoU_per_class": {c: {k: float(iou[j, i]) for j, k in enumerate(thr_keys)}
+                             for i, c in enumerate(names)},
         "ray_counts": {c: {"gt": int(stats.gt_cnt[i]), "pred": int(stats.pred_cnt[i]),
                            "tp": {k: int(stats.tp[j, i]) for j, k in enumerate(thr_keys)}}
                        for i, c in enumerate(names)},

@@ -54,7 +54,8 @@ def to_voxel_units(points_m: np.ndarray, range_min, voxel_size: float) -> np.nda
 
 def ray_endpoints(origins_m: np.ndarray, rays: np.ndarray) -> np.ndarray:
     """(T, R, 3) float64 end points ``origin + direction`` (float32 directions, float64 origins)."""
-    return np.asarray(rays, F32)[None, :, :].astype(np.float64) + np.asarray(origins_m, np.float64)[:, None, :]
+    rays = np.asarray(rays, F32).astype(np.float64)
+    return rays[None, :, :] + np.asarray(origins_m, np.float64)[:, None, :]
 
 
 @njit(cache=True, inline="always")
@@ -192,7 +193,8 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
     ends_vox = np.ascontiguousarray(ends_vox, dtype=F32)
     T = len(origins_vox)
     if origins_vox.shape != (T, 3) or ends_vox.ndim != 3 or ends_vox.shape[0] != T or ends_vox.shape[2] != 3:
-        raise ValueError(f"origins {origins_vox.shape} and end points {ends_vox.shape}: expected (T, 3), (T, R, 3)")
+        raise ValueError(f"origins {origins_vox.shape} and end points {ends_vox.shape}: "
+                         "expected (T, 3) and (T, R, 3)")
     if not (np.isfinite(origins_vox).all() and np.isfinite(ends_vox).all()):
         raise ValueError("ray origins or end points are not finite")
     if (ends_vox == origins_vox[:, None, :]).all(axis=2).any():

@@ -169,7 +169,18 @@ def main_table(runs, paper=False) -> Table:
         Column(("occupancy", "mAP_occ", "8"), "mAP_occ^8"),
         Column(("occupancy", "mAP_occ", "10"), "mAP_occ^10"),
     ]
+    if any(r.summary.get("ray") for r in runs):  # scored with --ray
+        cols += [Column(("ray", "RayIoU"), "RayIoU"), Column(("ray", "RayPQ"), "RayPQ")]
     return _table("main", "Main results (Table 1 layout)", cols, runs, paper)
+
+
+def ray_table(runs) -> Table:
+    """SparseOcc's ray metrics (score --ray): RayIoU and RayPQ, mean and per distance threshold."""
+    cols = [Column(("ray", f"{m}{t}"), f"{m}{t}")
+            for m in ("RayIoU", "RayPQ") for t in ("", "@1", "@2", "@4")]
+    return _table("ray", "RayIoU / RayPQ (SparseOcc's ray metrics, docs/ray_metrics.md)", cols, runs, False,
+                  ["Rays cast from up to 8 lidar origins of the scene's keyframes; no camera mask; "
+                   "thresholds on the depth error in metres. RayPQ needs instance GT (sparseocc build-gt)."])
 
 
 def general_obstacles_table(runs, p: Protocol, paper=False) -> Table:
@@ -242,6 +253,8 @@ def all_tables(runs: list[Run], paper: bool = False, protocol: Protocol | None =
         tables.append(detection_table(runs, p))
     if any(r.summary.get("tracking") for r in runs):
         tables.append(tracking_table(runs, p))
+    if any(r.summary.get("ray") for r in runs):
+        tables.append(ray_table(runs))
     return tables
 
 

@@ -112,7 +112,8 @@ def random_rays(rng, n_origins, n_rays):
     origins = rng.uniform([-5, -5, -3], [205, 205, 19], (n_origins, 3))
     origins[: n_origins // 2] = np.round(origins[: n_origins // 2])  # on voxel corners and faces
     dirs = rng.normal(size=(n_rays, 3))
-    special = np.array([[1, 0, 0], [0, -1, 0], [0, 0, 1], [1, 1, 0], [-1, 1, 1], [1, -1, -1], [0, 1, 1]], float)
+    special = np.array([[1, 0, 0], [0, -1, 0], [0, 0, 1], [1, 1, 0], [-1, 1, 1], [1, -1, -1], [0, 1, 1]],
+                       float)  # along axes and through edges and corners
     dirs[: len(special)] = special
     dirs = (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(F)
     o = origins.astype(F)

@@ -51,7 +51,8 @@ def run(pairs, rays=PLUS_X):
 def test_origin_helper_is_exact():
     from metrics.ray_cast import to_voxel_units
 
-    assert np.array_equal(to_voxel_units(rows([3, 7]), CFG.range_min, 0.4), [[100.5, 3.5, 8.5], [100.5, 7.5, 8.5]])
+    got = to_voxel_units(rows([3, 7]), CFG.range_min, 0.4)
+    assert np.array_equal(got, [[100.5, 3.5, 8.5], [100.5, 7.5, 8.5]])
 
 
 def test_single_wall_rayiou():

@@ -45,6 +45,9 @@ def add_arguments(p) -> None:
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    from guide_bench.ray_eval import add_ray_arguments
+
+    add_ray_arguments(p)
     det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
     det.add_argument("--nusc", metavar="DIR",
                      help="nuScenes dataroot: also score the boxes of the predictions with the devkit")
@@ -84,6 +87,9 @@ def run(args) -> int:
     if (args.detection_json or args.tracking_json) and not args.nusc:
         raise ValueError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
     protocol.class_set(args.classes)  # fail early on an unknown set
+    if getattr(args, "ray", False) and getattr(args, "voxel_size", None) is not None \
+            and not math.isclose(args.voxel_size, protocol.grid.voxel_size):
+        raise ValueError("--ray scores the protocol grid only; drop --voxel-size")
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
     preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat)
@@ -119,6 +125,10 @@ def run(args) -> int:
             if getattr(args, key):
                 path = getattr(args, key)
                 inputs["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
+    if getattr(args, "ray", False):
+        from guide_bench.ray_eval import score_rays
+
+        summary["ray"], inputs["ray"] = score_rays(args, store, store_path, preds, protocol)
     write_json(out / "metrics_summary.json", summary)
     write_json(out / "metrics_details.json", build_details(result, protocol, store.sample_token))
     print(format_table(result, args.classes, boot))
@@ -128,6 +138,10 @@ def run(args) -> int:
     if summary.get("tracking"):
         t = summary["tracking"]
         print(f"  nuScenes tracking: AMOTA {_pct(t['AMOTA']).strip()}  IDS {t['IDS']:.0f}")
+    if summary.get("ray"):
+        from guide_bench.ray_eval import format_ray
+
+        print(format_ray(summary["ray"]))
     print(f"wrote {out / 'metrics_summary.json'} and metrics_details.json "
           f"({time.perf_counter() - t0:.1f} s)")
     return 0

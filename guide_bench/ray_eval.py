@@ -1,0 +1,254 @@
+"""RayIoU / RayPQ over a split (``guide-bench score --ray``): GT and prediction grids per sample,
+origins from the scene's keyframes, the statistics of metrics.ray.
+
+GT: a labels.npz tree ``<scene>/<sample_token>/labels.npz`` holding Occ3D ``semantics`` (the
+Occ3D gts: RayIoU only) and, for RayPQ, ``instances`` in the sparseocc convention (a
+``build-gt --convention sparseocc`` output). Predictions: a guide-bench prediction file
+(instances painted by descending score over an empty or a given background) or SparseOcc's
+folder of ``<sample_token>.npz`` (``pred`` semantics, optional ``pano_inst`` / ``instances``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from guide_bench.protocol import Protocol
+from guide_bench.ray_origins import ScenePoses
+
+log = logging.getLogger(__name__)
+INSTANCE_KEYS = ("pano_inst", "instances")
+
+
+def ray_config(protocol: Protocol):
+    """The metrics.ray configuration of a protocol (its grid and Occ3D classes)."""
+    from metrics.ray import RayConfig
+
+    g = protocol.grid
+    if protocol.occ3d_classes[-1] != "free":
+        raise ValueError(f"protocol {protocol.name}: the last Occ3D class must be 'free' for the ray metrics")
+    return RayConfig(class_names=tuple(protocol.occ3d_classes), shape=tuple(g.shape),
+                     range_min=tuple(g.range_min), voxel_size=float(g.voxel_size))
+
+
+def _load_npz(path: Path, where: str) -> dict[str, np.ndarray]:
+    if not path.exists():
+        raise FileNotFoundError(f"{where}: {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        raise ValueError(f"{where}: {path} is unreadable ({e})") from None
+
+
+def _grid(arrays: dict, key: str, shape, path: Path, sample: str, kinds="ui") -> np.ndarray:
+    a = arrays[key]
+    if a.size != int(np.prod(shape)) or a.dtype.kind not in kinds:
+        raise ValueError(f"{path} (sample {sample}): field {key} is {a.dtype}{a.shape}, expected an "
+                         f"integer grid of {tuple(shape)}")
+    return a.reshape(shape)
+
+
+class GTSource:
+    """GT grids of a labels.npz tree; ``with_instances`` when its files carry sparseocc instances."""
+
+    def __init__(self, root: str | Path, cfg):
+        self.root, self.cfg = Path(root), cfg
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"ray GT directory {self.root} does not exist")
+        manifest = self.root / "build_gt.json"
+        convention = None
+        if manifest.exists():
+            try:
+                convention = json.loads(manifest.read_text()).get("convention")
+            except json.JSONDecodeError:
+                raise ValueError(f"{manifest}: not valid JSON") from None
+        if convention == "guide":
+            raise ValueError(f"{self.root} was built in the guide convention (relabelled semantics, files "
+                             "under the lidar token); the ray metrics need the Occ3D gts or a "
+                             "`build-gt --convention sparseocc` output")
+        self.with_instances = convention == "sparseocc"
+
+    def get(self, scene: str, token: str):
+        path = self.root / scene / token / "labels.npz"
+        arrays = _load_npz(path, f"ray GT of sample {token}")
+        if "semantics" not in arrays:
+            raise ValueError(f"{path} (sample {token}): no field semantics")
+        sem = _grid(arrays, "semantics", self.cfg.shape, path, token)
+        if sem.max() > self.cfg.free:
+            raise ValueError(f"{path} (sample {token}): semantics above {self.cfg.free} (free)")
+        inst = None
+        if self.with_instances:
+            if "instances" not in arrays:
+                raise ValueError(f"{path} (sample {token}): no field instances (sparseocc GT)")
+            inst = _grid(arrays, "instances", self.cfg.shape, path, token, "u")
+        return sem, inst
+
+
+class SparseOccPredictions:
+    """SparseOcc's standalone format: ``<dir>/<sample_token>.npz`` with ``pred`` (uint8 semantics)
+    and, for RayPQ, an instance grid ``pano_inst`` or ``instances``."""
+
+    def __init__(self, root: str | Path, cfg):
+        self.root, self.cfg = Path(root), cfg
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"SparseOcc prediction directory {self.root} does not exist")
+
+    def get(self, token: str):
+        path = self.root / f"{token}.npz"
+        arrays = _load_npz(path, f"SparseOcc prediction of sample {token}")
+        key = "pred" if "pred" in arrays else "pano_sem" if "pano_sem" in arrays else None
+        if key is None:
+            raise ValueError(f"{path} (sample {token}): no field pred (uint8 semantics {self.cfg.shape})")
+        sem = _grid(arrays, key, self.cfg.shape, path, token)
+        inst_key = next((k for k in INSTANCE_KEYS if k in arrays), None)
+        inst = None if inst_key is None else _grid(arrays, inst_key, self.cfg.shape, path, token)
+        return sem, inst
+
+
+class PaintedPredictions:
+    """guide-bench predictions as grids: each voxel takes the class and id of the highest-ranked
+    instance covering it (descending score, equal scores: the later instance first, the
+    protocol's tie order), over ``background`` semantics (default: all free, instance 0)."""
+
+    def __init__(self, predictions, protocol: Protocol, cfg, background=None):
+        self.preds, self.cfg, self.background = predictions, cfg, background
+        self.later_first = protocol.occupancy_map.tie_order == "later_first"
+        self.to_occ3d = np.array([protocol.occ3d_index(c) for c in protocol.detection_classes], np.int64)
+
+    def get(self, token: str):
+        cfg = self.cfg
+        if self.background is not None:
+            sem, _ = self.background.get(token)
+            sem = sem.astype(np.uint8).reshape(-1).copy()
+        else:
+            sem = np.full(int(np.prod(cfg.shape)), cfg.free, np.uint8)
+        inst = np.zeros(sem.size, np.int32)
+        pred = self.preds.get(token)
+        if pred is not None and len(pred.labels):
+            n = len(pred.labels)
+            k = np.arange(n)
+            rank = np.empty(n, np.int64)
+            order = np.lexsort((-k if self.later_first else k, -np.asarray(pred.scores, np.float64)))
+            rank[order] = np.arange(n)
+            counts = np.diff(pred.vox_offsets)
+            owner = np.repeat(k, counts)
+            vox = np.asarray(pred.vox_index, np.int64)
+            by = np.lexsort((rank[owner], vox))  # per voxel, best rank first
+            first = by[np.r_[True, vox[by][1:] != vox[by][:-1]]] if len(by) else by
+            v, o = vox[first], owner[first]
+            sem[v] = self.to_occ3d[np.asarray(pred.labels, np.int64)[o]]
+            inst[v] = rank[o] + 1
+        return sem.reshape(cfg.shape), inst.reshape(cfg.shape)
+
+
+def evaluate_rays(store, gt: GTSource, preds, poses: ScenePoses, cfg, samples=None, progress: bool = False,
+                  panoptic: bool | None = None):
+    """Accumulate RayIoU (and RayPQ when GT and predictions both carry instances) over the
+    store's samples (``samples``: store positions, default all) into a metrics.ray.RayStats."""
+    from metrics.ray import RayStats, cast_sample
+
+    idx = range(store.n_samples) if samples is None else list(samples)
+    stats = RayStats(cfg)
+    no_origin = 0
+    for s in tqdm(idx, desc="rays", unit="sample", disable=not progress):
+        token, scene = str(store.sample_token[s]), str(store.scene_name[s])
+        origins = poses.origins(token)
+        if not len(origins):
+            no_origin += 1
+        g_sem, g_inst = gt.get(scene, token)
+        p_sem, p_inst = preds.get(token)
+        if panoptic is None:
+            panoptic = g_inst is not None and p_inst is not None
+            if not panoptic:
+                log.info("RayPQ skipped: %s", "the GT has no instances (Occ3D gts, not a sparseocc build-gt)"
+                         if g_inst is None else "the predictions carry no instance grid")
+        if panoptic and (g_inst is None or p_inst is None):
+            which = "GT" if g_inst is None else "prediction"
+            raise ValueError(f"sample {token}: the {which} has no instance grid "
+                             "but earlier samples had one")
+        rays = cast_sample(cfg, origins, g_sem, p_sem, g_inst if panoptic else None,
+                           p_inst if panoptic else None)
+        stats.add(rays, len(origins), token)
+    if no_origin:
+        log.warning("%d samples have no ray origin within |x|, |y| < 39 m (no rays)", no_origin)
+    return stats
+
+
+# ----------------------------------------------------------------------------- score --ray
+
+
+def add_ray_arguments(p) -> None:
+    ray = p.add_argument_group("SparseOcc's RayIoU / RayPQ (docs/ray_metrics.md)")
+    ray.add_argument("--ray", action="store_true", help="also compute RayIoU (and RayPQ with instance GT)")
+    ray.add_argument("--ray-gt", metavar="DIR",
+                     help="labels.npz tree <scene>/<sample_token>/labels.npz: a `build-gt --convention "
+                          "sparseocc` output (RayIoU and RayPQ) or the Occ3D gts (RayIoU); default: the GT "
+                          "store's directory when it was built in the sparseocc convention")
+    ray.add_argument("--ray-preds", metavar="DIR",
+                     help="SparseOcc-format predictions <sample_token>.npz (pred, optional pano_inst) "
+                          "instead of PREDS' instances")
+    ray.add_argument("--ray-background", metavar="DIR",
+                     help="SparseOcc-format folder whose `pred` semantics lie under PREDS' painted instances")
+    ray.add_argument("--ray-origins", metavar="PKL|DIR",
+                     help="keyframe poses: an infos .pkl or a nuScenes dataroot "
+                          "(default: --infos, else --nusc)")
+
+
+def score_rays(args, store, store_path: Path, preds, protocol: Protocol) -> tuple[dict, dict]:
+    """The ``ray`` block of metrics_summary.json and the inputs it read, for ``score --ray``."""
+    from guide_bench.fileio import sha256_file
+    from guide_bench.ray_origins import load_poses
+    from metrics.ray import compute
+
+    cfg = ray_config(protocol)
+    gt_dir = args.ray_gt
+    if gt_dir is None:
+        if store.meta.get("convention") != "sparseocc":
+            raise ValueError("--ray needs --ray-gt DIR (the Occ3D gts or a sparseocc build-gt output): "
+                             f"the GT store {store_path} was built in the "
+                             f"{store.meta.get('convention')!r} convention")
+        gt_dir = store_path.parent
+    origins = args.ray_origins or args.infos or args.nusc
+    if origins is None:
+        raise ValueError("--ray needs the keyframe poses: --ray-origins (infos .pkl or nuScenes dataroot), "
+                         "--infos or --nusc")
+    if args.ray_preds and args.ray_background:
+        raise ValueError("--ray-preds and --ray-background exclude each other")
+    gt = GTSource(gt_dir, cfg)
+    if args.ray_preds:
+        source = SparseOccPredictions(args.ray_preds, cfg)
+        kind = "sparseocc folder"
+    else:
+        bg = SparseOccPredictions(args.ray_background, cfg) if args.ray_background else None
+        source = PaintedPredictions(preds, protocol, cfg, bg)
+        kind = "painted instances" + (" over a background" if bg else " over free space")
+    poses = load_poses(origins, getattr(args, "version", "v1.0-trainval"))
+    stats = evaluate_rays(store, gt, source, poses, cfg, progress=not args.no_progress)
+    block = compute(stats)
+    block["predictions"] = kind
+    inputs = {"gt": str(Path(gt_dir).resolve()), "origins": str(Path(origins).resolve()),
+              "predictions": str(Path(args.ray_preds).resolve()) if args.ray_preds else "PREDS"}
+    if Path(origins).is_file():
+        inputs["origins_sha256"] = sha256_file(origins)
+    if args.ray_background:
+        inputs["background"] = str(Path(args.ray_background).resolve())
+    return block, inputs
+
+
+def format_ray(block: dict) -> str:
+    def pct(x):
+        return "n/a" if x is None or x != x else f"{100 * x:.2f}"
+
+    line = (f"  RayIoU {pct(block['RayIoU'])} (@1 {pct(block['RayIoU@1'])}, @2 {pct(block['RayIoU@2'])}, "
+            f"@4 {pct(block['RayIoU@4'])})")
+    if "RayPQ" in block:
+        line += (f"   RayPQ {pct(block['RayPQ'])} (@1 {pct(block['RayPQ@1'])}, @2 {pct(block['RayPQ@2'])}, "
+                 f"@4 {pct(block['RayPQ@4'])})")
+    kept = f"{block['n_rays_kept']} of {block['n_rays_cast']} rays kept"
+    return line + f"   [{block['n_samples']} samples, {kept}]"
