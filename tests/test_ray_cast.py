@@ -157,3 +157,19 @@ def test_bad_input():
         cast_rays([occ[:10]], SHAPE, o, o[:, None, :] + 1, VS)
     with pytest.raises(ValueError, match="not finite"):
         cast_rays([occ], SHAPE, o + np.nan, o[:, None, :] + 1, VS)
+
+
+def test_equals_numpy_reference_on_exact_ties():
+    # Origins on voxel corners, edges and faces, directions of small integer ratios: the walk
+    # meets many exact ties of its step parameters, also where it crosses free 8^3 blocks at once.
+    rng = np.random.default_rng(7)
+    occ = (rng.random(SHAPE) < 0.001).astype(np.uint8)
+    occ[:, :, 0] = 1  # a floor
+    o = np.stack([rng.integers(0, 200, 40), rng.integers(0, 200, 40), rng.integers(1, 16, 40)], 1)
+    o = (o + rng.choice([0.0, 0.5], (40, 3))).astype(F)
+    ints = np.array([(a, b, c) for a in (-2, -1, 0, 1, 2) for b in (-2, -1, 0, 1, 2) for c in (-1, 0, 1)
+                     if (a, b, c) != (0, 0, 0)], np.float64)
+    e = (o[:, None, :].astype(np.float64) + ints[None]).astype(F)
+    d, v = cast_rays([occ], SHAPE, o, e, VS)
+    rd, rv = reference_cast(occ, SHAPE, o, e, VS)
+    assert np.array_equal(v[0], rv) and np.array_equal(d[0], rd)
