@@ -58,7 +58,7 @@ def ray_endpoints(origins_m: np.ndarray, rays: np.ndarray) -> np.ndarray:
     return rays[None, :, :] + np.asarray(origins_m, np.float64)[:, None, :]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _axis(o, d):
     """Step sign, first boundary parameter and parameter per voxel along one axis."""
     step = 1 if d >= 0.0 else -1
@@ -69,7 +69,7 @@ def _axis(o, d):
     return step, _BIG, _BIG
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _cast_one(occ, want, nx, ny, nz, xo, yo, zo, xe, ye, ze, out_d, out_f, n):
     """Walk one ray through a grid of occupancy bits; for every bit in ``want`` (bit k: grid
     k occupied) write the exit distance (voxel units) and flat index of its first occupied
@@ -154,7 +154,7 @@ def _cast_one(occ, want, nx, ny, nz, xo, yo, zo, xe, ye, ze, out_d, out_f, n):
         f += step_f
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _cast(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
     T, R = ends.shape[0], ends.shape[1]
     walk_d = np.empty((T * R, dist.shape[1]), np.float64)

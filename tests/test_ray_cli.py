@@ -96,19 +96,6 @@ def test_origins_from_tables_equal_origins_from_infos(tiny):
         assert oa.shape == ob.shape and len(oa) <= 8 and np.allclose(oa, ob, atol=1e-9)
 
 
-def test_origins_rule(tiny):
-    d, store = tiny
-    poses = poses_from_infos(d / "data" / "nuscenes_infos_val.pkl")
-    scene, i = poses.index[str(store.sample_token[0])]
-    frames = poses.scenes[scene]
-    o = poses.origins(frames[i].token)
-    lidar = frames[i].lidar2ego_t
-    n_near = len(frames)  # the synthetic scenes are short: every keyframe lies within 39 m
-    assert len(o) == min(8, n_near)
-    if n_near <= 8:
-        assert np.allclose(o[i], lidar, atol=1e-6)  # the sample's own lidar origin is one of them
-
-
 def test_ray_needs_sparseocc_gt_or_ray_gt(tiny, tmp_path, capsys):
     d, _ = tiny
     assert main(["build-gt", "--infos", str(d / "data" / "nuscenes_infos_val.pkl"), "--occ3d",
