@@ -41,9 +41,11 @@ def test_scene_of_few_frames_keeps_all_and_unknown_sample_is_an_error():
 
 def test_from_infos_sorted_by_time(tmp_path):
     frames = drive(12)
-    infos = [{"token": k.token, "timestamp": k.timestamp, "scene_token": "s",
-              "lidar2ego_translation": k.lidar2ego_t, "lidar2ego_rotation": k.lidar2ego_q,
-              "ego2global_translation": k.ego2global_t, "ego2global_rotation": k.ego2global_q} for k in frames[::-1]]  # listed backwards
+    infos = []
+    for k in frames[::-1]:  # listed backwards
+        infos.append({"token": k.token, "timestamp": k.timestamp, "scene_token": "s",
+                      "lidar2ego_translation": k.lidar2ego_t, "lidar2ego_rotation": k.lidar2ego_q,
+                      "ego2global_translation": k.ego2global_t, "ego2global_rotation": k.ego2global_q})
     path = tmp_path / "infos.pkl"
     path.write_bytes(pickle.dumps({"infos": infos}))
     a, b = load_poses(path), ScenePoses({"s": frames}, "x")
