@@ -1,9 +1,9 @@
 """RayIoU and RayPQ (SparseOcc's ray-based metrics, RAYMETRICS.md) as sufficient statistics.
 
 Per sample, the prediction and the GT are cast from the same origins (metrics.ray_cast);
-rays whose GT label is free are dropped. :func:`sample_stats` turns one sample's rays into
-counts, :class:`RayStats` sums them over samples (``merge`` combines shards) and
-:func:`compute` gives every number. Class indices are the Occ3D ones (0 others ... 16
+rays whose GT label is free are dropped. :func:`cast_sample` casts one sample,
+:meth:`RayStats.add` turns its rays into counts summed over samples (``merge`` combines
+shards) and :func:`compute` gives every number. Class indices are the Occ3D ones (0 others ... 16
 vegetation, 17 free); the tables cover the 17 non-free classes.
 """
 
@@ -102,14 +102,14 @@ class RayStats:
     n_rays: int = 0  # kept rays
     n_cast: int = 0
     n_origins: int = 0
-    gt_cnt: np.ndarray = None  # (C,)
-    pred_cnt: np.ndarray = None  # (C,)
-    tp: np.ndarray = None  # (J, C)
+    gt_cnt: np.ndarray | None = None  # (C,)
+    pred_cnt: np.ndarray | None = None  # (C,)
+    tp: np.ndarray | None = None  # (J, C)
     pq_samples: int = 0  # samples with instance grids
-    pq_tp: np.ndarray = None
-    pq_iou: np.ndarray = None  # float64
-    pq_fp: np.ndarray = None
-    pq_fn: np.ndarray = None
+    pq_tp: np.ndarray | None = None
+    pq_iou: np.ndarray | None = None  # float64
+    pq_fp: np.ndarray | None = None
+    pq_fn: np.ndarray | None = None
     sample_tokens: list = field(default_factory=list)
 
     def __post_init__(self):
