@@ -12,9 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import multiprocessing as mp
 import os
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +32,7 @@ from gt_builder.build import (
 from gt_builder.store import write_store
 from guide_bench import __version__
 from guide_bench.fileio import atomic_write
+from guide_bench.interrupt import Progress, worker_pool
 from guide_bench.occ3d import read_occ3d_labels
 from guide_bench.protocol import Protocol, load_protocol, protocol_from_dict
 
@@ -155,18 +154,16 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
     summary, parts = BuildSummary(), []
     init = (str(out_dir), protocol.to_dict(), convention, pass2_rule)
     with _results(order, workers, init) as results:
-        bar = _progress(len(order), progress)
-        for k, (status, token, payload) in enumerate(results, 1):
+        bar = Progress(results, len(order), resumable=True, desc="build-gt", disable=not progress)
+        for k, (status, token, payload) in enumerate(bar, 1):
             if status == "failed":
                 summary.failed.append((token, payload))
             else:
                 parts.append(payload)
                 summary.built += status == "built"
                 summary.skipped += status == "skipped"
-            bar.update(1)
             if after_sample is not None:
                 after_sample(k)
-        bar.close()
     if summary.ok:
         meta = {
             "grid_shape": list(protocol.grid.shape),
@@ -189,23 +186,6 @@ def _results(order, workers, init):
         _init_worker(*init)
         yield map(_work, order)
         return
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
     chunk = max(1, min(8, len(order) // (workers * 16)))
-    with mp.get_context(method).Pool(workers, initializer=_init_worker, initargs=init) as pool:
+    with worker_pool(workers, _init_worker, init) as pool:  # Ctrl-C stops the workers at once
         yield pool.imap(_work, order, chunksize=chunk)
-
-
-class _NoBar:
-    def update(self, n):
-        pass
-
-    def close(self):
-        pass
-
-
-def _progress(total: int, enabled: bool):
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="build-gt", unit="sample", file=sys.stderr, dynamic_ncols=True)

@@ -33,7 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
         "nuScenes detection and tracking), and report them in the GUIDE paper's layout.",
     )
     parser.add_argument("--version", action="version", version=f"guide-bench {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages, show tracebacks")
+    # -v is also accepted after the subcommand (SUPPRESS: absent there, it keeps the top-level value)
+    verbose = argparse.ArgumentParser(add_help=False)
+    verbose.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                         help="log debug messages, show tracebacks")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(f"guide_bench.commands.{module_name}")
@@ -42,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
             help=module.HELP,
             description=getattr(module, "DESCRIPTION", module.HELP),
             formatter_class=argparse.RawDescriptionHelpFormatter,
+            parents=[verbose],
         )
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
@@ -49,8 +54,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    from guide_bench import interrupt
+
+    interrupt.reset()
+    command = None
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = args.command
+        return _run(parser, args)
+    except KeyboardInterrupt:
+        # Ctrl-C: one line saying how far the work got, the status shells expect (130).
+        print(f"guide-bench{' ' + command if command else ''}: {interrupt.message()}", file=sys.stderr)
+        return interrupt.EXIT_INTERRUPTED
+
+
+def _run(parser: argparse.ArgumentParser, args) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",

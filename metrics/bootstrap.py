@@ -10,8 +10,8 @@ dotted path there (``occupancy.mAP_occ.10``).
 from __future__ import annotations
 
 import numpy as np
-from tqdm import tqdm
 
+from guide_bench.interrupt import Progress
 from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import OccupancyStats
@@ -84,7 +84,8 @@ def bootstrap(stats: OccupancyStats, protocol, n: int, seed: int = 0, progress: 
         raise ValueError(f"--bootstrap needs at least 2 replicates, got {n}")
     prep = _Prepared(stats, protocol)
     rng = np.random.default_rng(seed)
-    draws = [prep.values(prep.draw(rng)) for _ in tqdm(range(n), desc="bootstrap", disable=not progress)]
+    replicates = Progress(range(n), unit="resamples", desc="bootstrap", disable=not progress)
+    draws = [prep.values(prep.draw(rng)) for _ in replicates]
     ci = {}
     for key in draws[0]:
         vals = np.array([d[key] for d in draws], dtype=float)
@@ -103,7 +104,7 @@ def paired_bootstrap(stats_a: OccupancyStats, stats_b: OccupancyStats, protocol,
     va, vb = pa.values(ones)[key], pb.values(ones)[key]
     rng = np.random.default_rng(seed)
     diffs = []
-    for _ in tqdm(range(n), desc="paired bootstrap", disable=not progress):
+    for _ in Progress(range(n), unit="resamples", desc="paired bootstrap", disable=not progress):
         w = pa.draw(rng)
         diffs.append(pa.values(w)[key] - pb.values(w)[key])
     d = np.array(diffs, dtype=float)

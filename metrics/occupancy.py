@@ -11,8 +11,8 @@ import logging
 from collections.abc import Iterable
 
 import numpy as np
-from tqdm import tqdm
 
+from guide_bench.interrupt import Progress
 from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats, SamplePrediction
@@ -110,7 +110,7 @@ def accumulate(store, predictions, protocol, samples: Iterable[int] | None = Non
     n_gt = np.zeros((S, C), np.int64)
     m_tp, m_pred, m_gt = (np.zeros((S, K), np.int64) for _ in range(3))
     parts = []
-    for row, s in enumerate(tqdm(idx.tolist(), desc="score", unit="sample", disable=not progress)):
+    for row, s in enumerate(Progress(idx.tolist(), desc="score", disable=not progress)):
         pred = _get(predictions, str(store.sample_token[s]), C, scorer.V)
         n_gt[row], tp, iou = scorer(s, pred, (m_tp[row], m_pred[row], m_gt[row]))
         n = len(pred)

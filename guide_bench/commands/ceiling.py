@@ -22,12 +22,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from guide_bench.fileio import atomic_write, sha256_file
 from guide_bench.fine_gt import FineGTStore, protocol_at, split_factor
 from guide_bench.gaussian_fit import fit_gaussians
 from guide_bench.gt_store import read_gt_store, resolve_store_path
+from guide_bench.interrupt import Progress
 from guide_bench.protocol import DEFAULT_PROTOCOL, Grid, load_protocol
 from guide_bench.splat import splat_instances
 
@@ -158,7 +158,7 @@ def ceiling_predictions(store, protocol, representation: str, k: int | None, cal
         centres = voxel_centres(grid)
     preds, labels_out, ious_out = {}, [], []
     desc = representation if k is None else f"{representation} K={k}"
-    for s in tqdm(range(store.n_samples), desc=desc, unit="sample", disable=not progress):
+    for s in Progress(range(store.n_samples), resumable=True, desc=desc, disable=not progress):
         sl = store.instances(s)
         visible = [(n, v) for n in range(sl.start, sl.stop) if len(v := store.voxels(n))]
         ids = [n for n, _ in visible]

@@ -53,12 +53,16 @@ class _Stages:
         state = json.loads(self.path.read_text()) if self.path.exists() and not force else {}
         self.done = state.get("done", {}) if state.get("params") == params else {}
         self.redone = False  # once a stage reruns, every later stage reruns too (its inputs changed)
+        from guide_bench.interrupt import Counter
+
+        self.counter = Counter(total, "stages", resumable=True).start()  # for Ctrl-C's message
 
     def run(self, name: str, what: str, outputs: list[Path], fn) -> None:
         self.k += 1
         head = f"[{self.k}/{self.total}] {name:<9} {what}"
         if not self.redone and self.done.get(name) and all(p.exists() for p in outputs):
             print(f"{head}: done before, skipped", flush=True)
+            self.counter.advance()
             return
         print(f"{head} ...", flush=True)
         self.redone = True
@@ -71,6 +75,7 @@ class _Stages:
 
         with atomic_write(self.path, "w") as f:
             json.dump({"params": self.params, "done": self.done}, f, indent=1)
+        self.counter.advance()
 
 
 def run(args) -> int:
@@ -128,6 +133,7 @@ def run(args) -> int:
                             "--nusc", str(data), "--version", version, "--split", split,
                             "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), *progress]))
     st.run("report", f"tables and plots -> {report_dir}", [report_dir / "report.md"], report)
+    st.counter.finish()
     main_md = (report_dir / "tables" / "main.md").read_text()
     print(f"\n{main_md}\ndemo finished in {time.perf_counter() - t0:.1f} s", flush=True)
     print(f"report: {report_dir / 'report.md'}")

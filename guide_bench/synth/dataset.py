@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import multiprocessing
-import os
 import pickle
 import shutil
 import time
@@ -337,23 +335,16 @@ def scene_jobs(out: Path, p: Preset, seed: int, density: float) -> list[tuple]:
 
 
 def _run_jobs(jobs, workers, progress):
-    from tqdm import tqdm
+    from guide_bench.interrupt import Progress, worker_pool
 
-    bar = tqdm(total=len(jobs), desc="synth scenes", unit="scene", disable=not progress)
+    def track(it):  # finished scenes are kept: an interrupted run resumes
+        return Progress(it, len(jobs), unit="scenes", resumable=True, desc="synth scenes",
+                        disable=not progress)
+
     if workers == 1 or len(jobs) == 1:
-        results = []
-        for job in jobs:
-            results.append(_scene_job_resumable(job))
-            bar.update()
-    else:
-        ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
-        with ctx.Pool(workers) as pool:
-            results = []
-            for r in pool.imap(_scene_job_resumable, jobs):
-                results.append(r)
-                bar.update()
-    bar.close()
-    return results
+        return [r for r in track(map(_scene_job_resumable, jobs))]
+    with worker_pool(workers) as pool:  # Ctrl-C stops the workers at once
+        return [r for r in track(pool.imap(_scene_job_resumable, jobs))]
 
 
 def _write_tables_and_infos(out: Path, results: list[dict]) -> dict:
