@@ -16,20 +16,35 @@ example:
 """
 
 
+def metric_keys(protocol) -> list[str]:
+    """The summary keys the paired bootstrap can compare (the headline numbers it resamples)."""
+    occ, cr = protocol.occupancy_map, protocol.crowding
+    keys = []
+    for k in occ.class_sets:
+        keys += [f"occupancy.mAP_occ.{k}"] + [f"occupancy.mAP.{k}.{t:g}" for t in occ.iou_thresholds]
+    keys += [f"occupancy.miou.mIoU_{len(protocol.miou.classes)}", "occupancy.miou.general"]
+    keys += [f"occupancy.crowding.{lvl}.mAP_{cr.iou_threshold:g}" for lvl in ("low", "medium", "high")]
+    return keys
+
+
 def add_arguments(p) -> None:
+    keys = metric_keys(load_protocol(DEFAULT_PROTOCOL))
     p.add_argument("a", help="prediction file of run A")
     p.add_argument("b", help="prediction file of run B")
     p.add_argument("--gt", required=True, help="GT store file, or the directory holding it")
-    p.add_argument("--protocol", default=DEFAULT_PROTOCOL)
+    p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
     p.add_argument("--classes", default="10", help="class set of the compared mAP_occ (10, 8, general)")
-    p.add_argument("--metric", help="dotted summary key to compare instead, e.g. occupancy.miou.mIoU_10")
+    p.add_argument("--metric", metavar="KEY",
+                   help="summary key to compare instead of occupancy.mAP_occ.CLASSES; one of "
+                        + ", ".join(keys) + f" (protocol {DEFAULT_PROTOCOL})")
     p.add_argument("--infos-a", help="infos .pkl if A is a released GUIDE dump")
     p.add_argument("--infos-b", help="infos .pkl if B is a released GUIDE dump")
-    p.add_argument("--allow-missing", action="store_true")
-    p.add_argument("--n", type=int, default=1000, help="bootstrap replicates")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--allow-missing", action="store_true",
+                   help="score samples of the split that have no predictions as empty (both runs)")
+    p.add_argument("--n", type=int, default=1000, help="bootstrap replicates (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     p.add_argument("--splat", help="splat convention for Gaussian predictions")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def run(args) -> int:
@@ -38,6 +53,12 @@ def run(args) -> int:
 
     protocol = load_protocol(args.protocol)
     protocol.class_set(args.classes)
+    keys = metric_keys(protocol)
+    if args.metric is not None and args.metric not in keys:  # before anything is scored
+        raise ValueError(f"--metric {args.metric!r} is not a key the paired bootstrap compares; "
+                         f"valid: {', '.join(keys)}")
+    if args.n < 2:
+        raise ValueError(f"--n needs at least 2 replicates, got {args.n}")
     store = read_gt_store(resolve_store_path(args.gt))
     stats = []
     for path, infos in ((args.a, args.infos_a), (args.b, args.infos_b)):

@@ -1,0 +1,83 @@
+"""What a new user hit (issue 12): clear one-line errors, refused silent acceptances."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from guide_bench.cli import main
+from guide_bench.gt_store import write_gt_store
+from guide_bench.predictions import PredictionWriter
+from guide_bench.protocol import load_protocol
+from tests.metrics_helpers import random_case
+
+P = load_protocol()
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    d = tmp_path_factory.mktemp("usability")
+    store, preds = random_case(21, n_samples=12)
+    write_gt_store(d / "gt" / "gt_store_test.npz", store)
+    with PredictionWriter(d / "preds.pkl") as w:
+        for token, plist in preds.items():
+            w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
+    return d, store, preds
+
+
+def _err(capsys) -> list[str]:
+    return capsys.readouterr().err.strip().splitlines()
+
+
+# ------------------------------------------------------------------------------------ compare
+
+
+def test_compare_metric_is_checked_before_scoring(tmp_path, capsys):
+    from guide_bench.commands.compare import metric_keys
+
+    keys = ", ".join(metric_keys(P))
+    for bad in ("occupancy.foo", "detection.NDS"):
+        # the prediction files do not even exist: the key is refused first
+        assert main(["compare", "no-a.pkl", "no-b.pkl", "--gt", str(tmp_path), "--metric", bad]) == 1
+        assert _err(capsys) == [f"guide-bench compare: error: --metric {bad!r} is not a key the paired "
+                                f"bootstrap compares; valid: {keys}"]
+
+
+def test_compare_metric_keys_are_the_bootstrapped_keys(case):
+    from guide_bench.commands.compare import metric_keys
+    from guide_bench.predictions import read_predictions
+    from metrics import accumulate
+    from metrics.bootstrap import bootstrap
+
+    d, store, _ = case
+    stats = accumulate(store, read_predictions(d / "preds.pkl", P), P)
+    assert sorted(metric_keys(P)) == sorted(bootstrap(stats, P, 2)["ci95"])
+
+
+def test_compare_help_lists_the_keys_and_explains_every_option(capsys):
+    from guide_bench.commands.compare import metric_keys
+
+    with pytest.raises(SystemExit):
+        main(["compare", "--help"])
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    for key in metric_keys(P):
+        assert key in out
+    options = out.split("options:")[1]
+    for opt in ("--allow-missing", "--seed", "--no-progress", "--protocol", "--n"):
+        m = re.search(rf"{opt}(?: [A-Z_]+)? (\S+)", options)
+        assert m and not m.group(1).startswith("-"), f"{opt} has no help text"
+
+
+# ------------------------------------------------------------------------------------ cli
+
+
+def test_verbose_after_the_subcommand(case, tmp_path, capsys):
+    d, _, _ = case
+    missing = tmp_path / "missing.pkl"
+    args = ["score", str(missing), "--gt", str(d / "gt"), "--out", str(tmp_path / "o")]
+    assert main(args) == 1
+    assert len(_err(capsys)) == 1
+    for argv in (["-v", *args], [*args, "-v"], [*args, "--verbose"]):
+        with pytest.raises(FileNotFoundError):  # -v: the traceback, wherever -v stands
+            main(argv)
