@@ -81,3 +81,30 @@ def test_verbose_after_the_subcommand(case, tmp_path, capsys):
     for argv in (["-v", *args], [*args, "-v"], [*args, "--verbose"]):
         with pytest.raises(FileNotFoundError):  # -v: the traceback, wherever -v stands
             main(argv)
+
+
+# ------------------------------------------------------------------------------------ build-gt
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from guide_bench import synth
+
+    root = tmp_path_factory.mktemp("tiny")
+    synth.generate(root, "tiny", seed=0)
+    return root
+
+
+def test_build_gt_missing_or_empty_occ3d_dir_is_one_line_and_writes_nothing(tiny, tmp_path, capsys):
+    out = tmp_path / "out"
+    base = ["build-gt", "--nusc", str(tiny), "--version", "v1.0-trainval", "--out", str(out), "--no-progress"]
+    missing = tmp_path / "missing-dir"
+    assert main([*base, "--occ3d", str(missing)]) == 1
+    assert _err(capsys) == [f"guide-bench build-gt: error: --occ3d {missing}: directory does not exist"]
+    assert not out.exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main([*base, "--occ3d", str(empty)]) == 1
+    assert _err(capsys) == [f"guide-bench build-gt: error: --occ3d {empty}: holds no labels of the 12 "
+                            "samples of split 'val' (expected <scene>/<token>/labels.npz)"]
+    assert not out.exists()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from pathlib import Path
 
 from guide_bench.protocol import DEFAULT_PROTOCOL
 
@@ -62,6 +63,8 @@ def run(args) -> int:
         raise ValueError("--pass2-rule last applies to the guide convention; "
                          "sparseocc uses the nearest centre")
     protocol = load_protocol(args.protocol)
+    if not Path(args.occ3d).is_dir():  # checked before anything is read or written
+        raise FileNotFoundError(f"--occ3d {args.occ3d}: directory does not exist")
     t0 = time.perf_counter()
     if args.nusc:
         split = args.split or "val"
@@ -71,6 +74,9 @@ def run(args) -> int:
         split = args.split or split_from_infos_name(args.infos)
         samples, _ = load_infos(args.infos, args.occ3d, protocol)
         source, inputs = "infos", {"infos_sha256": sha256_file(args.infos)}
+    if samples and not any(Path(s.labels_path).is_file() for s in samples):
+        raise FileNotFoundError(f"--occ3d {args.occ3d}: holds no labels of the {len(samples)} samples of "
+                                f"split {split!r} (expected <scene>/<token>/labels.npz)")
     print(f"build-gt: {len(samples)} samples of split {split!r} from {source}, convention {args.convention}")
     summary = run_build(
         samples, args.out, split=split, source=source, convention=args.convention,
