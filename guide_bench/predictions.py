@@ -127,6 +127,13 @@ def read_predictions(path: str | os.PathLike, protocol: Protocol | None = None,
     if not isinstance(data, dict) or "meta" not in data or "results" not in data:
         raise ValueError(f"{path}: not a guide-bench prediction file (expected a dict with 'meta' and "
                          "'results')")
+    extra = sorted(map(str, set(data) - {"meta", "results"}))
+    if extra:
+        raise ValueError(f"{path}: unknown top-level key(s) {extra}; a guide-bench prediction file holds "
+                         "only 'meta' and 'results'")
+    if infos is not None:  # accepted silently before, and recorded in the summary as an input
+        raise ValueError(f"{path}: a guide-bench prediction file (keyed by sample token) takes no infos; "
+                         "--infos is for the released GUIDE dump only")
     check_meta(data["meta"], protocol, str(path))
     results = data["results"]
     if not isinstance(results, dict):

@@ -108,3 +108,31 @@ def test_build_gt_missing_or_empty_occ3d_dir_is_one_line_and_writes_nothing(tiny
     assert _err(capsys) == [f"guide-bench build-gt: error: --occ3d {empty}: holds no labels of the 12 "
                             "samples of split 'val' (expected <scene>/<token>/labels.npz)"]
     assert not out.exists()
+
+
+# ------------------------------------------------------------------------------------ score inputs
+
+
+def test_unknown_top_level_key_infos_and_splat_are_refused(case, tmp_path, capsys):
+    import pickle
+
+    from guide_bench.safe_pickle import safe_load
+
+    d, _, _ = case
+    score = ["score", "--gt", str(d / "gt"), "--out", str(tmp_path / "o"), "--no-progress"]
+    data = safe_load(d / "preds.pkl")
+    extra = tmp_path / "extra.pkl"
+    extra.write_bytes(pickle.dumps({**data, "resluts": {}}, protocol=4))
+    assert main([*score, str(extra)]) == 1
+    assert _err(capsys) == [f"guide-bench score: error: {extra}: unknown top-level key(s) ['resluts']; "
+                            "a guide-bench prediction file holds only 'meta' and 'results'"]
+    infos = tmp_path / "infos.pkl"
+    infos.write_bytes(pickle.dumps({"infos": []}))
+    assert main([*score, str(d / "preds.pkl"), "--infos", str(infos)]) == 1
+    assert _err(capsys) == [f"guide-bench score: error: {d / 'preds.pkl'}: a guide-bench prediction file "
+                            "(keyed by sample token) takes no infos; --infos is for the released GUIDE "
+                            "dump only"]
+    assert main([*score, str(d / "preds.pkl"), "--splat", "exact"]) == 1
+    assert _err(capsys) == [f"guide-bench score: error: --splat exact: {d / 'preds.pkl'} holds voxel "
+                            "predictions, not Gaussians; drop --splat"]
+    assert not (tmp_path / "o").exists()

@@ -70,6 +70,9 @@ def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat
         if splat not in VOXELIZERS:
             raise ValueError(f"--splat {splat!r}: no such splat convention (known: {sorted(VOXELIZERS)})")
         preds.materialize(VOXELIZERS[splat])
+    elif splat is not None:
+        raise ValueError(f"--splat {splat}: {preds_path} holds voxel predictions, not Gaussians; "
+                         "drop --splat")
     n_missing = preds.check_coverage(store.sample_token.tolist(), allow_missing)
     return preds, n_missing
 
