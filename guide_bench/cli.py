@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from guide_bench import interrupt
+    from guide_bench.core import interrupt
 
     interrupt.reset()
     command = None

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from guide_bench.interrupt import Progress
+from guide_bench.core.interrupt import Progress
 from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import OccupancyStats

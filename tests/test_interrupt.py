@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from guide_bench import interrupt
 from guide_bench.cli import main
+from guide_bench.core import interrupt
 from tests.build_gt_helpers import tree_bytes
 
 synth = pytest.importorskip("guide_bench.synth")
@@ -123,7 +123,7 @@ def test_synth_interrupt_message(tmp_path, monkeypatch, capsys):
 def test_score_interrupt_message(tiny, tmp_path, monkeypatch, capsys):
     import metrics.occupancy as occ
     from guide_bench.baseline import write_baseline
-    from guide_bench.gt_store import read_gt_store
+    from guide_bench.formats.gt_store import read_gt_store
 
     gt = tmp_path / "gt"
     assert main(build_args(tiny, gt, 1)) == 0

@@ -7,9 +7,9 @@ import re
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.gt_store import write_gt_store
-from guide_bench.predictions import PredictionWriter
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.gt_store import write_gt_store
+from guide_bench.formats.predictions import PredictionWriter
 from tests.metrics_helpers import random_case
 
 P = load_protocol()
@@ -46,7 +46,7 @@ def test_compare_metric_is_checked_before_scoring(tmp_path, capsys):
 
 def test_compare_metric_keys_are_the_bootstrapped_keys(case):
     from guide_bench.commands.compare import metric_keys
-    from guide_bench.predictions import read_predictions
+    from guide_bench.formats.predictions import read_predictions
     from metrics import accumulate
     from metrics.bootstrap import bootstrap
 
@@ -116,7 +116,7 @@ def test_build_gt_missing_or_empty_occ3d_dir_is_one_line_and_writes_nothing(tiny
 def test_unknown_top_level_key_infos_and_splat_are_refused(case, tmp_path, capsys):
     import pickle
 
-    from guide_bench.safe_pickle import safe_load
+    from guide_bench.core.safe_pickle import safe_load
 
     d, _, _ = case
     score = ["score", "--gt", str(d / "gt"), "--out", str(tmp_path / "o"), "--no-progress"]
