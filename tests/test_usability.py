@@ -136,3 +136,33 @@ def test_unknown_top_level_key_infos_and_splat_are_refused(case, tmp_path, capsy
     assert _err(capsys) == [f"guide-bench score: error: --splat exact: {d / 'preds.pkl'} holds voxel "
                             "predictions, not Gaussians; drop --splat"]
     assert not (tmp_path / "o").exists()
+
+
+def test_score_out_of_another_run_is_refused_and_never_mixes_files(case, tmp_path, capsys):
+    import json
+
+    d, _, preds = case
+    other = tmp_path / "other.pkl"
+    with PredictionWriter(other) as w:
+        for token, plist in preds.items():
+            w.add(token, [x[0] for x in plist[:1]], [x[1] for x in plist[:1]], [x[2] for x in plist[:1]])
+    out = tmp_path / "run"
+    score = ["score", "--gt", str(d / "gt"), "--out", str(out), "--no-progress"]
+    assert main([*score, str(d / "preds.pkl")]) == 0
+    # stale files of an earlier --nusc scoring of this run, and a file of the user's own
+    (out / "results_nusc_detection.json").write_text("{}")
+    (out / "nusc_tracking").mkdir()
+    (out / "nusc_tracking" / "metrics_summary.json").write_text("{}")
+    (out / "notes.txt").write_text("mine")
+    assert main([*score, str(d / "preds.pkl")]) == 0  # the same run again: allowed
+    assert not (out / "results_nusc_detection.json").exists() and not (out / "nusc_tracking").exists()
+    assert (out / "notes.txt").read_text() == "mine"
+    capsys.readouterr()
+    assert main([*score, str(other)]) == 1
+    assert _err(capsys) == [f"guide-bench score: error: --out {out} holds the scores of another run (other "
+                            "predictions); choose another --out, or --overwrite to replace them"]
+    s = json.loads((out / "metrics_summary.json").read_text())
+    assert s["inputs"]["predictions"]["path"] == str((d / "preds.pkl").resolve())  # untouched
+    assert main([*score, str(other), "--overwrite"]) == 0
+    s = json.loads((out / "metrics_summary.json").read_text())
+    assert s["inputs"]["predictions"]["path"] == str(other.resolve())

@@ -131,7 +131,8 @@ def run(args) -> int:
            [run_dir / "metrics_summary.json"],
            lambda: command(["score", str(preds), "--gt", str(store_path), "--out", str(run_dir),
                             "--nusc", str(data), "--version", version, "--split", split,
-                            "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), *progress]))
+                            "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), "--overwrite",
+                            *progress]))
     st.run("report", f"tables and plots -> {report_dir}", [report_dir / "report.md"], report)
     st.counter.finish()
     main_md = (report_dir / "tables" / "main.md").read_text()

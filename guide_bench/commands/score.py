@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import shutil
 import time
 from pathlib import Path
 
@@ -44,6 +46,9 @@ def add_arguments(p) -> None:
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the scores of another run in --out (default: refused; the same "
+                        "predictions and GT store may always be scored again)")
     det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
     det.add_argument("--nusc", metavar="DIR",
                      help="nuScenes dataroot: also score the boxes of the predictions with the devkit")
@@ -74,6 +79,38 @@ def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat
     return preds, n_missing
 
 
+# What `score` writes into --out (the devkit writes the nusc_* directories).
+SCORE_FILES = ("metrics_summary.json", "metrics_details.json", "results_nusc_detection.json",
+               "results_nusc_tracking.json")
+SCORE_DIRS = ("nusc_detection", "nusc_tracking")
+
+
+def check_out_dir(out: Path, preds_sha256: str, gt_sha256: str, overwrite: bool) -> None:
+    """Refuse an --out that holds the finished scores of another run (other predictions or
+    another GT store) unless ``overwrite``; the same run may be scored again."""
+    path = out / "metrics_summary.json"
+    if overwrite or not path.is_file():
+        return
+    try:
+        inputs = json.loads(path.read_text()).get("inputs", {})
+    except (OSError, json.JSONDecodeError, AttributeError):
+        inputs = {}
+    have = (inputs.get("predictions", {}).get("sha256"), inputs.get("gt_store", {}).get("sha256"))
+    if have != (preds_sha256, gt_sha256):
+        what = "predictions" if have[0] != preds_sha256 else "GT store"
+        raise ValueError(f"--out {out} holds the scores of another run (other {what}); "
+                         "choose another --out, or --overwrite to replace them")
+
+
+def clear_scores(out: Path) -> None:
+    """Remove what an earlier `score` wrote into ``out`` (the summary first: no half run looks done)."""
+    for name in SCORE_FILES:
+        (out / name).unlink(missing_ok=True)
+    for name in SCORE_DIRS:
+        if (out / name).is_dir():
+            shutil.rmtree(out / name)
+
+
 def run(args) -> int:
     from metrics import accumulate, compute
     from metrics.bootstrap import bootstrap
@@ -86,6 +123,9 @@ def run(args) -> int:
     protocol.class_set(args.classes)  # fail early on an unknown set
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
+    out = Path(args.out)
+    preds_sha256, gt_sha256 = sha256_file(args.preds), sha256_file(store_path)
+    check_out_dir(out, preds_sha256, gt_sha256, args.overwrite)
     vs = getattr(args, "voxel_size", None)
     fine = vs is not None and not math.isclose(vs, protocol.grid.voxel_size)
     grid = protocol.grid.scaled(vs) if fine else protocol.grid
@@ -102,14 +142,14 @@ def run(args) -> int:
     boot = None
     if args.bootstrap:
         boot = bootstrap(stats, protocol, args.bootstrap, args.seed, not args.no_progress)
-    inputs = {"predictions": {"path": str(Path(args.preds).resolve()), "sha256": sha256_file(args.preds),
+    inputs = {"predictions": {"path": str(Path(args.preds).resolve()), "sha256": preds_sha256,
                               "source": preds.source},
-              "gt_store": {"path": str(store_path.resolve()), "sha256": sha256_file(store_path)}}
+              "gt_store": {"path": str(store_path.resolve()), "sha256": gt_sha256}}
     if args.infos:
         inputs["infos"] = {"path": str(Path(args.infos).resolve()), "sha256": sha256_file(args.infos)}
     summary = build_summary(result, protocol, inputs, boot, n_samples_without_predictions=n_missing,
                             eval_time_s=round(time.perf_counter() - t0, 3))
-    out = Path(args.out)
+    clear_scores(out)  # every file of an earlier scoring goes: no directory mixes two runs
     if args.nusc:
         from metrics.nusc_eval import evaluate_prediction_file
 
