@@ -290,10 +290,19 @@ def to_csv(table: Table) -> str:
     w.writerow(["run", "reported_in_paper", *(c.key for c in table.columns),
                 *(f"{k}_{s}" for k in ci_keys for s in ("lo", "hi"))])
     for r in table.rows:
-        vals = ["" if r.values.get(c.key) is None else repr(r.values[c.key]) for c in table.columns]
+        vals = [_csv_value(r.values.get(c.key), c.kind) for c in table.columns]
         cis = [repr(r.ci[k][i]) if k in r.ci else "" for k in ci_keys for i in (0, 1)]
         w.writerow([r.label, int(r.reported), *vals, *cis])
     return buf.getvalue()
+
+
+def _csv_value(v, kind: str) -> str:
+    """Exact raw value; counts (IDS, sample counts) as integers, not ``109.0``."""
+    if v is None:
+        return ""
+    if kind == "count" and float(v).is_integer():
+        return str(int(v))
+    return repr(v)
 
 
 def _finite_or_none(v):

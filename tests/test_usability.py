@@ -166,3 +166,32 @@ def test_score_out_of_another_run_is_refused_and_never_mixes_files(case, tmp_pat
     assert main([*score, str(other), "--overwrite"]) == 0
     s = json.loads((out / "metrics_summary.json").read_text())
     assert s["inputs"]["predictions"]["path"] == str(other.resolve())
+
+
+# ------------------------------------------------------------------------------------ report
+
+
+def _summary(n_samples=15, gt_sha="a" * 64):
+    from tests.test_reports import summary
+
+    s = summary(0)
+    s["tracking"]["IDS"] = 109.0  # the devkit reports counts as floats
+    s["n_samples"] = n_samples
+    s["inputs"] = {"gt_store": {"path": "/x/gt_store_val.npz", "sha256": gt_sha}}
+    return s
+
+
+def test_csv_writes_counts_as_integers():
+    import csv
+    import io
+
+    from reports import tables
+    from reports.tables import Run
+
+    runs = [Run("a", _summary())]
+    main_rows = list(csv.DictReader(io.StringIO(tables.to_csv(tables.main_table(runs)))))
+    assert main_rows[0]["tracking.IDS"] == "109"
+    crowd = next(t for t in tables.all_tables(runs, protocol=P) if "crowding" in t.name)
+    crowd_rows = list(csv.DictReader(io.StringIO(tables.to_csv(crowd))))
+    assert crowd_rows[0]["occupancy.crowding.low.n_samples"] == "10"
+    assert crowd_rows[0]["occupancy.crowding.low.mAP_0.1"] == "0.3"  # fractions stay exact
