@@ -79,12 +79,33 @@ def _write_text(path: Path, text: str) -> None:
         f.write(text)
 
 
+def gt_store_of(run: Run) -> str | None:
+    """The sha256 of the GT store a run was scored on (None in summaries that lack it)."""
+    gt = (run.summary.get("inputs") or {}).get("gt_store") or {}
+    return gt.get("sha256")
+
+
+def check_gt_stores(runs: list[Run], mixed_gt: bool = False) -> list[Run]:
+    """Runs scored on different GT stores are not comparable: refuse them, or with
+    ``mixed_gt`` mark every row with its store's hash."""
+    stores = {gt_store_of(r) for r in runs} - {None}
+    if len(stores) <= 1:
+        return runs
+    if not mixed_gt:
+        which = ", ".join(f"{r.name} (GT store {(gt_store_of(r) or 'unknown')[:8]}, "
+                          f"{r.summary.get('n_samples')} samples)" for r in runs)
+        raise ValueError(f"the runs were scored on different GT stores: {which}; report them "
+                         "separately, or pass --mixed-gt to mark each row with its GT store")
+    return [Run(f"{r.name} [GT {(gt_store_of(r) or 'unknown')[:8]}]", r.summary) for r in runs]
+
+
 def write_report(run_dirs, out_dir, paper_rows: bool = False, bev: BEVSample | None = None,
-                 protocol: Protocol | None = None) -> Path:
-    """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md."""
+                 protocol: Protocol | None = None, mixed_gt: bool = False) -> Path:
+    """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md.
+    Runs scored on different GT stores are refused unless ``mixed_gt`` (rows then marked)."""
     p = protocol or load_protocol()
     out = Path(out_dir)
-    runs = tables.load_runs(run_dirs)
+    runs = check_gt_stores(tables.load_runs(run_dirs), mixed_gt)
     all_tables = tables.all_tables(runs, paper=paper_rows, protocol=p)
     for t in all_tables:
         _write_text(out / "tables" / f"{t.name}.md", tables.to_markdown(t))
@@ -136,8 +157,10 @@ def _markdown(runs, all_tables, figures, out: Path) -> str:
         s = run.summary
         proto = s.get("protocol") or {}
         pname = proto.get("name", proto) if isinstance(proto, dict) else proto
+        gt = gt_store_of(run)
         lines.append(f"- **{run.name}**: {s.get('n_samples')} samples, protocol {pname}, "
-                     f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}")
+                     f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}"
+                     + (f", GT store sha256 {gt[:12]}" if gt else ""))
     lines.append("")
     for t in all_tables:
         lines += [tables.to_markdown(t), ""]

@@ -195,3 +195,22 @@ def test_csv_writes_counts_as_integers():
     crowd_rows = list(csv.DictReader(io.StringIO(tables.to_csv(crowd))))
     assert crowd_rows[0]["occupancy.crowding.low.n_samples"] == "10"
     assert crowd_rows[0]["occupancy.crowding.low.mAP_0.1"] == "0.3"  # fractions stay exact
+
+
+def test_report_refuses_runs_on_different_gt_stores_or_marks_them(tmp_path, capsys):
+    import json
+
+    for name, n, sha in (("val", 160, "a" * 64), ("train", 40, "b" * 64)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics_summary.json").write_text(json.dumps(_summary(n, sha)))
+    runs = [str(tmp_path / "val"), str(tmp_path / "train")]
+    out = tmp_path / "rep"
+    assert main(["report", *runs, "--out", str(out)]) == 1
+    assert _err(capsys) == ["guide-bench report: error: the runs were scored on different GT stores: "
+                            "val (GT store aaaaaaaa, 160 samples), train (GT store bbbbbbbb, 40 samples); "
+                            "report them separately, or pass --mixed-gt to mark each row with its GT store"]
+    assert not out.exists()
+    assert main(["report", *runs, "--out", str(out), "--mixed-gt"]) == 0
+    md = (out / "tables" / "main.md").read_text()
+    assert "| val [GT aaaaaaaa] |" in md and "| train [GT bbbbbbbb] |" in md
+    assert "GT store sha256 aaaaaaaaaaaa" in (out / "report.md").read_text()

@@ -32,6 +32,9 @@ def add_arguments(parser) -> None:
                         help="predictions shown in the bird's-eye view need at least this score "
                         "(default 0.3)")
     parser.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
+    parser.add_argument("--mixed-gt", action="store_true",
+                        help="put runs scored on different GT stores in one report, each row marked with "
+                        "its store's hash (default: refused)")
 
 
 def run(args) -> int:
@@ -51,6 +54,6 @@ def run(args) -> int:
 
         bev = bev_sample_from(read_gt_store(args.gt), read_predictions(args.predictions, protocol),
                               args.sample, args.bev_min_score, protocol)
-    path = write_report(args.runs, args.out, args.paper_rows, bev, protocol)
+    path = write_report(args.runs, args.out, args.paper_rows, bev, protocol, mixed_gt=args.mixed_gt)
     print(f"report: {path}")
     return 0
