@@ -45,7 +45,7 @@ class _Prepared:
                 tp = np.repeat(self.tp[c][t], reps)
                 ap[name, thr] = average_precision(tp, npos, occ.ap_recall_points, occ.ap_min_recall,
                                                   occ.ap_min_precision)[0]
-        out = {}
+        out = {f"occupancy.AP.{name}.{thr:g}": v for (name, thr), v in ap.items()}  # per-class bars
         for key, names in occ.class_sets.items():
             per_t = [nanmean(ap[c, thr] for c in names) for thr in st.thresholds]
             for thr, v in zip(st.thresholds, per_t):

@@ -2,10 +2,12 @@
 
 - :func:`plot_pr_curves`: precision-recall curves of one run, a panel per class, a line per
   IoU threshold (from metrics_details.json);
-- :func:`plot_per_class_ap`: per-class AP_occ bars across runs (and detection AP if present);
-- :func:`plot_crowding`: mAP_occ@0.1 by crowding level across runs;
+- :func:`plot_pr_runs`: several runs' curves overlaid, a panel per class, at one threshold;
+- :func:`plot_per_class_ap`: per-class AP_occ bars across runs, a panel per IoU threshold,
+  bootstrap error bars (and detection AP if present);
+- :func:`plot_crowding`: mAP @ IoU 0.1 by crowding level across runs, bootstrap error bars;
 - :func:`plot_bev_instances`: a bird's-eye view of one sample, GT instance voxels beside the
-  predicted instance voxels, each instance in its own colour.
+  predicted ones, filled by class, outlined by match status.
 """
 
 from __future__ import annotations
@@ -46,151 +48,262 @@ def pr_curve(details: dict, class_name: str, threshold: str):
     return rec, prec, entry.get("AP"), entry.get("npos")
 
 
+def _pr_legend_handles(ths, colours, min_recall: float):
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=c, lw=1.6, label=f"IoU > {t}") for t, c in zip(ths, colours)]
+    r = f"{min_recall:g}"
+    handles.append(Line2D([], [], color="0.6", lw=0.8, ls=":",
+                          label=f"recall {r}: AP averages the precision at recall > {r} only"))
+    return handles
+
+
 def plot_pr_curves(details: dict, run_name: str, path, protocol: Protocol | None = None) -> Path:
+    """One run: a panel per class (AP per threshold in its title), a line per IoU threshold,
+    one legend below the panels (no legend covers a curve)."""
     p = protocol or load_protocol()
     classes = p.detection_classes
     ths = [f"{t:g}" for t in p.occupancy_map.iou_thresholds]
-    ncol = 5
-    nrow = int(np.ceil(len(classes) / ncol))
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.0 * ncol, 2.8 * nrow), sharex=True, sharey=True,
-                             squeeze=False)
+    colours = plt.cm.viridis(np.linspace(0, 0.85, len(ths)))
+    fig, axes = _pr_grid(len(classes))
     for ax, c in zip(axes.flat, classes):
-        drawn = False
-        for t, colour in zip(ths, plt.cm.viridis(np.linspace(0, 0.85, len(ths)))):
+        aps = []
+        for t, colour in zip(ths, colours):
             curve = pr_curve(details, c, t)
-            if curve is None:
-                continue
-            drawn = True
-            rec, prec, ap, _ = curve
-            label = f"IoU>{t}: AP " + ("n/a" if ap is None else f"{100 * ap:.1f}")
-            ax.plot(rec, prec, color=colour, lw=1.6, label=label)
+            if curve is not None:
+                ax.plot(curve[0], curve[1], color=colour, lw=1.6)
+            ap = None if curve is None else curve[2]
+            aps.append("n/a" if ap is None else f"{100 * ap:.1f}")
         npos = (pr_curve(details, c, ths[0]) or (None, None, None, None))[3]
-        ax.set_title(c if npos is None else f"{c} (GT {npos})", fontsize=10)
-        ax.axvline(p.occupancy_map.ap_min_recall, color="0.7", lw=0.8, ls=":")
-        ax.set_xlim(0, 1)
-        ax.set_ylim(0, 1.02)
-        ax.grid(alpha=0.3)
-        if drawn:
-            ax.legend(fontsize=7, loc="upper right")
-        else:
-            ax.text(0.5, 0.5, "no GT", ha="center", va="center", transform=ax.transAxes, color="0.5")
-    for ax in axes.flat[len(classes):]:
+        _pr_panel(ax, p, f"{c} (GT {npos})" if npos is not None else c,
+                  f"AP {' / '.join(aps)}" if npos is not None else None)
+    _pr_finish(fig, axes, len(classes), _pr_legend_handles(ths, colours, p.occupancy_map.ap_min_recall),
+               f"Instance occupancy precision-recall: {run_name} (AP x100 at IoU > {' / '.join(ths)})")
+    return _save(fig, path)
+
+
+def plot_pr_runs(details_by_run: dict[str, dict], threshold: str, path,
+                 protocol: Protocol | None = None) -> Path:
+    """Several runs overlaid: a panel per class, a line per run, at one IoU threshold."""
+    from matplotlib.lines import Line2D
+
+    p = protocol or load_protocol()
+    classes = p.detection_classes
+    names = list(details_by_run)
+    colours = [plt.get_cmap("tab10")(i % 10) for i in range(len(names))]
+    styles = ["-", "--", "-.", (0, (5, 1, 1, 1))]
+    fig, axes = _pr_grid(len(classes))
+    for ax, c in zip(axes.flat, classes):
+        npos, aps = None, []
+        for k, (name, colour) in enumerate(zip(names, colours)):
+            curve = pr_curve(details_by_run[name], c, threshold)
+            if curve is not None:
+                ax.plot(curve[0], curve[1], color=colour, lw=1.5, ls=styles[k % len(styles)])
+                npos = curve[3] if npos is None else npos
+            aps.append("n/a" if curve is None or curve[2] is None else f"{100 * curve[2]:.1f}")
+        _pr_panel(ax, p, f"{c} (GT {npos})" if npos is not None else c,
+                  f"AP {' / '.join(aps)}" if npos is not None else None)
+    handles = [Line2D([], [], color=col, lw=1.5, ls=styles[k % len(styles)], label=n)
+               for k, (n, col) in enumerate(zip(names, colours))]
+    handles += _pr_legend_handles([], [], p.occupancy_map.ap_min_recall)
+    _pr_finish(fig, axes, len(classes), handles,
+               f"Precision-recall at IoU > {threshold}, runs overlaid (AP x100: {' / '.join(names)})")
+    return _save(fig, path)
+
+
+def _pr_grid(n_classes: int, ncol: int = 5):
+    nrow = int(np.ceil(n_classes / ncol))
+    return plt.subplots(nrow, ncol, figsize=(3.0 * ncol, 2.9 * nrow + 0.8), sharex=True, sharey=True,
+                        squeeze=False)
+
+
+def _pr_panel(ax, p: Protocol, title: str, ap_text: str | None) -> None:
+    ax.set_title(title if ap_text is None else f"{title}\n{ap_text}", fontsize=9)
+    ax.axvline(p.occupancy_map.ap_min_recall, color="0.6", lw=0.8, ls=":")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    if ap_text is None:
+        ax.text(0.5, 0.5, "no GT", ha="center", va="center", transform=ax.transAxes, color="0.5")
+
+
+def _pr_finish(fig, axes, n_classes: int, handles, title: str) -> None:
+    for ax in axes.flat[n_classes:]:
         ax.axis("off")
     for ax in axes[-1]:
         ax.set_xlabel("recall")
     for ax in axes[:, 0]:
         ax.set_ylabel("precision")
-    fig.suptitle(f"Instance occupancy precision-recall: {run_name}")
-    return _save(fig, path)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 4), fontsize=8, frameon=False)
 
 
-def _grouped_bars(ax, labels, series: dict[str, list], ylabel: str):
+def _ci(run: Run, key: str):
+    """The run's bootstrap 95% interval of a summary key, or None."""
+    ci = ((run.summary.get("bootstrap") or {}).get("ci95") or {}).get(key)
+    return None if ci is None or any(v is None for v in ci) else ci
+
+
+def _grouped_bars(ax, labels, series: dict[str, list], ylabel: str, errors: dict[str, list] | None = None):
+    """Bars per label and series (x100); ``errors``: per series, per label a (lo, hi) interval or
+    None, drawn as error bars."""
     n = max(len(series), 1)
     width = 0.8 / n
     x = np.arange(len(labels))
+    any_ci = False
     for i, (name, vals) in enumerate(series.items()):
         v = np.array([np.nan if a is None else 100 * a for a in vals], dtype=float)
-        ax.bar(x + (i - (n - 1) / 2) * width, np.nan_to_num(v), width, label=name)
-        for xi, vi in zip(x, v):
+        xs = x + (i - (n - 1) / 2) * width
+        ax.bar(xs, np.nan_to_num(v), width, label=name)
+        for xi, vi in zip(xs, v):
             if np.isnan(vi):
-                ax.text(xi + (i - (n - 1) / 2) * width, 0.5, "n/a", ha="center", va="bottom",
-                        fontsize=6, rotation=90, color="0.4")
+                ax.text(xi, 0.5, "n/a", ha="center", va="bottom", fontsize=6, rotation=90, color="0.4")
+        cis = (errors or {}).get(name) or [None] * len(vals)
+        for xi, vi, ci in zip(xs, v, cis):
+            if ci is not None and not np.isnan(vi):
+                any_ci = True
+                ax.errorbar(xi, vi, yerr=[[max(vi - 100 * ci[0], 0)], [max(100 * ci[1] - vi, 0)]],
+                            color="k", lw=0.9, capsize=2)
     ax.set_xticks(x)
     ax.set_xticklabels(labels, rotation=30, ha="right")
     ax.set_ylabel(ylabel)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
+    # beside the axes, never over a bar
+    ax.legend(fontsize=8, title="whiskers: 95% scene-\nbootstrap interval" if any_ci else None,
+              title_fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
 
 
 def plot_per_class_ap(runs: list[Run], path, protocol: Protocol | None = None) -> Path:
-    """AP_occ per class (mean over the IoU thresholds) and, if scored, detection AP."""
+    """AP_occ per class at each IoU threshold (a panel each, bootstrap intervals as error bars
+    where the run has them) and, if scored, nuScenes detection AP."""
     p = protocol or load_protocol()
     classes = p.detection_classes
     ths = [f"{t:g}" for t in p.occupancy_map.iou_thresholds]
-
-    def ap_occ(run, c):
-        vals = [lookup(run.summary, ("occupancy", "AP", c, t)) for t in ths]
-        return None if any(v is None for v in vals) else float(np.mean(vals))
-
-    panels = [("AP_occ (mean over IoU " + ", ".join(ths) + ") x100",
-               {r.name: [ap_occ(r, c) for c in classes] for r in runs})]
+    panels = [(f"AP_occ @ IoU {t} x100",
+               {r.name: [lookup(r.summary, ("occupancy", "AP", c, t)) for c in classes] for r in runs},
+               {r.name: [_ci(r, f"occupancy.AP.{c}.{t}") for c in classes] for r in runs}) for t in ths]
     if any(r.summary.get("detection") for r in runs):
         panels.append(("detection AP (nuScenes) x100",
                        {r.name: [lookup(r.summary, ("detection", "per_class_AP", c)) for c in classes]
-                        for r in runs}))
+                        for r in runs}, None))
     fig, axes = plt.subplots(len(panels), 1, figsize=(max(8, 0.9 * len(classes) * max(1, len(runs) / 2)),
-                                                      3.6 * len(panels)), squeeze=False)
-    for ax, (ylabel, series) in zip(axes[:, 0], panels):
-        _grouped_bars(ax, classes, series, ylabel)
+                                                      3.2 * len(panels)), squeeze=False)
+    for ax, (ylabel, series, errors) in zip(axes[:, 0], panels):
+        _grouped_bars(ax, classes, series, ylabel, errors)
     axes[0, 0].set_title("Per-class AP across runs")
     fig.tight_layout()
     return _save(fig, path)
 
 
 def plot_crowding(runs: list[Run], path, protocol: Protocol | None = None) -> Path:
+    """mAP at the crowding IoU threshold (not mAP_occ, the mean over thresholds) per crowding
+    level, with bootstrap intervals where the run has them."""
     p = protocol or load_protocol()
     levels = ("low", "medium", "high")
-    key = f"mAP_{p.crowding.iou_threshold:g}"
-    series = {r.name: [lookup(r.summary, ("occupancy", "crowding", lv, key)) for lv in levels] for r in runs}
+    t = f"{p.crowding.iou_threshold:g}"
+    series = {r.name: [lookup(r.summary, ("occupancy", "crowding", lv, f"mAP_{t}")) for lv in levels]
+              for r in runs}
+    errors = {r.name: [_ci(r, f"occupancy.crowding.{lv}.mAP_{t}") for lv in levels] for r in runs}
     labels = []
     for lv in levels:
         ns = {lookup(r.summary, ("occupancy", "crowding", lv, "n_samples")) for r in runs}
         n = ns.pop() if len(ns) == 1 else None
         labels.append(f"{lv}\n({int(n)} samples)" if n is not None else lv)
+    n_cls = len(p.class_set(p.crowding.class_set))
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    _grouped_bars(ax, labels, series, f"mAP_occ @ IoU {p.crowding.iou_threshold:g} x100")
+    _grouped_bars(ax, labels, series, f"mAP @ IoU {t} ({n_cls} classes) x100", errors)
     ax.set_xticklabels(labels, rotation=0, ha="center")
-    ax.set_title(f"mAP_occ by crowding level ({p.crowding.class_set} classes)")
+    ax.set_title(f"mAP @ IoU {t} by crowding level (class set {p.crowding.class_set})")
     fig.tight_layout()
     return _save(fig, path)
 
 
-def _instance_image(shape, instances, colours):
-    """RGB bird's-eye image: per (x, y) column, the colour of the first instance that has a
-    voxel in it (instances drawn in the given order); white where none."""
+MATCHED, UNMATCHED = "#00a000", "#e00000"  # outline colours: matched / not matched
+# fill colours per class in the protocol's order: no pure green or red (the outlines' colours)
+CLASS_PALETTE = ("#1f77b4", "#ff7f0e", "#8c564b", "#9467bd", "#bcbd22", "#7f7f7f", "#e377c2",
+                 "#17becf", "#f0c000", "#393b79")
+
+
+def match_instances(gt: list[tuple[str, np.ndarray]], pred: list[tuple[str, float, np.ndarray]],
+                    min_iou: float) -> tuple[list[int], list[int]]:
+    """One-to-one matches as the metric makes them: predictions by descending score, each
+    takes the still unmatched GT of its class with the highest voxel IoU > ``min_iou``.
+    Returns per GT the matched prediction's index and per prediction the GT's (-1: none)."""
+    gt_sets = [set(np.asarray(v).tolist()) for _, v in gt]
+    gt_of_pred, pred_of_gt = [-1] * len(pred), [-1] * len(gt)
+    for k in sorted(range(len(pred)), key=lambda i: -pred[i][1]):
+        cls, _, v = pred[k]
+        pv = set(np.asarray(v).tolist())
+        best, best_iou = -1, min_iou
+        for i, g in enumerate(gt_sets):
+            if pred_of_gt[i] >= 0 or gt[i][0] != cls:
+                continue
+            iou = len(pv & g) / max(len(pv | g), 1)
+            if iou > best_iou:
+                best, best_iou = i, iou
+        if best >= 0:
+            gt_of_pred[k], pred_of_gt[best] = best, k
+    return pred_of_gt, gt_of_pred
+
+
+def _class_colours(classes) -> dict[str, tuple]:
+    from matplotlib.colors import to_rgba
+
+    return {c: to_rgba(CLASS_PALETTE[i % len(CLASS_PALETTE)]) for i, c in enumerate(classes)}
+
+
+def _columns(vox, shape) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) grid indices of the columns an instance occupies."""
     nx, ny, nz = shape
+    col = np.unique(np.asarray(vox, dtype=np.int64) // nz)
+    return col // ny, col % ny
+
+
+def _fill_image(shape, instances: list[tuple[str, np.ndarray]], colours: dict) -> np.ndarray:
+    """RGB bird's-eye image, rows x and columns y: each occupied column in its instance's class
+    colour (later instances drawn over earlier ones); white where none."""
+    nx, ny, _ = shape
     img = np.ones((nx, ny, 3))
-    for vox, colour in zip(instances, colours):
-        vox = np.asarray(vox, dtype=np.int64)
-        if vox.size == 0:
-            continue
-        col = vox // nz  # linear (x, y) column index
-        xs, ys = col // ny, col % ny
-        img[xs, ys] = colour[:3]
+    for cls, vox in instances:
+        if len(vox):
+            xs, ys = _columns(vox, shape)
+            img[xs, ys] = colours[cls][:3]
     return img
 
 
-def _match_colours(gt_vox, pred_vox, cmap, min_iou: float):
-    """GT instance i gets colour i; a prediction takes the colour of the GT it overlaps with
-    the highest IoU (if > ``min_iou``), else black: a false positive stands out."""
-    gt_sets = [set(np.asarray(v).tolist()) for v in gt_vox]
-    gt_col = [cmap(i % 20) for i in range(len(gt_sets))]
-    pred_col = []
-    for v in pred_vox:
-        pv = set(np.asarray(v).tolist())
-        best, best_iou = None, min_iou
-        for i, g in enumerate(gt_sets):
-            inter = len(pv & g)
-            iou = inter / max(len(pv | g), 1)
-            if iou > best_iou:
-                best, best_iou = i, iou
-        pred_col.append((0.0, 0.0, 0.0, 1.0) if best is None else gt_col[best])
-    return gt_col, pred_col
-
-
-def _view(shape, grid_range, instances, margin=4.0, min_size=30.0):
-    """Square window (metres) around every drawn voxel, so small objects stay visible."""
-    vox = [np.asarray(v, dtype=np.int64) for v in instances if len(v)]
-    if not vox:
-        return None
-    nx, ny, nz = shape
+def _outline(ax, vox, shape, grid_range, colour) -> None:
+    """The instance's footprint outlined (contour of its column mask at 0.5)."""
+    if not len(vox):
+        return
+    nx, ny, _ = shape
     (x0, y0, _), (x1, y1, _) = grid_range
+    xs, ys = _columns(vox, shape)
+    ax0, ax1 = max(xs.min() - 1, 0), min(xs.max() + 2, nx)
+    ay0, ay1 = max(ys.min() - 1, 0), min(ys.max() + 2, ny)
+    mask = np.zeros((ax1 - ax0, ay1 - ay0))
+    mask[xs - ax0, ys - ay0] = 1.0
+    vx, vy = (x1 - x0) / nx, (y1 - y0) / ny
+    yc = y0 + (np.arange(ay0, ay1) + 0.5) * vy
+    xc = x0 + (np.arange(ax0, ax1) + 0.5) * vx
+    if mask.shape[0] < 2 or mask.shape[1] < 2:  # contour needs 2 x 2 points
+        ax.plot(yc.mean(), xc.mean(), "s", mfc="none", mec=colour, ms=4)
+        return
+    ax.contour(yc, xc, mask, levels=[0.5], colors=[colour], linewidths=0.9)
+
+
+def _view(shape, grid_range, instances, margin=4.0, min_half=15.0):
+    """Window centred on the ego (symmetric in x and y) that holds every drawn voxel."""
+    vox = [np.asarray(v, dtype=np.int64) for v in instances if len(v)]
+    (x0, y0, _), (x1, y1, _) = grid_range
+    limit = min(-x0, x1, -y0, y1)
+    if not vox:
+        return limit
+    nx, ny, nz = shape
     col = np.concatenate(vox) // nz
     xs = x0 + (col // ny + 0.5) * (x1 - x0) / nx
     ys = y0 + (col % ny + 0.5) * (y1 - y0) / ny
-    cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
-    half = max(xs.max() - xs.min(), ys.max() - ys.min(), min_size) / 2 + margin
-    return (max(cx - half, x0), min(cx + half, x1)), (max(cy - half, y0), min(cy + half, y1))
+    return min(max(np.abs(xs).max(), np.abs(ys).max(), min_half) + margin, limit)
 
 
 def plot_bev_instances(
@@ -202,42 +315,58 @@ def plot_bev_instances(
     title: str = "",
     camera_columns: np.ndarray | None = None,
     match_iou: float = 0.1,
+    protocol: Protocol | None = None,
 ) -> Path:
     """GT instance voxels (left) and predicted instance voxels (right), seen from above.
 
     ``gt_instances``: (class, voxel indices); ``pred_instances``: (class, score, voxel
     indices), already thresholded by the caller. Linear indices are C-order ``[x, y, z]``.
-    Every GT instance has its own colour; a prediction shares the colour of the GT it
-    overlaps best (IoU > ``match_iou``), unmatched predictions are black.
+    Fill colour: the class (legend below). Outline: green where the instance is matched
+    (one-to-one, same class, IoU > ``match_iou``, see :func:`match_instances`), red where not.
     ``camera_columns`` (nx, ny) bool, optional, shades the columns no camera sees.
     """
+    import textwrap
+
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    p = protocol or load_protocol()
     (x0, y0, _), (x1, y1, _) = grid_range
-    cmap = plt.get_cmap("tab20")
-    gt_vox = [v for _, v in gt_instances]
-    pred_vox = [v for _, _, v in pred_instances]
-    gt_col, pred_col = _match_colours(gt_vox, pred_vox, cmap, match_iou)
-    n_fp = sum(c == (0.0, 0.0, 0.0, 1.0) and len(v) > 0 for c, v in zip(pred_col, pred_vox))
-    view = _view(shape, grid_range, gt_vox + pred_vox)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
-    panels = ((axes[0], gt_vox, gt_col, f"GT: {len(gt_vox)} instances"),
-              (axes[1], pred_vox, pred_col,
-               f"prediction: {len(pred_vox)} instances ({n_fp} visible and unmatched, black)"))
-    for ax, insts, colours, name in panels:
-        img = _instance_image(shape, insts, colours)
+    colours = _class_colours(p.detection_classes)
+    pred_of_gt, gt_of_pred = match_instances(gt_instances, pred_instances, match_iou)
+    pred_inst = [(c, v) for c, _, v in pred_instances]
+    n_match = sum(i >= 0 for i in pred_of_gt)
+    half = _view(shape, grid_range, [v for _, v in gt_instances] + [v for _, v in pred_inst])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6.6))
+    panels = ((axes[0], gt_instances, pred_of_gt,
+               f"GT: {len(gt_instances)} instances, {n_match} matched"),
+              (axes[1], pred_inst, gt_of_pred,
+               f"prediction: {len(pred_inst)} instances, {n_match} matched"))
+    for ax, insts, match, name in panels:
+        img = _fill_image(shape, insts, colours)
         if camera_columns is not None:
             img[~camera_columns] *= 0.85
         # x forward up, y left to the left: rows of img are x, columns y
         ax.imshow(img, origin="lower", extent=(y0, y1, x0, x1), interpolation="nearest")
-        ax.invert_xaxis()
+        for (_, vox), m in zip(insts, match):
+            _outline(ax, vox, shape, grid_range, MATCHED if m >= 0 else UNMATCHED)
+        ax.set_xlim(half, -half)
+        ax.set_ylim(-half, half)
         ax.set_xlabel("y (m, left)")
         ax.set_ylabel("x (m, forward)")
-        ax.set_title(name)
+        ax.set_title(name, fontsize=10)
         ax.plot([0], [0], marker="^", color="k", ms=8)
         ax.set_aspect("equal")
-        if view is not None:
-            ax.set_xlim(view[1][1], view[1][0])
-            ax.set_ylim(*view[0])
-    fig.suptitle(title or "Instance occupancy, bird's-eye view (each GT instance its own colour; "
-                 "a prediction takes its best-overlapping GT's colour)", fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    present = [c for c in p.detection_classes if any(c == k for k, _ in gt_instances + pred_inst)]
+    handles = [Patch(color=colours[c], label=c) for c in present]
+    handles += [Line2D([], [], color=MATCHED, lw=1.5, label=f"matched (same class, IoU > {match_iou:g})"),
+                Line2D([], [], color=UNMATCHED, lw=1.5, label="not matched")]
+    if camera_columns is not None:
+        handles.append(Patch(color=(0.85, 0.85, 0.85), label="outside the camera view"))
+    ncol = 7
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), ncol), fontsize=8, frameon=False)
+    lines = textwrap.wrap(title or "Instance occupancy, bird's-eye view", 110)  # fits the figure width
+    fig.suptitle("\n".join(lines), fontsize=10)
+    n_rows = int(np.ceil(len(handles) / ncol))
+    fig.tight_layout(rect=(0, 0.03 + 0.035 * n_rows, 1, 1 - 0.035 * len(lines)))
     return _save(fig, path)

@@ -121,26 +121,31 @@ def write_report(run_dirs, out_dir, paper_rows: bool = False, bev: BEVSample | N
 
 
 def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: Protocol) -> list:
-    figures = []
+    figures, details_by_run = [], {}
     for run, d in zip(runs, run_dirs):
         details_path = _details_path(d)
         if details_path is None:
             log.info("%s: no metrics_details.json, no PR curves", run.name)
             continue
-        details = json.loads(details_path.read_text())
+        details = details_by_run[run.name] = json.loads(details_path.read_text())
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in run.name)
         figures.append((f"Precision-recall curves, {run.name}",
                         plots.plot_pr_curves(details, run.name, plot_dir / f"pr_{safe}.png", p)))
+    if len(details_by_run) > 1:  # the runs overlaid, one figure per IoU threshold
+        for t in (f"{t:g}" for t in p.occupancy_map.iou_thresholds):
+            figures.append((f"Precision-recall at IoU > {t}, runs overlaid",
+                            plots.plot_pr_runs(details_by_run, t, plot_dir / f"pr_runs_iou{t}.png", p)))
     figures.append(("Per-class AP across runs",
                     plots.plot_per_class_ap(runs, plot_dir / "per_class_ap.png", p)))
-    figures.append(("mAP_occ by crowding level", plots.plot_crowding(runs, plot_dir / "crowding.png", p)))
+    figures.append((f"mAP @ IoU {p.crowding.iou_threshold:g} by crowding level",
+                    plots.plot_crowding(runs, plot_dir / "crowding.png", p)))
     if bev is not None:
         g = p.grid
-        title = (f"Sample {bev.token}: GT instances (left), predictions with score >= "
-                 f"{bev.min_score:g} AND-ed with mask_camera (right); shaded: outside the camera view")
+        title = (f"Sample {bev.token}: GT instances (left); predictions with score >= {bev.min_score:g}, "
+                 "AND-ed with mask_camera (right)")
         figures.append((f"Bird's-eye view of sample {bev.token}", plots.plot_bev_instances(
             bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred, plot_dir / "bev_sample.png", title,
-            bev.camera_columns)))
+            bev.camera_columns, protocol=p)))
     return figures
 
 

@@ -198,7 +198,7 @@ def crowding_table(runs, p: Protocol, paper=False) -> Table:
     lo, hi = p.crowding.low_max, p.crowding.high_min
     note = (f"Crowding level of a sample = its number n of evaluation GT instances: low n <= {lo}, "
             f"medium {lo} < n < {hi}, high n >= {hi}.")
-    return _table("crowding", "mAP_occ by crowding level", cols, runs, paper, [note])
+    return _table("crowding", f"mAP @ IoU {t:g} by crowding level", cols, runs, paper, [note])
 
 
 def per_class_occ_tables(runs, p: Protocol) -> list[Table]:

@@ -147,19 +147,30 @@ def _store():
         fg_index=np.zeros(0, np.int64), fg_class=np.zeros(0, np.uint8))
 
 
-def test_bev_sample_colours_follow_matches(tmp_path):
-    store = _store()
-    preds = {"t0": {"labels": [0, 0, 3], "scores": [0.9, 0.8, 0.1],
-                    "voxels": [store.voxels(0), store.voxels(2)[:20], store.voxels(1)]}}
+def test_bev_sample_matches_one_to_one_by_class_and_score(tmp_path):
+    store = _store()  # GT 0, 1: car; GT 2: pedestrian
+    preds = {"t0": {"labels": [0, 0, 3, 0, 0], "scores": [0.9, 0.8, 0.1, 0.5, 0.4],
+                    "voxels": [store.voxels(0), store.voxels(2)[:20], store.voxels(1),
+                               store.voxels(1)[:30], store.voxels(0)]}}
     bev = bev_sample_from(store, preds, min_score=0.3)
-    assert bev.token == "t0" and len(bev.gt) == 3 and len(bev.pred) == 2  # the 0.1 score is not shown
-    gt_col, pred_col = plots._match_colours([v for _, v in bev.gt], [v for _, _, v in bev.pred],
-                                            plots.plt.get_cmap("tab20"), 0.1)
-    assert pred_col[0] == gt_col[0]  # exact copy of GT 0
-    assert pred_col[1] == gt_col[2]  # 20 of 45 voxels of GT 2: IoU 20/45 > 0.1
+    assert bev.token == "t0" and len(bev.gt) == 3 and len(bev.pred) == 4  # the 0.1 score is not shown
+    pred_of_gt, gt_of_pred = plots.match_instances(bev.gt, bev.pred, 0.1)
+    # pred 0 (0.9) copies GT 0; pred 1 (0.8) is a car on the pedestrian GT 2: no match across classes;
+    # pred 2 (0.5) holds 30 of GT 1's 45 voxels: IoU 2/3; pred 3 (0.4) copies GT 0, already taken
+    assert gt_of_pred == [0, -1, 1, -1] and pred_of_gt == [0, 2, -1]
     path = plots.plot_bev_instances(bev.shape, (P.grid.range_min, P.grid.range_max), bev.gt, bev.pred,
-                                    tmp_path / "bev.png", camera_columns=bev.camera_columns)
+                                    tmp_path / "bev.png", "a title " * 40, camera_columns=bev.camera_columns)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bev_view_is_centred_on_the_ego():
+    shape = P.grid.shape
+    nz = shape[2]
+    # one voxel column at x index 150 (x = 20.2 m), y index 60 (y = -15.8 m)
+    vox = [np.array([(150 * shape[1] + 60) * nz])]
+    half = plots._view(shape, (P.grid.range_min, P.grid.range_max), vox)
+    assert half == pytest.approx(20.2 + 4.0)  # the larger |coordinate| + margin, both axes
+    assert plots._view(shape, (P.grid.range_min, P.grid.range_max), []) == 40.0
 
 
 def test_report_command_writes_everything(tmp_path, capsys):

@@ -62,7 +62,8 @@ def test_compare_help_lists_the_keys_and_explains_every_option(capsys):
         main(["compare", "--help"])
     out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
     for key in metric_keys(P):
-        assert key in out
+        assert key in out or key.startswith("occupancy.AP."), key
+    assert "occupancy.AP.CLASS.IOU" in out
     options = out.split("options:")[1]
     for opt in ("--allow-missing", "--seed", "--no-progress", "--protocol", "--n"):
         m = re.search(rf"{opt}(?: [A-Z_]+)? (\S+)", options)
@@ -214,3 +215,59 @@ def test_report_refuses_runs_on_different_gt_stores_or_marks_them(tmp_path, caps
     md = (out / "tables" / "main.md").read_text()
     assert "| val [GT aaaaaaaa] |" in md and "| train [GT bbbbbbbb] |" in md
     assert "GT store sha256 aaaaaaaaaaaa" in (out / "report.md").read_text()
+
+
+def test_bootstrap_per_class_ap_at_identity_weights_is_the_point_estimate(case):
+    import numpy as np
+
+    from guide_bench.formats.predictions import read_predictions
+    from metrics import accumulate, compute
+    from metrics.bootstrap import _Prepared
+
+    d, store, _ = case
+    stats = accumulate(store, read_predictions(d / "preds.pkl", P), P)
+    ap = compute(stats, P).summary()["AP"]
+    vals = _Prepared(stats, P).values(np.ones(stats.n_samples, np.int64))
+    for c in P.detection_classes:
+        for t in P.occupancy_map.iou_thresholds:
+            want, got = ap[c][f"{t:g}"], vals[f"occupancy.AP.{c}.{t:g}"]
+            assert (want is None and np.isnan(got)) or got == pytest.approx(want, abs=1e-12), (c, t)
+
+
+def test_error_bars_come_from_the_bootstrap_intervals():
+    from matplotlib.container import ErrorbarContainer
+
+    from reports import plots
+    from reports.tables import Run
+
+    s = _summary()
+    s["bootstrap"]["ci95"] = {"occupancy.AP.car.0.1": [0.1, 0.5]}
+    run, bare = Run("a", s), Run("b", _summary())
+    bare.summary["bootstrap"] = None
+    assert plots._ci(run, "occupancy.AP.car.0.1") == [0.1, 0.5]
+    assert plots._ci(bare, "occupancy.AP.car.0.1") is None
+    fig, ax = plots.plt.subplots()
+    plots._grouped_bars(ax, ["car", "bus"], {"a": [0.3, 0.2], "b": [0.1, None]}, "AP",
+                        {"a": [plots._ci(run, "occupancy.AP.car.0.1"), None], "b": [None, None]})
+    bars = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
+    assert len(bars) == 1
+    (line,) = bars[0].lines[2]  # the vertical whisker
+    ys = line.get_segments()[0][:, 1]
+    assert sorted(ys.tolist()) == pytest.approx([10.0, 50.0])  # x100, from lo to hi
+    plots.plt.close(fig)
+
+
+def test_report_overlays_the_pr_curves_of_several_runs(tmp_path):
+    import json
+
+    from tests.test_reports import details
+
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics_summary.json").write_text(json.dumps(_summary()))
+        (tmp_path / name / "metrics_details.json").write_text(json.dumps(details()))
+    assert main(["report", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "r")]) == 0
+    md = (tmp_path / "r" / "report.md").read_text()
+    for t in ("0.1", "0.2", "0.3"):
+        assert (tmp_path / "r" / "plots" / f"pr_runs_iou{t}.png").read_bytes()[:4] == b"\x89PNG"
+        assert f"plots/pr_runs_iou{t}.png" in md

@@ -24,6 +24,7 @@ def metric_keys(protocol) -> list[str]:
         keys += [f"occupancy.mAP_occ.{k}"] + [f"occupancy.mAP.{k}.{t:g}" for t in occ.iou_thresholds]
     keys += [f"occupancy.miou.mIoU_{len(protocol.miou.classes)}", "occupancy.miou.general"]
     keys += [f"occupancy.crowding.{lvl}.mAP_{cr.iou_threshold:g}" for lvl in ("low", "medium", "high")]
+    keys += [f"occupancy.AP.{c}.{t:g}" for c in protocol.detection_classes for t in occ.iou_thresholds]
     return keys
 
 
@@ -36,7 +37,9 @@ def add_arguments(p) -> None:
     p.add_argument("--classes", default="10", help="class set of the compared mAP_occ (10, 8, general)")
     p.add_argument("--metric", metavar="KEY",
                    help="summary key to compare instead of occupancy.mAP_occ.CLASSES; one of "
-                        + ", ".join(keys) + f" (protocol {DEFAULT_PROTOCOL})")
+                        + ", ".join(k for k in keys if not k.startswith("occupancy.AP."))
+                        + ", occupancy.AP.CLASS.IOU (per-class AP, e.g. occupancy.AP.car.0.1)"
+                        + f" (protocol {DEFAULT_PROTOCOL})")
     p.add_argument("--infos-a", help="infos .pkl if A is a released GUIDE dump")
     p.add_argument("--infos-b", help="infos .pkl if B is a released GUIDE dump")
     p.add_argument("--allow-missing", action="store_true",
