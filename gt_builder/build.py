@@ -1,4 +1,4 @@
-"""Per-sample instance GT (PROTOCOL.md section 2), in the `guide` or `sparseocc` convention,
+"""Per-sample instance GT (docs/protocol.md section 2), in the `guide` or `sparseocc` convention,
 the labels.npz it writes, and the sample's part of the compact GT store."""
 
 from __future__ import annotations
@@ -175,7 +175,7 @@ class StorePart:
 
 def store_part(sample: SampleInput, built: BuiltSample, occ3d_semantics: np.ndarray,
                protocol: Protocol, convention: str) -> StorePart:
-    """Evaluation GT instances of a sample (PROTOCOL.md section 2): annotations with enough
+    """Evaluation GT instances of a sample (docs/protocol.md section 2): annotations with enough
     lidar points, a detection class and an id present in the grid once the voxels of free and
     above are cleared; voxels = (instances == id) & mask_camera (empty for a hidden GT)."""
     bg = protocol.build_gt

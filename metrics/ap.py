@@ -1,4 +1,4 @@
-"""nuScenes-style average precision (PROTOCOL.md section 3), as the released GUIDE code computes it."""
+"""nuScenes-style average precision (docs/protocol.md section 3), as the released GUIDE code computes it."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Crowding levels (PROTOCOL.md section 5): a sample's level from its number of GT instances."""
+"""Crowding levels (docs/protocol.md section 5): a sample's level from its number of GT instances."""
 
 from __future__ import annotations
 

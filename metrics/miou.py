@@ -1,4 +1,4 @@
-"""Foreground semantic occupancy mIoU (PROTOCOL.md section 4): a ratio of sums over the split."""
+"""Foreground semantic occupancy mIoU (docs/protocol.md section 4): a ratio of sums over the split."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Detection and tracking through the official nuScenes devkit (PROTOCOL.md section 7).
+"""Detection and tracking through the official nuScenes devkit (docs/protocol.md section 7).
 
 Thin wrappers: ego-frame boxes -> global frame through the LIDAR_TOP ego pose -> the nuScenes
 results JSON -> the devkit's ``DetectionEval`` (``detection_cvpr_2019``) and ``TrackingEval``

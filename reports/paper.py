@@ -1,4 +1,4 @@
-"""Figures reported in the GUIDE paper (PROTOCOL.md section 8), for reference rows in tables.
+"""Figures reported in the GUIDE paper (docs/protocol.md section 8), for reference rows in tables.
 
 Reported on nuScenes val with an R50 backbone at 704x256; they are *not* computed by
 guide-bench and every table marks them as "reported in the paper". Stored in the same

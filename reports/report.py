@@ -68,7 +68,7 @@ def bev_sample_from(store, predictions, token: str | None = None, min_score: flo
                 if sc >= min_score]
     shape = tuple(store.grid_shape)
     camera = store.camera_mask(s)
-    # what the metric sees: predicted voxels AND-ed with mask_camera (PROTOCOL.md section 3)
+    # what the metric sees: predicted voxels AND-ed with mask_camera (docs/protocol.md section 3)
     pred = [(c, sc, v[camera[v]]) for c, sc, v in pred]
     cam = camera.reshape(shape).any(axis=2)
     return BEVSample(token, shape, gt, pred, cam, min_score)

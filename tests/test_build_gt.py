@@ -1,4 +1,4 @@
-"""build-gt on hand-built samples: every rule of PROTOCOL.md section 2 with the expected grid
+"""build-gt on hand-built samples: every rule of docs/protocol.md section 2 with the expected grid
 written out voxel by voxel."""
 
 import numpy as np

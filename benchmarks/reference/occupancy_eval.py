@@ -1,4 +1,5 @@
-"""The released evaluation algorithm restated plainly (PROTOCOL.md sections 3-5), as the tests' reference.
+"""The released evaluation algorithm restated plainly (docs/protocol.md sections 3-5): the tests'
+reference.
 
 Deliberately slow and obvious: python sets for IoU, one greedy loop per class over the pooled,
 sorted predictions, nuScenes-style AP from np.interp. Predictions: ``{token: [(label, score,

@@ -1,7 +1,7 @@
 """A plain restatement of the released instance-GT algorithms (GUIDE's and SparseOcc's), as the
 slow, obviously-correct reference the numba builder is tested and benchmarked against.
 
-Written from PROTOCOL.md section 2 and the facts read in the released tools: nuScenes devkit
+Written from docs/protocol.md section 2 and the facts read in the released tools: nuScenes devkit
 ``Box`` objects built from the infos boxes, ``points_in_box`` over *all* candidate voxels, a
 python loop over boxes, float32 voxel centres over the whole grid computed per sample.
 """

@@ -11,7 +11,7 @@ from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "build instance occupancy GT (GUIDE or SparseOcc convention) and the compact GT store"
 DESCRIPTION = """\
-Build instance occupancy ground truth from Occ3D labels and nuScenes boxes (PROTOCOL.md
+Build instance occupancy ground truth from Occ3D labels and nuScenes boxes (docs/protocol.md
 section 2), and the compact GT store scoring reads.
 
 Boxes come either from the nuScenes tables through nuscenes-devkit:

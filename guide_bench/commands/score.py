@@ -16,7 +16,7 @@ from guide_bench.formats.predictions import read_predictions
 
 log = logging.getLogger(__name__)
 
-HELP = "score predictions: mAP_occ, foreground mIoU, crowding levels (PROTOCOL.md sections 3-5)"
+HELP = "score predictions: mAP_occ, foreground mIoU, crowding levels (docs/protocol.md sections 3-5)"
 DESCRIPTION = """\
 Score a prediction file against a GT store (from `guide-bench build-gt`).
 

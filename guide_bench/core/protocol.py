@@ -1,4 +1,4 @@
-"""The evaluation protocol: one frozen, versioned config (PROTOCOL.md), loaded from JSON.
+"""The evaluation protocol: one frozen, versioned config (docs/protocol.md), loaded from JSON.
 
 Every constant of the protocol (grid, class lists, thresholds, crowding bins, splat rules)
 lives in ``guide_bench/core/protocols/<name>.json`` and is read through :func:`load_protocol`.

@@ -1,4 +1,4 @@
-"""Gaussian-to-voxel splatting (PROTOCOL.md section 6), sparse output.
+"""Gaussian-to-voxel splatting (docs/protocol.md section 6), sparse output.
 
 Per instance, K Gaussians (mean in ego metres, scale = per-axis standard deviation,
 rotation quaternion w, x, y, z) give ``p(x) = 1 - prod_k (1 - p_k(x))`` with
