@@ -96,15 +96,30 @@ class _SampleScorer:
         return np.bincount(g_label, minlength=len(self.classes)), tp, iou
 
 
+def _sample_positions(store, samples) -> np.ndarray:
+    """Store positions of ``samples``: ints as they are, strings looked up as sample tokens."""
+    samples = list(samples)
+    if samples and all(isinstance(s, str) for s in samples):
+        pos = {str(t): i for i, t in enumerate(store.sample_token)}
+        unknown = [s for s in samples if s not in pos]
+        if unknown:
+            raise ValueError(f"samples: {len(unknown)} token(s) not in the GT store, e.g. {unknown[0]!r}")
+        return np.array([pos[s] for s in samples], dtype=np.int64)
+    if not all(isinstance(s, (int, np.integer)) for s in samples):
+        raise ValueError("samples must be store positions (ints) or sample tokens (strings), not a mix")
+    return np.asarray(samples, dtype=np.int64)
+
+
 def accumulate(store, predictions, protocol, samples: Iterable[int] | None = None,
                progress: bool = False) -> OccupancyStats:
     """Match every sample's predictions against its GT; keep per-prediction and per-sample counts.
 
-    ``samples``: store positions to score (default all). A sample absent from ``predictions``
-    counts as one with no predictions; checking coverage is the caller's job.
+    ``samples``: the samples to score (default all), as store positions (ints) or as sample
+    tokens (strings). A sample absent from ``predictions`` counts as one with no predictions;
+    checking coverage is the caller's job.
     """
     scorer = _SampleScorer(store, protocol)
-    idx = np.arange(store.n_samples) if samples is None else np.asarray(list(samples), dtype=np.int64)
+    idx = np.arange(store.n_samples) if samples is None else _sample_positions(store, samples)
     if len(idx) and (idx.min() < 0 or idx.max() >= store.n_samples or len(np.unique(idx)) != len(idx)):
         raise ValueError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
     S, C, K, T = len(idx), len(scorer.classes), scorer.K, len(scorer.thresholds)

@@ -271,3 +271,25 @@ def test_report_overlays_the_pr_curves_of_several_runs(tmp_path):
     for t in ("0.1", "0.2", "0.3"):
         assert (tmp_path / "r" / "plots" / f"pr_runs_iou{t}.png").read_bytes()[:4] == b"\x89PNG"
         assert f"plots/pr_runs_iou{t}.png" in md
+
+
+# ------------------------------------------------------------------------------------ API
+
+
+def test_accumulate_takes_sample_tokens_or_positions(case):
+    import numpy as np
+
+    from guide_bench.formats.predictions import read_predictions
+    from metrics import accumulate, compute
+
+    d, store, _ = case
+    preds = read_predictions(d / "preds.pkl", P)
+    pos = [5, 0, 7]
+    tokens = [str(store.sample_token[i]) for i in pos]
+    a, b = accumulate(store, preds, P, samples=pos), accumulate(store, preds, P, samples=tokens)
+    assert np.array_equal(a.sample_index, b.sample_index) and np.array_equal(a.pred_tp, b.pred_tp)
+    assert compute(a, P).summary()["mAP_occ"] == compute(b, P).summary()["mAP_occ"]
+    with pytest.raises(ValueError, match=r"^samples: 1 token\(s\) not in the GT store, e.g. 'nope'$"):
+        accumulate(store, preds, P, samples=[tokens[0], "nope"])
+    with pytest.raises(ValueError, match="not a mix"):
+        accumulate(store, preds, P, samples=[0, tokens[1]])
