@@ -61,7 +61,8 @@ class GTStore:
     ``[x, y, z, l, w, h, yaw]`` in the ego frame of the LIDAR_TOP keyframe.
     ``camera_bits[s]`` is ``np.packbits`` of the flattened mask_camera of sample s.
     ``fg_*`` hold, per sample, the camera-visible voxels whose Occ3D semantics is one of the
-    foreground classes (``fg_class``, Occ3D index), for mIoU.
+    foreground classes (``fg_class``, Occ3D index), for mIoU. Every attribute and helper is
+    listed in docs/formats.md.
     """
 
     meta: dict

@@ -458,6 +458,9 @@ class PredictionWriter:
 
     ``voxels``: a list of N index arrays (linear C-order or (M, 3)); they are checked and
     stored packed (``voxel_offsets`` + ``voxel_index``, sorted unique int32 linear indices).
+    ``add(..., detections={"boxes": (D, 9), "labels": (D,), "scores": (D,)[, "cls_scores":
+    (D,)][, "track_ids": (D,)]})`` adds the sample's boxes (ego frame x, y, z, l, w, h, yaw,
+    vx, vy) for the nuScenes detection and tracking scores (docs/detection.md).
     An exception inside the block writes nothing.
     """
 
