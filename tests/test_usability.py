@@ -293,3 +293,21 @@ def test_accumulate_takes_sample_tokens_or_positions(case):
         accumulate(store, preds, P, samples=[tokens[0], "nope"])
     with pytest.raises(ValueError, match="not a mix"):
         accumulate(store, preds, P, samples=[0, tokens[1]])
+
+
+def test_results_json_order_is_timestamp_then_stable_score():
+    """docs/detection.md: samples in the order given (timestamp), boxes by descending score,
+    ties kept in the prediction file's order (the devkit breaks ties by JSON position)."""
+    import numpy as np
+
+    from metrics.nusc_eval import SampleInfo, build_results
+
+    pose = (np.zeros(3), np.array([1.0, 0, 0, 0]))
+    samples = [SampleInfo("early", "sc", 1_000_000, *pose), SampleInfo("late", "sc", 1_500_000, *pose)]
+    boxes = np.zeros((4, 9))
+    boxes[:, 0] = [1, 2, 3, 4]  # x tells the boxes apart
+    boxes[:, 3:6] = 1.0
+    det = {"boxes": boxes, "labels": np.zeros(4, int), "scores": np.array([0.5, 0.9, 0.5, 0.5])}
+    res = build_results({"late": det, "early": det}, samples)["results"]
+    assert list(res) == ["early", "late"]
+    assert [r["translation"][0] for r in res["early"]] == [2, 1, 3, 4]
