@@ -21,7 +21,8 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from guide_bench.core.protocol import Protocol, load_protocol  # noqa: E402
+from guide_bench.core.protocol import Protocol  # noqa: E402
+from metrics import schema  # noqa: E402
 from reports.tables import Run, lookup  # noqa: E402
 
 _DPI = 110
@@ -58,10 +59,10 @@ def _pr_legend_handles(ths, colours, min_recall: float):
     return handles
 
 
-def plot_pr_curves(details: dict, run_name: str, path, protocol: Protocol | None = None) -> Path:
+def plot_pr_curves(details: dict, run_name: str, path, protocol: Protocol) -> Path:
     """One run: a panel per class (AP per threshold in its title), a line per IoU threshold,
     one legend below the panels (no legend covers a curve)."""
-    p = protocol or load_protocol()
+    p = protocol
     classes = p.detection_classes
     ths = [f"{t:g}" for t in p.occupancy_map.iou_thresholds]
     colours = plt.cm.viridis(np.linspace(0, 0.85, len(ths)))
@@ -83,11 +84,11 @@ def plot_pr_curves(details: dict, run_name: str, path, protocol: Protocol | None
 
 
 def plot_pr_runs(details_by_run: dict[str, dict], threshold: str, path,
-                 protocol: Protocol | None = None) -> Path:
+                 protocol: Protocol) -> Path:
     """Several runs overlaid: a panel per class, a line per run, at one IoU threshold."""
     from matplotlib.lines import Line2D
 
-    p = protocol or load_protocol()
+    p = protocol
     classes = p.detection_classes
     names = list(details_by_run)
     colours = [plt.get_cmap("tab10")(i % 10) for i in range(len(names))]
@@ -174,10 +175,10 @@ def _grouped_bars(ax, labels, series: dict[str, list], ylabel: str, errors: dict
               title_fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
 
 
-def plot_per_class_ap(runs: list[Run], path, protocol: Protocol | None = None) -> Path:
+def plot_per_class_ap(runs: list[Run], path, protocol: Protocol) -> Path:
     """AP_occ per class at each IoU threshold (a panel each, bootstrap intervals as error bars
     where the run has them) and, if scored, nuScenes detection AP."""
-    p = protocol or load_protocol()
+    p = protocol
     classes = p.detection_classes
     ths = [f"{t:g}" for t in p.occupancy_map.iou_thresholds]
     panels = [(f"AP_occ @ IoU {t} x100",
@@ -196,15 +197,15 @@ def plot_per_class_ap(runs: list[Run], path, protocol: Protocol | None = None) -
     return _save(fig, path)
 
 
-def plot_crowding(runs: list[Run], path, protocol: Protocol | None = None) -> Path:
+def plot_crowding(runs: list[Run], path, protocol: Protocol) -> Path:
     """mAP at the crowding IoU threshold (not mAP_occ, the mean over thresholds) per crowding
     level, with bootstrap intervals where the run has them."""
-    p = protocol or load_protocol()
+    p = protocol
     levels = ("low", "medium", "high")
-    t = f"{p.crowding.iou_threshold:g}"
-    series = {r.name: [lookup(r.summary, ("occupancy", "crowding", lv, f"mAP_{t}")) for lv in levels]
-              for r in runs}
-    errors = {r.name: [_ci(r, f"occupancy.crowding.{lv}.mAP_{t}") for lv in levels] for r in runs}
+    t = schema.thr_key(p.crowding.iou_threshold)
+    leaf = schema.crowding_map_name(p.crowding.iou_threshold)
+    series = {r.name: [lookup(r.summary, schema.crowding_path(lv, leaf)) for lv in levels] for r in runs}
+    errors = {r.name: [_ci(r, schema.key(schema.crowding_path(lv, leaf))) for lv in levels] for r in runs}
     labels = []
     for lv in levels:
         ns = {lookup(r.summary, ("occupancy", "crowding", lv, "n_samples")) for r in runs}
@@ -315,7 +316,8 @@ def plot_bev_instances(
     title: str = "",
     camera_columns: np.ndarray | None = None,
     match_iou: float = 0.1,
-    protocol: Protocol | None = None,
+    *,
+    protocol: Protocol,
 ) -> Path:
     """GT instance voxels (left) and predicted instance voxels (right), seen from above.
 
@@ -330,7 +332,7 @@ def plot_bev_instances(
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    p = protocol or load_protocol()
+    p = protocol
     (x0, y0, _), (x1, y1, _) = grid_range
     colours = _class_colours(p.detection_classes)
     pred_of_gt, gt_of_pred = match_instances(gt_instances, pred_instances, match_iou)

@@ -190,9 +190,9 @@ def test_csv_writes_counts_as_integers():
     from reports.tables import Run
 
     runs = [Run("a", _summary())]
-    main_rows = list(csv.DictReader(io.StringIO(tables.to_csv(tables.main_table(runs)))))
+    main_rows = list(csv.DictReader(io.StringIO(tables.to_csv(tables.main_table(runs, P)))))
     assert main_rows[0]["tracking.IDS"] == "109"
-    crowd = next(t for t in tables.all_tables(runs, protocol=P) if "crowding" in t.name)
+    crowd = next(t for t in tables.all_tables(runs, P) if "crowding" in t.name)
     crowd_rows = list(csv.DictReader(io.StringIO(tables.to_csv(crowd))))
     assert crowd_rows[0]["occupancy.crowding.low.n_samples"] == "10"
     assert crowd_rows[0]["occupancy.crowding.low.mAP_0.1"] == "0.3"  # fractions stay exact
@@ -300,7 +300,7 @@ def test_results_json_order_is_timestamp_then_stable_score():
     ties kept in the prediction file's order (the devkit breaks ties by JSON position)."""
     import numpy as np
 
-    from metrics.nusc_eval import SampleInfo, build_results
+    from metrics.nusc_results import SampleInfo, build_results
 
     pose = (np.zeros(3), np.array([1.0, 0, 0, 0]))
     samples = [SampleInfo("early", "sc", 1_000_000, *pose), SampleInfo("late", "sc", 1_500_000, *pose)]
@@ -308,6 +308,6 @@ def test_results_json_order_is_timestamp_then_stable_score():
     boxes[:, 0] = [1, 2, 3, 4]  # x tells the boxes apart
     boxes[:, 3:6] = 1.0
     det = {"boxes": boxes, "labels": np.zeros(4, int), "scores": np.array([0.5, 0.9, 0.5, 0.5])}
-    res = build_results({"late": det, "early": det}, samples)["results"]
+    res = build_results({"late": det, "early": det}, samples, "detection", P)["results"]
     assert list(res) == ["early", "late"]
     assert [r["translation"][0] for r in res["early"]] == [2, 1, 3, 4]

@@ -53,7 +53,7 @@ def run(args) -> int:
         from guide_bench.formats.predictions import read_predictions
 
         bev = bev_sample_from(read_gt_store(args.gt), read_predictions(args.predictions, protocol),
-                              args.sample, args.bev_min_score, protocol)
-    path = write_report(args.runs, args.out, args.paper_rows, bev, protocol, mixed_gt=args.mixed_gt)
+                              protocol, args.sample, args.bev_min_score)
+    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, mixed_gt=args.mixed_gt)
     print(f"report: {path}")
     return 0
