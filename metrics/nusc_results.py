@@ -1,4 +1,4 @@
-"""nuScenes results JSON (PROTOCOL.md section 7): the evaluated split, boxes to the global frame,
+"""nuScenes results JSON (docs/protocol.md section 7): the evaluated split, boxes to the global frame,
 the detection / tracking results files, and checks of a user's own results file.
 
 Box layout (ego frame of the sample's LIDAR_TOP keyframe): ``[x, y, z, l, w, h, yaw, vx, vy]``,

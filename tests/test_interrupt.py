@@ -92,10 +92,11 @@ def test_sigint_stops_build_gt_workers_with_one_line_and_resumes_byte_exact(tiny
         time.sleep(0.05)
     assert not _group_alive(child.pid)
     assert not (out / "gt_store_val.npz").exists()
-    assert not list(out.rglob("*.tmp"))
-    # the rerun resumes and ends with exactly the bytes of an uninterrupted run
+    # the rerun resumes and ends with exactly the bytes of an uninterrupted run (a worker
+    # terminated mid-write leaves only a temp file, never a half labels.npz; the rerun removes it)
     assert main(build_args(tiny, out, 2)) == 0
     assert "skipped" in capsys.readouterr().out
+    assert not list(out.rglob("*.tmp"))
     assert tree_bytes(out) == tree_bytes(ref)
 
 
