@@ -1,4 +1,4 @@
-"""Detection and tracking through the official nuScenes devkit (PROTOCOL.md section 7).
+"""Detection and tracking through the official nuScenes devkit (docs/protocol.md section 7).
 
 Thin wrappers: the results JSON (:mod:`metrics.nusc_results`) -> the devkit's
 ``DetectionEval`` (``detection_cvpr_2019``) and ``TrackingEval`` (``tracking_nips_2019``) -> a

@@ -65,7 +65,8 @@ def crowding_path(level: str, name: str) -> tuple[str, ...]:
 
 def headline_values(result) -> dict[str, float]:
     """The headline numbers of an ``OccupancyResult`` (NaN kept) keyed by their dotted path:
-    mAP per class set and threshold, mAP_occ per class set, the mIoUs, crowding mAP per level."""
+    mAP per class set and threshold, mAP_occ per class set, the mIoUs, crowding mAP per level,
+    and the AP of every class at every threshold (the report's per-class error bars)."""
     out = {}
     for cs, per_t in result.mAP.items():
         for t, v in per_t.items():
@@ -76,4 +77,7 @@ def headline_values(result) -> dict[str, float]:
     leaf = crowding_map_name(result.crowding_threshold)
     for level, d in result.crowding.items():
         out[key(crowding_path(level, leaf))] = d["mAP"]
+    for c, per_t in result.per_class.items():
+        for t, r in per_t.items():
+            out[key(ap_path(c, t))] = r.ap
     return out

@@ -68,7 +68,7 @@ def bev_sample_from(store, predictions, protocol: Protocol, token: str | None = 
                 if sc >= min_score]
     shape = tuple(store.grid_shape)
     camera = store.camera_mask(s)
-    # what the metric sees: predicted voxels AND-ed with mask_camera (PROTOCOL.md section 3)
+    # what the metric sees: predicted voxels AND-ed with mask_camera (docs/protocol.md section 3)
     pred = [(c, sc, v[camera[v]]) for c, sc, v in pred]
     cam = camera.reshape(shape).any(axis=2)
     return BEVSample(token, shape, gt, pred, cam, min_score)
@@ -79,12 +79,33 @@ def _write_text(path: Path, text: str) -> None:
         f.write(text)
 
 
+def gt_store_of(run: Run) -> str | None:
+    """The sha256 of the GT store a run was scored on (None in summaries that lack it)."""
+    gt = (run.summary.get("inputs") or {}).get("gt_store") or {}
+    return gt.get("sha256")
+
+
+def check_gt_stores(runs: list[Run], mixed_gt: bool = False) -> list[Run]:
+    """Runs scored on different GT stores are not comparable: refuse them, or with
+    ``mixed_gt`` mark every row with its store's hash."""
+    stores = {gt_store_of(r) for r in runs} - {None}
+    if len(stores) <= 1:
+        return runs
+    if not mixed_gt:
+        which = ", ".join(f"{r.name} (GT store {(gt_store_of(r) or 'unknown')[:8]}, "
+                          f"{r.summary.get('n_samples')} samples)" for r in runs)
+        raise ValueError(f"the runs were scored on different GT stores: {which}; report them "
+                         "separately, or pass --mixed-gt to mark each row with its GT store")
+    return [Run(f"{r.name} [GT {(gt_store_of(r) or 'unknown')[:8]}]", r.summary) for r in runs]
+
+
 def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False,
-                 bev: BEVSample | None = None) -> Path:
-    """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md."""
+                 bev: BEVSample | None = None, mixed_gt: bool = False) -> Path:
+    """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md.
+    Runs scored on different GT stores are refused unless ``mixed_gt`` (rows then marked)."""
     p = protocol
     out = Path(out_dir)
-    runs = tables.load_runs(run_dirs)
+    runs = check_gt_stores(tables.load_runs(run_dirs), mixed_gt)
     all_tables = tables.all_tables(runs, p, paper=paper_rows)
     for t in all_tables:
         _write_text(out / "tables" / f"{t.name}.md", tables.to_markdown(t))
@@ -100,26 +121,31 @@ def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False
 
 
 def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: Protocol) -> list:
-    figures = []
+    figures, details_by_run = [], {}
     for run, d in zip(runs, run_dirs):
         details_path = _details_path(d)
         if details_path is None:
             log.info("%s: no metrics_details.json, no PR curves", run.name)
             continue
-        details = json.loads(details_path.read_text())
+        details = details_by_run[run.name] = json.loads(details_path.read_text())
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in run.name)
         figures.append((f"Precision-recall curves, {run.name}",
                         plots.plot_pr_curves(details, run.name, plot_dir / f"pr_{safe}.png", p)))
+    if len(details_by_run) > 1:  # the runs overlaid, one figure per IoU threshold
+        for t in (f"{t:g}" for t in p.occupancy_map.iou_thresholds):
+            figures.append((f"Precision-recall at IoU > {t}, runs overlaid",
+                            plots.plot_pr_runs(details_by_run, t, plot_dir / f"pr_runs_iou{t}.png", p)))
     figures.append(("Per-class AP across runs",
                     plots.plot_per_class_ap(runs, plot_dir / "per_class_ap.png", p)))
-    figures.append(("mAP_occ by crowding level", plots.plot_crowding(runs, plot_dir / "crowding.png", p)))
+    figures.append((f"mAP @ IoU {p.crowding.iou_threshold:g} by crowding level",
+                    plots.plot_crowding(runs, plot_dir / "crowding.png", p)))
     if bev is not None:
         g = p.grid
-        title = (f"Sample {bev.token}: GT instances (left), predictions with score >= "
-                 f"{bev.min_score:g} AND-ed with mask_camera (right); shaded: outside the camera view")
+        title = (f"Sample {bev.token}: GT instances (left); predictions with score >= {bev.min_score:g}, "
+                 "AND-ed with mask_camera (right)")
         figures.append((f"Bird's-eye view of sample {bev.token}", plots.plot_bev_instances(
             bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred, plot_dir / "bev_sample.png", title,
-            bev.camera_columns)))
+            bev.camera_columns, protocol=p)))
     return figures
 
 
@@ -136,8 +162,10 @@ def _markdown(runs, all_tables, figures, out: Path) -> str:
         s = run.summary
         proto = s.get("protocol") or {}
         pname = proto.get("name", proto) if isinstance(proto, dict) else proto
+        gt = gt_store_of(run)
         lines.append(f"- **{run.name}**: {s.get('n_samples')} samples, protocol {pname}, "
-                     f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}")
+                     f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}"
+                     + (f", GT store sha256 {gt[:12]}" if gt else ""))
     lines.append("")
     for t in all_tables:
         lines += [tables.to_markdown(t), ""]

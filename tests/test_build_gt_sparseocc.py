@@ -7,8 +7,8 @@ import logging
 
 import numpy as np
 import pytest
-from benchmarks.reference.released_gt import reference_sparseocc
 
+from benchmarks.reference.released_gt import reference_sparseocc
 from gt_builder.build import build_sample
 from gt_builder.runner import run_build
 from guide_bench.formats.occ3d import Occ3DLabels

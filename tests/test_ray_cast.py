@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from metrics.ray_cast import cast_rays, lidar_rays, ray_endpoints, to_voxel_units
 from benchmarks.reference.ray import reference_cast
+from metrics.ray_cast import cast_rays, lidar_rays, ray_endpoints, to_voxel_units
 
 SHAPE = (200, 200, 16)
 LO = (-40.0, -40.0, -1.0)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import shutil
 import time
 from pathlib import Path
 
@@ -14,7 +16,7 @@ from guide_bench.formats.predictions import read_predictions
 
 log = logging.getLogger(__name__)
 
-HELP = "score predictions: mAP_occ, foreground mIoU, crowding levels (PROTOCOL.md sections 3-5)"
+HELP = "score predictions: mAP_occ, foreground mIoU, crowding levels (docs/protocol.md sections 3-5)"
 DESCRIPTION = """\
 Score a prediction file against a GT store (from `guide-bench build-gt`).
 
@@ -44,6 +46,9 @@ def add_arguments(p) -> None:
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the scores of another run in --out (default: refused; the same "
+                        "predictions and GT store may always be scored again)")
     from metrics.ray_eval import add_ray_arguments
 
     add_ray_arguments(p)
@@ -70,8 +75,43 @@ def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat
 
         grid = grid or protocol.grid
         preds.materialize(voxelizer(splat, protocol, grid), grid)
+    elif splat is not None:
+        raise ValueError(f"--splat {splat}: {preds_path} holds voxel predictions, not Gaussians; "
+                         "drop --splat")
     n_missing = preds.check_coverage(store.sample_token.tolist(), allow_missing)
     return preds, n_missing
+
+
+# What `score` writes into --out (the devkit writes the nusc_* directories).
+SCORE_FILES = ("metrics_summary.json", "metrics_details.json", "results_nusc_detection.json",
+               "results_nusc_tracking.json")
+SCORE_DIRS = ("nusc_detection", "nusc_tracking")
+
+
+def check_out_dir(out: Path, preds_sha256: str, gt_sha256: str, overwrite: bool) -> None:
+    """Refuse an --out that holds the finished scores of another run (other predictions or
+    another GT store) unless ``overwrite``; the same run may be scored again."""
+    path = out / "metrics_summary.json"
+    if overwrite or not path.is_file():
+        return
+    try:
+        inputs = json.loads(path.read_text()).get("inputs", {})
+    except (OSError, json.JSONDecodeError, AttributeError):
+        inputs = {}
+    have = (inputs.get("predictions", {}).get("sha256"), inputs.get("gt_store", {}).get("sha256"))
+    if have != (preds_sha256, gt_sha256):
+        what = "predictions" if have[0] != preds_sha256 else "GT store"
+        raise ValueError(f"--out {out} holds the scores of another run (other {what}); "
+                         "choose another --out, or --overwrite to replace them")
+
+
+def clear_scores(out: Path) -> None:
+    """Remove what an earlier `score` wrote into ``out`` (the summary first: no half run looks done)."""
+    for name in SCORE_FILES:
+        (out / name).unlink(missing_ok=True)
+    for name in SCORE_DIRS:
+        if (out / name).is_dir():
+            shutil.rmtree(out / name)
 
 
 def run(args) -> int:
@@ -89,6 +129,9 @@ def run(args) -> int:
         raise ValueError("--ray scores the protocol grid only; drop --voxel-size")
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
+    out = Path(args.out)
+    preds_sha256, gt_sha256 = sha256_file(args.preds), sha256_file(store_path)
+    check_out_dir(out, preds_sha256, gt_sha256, args.overwrite)
     vs = getattr(args, "voxel_size", None)
     fine = vs is not None and not math.isclose(vs, protocol.grid.voxel_size)
     grid = protocol.grid.scaled(vs) if fine else protocol.grid
@@ -105,14 +148,14 @@ def run(args) -> int:
     boot = None
     if args.bootstrap:
         boot = bootstrap(stats, protocol, args.bootstrap, args.seed, not args.no_progress)
-    inputs = {"predictions": {"path": str(Path(args.preds).resolve()), "sha256": sha256_file(args.preds),
+    inputs = {"predictions": {"path": str(Path(args.preds).resolve()), "sha256": preds_sha256,
                               "source": preds.source},
-              "gt_store": {"path": str(store_path.resolve()), "sha256": sha256_file(store_path)}}
+              "gt_store": {"path": str(store_path.resolve()), "sha256": gt_sha256}}
     if args.infos:
         inputs["infos"] = {"path": str(Path(args.infos).resolve()), "sha256": sha256_file(args.infos)}
     summary = build_summary(result, protocol, inputs, boot, n_samples_without_predictions=n_missing,
                             eval_time_s=round(time.perf_counter() - t0, 3))
-    out = Path(args.out)
+    clear_scores(out)  # every file of an earlier scoring goes: no directory mixes two runs
     if args.nusc:
         from metrics.nusc_eval import evaluate_prediction_file
 

@@ -146,6 +146,13 @@ def read_predictions(path: str | os.PathLike, protocol: Protocol | None = None,
     if not isinstance(data, dict) or "meta" not in data or "results" not in data:
         raise ValueError(f"{path}: not a guide-bench prediction file (expected a dict with 'meta' and "
                          "'results')")
+    extra = sorted(map(str, set(data) - {"meta", "results"}))
+    if extra:
+        raise ValueError(f"{path}: unknown top-level key(s) {extra}; a guide-bench prediction file holds "
+                         "only 'meta' and 'results'")
+    if infos is not None:  # accepted silently before, and recorded in the summary as an input
+        raise ValueError(f"{path}: a guide-bench prediction file (keyed by sample token) takes no infos; "
+                         "--infos is for the released GUIDE dump only")
     check_meta(data["meta"], protocol, str(path))
     results = data["results"]
     if not isinstance(results, dict):
@@ -451,6 +458,9 @@ class PredictionWriter:
 
     ``voxels``: a list of N index arrays (linear C-order or (M, 3)); they are checked and
     stored packed (``voxel_offsets`` + ``voxel_index``, sorted unique int32 linear indices).
+    ``add(..., detections={"boxes": (D, 9), "labels": (D,), "scores": (D,)[, "cls_scores":
+    (D,)][, "track_ids": (D,)]})`` adds the sample's boxes (ego frame x, y, z, l, w, h, yaw,
+    vx, vy) for the nuScenes detection and tracking scores (docs/detection.md).
     An exception inside the block writes nothing.
     """
 
