@@ -112,6 +112,20 @@ class Detection:
 
 
 @dataclass(frozen=True)
+class Analysis:
+    """Error-analysis settings (docs/analysis.md); no effect on any protocol number.
+
+    Bin edges e0 < e1 < ... < en give bins [e_i, e_i+1) and a last open bin [en, inf).
+    """
+
+    background_iou: float  # a false positive with IoU <= this against every GT is background
+    distance_bins_m: tuple[float, ...]  # BEV distance from the ego (LIDAR_TOP keyframe ego frame)
+    size_bins_voxels: tuple[float, ...]  # camera-visible voxels of the instance
+    visibility_bins: tuple[float, ...]  # fraction of the instance inside mask_camera
+    n_worst_samples: int  # samples the report lists and draws
+
+
+@dataclass(frozen=True)
 class Protocol:
     name: str
     version: int
@@ -125,6 +139,7 @@ class Protocol:
     crowding: Crowding
     splat: Splat
     detection: Detection
+    analysis: Analysis
 
     def __post_init__(self):
         _check_protocol(self)
@@ -176,6 +191,10 @@ def _check_protocol(p: Protocol) -> None:
         raise ValueError(f"protocol {p.name}: build_gt.pass2_rule must be 'last' or 'nearest'")
     if p.occupancy_map.tie_order not in ("later_first", "earlier_first"):
         raise ValueError(f"protocol {p.name}: occupancy_map.tie_order invalid")
+    for key in ("distance_bins_m", "size_bins_voxels", "visibility_bins"):
+        edges = getattr(p.analysis, key)
+        if not edges or any(b <= a for a, b in zip(edges, edges[1:])):
+            raise ValueError(f"protocol {p.name}: analysis.{key} must be increasing bin edges")
 
 
 def _build(cls, value, where: str):

@@ -1,0 +1,54 @@
+"""metrics_analysis.json and per_sample.csv: what `guide-bench score` writes for the analysis
+(docs/analysis.md). The summary and details files are not touched by any of it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from guide_bench import __version__
+from guide_bench.fileio import atomic_write
+from metrics.analysis import AnalysisStats
+from metrics.breakdown import all_breakdowns
+from metrics.data_classes import OccupancyStats
+from metrics.errors import error_breakdown
+from metrics.per_sample import per_sample_table, worst_samples
+from metrics.summary import write_json
+
+SCHEMA = "guide-bench-metrics-analysis"
+SCHEMA_VERSION = 1
+PER_SAMPLE_FILE = "per_sample.csv"
+ANALYSIS_FILE = "metrics_analysis.json"
+
+
+def build_analysis(stats: OccupancyStats, a: AnalysisStats, protocol, sample_tokens) -> tuple[dict, dict]:
+    """(metrics_analysis.json data, per-sample columns)."""
+    table = per_sample_table(stats, protocol, sample_tokens, a)
+    thr = protocol.crowding.iou_threshold
+    worst = worst_samples(table, protocol.analysis.n_worst_samples, thr)
+    data = {
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
+        "protocol": protocol.name, "analysis_config": protocol.to_dict()["analysis"],
+        "n_samples": stats.n_samples, "n_predictions": int(len(a.pred_label)), "n_gt": int(len(a.gt_label)),
+        "errors": error_breakdown(a, protocol),
+        "breakdowns": all_breakdowns(a, protocol),
+        "worst_samples": {"threshold": thr, "ranked_by": "fp + fn, then lowest miou_contribution",
+                          "samples": [str(table["sample"][i]) for i in worst]},
+    }
+    return data, table
+
+
+def write_analysis(out_dir, data: dict, table: dict) -> None:
+    out = Path(out_dir)
+    write_json(out / ANALYSIS_FILE, data)
+    write_per_sample_csv(out / PER_SAMPLE_FILE, table)
+
+
+def write_per_sample_csv(path, table: dict) -> None:
+    """One row per sample and threshold; floats with repr precision, ints as ints."""
+    import pandas as pd
+
+    df = pd.DataFrame({k: np.asarray(v) for k, v in table.items()})
+    with atomic_write(path, "w") as f:
+        df.to_csv(f, index=False, float_format="%.17g")
