@@ -20,7 +20,6 @@ from numba import njit
 from tqdm import tqdm
 
 from metrics import crowding as crowding_mod
-from metrics.data_classes import SamplePrediction
 from metrics.matching import sample_order
 
 
@@ -160,8 +159,10 @@ def _box_visibility(boxes, sample_row, cam_bits, lo, vs, shape):
         r = 0.5 * np.hypot(ln, w)
         c, s = np.cos(yaw), np.sin(yaw)
         inside, seen = 0, 0
-        x0, x1 = max(0, int(np.floor((cx - r - lo[0]) / vs))), min(nx, int(np.floor((cx + r - lo[0]) / vs)) + 1)
-        y0, y1 = max(0, int(np.floor((cy - r - lo[1]) / vs))), min(ny, int(np.floor((cy + r - lo[1]) / vs)) + 1)
+        x0 = max(0, int(np.floor((cx - r - lo[0]) / vs)))
+        x1 = min(nx, int(np.floor((cx + r - lo[0]) / vs)) + 1)
+        y0 = max(0, int(np.floor((cy - r - lo[1]) / vs)))
+        y1 = min(ny, int(np.floor((cy + r - lo[1]) / vs)) + 1)
         z0 = max(0, int(np.floor((cz - 0.5 * h - lo[2]) / vs)))
         z1 = min(nz, int(np.floor((cz + 0.5 * h - lo[2]) / vs)) + 1)
         for i in range(x0, x1):
@@ -247,11 +248,14 @@ def accumulate_analysis(store, predictions, protocol, samples: Iterable[int] | N
         pred_vis = np.where(raw > 0, psize / np.maximum(raw, 1), np.nan)
     return AnalysisStats(
         class_names=scorer.classes, thresholds=tuple(float(t) for t in scorer.thresholds),
-        sample_index=idx, sample_n_gt=n_inst, sample_level=crowding_mod.sample_levels(n_inst, protocol.crowding),
-        pred_sample=sample_of.astype(np.int64), pred_inst=inst.astype(np.int64), pred_label=label.astype(np.int64),
+        sample_index=idx, sample_n_gt=n_inst,
+        sample_level=crowding_mod.sample_levels(n_inst, protocol.crowding),
+        pred_sample=sample_of.astype(np.int64), pred_inst=inst.astype(np.int64),
+        pred_label=label.astype(np.int64),
         pred_score=score.astype(np.float64), pred_match=glob[:, :T].reshape(-1, T),
         pred_iou=iou.reshape(-1, T), pred_same_iou=same_iou, pred_same_gt=glob[:, T],
-        pred_other_iou=other_iou, pred_other_gt=glob[:, T + 1], pred_dist=_xy_distance(ij.reshape(-1, 2), grid),
+        pred_other_iou=other_iou, pred_other_gt=glob[:, T + 1],
+        pred_dist=_xy_distance(ij.reshape(-1, 2), grid),
         pred_size=psize.astype(np.int64), pred_visibility=pred_vis,
         gt_sample=gt_sample, gt_label=store.inst_label[rows].astype(np.int64),
         gt_dist=np.hypot(boxes[:, 0], boxes[:, 1]), gt_size=gsize.astype(np.int64), gt_visibility=vis,

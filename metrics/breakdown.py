@@ -65,7 +65,8 @@ def breakdown(a: AnalysisStats, protocol, prop: str) -> dict:
     orders = []
     for c in range(len(a.class_names)):
         rows = np.flatnonzero(a.pred_label == c)
-        orders.append(rows[pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows], later_first)])
+        orders.append(rows[pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows],
+                                        later_first)])
     gt_bin_or_none = np.append(gt_bin, -1)  # index -1 (no GT) -> no bin
     out = {"labels": labels, "bins": {}}
     for k, lab in enumerate(labels):
@@ -79,7 +80,8 @@ def breakdown(a: AnalysisStats, protocol, prop: str) -> dict:
                 keep = np.where(m >= 0, gt_bin_or_none[m] == k, pred_bin[o] == k)
                 tp = m[keep] >= 0
                 ap, curve = average_precision(tp, npos, n_pts, occ.ap_min_recall, occ.ap_min_precision)
-                per_class[name][key(thr)] = {"AP": ap, "npos": npos, "n_pred": int(keep.sum()), "tp": int(tp.sum())}
+                per_class[name][key(thr)] = {"AP": ap, "npos": npos, "n_pred": int(keep.sum()),
+                                             "tp": int(tp.sum())}
                 curves[name, thr] = curve
         mAP, mAP_occ, mean_pr = {}, {}, {}
         for s, names in occ.class_sets.items():

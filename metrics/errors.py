@@ -77,8 +77,7 @@ class _ClassLists:
         self.orders = [self.order(np.flatnonzero(a.pred_label == c)) for c in range(len(a.class_names))]
 
     def order(self, rows: np.ndarray) -> np.ndarray:
-        a = self.a
-        return rows[pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows], self.later_first)]
+        return rows[self.order_index(rows)]
 
     def fixed_ap(self, oracle: str, c: int, t: int) -> float:
         a, occ, npos = self.a, self.occ, int(self.npos[c])
@@ -148,7 +147,8 @@ def error_breakdown(a: AnalysisStats, protocol) -> dict:
             row["missed"] = int(((a.gt_label == c) & ~lists.gt_matched[:, t]).sum())
             per[name] = row
         counts[key(thr)] = per
-    base = {(name, thr): _ap(a.pred_match[lists.orders[c], t] >= 0, int(lists.npos[c]), protocol.occupancy_map)
+    occ = protocol.occupancy_map
+    base = {(name, thr): _ap(a.pred_match[lists.orders[c], t] >= 0, int(lists.npos[c]), occ)
             for c, name in enumerate(names) for t, thr in enumerate(ths)}
     base_mAP, base_occ = _set_means(base, protocol, ths)
     fixed_ap, dmap, docc = {}, {}, {}

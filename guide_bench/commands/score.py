@@ -45,6 +45,8 @@ def add_arguments(p) -> None:
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-analysis", action="store_true",
+                   help="skip the error analysis (metrics_analysis.json, per_sample.csv; docs/analysis.md)")
     det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
     det.add_argument("--nusc", metavar="DIR",
                      help="nuScenes dataroot: also score the boxes of the predictions with the devkit")
@@ -121,6 +123,8 @@ def run(args) -> int:
                 inputs["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
     write_json(out / "metrics_summary.json", summary)
     write_json(out / "metrics_details.json", build_details(result, protocol, store.sample_token))
+    if not getattr(args, "no_analysis", False):
+        _write_analysis(store, preds, stats, protocol, out, not args.no_progress)
     print(format_table(result, args.classes, boot))
     if summary.get("detection"):
         d = summary["detection"]
@@ -131,6 +135,15 @@ def run(args) -> int:
     print(f"wrote {out / 'metrics_summary.json'} and metrics_details.json "
           f"({time.perf_counter() - t0:.1f} s)")
     return 0
+
+
+def _write_analysis(store, preds, stats, protocol, out: Path, progress: bool) -> None:
+    """Error types, breakdowns by GT property and per-sample results (docs/analysis.md)."""
+    from metrics.analysis import accumulate_analysis
+    from metrics.analysis_output import build_analysis, write_analysis
+
+    a = accumulate_analysis(store, preds, protocol, samples=stats.sample_index, progress=progress)
+    write_analysis(out, *build_analysis(stats, a, protocol, store.sample_token))
 
 
 def _pct(x) -> str:

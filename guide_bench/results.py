@@ -1,0 +1,300 @@
+"""Scored runs as pandas DataFrames (docs/api.md).
+
+``load(run_dir)`` (or a list of run directories) reads what `guide-bench score` wrote
+(metrics_summary.json, metrics_details.json, metrics_analysis.json, per_sample.csv) and gives
+tidy frames, every one with a ``run`` column first, so several runs compare in one frame::
+
+    from guide_bench import results
+    r = results.load(["runs/a", "runs/b"])
+    r.per_class().pivot_table(index="class", columns="run", values="AP")
+
+Values are raw fractions, as in the files (NaN where a number is undefined). Only the
+standard library, numpy and pandas are used: reading results never needs the GT or a model.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+SUMMARY = "metrics_summary.json"
+DETAILS = "metrics_details.json"
+ANALYSIS = "metrics_analysis.json"
+PER_SAMPLE = "per_sample.csv"
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    name: str
+    path: Path
+    summary: dict
+    details: dict | None
+    analysis: dict | None
+
+
+def _read_json(path: Path, schema: str) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict) or data.get("schema") != schema:
+        raise ValueError(f"{path}: field 'schema' is not {schema!r}")
+    return data
+
+
+def _run_dir(path) -> Path:
+    p = Path(path)
+    d = p if p.is_dir() else p.parent
+    if not (d / SUMMARY).exists():
+        raise FileNotFoundError(f"{d / SUMMARY} does not exist (run `guide-bench score` first)")
+    return d
+
+
+def load(run_dirs, names=None) -> Results:
+    """Results of one run directory, or of several (a list); runs are named by their directory
+    (the full path where two names clash) unless ``names`` are given."""
+    dirs = [run_dirs] if isinstance(run_dirs, (str, os.PathLike)) else list(run_dirs)
+    dirs = [_run_dir(d) for d in dirs]
+    if names is None:
+        base = [d.name for d in dirs]
+        names = [str(d) if base.count(n) > 1 else n for d, n in zip(dirs, base)]
+    if len(names) != len(dirs):
+        raise ValueError(f"{len(names)} names for {len(dirs)} runs")
+    runs = []
+    for name, d in zip(names, dirs):
+        details = d / DETAILS
+        analysis = d / ANALYSIS
+        runs.append(RunFiles(
+            str(name), d, _read_json(d / SUMMARY, "guide-bench-metrics-summary"),
+            _read_json(details, "guide-bench-metrics-details") if details.exists() else None,
+            _read_json(analysis, "guide-bench-metrics-analysis") if analysis.exists() else None))
+    return Results(runs)
+
+
+def _num(x) -> float:
+    return float("nan") if x is None else float(x)
+
+
+def _frame(rows: list[dict], columns: list[str]) -> pd.DataFrame:
+    return pd.DataFrame(rows, columns=columns)
+
+
+class Results:
+    """One or more scored runs; every method returns a new DataFrame."""
+
+    def __init__(self, runs: list[RunFiles]):
+        self.runs = list(runs)
+
+    def __add__(self, other: Results) -> Results:
+        return Results(self.runs + other.runs)
+
+    @property
+    def names(self) -> list[str]:
+        return [r.name for r in self.runs]
+
+    def _need(self, run: RunFiles, what: str, attr: str):
+        data = getattr(run, attr)
+        if data is None:
+            file = {"details": DETAILS, "analysis": ANALYSIS}[attr]
+            how = " without --no-analysis" if attr == "analysis" else ""
+            raise FileNotFoundError(f"{run.path / file} does not exist: {what} needs it "
+                                    f"(rerun `guide-bench score`{how})")
+        return data
+
+    # ------------------------------------------------------------------ headline numbers
+
+    def summary(self) -> pd.DataFrame:
+        """One row per run: every number of metrics_summary.json's occupancy, detection and
+        tracking blocks as a column named by its dotted path (``occupancy.mAP_occ.10``), plus
+        ``<key>_lo`` / ``<key>_hi`` where the run has bootstrap intervals."""
+        rows = []
+        for r in self.runs:
+            row = {"run": r.name, "n_samples": r.summary.get("n_samples")}
+            for block in ("occupancy", "detection", "tracking"):
+                _flatten(r.summary.get(block), block, row)
+            for key, ci in ((r.summary.get("bootstrap") or {}).get("ci95") or {}).items():
+                if ci is not None:
+                    row[f"{key}_lo"], row[f"{key}_hi"] = _num(ci[0]), _num(ci[1])
+            rows.append(row)
+        return pd.DataFrame(rows)
+
+    def per_class(self) -> pd.DataFrame:
+        """run, class, threshold, AP, npos, n_pred, tp, fp (counts need metrics_details.json)."""
+        rows = []
+        for r in self.runs:
+            det = ((r.details or {}).get("occupancy") or {}).get("per_class") or {}
+            for c, per_t in r.summary["occupancy"]["AP"].items():
+                for t, ap in per_t.items():
+                    d = (det.get(c) or {}).get(t) or {}
+                    rows.append({"run": r.name, "class": c, "threshold": float(t), "AP": _num(ap),
+                                 **{k: d.get(k) for k in ("npos", "n_pred", "tp", "fp")}})
+        return _frame(rows, ["run", "class", "threshold", "AP", "npos", "n_pred", "tp", "fp"])
+
+    def per_threshold(self) -> pd.DataFrame:
+        """run, class_set, threshold, mAP; and per class set the mAP_occ (mean over thresholds)."""
+        rows = []
+        for r in self.runs:
+            occ = r.summary["occupancy"]
+            for s, per_t in occ["mAP"].items():
+                for t, v in per_t.items():
+                    rows.append({"run": r.name, "class_set": s, "threshold": float(t), "mAP": _num(v),
+                                 "mAP_occ": _num(occ["mAP_occ"][s])})
+        return _frame(rows, ["run", "class_set", "threshold", "mAP", "mAP_occ"])
+
+    # ------------------------------------------------------------------ analysis
+
+    def per_sample(self) -> pd.DataFrame:
+        """run, sample, threshold, n_gt, crowding_level, n_pred, tp, fp, fn, mIoU voxel counts,
+        miou_contribution, and the error types (per_sample.csv)."""
+        frames = []
+        for r in self.runs:
+            path = r.path / PER_SAMPLE
+            if not path.exists():
+                raise FileNotFoundError(f"{path} does not exist "
+                                        "(rerun `guide-bench score` without --no-analysis)")
+            df = pd.read_csv(path, dtype={"sample": str, "crowding_level": str})
+            df.insert(0, "run", r.name)
+            frames.append(df)
+        return pd.concat(frames, ignore_index=True)
+
+    def errors(self, per_class: bool = False) -> pd.DataFrame:
+        """Error breakdown. Default: run, class_set, type, count@t (summed over the set's
+        classes), dmAP@t (mAP_t gain of the type's oracle) and dmAP_occ (mAP_occ gain).
+        ``per_class``: run, class, threshold, type, count, AP, AP_fixed, dAP."""
+        rows = []
+        for r in self.runs:
+            e = self._need(r, "errors()", "analysis")["errors"]
+            sets = r.summary["protocol"]["occupancy_map"]["class_sets"]
+            ths = list(e["counts"])
+            if per_class:
+                for t in ths:
+                    for c, counts in e["counts"][t].items():
+                        for typ in e["oracles"]:
+                            ap, fixed = _num(e["AP"][c][t]), _num(e["AP_fixed"][typ][c][t])
+                            rows.append({"run": r.name, "class": c, "threshold": float(t), "type": typ,
+                                         "count": _count(counts, typ),
+                                         "AP": ap, "AP_fixed": fixed, "dAP": fixed - ap})
+                continue
+            for s, names in sets.items():
+                for typ in e["oracles"]:
+                    row = {"run": r.name, "class_set": s, "type": typ}
+                    for t in ths:
+                        row[f"count@{t}"] = sum(_count(e["counts"][t][c], typ) for c in names)
+                    for t in ths:
+                        row[f"dmAP@{t}"] = _num(e["dmAP"][typ][s][t])
+                    row["dmAP_occ"] = _num(e["dmAP_occ"][typ][s])
+                    rows.append(row)
+        return pd.DataFrame(rows)
+
+    def bins(self, by: str = "distance", class_set: str = "10", per_class: bool = False) -> pd.DataFrame:
+        """Breakdown by a GT property (distance, size, visibility, class, crowding).
+
+        Default: run, bin, npos, n_pred, mAP@t per threshold and mAP_occ over ``class_set``.
+        ``per_class``: run, bin, class, threshold, AP, npos, n_pred, tp."""
+        rows = []
+        for r in self.runs:
+            b = self._need(r, "bins()", "analysis")["breakdowns"]
+            if by not in b:
+                raise ValueError(f"bins(by={by!r}): known properties are {sorted(b)}")
+            for lab in b[by]["labels"]:
+                d = b[by]["bins"][lab]
+                if per_class:
+                    for c, per_t in d["per_class"].items():
+                        for t, v in per_t.items():
+                            rows.append({"run": r.name, "bin": lab, "class": c, "threshold": float(t),
+                                         "AP": _num(v["AP"]), "npos": v["npos"], "n_pred": v["n_pred"],
+                                         "tp": v["tp"]})
+                    continue
+                row = {"run": r.name, "bin": lab, "npos": d["npos"], "n_pred": d["n_pred"]}
+                row.update({f"mAP@{t}": _num(v) for t, v in d["mAP"][class_set].items()})
+                row["mAP_occ"] = _num(d["mAP_occ"][class_set])
+                rows.append(row)
+        df = pd.DataFrame(rows)
+        if len(df):
+            df["bin"] = pd.Categorical(df["bin"], categories=_bin_order(self.runs, by), ordered=True)
+        return df
+
+    def bin_pr(self, by: str = "distance", class_set: str = "10") -> pd.DataFrame:
+        """run, bin, threshold, recall, precision: the class-mean interpolated PR curve per bin."""
+        rows = []
+        for r in self.runs:
+            b = self._need(r, "bin_pr()", "analysis")["breakdowns"][by]
+            for lab in b["labels"]:
+                for t, curve in b["bins"][lab]["mean_precision"][class_set].items():
+                    rows += [{"run": r.name, "bin": lab, "threshold": float(t), "recall": rc,
+                              "precision": _num(p)} for rc, p in zip(b["recall"], curve)]
+        return pd.DataFrame(rows, columns=["run", "bin", "threshold", "recall", "precision"])
+
+    def worst_samples(self) -> pd.DataFrame:
+        """The per-sample rows (at the crowding threshold) of each run's worst samples, worst first."""
+        ps = self.per_sample()
+        frames = []
+        for r in self.runs:
+            w = self._need(r, "worst_samples()", "analysis")["worst_samples"]
+            sub = ps[(ps["run"] == r.name) & (ps["threshold"].sub(w["threshold"]).abs() < 1e-9)]
+            sub = sub.set_index("sample").loc[w["samples"]].reset_index()
+            sub.insert(1, "rank", range(1, len(sub) + 1))
+            frames.append(sub[["run", "rank", *[c for c in sub.columns if c not in ("run", "rank")]]])
+        return pd.concat(frames, ignore_index=True)
+
+    # ------------------------------------------------------------------ devkit
+
+    def detection(self, per_class: bool = False) -> pd.DataFrame:
+        """nuScenes detection: run, mAP, NDS, mATE..mAAE; ``per_class``: run, class, AP and TP errors."""
+        return self._devkit("detection", per_class)
+
+    def tracking(self, per_class: bool = False) -> pd.DataFrame:
+        """nuScenes tracking: run, AMOTA, AMOTP, ...; ``per_class``: run, class and its metrics."""
+        return self._devkit("tracking", per_class)
+
+    def _devkit(self, block: str, per_class: bool) -> pd.DataFrame:
+        rows = []
+        for r in self.runs:
+            d = r.summary.get(block)
+            if not d:
+                continue
+            if not per_class:
+                rows.append({"run": r.name, **{k: _num(v) for k, v in d.items()
+                                               if isinstance(v, (int, float)) or v is None}})
+                continue
+            if block == "detection":
+                for c, ap in d["per_class_AP"].items():
+                    errs = (d.get("per_class_tp_errors") or {}).get(c) or {}
+                    rows.append({"run": r.name, "class": c, "AP": _num(ap),
+                                 **{k: _num(v) for k, v in errs.items()}})
+            else:
+                for c, m in d["per_class"].items():
+                    rows.append({"run": r.name, "class": c, **{k: _num(v) for k, v in m.items()}})
+        return pd.DataFrame(rows)
+
+
+def _count(counts: dict, typ: str) -> int:
+    """Errors of a type; "false_positives": all of them but the tp and missed entries."""
+    if typ == "false_positives":
+        return sum(v for k, v in counts.items() if k not in ("tp", "missed"))
+    return counts[typ]
+
+
+def _bin_order(runs, by) -> list[str]:
+    out = []
+    for r in runs:
+        for lab in (r.analysis or {}).get("breakdowns", {}).get(by, {}).get("labels", []):
+            if lab not in out:
+                out.append(lab)
+    return out
+
+
+def _flatten(node, prefix: str, row: dict) -> None:
+    """Numbers of nested dicts as dotted-path columns; null -> NaN; a missing block adds nothing."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            _flatten(v, f"{prefix}.{k}", row)
+    elif node is None:
+        if "." in prefix:
+            row[prefix] = float("nan")
+    elif isinstance(node, (int, float)) and not isinstance(node, bool):
+        row[prefix] = node
