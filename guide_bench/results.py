@@ -156,7 +156,7 @@ class Results:
             if not path.exists():
                 raise FileNotFoundError(f"{path} does not exist "
                                         "(rerun `guide-bench score` without --no-analysis)")
-            df = pd.read_csv(path, dtype={"sample": str, "crowding_level": str})
+            df = pd.read_csv(path, dtype={"sample": str, "crowding_level": str}, float_precision="round_trip")
             df.insert(0, "run", r.name)
             frames.append(df)
         return pd.concat(frames, ignore_index=True)

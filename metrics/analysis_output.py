@@ -46,9 +46,9 @@ def write_analysis(out_dir, data: dict, table: dict) -> None:
 
 
 def write_per_sample_csv(path, table: dict) -> None:
-    """One row per sample and threshold; floats with repr precision, ints as ints."""
+    """One row per sample and threshold (floats round-trip exactly)."""
     import pandas as pd
 
     df = pd.DataFrame({k: np.asarray(v) for k, v in table.items()})
     with atomic_write(path, "w") as f:
-        df.to_csv(f, index=False, float_format="%.17g")
+        df.to_csv(f, index=False)  # floats as repr: shortest round-trip

@@ -20,7 +20,7 @@ import numpy as np
 
 from guide_bench.fileio import atomic_write
 from guide_bench.protocol import Protocol, load_protocol
-from reports import plots, tables
+from reports import analysis, plots, tables
 from reports.tables import Run
 
 log = logging.getLogger(__name__)
@@ -80,8 +80,12 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def write_report(run_dirs, out_dir, paper_rows: bool = False, bev: BEVSample | None = None,
-                 protocol: Protocol | None = None) -> Path:
-    """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md."""
+                 protocol: Protocol | None = None, worst_bevs=()) -> Path:
+    """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md.
+
+    Runs scored with the analysis (metrics_analysis.json) get the error-analysis section
+    (reports/analysis.py); ``worst_bevs`` are bird's-eye views of the first run's worst samples.
+    """
     p = protocol or load_protocol()
     out = Path(out_dir)
     runs = tables.load_runs(run_dirs)
@@ -93,6 +97,9 @@ def write_report(run_dirs, out_dir, paper_rows: bool = False, bev: BEVSample | N
     _write_text(out / "tables.json", raw + "\n")
     figures = _plots(runs, run_dirs, out / "plots", bev, p)
     md = _markdown(runs, all_tables, figures, out)
+    section = analysis.write_section(run_dirs, [r.name for r in runs], out, p, worst_bevs)
+    if section:
+        md = md.rstrip("\n") + "\n\n" + "\n".join(section)
     path = out / "report.md"
     _write_text(path, md)
     log.info("report of %d run(s) written to %s", len(runs), path)

@@ -111,10 +111,13 @@ def run(args) -> int:
     def report():
         from guide_bench.gt_store import read_gt_store
         from guide_bench.predictions import read_predictions
+        from reports.analysis import worst_tokens
         from reports.report import bev_sample_from, write_report
 
-        bev = bev_sample_from(read_gt_store(store_path), read_predictions(preds))
-        write_report([run_dir], report_dir, paper_rows=True, bev=bev)
+        store, predictions = read_gt_store(store_path), read_predictions(preds)
+        bev = bev_sample_from(store, predictions)
+        worst = [bev_sample_from(store, predictions, tok) for tok in worst_tokens(run_dir)]
+        write_report([run_dir], report_dir, paper_rows=True, bev=bev, worst_bevs=worst)
 
     st.run("synth", f"synthetic dataset ({args.preset}) -> {data}", [data / version / "sample.json"], dataset)
     st.run("build-gt", f"instance GT of the {split} split -> {gt}", [store_path],

@@ -42,15 +42,19 @@ def run(args) -> int:
     for d in args.runs:
         if not Path(d).exists():
             raise FileNotFoundError(f"run directory {d} does not exist")
-    bev = None
+    bev, worst = None, []
     if bool(args.gt) != bool(args.predictions):
         raise ValueError("--gt and --predictions go together (both are needed for the bird's-eye view)")
     if args.gt:
         from guide_bench.gt_store import read_gt_store
         from guide_bench.predictions import read_predictions
 
-        bev = bev_sample_from(read_gt_store(args.gt), read_predictions(args.predictions, protocol),
-                              args.sample, args.bev_min_score, protocol)
-    path = write_report(args.runs, args.out, args.paper_rows, bev, protocol)
+        from reports.analysis import worst_tokens
+
+        store, preds = read_gt_store(args.gt), read_predictions(args.predictions, protocol)
+        bev = bev_sample_from(store, preds, args.sample, args.bev_min_score, protocol)
+        worst = [bev_sample_from(store, preds, tok, args.bev_min_score, protocol)
+                 for tok in worst_tokens(args.runs[0])]
+    path = write_report(args.runs, args.out, args.paper_rows, bev, protocol, worst)
     print(f"report: {path}")
     return 0

@@ -1,0 +1,137 @@
+"""score -> metrics_analysis.json / per_sample.csv -> guide_bench.results frames -> report section."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from guide_bench import results
+from guide_bench.cli import main
+from guide_bench.gt_store import write_gt_store
+from guide_bench.predictions import PredictionWriter
+from guide_bench.protocol import load_protocol
+from tests.metrics_helpers import SHAPE, random_case
+
+P = load_protocol()
+
+
+def _boxes_from_voxels(store):
+    """Axis-aligned boxes around each GT's voxels (metres), so distances and visibility vary."""
+    boxes = np.zeros((len(store.inst_label), 7))
+    for n in range(len(store.inst_label)):
+        v = store.voxels(n)
+        if not len(v):
+            boxes[n] = [0, 0, 0, 0.1, 0.1, 0.1, 0]
+            continue
+        xyz = np.stack(np.unravel_index(v, SHAPE), 1)
+        lo, hi = np.asarray(P.grid.range_min) + xyz.min(0) * 0.4, np.asarray(P.grid.range_min) + (xyz.max(0) + 1) * 0.4
+        c, size = (lo + hi) / 2, hi - lo - 0.01
+        boxes[n] = [c[0], c[1], c[2], size[0], size[1], size[2], 0.0]
+    return dataclasses.replace(store, inst_box=boxes)
+
+
+def _write_preds(path, preds):
+    with PredictionWriter(path) as w:
+        for token, plist in preds.items():
+            w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("analysis")
+    store, preds = random_case(7, n_samples=10)
+    store = _boxes_from_voxels(store)
+    write_gt_store(d / "gt" / "gt_store_test.npz", store)
+    _write_preds(d / "a.pkl", preds)
+    _write_preds(d / "b.pkl", {t: [(lab, s, v[: len(v) // 2]) for lab, s, v in pl] for t, pl in preds.items()})
+    for name in ("a", "b"):
+        assert main(["score", str(d / f"{name}.pkl"), "--gt", str(d / "gt"), "--out", str(d / "runs" / name),
+                     "--no-progress"]) == 0
+    assert main(["score", str(d / "a.pkl"), "--gt", str(d / "gt"), "--out", str(d / "runs" / "plain"),
+                 "--no-progress", "--no-analysis"]) == 0
+    return d, store
+
+
+def test_analysis_leaves_the_summary_and_details_unchanged(runs):
+    d, _ = runs
+    for f in ("metrics_summary.json", "metrics_details.json"):
+        a, b = (json.loads((d / "runs" / r / f).read_text()) for r in ("a", "plain"))
+        a.pop("eval_time_s", None), b.pop("eval_time_s", None)
+        assert a == b
+    assert not (d / "runs" / "plain" / "metrics_analysis.json").exists()
+
+
+def test_frames_agree_with_the_summary(runs):
+    d, store = runs
+    r = results.load([d / "runs" / "a", d / "runs" / "b"])
+    assert r.names == ["a", "b"]
+    pc = r.per_class()
+    s = json.loads((d / "runs" / "a" / "metrics_summary.json").read_text())["occupancy"]
+    car = pc[(pc.run == "a") & (pc["class"] == "car") & (pc.threshold == 0.2)].iloc[0]
+    assert car.AP == s["AP"]["car"]["0.2"] and car.tp + car.fp == car.n_pred
+    pt = r.per_threshold()
+    assert pt[(pt.run == "a") & (pt.class_set == "10")]["mAP_occ"].iloc[0] == s["mAP_occ"]["10"]
+    summ = r.summary()
+    assert summ.set_index("run").loc["a", "occupancy.mAP_occ.10"] == s["mAP_occ"]["10"]
+    ps = r.per_sample()
+    assert len(ps) == 2 * store.n_samples * 3 and set(ps.run) == {"a", "b"}
+    assert (ps.tp + ps.fn == ps.n_gt).all() and (ps.tp + ps.fp == ps.n_pred).all()
+    e = r.errors()
+    assert set(e.type) >= {"classification", "localisation", "both", "duplicate", "background", "missed"}
+    row = e[(e.run == "a") & (e.class_set == "10") & (e.type == "missed")].iloc[0]
+    assert row["count@0.1"] == ps[(ps.run == "a") & (ps.threshold == 0.1)].fn.sum()
+    fp = e[(e.run == "a") & (e.class_set == "10") & (e.type == "false_positives")].iloc[0]
+    assert fp["count@0.3"] == ps[(ps.run == "a") & (ps.threshold == 0.3)].fp.sum()  # all 10 classes in set 10
+    epc = r.errors(per_class=True)
+    sub = epc[(epc.run == "a") & (epc["class"] == "car") & (epc.threshold == 0.1) & (epc.type == "background")]
+    assert sub.iloc[0].AP == s["AP"]["car"]["0.1"]
+    b = r.bins("distance")
+    assert list(b["bin"].cat.categories) == ["0-10 m", "10-20 m", "20-30 m", "30-40 m", ">=40 m"]
+    assert b.groupby("run").npos.sum().tolist() == [len(store.inst_label)] * 2 or \
+        b.groupby("run").npos.sum().max() <= len(store.inst_label)
+    cr = r.bins("crowding")
+    lvl = cr[(cr.run == "a")].set_index("bin")
+    for level, v in s["crowding"].items():
+        got = lvl.loc[level, "mAP@0.1"]
+        assert (v["mAP_0.1"] is None and math.isnan(got)) or got == v["mAP_0.1"]
+    cls = r.bins("class", per_class=True)
+    x = cls[(cls.run == "a") & (cls.bin == "car") & (cls["class"] == "car") & (cls.threshold == 0.3)]
+    assert x.iloc[0].AP == s["AP"]["car"]["0.3"]
+    pr = r.bin_pr("size")
+    assert set(pr.columns) == {"run", "bin", "threshold", "recall", "precision"} and len(pr)
+    w = r.worst_samples()
+    assert list(w[w.run == "a"]["rank"]) == [1, 2, 3, 4, 5]
+    err = (w.fp + w.fn)[w.run == "a"].tolist()
+    assert err == sorted(err, reverse=True)
+    assert r.detection().empty and r.tracking().empty  # scored without --nusc
+    with pytest.raises(ValueError, match="known properties"):
+        r.bins("colour")
+    with pytest.raises(FileNotFoundError, match="no-analysis"):
+        results.load(d / "runs" / "plain").errors()
+
+
+def test_report_has_the_analysis_section(runs, capsys):
+    d, _ = runs
+    out = d / "rep"
+    assert main(["report", str(d / "runs" / "a"), str(d / "runs" / "b"), "--out", str(out),
+                 "--gt", str(d / "gt"), "--predictions", str(d / "a.pkl")]) == 0
+    md = (out / "report.md").read_text()
+    assert "## Why AP is lost" in md
+    for png in ("errors.png", "ap_by_distance.png", "pr_bins_a.png", "pr_bins_b.png", "bev_worst_1.png",
+                "bev_worst_5.png"):
+        assert (out / "plots" / png).read_bytes()[:4] == b"\x89PNG" and f"plots/{png}" in md
+    for name in ("errors", "bins_distance", "bins_size", "bins_visibility", "bins_crowding", "worst_samples"):
+        assert (out / "tables" / f"{name}.md").exists()
+        csv = pd.read_csv(out / "tables" / f"{name}.csv")
+        assert set(csv.run) <= {"a", "b"} and len(csv)
+    e = pd.read_csv(out / "tables" / "errors.csv", float_precision="round_trip")
+    frame = results.load(d / "runs" / "a").errors()
+    frame = frame[frame.class_set == "10"]
+    got = e[e.run == "a"].set_index("type")["dmAP_occ"]
+    assert np.allclose(got.loc[frame.type].to_numpy(), frame.dmAP_occ.to_numpy(), equal_nan=True, rtol=0,
+                       atol=0)
