@@ -51,8 +51,8 @@ def _cell(v, pct: bool) -> str:
 
 def to_markdown(t: FrameTable) -> str:
     cols = list(t.frame.columns)
-    lines = [f"### {t.title}", "", "| " + " | ".join(cols) + " |",
-             "|" + "|".join("---:" if pd.api.types.is_numeric_dtype(t.frame[c]) else "---" for c in cols) + "|"]
+    align = ["---:" if pd.api.types.is_numeric_dtype(t.frame[c]) else "---" for c in cols]
+    lines = [f"### {t.title}", "", "| " + " | ".join(cols) + " |", "|" + "|".join(align) + "|"]
     for rec in t.frame.itertuples(index=False):
         lines.append("| " + " | ".join(_cell(v, c in t.pct) for c, v in zip(cols, rec)) + " |")
     notes = (["Fractions shown x100."] if t.pct else []) + t.notes
@@ -171,7 +171,8 @@ def plot_ap_by_distance(res: results_mod.Results, path, protocol) -> Path:
 
 
 def plot_pr_per_bin(res: results_mod.Results, run: str, path, protocol) -> Path:
-    """One run: class-mean interpolated precision-recall per bin; a row per property, a column per threshold."""
+    """One run: class-mean interpolated precision-recall per bin; a row per property, a column per
+    threshold."""
     props = [p for p in PROPERTIES if p != "class"]
     ths = protocol.occupancy_map.iou_thresholds
     fig, axes = plots.plt.subplots(len(props), len(ths), figsize=(3.6 * len(ths), 2.8 * len(props)),
@@ -236,8 +237,9 @@ def write_section(run_dirs, names, out: Path, protocol, worst_bevs=()) -> list[s
     figs = [("Error breakdown per run", plot_errors(res, out / "plots" / "errors.png")),
             ("AP_occ by distance per class", plot_ap_by_distance(res, out / "plots" / "ap_by_distance.png",
                                                                  protocol))]
-    figs += [(f"Precision-recall per bin, {r}", plot_pr_per_bin(res, r, out / "plots" / f"pr_bins_{_safe(r)}.png",
-                                                                protocol)) for r in res.names]
+    for r in res.names:
+        figs.append((f"Precision-recall per bin, {r}",
+                     plot_pr_per_bin(res, r, out / "plots" / f"pr_bins_{_safe(r)}.png", protocol)))
     g = protocol.grid
     for rank, bev in enumerate(worst_bevs, 1):
         title = (f"Worst sample {rank} of {res.names[0]}: {bev.token}; GT (left), predictions with score >= "

@@ -29,7 +29,8 @@ def _boxes_from_voxels(store):
             boxes[n] = [0, 0, 0, 0.1, 0.1, 0.1, 0]
             continue
         xyz = np.stack(np.unravel_index(v, SHAPE), 1)
-        lo, hi = np.asarray(P.grid.range_min) + xyz.min(0) * 0.4, np.asarray(P.grid.range_min) + (xyz.max(0) + 1) * 0.4
+        origin = np.asarray(P.grid.range_min)
+        lo, hi = origin + xyz.min(0) * 0.4, origin + (xyz.max(0) + 1) * 0.4
         c, size = (lo + hi) / 2, hi - lo - 0.01
         boxes[n] = [c[0], c[1], c[2], size[0], size[1], size[2], 0.0]
     return dataclasses.replace(store, inst_box=boxes)
@@ -48,7 +49,8 @@ def runs(tmp_path_factory):
     store = _boxes_from_voxels(store)
     write_gt_store(d / "gt" / "gt_store_test.npz", store)
     _write_preds(d / "a.pkl", preds)
-    _write_preds(d / "b.pkl", {t: [(lab, s, v[: len(v) // 2]) for lab, s, v in pl] for t, pl in preds.items()})
+    half = {t: [(lab, s, v[: len(v) // 2]) for lab, s, v in pl] for t, pl in preds.items()}
+    _write_preds(d / "b.pkl", half)
     for name in ("a", "b"):
         assert main(["score", str(d / f"{name}.pkl"), "--gt", str(d / "gt"), "--out", str(d / "runs" / name),
                      "--no-progress"]) == 0
@@ -88,7 +90,8 @@ def test_frames_agree_with_the_summary(runs):
     fp = e[(e.run == "a") & (e.class_set == "10") & (e.type == "false_positives")].iloc[0]
     assert fp["count@0.3"] == ps[(ps.run == "a") & (ps.threshold == 0.3)].fp.sum()  # all 10 classes in set 10
     epc = r.errors(per_class=True)
-    sub = epc[(epc.run == "a") & (epc["class"] == "car") & (epc.threshold == 0.1) & (epc.type == "background")]
+    sub = epc[(epc.run == "a") & (epc["class"] == "car") & (epc.threshold == 0.1)
+              & (epc.type == "background")]
     assert sub.iloc[0].AP == s["AP"]["car"]["0.1"]
     b = r.bins("distance")
     assert list(b["bin"].cat.categories) == ["0-10 m", "10-20 m", "20-30 m", "30-40 m", ">=40 m"]

@@ -48,7 +48,6 @@ def run(args) -> int:
     if args.gt:
         from guide_bench.gt_store import read_gt_store
         from guide_bench.predictions import read_predictions
-
         from reports.analysis import worst_tokens
 
         store, preds = read_gt_store(args.gt), read_predictions(args.predictions, protocol)
