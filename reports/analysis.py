@@ -122,12 +122,18 @@ def plot_errors(res: results_mod.Results, path) -> Path:
         ax_d.grid(axis="x", alpha=0.3)
         counts = d[~d["type"].isin(["false_positives"])].set_index("type")
         cc = [c for c in counts.columns if c.startswith("count@")]
+        x = np.arange(len(cc))
         bottom = np.zeros(len(cc))
         for typ, colour in zip(counts.index, plots.plt.cm.tab10(np.arange(len(counts)))):
             vals = counts.loc[typ, cc].to_numpy(float)
-            ax_c.bar([c.split("@")[1] for c in cc], vals, bottom=bottom, label=typ, color=colour)
+            if typ == "missed":  # GTs, not predictions: a bar of its own beside the FP stack
+                ax_c.bar(x + 0.2, vals, 0.38, label="missed (GTs)", color=colour)
+                continue
+            ax_c.bar(x - 0.2, vals, 0.38, bottom=bottom, label=typ, color=colour)
             bottom += vals
-        ax_c.set_xlabel("IoU threshold")
+        ax_c.set_xticks(x)
+        ax_c.set_xticklabels([c.split("@")[1] for c in cc])
+        ax_c.set_xlabel("IoU threshold (left: false positives by type, right: missed GTs)")
         ax_c.set_ylabel("count (10 classes)")
         ax_c.set_title(f"{run}: errors by type", fontsize=10)
         ax_c.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))

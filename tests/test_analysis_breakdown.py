@@ -107,23 +107,24 @@ def test_distance_bins_coco_style():
 def test_size_and_visibility_bins():
     big, small = block(20, 30, 20, 26, 8, 9), block(60, 65, 60, 61, 8, 9)  # 60 and 5 voxels
     cam = np.ones(V, bool)
-    # box of the small GT: 5 voxel centres along x (|dx| <= 0.9 m), one in y and z; 2 out of view
-    cam[lin(np.array([60, 61]), 60, 8)] = False
+    # box of the small GT: 5 voxel centres along x (|dx| <= 0.9 m), one in y and z; 4 out of view
+    cam[lin(np.array([60, 61, 62, 63]), 60, 8)] = False
     store = make_store([{"gts": [(CAR, big), (CAR, small)], "cam": cam}])
     boxes = [[centre_x(24.5), centre_x(22.5), -1 + 8.5 * 0.4, 4.0, 2.4, 0.2, 0.0],
              [centre_x(62), centre_x(60), -1 + 8.5 * 0.4, 1.8, 0.2, 0.2, 0.0]]
     store = with_boxes(store, boxes)
     sp = to_sample_predictions({"tok0000": [(CAR, 0.9, big), (CAR, 0.8, small)]})
     a = accumulate_analysis(store, sp, P)
-    assert a.gt_size.tolist() == [60, 3]  # camera-visible voxels
-    assert a.gt_visibility == pytest.approx([1.0, 3 / 5])
-    assert a.pred_visibility == pytest.approx([1.0, 3 / 5]) and a.pred_size.tolist() == [60, 3]
+    assert a.gt_size.tolist() == [60, 1]  # camera-visible voxels
+    assert a.gt_visibility == pytest.approx([1.0, 1 / 5])
+    assert a.pred_visibility == pytest.approx([1.0, 1 / 5]) and a.pred_size.tolist() == [60, 1]
     size = breakdown(a, P, "size")
-    assert size["bins"]["50-200"]["npos"] == 1 and size["bins"]["0-50"]["npos"] == 1
+    assert size["labels"] == ["0-1", "1-10", "10-50", "50-200", ">=200"]
+    assert size["bins"]["50-200"]["npos"] == 1 and size["bins"]["1-10"]["npos"] == 1
     vis = breakdown(a, P, "visibility")
-    assert vis["labels"] == ["0-0.25", "0.25-0.5", "0.5-0.75", "0.75-1", ">=1"]
-    assert vis["bins"]["0.5-0.75"]["npos"] == 1 and vis["bins"][">=1"]["npos"] == 1
-    assert vis["bins"]["0.5-0.75"]["per_class"]["car"]["0.1"]["AP"] == pytest.approx(1.0)
+    assert vis["labels"] == ["0-0.01", "0.01-0.1", "0.1-0.25", "0.25-0.5", ">=0.5"]
+    assert vis["bins"]["0.1-0.25"]["npos"] == 1 and vis["bins"][">=0.5"]["npos"] == 1
+    assert vis["bins"]["0.1-0.25"]["per_class"]["car"]["0.1"]["AP"] == pytest.approx(1.0)
 
 
 def test_per_sample_counts_and_miou_contribution_leave_one_out():
