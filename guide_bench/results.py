@@ -36,12 +36,13 @@ class RunFiles:
     analysis: dict | None
 
 
-def _read_json(path: Path, schema: str) -> dict:
+def _read_json(path: Path, schema: str, strict: bool = True) -> dict:
+    """A JSON object whose 'schema' field is ``schema`` (``strict=False``: or absent)."""
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(data, dict) or data.get("schema") != schema:
+    if not isinstance(data, dict) or data.get("schema", None if strict else schema) != schema:
         raise ValueError(f"{path}: field 'schema' is not {schema!r}")
     return data
 
@@ -70,7 +71,7 @@ def load(run_dirs, names=None) -> Results:
         analysis = d / ANALYSIS
         runs.append(RunFiles(
             str(name), d, _read_json(d / SUMMARY, "guide-bench-metrics-summary"),
-            _read_json(details, "guide-bench-metrics-details") if details.exists() else None,
+            _read_json(details, "guide-bench-metrics-details", strict=False) if details.exists() else None,
             _read_json(analysis, "guide-bench-metrics-analysis") if analysis.exists() else None))
     return Results(runs)
 

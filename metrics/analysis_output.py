@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from guide_bench import __version__
-from guide_bench.fileio import atomic_write
+from guide_bench.core.fileio import atomic_write
 from metrics.analysis import AnalysisStats
 from metrics.breakdown import all_breakdowns
 from metrics.data_classes import OccupancyStats

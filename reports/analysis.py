@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from guide_bench import results as results_mod
-from guide_bench.fileio import atomic_write
+from guide_bench.core.fileio import atomic_write
 from reports import plots
 
 log = logging.getLogger(__name__)

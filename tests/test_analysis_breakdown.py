@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 from metrics import accumulate, compute
 from metrics.analysis import accumulate_analysis
 from metrics.breakdown import assign_bins, bin_labels, breakdown

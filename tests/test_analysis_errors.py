@@ -19,7 +19,7 @@ import math
 import numpy as np
 import pytest
 
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
 from metrics import accumulate, compute
 from metrics.analysis import accumulate_analysis
 from metrics.errors import FP_TYPES, error_breakdown, fp_types

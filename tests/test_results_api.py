@@ -12,9 +12,9 @@ import pytest
 
 from guide_bench import results
 from guide_bench.cli import main
-from guide_bench.gt_store import write_gt_store
-from guide_bench.predictions import PredictionWriter
-from guide_bench.protocol import load_protocol
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.gt_store import write_gt_store
+from guide_bench.formats.predictions import PredictionWriter
 from tests.metrics_helpers import SHAPE, random_case
 
 P = load_protocol()
