@@ -16,6 +16,7 @@ from metrics import crowding as crowding_mod
 from metrics.analysis import AnalysisStats
 from metrics.ap import average_precision
 from metrics.occupancy import nanmean, pooled_order
+from metrics.schema import thr_key
 
 PROPERTIES = ("distance", "size", "visibility", "class", "crowding")
 
@@ -61,7 +62,7 @@ def breakdown(a: AnalysisStats, protocol, prop: str) -> dict:
     later_first = occ.tie_order == "later_first"
     labels, gt_bin, pred_bin = property_bins(a, prop, protocol)
     n_pts = occ.ap_recall_points
-    key = _thr_key
+    key = thr_key
     orders = []
     for c in range(len(a.class_names)):
         rows = np.flatnonzero(a.pred_label == c)
@@ -103,7 +104,3 @@ def _mean_curve(curves) -> list:
 
 def all_breakdowns(a: AnalysisStats, protocol) -> dict:
     return {prop: breakdown(a, protocol, prop) for prop in PROPERTIES}
-
-
-def _thr_key(t: float) -> str:
-    return f"{t:g}"

@@ -37,6 +37,7 @@ import numpy as np
 from metrics.analysis import AnalysisStats
 from metrics.ap import average_precision
 from metrics.occupancy import nanmean, pooled_order
+from metrics.schema import thr_key
 
 FP_TYPES = ("classification", "localisation", "both", "duplicate", "background")
 ERROR_TYPES = (*FP_TYPES, "missed")
@@ -136,7 +137,7 @@ def error_breakdown(a: AnalysisStats, protocol) -> dict:
     """Counts per threshold, class and type, and every oracle's AP and mAP_occ gain (JSON-ready keys)."""
     lists = _ClassLists(a, protocol)
     names, ths = a.class_names, a.thresholds
-    key = _thr_key
+    key = thr_key
     counts = {}
     for t, thr in enumerate(ths):
         per = {}
@@ -163,7 +164,3 @@ def error_breakdown(a: AnalysisStats, protocol) -> dict:
             "oracles": list(ORACLES), "counts": counts,
             "AP": {n: {key(thr): base[n, thr] for thr in ths} for n in names},
             "mAP_occ": base_occ, "AP_fixed": fixed_ap, "dmAP": dmap, "dmAP_occ": docc}
-
-
-def _thr_key(t: float) -> str:
-    return f"{t:g}"

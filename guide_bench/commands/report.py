@@ -51,9 +51,9 @@ def run(args) -> int:
         from reports.analysis import worst_tokens
 
         store, preds = read_gt_store(args.gt), read_predictions(args.predictions, protocol)
-        bev = bev_sample_from(store, preds, args.sample, args.bev_min_score, protocol)
-        worst = [bev_sample_from(store, preds, tok, args.bev_min_score, protocol)
+        bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score)
+        worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score)
                  for tok in worst_tokens(args.runs[0])]
-    path = write_report(args.runs, args.out, args.paper_rows, bev, protocol, worst)
+    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst)
     print(f"report: {path}")
     return 0
