@@ -76,6 +76,21 @@ def load(run_dirs, names=None) -> Results:
     return Results(runs)
 
 
+def summary_frame(named_summaries) -> pd.DataFrame:
+    """One row per (name, metrics_summary dict): its numbers as dotted-path columns, NaN for null,
+    ``<key>_lo`` / ``<key>_hi`` for bootstrap intervals (what the report's tables are cut from)."""
+    rows = []
+    for name, summary in named_summaries:
+        row = {"run": name, "n_samples": summary.get("n_samples")}
+        for block in ("occupancy", "detection", "tracking"):
+            _flatten(summary.get(block), block, row)
+        for key, ci in ((summary.get("bootstrap") or {}).get("ci95") or {}).items():
+            if ci is not None and None not in ci:
+                row[f"{key}_lo"], row[f"{key}_hi"] = float(ci[0]), float(ci[1])
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def _num(x) -> float:
     return float("nan") if x is None else float(x)
 
@@ -112,16 +127,7 @@ class Results:
         """One row per run: every number of metrics_summary.json's occupancy, detection and
         tracking blocks as a column named by its dotted path (``occupancy.mAP_occ.10``), plus
         ``<key>_lo`` / ``<key>_hi`` where the run has bootstrap intervals."""
-        rows = []
-        for r in self.runs:
-            row = {"run": r.name, "n_samples": r.summary.get("n_samples")}
-            for block in ("occupancy", "detection", "tracking"):
-                _flatten(r.summary.get(block), block, row)
-            for key, ci in ((r.summary.get("bootstrap") or {}).get("ci95") or {}).items():
-                if ci is not None:
-                    row[f"{key}_lo"], row[f"{key}_hi"] = _num(ci[0]), _num(ci[1])
-            rows.append(row)
-        return pd.DataFrame(rows)
+        return summary_frame([(r.name, r.summary) for r in self.runs])
 
     def per_class(self) -> pd.DataFrame:
         """run, class, threshold, AP, npos, n_pred, tp, fp (counts need metrics_details.json)."""

@@ -17,7 +17,10 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pandas as pd
+
 from guide_bench.core.protocol import Protocol
+from guide_bench.results import summary_frame
 from metrics import schema
 from metrics.schema import READABLE_VERSIONS, SUMMARY_SCHEMA
 from reports.paper import PAPER_ROWS, PAPER_SETTING
@@ -113,15 +116,21 @@ def lookup(summary: dict, path: tuple[str, ...]):
 # ----------------------------------------------------------------------------- tables
 
 
+def _cell_value(frame_row, key: str):
+    """A raw number of the summary frame; None where missing or NaN."""
+    v = frame_row.get(key)
+    return None if v is None or pd.isna(v) else float(v)
+
+
 def _rows(runs: list[Run], columns: list[Column], paper: bool) -> list[Row]:
     rows = []
-    for run in runs:
-        ci = (run.summary.get("bootstrap") or {}).get("ci95") or {}
+    frame = summary_frame([(run.name, run.summary) for run in runs])  # guide_bench.results' frame
+    for run, (_, fr) in zip(runs, frame.iterrows()):
         rows.append(Row(
             run.name,
-            {c.key: lookup(run.summary, c.path) for c in columns},
-            {c.key: (float(ci[c.key][0]), float(ci[c.key][1])) for c in columns
-             if c.key in ci and ci[c.key] is not None and None not in ci[c.key]},
+            {c.key: _cell_value(fr, c.key) for c in columns},
+            {c.key: (float(fr[f"{c.key}_lo"]), float(fr[f"{c.key}_hi"])) for c in columns
+             if _cell_value(fr, f"{c.key}_lo") is not None and _cell_value(fr, f"{c.key}_hi") is not None},
         ))
     if paper:
         for method, figures in PAPER_ROWS.items():
