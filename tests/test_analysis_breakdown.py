@@ -151,3 +151,33 @@ def test_per_sample_counts_and_miou_contribution_leave_one_out():
     worst = worst_samples(tab, 3, 0.1)
     err = tab["fp"] + tab["fn"]
     assert [err[i] for i in worst] == sorted((err[i] for i in range(0, 8 * T, T)), reverse=True)[:3]
+
+
+def test_box_visibility_matches_the_box_voxel_mask_reference():
+    """The numba box walk against guide_bench.core.geometry.box_voxel_mask on random boxes."""
+    from guide_bench.core.geometry import box_voxel_mask
+    from metrics.analysis import _box_visibility
+
+    rng = np.random.default_rng(0)
+    cams = rng.random((3, V)) < 0.6
+    bits = np.packbits(cams, axis=1)
+    boxes = np.column_stack([rng.uniform(-45, 45, 300), rng.uniform(-45, 45, 300), rng.uniform(-2, 6, 300),
+                             rng.uniform(0.1, 12, 300), rng.uniform(0.1, 4, 300), rng.uniform(0.1, 4, 300),
+                             rng.uniform(-np.pi, np.pi, 300)])
+    rows = rng.integers(0, 3, 300)
+    got = _box_visibility(boxes, rows, bits, np.asarray(P.grid.range_min, float), P.grid.voxel_size,
+                          np.asarray(P.grid.shape, np.int64))
+    n_empty = 0
+    for n in range(300):
+        window, inside = box_voxel_mask(boxes[n], P.grid)
+        cam = cams[rows[n]].reshape(P.grid.shape)[window]
+        if inside.sum():
+            assert got[n] == (cam & inside).sum() / inside.sum()
+        else:  # no voxel centre inside: the camera bit of the centre's voxel, NaN outside the grid
+            n_empty += 1
+            idx = np.floor((boxes[n, :3] - np.asarray(P.grid.range_min)) / P.grid.voxel_size).astype(int)
+            if np.all((idx >= 0) & (idx < np.asarray(P.grid.shape))):
+                assert got[n] == float(cams[rows[n]].reshape(P.grid.shape)[tuple(idx)])
+            else:
+                assert np.isnan(got[n])
+    assert 0 < n_empty < 300
