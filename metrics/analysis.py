@@ -65,6 +65,21 @@ class AnalysisStats:
         return out
 
 
+def class_orders(a: AnalysisStats, later_first: bool) -> list[np.ndarray]:
+    """Per class, the prediction rows in pooled score order (computed once per statistics)."""
+    from metrics.occupancy import pooled_order
+
+    cache = a.__dict__.setdefault("_orders", {})
+    if later_first not in cache:
+        out = []
+        for c in range(len(a.class_names)):
+            rows = np.flatnonzero(a.pred_label == c)
+            out.append(rows[pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows],
+                                         later_first)])
+        cache[later_first] = out
+    return cache[later_first]
+
+
 @njit(cache=True)
 def _sample_pass(p_label, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, thresholds, owner, ny, nz,
                  out_match, out_iou, out_same, out_other, out_psize, out_raw, out_ij):
@@ -209,7 +224,8 @@ def accumulate_analysis(store, predictions, protocol, samples: Iterable[int] | N
     _, ny, nz = grid.shape
     T, C = len(scorer.thresholds), len(scorer.classes)
     owner = np.full(scorer.V, -1, np.int64)
-    parts, gt_rows, n_gt_seen = [], [], 0
+    parts, gt_rows, vis, n_gt_seen = [], [], [], 0
+    lo, shape = np.asarray(grid.range_min, np.float64), np.asarray(grid.shape, np.int64)
     for s in tqdm(idx.tolist(), desc="analysis", unit="sample", disable=not progress):
         pred = _get(predictions, str(store.sample_token[s]), C, scorer.V)
         g_label, g_off, g_vox = scorer.gt(s)
@@ -218,14 +234,17 @@ def accumulate_analysis(store, predictions, protocol, samples: Iterable[int] | N
         same, other = np.zeros((P, 2)), np.zeros((P, 2))
         psize, raw, ij = np.zeros(P, np.int64), np.zeros(P, np.int64), np.zeros((P, 2))
         order = sample_order(pred.scores, scorer.later_first)
+        cam = store.camera_bits[s]  # one sample's packed mask (the fine grid builds it on demand)
         _sample_pass(pred.labels, order, pred.vox_offsets, pred.vox_index, g_label, g_off, g_vox,
-                     store.camera_bits[s], scorer.thresholds, owner, ny, nz,
-                     match, iou, same, other, psize, raw, ij)
+                     cam, scorer.thresholds, owner, ny, nz, match, iou, same, other, psize, raw, ij)
         local = np.column_stack([match, same[:, 1].astype(np.int64), other[:, 1].astype(np.int64)])
         glob = np.where(local >= 0, local + n_gt_seen, -1)  # local GT index -> analysed-GT row
         parts.append((np.full(P, s, np.int64), np.arange(P, dtype=np.int64), pred.labels, pred.scores,
                       glob, iou, same[:, 0], other[:, 0], ij, psize, raw))
         gt_rows.append(np.arange(int(store.inst_offsets[s]), int(store.inst_offsets[s + 1])))
+        vis.append(_box_visibility(np.ascontiguousarray(store.inst_box[gt_rows[-1]], np.float64),
+                                   np.zeros(len(g_label), np.int64), cam[None, :], lo, float(grid.voxel_size),
+                                   shape))
         n_gt_seen += len(g_label)
     if parts:
         cols = [np.concatenate(c) for c in zip(*parts)]
@@ -238,12 +257,7 @@ def accumulate_analysis(store, predictions, protocol, samples: Iterable[int] | N
     n_inst = np.diff(store.inst_offsets)[idx]
     gt_sample = np.repeat(idx, n_inst)
     gsize = np.diff(store.vox_offsets)[rows]
-    boxes = np.ascontiguousarray(store.inst_box[rows], np.float64)
-    row_of_pos = np.searchsorted(idx, gt_sample) if np.all(np.diff(idx) > 0) else \
-        np.array([np.flatnonzero(idx == s)[0] for s in gt_sample], np.int64)
-    vis = _box_visibility(boxes, np.ascontiguousarray(idx[row_of_pos]), store.camera_bits,
-                          np.asarray(grid.range_min, np.float64), float(grid.voxel_size),
-                          np.asarray(grid.shape, np.int64))
+    boxes = store.inst_box[rows]
     with np.errstate(invalid="ignore", divide="ignore"):
         pred_vis = np.where(raw > 0, psize / np.maximum(raw, 1), np.nan)
     return AnalysisStats(
@@ -258,5 +272,6 @@ def accumulate_analysis(store, predictions, protocol, samples: Iterable[int] | N
         pred_dist=_xy_distance(ij.reshape(-1, 2), grid),
         pred_size=psize.astype(np.int64), pred_visibility=pred_vis,
         gt_sample=gt_sample, gt_label=store.inst_label[rows].astype(np.int64),
-        gt_dist=np.hypot(boxes[:, 0], boxes[:, 1]), gt_size=gsize.astype(np.int64), gt_visibility=vis,
+        gt_dist=np.hypot(boxes[:, 0], boxes[:, 1]), gt_size=gsize.astype(np.int64),
+        gt_visibility=np.concatenate(vis) if vis else np.zeros(0),
     )

@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 
 from metrics import crowding as crowding_mod
-from metrics.analysis import AnalysisStats
+from metrics.analysis import AnalysisStats, class_orders
 from metrics.ap import average_precision
-from metrics.occupancy import nanmean, pooled_order
+from metrics.occupancy import nanmean
 from metrics.schema import thr_key
 
 PROPERTIES = ("distance", "size", "visibility", "class", "crowding")
@@ -63,25 +63,34 @@ def breakdown(a: AnalysisStats, protocol, prop: str) -> dict:
     labels, gt_bin, pred_bin = property_bins(a, prop, protocol)
     n_pts = occ.ap_recall_points
     key = thr_key
-    orders = []
-    for c in range(len(a.class_names)):
-        rows = np.flatnonzero(a.pred_label == c)
-        orders.append(rows[pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows],
-                                        later_first)])
+    orders = class_orders(a, later_first)
+    B = len(labels)
     gt_bin_or_none = np.append(gt_bin, -1)  # index -1 (no GT) -> no bin
+    npos = np.zeros((B, len(a.class_names)), np.int64)
+    inside = gt_bin >= 0
+    np.add.at(npos, (gt_bin[inside], a.gt_label[inside]), 1)
+    # per class and threshold, every prediction's bin (its GT's for a TP, its own for a FP), then the
+    # bins' lists in pooled order by one stable sort: each bin is a subsequence of the class's list
+    lists = {}
+    for c in range(len(a.class_names)):
+        o = orders[c]
+        for t in range(len(a.thresholds)):
+            m = a.pred_match[o, t]
+            b = np.where(m >= 0, gt_bin_or_none[m], pred_bin[o])
+            perm = np.argsort(b, kind="stable")
+            bounds = np.searchsorted(b[perm], np.arange(B + 1))
+            tp = (m >= 0)[perm]
+            lists[c, t] = [tp[bounds[k]:bounds[k + 1]] for k in range(B)]
     out = {"labels": labels, "bins": {}}
     for k, lab in enumerate(labels):
         per_class, curves = {}, {}
         for c, name in enumerate(a.class_names):
-            npos = int(((a.gt_label == c) & (gt_bin == k)).sum())
             per_class[name] = {}
             for t, thr in enumerate(a.thresholds):
-                o = orders[c]
-                m = a.pred_match[o, t]
-                keep = np.where(m >= 0, gt_bin_or_none[m] == k, pred_bin[o] == k)
-                tp = m[keep] >= 0
-                ap, curve = average_precision(tp, npos, n_pts, occ.ap_min_recall, occ.ap_min_precision)
-                per_class[name][key(thr)] = {"AP": ap, "npos": npos, "n_pred": int(keep.sum()),
+                tp = lists[c, t][k]
+                ap, curve = average_precision(tp, int(npos[k, c]), n_pts, occ.ap_min_recall,
+                                              occ.ap_min_precision)
+                per_class[name][key(thr)] = {"AP": ap, "npos": int(npos[k, c]), "n_pred": int(len(tp)),
                                              "tp": int(tp.sum())}
                 curves[name, thr] = curve
         mAP, mAP_occ, mean_pr = {}, {}, {}

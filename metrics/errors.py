@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from metrics.analysis import AnalysisStats
+from metrics.analysis import AnalysisStats, class_orders
 from metrics.ap import average_precision
 from metrics.occupancy import nanmean, pooled_order
 from metrics.schema import thr_key
@@ -75,16 +75,20 @@ class _ClassLists:
         self.codes = fp_types(a, protocol.analysis.background_iou)
         self.gt_matched = a.gt_matched
         self.npos = np.bincount(a.gt_label, minlength=len(a.class_names))
-        self.orders = [self.order(np.flatnonzero(a.pred_label == c)) for c in range(len(a.class_names))]
+        self.orders = class_orders(a, self.later_first)
+        self._lists, self._reclassified = {}, {}
 
-    def order(self, rows: np.ndarray) -> np.ndarray:
-        return rows[self.order_index(rows)]
+    def lists(self, c: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """TP flags and FP type codes of class c's list at threshold t, in pooled order."""
+        if (c, t) not in self._lists:
+            o = self.orders[c]
+            self._lists[c, t] = (self.a.pred_match[o, t] >= 0, self.codes[o, t])
+        return self._lists[c, t]
 
     def fixed_ap(self, oracle: str, c: int, t: int) -> float:
         a, occ, npos = self.a, self.occ, int(self.npos[c])
         o = self.orders[c]
-        tp = a.pred_match[o, t] >= 0
-        code = self.codes[o, t]
+        tp, code = self.lists(c, t)
         if oracle in ("duplicate", "both", "background"):
             keep = code != FP_TYPES.index(oracle)
             return _ap(tp[keep], npos, occ)
@@ -104,24 +108,46 @@ class _ClassLists:
         if oracle == "classification":
             keep = code != FP_TYPES.index("classification")
             added = self.reclassified(c, t)
-            rows = np.concatenate([o[keep], added])
-            flags = np.concatenate([tp[keep], np.ones(len(added), bool)])
-            return _ap(flags[self.order_index(rows)], npos, occ)
+            flags = np.insert(tp[keep], self.insert_positions(o[keep], added), True)
+            return _ap(flags, npos, occ)
         raise ValueError(f"unknown oracle {oracle!r}")
+
+    def insert_positions(self, kept: np.ndarray, added: np.ndarray) -> np.ndarray:
+        """Where each of ``added`` (rows in pooled order) goes in ``kept`` (rows in pooled order):
+        the number of kept rows ranked before it (descending score, then the protocol's tie order
+        on (sample, instance))."""
+        a = self.a
+        neg = -a.pred_score[kept]  # non-decreasing along the pooled order
+        pos = np.empty(len(added), np.int64)
+        for i, r in enumerate(added):
+            lo = np.searchsorted(neg, -a.pred_score[r], "left")
+            ties = kept[lo:np.searchsorted(neg, -a.pred_score[r], "right")]
+            s, n = a.pred_sample[ties], a.pred_inst[ties]
+            rs, rn = a.pred_sample[r], a.pred_inst[r]
+            if self.later_first:
+                before = (s > rs) | ((s == rs) & (n > rn))
+            else:
+                before = (s < rs) | ((s == rs) & (n < rn))
+            pos[i] = lo + int(before.sum())
+        return pos
 
     def order_index(self, rows: np.ndarray) -> np.ndarray:
         a = self.a
         return pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows], self.later_first)
 
     def reclassified(self, c: int, t: int) -> np.ndarray:
-        """Rows of classification errors (any class) whose untaken best GT is of class c, one per GT."""
+        """Rows of classification errors (any class) whose untaken best GT is of class c, one per GT
+        (the highest-ranked), in pooled order."""
         a = self.a
-        cand = np.flatnonzero(self.codes[:, t] == FP_TYPES.index("classification"))
-        target = a.pred_other_gt[cand]
-        cand = cand[(a.gt_label[target] == c) & ~self.gt_matched[target, t]]
-        cand = cand[self.order_index(cand)]
-        _, first = np.unique(a.pred_other_gt[cand], return_index=True)
-        return cand[first]
+        if t not in self._reclassified:
+            cand = np.flatnonzero(self.codes[:, t] == FP_TYPES.index("classification"))
+            cand = cand[~self.gt_matched[a.pred_other_gt[cand], t]]
+            cand = cand[self.order_index(cand)]
+            _, first = np.unique(a.pred_other_gt[cand], return_index=True)
+            self._reclassified[t] = np.sort(first)  # positions in cand, so still in pooled order
+            self._reclassified[t] = cand[self._reclassified[t]]
+        cand = self._reclassified[t]
+        return cand[a.gt_label[a.pred_other_gt[cand]] == c]
 
 
 def _set_means(ap: dict, protocol, thresholds) -> tuple[dict, dict]:

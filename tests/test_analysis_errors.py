@@ -164,3 +164,27 @@ def test_types_partition_the_false_positives():
         assert np.array_equal(c, want)
         if thr == 0.1:
             assert not np.any(np.isin(c, [FP_TYPES.index("localisation"), FP_TYPES.index("both")]))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_classification_oracle_insertion_equals_a_full_resort(seed):
+    """Inserting the reclassified TPs by rank gives the list a full pooled re-sort gives."""
+    from metrics.errors import _ClassLists
+    from tests.metrics_helpers import random_case
+
+    store, preds = random_case(seed, n_samples=16)
+    a = accumulate_analysis(store, to_sample_predictions(preds), P)
+    lists = _ClassLists(a, P)
+    n_added = 0
+    for c in range(len(P.detection_classes)):
+        for t in range(len(a.thresholds)):
+            o = lists.orders[c]
+            tp, code = lists.lists(c, t)
+            keep = code != FP_TYPES.index("classification")
+            added = lists.reclassified(c, t)
+            n_added += len(added)
+            fast = np.insert(tp[keep], lists.insert_positions(o[keep], added), True)
+            rows = np.concatenate([o[keep], added])
+            flags = np.concatenate([tp[keep], np.ones(len(added), bool)])
+            assert np.array_equal(fast, flags[lists.order_index(rows)])
+    assert n_added > 0
