@@ -20,7 +20,7 @@ import numpy as np
 
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import Protocol
-from reports import plots, tables
+from reports import analysis, plots, tables
 from reports.tables import Run
 
 log = logging.getLogger(__name__)
@@ -100,9 +100,13 @@ def check_gt_stores(runs: list[Run], mixed_gt: bool = False) -> list[Run]:
 
 
 def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False,
-                 bev: BEVSample | None = None, mixed_gt: bool = False) -> Path:
+                 bev: BEVSample | None = None, worst_bevs=(), mixed_gt: bool = False) -> Path:
     """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md.
-    Runs scored on different GT stores are refused unless ``mixed_gt`` (rows then marked)."""
+
+    Runs scored on different GT stores are refused unless ``mixed_gt`` (rows then marked). Runs
+    scored with the analysis (metrics_analysis.json) get the error-analysis section
+    (reports/analysis.py); ``worst_bevs`` are bird's-eye views of the first run's worst samples.
+    """
     p = protocol
     out = Path(out_dir)
     runs = check_gt_stores(tables.load_runs(run_dirs), mixed_gt)
@@ -114,6 +118,9 @@ def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False
     _write_text(out / "tables.json", raw + "\n")
     figures = _plots(runs, run_dirs, out / "plots", bev, p)
     md = _markdown(runs, all_tables, figures, out)
+    section = analysis.write_section(run_dirs, [r.name for r in runs], out, p, worst_bevs)
+    if section:
+        md = md.rstrip("\n") + "\n\n" + "\n".join(section)
     path = out / "report.md"
     _write_text(path, md)
     log.info("report of %d run(s) written to %s", len(runs), path)

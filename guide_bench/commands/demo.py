@@ -117,11 +117,14 @@ def run(args) -> int:
         from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
         from guide_bench.formats.gt_store import read_gt_store
         from guide_bench.formats.predictions import read_predictions
+        from reports.analysis import worst_tokens
         from reports.report import bev_sample_from, write_report
 
         protocol = load_protocol(DEFAULT_PROTOCOL)
-        bev = bev_sample_from(read_gt_store(store_path), read_predictions(preds, protocol), protocol)
-        write_report([run_dir], report_dir, protocol, paper_rows=True, bev=bev)
+        store, predictions = read_gt_store(store_path), read_predictions(preds, protocol)
+        bev = bev_sample_from(store, predictions, protocol)
+        worst = [bev_sample_from(store, predictions, protocol, tok) for tok in worst_tokens(run_dir)]
+        write_report([run_dir], report_dir, protocol, paper_rows=True, bev=bev, worst_bevs=worst)
 
     st.run("synth", f"synthetic dataset ({args.preset}) -> {data}", [data / version / "sample.json"], dataset)
     st.run("build-gt", f"instance GT of the {split} split -> {gt}", [store_path],

@@ -45,15 +45,18 @@ def run(args) -> int:
     for d in args.runs:
         if not Path(d).exists():
             raise FileNotFoundError(f"run directory {d} does not exist")
-    bev = None
+    bev, worst = None, []
     if bool(args.gt) != bool(args.predictions):
         raise ValueError("--gt and --predictions go together (both are needed for the bird's-eye view)")
     if args.gt:
         from guide_bench.formats.gt_store import read_gt_store
         from guide_bench.formats.predictions import read_predictions
+        from reports.analysis import worst_tokens
 
-        bev = bev_sample_from(read_gt_store(args.gt), read_predictions(args.predictions, protocol),
-                              protocol, args.sample, args.bev_min_score)
-    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, mixed_gt=args.mixed_gt)
+        store, preds = read_gt_store(args.gt), read_predictions(args.predictions, protocol)
+        bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score)
+        worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score)
+                 for tok in worst_tokens(args.runs[0])]
+    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst, mixed_gt=args.mixed_gt)
     print(f"report: {path}")
     return 0

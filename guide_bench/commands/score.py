@@ -52,6 +52,8 @@ def add_arguments(p) -> None:
     from metrics.ray_eval import add_ray_arguments
 
     add_ray_arguments(p)
+    p.add_argument("--no-analysis", action="store_true",
+                   help="skip the error analysis (metrics_analysis.json, per_sample.csv; docs/analysis.md)")
     det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
     det.add_argument("--nusc", metavar="DIR",
                      help="nuScenes dataroot: also score the boxes of the predictions with the devkit")
@@ -173,6 +175,8 @@ def run(args) -> int:
         summary["ray"], inputs["ray"] = score_rays(args, store, store_path, preds, protocol)
     write_json(out / "metrics_summary.json", summary)
     write_json(out / "metrics_details.json", build_details(result, protocol, store.sample_token))
+    if not getattr(args, "no_analysis", False):
+        _write_analysis(store, preds, stats, protocol, out, not args.no_progress)
     print(format_table(result, args.classes, boot))
     if summary.get("detection"):
         d = summary["detection"]
@@ -187,6 +191,15 @@ def run(args) -> int:
     print(f"wrote {out / 'metrics_summary.json'} and metrics_details.json "
           f"({time.perf_counter() - t0:.1f} s)")
     return 0
+
+
+def _write_analysis(store, preds, stats, protocol, out: Path, progress: bool) -> None:
+    """Error types, breakdowns by GT property and per-sample results (docs/analysis.md)."""
+    from metrics.analysis import accumulate_analysis
+    from metrics.analysis_output import build_analysis, write_analysis
+
+    a = accumulate_analysis(store, preds, protocol, samples=stats.sample_index, progress=progress)
+    write_analysis(out, *build_analysis(stats, a, protocol, store.sample_token))
 
 
 def _pct(x) -> str:
