@@ -101,11 +101,21 @@ def _init_worker(out_dir, protocol_dict, convention, pass2_rule):
 
 def _work(sample: SampleInput):
     w = _WORKER
+    return _attempt(sample, w["out_dir"], w["protocol"], w["convention"], w["pass2_rule"])
+
+
+def _attempt(sample: SampleInput, out_dir: Path, protocol: Protocol, convention: str, pass2_rule):
     try:
-        status, part = process_sample(sample, w["out_dir"], w["protocol"], w["convention"], w["pass2_rule"])
+        status, part = process_sample(sample, out_dir, protocol, convention, pass2_rule)
         return status, sample.token, part
     except _USER_ERRORS as e:
         return "failed", sample.token, str(e)
+
+
+def build_scene(samples: list[SampleInput], out_dir, protocol_dict, convention, pass2_rule) -> list[tuple]:
+    """One scene's samples on a cluster worker (guide_bench.cluster.map_scenes); results as _work's."""
+    protocol = protocol_from_dict(protocol_dict)
+    return [_attempt(s, Path(out_dir), protocol, convention, pass2_rule) for s in samples]
 
 
 # ----------------------------------------------------------------------------- many samples
@@ -135,9 +145,12 @@ def check_manifest(out_dir: Path, convention: str, pass2_rule: str, protocol: Pr
 def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, split: str, source: str,
               convention: str = "guide", pass2_rule: str | None = None, protocol: Protocol | None = None,
               workers: int | None = None, progress: bool = True, inputs: dict | None = None,
-              after_sample: Callable[[int], None] | None = None) -> BuildSummary:
+              after_sample: Callable[[int], None] | None = None,
+              scheduler: str | None = None) -> BuildSummary:
     """Build every sample, then the GT store ``OUT/gt_store_<split>.npz`` if none failed.
 
+    ``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.cluster): scenes run on
+    its workers instead of ``workers`` local processes; same files, same store.
     ``after_sample(k)`` is called in the main process after the k-th finished sample (tests
     use it to interrupt a run)."""
     protocol = protocol or load_protocol()
@@ -154,7 +167,7 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
     workers = max(1, min(workers or os.cpu_count() or 1, len(order) or 1))
     summary, parts = BuildSummary(), []
     init = (str(out_dir), protocol.to_dict(), convention, pass2_rule)
-    with _results(order, workers, init) as results:
+    with _results(order, workers, init, scheduler) as results:
         bar = _progress(len(order), progress)
         for k, (status, token, payload) in enumerate(results, 1):
             if status == "failed":
@@ -167,6 +180,8 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
             if after_sample is not None:
                 after_sample(k)
         bar.close()
+    rank = {s.token: k for k, s in enumerate(order)}
+    summary.failed.sort(key=lambda f: rank[f[0]])  # cluster scenes finish in any order
     if summary.ok:
         meta = {
             "grid_shape": list(protocol.grid.shape),
@@ -184,7 +199,10 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
 
 
 @contextlib.contextmanager
-def _results(order, workers, init):
+def _results(order, workers, init, scheduler=None):
+    if scheduler is not None:
+        yield _cluster_results(order, init, scheduler)
+        return
     if workers == 1:
         _init_worker(*init)
         yield map(_work, order)
@@ -193,6 +211,14 @@ def _results(order, workers, init):
     chunk = max(1, min(8, len(order) // (workers * 16)))
     with mp.get_context(method).Pool(workers, initializer=_init_worker, initargs=init) as pool:
         yield pool.imap(_work, order, chunksize=chunk)
+
+
+def _cluster_results(order, init, scheduler):
+    from guide_bench.cluster import map_scenes, scene_shards  # noqa: PLC0415 (dask only with --scheduler)
+
+    shards = scene_shards(order, lambda s: s.scene_name)
+    for _, results in map_scenes(build_scene, shards, scheduler=scheduler, common=init, desc="build-gt"):
+        yield from results
 
 
 class _NoBar:

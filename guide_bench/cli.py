@@ -13,6 +13,7 @@ import logging
 import sys
 
 from guide_bench import __version__
+from guide_bench.cluster import ClusterError
 
 # command name -> module under guide_bench.commands
 COMMANDS: dict[str, str] = {
@@ -60,8 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args._run(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        # User errors (bad files, bad arguments) end with one clear line, not a traceback.
+    except (ValueError, TypeError, FileNotFoundError, ClusterError) as e:
+        # User errors (bad files, bad arguments, an unreachable --scheduler) end with one clear
+        # line, not a traceback.
         if args.verbose:
             raise
         print(f"guide-bench {args.command}: error: {e}", file=sys.stderr)

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "default) or nearest box centre")
     p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol config name or JSON path")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run the scenes on a Dask cluster: tcp://HOST:PORT or local:N (docs/cluster.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -58,6 +60,12 @@ def run(args) -> int:
         raise ValueError("give exactly one of --nusc DIR or --infos PKL")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.scheduler is not None:
+        from guide_bench.cluster import parse_scheduler
+
+        parse_scheduler(args.scheduler)  # fail before reading the inputs
+        if args.workers is not None:
+            raise ValueError("--workers is for local processes; with --scheduler the cluster's workers run")
     if args.convention == "sparseocc" and args.pass2_rule == "last":
         raise ValueError("--pass2-rule last applies to the guide convention; "
                          "sparseocc uses the nearest centre")
@@ -75,7 +83,7 @@ def run(args) -> int:
     summary = run_build(
         samples, args.out, split=split, source=source, convention=args.convention,
         pass2_rule=None if args.convention == "sparseocc" else args.pass2_rule, protocol=protocol,
-        workers=args.workers, progress=not args.no_progress, inputs=inputs,
+        workers=args.workers, progress=not args.no_progress, inputs=inputs, scheduler=args.scheduler,
     )
     print(summary.format())
     print(f"build-gt: {time.perf_counter() - t0:.1f} s")

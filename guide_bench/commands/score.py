@@ -44,6 +44,8 @@ def add_arguments(p) -> None:
     p.add_argument("--voxel-size", type=float, default=None,
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="score the scenes on a Dask cluster: tcp://HOST:PORT or local:N (docs/cluster.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
     det.add_argument("--nusc", metavar="DIR",
@@ -62,16 +64,21 @@ def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat
     if preds.has_gaussians:
         if splat is None:
             raise ValueError(f"{preds_path}: this prediction carries Gaussians; pass --splat")
-        if splat not in VOXELIZERS:
-            try:
-                importlib.import_module("guide_bench.splat")  # registers its conventions
-            except ImportError:
-                pass
-        if splat not in VOXELIZERS:
-            raise ValueError(f"--splat {splat!r}: no such splat convention (known: {sorted(VOXELIZERS)})")
-        preds.materialize(VOXELIZERS[splat])
+        preds.materialize(voxelizer(splat))
     n_missing = preds.check_coverage(store.sample_token.tolist(), allow_missing)
     return preds, n_missing
+
+
+def voxelizer(splat: str):
+    """The registered splat convention ``splat`` (score --splat)."""
+    if splat not in VOXELIZERS:
+        try:
+            importlib.import_module("guide_bench.splat")  # registers its conventions
+        except ImportError:
+            pass
+    if splat not in VOXELIZERS:
+        raise ValueError(f"--splat {splat!r}: no such splat convention (known: {sorted(VOXELIZERS)})")
+    return VOXELIZERS[splat]
 
 
 def run(args) -> int:
@@ -80,7 +87,12 @@ def run(args) -> int:
     from metrics.summary import build_details, build_summary, write_json
 
     t0 = time.perf_counter()
-    protocol = load_protocol(args.protocol)
+    protocol = base_protocol = load_protocol(args.protocol)
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None:
+        from guide_bench.cluster import parse_scheduler
+
+        parse_scheduler(scheduler)  # fail before reading the inputs
     if (args.detection_json or args.tracking_json) and not args.nusc:
         raise ValueError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
     protocol.class_set(args.classes)  # fail early on an unknown set
@@ -95,7 +107,13 @@ def run(args) -> int:
         print(f"note: scoring at {vs:g} m; {store.meta['fine_gt']}")
     if n_missing:
         print(f"note: {n_missing} of {store.n_samples} samples have no predictions; scored as empty")
-    stats = accumulate(store, preds, protocol, progress=not args.no_progress)
+    if scheduler is None:
+        stats = accumulate(store, preds, protocol, progress=not args.no_progress)
+    else:
+        from guide_bench.cluster_score import accumulate_by_scene
+
+        stats = accumulate_by_scene(store, store_path, preds, base_protocol, vs, args.splat, scheduler,
+                                    progress=not args.no_progress)
     result = compute(stats, protocol)
     boot = None
     if args.bootstrap:
