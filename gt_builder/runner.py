@@ -33,9 +33,9 @@ from gt_builder.build import (
 )
 from gt_builder.store import write_store
 from guide_bench import __version__
-from guide_bench.fileio import atomic_write
-from guide_bench.occ3d import read_occ3d_labels
-from guide_bench.protocol import Protocol, load_protocol, protocol_from_dict
+from guide_bench.core.fileio import atomic_write
+from guide_bench.core.protocol import Protocol, load_protocol, protocol_from_dict
+from guide_bench.formats.occ3d import read_occ3d_labels
 
 log = logging.getLogger(__name__)
 MANIFEST = "build_gt.json"
@@ -113,7 +113,7 @@ def _attempt(sample: SampleInput, out_dir: Path, protocol: Protocol, convention:
 
 
 def build_scene(samples: list[SampleInput], out_dir, protocol_dict, convention, pass2_rule) -> list[tuple]:
-    """One scene's samples on a cluster worker (guide_bench.cluster.map_scenes); results as _work's."""
+    """One scene's samples on a cluster worker (guide_bench.core.cluster.map_scenes); results as _work's."""
     protocol = protocol_from_dict(protocol_dict)
     return [_attempt(s, Path(out_dir), protocol, convention, pass2_rule) for s in samples]
 
@@ -149,7 +149,7 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
               scheduler: str | None = None) -> BuildSummary:
     """Build every sample, then the GT store ``OUT/gt_store_<split>.npz`` if none failed.
 
-    ``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.cluster): scenes run on
+    ``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): scenes run on
     its workers instead of ``workers`` local processes; same files, same store.
     ``after_sample(k)`` is called in the main process after the k-th finished sample (tests
     use it to interrupt a run)."""
@@ -214,7 +214,7 @@ def _results(order, workers, init, scheduler=None):
 
 
 def _cluster_results(order, init, scheduler):
-    from guide_bench.cluster import map_scenes, scene_shards  # noqa: PLC0415 (dask only with --scheduler)
+    from guide_bench.core.cluster import map_scenes, scene_shards  # noqa: PLC0415 (dask only with --scheduler)
 
     shards = scene_shards(order, lambda s: s.scene_name)
     for _, results in map_scenes(build_scene, shards, scheduler=scheduler, common=init, desc="build-gt"):

@@ -13,7 +13,7 @@ import logging
 import sys
 
 from guide_bench import __version__
-from guide_bench.cluster import ClusterError
+from guide_bench.core.cluster import ClusterError
 
 # command name -> module under guide_bench.commands
 COMMANDS: dict[str, str] = {

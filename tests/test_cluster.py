@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.cluster import Shard, parse_scheduler, scene_shards
+from guide_bench.core.cluster import Shard, parse_scheduler, scene_shards
 from tests.build_gt_helpers import tree_bytes
 from tests.metrics_helpers import random_case
 
@@ -31,6 +31,7 @@ class Interrupt(Exception):
 def test_parse_scheduler():
     assert parse_scheduler("local:2") == ("local", 2)
     assert parse_scheduler("tcp://10.0.0.5:8786") == ("remote", "tcp://10.0.0.5:8786")
+    assert parse_scheduler("/shared/run/scheduler.json") == ("file", "/shared/run/scheduler.json")
     for bad in ("local:0", "local:x", "10.0.0.5:8786", "", "http://host:8786"):
         with pytest.raises(ValueError, match="--scheduler"):
             parse_scheduler(bad)
@@ -45,7 +46,7 @@ def test_bad_scheduler_is_one_line_before_any_work(tmp_path, capsys):
 
 def test_dask_is_imported_only_with_scheduler():
     code = ("import sys, guide_bench.cli, gt_builder.runner, guide_bench.commands.score\n"
-            "import guide_bench.cluster, guide_bench.cluster_score\n"
+            "import guide_bench.core.cluster, guide_bench.commands.score_cluster\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env=dict(os.environ, PYTHONPATH=os.getcwd()))
@@ -60,8 +61,8 @@ def test_scene_shards_keep_serial_order_within_and_first_appearance_across():
 
 def test_scene_shards_merged_in_any_order_equal_one_accumulate():
     """What score --scheduler does with the per-scene results, on interleaved scenes."""
-    from guide_bench.cluster_score import in_store_order
-    from guide_bench.protocol import load_protocol
+    from guide_bench.commands.score_cluster import in_store_order
+    from guide_bench.core.protocol import load_protocol
     from metrics import accumulate
     from tests.metrics_helpers import to_sample_predictions
 
@@ -125,7 +126,7 @@ def serial_gt(samples, tmp_path_factory):
 @pytest.fixture(scope="module")
 def preds(serial_gt, tmp_path_factory):
     from guide_bench.baseline import write_baseline
-    from guide_bench.gt_store import read_gt_store
+    from guide_bench.formats.gt_store import read_gt_store
 
     path = tmp_path_factory.mktemp("preds") / "preds.pkl"
     write_baseline(read_gt_store(serial_gt), path, seed=0)
@@ -156,8 +157,8 @@ def test_score_on_cluster_equals_serial(cluster, preds, serial_gt, tmp_path):
 
 
 def test_bad_scene_fails_like_serial(cluster, preds, serial_gt, tmp_path, capsys):
-    from guide_bench.gt_store import read_gt_store
-    from guide_bench.safe_pickle import safe_load
+    from guide_bench.core.safe_pickle import safe_load
+    from guide_bench.formats.gt_store import read_gt_store
 
     data = safe_load(preds)
     store = read_gt_store(serial_gt)

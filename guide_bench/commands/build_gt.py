@@ -6,7 +6,7 @@ import argparse
 import logging
 import time
 
-from guide_bench.protocol import DEFAULT_PROTOCOL
+from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "build instance occupancy GT (GUIDE or SparseOcc convention) and the compact GT store"
 DESCRIPTION = """\
@@ -46,22 +46,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol config name or JSON path")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                   help="run the scenes on a Dask cluster: tcp://HOST:PORT or local:N (docs/cluster.md)")
+                   help="run the scenes on a Dask cluster: tcp://HOST:PORT, a scheduler file .json, "
+                   "or local:N worker processes (docs/cluster.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
     from gt_builder.boxes import load_devkit, load_infos, split_from_infos_name
     from gt_builder.runner import run_build
-    from guide_bench.fileio import sha256_file
-    from guide_bench.protocol import load_protocol
+    from guide_bench.core.fileio import sha256_file
+    from guide_bench.core.protocol import load_protocol
 
     if bool(args.nusc) == bool(args.infos):
         raise ValueError("give exactly one of --nusc DIR or --infos PKL")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.scheduler is not None:
-        from guide_bench.cluster import parse_scheduler
+        from guide_bench.core.cluster import parse_scheduler
 
         parse_scheduler(args.scheduler)  # fail before reading the inputs
         if args.workers is not None:

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import importlib
 import logging
 import math
 import time
 from pathlib import Path
 
-from guide_bench.fileio import sha256_file
-from guide_bench.gt_store import read_gt_store, resolve_store_path
-from guide_bench.predictions import VOXELIZERS, read_predictions
-from guide_bench.protocol import DEFAULT_PROTOCOL, load_protocol
+from guide_bench.core.fileio import sha256_file
+from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
+from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
+from guide_bench.formats.predictions import read_predictions
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +44,8 @@ def add_arguments(p) -> None:
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                   help="score the scenes on a Dask cluster: tcp://HOST:PORT or local:N (docs/cluster.md)")
+                   help="score the scenes on a Dask cluster: tcp://HOST:PORT, a scheduler file .json, "
+                   "or local:N worker processes (docs/cluster.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
     det.add_argument("--nusc", metavar="DIR",
@@ -58,27 +58,20 @@ def add_arguments(p) -> None:
                      help="a nuScenes tracking results JSON to evaluate instead of the boxes")
 
 
-def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None):
-    """Read, check and (if Gaussian) materialize one prediction file; returns (preds, n_missing)."""
+def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None, grid=None):
+    """Read, check and (if Gaussian) materialize one prediction file; returns (preds, n_missing).
+
+    Gaussians are splatted on ``grid`` (default the protocol's; a finer one for --voxel-size)."""
     preds = read_predictions(preds_path, protocol, infos)
     if preds.has_gaussians:
         if splat is None:
             raise ValueError(f"{preds_path}: this prediction carries Gaussians; pass --splat")
-        preds.materialize(voxelizer(splat))
+        from guide_bench.splat import voxelizer  # noqa: PLC0415 (numba compile only when needed)
+
+        grid = grid or protocol.grid
+        preds.materialize(voxelizer(splat, protocol, grid), grid)
     n_missing = preds.check_coverage(store.sample_token.tolist(), allow_missing)
     return preds, n_missing
-
-
-def voxelizer(splat: str):
-    """The registered splat convention ``splat`` (score --splat)."""
-    if splat not in VOXELIZERS:
-        try:
-            importlib.import_module("guide_bench.splat")  # registers its conventions
-        except ImportError:
-            pass
-    if splat not in VOXELIZERS:
-        raise ValueError(f"--splat {splat!r}: no such splat convention (known: {sorted(VOXELIZERS)})")
-    return VOXELIZERS[splat]
 
 
 def run(args) -> int:
@@ -90,7 +83,7 @@ def run(args) -> int:
     protocol = base_protocol = load_protocol(args.protocol)
     scheduler = getattr(args, "scheduler", None)
     if scheduler is not None:
-        from guide_bench.cluster import parse_scheduler
+        from guide_bench.core.cluster import parse_scheduler
 
         parse_scheduler(scheduler)  # fail before reading the inputs
     if (args.detection_json or args.tracking_json) and not args.nusc:
@@ -98,10 +91,12 @@ def run(args) -> int:
     protocol.class_set(args.classes)  # fail early on an unknown set
     store_path = resolve_store_path(args.gt)
     store = read_gt_store(store_path)
-    preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat)
     vs = getattr(args, "voxel_size", None)
-    if vs is not None and not math.isclose(vs, protocol.grid.voxel_size):
-        from guide_bench.fine_gt import at_voxel_size  # noqa: PLC0415
+    fine = vs is not None and not math.isclose(vs, protocol.grid.voxel_size)
+    grid = protocol.grid.scaled(vs) if fine else protocol.grid
+    preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat, grid)
+    if fine:
+        from guide_bench.splat.fine_gt import at_voxel_size  # noqa: PLC0415
 
         protocol, store = at_voxel_size(preds, store, protocol, vs)
         print(f"note: scoring at {vs:g} m; {store.meta['fine_gt']}")
@@ -110,10 +105,10 @@ def run(args) -> int:
     if scheduler is None:
         stats = accumulate(store, preds, protocol, progress=not args.no_progress)
     else:
-        from guide_bench.cluster_score import accumulate_by_scene
+        from guide_bench.commands.score_cluster import accumulate_by_scene
 
-        stats = accumulate_by_scene(store, store_path, preds, base_protocol, vs, args.splat, scheduler,
-                                    progress=not args.no_progress)
+        stats = accumulate_by_scene(store, protocol, preds, store_path, base_protocol, vs, args.splat,
+                                    scheduler, progress=not args.no_progress)
     result = compute(stats, protocol)
     boot = None
     if args.bootstrap:

@@ -18,29 +18,30 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
-from guide_bench.cluster import Shard, map_scenes, scene_shards
-from guide_bench.fileio import sha256_file
-from guide_bench.fine_gt import FineGTStore, protocol_at
-from guide_bench.gt_store import read_gt_store
-from guide_bench.predictions import PredictionFile
-from guide_bench.protocol import Protocol, protocol_from_dict
+from guide_bench.core.cluster import Shard, map_scenes, scene_shards
+from guide_bench.core.fileio import sha256_file
+from guide_bench.core.protocol import Protocol, protocol_from_dict
+from guide_bench.formats.gt_store import read_gt_store
+from guide_bench.formats.predictions import PredictionFile
+from guide_bench.splat.fine_gt import FineGTStore, protocol_at
 from metrics import OccupancyStats, accumulate
 
 
-def accumulate_by_scene(store, store_path, preds: PredictionFile, protocol: Protocol,
+def accumulate_by_scene(store, protocol: Protocol, preds: PredictionFile, store_path, base_protocol: Protocol,
                         voxel_size: float | None, splat: str | None, scheduler: str,
                         progress: bool = True) -> OccupancyStats:
     """What ``accumulate(store, preds, protocol)`` returns, computed one scene per task.
 
-    ``store``/``protocol`` are the GT store's (0.4 m); with a finer ``voxel_size`` the workers
-    split the GT themselves, as ``score --voxel-size`` does."""
-    if voxel_size is not None and math.isclose(voxel_size, protocol.grid.voxel_size):
+    ``store``/``protocol`` are the scoring ones (at ``voxel_size`` for score --voxel-size);
+    the workers rebuild them from the store file and ``base_protocol``, the GT store's."""
+    if voxel_size is not None and math.isclose(voxel_size, base_protocol.grid.voxel_size):
         voxel_size = None
-    positions = range(store.n_samples)
-    shards = scene_shards(((s, str(store.sample_token[s])) for s in positions),
+    shards = scene_shards(((s, str(store.sample_token[s])) for s in range(store.n_samples)),
                           lambda item: str(store.scene_name[item[0]]))
+    if not shards:
+        return accumulate(store, preds, protocol)  # an empty store: nothing to distribute
     tasks = [Shard(sh.name, [(s, t, preds.results.get(t)) for s, t in sh.items]) for sh in shards]
-    common = (str(store_path), sha256_file(store_path), protocol.to_dict(), voxel_size, splat,
+    common = (str(store_path), sha256_file(store_path), base_protocol.to_dict(), voxel_size, splat,
               preds.where, preds.meta, preds.source)
     parts: list = [None] * len(tasks)
     bar = tqdm(total=store.n_samples, desc="score", unit="sample", file=sys.stderr, disable=not progress)
@@ -48,21 +49,19 @@ def accumulate_by_scene(store, store_path, preds: PredictionFile, protocol: Prot
         parts[i] = stats
         bar.update(len(tasks[i].items))
     bar.close()
-    if not parts:
-        return accumulate(store, preds, protocol)  # an empty store: nothing to distribute
     return in_store_order(parts[0].merge(*parts[1:]))
 
 
 def score_scene(items, store_path, store_sha, protocol_dict, voxel_size, splat, where, meta,
                 source) -> OccupancyStats:
     """One scene on a worker: ``items`` are (store position, token, raw entry or None)."""
-    store, protocol = _worker_store(store_path, store_sha, voxel_size, _frozen(protocol_dict))
-    preds = PredictionFile({t: e for _, t, e in items if e is not None}, protocol, where, meta, source)
-    if splat is not None:
-        from guide_bench.commands.score import voxelizer  # noqa: PLC0415
+    store, base, scoring = _worker_store(store_path, store_sha, voxel_size, _frozen(protocol_dict))
+    preds = PredictionFile({t: e for _, t, e in items if e is not None}, base, where, meta, source)
+    if splat is not None and preds.has_gaussians:
+        from guide_bench.splat import voxelizer  # noqa: PLC0415 (numba compile only when needed)
 
-        preds.materialize(voxelizer(splat))
-    return accumulate(store, preds, protocol, [s for s, _, _ in items])
+        preds.materialize(voxelizer(splat, base, scoring.grid), scoring.grid)
+    return accumulate(store, preds, scoring, [s for s, _, _ in items])
 
 
 def _frozen(d) -> str:
@@ -72,16 +71,17 @@ def _frozen(d) -> str:
 
 @functools.lru_cache(maxsize=1)
 def _worker_store(store_path: str, store_sha: str, voxel_size, protocol_json: str):
-    """The GT store, read once per worker process and run; refused if it is not the client's file."""
-    sha = sha256_file(store_path)
-    if sha != store_sha:
+    """(GT store, its protocol, the scoring protocol), read once per worker process and run;
+    refused if the file is not the client's."""
+    if sha256_file(store_path) != store_sha:
         raise ValueError(f"{store_path}: the GT store this worker reads differs from the client's "
                          "(sha256); the workers must see the same file (docs/cluster.md)")
     store = read_gt_store(store_path)
     protocol = protocol_from_dict(json.loads(protocol_json))
     if voxel_size is None:
-        return store, protocol
-    return FineGTStore(store, protocol.grid.voxel_size, voxel_size), protocol_at(protocol, voxel_size)
+        return store, protocol, protocol
+    fine = FineGTStore(store, protocol.grid.voxel_size, voxel_size)
+    return fine, protocol, protocol_at(protocol, voxel_size)
 
 
 def in_store_order(stats: OccupancyStats) -> OccupancyStats:

@@ -30,8 +30,6 @@ from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
 
-SCHEDULER_HELP = ("run on a Dask cluster: tcp://HOST:PORT of a running scheduler, or local:N for N "
-                  "worker processes on this machine (needs the cluster extra; docs/cluster.md)")
 _LOCAL = re.compile(r"local:(\d+)")
 _REMOTE = re.compile(r"(tcp|tls|ws|wss|ucx)://\S+")
 CONNECT_TIMEOUT_S = 30
@@ -49,12 +47,9 @@ class Shard:
     items: list
 
 
-def add_scheduler_argument(parser) -> None:
-    parser.add_argument("--scheduler", metavar="ADDRESS", default=None, help=SCHEDULER_HELP)
-
-
 def parse_scheduler(address: str) -> tuple[str, int | str]:
-    """``("local", n_workers)`` or ``("remote", address)``; ValueError naming the bad value."""
+    """``("local", n_workers)``, ``("remote", address)`` or ``("file", scheduler file)``;
+    ValueError naming the bad value."""
     m = _LOCAL.fullmatch(address)
     if m:
         n = int(m.group(1))
@@ -63,8 +58,10 @@ def parse_scheduler(address: str) -> tuple[str, int | str]:
         return "local", n
     if _REMOTE.fullmatch(address):
         return "remote", address
-    raise ValueError(f"--scheduler {address!r}: expected tcp://HOST:PORT (a running dask scheduler) "
-                     "or local:N (N worker processes on this machine)")
+    if address.endswith(".json"):
+        return "file", address
+    raise ValueError(f"--scheduler {address!r}: expected tcp://HOST:PORT (a running dask scheduler), "
+                     "its --scheduler-file FILE.json, or local:N (N worker processes on this machine)")
 
 
 def scene_shards(items: Iterable, scene_of: Callable[[object], Hashable]) -> list[Shard]:
@@ -113,9 +110,10 @@ def _connect(distributed, kind: str, value):
                 distributed.Client(cluster) as client:
             yield client
         return
+    where = {"scheduler_file": value} if kind == "file" else {"address": value}
     try:
-        client = distributed.Client(value, timeout=CONNECT_TIMEOUT_S)
-    except OSError as e:  # TimeoutError, refused connection
+        client = distributed.Client(**where, timeout=CONNECT_TIMEOUT_S)
+    except OSError as e:  # TimeoutError, refused connection, no such scheduler file
         raise ClusterError(f"--scheduler {value}: cannot reach the scheduler ({e})") from None
     with client:
         yield client
