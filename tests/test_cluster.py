@@ -156,6 +156,28 @@ def test_score_on_cluster_equals_serial(cluster, preds, serial_gt, tmp_path):
     assert serial[1:] == dist[1:]
 
 
+def test_score_gaussians_at_finer_voxel_size_on_cluster_equals_serial(cluster, tmp_path):
+    """score --splat --voxel-size 0.2: the workers split the GT and splat on the fine grid."""
+    from guide_bench.formats.gt_store import write_gt_store
+    from tests.metrics_helpers import V, block, make_store
+    from tests.test_splat_score import per_voxel_gaussians, write_preds
+
+    cars = [block(100 + 6 * k, 104 + 6 * k, 100, 102, 2, 4) for k in range(3)]
+    store = make_store([{"gts": [(0, c)], "cam": np.ones(V, bool), "scene": f"scene-{k % 2}"}
+                        for k, c in enumerate(cars)])
+    write_gt_store(tmp_path / "gt_store_t.npz", store)
+    shapes = [block(150, 154, 100, 102, 2, 4), cars[1][:12], cars[2][:8]]  # a FP, IoU 0.75, IoU 0.5
+    results = {f"tok{k:04d}": {"labels": [0], "scores": [0.9 - 0.1 * k], "gaussians": per_voxel_gaussians(v)}
+               for k, v in enumerate(shapes)}
+    preds = write_preds(tmp_path / "g.pkl", results)
+    for vs in ("0.4", "0.2"):
+        args = ("--splat", "exact", "--voxel-size", vs)
+        serial = _score(preds, tmp_path, tmp_path / f"s{vs}", *args)
+        dist = _score(preds, tmp_path, tmp_path / f"d{vs}", *args, "--scheduler", cluster.scheduler_address)
+        assert serial[0] == dist[0] == 0 and serial[1:] == dist[1:]
+        assert 0 < serial[1]["occupancy"]["AP"]["car"]["0.3"] < 1  # the FP ranks first
+
+
 def test_bad_scene_fails_like_serial(cluster, preds, serial_gt, tmp_path, capsys):
     from guide_bench.core.safe_pickle import safe_load
     from guide_bench.formats.gt_store import read_gt_store
