@@ -73,8 +73,20 @@ class PredictionFile:
 
     @property
     def has_gaussians(self) -> bool:
+        """Some sample has Gaussians only (scoring needs --splat)."""
         return any(isinstance(e, dict) and "gaussians" in e and "voxels" not in e
-                   and "instance_grid" not in e for e in self.results.values())
+                   and "instance_grid" not in e and "voxel_index" not in e for e in self.results.values())
+
+    @property
+    def carries_gaussians(self) -> bool:
+        """Some sample has raw Gaussians (maybe next to voxels): --splat can voxelize them."""
+        return any(isinstance(e, dict) and e.get("gaussians") is not None for e in self.results.values())
+
+    @property
+    def model_label(self) -> str | None:
+        """``meta.model.weights`` of a file written by ``predict``: "random weights" or "checkpoint"."""
+        model = self.meta.get("model") if isinstance(self.meta, dict) else None
+        return model.get("weights") if isinstance(model, dict) else None
 
     def materialize(self, voxelizer: Callable) -> PredictionFile:
         """Turn Gaussian instances into voxel sets with ``voxelizer`` when samples are read."""
@@ -253,6 +265,9 @@ def sample_from_entry(entry, protocol: Protocol, at: str,
         if k not in entry:
             raise ValueError(f"{at}: missing field {k}")
     given = [k for k in _VOXEL_KEYS if entry.get(k) is not None]
+    if len(given) == 2 and "gaussians" in given:
+        # voxels and the raw Gaussians they came from (predict --gaussians): --splat picks these
+        given = ["gaussians"] if voxelizer is not None else [k for k in given if k != "gaussians"]
     if len(given) != 1:
         raise ValueError(f"{at}: give exactly one of {list(_VOXEL_KEYS)} (got {given})")
     if "voxel_offsets" in entry and given[0] != "voxel_index":
@@ -433,13 +448,24 @@ class PredictionWriter:
     An exception inside the block writes nothing.
     """
 
-    def __init__(self, path: str | os.PathLike, protocol: Protocol | str | None = None):
+    def __init__(self, path: str | os.PathLike, protocol: Protocol | str | None = None,
+                 meta: dict | None = None):
         self.path = Path(path)
         self.protocol = protocol if isinstance(protocol, Protocol) else \
             load_protocol(protocol or DEFAULT_PROTOCOL)
         self.results: dict = {}
+        # extra meta fields (e.g. "model": {"config", "weights", "checkpoint"}); readers ignore unknown ones
+        self.extra_meta = dict(meta or {})
 
-    def add(self, sample_token: str, labels, scores, voxels, detections: dict | None = None) -> None:
+    def add_entries(self, entries: dict) -> None:
+        """Entries already in the written form (read back from another file of this format)."""
+        dup = [t for t in entries if t in self.results]
+        if dup:
+            raise ValueError(f"{self.path}: sample {dup[0]} added twice")
+        self.results.update(entries)
+
+    def add(self, sample_token: str, labels, scores, voxels, detections: dict | None = None,
+            gaussians: dict | None = None) -> None:
         token = str(sample_token)
         at = f"{self.path}: sample {token}"
         if token in self.results:
@@ -452,11 +478,17 @@ class PredictionWriter:
                  "voxel_index": pred.vox_index.astype(np.int32)}
         if detections is not None:
             entry["detections"] = validate_detections(detections, self.protocol, at)
+        if gaussians is not None:
+            entry["gaussians"] = {k: np.asarray(v) for k, v in gaussians.items()}
+            n = len(entry["labels"])
+            if any(len(v) != n for v in entry["gaussians"].values()):
+                raise ValueError(f"{at}: field gaussians must have {n} instances like labels")
         self.results[token] = entry
 
     def write(self) -> None:
         with atomic_write(self.path) as f:
-            pickle.dump({"meta": file_meta(self.protocol), "results": self.results}, f, protocol=4)
+            meta = {**self.extra_meta, **file_meta(self.protocol)}
+            pickle.dump({"meta": meta, "results": self.results}, f, protocol=4)
         log.info("wrote %d samples to %s", len(self.results), self.path)
 
     def __enter__(self) -> PredictionWriter:

@@ -136,8 +136,11 @@ def _markdown(runs, all_tables, figures, out: Path) -> str:
         s = run.summary
         proto = s.get("protocol") or {}
         pname = proto.get("name", proto) if isinstance(proto, dict) else proto
+        model = ((s.get("inputs") or {}).get("predictions") or {}).get("model") or {}
+        random = isinstance(model, dict) and model.get("weights") == "random weights"
+        weights = ", **predictions of a model with random weights**" if random else ""
         lines.append(f"- **{run.name}**: {s.get('n_samples')} samples, protocol {pname}, "
-                     f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}")
+                     f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}{weights}")
     lines.append("")
     for t in all_tables:
         lines += [tables.to_markdown(t), ""]

@@ -59,7 +59,7 @@ def add_arguments(p) -> None:
 def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None):
     """Read, check and (if Gaussian) materialize one prediction file; returns (preds, n_missing)."""
     preds = read_predictions(preds_path, protocol, infos)
-    if preds.has_gaussians:
+    if preds.has_gaussians or (splat is not None and preds.carries_gaussians):
         if splat is None:
             raise ValueError(f"{preds_path}: this prediction carries Gaussians; pass --splat")
         if splat not in VOXELIZERS:
@@ -100,8 +100,11 @@ def run(args) -> int:
     boot = None
     if args.bootstrap:
         boot = bootstrap(stats, protocol, args.bootstrap, args.seed, not args.no_progress)
+    if preds.model_label == "random weights":
+        print("note: these predictions come from a model with random weights (no trained checkpoint)")
     inputs = {"predictions": {"path": str(Path(args.preds).resolve()), "sha256": sha256_file(args.preds),
-                              "source": preds.source},
+                              "source": preds.source, **({"model": preds.meta["model"]}
+                                                         if preds.model_label else {})},
               "gt_store": {"path": str(store_path.resolve()), "sha256": sha256_file(store_path)}}
     if args.infos:
         inputs["infos"] = {"path": str(Path(args.infos).resolve()), "sha256": sha256_file(args.infos)}

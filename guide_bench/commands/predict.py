@@ -1,0 +1,124 @@
+"""``guide-bench predict``: run the reference GUIDE model on camera images -> prediction file."""
+
+from __future__ import annotations
+
+import logging
+
+HELP = "run the reference GUIDE model (torch) on a nuScenes split and write a prediction file"
+DESCRIPTION = """\
+Run the bundled GUIDE model (docs/model.md) over the camera images of a nuScenes split, scene
+by scene in timestamp order (the instance bank resets at a scene change or a gap > 2 s), and
+write a guide-bench prediction file: instance voxels from the guide-cuda splat, boxes with
+velocities, scores, cls_scores and track ids; with --gaussians also the raw Gaussians (then
+`score --splat exact|guide-cuda --voxel-size 0.2` voxelizes those).
+
+Without --checkpoint the model has random weights and the file says so (meta.model.weights);
+`score` and `report` repeat it. Needs the `model` extra (torch, safetensors).
+
+Finished scenes are kept in OUT.parts/ and skipped on a re-run (resume after Ctrl-C); the
+parts are merged into OUT at the end. --shard i/n runs scenes i, i+n, ... (0 <= i < n) so
+several machines share a split; combine their files with --merge.
+
+Examples:
+  guide-bench predict --config tiny --nusc data/mini --split val --out preds.pkl
+  guide-bench predict --checkpoint guide_gs32.pth --config official --nusc /data/nuscenes \\
+      --version v1.0-trainval --split val --out preds.pkl --shard 0/4
+  guide-bench predict --merge preds.0.pkl preds.1.pkl preds.2.pkl preds.3.pkl --out preds.pkl
+"""
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--checkpoint", metavar="FILE", help=".pth (released, mmcv) or .safetensors (own)")
+    parser.add_argument("--config", default=None,
+                        help="official, tiny or a JSON file (default: the checkpoint's embedded config, "
+                             "else tiny)")
+    src = parser.add_argument_group("data (one of)")
+    src.add_argument("--nusc", metavar="DIR", help="nuScenes root (tables + samples/)")
+    src.add_argument("--version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)")
+    src.add_argument("--split", default="val", help="split name (default val)")
+    src.add_argument("--infos", metavar="PKL", help="mmdet3d infos .pkl instead of the tables")
+    src.add_argument("--data-root", metavar="DIR", help="with --infos: root of the image paths")
+    parser.add_argument("--out", metavar="FILE", required=True, help="prediction file to write (.pkl)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    parser.add_argument("--samples", type=int, metavar="N", help="only the first N samples (in order)")
+    parser.add_argument("--gaussians", action="store_true", help="also store the raw Gaussians")
+    parser.add_argument("--shard", metavar="I/N", help="run only every N-th scene starting at I")
+    parser.add_argument("--merge", nargs="+", metavar="FILE", help="merge shard files into --out and exit")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--protocol", default=None, help="evaluation protocol (default guide-occ-v1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _parse_shard(text):
+    if text is None:
+        return 0, 1
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard {text!r}: need 0 <= I < N")
+    return i, n
+
+
+def merge(files, out, protocol=None) -> int:
+    """Combine prediction files of disjoint samples (same model) into ``out``; returns #samples."""
+    from guide_bench.predictions import PredictionWriter, read_predictions
+
+    model_meta, writer = None, None
+    for f in files:
+        preds = read_predictions(f, protocol)
+        m = preds.meta.get("model")
+        if writer is None:
+            model_meta = m
+            writer = PredictionWriter(out, preds.protocol, meta={"model": m} if m else None)
+        elif _model_id(m) != _model_id(model_meta):
+            raise ValueError(f"{f}: made by another model ({_model_id(m)}) than {files[0]} "
+                             f"({_model_id(model_meta)})")
+        writer.add_entries(preds.results)
+    writer.write()
+    return len(writer.results)
+
+
+def _model_id(m):
+    if not isinstance(m, dict):
+        return None
+    return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"))
+
+
+def run(args) -> int:
+    from guide_bench.protocol import load_protocol
+
+    protocol = load_protocol(args.protocol) if args.protocol else load_protocol()
+    if args.merge:
+        n = merge(args.merge, args.out, protocol)
+        print(f"merged {len(args.merge)} files, {n} samples -> {args.out}")
+        return 0
+    if bool(args.nusc) == bool(args.infos):
+        raise ValueError("give exactly one of --nusc DIR or --infos PKL (with --data-root DIR)")
+    if args.infos and not args.data_root:
+        raise ValueError("--infos needs --data-root DIR (where the image paths start)")
+    shard = _parse_shard(args.shard)
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise ValueError("predict needs torch: pip install 'guide-bench[model]'") from None
+    from guide_bench.model import runner
+
+    summary = runner.predict(
+        checkpoint=args.checkpoint, config=args.config, nusc=args.nusc, version=args.version,
+        split=args.split, infos=args.infos, data_root=args.data_root, out=args.out, device=args.device,
+        samples=args.samples, gaussians=args.gaussians, shard=shard, threads=args.threads,
+        protocol=protocol, progress=not args.no_progress)
+    if summary["interrupted"]:
+        print(f"interrupted: {summary['scenes_done']} finished scene(s) kept in {summary['parts']}; "
+              "run the same command again to resume")
+        return 130
+    print(f"wrote {summary['samples']} samples of {summary['scenes']} scenes to {args.out} "
+          f"({summary['weights']}, config {summary['config']}, {summary['frames_per_s']:.2f} frames/s)")
+    return 0
+
+
+

@@ -1,0 +1,232 @@
+"""Camera inputs of the model from a nuScenes root (tables) or mmdet3d infos (MODEL.md section 1).
+
+Everything is in the ego frame of the LIDAR_TOP keyframe: ``projection_mat`` maps ego(t_lidar)
+-> global -> ego(t_cam) -> camera -> augmented pixels (resize by W_out / W_src, keep the bottom
+H_out rows: the released ResizeCropFlipImage at test time). Samples come back grouped by scene,
+scenes in timestamp order, samples in timestamp order (the instance bank needs it).
+
+Only the nuScenes JSON tables are read (no devkit); images are decoded with PIL.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from guide_bench.geometry import quat_to_matrix
+
+CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+MEAN = np.array([123.675, 116.28, 103.53], np.float32)
+STD = np.array([58.395, 57.12, 57.375], np.float32)
+
+
+def rigid(rotation_wxyz, translation) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = quat_to_matrix(np.asarray(rotation_wxyz, np.float64))
+    t[:3, 3] = np.asarray(translation, np.float64)
+    return t
+
+
+@dataclass
+class CameraRecord:
+    path: Path
+    intrinsic: np.ndarray        # 3x3
+    sensor2ego: np.ndarray       # 4x4 camera -> ego(t_cam)
+    ego2global: np.ndarray       # 4x4 ego(t_cam) -> global
+
+
+@dataclass
+class SampleRecord:
+    token: str
+    scene_token: str
+    timestamp: int               # microseconds
+    ego2global: np.ndarray       # 4x4 ego(t_lidar) -> global
+    cams: list[CameraRecord] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------------------------- records
+
+
+def _read_table(root: Path, version: str, name: str) -> list:
+    path = root / version / f"{name}.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: nuScenes table missing (is {root} a nuScenes root with {version}?)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+
+
+def split_scene_names(root: Path, version: str, split: str) -> set[str]:
+    """Scene names of a devkit split, or of a custom split in ``<version>/splits.json``."""
+    custom = root / version / "splits.json"
+    if custom.is_file():
+        splits = json.loads(custom.read_text())
+        if split in splits:
+            return set(splits[split])
+    from nuscenes.utils.splits import create_splits_scenes
+
+    splits = create_splits_scenes()
+    if split not in splits:
+        raise ValueError(f"{root}: unknown split {split!r} (devkit splits: {sorted(splits)})")
+    return set(splits[split])
+
+
+def records_from_nusc(root, version: str = "v1.0-trainval", split: str = "val") -> list[SampleRecord]:
+    """Sample records of a split from the nuScenes tables, ordered by (scene start, timestamp)."""
+    root = Path(root)
+    t = {n: _read_table(root, version, n) for n in
+         ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")}
+    names = split_scene_names(root, version, split)
+    scenes = {s["token"] for s in t["scene"] if s["name"] in names}
+    if not scenes:
+        raise ValueError(f"{root}/{version}: no scene of split {split!r}")
+    channel = {s["token"]: s["channel"] for s in t["sensor"]}
+    calib = {c["token"]: c for c in t["calibrated_sensor"]}
+    pose = {p["token"]: p for p in t["ego_pose"]}
+    by_sample: dict[str, dict] = {}
+    for sd in t["sample_data"]:
+        if not sd.get("is_key_frame"):
+            continue
+        ch = channel.get(calib[sd["calibrated_sensor_token"]]["sensor_token"])
+        by_sample.setdefault(sd["sample_token"], {})[ch] = sd
+    out = []
+    for s in t["sample"]:
+        if s["scene_token"] not in scenes:
+            continue
+        sds = by_sample.get(s["token"], {})
+        where = f"{root}/{version}: sample {s['token']}"
+        missing = [c for c in ("LIDAR_TOP", *CAMERAS) if c not in sds]
+        if missing:
+            raise ValueError(f"{where}: no keyframe sample_data for {missing}")
+        lp = pose[sds["LIDAR_TOP"]["ego_pose_token"]]
+        rec = SampleRecord(s["token"], s["scene_token"], int(s["timestamp"]),
+                           rigid(lp["rotation"], lp["translation"]))
+        for cam in CAMERAS:
+            sd = sds[cam]
+            c = calib[sd["calibrated_sensor_token"]]
+            p = pose[sd["ego_pose_token"]]
+            if not c.get("camera_intrinsic"):
+                raise ValueError(f"{where}: field camera_intrinsic of {cam} is empty")
+            rec.cams.append(CameraRecord(root / sd["filename"], np.asarray(c["camera_intrinsic"], np.float64),
+                                         rigid(c["rotation"], c["translation"]),
+                                         rigid(p["rotation"], p["translation"])))
+        out.append(rec)
+    return order_records(out)
+
+
+def records_from_infos(infos_path, data_root) -> list[SampleRecord]:
+    """Sample records from an mmdet3d infos .pkl (read without unpickling code)."""
+    from guide_bench.safe_pickle import safe_load
+
+    data_root = Path(data_root)
+    data = safe_load(infos_path)
+    infos = data.get("infos") if isinstance(data, dict) else data
+    if not isinstance(infos, list):
+        raise ValueError(f"{infos_path}: not an infos file (expected a dict with a list 'infos')")
+    out = []
+    for i, info in enumerate(infos):
+        where = f"{infos_path}: infos[{i}]"
+        try:
+            rec = SampleRecord(str(info["token"]), str(info["scene_token"]), int(info["timestamp"]),
+                               rigid(info["ego2global_rotation"], info["ego2global_translation"]))
+            for cam in CAMERAS:
+                c = info["cams"][cam]
+                path = Path(c["data_path"])
+                rec.cams.append(CameraRecord(path if path.is_absolute() else data_root / path,
+                                             np.asarray(c["cam_intrinsic"], np.float64),
+                                             rigid(c["sensor2ego_rotation"], c["sensor2ego_translation"]),
+                                             rigid(c["ego2global_rotation"], c["ego2global_translation"])))
+        except KeyError as e:
+            raise ValueError(f"{where}: missing field {e}") from None
+        out.append(rec)
+    return order_records(out)
+
+
+def order_records(records: list[SampleRecord]) -> list[SampleRecord]:
+    """Scenes by their first timestamp, samples by timestamp inside a scene."""
+    first: dict[str, int] = {}
+    for r in records:
+        first[r.scene_token] = min(first.get(r.scene_token, r.timestamp), r.timestamp)
+    return sorted(records, key=lambda r: (first[r.scene_token], r.scene_token, r.timestamp, r.token))
+
+
+# ------------------------------------------------------------------------------------- frames
+
+
+def augmentation(src_wh, out_wh) -> tuple[float, int, tuple[int, int]]:
+    """Resize factor from the width, rows cropped at the top, resized size (W, H)."""
+    s = out_wh[0] / src_wh[0]
+    new = (int(src_wh[0] * s), int(src_wh[1] * s))
+    top = new[1] - out_wh[1]
+    if top < 0:
+        raise ValueError(f"image {src_wh} resized by {s:.3f} is {new}, lower than the network input "
+                         f"{out_wh}")
+    return s, top, new
+
+
+def projection_matrix(rec: SampleRecord, cam: CameraRecord, scale: float, top: int) -> np.ndarray:
+    """ego(t_lidar) -> augmented pixels (4x4, float64)."""
+    k = np.eye(4)
+    k[:3, :3] = cam.intrinsic
+    aug = np.diag([scale, scale, 1.0, 1.0])
+    aug[1, 2] = -top          # v' = s v - top (homogeneous: subtract top * z)
+    ego_t_to_cam = np.linalg.inv(cam.sensor2ego) @ np.linalg.inv(cam.ego2global) @ rec.ego2global
+    return aug @ k @ ego_t_to_cam
+
+
+def load_frame(rec: SampleRecord, image_size) -> dict:
+    """Model inputs of one sample (numpy): images uint8 [6, H, W, 3] resized and cropped."""
+    from PIL import Image
+
+    W, H = image_size
+    imgs, projs = [], []
+    for cam, name in zip(rec.cams, CAMERAS):
+        if not cam.path.is_file():
+            raise FileNotFoundError(f"{cam.path}: camera image of sample {rec.token} ({name}) not found")
+        try:
+            with Image.open(cam.path) as im:
+                im = im.convert("RGB")
+                s, top, new = augmentation(im.size, (W, H))
+                im = im.resize(new, Image.BILINEAR).crop((0, top, W, top + H))
+                imgs.append(np.asarray(im, np.uint8))
+        except OSError as e:
+            raise ValueError(f"{cam.path}: cannot decode the image of sample {rec.token} ({name}): "
+                             f"{e}") from None
+        projs.append(projection_matrix(rec, cam, s, top))
+    return {"img": np.stack(imgs), "projection_mat": np.stack(projs).astype(np.float32),
+            "image_wh": np.tile(np.array([W, H], np.float32), (len(CAMERAS), 1)),
+            "T_global": rec.ego2global, "T_global_inv": np.linalg.inv(rec.ego2global),
+            "timestamp": rec.timestamp / 1e6, "scene_token": rec.scene_token, "sample_token": rec.token}
+
+
+FrameInputs = dict   # the per-sample dict of load_frame
+
+
+def frames_from_nusc(root, version="v1.0-trainval", split="val", image_size=(256, 128)):
+    """Per-sample input dicts of a split, scene by scene in timestamp order."""
+    for rec in records_from_nusc(root, version, split):
+        yield load_frame(rec, image_size)
+
+
+def to_batch(frames: list[dict], device="cpu") -> dict:
+    """Stack frames into the model batch (MODEL_CONTRACT.md): normalised float images etc."""
+    import torch
+
+    img = np.stack([f["img"] for f in frames]).astype(np.float32)           # [B, 6, H, W, 3]
+    img = (img - MEAN) / STD
+
+    def stack(key):
+        return torch.from_numpy(np.stack([f[key] for f in frames])).float().to(device)
+
+    return {
+        "img": torch.from_numpy(img).permute(0, 1, 4, 2, 3).contiguous().to(device),
+        "projection_mat": stack("projection_mat"), "image_wh": stack("image_wh"),
+        "T_global": stack("T_global"), "T_global_inv": stack("T_global_inv"),
+        "timestamp": torch.tensor([f["timestamp"] for f in frames], dtype=torch.float64, device=device),
+        "scene": [f["scene_token"] for f in frames],
+        "sample_token": [f["sample_token"] for f in frames],
+    }

@@ -1,0 +1,107 @@
+"""Submanifold sparse 3D convolution (spconv ``SubMConv3d``, k = 5, no bias) in plain torch.
+
+Gaussian centres are voxelised at ``voxel`` m relative to their sample's minimum; every input
+site is an output site. Pairs (output site, input neighbour) come from linearised voxel keys,
+one sort and a ``searchsorted`` per kernel offset; each offset is one GEMM summed with
+``index_add_``. Weight layout is spconv-2 KRSC ``[C_out, k, k, k, C_in]``
+(= Conv3d weight ``permute(0, 4, 1, 2, 3)``).
+
+Released quirk kept: ``spatial_shape = max index`` (not max + 1), so neighbours lying on a
+maximum plane of the sample are outside the grid and never contribute (``max_quirk``).
+Intended behaviour chosen over the released one: the voxel origin is the per-sample minimum,
+not the batch minimum, so a sample's output does not depend on the other samples of its batch.
+Several Gaussians in one voxel: the one with the lowest index represents the voxel as input.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+from torch import nn
+
+
+def voxel_indices(xyz: torch.Tensor, voxel: float) -> torch.Tensor:
+    """[B, M, 3] metres -> [B, M, 3] int64 voxel indices from each sample's minimum."""
+    rel = xyz - xyz.amin(dim=1, keepdim=True)
+    return (rel / voxel).to(torch.int32).to(torch.int64)  # truncation, as the released cast
+
+
+def subm_pairs(idx: torch.Tensor, kernel: int, max_quirk: bool = True):
+    """All (offset, output row, input row) pairs over the flattened [B*M] sites.
+
+    Returns the kernel offsets [k^3, 3] and, sorted by offset, per pair its offset id, output
+    row and input row."""
+    B, M, _ = idx.shape
+    shape = idx.amax(dim=1)                                        # [B, 3] the quirk's spatial shape
+    if not max_quirk:
+        shape = shape + 1
+    dims = (idx.amax(dim=(0, 1)) + 1).tolist()
+    flat = idx.reshape(-1, 3)
+    bidx = torch.arange(B, device=idx.device).repeat_interleave(M)
+    lim = shape[bidx]                                              # [B*M, 3]
+
+    inside = ((flat >= 0) & (flat < lim)).all(dim=1)
+    site_keys = torch.where(inside, _keys(flat, bidx, dims), torch.full_like(bidx, -1))
+    order = torch.sort(site_keys, stable=True).indices             # stable: lowest index first
+    sorted_keys = site_keys[order]
+    first = torch.ones_like(sorted_keys, dtype=torch.bool)
+    first[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    uniq_keys, uniq_rows = sorted_keys[first], order[first]
+    pad = kernel // 2
+    offs = torch.tensor(list(itertools.product(range(kernel), repeat=3)), device=idx.device)  # [k^3, 3]
+    q = flat[None] + (offs - pad)[:, None]                                                 # [k^3, BM, 3]
+    ok = ((q >= 0) & (q < lim[None])).all(dim=-1)
+    k = _keys(q, bidx, dims)
+    pos = torch.searchsorted(uniq_keys, k.reshape(-1)).clamp(max=len(uniq_keys) - 1).reshape(k.shape)
+    hit = ok & (uniq_keys[pos] == k)
+    off_id, out_rows = hit.nonzero(as_tuple=True)      # sorted by offset, then output row
+    return offs, off_id, out_rows, uniq_rows[pos[off_id, out_rows]]
+
+
+def _keys(q, bidx, dims):
+    q = q.clamp(min=0)
+    return ((bidx * dims[0] + q[..., 0]) * dims[1] + q[..., 1]) * dims[2] + q[..., 2]
+
+
+class SubMConv3d(nn.Module):
+    """The conv itself; ``weight`` is a raw KRSC Parameter as in the checkpoint."""
+
+    def __init__(self, cin, cout, kernel=5):
+        super().__init__()
+        self.kernel = kernel
+        self.weight = nn.Parameter(torch.empty(cout, kernel, kernel, kernel, cin))
+        nn.init.kaiming_uniform_(self.weight.view(cout, -1), a=5 ** 0.5)
+
+    def forward(self, feat: torch.Tensor, idx: torch.Tensor, max_quirk: bool = True) -> torch.Tensor:
+        """feat [B, M, C_in], idx [B, M, 3] int64 -> [B, M, C_out]."""
+        B, M, C = feat.shape
+        x = feat.reshape(B * M, C)
+        offs, off_id, rows_out, rows_in = subm_pairs(idx, self.kernel, max_quirk)
+        counts = torch.bincount(off_id, minlength=len(offs)).tolist()
+        xin = x[rows_in]
+        parts, start = [], 0
+        for o, n in enumerate(counts):          # one GEMM per kernel offset that has pairs
+            if n:
+                i, j, k = offs[o].tolist()
+                parts.append(xin[start:start + n] @ self.weight[:, i, j, k, :].t())
+                start += n
+        out = x.new_zeros(B * M, self.weight.shape[0])
+        if parts:
+            out.index_add_(0, rows_out, torch.cat(parts))
+        return out.reshape(B, M, -1)
+
+
+class SparseConv3D(nn.Module):
+    """The released layer: buffers ``pc_range`` and ``grid_size`` (the voxel size) + ``layer``."""
+
+    def __init__(self, dims, pc_range, voxel=0.2, kernel=5):
+        super().__init__()
+        self.layer = SubMConv3d(dims, dims, kernel)
+        self.register_buffer("pc_range", torch.tensor(pc_range, dtype=torch.float32))
+        self.register_buffer("grid_size", torch.tensor([voxel] * 3, dtype=torch.float32))
+
+    def forward(self, feat: torch.Tensor, gs_state: torch.Tensor) -> torch.Tensor:
+        """feat [B, M, C], gs_state [B, M, >=3] with world xyz first."""
+        xyz = gs_state[..., :3].detach()
+        return self.layer(feat, voxel_indices(xyz, float(self.grid_size[0])))
