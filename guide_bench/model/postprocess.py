@@ -89,8 +89,14 @@ def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False
         kwargs["voxels"] = [np.zeros(0, np.int64)] * int(keep.sum())
         return kwargs
     means, scales, quats = dec["gs_means"][keep], dec["gs_scales"][keep], dec["gs_quats"][keep]
-    kwargs["voxels"] = splat_instances(means, scales, quats, protocol.grid, convention="guide-cuda",
-                                       labels=labels[keep], boxes=boxes[keep, :7], protocol=protocol)
+    threads = torch.get_num_threads()
+    try:
+        kwargs["voxels"] = splat_instances(means, scales, quats, protocol.grid, convention="guide-cuda",
+                                           labels=labels[keep], boxes=boxes[keep, :7], protocol=protocol,
+                                           parallel=False)
+    finally:
+        # numba's OpenMP layer sets the process-wide OpenMP thread count torch uses too
+        torch.set_num_threads(threads)
     if with_gaussians:
         kwargs["gaussians"] = {"means": means.astype(np.float32), "scales": scales.astype(np.float32),
                                "rotations": quats.astype(np.float32),
