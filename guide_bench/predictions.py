@@ -73,7 +73,9 @@ class PredictionFile:
 
     @property
     def has_gaussians(self) -> bool:
-        """Some sample has Gaussians only (scoring needs --splat)."""
+        """Some sample has Gaussians only (scoring needs --splat), or Gaussians are being splatted."""
+        if self._voxelizer is not None and self.carries_gaussians:
+            return True
         return any(isinstance(e, dict) and "gaussians" in e and "voxels" not in e
                    and "instance_grid" not in e and "voxel_index" not in e for e in self.results.values())
 
@@ -270,7 +272,7 @@ def sample_from_entry(entry, protocol: Protocol, at: str,
         given = ["gaussians"] if voxelizer is not None else [k for k in given if k != "gaussians"]
     if len(given) != 1:
         raise ValueError(f"{at}: give exactly one of {list(_VOXEL_KEYS)} (got {given})")
-    if "voxel_offsets" in entry and given[0] != "voxel_index":
+    if "voxel_offsets" in entry and given[0] not in ("voxel_index", "gaussians"):
         raise ValueError(f"{at}: field voxel_offsets goes with voxel_index only")
     labels, scores = _labels_scores(entry, len(protocol.detection_classes), at)
     shape = protocol.grid.shape
