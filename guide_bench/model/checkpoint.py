@@ -24,6 +24,15 @@ def _short(items, n=MAX_LISTED) -> str:
     return ", ".join(map(str, items[:n])) + more
 
 
+def _numpy_globals() -> list:
+    import numpy as np
+    from numpy.core import multiarray  # numpy < 2 (the project pins it)
+
+    names = [multiarray._reconstruct, np.ndarray, np.dtype, multiarray.scalar]
+    names += [type(np.dtype(t)) for t in ("f4", "f8", "i4", "i8", "u1", "?")]
+    return names
+
+
 def read_state_dict(path) -> tuple[dict, dict]:
     """(state dict, metadata) of a .pth/.pt (mmcv ``state_dict`` + ``meta`` or a plain dict,
     ``module.`` prefixes stripped) or a .safetensors file."""
@@ -41,7 +50,9 @@ def read_state_dict(path) -> tuple[dict, dict]:
             raise ValueError(f"{path}: not a readable safetensors file ({e})") from None
         return sd, meta
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        # numpy arrays in an mmcv ``meta`` are plain data too: admit exactly those globals
+        with torch.serialization.safe_globals(_numpy_globals()):
+            obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ValueError(f"{path}: refused, the checkpoint's pickle wants more than tensors "
@@ -113,3 +124,16 @@ def save_checkpoint(model: torch.nn.Module, path, extra: dict | None = None) -> 
     path = Path(path)
     with atomic_write(path) as f:
         f.write(save(sd, metadata=meta))
+
+
+def load_resnet_weights(backbone: torch.nn.Module, path_or_state: str | Path | dict) -> None:
+    """Load torchvision-named ResNet weights (e.g. ImageNet ``resnet50-19c8e357.pth``) into the
+    backbone: ``fc.*`` dropped, every other name must match (strict)."""
+    if isinstance(path_or_state, dict):
+        sd, where = dict(path_or_state), "ResNet state dict"
+    else:
+        sd, _ = read_state_dict(path_or_state)
+        where = str(path_or_state)
+    sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
+    check_state_dict(backbone, sd, where)
+    backbone.load_state_dict(sd, strict=True)
