@@ -3,7 +3,8 @@
 1. Overhead per scene task: the same scenes built by ``gt_builder.runner.build_scene`` called
    in this process, then as tasks of a warm LocalCluster of 1 worker process (one worker: no
    parallel gain, so the difference is what a task costs: submit, ship the scene's records,
-   return its store parts, plus one client connection per run).
+   return its store parts, plus one client connection per run); and the round trip of an
+   empty task (Dask's own cost per task).
 2. A whole ``run_build``: serial (``workers=1``) against ``scheduler="local:2"``, the cluster's
    start included (worker processes, imports, numba's cache), and the ``workers=2`` pool.
 
@@ -23,7 +24,7 @@ from benchmarks.bench_build_gt import CACHE, dataset
 from benchmarks.harness import Comparison, Timing
 from gt_builder.boxes import load_infos
 from gt_builder.runner import build_scene, run_build
-from guide_bench.core.cluster import map_scenes, scene_shards
+from guide_bench.core.cluster import Shard, map_scenes, scene_shards
 from guide_bench.core.protocol import load_protocol
 
 
@@ -40,9 +41,13 @@ def run(quick: bool = False) -> list[Comparison]:
         def common(d):
             return (str(work / d), protocol.to_dict(), "guide", None)
 
-        with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
+        with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0") as cl:
             address = cl.scheduler_address
             list(map_scenes(build_scene, shards[:1], scheduler=address, common=common("warm")))
+            empty = [Shard(str(k), [k]) for k in range(50)]
+            t0 = time.perf_counter()
+            list(map_scenes(len, empty, scheduler=address))
+            t_empty = (time.perf_counter() - t0) / len(empty)
             t0 = time.perf_counter()
             serial = [build_scene(sh.items, *common("serial")) for sh in shards]
             t_serial = time.perf_counter() - t0
@@ -54,8 +59,9 @@ def run(quick: bool = False) -> list[Comparison]:
         per_task = (t_cluster - t_serial) / len(shards)
         out = [Comparison(
             f"build-gt scene tasks, {len(shards)} scenes / {len(order)} samples of {name}: warm LocalCluster "
-            f"of 1 worker vs the same calls in-process; overhead {per_task * 1e3:.0f} ms per scene task "
-            f"({per_task / (t_serial / len(shards)) * 100:.1f} % of a scene's work)",
+            f"of 1 worker vs the same calls in-process; difference {per_task * 1e3:.0f} ms per scene task "
+            f"({per_task / (t_serial / len(shards)) * 100:.1f} % of a scene's work); an empty task's round "
+            f"trip (map_scenes of 50 no-op tasks, connection included) {t_empty * 1e3:.0f} ms",
             Timing("cluster (1 worker)", t_cluster, [t_cluster], float("nan")),
             Timing("in-process", t_serial, [t_serial], float("nan")))]
 

@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "ceiling": "ceiling",
     "report": "report",
     "demo": "demo",
+    "predict": "predict",
 }
 
 

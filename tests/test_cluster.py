@@ -90,7 +90,7 @@ def test_scene_shards_merged_in_any_order_equal_one_accumulate():
 def cluster():
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as c:
+                                  dashboard_address=":0") as c:
         yield c
 
 
@@ -176,6 +176,31 @@ def test_score_gaussians_at_finer_voxel_size_on_cluster_equals_serial(cluster, t
         dist = _score(preds, tmp_path, tmp_path / f"d{vs}", *args, "--scheduler", cluster.scheduler_address)
         assert serial[0] == dist[0] == 0 and serial[1:] == dist[1:]
         assert 0 < serial[1]["occupancy"]["AP"]["car"]["0.3"] < 1  # the FP ranks first
+
+
+def test_predict_on_cluster_equals_serial(cluster, tiny, tmp_path):
+    """predict --scheduler: the scenes' parts written by the workers merge into the serial file.
+    2 frames of each scene (the tiny model costs seconds per frame on a loaded CPU)."""
+    pytest.importorskip("torch")
+    from guide_bench.core.safe_pickle import safe_load
+    from tests.model_helpers import write_camera_images
+
+    write_camera_images(tiny)
+    data = safe_load(tiny / "nuscenes_infos_val.pkl")
+    infos = sorted(data["infos"], key=lambda i: i["timestamp"])
+    keep = [i for k, i in enumerate(infos) if k % 6 in (0, 1)]
+    assert len({i["scene_token"] for i in keep}) == 2
+    with open(tmp_path / "infos.pkl", "wb") as f:
+        pickle.dump(dict(data, infos=keep), f)
+    outs = []
+    for name, extra in (("serial", []), ("dist", ["--scheduler", cluster.scheduler_address])):
+        out = tmp_path / f"{name}.pkl"
+        assert main(["predict", "--config", "tiny", "--infos", str(tmp_path / "infos.pkl"), "--data-root",
+                     str(tiny), "--out", str(out), "--threads", "1", "--no-progress", *extra]) == 0
+        outs.append(out.read_bytes())
+        assert not (tmp_path / f"{name}.pkl.parts").exists()
+    assert outs[0] == outs[1]
+    assert len(safe_load(tmp_path / "dist.pkl")["results"]) == 4
 
 
 def test_bad_scene_fails_like_serial(cluster, preds, serial_gt, tmp_path, capsys):

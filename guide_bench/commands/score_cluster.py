@@ -57,7 +57,7 @@ def score_scene(items, store_path, store_sha, protocol_dict, voxel_size, splat, 
     """One scene on a worker: ``items`` are (store position, token, raw entry or None)."""
     store, base, scoring = _worker_store(store_path, store_sha, voxel_size, _frozen(protocol_dict))
     preds = PredictionFile({t: e for _, t, e in items if e is not None}, base, where, meta, source)
-    if splat is not None and preds.has_gaussians:
+    if splat is not None and preds.carries_gaussians:  # as load_run: raw Gaussians are splatted
         from guide_bench.splat import voxelizer  # noqa: PLC0415 (numba compile only when needed)
 
         preds.materialize(voxelizer(splat, base, scoring.grid), scoring.grid)

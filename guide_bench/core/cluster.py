@@ -106,7 +106,7 @@ def connect(address: str):
 def _connect(distributed, kind: str, value):
     if kind == "local":
         with distributed.LocalCluster(n_workers=value, threads_per_worker=1, processes=True,
-                                      dashboard_address=None, silence_logs=logging.WARNING) as cluster, \
+                                      dashboard_address=":0", silence_logs=logging.WARNING) as cluster, \
                 distributed.Client(cluster) as client:
             yield client
         return
