@@ -42,11 +42,9 @@ RESTRICTED = {"torch": {"model", "cli"}}
 
 
 def layer_of(module: str) -> str | None:
-    best = None
-    for prefix, layer in LAYER_OF:
-        if (module == prefix or module.startswith(prefix + ".")) and (best is None or len(prefix) > len(best[0])):
-            best = (prefix, layer)
-    return best and best[1]
+    matches = [(len(prefix), layer) for prefix, layer in LAYER_OF
+               if module == prefix or module.startswith(prefix + ".")]
+    return max(matches)[1] if matches else None
 
 
 def module_name(path: Path) -> str:
@@ -118,3 +116,39 @@ def test_no_module_imports_a_layer_above_or_beside_its_own():
 ])
 def test_the_checker_sees_violations(module, source, n_bad):
     assert len(violations(source, module)) == n_bad
+
+
+def test_every_test_module_says_what_it_pins():
+    missing = [p.name for p in sorted((ROOT / "tests").glob("test_*.py"))
+               if not ast.get_docstring(ast.parse(p.read_text()))]
+    assert not missing
+
+
+def test_shipped_packages_never_import_tests_or_benchmarks():
+    bad = []
+    for p in project_modules():
+        for imp in imported_modules(p.read_text(), module_name(p), p.name == "__init__.py"):
+            if imp.split(".")[0] in ("tests", "benchmarks"):
+                bad.append(f"{module_name(p)} imports {imp}")
+    assert not bad
+
+
+def test_library_functions_take_the_protocol_explicitly():
+    """metrics/, reports/ and gt_builder/ never choose a protocol: a ``protocol`` parameter has
+    no default and nothing calls load_protocol (only the CLI picks the default)."""
+    bad = []
+    for p in project_modules():
+        if module_name(p).split(".")[0] not in ("metrics", "reports", "gt_builder"):
+            continue
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                a = node.args
+                pos = a.posonlyargs + a.args
+                defaults = dict(zip([x.arg for x in pos][len(pos) - len(a.defaults):], a.defaults))
+                defaults.update({x.arg: d for x, d in zip(a.kwonlyargs, a.kw_defaults) if d is not None})
+                if "protocol" in defaults:
+                    bad.append(f"{module_name(p)}.{node.name}: protocol has a default")
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) \
+                    == "load_protocol":
+                bad.append(f"{module_name(p)}: calls load_protocol")
+    assert not bad, "\n".join(bad)
