@@ -16,9 +16,12 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
+from guide_bench.core.protocol import load_protocol
 from guide_bench.core.cluster import Shard, parse_scheduler, scene_shards
 from tests.build_gt_helpers import tree_bytes
 from tests.metrics_helpers import random_case
+
+P = load_protocol()
 
 
 class Interrupt(Exception):
@@ -62,11 +65,10 @@ def test_scene_shards_keep_serial_order_within_and_first_appearance_across():
 def test_scene_shards_merged_in_any_order_equal_one_accumulate():
     """What score --scheduler does with the per-scene results, on interleaved scenes."""
     from guide_bench.commands.score_cluster import in_store_order
-    from guide_bench.core.protocol import load_protocol
     from metrics import accumulate
     from tests.metrics_helpers import to_sample_predictions
 
-    protocol = load_protocol()
+    protocol = P
     store, raw = random_case(5, n_samples=10)
     store = dataclasses.replace(store, scene_name=np.array([f"scene-{k % 3}" for k in range(10)]))
     preds = to_sample_predictions(raw)
@@ -104,15 +106,15 @@ def tiny(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def samples(tiny):
-    from gt_builder.boxes import load_infos
+    from gt_builder.loaders import load_infos
 
-    return load_infos(tiny / "nuscenes_infos_val.pkl", tiny / "gts")[0]
+    return load_infos(tiny / "nuscenes_infos_val.pkl", tiny / "gts", P)[0]
 
 
 def build(samples, out, **kw):
     from gt_builder.runner import run_build
 
-    return run_build(samples, out, split="val", source="infos", progress=False, **kw)
+    return run_build(samples, out, split="val", source="infos", protocol=P, progress=False, **kw)
 
 
 @pytest.fixture(scope="module")
