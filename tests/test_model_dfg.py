@@ -40,9 +40,12 @@ def _cameras():
 
 def _points():
     pts = [
-        [[0.1, 0.2, 2.0], [-1.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.999, 0.0, 1.0]],    # centre, u=0, u=1, border
-        [[0.3, -0.1, -1.0], [2.0, 0.0, -1.0], [-0.0625, 0.0, 1.0], [0.5, 0.3, 3.0]],  # behind, behind, u=0.5-ish
-        [[1.5, 0.1, 1.2], [2.0, -0.2, 2.0], [1.0, 0.2, 0.5], [0.0, 0.999, 1.0]],     # seen by camera 1 too
+        # centre, u = 0, u = 1, border
+        [[0.1, 0.2, 2.0], [-1.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.999, 0.0, 1.0]],
+        # behind, behind, inside, inside
+        [[0.3, -0.1, -1.0], [2.0, 0.0, -1.0], [-0.0625, 0.0, 1.0], [0.5, 0.3, 3.0]],
+        # seen by camera 1 too
+        [[1.5, 0.1, 1.2], [2.0, -0.2, 2.0], [1.0, 0.2, 0.5], [0.0, 0.999, 1.0]],
     ]
     return np.array(pts)[None]                                  # [1, M=3, P=4, 3]
 
@@ -81,7 +84,8 @@ def _reference(maps, proj, pts, weights, groups):
                         h, w = fm.shape[-2:]
                         s = _bilinear64(fm[b * ncam + c], u * w - 0.5, v * h - 0.5)
                         for g in range(groups):
-                            out[b, m, g * cg:(g + 1) * cg] += weights[b, m, c, lvl, p, g] * s[g * cg:(g + 1) * cg]
+                            sl = slice(g * cg, (g + 1) * cg)
+                            out[b, m, sl] += weights[b, m, c, lvl, p, g] * s[sl]
     return out
 
 
@@ -124,7 +128,8 @@ def test_dfg_matches_float64_loop(setup):
     assert np.abs(got - ref).max() <= 1e-5
     assert np.abs(ref).max() > 0.1                                  # the case samples something
     # the module output is cat(output_proj(sum), feat)
-    proj_ref = ref @ dfg.output_proj.weight.detach().double().numpy().T + dfg.output_proj.bias.detach().double().numpy()
+    w_out, b_out = (t.detach().double().numpy() for t in (dfg.output_proj.weight, dfg.output_proj.bias))
+    proj_ref = ref @ w_out.T + b_out
     assert np.abs(out[..., :8].double().numpy() - proj_ref).max() <= 1e-5
     assert torch.equal(out[..., 8:], feat)
 

@@ -28,8 +28,8 @@ def test_rt_s2_r_major_axis_at_minus_30_degrees():
 
 def test_gaussian_key_points_follow_the_rows_of_r():
     gen = GaussianKeyPoints(8, num_learnable=0).double()
-    gs = torch.cat([torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64), torch.tensor([2.0, 0.5, 0.5]).double(),
-                    _quat_z(30)])[None, None]
+    mean, scale = torch.tensor([1.0, 2.0, 3.0]).double(), torch.tensor([2.0, 0.5, 0.5]).double()
+    gs = torch.cat([mean, scale, _quat_z(30)])[None, None]
     pts = gen(gs)[0, 0]                                            # [7, 3]
     d = pts[1] - pts[0]                                            # the (+0.45, 0, 0) point
     assert pts[0].tolist() == [1.0, 2.0, 3.0]

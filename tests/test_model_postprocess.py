@@ -62,7 +62,8 @@ def test_decode_top_k_score_and_order():
 
 def test_occupancy_filter_is_strict():
     dec = {"scores": np.array([0.2, 0.21, 0.5, 0.5, 0.5]),
-           "boxes": np.array([[0, 0, 0], [0, 0, 0], [44.99, -44.99, 7.99], [0, 0, 8.0], [0, -45.0, 0]], float)}
+           "boxes": np.array([[0, 0, 0], [0, 0, 0], [44.99, -44.99, 7.99], [0, 0, 8.0], [0, -45.0, 0]],
+                             float)}
     assert pp.occupancy_mask(dec).tolist() == [False, True, True, False, False]
 
 

@@ -1,0 +1,127 @@
+"""``guide-bench predict`` end to end on the tiny synthetic dataset (images drawn by the test),
+resume / shards / merge, and that ``score`` / ``build-gt`` never import torch."""
+
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from guide_bench.cli import main  # noqa: E402
+from guide_bench.model import data, runner  # noqa: E402
+from guide_bench.predictions import read_predictions  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from model_helpers import write_camera_images  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    d = tmp_path_factory.mktemp("predict")
+    assert main(["synth", "--out", str(d / "data"), "--preset", "tiny"]) == 0
+    write_camera_images(d / "data")
+    assert main(["build-gt", "--infos", str(d / "data" / "nuscenes_infos_val.pkl"), "--occ3d",
+                 str(d / "data" / "gts"), "--out", str(d / "gt"), "--no-progress"]) == 0
+    return d
+
+
+def test_records_are_scene_ordered_with_projections(world):
+    recs = data.records_from_nusc(world / "data", "v1.0-trainval", "val")
+    infos = data.records_from_infos(world / "data" / "nuscenes_infos_val.pkl", world / "data")
+    assert [r.token for r in recs] == [r.token for r in infos]
+    for a, b in zip(recs[:3], infos[:3]):
+        pa = data.projection_matrix(a, a.cams[0], 0.16, 16)
+        pb = data.projection_matrix(b, b.cams[0], 0.16, 16)
+        assert np.allclose(pa, pb, atol=1e-6)
+    scenes = [r.scene_token for r in recs]
+    assert scenes == sorted(scenes, key=scenes.index)              # contiguous scenes
+    for s in set(scenes):
+        ts = [r.timestamp for r in recs if r.scene_token == s]
+        assert ts == sorted(ts)
+    # a point 10 m ahead of the ego lands in the front camera, near the image centre column
+    f = data.load_frame(recs[0], (256, 128))
+    assert f["img"].shape == (6, 128, 256, 3) and f["img"].dtype == np.uint8
+    x = f["projection_mat"][0] @ np.array([10.0, 0.0, 1.0, 1.0])
+    u, v = x[0] / x[2], x[1] / x[2]
+    assert 100 < u < 160 and 0 < v < 128
+
+
+def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
+    out = world / "preds.pkl"
+    assert main(["predict", "--config", "tiny", "--nusc", str(world / "data"), "--split", "val",
+                 "--out", str(out), "--samples", "2", "--gaussians", "--no-progress", "--threads", "1"]) == 0
+    assert "random weights" in capsys.readouterr().out
+    preds = read_predictions(out)
+    assert len(preds) == 2 and preds.model_label == "random weights"
+    tok = preds.tokens[0]
+    det = preds.detections(tok)
+    assert det["boxes"].shape == (96, 9) and len(det["track_ids"]) == 96
+    assert preds.get(tok).labels.shape == preds.results[tok]["scores"].shape
+    assert not (world / "preds.pkl.parts").exists()
+    code = (
+        "import sys\n"
+        "from guide_bench.cli import main\n"
+        f"rc = main(['score', {str(out)!r}, '--gt', {str(world / 'gt')!r}, '--out', {str(world / 's')!r},"
+        " '--allow-missing', '--no-progress'])\n"
+        "import gt_builder.runner, guide_bench.commands.build_gt, metrics, reports.report  # noqa\n"
+        "assert rc == 0, rc\n"
+        "assert 'torch' not in sys.modules, 'score imported torch'\n"
+        "print('ok')\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "random weights" in r.stdout and r.stdout.strip().endswith("ok")
+    assert main(["score", str(out), "--gt", str(world / "gt"), "--out", str(world / "s2"),
+                 "--allow-missing", "--no-progress", "--splat", "guide-cuda"]) == 0
+
+
+def _fake_scene(model, records, writer, protocol, gaussians, device, bar=None):
+    for rec in records:
+        writer.add(rec.token, [], [], [])
+
+
+def test_resume_shards_and_merge(world, monkeypatch, tmp_path):
+    calls = []
+
+    def fake(model, records, *a, **k):
+        calls.append(records[0].scene_token)
+        if len(calls) == 2 and fail["on"]:
+            raise KeyboardInterrupt
+        _fake_scene(model, records, *a, **k)
+
+    fail = {"on": True}
+    monkeypatch.setattr(runner, "predict_scene", fake)
+    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny")
+    out = tmp_path / "p.pkl"
+    s = runner.predict(out=out, **kw)
+    assert s["interrupted"] and s["scenes_done"] == 1 and not out.exists()
+    fail["on"] = False
+    s = runner.predict(out=out, **kw)                  # resumes: only the second scene runs again
+    assert not s["interrupted"] and calls[2:] == [calls[1]] and len(read_predictions(out)) == 12
+    a, b = tmp_path / "a.pkl", tmp_path / "b.pkl"
+    runner.predict(out=a, shard=(0, 2), **kw)
+    runner.predict(out=b, shard=(1, 2), **kw)
+    assert len(read_predictions(a)) == 6 and len(read_predictions(b)) == 6
+    merged = tmp_path / "m.pkl"
+    assert main(["predict", "--merge", str(a), str(b), "--out", str(merged)]) == 0
+    assert sorted(read_predictions(merged).tokens) == sorted(read_predictions(out).tokens)
+    with open(merged, "rb") as f:
+        assert pickle.load(f)["meta"]["model"]["weights"] == "random weights"
+
+
+def test_bad_inputs_give_one_line(world, tmp_path, capsys):
+    assert main(["predict", "--out", str(tmp_path / "x.pkl")]) == 1
+    assert "--nusc" in capsys.readouterr().err
+    assert main(["predict", "--nusc", str(world / "data"), "--out", str(tmp_path / "x.pkl"),
+                 "--shard", "2/2"]) == 1
+    assert main(["predict", "--nusc", str(tmp_path), "--out", str(tmp_path / "x.pkl")]) == 1
+    err = capsys.readouterr().err
+    assert "0 <= I < N" in err and "table missing" in err
