@@ -80,12 +80,12 @@ class SubMConv3d(nn.Module):
         offs, off_id, rows_out, rows_in = subm_pairs(idx, self.kernel, max_quirk)
         counts = torch.bincount(off_id, minlength=len(offs)).tolist()
         xin = x[rows_in]
-        parts, start = [], 0
-        for o, n in enumerate(counts):          # one GEMM per kernel offset that has pairs
-            if n:
-                i, j, k = offs[o].tolist()
-                parts.append(xin[start:start + n] @ self.weight[:, i, j, k, :].t())
-                start += n
+        # [k^3, C_in, C_out] per offset; unbind keeps one backward op (slicing the weight per
+        # offset would build a full-size zero gradient 125 times)
+        weights = self.weight.permute(1, 2, 3, 4, 0).reshape(len(offs), C, -1).unbind(0)
+        used = [o for o, n in enumerate(counts) if n]
+        chunks = xin.split([counts[o] for o in used])   # split, not slices: one backward op
+        parts = [c @ weights[o] for c, o in zip(chunks, used)]   # one GEMM per kernel offset
         out = x.new_zeros(B * M, self.weight.shape[0])
         if parts:
             out.index_add_(0, rows_out, torch.cat(parts))
