@@ -69,8 +69,8 @@ def run(quick: bool = False) -> list[Comparison]:
         for label, kw in (("serial", {"workers": 1}), ("local:2", {"scheduler": "local:2"}),
                           ("pool2", {"workers": 2})):
             t0 = time.perf_counter()
-            summary = run_build(order, work / f"whole-{label}", split="val", source="infos", protocol=protocol,
-                                progress=False, **kw)
+            summary = run_build(order, work / f"whole-{label}", split="val", source="infos",
+                                protocol=protocol, progress=False, **kw)
             runs[label] = time.perf_counter() - t0
             assert summary.ok and summary.built == len(order), summary.format()
         _same_tree(work / "whole-serial", work / "whole-local:2")

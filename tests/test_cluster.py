@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.core.protocol import load_protocol
 from guide_bench.core.cluster import Shard, parse_scheduler, scene_shards
+from guide_bench.core.protocol import load_protocol
 from tests.build_gt_helpers import tree_bytes
 from tests.metrics_helpers import random_case
 

@@ -14,8 +14,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from guide_bench.cli import main  # noqa: E402
+from guide_bench.formats.predictions import read_predictions  # noqa: E402
 from guide_bench.model import data, runner  # noqa: E402
-from guide_bench.predictions import read_predictions  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from model_helpers import write_camera_images  # noqa: E402
