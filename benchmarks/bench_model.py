@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 
 import numpy as np
 import torch
@@ -63,7 +64,17 @@ def bench_tiny(quick):
     model = build_model("tiny").eval()
     batch, protocol = _frame_batch(model.cfg), load_protocol()
     t = time_call("tiny frame (fwd+post)", lambda: _frame(model, batch, protocol), repeat=3 if quick else 8)
-    return Comparison(f"tiny config: seconds per frame on {THREADS} threads (random weights)", t, None)
+    cpu = _cpu_seconds(lambda: _frame(model, batch, protocol), 3)
+    return Comparison(f"tiny config: seconds per frame on {THREADS} threads (random weights); "
+                      f"process CPU {cpu:.2f} s/frame", t, None)
+
+
+def _cpu_seconds(fn, n):
+    """CPU seconds of the process per call: on a shared machine closer to the idle-core time."""
+    t0 = time.process_time()
+    for _ in range(n):
+        fn()
+    return (time.process_time() - t0) / n
 
 
 def bench_official():
@@ -72,8 +83,11 @@ def bench_official():
 
     model = build_model("official").eval()
     batch, protocol = _frame_batch(model.cfg), load_protocol()
+    t0 = time.process_time()
     t = time_call("official frame (fwd+post)", lambda: _frame(model, batch, protocol), repeat=1, warmup=1)
-    c = Comparison(f"official config: one frame on {THREADS} threads (2nd frame: temporal)", t, None)
+    cpu = (time.process_time() - t0) / 3          # warmup + timed + tracemalloc run
+    c = Comparison(f"official config: one frame on {THREADS} threads (2nd frame: temporal); "
+                   f"process CPU {cpu:.1f} s/frame", t, None)
     c.title += f"; peak RSS {max_rss_mb():.0f} MB"
     return c
 

@@ -191,7 +191,7 @@ def load_frame(rec: SampleRecord, image_size) -> dict:
             with Image.open(cam.path) as im:
                 im = im.convert("RGB")
                 s, top, new = augmentation(im.size, (W, H))
-                im = im.resize(new, Image.BILINEAR).crop((0, top, W, top + H))
+                im = im.resize(new, Image.BICUBIC).crop((0, top, W, top + H))  # PIL default, as released
                 imgs.append(np.asarray(im, np.uint8))
         except OSError as e:
             raise ValueError(f"{cam.path}: cannot decode the image of sample {rec.token} ({name}): "
