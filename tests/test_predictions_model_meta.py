@@ -29,7 +29,7 @@ def test_voxels_are_used_unless_gaussians_are_splatted(tmp_path):
     assert preds.get("tok").vox_index.tolist() == [5, 6]
     seen = []
 
-    def voxelize(gaussians, labels, protocol):
+    def voxelize(gaussians, labels):  # the issue-10 voxelizer signature
         seen.append(gaussians["means"].shape)
         return [np.array([7])]
 
