@@ -170,8 +170,11 @@ def _markdown(runs, all_tables, figures, out: Path) -> str:
         proto = s.get("protocol") or {}
         pname = proto.get("name", proto) if isinstance(proto, dict) else proto
         gt = gt_store_of(run)
+        model = ((s.get("inputs") or {}).get("predictions") or {}).get("model") or {}
+        random = isinstance(model, dict) and model.get("weights") == "random weights"
+        weights = ", **predictions of a model with random weights**" if random else ""
         lines.append(f"- **{run.name}**: {s.get('n_samples')} samples, protocol {pname}, "
-                     f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}"
+                     f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}{weights}"
                      + (f", GT store sha256 {gt[:12]}" if gt else ""))
     lines.append("")
     for t in all_tables:

@@ -45,6 +45,9 @@ def add_arguments(p) -> None:
     p.add_argument("--voxel-size", type=float, default=None,
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="score the scenes on a Dask cluster: tcp://HOST:PORT, a scheduler file .json, "
+                   "or local:N worker processes (docs/cluster.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the scores of another run in --out (default: refused; the same "
@@ -70,7 +73,7 @@ def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat
 
     Gaussians are splatted on ``grid`` (default the protocol's; a finer one for --voxel-size)."""
     preds = read_predictions(preds_path, protocol, infos)
-    if preds.has_gaussians:
+    if preds.has_gaussians or (splat is not None and preds.carries_gaussians):
         if splat is None:
             raise ValueError(f"{preds_path}: this prediction carries Gaussians; pass --splat")
         from guide_bench.splat import voxelizer  # noqa: PLC0415 (numba compile only when needed)
@@ -122,7 +125,12 @@ def run(args) -> int:
     from metrics.summary import build_details, build_summary, write_json
 
     t0 = time.perf_counter()
-    protocol = load_protocol(args.protocol)
+    protocol = base_protocol = load_protocol(args.protocol)
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None:
+        from guide_bench.core.cluster import parse_scheduler
+
+        parse_scheduler(scheduler)  # fail before reading the inputs
     if (args.detection_json or args.tracking_json) and not args.nusc:
         raise ValueError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
     protocol.class_set(args.classes)  # fail early on an unknown set
@@ -145,13 +153,22 @@ def run(args) -> int:
         print(f"note: scoring at {vs:g} m; {store.meta['fine_gt']}")
     if n_missing:
         print(f"note: {n_missing} of {store.n_samples} samples have no predictions; scored as empty")
-    stats = accumulate(store, preds, protocol, progress=not args.no_progress)
+    if scheduler is None:
+        stats = accumulate(store, preds, protocol, progress=not args.no_progress)
+    else:
+        from guide_bench.commands.score_cluster import accumulate_by_scene
+
+        stats = accumulate_by_scene(store, protocol, preds, store_path, base_protocol, vs, args.splat,
+                                    scheduler, progress=not args.no_progress)
     result = compute(stats, protocol)
     boot = None
     if args.bootstrap:
         boot = bootstrap(stats, protocol, args.bootstrap, args.seed, not args.no_progress)
+    if preds.model_label == "random weights":
+        print("note: these predictions come from a model with random weights (no trained checkpoint)")
     inputs = {"predictions": {"path": str(Path(args.preds).resolve()), "sha256": preds_sha256,
-                              "source": preds.source},
+                              "source": preds.source, **({"model": preds.meta["model"]}
+                                                         if preds.model_label else {})},
               "gt_store": {"path": str(store_path.resolve()), "sha256": gt_sha256}}
     if args.infos:
         inputs["infos"] = {"path": str(Path(args.infos).resolve()), "sha256": sha256_file(args.infos)}
