@@ -67,7 +67,8 @@ def test_tables_load_with_devkit(tiny, nusc):
         assert set(sample["data"]) == {"LIDAR_TOP", *sensors.CAMERAS}
     cam = nusc.get("calibrated_sensor", nusc.get("sample_data", nusc.sample[0]["data"]["CAM_FRONT"])[
         "calibrated_sensor_token"])
-    assert np.isclose(cam["camera_intrinsic"][0][0], 1266.4)
+    # the tiny preset writes 320 x 180 images: the 1600 x 900 rig's intrinsics scaled by 1/5
+    assert np.isclose(cam["camera_intrinsic"][0][0], 1266.4 / 5)
     assert nusc.map[0]["mask"].mask().shape == (64, 64)  # the map PNG loads
 
 
@@ -221,7 +222,8 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
 
     again = tmp_path / "again"
     # an interrupted run left its first scene behind: the rerun reuses it, and the bytes are equal
-    first_job = dataset.scene_jobs(again, dataset.PRESETS["tiny"], 0, 1.0)[0]
+    tiny = dataset.PRESETS["tiny"]
+    first_job = dataset.scene_jobs(again, tiny, 0, 1.0, tiny.camera_size)[0]
     dataset._scene_job_resumable(first_job)
     assert dataset._part_path(first_job).exists()
     synth.generate(again, "tiny", seed=0)
@@ -232,8 +234,9 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     synth.generate(other, "tiny", seed=1)
     digest = _tree_digest(other)
     assert digest["v1.0-trainval/sample_annotation.json"] != first["v1.0-trainval/sample_annotation.json"]
-    # writing seed 0 over the seed-1 dataset leaves exactly the seed-0 dataset (stale labels removed)
-    synth.generate(other, "tiny", seed=0)
+    # writing seed 0 over the seed-1 dataset leaves exactly the seed-0 dataset (stale labels and
+    # sensor files removed); two worker processes give the same bytes as one
+    synth.generate(other, "tiny", seed=0, workers=2)
     assert _tree_digest(other) == first
 
 

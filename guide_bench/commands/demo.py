@@ -100,7 +100,9 @@ def run(args) -> int:
     def dataset():
         from guide_bench.synth import generate
 
-        generate(data, args.preset, seed=args.seed, workers=args.workers or 1, progress=not args.no_progress)
+        # the chain scores occupancy labels only: no camera images or sweeps (keeps the demo short)
+        generate(data, args.preset, seed=args.seed, workers=args.workers or 1, progress=not args.no_progress,
+                 sensor_files=False)
 
     def baseline():
         from guide_bench.baseline import write_baseline

@@ -12,8 +12,11 @@ Write a synthetic dataset that the real tools read as nuScenes + Occ3D:
   DIR/nuscenes_infos_{train,val}.pkl    mmdet3d-style infos
   DIR/maps/*.png               map masks
 
-Presets: tiny (2 val scenes x 6 samples, for tests), mini (2 train + 8 val scenes x 20 samples),
-val (150 val scenes x 40 samples). Same preset and seed give the same bytes.
+  DIR/samples/CAM_*/*.jpg, DIR/samples/LIDAR_TOP/*.pcd.bin   camera images and lidar sweeps
+
+Presets: tiny (2 val scenes x 6 samples, 320x180 images, for tests), mini (2 train + 8 val
+scenes x 20 samples, 1600x900 images), val (150 val scenes x 40 samples, no sensor files),
+train (80 train scenes x 30 samples, 800x450 images). Same preset and seed give the same bytes.
 
 With --check DIR: load DIR with the nuScenes devkit, run DetectionEval and TrackingEval on
 results copied from the ground truth (mAP, NDS, AMOTA must be 1.0) and print the dataset's
@@ -29,8 +32,13 @@ Examples:
 def add_arguments(parser) -> None:
     parser.add_argument("--out", metavar="DIR", help="output directory to write")
     parser.add_argument("--check", metavar="DIR", help="validate an existing synthetic dataset")
-    parser.add_argument("--preset", default="mini", choices=["tiny", "mini", "val"],
+    parser.add_argument("--preset", default="mini", choices=["tiny", "mini", "val", "train"],
                         help="dataset size (default: mini)")
+    parser.add_argument("--camera-size", metavar="WxH", default=None,
+                        help="camera image size, intrinsics scaled (default: the preset's; "
+                             "tiny 320x180, mini 1600x900, train 800x450)")
+    parser.add_argument("--no-sensor-files", action="store_true",
+                        help="write no camera images and lidar sweeps (the val preset writes none)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument("--density", type=float, default=1.0,
                         help="multiplies the number of objects per scene (default: 1.0)")
@@ -47,7 +55,8 @@ def run(args) -> int:
         raise ValueError("give exactly one of --out DIR (generate) or --check DIR (validate)")
     if args.out:
         summary = synth.generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
-                                 density=args.density, progress=True)
+                                 density=args.density, progress=True, camera_size=args.camera_size,
+                                 sensor_files=False if args.no_sensor_files else None)
         print(f"wrote {summary['preset']} dataset to {summary['out_dir']}: {summary['scenes']} scenes, "
               f"{summary['samples']} samples, {summary['annotations']} annotations, "
               f"{summary['instances']} instances ({summary['seconds']} s)")

@@ -16,6 +16,7 @@ import numpy as np
 
 from guide_bench.fileio import atomic_write
 from guide_bench.synth import catalog, sensors
+from guide_bench.synth.camera import render_cameras, scene_look
 from guide_bench.synth.files import write_json, write_npz, write_png_gray
 from guide_bench.synth.render import render, sweep_counts
 from guide_bench.synth.world import annotate_seen, build_scene
@@ -26,7 +27,7 @@ VERSION = "v1.0-trainval"
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
 CHANNELS = ("LIDAR_TOP",) + tuple(sensors.CAMERAS)
 SAMPLE_PERIOD_US = 500_000
-SCHEMA = "synth-2"  # bump when the generator's output changes, so saved parts are not reused
+SCHEMA = "synth-3"  # bump when the generator's output changes, so saved parts are not reused
 FIRST_TIMESTAMP_US = 1_531_883_530_449_377
 
 
@@ -39,12 +40,14 @@ class Preset:
     densities: tuple[float, ...]  # per-scene density, cycled; the knob for crowding levels
     density_jitter: float  # log-normal spread around the cycled values
     showcase_first: bool = False  # the first scene holds every detection class
+    camera_size: tuple[int, int] | None = None  # (W, H) of the images written; None: no sensor files
 
 
 PRESETS = {
-    "tiny": Preset("tiny", 0, 2, 6, (3.0, 0.6), 0.0, showcase_first=True),
-    "mini": Preset("mini", 2, 8, 20, (0.5, 1.0, 1.6, 2.4, 3.2), 0.15),
-    "val": Preset("val", 0, 150, 40, (0.4, 0.7, 1.0, 1.5, 2.2, 3.2), 0.2),
+    "tiny": Preset("tiny", 0, 2, 6, (3.0, 0.6), 0.0, showcase_first=True, camera_size=(320, 180)),
+    "mini": Preset("mini", 2, 8, 20, (0.5, 1.0, 1.6, 2.4, 3.2), 0.15, camera_size=(1600, 900)),
+    "val": Preset("val", 0, 150, 40, (0.4, 0.7, 1.0, 1.5, 2.2, 3.2), 0.2, camera_size=None),
+    "train": Preset("train", 80, 0, 30, (0.4, 0.7, 1.0, 1.5, 2.2, 3.2), 0.2, camera_size=(800, 450)),
 }
 
 
@@ -107,9 +110,9 @@ def _dump(obj, f) -> None:
     pickler.dump(obj)
 
 
-def _scene_job(job):
-    """Generate one scene: write its labels, return its table records and infos (plain data)."""
-    out_dir, seed, index, name, split, density, n_samples, showcase = job
+def scene_of_job(job):
+    """The annotated scene of a job (and its random stream, positioned after the layout)."""
+    _, seed, index, name, _, density, n_samples, showcase = job[:8]
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
     scene = build_scene(name, n_samples, rng, density, showcase)
     counts = {}
@@ -118,11 +121,20 @@ def _scene_job(job):
         for i, c in zip(cand, sweep_counts(scene, k, cand)):
             counts[(i, k)] = int(c)
     annotate_seen(scene, counts)
+    return scene, rng
+
+
+def _scene_job(job):
+    """Generate one scene: write its labels, return its table records and infos (plain data)."""
+    out_dir, seed, index, name, split, density, n_samples, showcase, camera_size = job
+    scene, rng = scene_of_job(job)
     st = token(seed, name, "scene")
     log_token = token(seed, name, "log")
     location = LOCATIONS[int(rng.integers(len(LOCATIONS)))]
     t0 = FIRST_TIMESTAMP_US + index * 40_000_000 + int(rng.integers(0, 1_000_000))
-    cams = sensors.cameras()
+    size = tuple(camera_size) if camera_size else sensors.IMAGE_SIZE
+    cams = sensors.cameras(size)
+    look = scene_look(scene) if camera_size else None
     calib = {c: token(seed, name, "calibrated_sensor", c) for c in CHANNELS}
     recs = {k: [] for k in ("calibrated_sensor", "sample", "sample_data", "ego_pose", "instance",
                             "sample_annotation")}
@@ -137,6 +149,8 @@ def _scene_job(job):
     for k in range(n_samples):
         frame = render(scene, k)
         stok = sample_tokens[k]
+        if camera_size:
+            _write_sensor_files(Path(out_dir), scene, frame, look, k, name, timestamps[k], size)
         write_npz(Path(out_dir) / "gts" / name / stok / "labels.npz",
                   {"semantics": frame.semantics, "mask_lidar": frame.mask_lidar,
                    "mask_camera": frame.mask_camera})
@@ -149,7 +163,7 @@ def _scene_job(job):
         for c in CHANNELS:
             recs["ego_pose"].append({"token": sd[c], "timestamp": timestamps[k], **pose})
             recs["sample_data"].append(_sample_data_record(seed, name, c, k, n_samples, sd[c], stok, calib[c],
-                                                           timestamps[k]))
+                                                           timestamps[k], size))
         anns = []
         for j, i in enumerate(frame.ann):
             inst = scene.instances[i]
@@ -178,6 +192,33 @@ def _scene_job(job):
             "n_local_instances": len(inst_ids)}
 
 
+JPEG_QUALITY = 90
+# LIDAR_TOP intensity by what a return hit (the devkit reads the column; nothing here depends on it)
+INTENSITY_GROUND, INTENSITY_STATIC, INTENSITY_OBJECT = 8.0, 24.0, 48.0
+
+
+def _write_sensor_files(out: Path, scene, frame, look, k: int, name: str, timestamp: int, size) -> None:
+    """The sample's six JPEG images and its LIDAR_TOP sweep, where sample_data points (atomic writes)."""
+    from PIL import Image
+
+    for image in render_cameras(scene, frame, look, k, size):
+        with atomic_write(out / _sample_filename(name, image.channel, timestamp)) as f:
+            Image.fromarray(image.rgb).save(f, format="JPEG", quality=JPEG_QUALITY)
+    with atomic_write(out / _sample_filename(name, "LIDAR_TOP", timestamp)) as f:
+        f.write(lidar_file_bytes(frame))
+
+
+def lidar_file_bytes(frame) -> bytes:
+    """The sweep as a nuScenes .pcd.bin: float32 (N, 5) x, y, z, intensity, ring in the LIDAR_TOP frame."""
+    sweep = frame.sweep
+    pts = (sweep.points - np.asarray(sensors.LIDAR_TRANSLATION)) @ sensors.lidar_rotation()
+    n_static = len(frame.layout.static_boxes)
+    intensity = np.where(sweep.hit < 0, INTENSITY_GROUND,
+                         np.where(sweep.hit < n_static, INTENSITY_STATIC, INTENSITY_OBJECT))
+    data = np.column_stack([pts, intensity, sweep.ring]).astype(np.float32)
+    return np.ascontiguousarray(data).tobytes()
+
+
 def _calibration_records(calib: dict[str, str], cams) -> list[dict]:
     recs = [{"token": calib["LIDAR_TOP"], "sensor_token": token("sensor", "LIDAR_TOP"),
              "translation": list(sensors.LIDAR_TRANSLATION), "rotation": sensors.quat_z(sensors.LIDAR_YAW),
@@ -191,18 +232,19 @@ def _calibration_records(calib: dict[str, str], cams) -> list[dict]:
 
 
 def _sample_filename(name: str, channel: str, timestamp: int) -> str:
-    """Path of a sample's sensor file, relative to the dataset root (the files are not written)."""
+    """Path of a sample's sensor file, relative to the dataset root."""
     ext = "pcd.bin" if channel == "LIDAR_TOP" else "jpg"
     return f"samples/{channel}/{name}__{channel}__{timestamp}.{ext}"
 
 
-def _sample_data_record(seed, name, channel, k, n_samples, sd, sample_token, calib_token, timestamp) -> dict:
+def _sample_data_record(seed, name, channel, k, n_samples, sd, sample_token, calib_token, timestamp,
+                        size) -> dict:
     is_lidar = channel == "LIDAR_TOP"
     return {"token": sd, "sample_token": sample_token, "ego_pose_token": sd,
             "calibrated_sensor_token": calib_token, "timestamp": timestamp,
             "fileformat": "pcd" if is_lidar else "jpg", "is_key_frame": True,
-            "height": 0 if is_lidar else sensors.IMAGE_SIZE[1],
-            "width": 0 if is_lidar else sensors.IMAGE_SIZE[0],
+            "height": 0 if is_lidar else int(size[1]),
+            "width": 0 if is_lidar else int(size[0]),
             "filename": _sample_filename(name, channel, timestamp),
             "prev": token(seed, name, "sample_data", channel, k - 1) if k else "",
             "next": token(seed, name, "sample_data", channel, k + 1) if k + 1 < n_samples else ""}
@@ -289,8 +331,12 @@ def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, l
 
 
 def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, density: float = 1.0,
-             progress: bool = False) -> dict:
-    """Write the synthetic dataset of ``preset`` into ``out_dir``; returns a summary dict."""
+             progress: bool = False, camera_size=None, sensor_files: bool | None = None) -> dict:
+    """Write the synthetic dataset of ``preset`` into ``out_dir``; returns a summary dict.
+
+    ``camera_size`` (W, H) overrides the preset's image size; ``sensor_files`` False writes no
+    images and sweeps (True with a preset that has none: 1600 x 900 unless ``camera_size``).
+    """
     if preset not in PRESETS:
         raise ValueError(f"unknown synth preset {preset!r}; choose from {sorted(PRESETS)}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
@@ -300,14 +346,17 @@ def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, den
     if not density > 0:
         raise ValueError(f"density must be > 0, got {density}")
     p = PRESETS[preset]
+    size = _camera_size(p, camera_size, sensor_files)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    results = _run_jobs(scene_jobs(out, p, seed, density), workers, progress)
+    results = _run_jobs(scene_jobs(out, p, seed, density, size), workers, progress)
     summary = _write_tables_and_infos(out, results)
     _remove_stale_labels(out, results)
+    _remove_stale_sensor_files(out, results if size else [])
     shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
-    summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2)})
+    summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2),
+                    "camera_size": list(size) if size else None})
     log.info("synth %s: %d scenes, %d samples, %d annotations in %.1f s", preset, summary["scenes"],
              summary["samples"], summary["annotations"], summary["seconds"])
     return summary
@@ -327,13 +376,42 @@ def _remove_stale_labels(out: Path, results: list[dict]) -> None:
                 sample_dir.parent.rmdir()
 
 
-def scene_jobs(out: Path, p: Preset, seed: int, density: float) -> list[tuple]:
-    """One job per scene: (out_dir, seed, index, name, split, density, samples, showcase)."""
+def _camera_size(p: Preset, camera_size, sensor_files) -> tuple[int, int] | None:
+    if sensor_files is False:
+        return None
+    if camera_size is not None:
+        if isinstance(camera_size, str):
+            return sensors.parse_camera_size(camera_size)
+        w, h = (int(x) for x in camera_size)
+        return sensors.parse_camera_size(f"{w}x{h}")
+    if p.camera_size is None and sensor_files:
+        return sensors.IMAGE_SIZE
+    return p.camera_size
+
+
+def _remove_stale_sensor_files(out: Path, results: list[dict]) -> None:
+    """Delete sensor files of an earlier dataset in the same directory that no sample_data names."""
+    keep = {rec["filename"] for r in results for rec in r["records"]["sample_data"]}
+    for channel in CHANNELS:
+        for path in sorted((out / "samples" / channel).glob("*__*__*.*")):
+            if f"samples/{channel}/{path.name}" not in keep:
+                path.unlink()
+
+
+def scene_jobs(out: Path, p: Preset, seed: int, density: float, camera_size=None) -> list[tuple]:
+    """One job per scene: (out_dir, seed, index, name, split, density, samples, showcase, camera_size)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 10**6]))
     names = scene_names(p)
     jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
     return [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
-             p.samples_per_scene, p.showcase_first and i == 0) for i, (n, s) in enumerate(names)]
+             p.samples_per_scene, p.showcase_first and i == 0, camera_size) for i, (n, s) in enumerate(names)]
+
+
+def _one_thread() -> None:
+    """Worker processes render single-threaded: the processes are the parallelism."""
+    import numba
+
+    numba.set_num_threads(1)
 
 
 def _run_jobs(jobs, workers, progress):
@@ -347,7 +425,7 @@ def _run_jobs(jobs, workers, progress):
             bar.update()
     else:
         ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
-        with ctx.Pool(workers) as pool:
+        with ctx.Pool(workers, initializer=_one_thread) as pool:
             results = []
             for r in pool.imap(_scene_job_resumable, jobs):
                 results.append(r)

@@ -22,6 +22,8 @@ class Frame:
     num_lidar_pts: np.ndarray  # (A,)
     n_voxels: np.ndarray  # (A,) voxels the object owns in the grid
     n_visible: np.ndarray  # (A,) of those inside mask_camera
+    layout: _Layout | None = None  # the shapes of the sample (ego frame), for the camera renderer
+    sweep: LidarSweep | None = None  # the sweep that gives num_lidar_pts
 
 
 def _ego_transform(ego):
@@ -76,6 +78,13 @@ def _ego_boxes(boxes_road, scene, to_ego):
 
 
 @dataclass
+class LidarSweep:
+    points: np.ndarray  # (N, 3) ego frame: returns of one 32-beam sweep
+    ring: np.ndarray  # (N,) beam index, 0 = lowest
+    hit: np.ndarray  # (N,) index into the layout's shapes (static boxes, then parts), -1 = ground
+
+
+@dataclass
 class _Layout:
     ego: tuple[float, float, float]
     static_boxes: np.ndarray  # (S, 7) ego frame
@@ -85,6 +94,11 @@ class _Layout:
     part_owner: np.ndarray  # position of the part's instance in ``ann``
     ann: list[int]
     ann_boxes: np.ndarray  # (A, 7) global frame
+    static_index: np.ndarray  # (S,) index of each static box in scene.static_boxes
+
+    def shapes(self) -> np.ndarray:
+        """All shapes of the sample, static boxes first: what the lidar and the cameras see."""
+        return np.concatenate([self.static_boxes, self.parts])
 
 
 def _layout(scene: Scene, k: int, ann: list[int]) -> _Layout:
@@ -118,7 +132,8 @@ def _layout(scene: Scene, k: int, ann: list[int]) -> _Layout:
         part_cls += [occ3d_class(inst.category)] * len(pr)
         part_owner += [j] * len(pr)
     return _Layout(ego, static, scene.static_classes[near], np.concatenate(parts),
-                   np.array(part_cls, np.uint8), np.array(part_owner, np.int32), ann, ann_boxes)
+                   np.array(part_cls, np.uint8), np.array(part_owner, np.int32), ann, ann_boxes,
+                   np.flatnonzero(near))
 
 
 def _ego_ann_boxes(lay: _Layout) -> np.ndarray:
@@ -132,8 +147,8 @@ def _ego_ann_boxes(lay: _Layout) -> np.ndarray:
 def sweep_counts(scene: Scene, k: int, candidates: list[int]) -> np.ndarray:
     """num_lidar_pts of the ``candidates`` at sample k if exactly they were present."""
     lay = _layout(scene, k, candidates)
-    return _sweep_points(np.array(sensors.LIDAR_TRANSLATION), np.concatenate([lay.static_boxes, lay.parts]),
-                         _ego_ann_boxes(lay))
+    sweep = lidar_sweep(np.array(sensors.LIDAR_TRANSLATION), lay.shapes())
+    return _count_points(sweep, _ego_ann_boxes(lay))
 
 
 def render(scene: Scene, k: int) -> Frame:
@@ -168,14 +183,15 @@ def render(scene: Scene, k: int) -> Frame:
     no_owner = np.full(len(lay.static_boxes), -1)
     voxel.fill_boxes(sem, owner, lay.static_boxes, lay.static_classes, no_owner, grid)
     voxel.fill_boxes(sem, owner, lay.parts, lay.part_classes, lay.part_owner, grid, overlap=True)
-    _hollow(sem, owner, free)
+    _hollow(sem, owner, free, lay.shapes(), grid)
 
     # lidar: the mask from the dense rays through the voxels; num_lidar_pts from one real sweep
     # traced against the true shapes (continuous, to 80 m), counted inside the annotated boxes
     occupied = sem != free
     lidar_origin = np.array(sensors.LIDAR_TRANSLATION)
     mask_lidar, _ = voxel.cast_rays(occupied, lidar_origin, sensors.lidar_rays(), grid)
-    n_pts = _sweep_points(lidar_origin, np.concatenate([lay.static_boxes, lay.parts]), _ego_ann_boxes(lay))
+    sweep = lidar_sweep(lidar_origin, lay.shapes())
+    n_pts = _count_points(sweep, _ego_ann_boxes(lay))
 
     mask_camera = np.zeros(grid.shape, np.uint8)
     for camera in sensors.cameras():
@@ -187,14 +203,17 @@ def render(scene: Scene, k: int) -> Frame:
     n_vox = np.bincount(own[sel], minlength=n)[:n]
     n_vis = np.bincount(own[sel], weights=mask_camera.ravel()[sel], minlength=n)[:n]
     return Frame(sem, mask_lidar, mask_camera, ego, lay.ann, lay.ann_boxes, n_pts,
-                 n_vox.astype(np.int64), n_vis.astype(np.int64))
+                 n_vox.astype(np.int64), n_vis.astype(np.int64), lay, sweep)
 
 
-def _hollow(sem, owner, free) -> None:
-    """Free the voxels no sensor could ever see: occupied voxels with all six neighbours occupied.
+def _hollow(sem, owner, free, shapes, grid) -> None:
+    """Free the voxels no sensor could ever see: occupied voxels with all six neighbours occupied
+    whose whole cube lies inside one shape.
 
     Occ3D builds its labels from lidar points, so object and building interiors are empty; the
-    ground layer and the grid's border stay (a neighbour outside the grid counts as free).
+    ground layer and the grid's border stay (a neighbour outside the grid counts as free). The
+    second condition keeps voxels that hold a visible surface although all their neighbours are
+    occupied (a cabin's side just above the body's top, where the body's voxels stick out).
     """
     occ = sem != free
     inner = occ.copy()
@@ -204,17 +223,29 @@ def _hollow(sem, owner, free) -> None:
     inner[1:-1] &= occ[:-2] & occ[2:]
     inner[:, 1:-1] &= occ[:, :-2] & occ[:, 2:]
     inner[:, :, 1:-1] &= occ[:, :, :-2] & occ[:, :, 2:]
+    within = np.zeros(sem.shape, np.uint8)
+    n = len(shapes)
+    voxel.fill_boxes(within, np.zeros(sem.shape, np.int32), shapes, np.ones(n), np.zeros(n), grid,
+                     within=True)
+    inner &= within.astype(bool)
     sem[inner] = free
     owner[inner] = -1
 
 
-def _sweep_points(origin, shapes, ann_boxes) -> np.ndarray:
-    """num_lidar_pts: points of one 32-beam sweep (nearest hit on any shape or the ground) per box."""
+def lidar_sweep(origin, shapes) -> LidarSweep:
+    """One 32-beam sweep (nearest hit on any shape or the ground, up to 80 m), ego frame."""
     elev = sensors.lidar_sweep_elevations()
     n_az = sensors.LIDAR_AZIMUTHS
-    t = voxel.trace_sweep(origin, elev, n_az, shapes, GROUND_Z, sensors.LIDAR_MAX_RANGE)
+    t, hit = voxel.trace_sweep(origin, elev, n_az, shapes, GROUND_Z, sensors.LIDAR_MAX_RANGE,
+                               return_hits=True)
     d = sensors.lidar_rays()[sensors.lidar_sweep_rays()]  # the sweep's rays, in trace_sweep's order
-    hit = t < sensors.LIDAR_MAX_RANGE
-    points = origin + d[hit] * t[hit, None]
+    ok = t < sensors.LIDAR_MAX_RANGE
+    points = origin + d[ok] * t[ok, None]
+    ring = np.repeat(np.arange(len(elev)), n_az)[ok]
+    return LidarSweep(points, ring, hit[ok])
+
+
+def _count_points(sweep: LidarSweep, ann_boxes) -> np.ndarray:
+    """num_lidar_pts: points of the sweep per box (a point counts for every box that contains it)."""
     tol = np.array([0, 0, 0, 0.01, 0.01, 0.01, 0])  # a point on a face is inside its box
-    return voxel.count_in_boxes(points, ann_boxes + tol)
+    return voxel.count_in_boxes(sweep.points, ann_boxes + tol)

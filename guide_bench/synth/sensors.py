@@ -79,13 +79,27 @@ class Camera:
     intrinsic: np.ndarray  # (3, 3)
 
 
-def cameras() -> list[Camera]:
+def cameras(size: tuple[int, int] = IMAGE_SIZE) -> list[Camera]:
+    """The six cameras; ``size`` (width, height) scales the intrinsics of the 1600 x 900 rig
+    (same field of view: pixel coordinates scale with the image, pixel centres at i + 0.5)."""
+    sx, sy = size[0] / IMAGE_SIZE[0], size[1] / IMAGE_SIZE[1]
     out = []
     for channel, (t, yaw_deg, f, cx, cy) in CAMERAS.items():
         rot = rot_z(np.deg2rad(yaw_deg)) @ _CAM_AXES
-        k = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+        k = np.array([[f * sx, 0.0, cx * sx], [0.0, f * sy, cy * sy], [0.0, 0.0, 1.0]])
         out.append(Camera(channel, np.array(t, float), rot, k))
     return out
+
+
+def parse_camera_size(text: str) -> tuple[int, int]:
+    """'WxH' -> (W, H); a clear error for anything else."""
+    try:
+        w, h = (int(x) for x in str(text).lower().split("x"))
+    except ValueError:
+        raise ValueError(f"camera size must look like 1600x900 (WIDTHxHEIGHT), got {text!r}") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise ValueError(f"camera size {w}x{h} is outside 16..8192 pixels per side")
+    return w, h
 
 
 def lidar_rotation() -> np.ndarray:

@@ -126,12 +126,51 @@ def _cast_rays(occupied, origin, dirs, lo, vs, mask, hits):
                 tz += t_delta[2]
 
 
+@njit(cache=True, inline="always")
+def ray_box(ox, oy, oz, lx, ly, lz, hl, hw, hh, t_max):
+    """Entry of a ray into an axis-aligned box (half sizes hl, hw, hh about the origin of its frame).
+
+    The ray starts at (ox, oy, oz) with direction (lx, ly, lz), both in the box frame. Returns
+    (t, axis): t > 0 the entry distance if the ray enters the box before t_max, else -1; axis
+    0/1/2 the slab whose face it enters through (the face normal is -sign(direction) along it).
+    A ray starting inside the box (entry at t <= 0) does not hit it. Shared by the lidar sweep
+    and the camera renderer, so both see the same shapes.
+    """
+    t0, t1 = 0.0, t_max
+    axis = -1
+    for k in range(3):
+        if k == 0:
+            o, d, half_ext = ox, lx, hl
+        elif k == 1:
+            o, d, half_ext = oy, ly, hw
+        else:
+            o, d, half_ext = oz, lz, hh
+        if abs(d) < 1e-12:
+            if abs(o) > half_ext:
+                return -1.0, -1
+        else:
+            ta = (-half_ext - o) / d
+            tb = (half_ext - o) / d
+            if ta > tb:
+                ta, tb = tb, ta
+            if ta > t0:
+                t0 = ta
+                axis = k
+            t1 = min(t1, tb)
+            if t0 > t1:
+                return -1.0, -1
+    if t0 > 0.0:
+        return t0, axis
+    return -1.0, -1
+
+
 @njit(cache=True)
-def _trace_sweep(origin, elev, n_az, boxes, ground_z, max_range, t_out):
+def _trace_sweep(origin, elev, n_az, boxes, ground_z, max_range, t_out, hit_out):
     """Range of each ray of a sweep to the nearest box (oriented, continuous) or the ground plane.
 
     Rays are elevation-major: ray e * n_az + a has elevation elev[e] and azimuth (a + 0.5) 2 pi / n_az.
-    Each box is only tested against the azimuth bins its bounding circle covers.
+    Each box is only tested against the azimuth bins its bounding circle covers. hit_out: index
+    of the box hit, -1 for the ground or no hit.
     """
     n_el = elev.shape[0]
     d_az = 2.0 * np.pi / n_az
@@ -143,6 +182,7 @@ def _trace_sweep(origin, elev, n_az, boxes, ground_z, max_range, t_out):
             if se[e] < 0:
                 t = min(t, (ground_z - origin[2]) / se[e])
             t_out[e * n_az + a] = t
+            hit_out[e * n_az + a] = -1
     for i in range(boxes.shape[0]):
         cx, cy, cz, ln, w, h, yaw = boxes[i]
         dx, dy = cx - origin[0], cy - origin[1]
@@ -170,25 +210,10 @@ def _trace_sweep(origin, elev, n_az, boxes, ground_z, max_range, t_out):
                 gx, gy, gz = ce[e] * ca, ce[e] * sa, se[e]
                 lx = c * gx + s * gy
                 ly = -s * gx + c * gy
-                t0, t1 = 0.0, t_out[e * n_az + a]
-                ok = True
-                for o, d, half_ext in ((ox, lx, 0.5 * ln), (oy, ly, 0.5 * w), (oz, gz, 0.5 * h)):
-                    if abs(d) < 1e-12:
-                        if abs(o) > half_ext:
-                            ok = False
-                            break
-                    else:
-                        ta = (-half_ext - o) / d
-                        tb = (half_ext - o) / d
-                        if ta > tb:
-                            ta, tb = tb, ta
-                        t0 = max(t0, ta)
-                        t1 = min(t1, tb)
-                        if t0 > t1:
-                            ok = False
-                            break
-                if ok and t0 > 0.0:
+                t0, _ = ray_box(ox, oy, oz, lx, ly, gz, 0.5 * ln, 0.5 * w, 0.5 * h, t_out[e * n_az + a])
+                if t0 > 0.0:
                     t_out[e * n_az + a] = t0
+                    hit_out[e * n_az + a] = i
 
 
 @njit(cache=True)
@@ -209,15 +234,19 @@ def _count_in_boxes(points, boxes, counts):
         counts[j] += k
 
 
-def fill_boxes(sem, owner, boxes, classes, owners, grid, overlap: bool = False) -> None:
+def fill_boxes(sem, owner, boxes, classes, owners, grid, overlap: bool = False, within: bool = False) -> None:
     """Write oriented boxes (N, 7: x, y, z, l, w, h, yaw in the grid frame) into ``sem``/``owner``.
 
-    overlap=False: voxels with their centre inside a box; True: every voxel a box overlaps.
+    overlap=False: voxels with their centre inside a box; True: every voxel a box overlaps;
+    within=True: only voxels whose whole cube lies inside a box (a negative pad: the box's
+    extents shrink by the cube's half extent along each box axis).
     """
     boxes = np.ascontiguousarray(boxes, np.float64).reshape(-1, 7)
+    half = 0.5 * float(grid.voxel_size)
+    pad = -half * (1 + 1e-6) if within else half * (1 - 1e-6) if overlap else 0.0
     _fill_boxes(sem, owner, boxes, np.ascontiguousarray(classes, np.uint8),
                 np.ascontiguousarray(owners, np.int32), np.asarray(grid.range_min, np.float64),
-                float(grid.voxel_size), 0.5 * float(grid.voxel_size) * (1 - 1e-6) if overlap else 0.0)
+                float(grid.voxel_size), pad)
 
 
 def cast_rays(occupied, origin, dirs, grid, mask=None):
@@ -236,13 +265,17 @@ def cast_rays(occupied, origin, dirs, grid, mask=None):
     return mask, hits
 
 
-def trace_sweep(origin, elevations, n_azimuths, boxes, ground_z, max_range) -> np.ndarray:
-    """Ranges (E * A,) of a lidar sweep against oriented boxes and a ground plane (max_range: no hit)."""
+def trace_sweep(origin, elevations, n_azimuths, boxes, ground_z, max_range, return_hits=False):
+    """Ranges (E * A,) of a lidar sweep against oriented boxes and a ground plane (max_range: no hit).
+
+    return_hits: also the index of the box each ray hit (-1: ground or nothing).
+    """
     t = np.empty(len(elevations) * n_azimuths)
+    hits = np.empty(len(t), np.int64)
     _trace_sweep(np.asarray(origin, np.float64), np.ascontiguousarray(elevations, np.float64),
                  int(n_azimuths), np.ascontiguousarray(boxes, np.float64).reshape(-1, 7), float(ground_z),
-                 float(max_range), t)
-    return t
+                 float(max_range), t, hits)
+    return (t, hits) if return_hits else t
 
 
 def count_in_boxes(points, boxes) -> np.ndarray:
