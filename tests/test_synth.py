@@ -222,8 +222,8 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
 
     again = tmp_path / "again"
     # an interrupted run left its first scene behind: the rerun reuses it, and the bytes are equal
-    tiny = dataset.PRESETS["tiny"]
-    first_job = dataset.scene_jobs(again, tiny, 0, 1.0, tiny.camera_size)[0]
+    preset = dataset.PRESETS["tiny"]
+    first_job = dataset.scene_jobs(again, preset, 0, 1.0, preset.camera_size)[0]
     dataset._scene_job_resumable(first_job)
     assert dataset._part_path(first_job).exists()
     synth.generate(again, "tiny", seed=0)

@@ -257,3 +257,32 @@ def test_no_sensor_files_option(tmp_path):
     out = Path(tmp_path)
     dataset.generate(out, "tiny", seed=0, sensor_files=False)
     assert not (out / "samples").exists() or not any((out / "samples").rglob("*.*"))
+
+
+def test_check_finds_missing_and_broken_sensor_files(tiny_dir, tmp_path):
+    import shutil
+
+    from guide_bench.synth.validate import format_report, sensor_file_report
+
+    good = sensor_file_report(tiny_dir)
+    assert not good["none_written"] and good["images"] == 72 and good["sweeps"] == 12
+    assert not good["missing"] and not good["bad"] and good["points_per_sweep"] > 10000
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_dir, broken)
+    jpgs = sorted((broken / "samples" / "CAM_FRONT").glob("*.jpg"))
+    jpgs[0].unlink()
+    Image.new("RGB", (16, 9)).save(jpgs[1], format="JPEG")  # wrong size
+    jpgs[2].write_bytes(b"not a jpeg")
+    sweep = sorted((broken / "samples" / "LIDAR_TOP").glob("*.pcd.bin"))[0]
+    sweep.write_bytes(sweep.read_bytes()[:-4])  # not a multiple of 5 columns
+    rep = sensor_file_report(broken)
+    assert rep["missing"] == [f"samples/CAM_FRONT/{jpgs[0].name}"]
+    assert len(rep["bad"]) == 3 and "16x9" in " ".join(rep["bad"])
+    stats = {"eval_instances_per_sample": {"mean": 0, "min": 0, "median": 0, "max": 0},
+             "crowding_levels": {"low": 0, "medium": 0, "high": 0}, "eval_instances_per_class": {},
+             "annotations_per_class": {}, "annotations_with_zero_lidar_pts": 0,
+             "object_voxels_outside_boxes": 0, "eval_instances_hidden_from_cameras": 0,
+             "eval_instances_partly_hidden": 0, "voxel_fractions": {}}
+    text = format_report({"dir": str(broken), "version": "v1.0-trainval", "sensor_files": rep,
+                          "statistics": stats})
+    assert "1 missing, 3 unreadable -> FAILED" in text

@@ -16,7 +16,7 @@ Write a synthetic dataset that the real tools read as nuScenes + Occ3D:
 
 Presets: tiny (2 val scenes x 6 samples, 320x180 images, for tests), mini (2 train + 8 val
 scenes x 20 samples, 1600x900 images), val (150 val scenes x 40 samples, no sensor files),
-train (80 train scenes x 30 samples, 800x450 images). Same preset and seed give the same bytes.
+train (60 train scenes x 20 samples, 320x180 images). Same preset and seed give the same bytes.
 
 With --check DIR: load DIR with the nuScenes devkit, run DetectionEval and TrackingEval on
 results copied from the ground truth (mAP, NDS, AMOTA must be 1.0) and print the dataset's
@@ -26,6 +26,7 @@ Examples:
   guide-bench synth --out data/mini --preset mini
   guide-bench synth --out data/val --preset val --workers 2
   guide-bench synth --check data/mini
+  guide-bench synth --preview data/mini --sample 40 --out sample40.png
 """
 
 
@@ -36,13 +37,18 @@ def add_arguments(parser) -> None:
                         help="dataset size (default: mini)")
     parser.add_argument("--camera-size", metavar="WxH", default=None,
                         help="camera image size, intrinsics scaled (default: the preset's; "
-                             "tiny 320x180, mini 1600x900, train 800x450)")
+                             "tiny and train 320x180, mini 1600x900)")
     parser.add_argument("--no-sensor-files", action="store_true",
                         help="write no camera images and lidar sweeps (the val preset writes none)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument("--density", type=float, default=1.0,
                         help="multiplies the number of objects per scene (default: 1.0)")
     parser.add_argument("--workers", type=int, default=1, help="processes generating scenes (default: 1)")
+    parser.add_argument("--preview", metavar="DIR",
+                        help="write a contact sheet of one sample's six cameras (--out FILE.png) and a "
+                             "bird's-eye view of its lidar sweep (FILE_lidar.png), GT boxes drawn")
+    parser.add_argument("--sample", default="0",
+                        help="with --preview: sample token or index by timestamp (default: 0)")
     parser.add_argument("--no-devkit", action="store_true",
                         help="with --check: statistics only, skip the devkit detection/tracking runs")
     parser.add_argument("--json", metavar="FILE", help="with --check: also write the statistics as JSON")
@@ -51,6 +57,14 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from guide_bench import synth
 
+    if args.preview:
+        if not args.out:
+            raise ValueError("--preview DIR needs --out FILE.png")
+        from guide_bench.synth.preview import preview
+
+        sheet, bev = preview(args.preview, args.sample, args.out)
+        print(f"wrote {sheet} and {bev}")
+        return 0
     if bool(args.out) == bool(args.check):
         raise ValueError("give exactly one of --out DIR (generate) or --check DIR (validate)")
     if args.out:

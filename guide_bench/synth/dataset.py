@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import multiprocessing
-import os
 import pickle
 import shutil
 import time
@@ -47,7 +46,7 @@ PRESETS = {
     "tiny": Preset("tiny", 0, 2, 6, (3.0, 0.6), 0.0, showcase_first=True, camera_size=(320, 180)),
     "mini": Preset("mini", 2, 8, 20, (0.5, 1.0, 1.6, 2.4, 3.2), 0.15, camera_size=(1600, 900)),
     "val": Preset("val", 0, 150, 40, (0.4, 0.7, 1.0, 1.5, 2.2, 3.2), 0.2, camera_size=None),
-    "train": Preset("train", 80, 0, 30, (0.4, 0.7, 1.0, 1.5, 2.2, 3.2), 0.2, camera_size=(800, 450)),
+    "train": Preset("train", 60, 0, 20, (0.4, 0.7, 1.0, 1.5, 2.2, 3.2), 0.2, camera_size=(320, 180)),
 }
 
 
@@ -424,7 +423,9 @@ def _run_jobs(jobs, workers, progress):
             results.append(_scene_job_resumable(job))
             bar.update()
     else:
-        ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+        # spawn, not fork: a parent that already ran a parallel numba kernel holds OpenMP threads,
+        # and forked children hang in their first parallel region (seen with the omp layer)
+        ctx = multiprocessing.get_context("spawn")
         with ctx.Pool(workers, initializer=_one_thread) as pool:
             results = []
             for r in pool.imap(_scene_job_resumable, jobs):

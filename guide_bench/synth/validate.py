@@ -210,16 +210,70 @@ def devkit_gt_copy_scores(root, eval_set: str = "val", verbose: bool = False) ->
     return out
 
 
+def sensor_file_report(root, progress: bool = False) -> dict:
+    """Every sample_data file: exists, JPEGs decode at the declared width x height, sweeps load
+    with the devkit's ``LidarPointCloud.from_file`` (float32 x 5 columns, finite values).
+
+    A dataset written without sensor files (none of them exists) is reported as such, not as broken.
+    """
+    from nuscenes.utils.data_classes import LidarPointCloud
+    from PIL import Image
+    from tqdm import tqdm
+
+    root = Path(root)
+    records = json.loads((root / VERSION / "sample_data.json").read_text())
+    present = [r for r in records if (root / r["filename"]).is_file()]
+    out = {"files": len(records), "present": len(present), "images": 0, "sweeps": 0, "points_per_sweep": 0.0,
+           "missing": [], "bad": []}
+    if not present:
+        out["none_written"] = True
+        return out
+    out["none_written"] = False
+    out["missing"] = [r["filename"] for r in records if not (root / r["filename"]).is_file()]
+    points = 0
+    for r in tqdm(present, desc="check sensor files", unit="file", disable=not progress):
+        path = root / r["filename"]
+        try:
+            if r["fileformat"] == "jpg":
+                with Image.open(path) as im:
+                    if im.format != "JPEG":
+                        raise ValueError(f"format {im.format}, not JPEG")
+                    if im.size != (r["width"], r["height"]):
+                        raise ValueError(f"size {im.size[0]}x{im.size[1]}, sample_data says "
+                                         f"{r['width']}x{r['height']}")
+                    im.load()
+                out["images"] += 1
+            else:
+                if path.stat().st_size % 20:
+                    raise ValueError("size is not a multiple of 5 float32 columns")
+                pc = LidarPointCloud.from_file(str(path))
+                if pc.points.shape[1] == 0 or not np.isfinite(pc.points).all():
+                    raise ValueError("empty or non-finite point cloud")
+                points += pc.points.shape[1]
+                out["sweeps"] += 1
+        except Exception as e:  # any unreadable file is a finding, named with its path
+            out["bad"].append(f"{r['filename']}: {e}")
+    out["points_per_sweep"] = points / max(out["sweeps"], 1)
+    return out
+
+
+def _sensor_ok(rep: dict) -> bool:
+    return rep["none_written"] or (not rep["missing"] and not rep["bad"])
+
+
 def check(out_dir, devkit: bool = True, progress: bool = False) -> dict:
     """Validate a synthetic dataset; ``report['ok']`` is True when GT-copy scores are all 1.0."""
     root = Path(out_dir)
     if not (root / VERSION).is_dir():
         raise FileNotFoundError(f"{root}: no {VERSION}/ tables directory; not a synth dataset")
     report = {"dir": str(root), "version": VERSION, "statistics": dataset_statistics(root, progress)}
+    report["sensor_files"] = sensor_file_report(root, progress)
+    report["ok"] = _sensor_ok(report["sensor_files"])
     if devkit:
         scores = devkit_gt_copy_scores(root)
         report["devkit_gt_copy"] = scores
-        report["ok"] = bool(all(abs(scores[k] - 1.0) < 1e-9 for k in ("mAP", "NDS", "AMOTA")))
+        perfect = all(abs(scores[k] - 1.0) < 1e-9 for k in ("mAP", "NDS", "AMOTA"))
+        report["ok"] = report["ok"] and bool(perfect)
     return report
 
 
@@ -233,6 +287,17 @@ def format_report(report: dict) -> str:
         missing = [k for k, v in d["AP_per_class"].items() if v < 1.0 - 1e-9]
         if missing:
             lines.append(f"  classes with AP < 1 (no ground truth in the split?): {missing}")
+    f = report.get("sensor_files")
+    if f is not None:
+        if f["none_written"]:
+            lines.append(f"sensor files: none written ({f['files']} sample_data records name them)")
+        else:
+            state = "OK" if _sensor_ok(f) else "FAILED"
+            lines.append(f"sensor files: {f['images']} JPEGs decode at their declared size, "
+                         f"{f['sweeps']} sweeps load ({f['points_per_sweep']:.0f} points each); "
+                         f"{len(f['missing'])} missing, {len(f['bad'])} unreadable -> {state}")
+            for bad in (f["missing"] + f["bad"])[:5]:
+                lines.append(f"  {bad}")
     e = s["eval_instances_per_sample"]
     lines.append(f"samples {s['samples']}, annotations {s['annotations']}; evaluation instances per sample: "
                  f"mean {e['mean']:.1f}, min {e['min']}, median {e['median']:.0f}, max {e['max']}")
