@@ -262,7 +262,7 @@ def test_no_sensor_files_option(tmp_path):
 def test_check_finds_missing_and_broken_sensor_files(tiny_dir, tmp_path):
     import shutil
 
-    from guide_bench.synth.validate import format_report, sensor_file_report
+    from guide_bench.synth.validate import dataset_statistics, format_report, sensor_file_report
 
     good = sensor_file_report(tiny_dir)
     assert not good["none_written"] and good["images"] == 72 and good["sweeps"] == 12
@@ -278,11 +278,7 @@ def test_check_finds_missing_and_broken_sensor_files(tiny_dir, tmp_path):
     rep = sensor_file_report(broken)
     assert rep["missing"] == [f"samples/CAM_FRONT/{jpgs[0].name}"]
     assert len(rep["bad"]) == 3 and "16x9" in " ".join(rep["bad"])
-    stats = {"eval_instances_per_sample": {"mean": 0, "min": 0, "median": 0, "max": 0},
-             "crowding_levels": {"low": 0, "medium": 0, "high": 0}, "eval_instances_per_class": {},
-             "annotations_per_class": {}, "annotations_with_zero_lidar_pts": 0,
-             "object_voxels_outside_boxes": 0, "eval_instances_hidden_from_cameras": 0,
-             "eval_instances_partly_hidden": 0, "voxel_fractions": {}}
+    stats = dataset_statistics(broken)
     text = format_report({"dir": str(broken), "version": "v1.0-trainval", "sensor_files": rep,
                           "statistics": stats})
     assert "1 missing, 3 unreadable -> FAILED" in text
