@@ -113,10 +113,11 @@ def _init_worker(initializer, initargs) -> None:
 
 
 @contextlib.contextmanager
-def worker_pool(workers: int, initializer=None, initargs: tuple = ()):
-    """A multiprocessing Pool (fork where available) whose workers ignore SIGINT; leaving
-    the block by an exception (Ctrl-C included) stops the workers within seconds."""
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+def worker_pool(workers: int, initializer=None, initargs: tuple = (), start_method: str | None = None):
+    """A multiprocessing Pool (``start_method``, default fork where available) whose workers
+    ignore SIGINT; leaving the block by an exception (Ctrl-C included) stops the workers within
+    seconds."""
+    method = start_method or ("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     pool = mp.get_context(method).Pool(workers, initializer=_init_worker, initargs=(initializer, initargs))
     try:
         yield pool
