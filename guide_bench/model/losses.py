@@ -93,7 +93,7 @@ def layer_losses(layer, gts, matches, w: LossWeights, num_classes: int):
         gt_t = gts[b]["targets"][gi]
         pred = box[b, qi, :10]
         rw = box_weights(gts[b]["labels"][gi], REG_WEIGHTS, REG_CLASS_WEIGHTS)
-        reg_terms.append(((pred - gt_t).abs() * rw).nan_to_num(0.0).sum())
+        reg_terms.append(((pred - gt_t).abs() * rw).sum())
         if quality is not None:
             qual = quality[b, qi]
             cns_t = torch.exp(-(pred[:, :3].detach() - gt_t[:, :3]).norm(dim=-1))
