@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "ceiling": "ceiling",
     "report": "report",
     "demo": "demo",
+    "train": "train",
 }
 
 

@@ -335,3 +335,57 @@ def kmeans_anchors(centres: np.ndarray, k: int, seed: int = 0, iters: int = 25) 
     anchors[:, 7] = 1.0
     return anchors
 
+
+
+def ensure_cache(cache_dir, nusc, infos_path, split: str, gt, config, progress: bool = True) -> TrainCache:
+    """The cache of a split at the config's image size: reused when it exists for the same
+    inputs, else built from the infos (GT boxes, lidar paths), the images (decoded and resized by
+    ``guide_bench.model.data``, the same code predict uses) and the GT store (voxel targets)."""
+    from guide_bench.gt_store import read_gt_store  # noqa: PLC0415
+    from guide_bench.model.data import records_from_infos  # noqa: PLC0415
+    from guide_bench.safe_pickle import safe_load  # noqa: PLC0415
+
+    cache_dir, nusc, infos_path = Path(cache_dir), Path(nusc), Path(infos_path)
+    image_size = tuple(int(v) for v in config.image_size)
+    want = {"infos": str(infos_path.resolve()), "gt": None if gt is None else str(Path(gt).resolve()),
+            "image_size": list(image_size)}
+    man = cache_dir / "manifest.json"
+    if man.exists():
+        got = json.loads(man.read_text())
+        if got.get("source") == want and got.get("version") == CACHE_VERSION:
+            log.info("training cache %s reused", cache_dir)
+            return TrainCache(cache_dir)
+        log.info("training cache %s is for other inputs: rebuilding", cache_dir)
+    data = safe_load(infos_path)
+    infos = data.get("infos") if isinstance(data, dict) else data
+    if not isinstance(infos, list) or not infos:
+        raise ValueError(f"{infos_path}: no infos (expected a dict with a non-empty list 'infos')")
+    by_token = {str(i["token"]): i for i in infos}
+    store = None
+    if gt is not None:
+        store = read_gt_store(gt)
+    records = records_from_infos(infos_path, nusc)
+    frames = _LazyFrames(records, image_size)
+    cache = build_cache(frames, by_token, store, cache_dir, image_size, nusc, progress=progress)
+    m = json.loads(man.read_text())
+    m["source"] = want
+    m["split"] = split
+    with atomic_write(man, "w") as f:
+        json.dump(m, f, indent=1)
+    return cache
+
+
+class _LazyFrames:
+    """Frames decoded one at a time (the whole split never sits in memory)."""
+
+    def __init__(self, records, image_size):
+        self.records, self.image_size = records, image_size
+
+    def __len__(self):
+        return len(self.records)
+
+    def __iter__(self):
+        from guide_bench.model.data import load_frame  # noqa: PLC0415
+
+        for rec in self.records:
+            yield load_frame(rec, self.image_size)

@@ -1,0 +1,123 @@
+"""``guide-bench train``: train the reference GUIDE model (docs/model.md, section Training)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+HELP = "train the reference GUIDE model on a nuScenes(-like) dataset (needs the model extra: torch)"
+DESCRIPTION = """\
+Trains the GUIDE reference model with the paper's losses (Hungarian matching per decoder
+layer, focal classification, L1 regression, centerness, yawness, the voxel focal loss through a
+differentiable splat, dense depth from the lidar), k-means anchors from the train GT, AdamW with
+warm-up and cosine decay. The first run of a split builds a training cache (images decoded and
+resized once, lidar depth, GT in model coordinates); later runs reuse it.
+
+Deterministic on CPU for a seed; --resume continues from the latest checkpoint to the same
+numbers as an uninterrupted run. Under torchrun it trains with DistributedDataParallel (gloo
+on CPU, nccl on GPUs); the global batch is batch-size x accum x processes.
+
+examples:
+  guide-bench build-gt --nusc D --occ3d D/gts --out D/gt --split train
+  guide-bench train --config tiny --nusc D --split train --gt D/gt --out runs/tiny --steps 4000
+  guide-bench train --config tiny --nusc D --split train --gt D/gt --out runs/tiny --resume
+  torchrun --nproc_per_node 2 -m guide_bench train --config tiny --nusc D --gt D/gt --out runs/ddp
+"""
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--config", default="tiny", help="model config name or JSON path (default tiny)")
+    parser.add_argument("--nusc", required=True, help="nuScenes(-like) root (tables, samples/, sweeps/)")
+    parser.add_argument("--split", default="train", help="split to train on (default train)")
+    parser.add_argument("--infos", default=None,
+                        help="mmdet3d infos .pkl of the split (default NUSC/nuscenes_infos_SPLIT.pkl)")
+    parser.add_argument("--gt", default=None,
+                        help="build-gt output (dir or gt_store_SPLIT.npz) for the voxel loss; "
+                        "without it the voxel loss is off")
+    parser.add_argument("--out", required=True, help="run directory (log, curves, checkpoints)")
+    parser.add_argument("--cache", default=None, help="training cache directory (default OUT/cache)")
+    parser.add_argument("--steps", type=int, default=4000, help="optimizer steps (default 4000)")
+    parser.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (default 2e-4)")
+    parser.add_argument("--warmup", type=int, default=200, help="warm-up steps (default 200)")
+    parser.add_argument("--weight-decay", type=float, default=0.01)
+    parser.add_argument("--grad-clip", type=float, default=10.0)
+    parser.add_argument("--batch-size", type=int, default=1, help="clips per micro-batch (default 1)")
+    parser.add_argument("--accum", type=int, default=1, help="micro-batches per process per step")
+    parser.add_argument("--clip-len", type=int, default=1,
+                        help="frames per clip; > 1 trains the temporal instance bank (default 1)")
+    parser.add_argument("--voxel-loss-from", type=int, default=0, help="step the voxel loss starts at")
+    parser.add_argument("--no-depth-loss", action="store_true", help="no dense depth supervision")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--ckpt-every", type=int, default=100, help="checkpoint every N steps")
+    parser.add_argument("--keep-ckpts", type=int, default=5, help="checkpoints kept (default 5)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch's)")
+    parser.add_argument("--init-from", default=None, help="start from these weights (a checkpoint)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint")
+    parser.add_argument("--cache-only", action="store_true", help="build the training cache and stop")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    try:
+        import torch  # noqa: F401, PLC0415
+    except ImportError:
+        raise ValueError("train needs torch: pip install 'guide-bench[model]'") from None
+    from guide_bench.model import train as T  # noqa: PLC0415
+    from guide_bench.model.config import load_config  # noqa: PLC0415
+    from guide_bench.model.train_data import ensure_cache  # noqa: PLC0415
+
+    rank, _ = _rank()
+    config = load_config(args.config)
+    out = Path(args.out)
+    cache_dir = Path(args.cache) if args.cache else out / "cache"
+    nusc = Path(args.nusc)
+    if not nusc.is_dir():
+        raise FileNotFoundError(f"--nusc {nusc}: not a directory")
+    infos = Path(args.infos) if args.infos else nusc / f"nuscenes_infos_{args.split}.pkl"
+    if rank == 0:
+        ensure_cache(cache_dir, nusc, infos, args.split, args.gt, config, progress=not args.no_progress)
+    _barrier_file(cache_dir / "manifest.json")
+    if args.cache_only:
+        print(f"training cache: {cache_dir}")
+        return 0
+    if args.gt is None and rank == 0:
+        logging.getLogger(__name__).warning("no --gt: training without the voxel loss")
+    opts = T.TrainOptions(
+        cache=str(cache_dir), out=str(out), config=args.config, steps=args.steps, lr=args.lr,
+        weight_decay=args.weight_decay, warmup=args.warmup, grad_clip=args.grad_clip,
+        batch_size=args.batch_size, accum=args.accum, clip_len=args.clip_len, seed=args.seed,
+        ckpt_every=args.ckpt_every, keep_ckpts=args.keep_ckpts,
+        voxel_loss_from=args.voxel_loss_from if args.gt else 10**12, depth_loss=not args.no_depth_loss,
+        threads=args.threads, progress=not args.no_progress, init_from=args.init_from,
+        extra={"resume": args.resume})
+    try:
+        summary = T.train(opts, config=config)
+    except T.TrainingDiverged as e:
+        print(f"guide-bench train: stopped: {e}")
+        return 3
+    except KeyboardInterrupt:
+        ck = T.latest_checkpoint(out)
+        print(f"guide-bench train: interrupted; latest checkpoint {ck} (continue with --resume)")
+        return 130
+    if rank == 0:
+        print(f"trained steps {summary['start_step']}..{summary['end_step']}: {out}")
+        print(f"  log {out / 'train_log.csv'}, curve {out / 'loss_curve.png'}, "
+              f"checkpoint {T.latest_checkpoint(out)}")
+    return 0
+
+
+def _rank() -> tuple[int, int]:
+    import os  # noqa: PLC0415
+
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def _barrier_file(path: Path, timeout: float = 7200.0) -> None:
+    """Other ranks wait for rank 0's cache (the process group is not up yet)."""
+    import time  # noqa: PLC0415
+
+    t0 = time.time()
+    while not path.exists():
+        if time.time() - t0 > timeout:
+            raise FileNotFoundError(f"{path}: the training cache did not appear")
+        time.sleep(2.0)
