@@ -195,10 +195,9 @@ def save_checkpoint(run: Path, step: int, model, opt, sched, opts: TrainOptions,
     tmp = root / f".tmp_{name}_{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    meta = {"step": step, "config": config_name, "format": "guide-bench-train-checkpoint",
-            **(extra_meta or {})}
+    meta = {"step": step, "config": config_name, **(extra_meta or {})}
     save_file({k: v.detach().contiguous() for k, v in m.state_dict().items()}, str(tmp / "model.safetensors"),
-              metadata={"guide_bench": json.dumps(meta)})
+              metadata=weights_metadata(m, meta))
     torch.save({"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
                 "torch_rng": torch.get_rng_state()}, tmp / "state.pt")
     (tmp / "meta.json").write_text(json.dumps({**meta, "options": asdict(opts)}, indent=1))
@@ -212,6 +211,17 @@ def save_checkpoint(run: Path, step: int, model, opt, sched, opts: TrainOptions,
         if old.name != name and not (old / "keep").exists():
             shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def weights_metadata(model, extra: dict) -> dict:
+    """safetensors metadata as ``guide_bench.model.checkpoint`` writes it (format, config, class
+    names), so ``predict --checkpoint RUN/checkpoints/step_N/model.safetensors`` reads the config."""
+    meta = {"training": json.dumps(extra)}
+    cfg = getattr(model, "cfg", None)
+    if cfg is not None and hasattr(cfg, "to_dict"):
+        meta.update({"format": "guide-bench-model", "config": json.dumps(cfg.to_dict()),
+                     "class_names": json.dumps(list(cfg.class_names))})
+    return meta
 
 
 def latest_checkpoint(run: Path) -> Path | None:
