@@ -15,7 +15,7 @@ from guide_bench.model.train_data import build_cache
 W, H = 32, 16
 
 
-def _projection(cam: int) -> np.ndarray:
+def _projection(cam: int, w: int = W, h: int = H) -> np.ndarray:
     """ego -> pixels of a pinhole camera looking along yaw = cam * 60 deg."""
     yaw = math.radians(60 * cam)
     fwd = np.array([math.cos(yaw), math.sin(yaw), 0.0])
@@ -25,12 +25,12 @@ def _projection(cam: int) -> np.ndarray:
     ego2cam[:3, :3] = r
     ego2cam[:3, 3] = -r @ np.array([0, 0, 1.5])
     k = np.eye(4)
-    k[0, 0] = k[1, 1] = 16.0
-    k[0, 2], k[1, 2] = W / 2, H / 2
+    k[0, 0] = k[1, 1] = w / 2
+    k[0, 2], k[1, 2] = w / 2, h / 2
     return k @ ego2cam
 
 
-def make_cache(root: Path, n_scenes: int = 2, per_scene: int = 3, seed: int = 0):
+def make_cache(root: Path, n_scenes: int = 2, per_scene: int = 3, seed: int = 0, w: int = W, h: int = H):
     """A cache of n_scenes x per_scene samples with random images, lidar and boxes."""
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True, exist_ok=True)
@@ -52,11 +52,11 @@ def make_cache(root: Path, n_scenes: int = 2, per_scene: int = 3, seed: int = 0)
                           "ann_tokens": np.array([f"{tok}a{i}" for i in range(n)])}
             t_global = np.eye(4)
             t_global[:3, 3] = [10.0 * k, 3.0 * s, 0]
-            frames.append({"img": rng.integers(0, 255, (6, H, W, 3), dtype=np.uint8),
-                           "projection_mat": np.stack([_projection(c) for c in range(6)]),
-                           "image_wh": np.tile([W, H], (6, 1)), "T_global": t_global,
+            frames.append({"img": rng.integers(0, 255, (6, h, w, 3), dtype=np.uint8),
+                           "projection_mat": np.stack([_projection(c, w, h) for c in range(6)]),
+                           "image_wh": np.tile([w, h], (6, 1)), "T_global": t_global,
                            "timestamp": 1e9 + 0.5 * k, "scene_token": f"scene{s}", "sample_token": tok})
-    return build_cache(frames, infos, None, root / "cache", (W, H), root, progress=False)
+    return build_cache(frames, infos, None, root / "cache", (w, h), root, progress=False)
 
 
 class FakeConfig:

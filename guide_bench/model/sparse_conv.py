@@ -80,11 +80,15 @@ class SubMConv3d(nn.Module):
         offs, off_id, rows_out, rows_in = subm_pairs(idx, self.kernel, max_quirk)
         counts = torch.bincount(off_id, minlength=len(offs)).tolist()
         xin = x[rows_in]
+        # One view of the weight per offset (offsets are in itertools.product order, i.e. the
+        # C order of the k x k x k axes): unbind's backward stacks the offsets' gradients once,
+        # where indexing weight[:, i, j, k, :] per offset allocated a zero weight-sized gradient
+        # for each of the k^3 offsets (2.6 s of a 7.6 s tiny training step).
+        per_offset = self.weight.flatten(1, 3).unbind(1)              # k^3 x [C_out, C_in]
         parts, start = [], 0
         for o, n in enumerate(counts):          # one GEMM per kernel offset that has pairs
             if n:
-                i, j, k = offs[o].tolist()
-                parts.append(xin[start:start + n] @ self.weight[:, i, j, k, :].t())
+                parts.append(xin[start:start + n] @ per_offset[o].t())
                 start += n
         out = x.new_zeros(B * M, self.weight.shape[0])
         if parts:
