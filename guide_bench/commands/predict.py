@@ -12,8 +12,11 @@ write a guide-bench prediction file: instance voxels from the guide-cuda splat, 
 velocities, scores, cls_scores and track ids; with --gaussians also the raw Gaussians (then
 `score --splat exact|guide-cuda --voxel-size 0.2` voxelizes those).
 
-Without --checkpoint the model has random weights and the file says so (meta.model.weights);
-`score` and `report` repeat it. Needs the `model` extra (torch, safetensors).
+Without --checkpoint the shipped guide-tiny-synth weights are used (the tiny model trained on
+the synthetic train scenes; docs/model.md); --random-weights runs the untrained model and the
+file says so (meta.model.weights); `score` and `report` repeat it. --voxels-from boxes
+voxelises the model's boxes instead of splatting its Gaussians (same weights). Needs the
+`model` extra (torch, safetensors).
 
 Finished scenes are kept in OUT.parts/ and skipped on a re-run (resume after Ctrl-C); the
 parts are merged into OUT at the end. --shard i/n runs scenes i, i+n, ... (0 <= i < n) so
@@ -30,7 +33,14 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--checkpoint", metavar="FILE", help=".pth (released, mmcv) or .safetensors (own)")
+    parser.add_argument("--checkpoint", metavar="FILE",
+                        help=".pth (released, mmcv) or .safetensors (own); default the shipped "
+                             "guide-tiny-synth weights (trained on the synthetic train scenes)")
+    parser.add_argument("--random-weights", action="store_true",
+                        help="no checkpoint: the untrained model (random weights), as a reference row")
+    parser.add_argument("--voxels-from", choices=("gaussians", "boxes"), default="gaussians",
+                        help="instance voxels from the model's Gaussians (guide-cuda splat, default) or "
+                             "from its boxes (voxel centres inside the box): same weights, two shapes")
     parser.add_argument("--config", default=None,
                         help="official, tiny or a JSON file (default: the checkpoint's embedded config, "
                              "else tiny)")
@@ -85,7 +95,8 @@ def merge(files, out, protocol=None) -> int:
 def _model_id(m):
     if not isinstance(m, dict):
         return None
-    return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"))
+    return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"),
+            m.get("voxels_from"))
 
 
 def run(args) -> int:
@@ -106,12 +117,25 @@ def run(args) -> int:
     except ImportError:
         raise ValueError("predict needs torch: pip install 'guide-bench[model]'") from None
     from guide_bench.model import runner
+    from guide_bench.model.weights import default_checkpoint
+
+    if args.random_weights and args.checkpoint:
+        raise ValueError("give --checkpoint FILE or --random-weights, not both")
+    checkpoint = args.checkpoint
+    if checkpoint is None and not args.random_weights:
+        checkpoint = default_checkpoint()
+        if checkpoint is None:
+            log.warning("the shipped checkpoint is not installed: random weights")
+        elif args.config not in (None, "tiny"):
+            raise ValueError(f"--config {args.config}: the shipped checkpoint is tiny; give --checkpoint "
+                             "or --random-weights")
 
     summary = runner.predict(
-        checkpoint=args.checkpoint, config=args.config, nusc=args.nusc, version=args.version,
+        checkpoint=checkpoint, config=None if args.checkpoint is None and checkpoint else args.config,
+        nusc=args.nusc, version=args.version,
         split=args.split, infos=args.infos, data_root=args.data_root, out=args.out, device=args.device,
         samples=args.samples, gaussians=args.gaussians, shard=shard, threads=args.threads,
-        protocol=protocol, progress=not args.no_progress)
+        protocol=protocol, progress=not args.no_progress, voxels_from=args.voxels_from)
     if summary["interrupted"]:
         print(f"interrupted: {summary['scenes_done']} finished scene(s) kept in {summary['parts']}; "
               "run the same command again to resume")

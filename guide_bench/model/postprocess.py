@@ -74,9 +74,18 @@ def label_map(class_names, protocol) -> np.ndarray:
     return np.array([det.index(c) for c in class_names], np.int64)
 
 
-def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False) -> dict:
-    """Keyword arguments of :meth:`PredictionWriter.add` for one decoded sample."""
+VOXELS_FROM = ("gaussians", "boxes")
+
+
+def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False,
+                  voxels_from: str = "gaussians") -> dict:
+    """Keyword arguments of :meth:`PredictionWriter.add` for one decoded sample. ``voxels_from``
+    "boxes" voxelises the model's own boxes (voxel centres inside the box, as the ``box``
+    ceiling does) instead of splatting its Gaussians: the same instances, scores and boxes."""
     from guide_bench.splat import splat_instances
+
+    if voxels_from not in VOXELS_FROM:
+        raise ValueError(f"voxels_from must be one of {list(VOXELS_FROM)}, got {voxels_from!r}")
 
     lab = label_map(class_names, protocol)
     labels = lab[dec["labels"]]
@@ -85,6 +94,11 @@ def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False
            "cls_scores": dec["cls_scores"], "track_ids": dec["track_ids"]}
     keep = occupancy_mask(dec)
     kwargs = {"labels": labels[keep], "scores": dec["scores"][keep], "detections": det}
+    if voxels_from == "boxes":
+        from guide_bench.commands.ceiling import box_voxels  # noqa: PLC0415
+
+        kwargs["voxels"] = box_voxels(boxes[keep, :7], protocol.grid)
+        return kwargs
     if "gs_means" not in dec:
         kwargs["voxels"] = [np.zeros(0, np.int64)] * int(keep.sum())
         return kwargs

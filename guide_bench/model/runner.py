@@ -45,21 +45,23 @@ def scenes_of(records):
 
 
 @torch.no_grad()
-def predict_scene(model: GUIDE, records, writer, protocol, gaussians: bool, device, bar=None) -> None:
+def predict_scene(model: GUIDE, records, writer, protocol, gaussians: bool, device, bar=None,
+                  voxels_from: str = "gaussians") -> None:
     """Run one scene (the bank starts empty; it also resets itself on gaps > 2 s)."""
     model.reset_temporal()
     for rec in records:
         frame = data.load_frame(rec, model.cfg.image_size)
         out = model(data.to_batch([frame], device))
         dec = postprocess.decode(out)[0]
-        writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians))
+        writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians,
+                                                          voxels_from))
         if bar is not None:
             bar.update(1)
 
 
 def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval", split="val", infos=None,
             data_root=None, out, device="cpu", samples=None, gaussians=False, shard=(0, 1), threads=None,
-            protocol=None, progress=True) -> dict:
+            protocol=None, progress=True, voxels_from="gaussians") -> dict:
     from tqdm import tqdm
 
     from guide_bench.predictions import PredictionWriter, read_predictions
@@ -70,6 +72,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
         torch.set_num_threads(threads)
     model, meta = build(config, checkpoint, device)
     meta["gaussians"] = bool(gaussians)
+    meta["voxels_from"] = voxels_from
     if infos:
         records = data.records_from_infos(infos, data_root)
     else:
@@ -83,8 +86,8 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     done = {p.stem for p in parts.glob("*.pkl")}
     for token in done:
         m = read_predictions(parts / f"{token}.pkl", protocol).meta.get("model") or {}
-        if (m.get("config"), m.get("checkpoint_sha256"), m.get("gaussians")) != \
-                (meta["config"], meta["checkpoint_sha256"], meta["gaussians"]):
+        if (m.get("config"), m.get("checkpoint_sha256"), m.get("gaussians"), m.get("voxels_from")) != \
+                (meta["config"], meta["checkpoint_sha256"], meta["gaussians"], meta["voxels_from"]):
             raise ValueError(f"{parts / (token + '.pkl')}: left by a run with another model or options; "
                              f"delete {parts} to start over")
     todo = [(s, r) for s, r in scenes if s not in done]
@@ -94,7 +97,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     try:
         for scene, recs in todo:
             part = PredictionWriter(parts / f"{scene}.pkl", protocol, meta={"model": meta})
-            predict_scene(model, recs, part, protocol, gaussians, device, bar)
+            predict_scene(model, recs, part, protocol, gaussians, device, bar, voxels_from)
             part.write()
             done.add(scene)
     except KeyboardInterrupt:

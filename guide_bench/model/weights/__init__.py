@@ -1,0 +1,14 @@
+"""Weights shipped with guide-bench (package data): ``guide-tiny-synth.safetensors``, the tiny
+GUIDE trained on the synthetic ``train`` preset only (docs/model.md, section Training)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+SHIPPED = "guide-tiny-synth.safetensors"
+
+
+def default_checkpoint() -> Path | None:
+    """Path of the shipped checkpoint, or None when it is not installed."""
+    p = Path(__file__).with_name(SHIPPED)
+    return p if p.is_file() else None
