@@ -136,3 +136,28 @@ def test_two_ddp_processes_give_the_one_process_loss_curve(cache, tmp_path):
     for k in wa:
         if "running_" not in k and "num_batches" not in k:
             assert torch.allclose(wa[k], wb[k], atol=1e-5), k
+
+
+def small_guide_config():
+    from guide_bench.model.config import load_config
+
+    d = load_config("tiny").to_dict()
+    d.update(name="tiny-test", image_size=[128, 64], num_queries=16, num_cached=8, num_gaussians=4)
+    return load_config(d)
+
+
+def test_real_guide_trains_two_steps_and_predict_reads_the_checkpoint(tmp_path):
+    from guide_bench.model import checkpoint as ckpt
+    from guide_bench.model.guide import GUIDE
+
+    cache = make_cache(tmp_path / "c", 1, 2, w=128, h=64)
+    cfg = small_guide_config()
+    run = tmp_path / "run"
+    T.train(opts(cache, run, steps=2, warmup=1, ckpt_every=2, config="tiny-test"), config=cfg)
+    r = rows(run)
+    assert len(r) == 2 and all(np.isfinite(float(x["total"])) for x in r)
+    assert {"cls_0", "box_0", "cls_1", "cls_2", "vox", "depth"} <= set(r[0])
+    path = run / "checkpoints" / "step_000002" / "model.safetensors"
+    got = ckpt.config_of_checkpoint(path)
+    assert got is not None and got.num_queries == 16
+    ckpt.load_weights(GUIDE(got), path)  # strict

@@ -78,6 +78,28 @@ def build_model(config):
     return GUIDE(config)
 
 
+def init_for_training(model) -> None:
+    """MODEL.md section 4's init (the network's constructors keep torch defaults): xavier_uniform
+    on every >1-d parameter of the head's non-refine layers (not the sparse conv, whose 5-d
+    kernel has its own fan), DFG ``weights_fc`` zero, classifier biases -log(99) (p = 0.01)."""
+    head = getattr(getattr(model, "head", None), "det_head", None)
+    if head is None:
+        return
+    for op, layer in zip(head.operation_order, head.layers):
+        if layer is None or op.startswith("refine") or op == "sparse_conv":
+            continue
+        for p in layer.parameters():
+            if p.dim() > 1 and p.requires_grad:
+                torch.nn.init.xavier_uniform_(p)
+    for name, mod in model.named_modules():
+        if name.endswith("weights_fc") and isinstance(mod, torch.nn.Linear):
+            torch.nn.init.zeros_(mod.weight)
+            torch.nn.init.zeros_(mod.bias)
+        if name.endswith("cls_layers") and isinstance(mod, torch.nn.Sequential):
+            last = [m for m in mod if isinstance(m, torch.nn.Linear)][-1]
+            torch.nn.init.constant_(last.bias, -math.log(99.0))
+
+
 def set_anchors(model, anchors: np.ndarray) -> bool:
     """Copy k-means anchors into the instance bank's ``anchor`` parameter (first match)."""
     a = torch.as_tensor(anchors, dtype=torch.float32)
@@ -332,6 +354,7 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
 
     torch.manual_seed(opts.seed)
     model = (model_factory or build_model)(config)
+    init_for_training(model)
     centres = cache.meta["gt_targets"][:, :3]
     n_anchor = getattr(config, "num_queries", None)
     if n_anchor and len(centres):
