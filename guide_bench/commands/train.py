@@ -53,6 +53,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch's)")
     parser.add_argument("--init-from", default=None, help="start from these weights (a checkpoint)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint")
+    parser.add_argument("--samples", type=int, default=None,
+                        help="train on the first N samples only (scene order), e.g. an overfit check")
     parser.add_argument("--cache-only", action="store_true", help="build the training cache and stop")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -89,7 +91,7 @@ def run(args) -> int:
         ckpt_every=args.ckpt_every, keep_ckpts=args.keep_ckpts,
         voxel_loss_from=args.voxel_loss_from if args.gt else 10**12, depth_loss=not args.no_depth_loss,
         threads=args.threads, progress=not args.no_progress, init_from=args.init_from,
-        extra={"resume": args.resume})
+        samples=args.samples, extra={"resume": args.resume})
     try:
         summary = T.train(opts, config=config)
     except T.TrainingDiverged as e:

@@ -66,6 +66,7 @@ class TrainOptions:
     threads: int = 0  # torch threads (0: leave)
     progress: bool = True
     init_from: str | None = None  # a checkpoint to start the weights from
+    samples: int | None = None  # only the first N samples of the cache (scene order): overfit runs
     extra: dict = field(default_factory=dict)
 
 
@@ -347,6 +348,9 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
     cache = TrainCache(opts.cache)
     protocol = load_protocol()
     all_clips = clips(cache.scene, cache.meta["timestamp"], opts.clip_len)
+    if opts.samples:
+        first = set(np.lexsort((cache.meta["timestamp"], cache.scene))[:opts.samples].tolist())
+        all_clips = [c for c in all_clips if set(c) <= first]
     if opts.clip_len > 1:
         all_clips = [c for c in all_clips if len(c) == opts.clip_len] or all_clips
     order = ClipOrder(all_clips, opts.batch_size, opts.seed)

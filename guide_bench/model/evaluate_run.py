@@ -1,0 +1,134 @@
+"""Score checkpoints of a training run on held-out scenes: ``guide-bench predict`` + ``score``.
+
+    python -m guide_bench.model.evaluate_run RUN_DIR --nusc VAL_ROOT --gt GT_DIR [--watch]
+
+For every checkpoint of RUN_DIR/checkpoints not yet evaluated: predict on the split (val by
+default), score it (mAP_occ with scene-bootstrap intervals, nuScenes detection), and append a
+row to RUN_DIR/eval_log.csv (step, detection mAP / NDS, mAP_occ^10 and its interval, car AP_occ
+at IoU 0.1). ``--watch`` keeps polling for new checkpoints until the run's last step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+FIELDS = ("step", "voxels_from", "det_mAP", "det_NDS", "mAP_occ10", "mAP_occ10_lo", "mAP_occ10_hi",
+          "car_AP_occ_0.1", "samples", "seconds")
+
+
+def _cli(argv: list[str]) -> None:
+    from guide_bench.cli import build_parser  # noqa: PLC0415
+
+    a = build_parser().parse_args(argv)
+    code = a._run(a)
+    if code:
+        raise RuntimeError(f"guide-bench {' '.join(argv)} failed with exit code {code}")
+
+
+def metrics_row(summary: dict) -> dict:
+    """The numbers we track, from a score metrics_summary.json."""
+    occ = summary.get("occupancy", summary)
+    row = {}
+    m = occ.get("mAP_occ", {})
+    key = next((k for k in ("10", "all", "det10") if k in m), next(iter(m), None))
+    row["mAP_occ10"] = m.get(key) if key else None
+    ci = (summary.get("bootstrap") or {}).get("ci95", {}).get(f"occupancy.mAP_occ.{key}")
+    row["mAP_occ10_lo"], row["mAP_occ10_hi"] = (ci if ci else (None, None))
+    ap = occ.get("AP", {}).get("car", {})
+    row["car_AP_occ_0.1"] = ap.get("0.1") if isinstance(ap, dict) else None
+    det = summary.get("detection") or {}
+    row["det_mAP"], row["det_NDS"] = det.get("mAP"), det.get("NDS")
+    return row
+
+
+def evaluate(checkpoint, nusc, gt, out: Path, split: str = "val", voxels_from: str = "gaussians",
+             bootstrap: int = 100, samples: int | None = None, threads: int = 1) -> dict:
+    """Predict + score one checkpoint (None: random weights) into ``out``; returns metrics_row."""
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    preds = out / "predictions.pkl"
+    weights = ["--checkpoint", str(checkpoint)] if checkpoint else ["--random-weights", "--config", "tiny"]
+    extra = ["--samples", str(samples)] if samples else []
+    _cli(["predict", *weights, "--nusc", str(nusc), "--split", split, "--out", str(preds),
+          "--voxels-from", voxels_from, "--threads", str(threads), "--no-progress", *extra])
+    _cli(["score", str(preds), "--gt", str(gt), "--out", str(out / "score"), "--nusc", str(nusc),
+          "--split", split, "--bootstrap", str(bootstrap), "--no-progress"])
+    summary = json.loads((out / "score" / "metrics_summary.json").read_text())
+    row = metrics_row(summary)
+    row.update(voxels_from=voxels_from, seconds=round(time.perf_counter() - t0, 1), samples=samples or "all")
+    return row
+
+
+def _done_steps(path: Path) -> set[tuple[str, str]]:
+    if not path.exists():
+        return set()
+    with open(path, newline="") as f:
+        return {(r["step"], r["voxels_from"]) for r in csv.DictReader(f)}
+
+
+def _append(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=FIELDS, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def evaluate_run(run: Path, nusc, gt, split="val", watch=False, voxels_from=("gaussians",), bootstrap=100,
+                 samples=None, poll=60.0, every: int = 1) -> None:
+    """Evaluate each checkpoint of ``run`` (every ``every``-th) not yet in eval_log.csv."""
+    log_path = run / "eval_log.csv"
+    while True:
+        ckpts = sorted((run / "checkpoints").glob("step_*/model.safetensors"))
+        done = _done_steps(log_path)
+        todo = [c for c in ckpts if int(c.parent.name[5:]) % every == 0]
+        for c in todo:
+            step = str(int(c.parent.name[5:]))
+            for vf in voxels_from:
+                if (step, vf) in done:
+                    continue
+                (c.parent / "keep").touch()  # the trainer does not delete evaluated checkpoints
+                row = evaluate(c, nusc, gt, run / "eval" / f"step_{int(step):06d}_{vf}", split, vf,
+                               bootstrap, samples)
+                row["step"] = step
+                _append(log_path, row)
+                log.info("step %s (%s): %s", step, vf, row)
+        if not watch:
+            return
+        latest = run / "checkpoints" / "latest.json"
+        opts = json.loads((run / "run.json").read_text())["options"] if (run / "run.json").exists() else {}
+        if latest.exists() and json.loads(latest.read_text())["step"] >= opts.get("steps", 1 << 60):
+            if all((str(int(c.parent.name[5:])), vf) in _done_steps(log_path) for c in todo for vf in voxels_from):
+                return
+        time.sleep(poll)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m guide_bench.model.evaluate_run", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", type=Path)
+    p.add_argument("--nusc", required=True)
+    p.add_argument("--gt", required=True)
+    p.add_argument("--split", default="val")
+    p.add_argument("--watch", action="store_true")
+    p.add_argument("--boxes", action="store_true", help="also score --voxels-from boxes")
+    p.add_argument("--bootstrap", type=int, default=100)
+    p.add_argument("--samples", type=int, default=None)
+    p.add_argument("--every", type=int, default=1, help="only checkpoints whose step is a multiple of N")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    vf = ("gaussians", "boxes") if a.boxes else ("gaussians",)
+    evaluate_run(a.run, a.nusc, a.gt, a.split, a.watch, vf, a.bootstrap, a.samples, every=a.every)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
