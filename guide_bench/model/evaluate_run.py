@@ -106,7 +106,8 @@ def evaluate_run(run: Path, nusc, gt, split="val", watch=False, voxels_from=("ga
         latest = run / "checkpoints" / "latest.json"
         opts = json.loads((run / "run.json").read_text())["options"] if (run / "run.json").exists() else {}
         if latest.exists() and json.loads(latest.read_text())["step"] >= opts.get("steps", 1 << 60):
-            if all((str(int(c.parent.name[5:])), vf) in _done_steps(log_path) for c in todo for vf in voxels_from):
+            done = _done_steps(log_path)
+            if all((str(int(c.parent.name[5:])), vf) in done for c in todo for vf in voxels_from):
                 return
         time.sleep(poll)
 
