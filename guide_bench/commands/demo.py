@@ -73,6 +73,31 @@ class _Stages:
             json.dump({"params": self.params, "done": self.done}, f, indent=1)
 
 
+# The demo's camera images: the size the shipped checkpoint was trained on (its input is 256 x 128).
+CAMERA_SIZE = (256, 144)
+
+
+def _has_model() -> bool:
+    try:
+        import torch  # noqa: F401, PLC0415
+    except ImportError:
+        return False
+    from guide_bench.model.weights import default_checkpoint  # noqa: PLC0415
+
+    return default_checkpoint() is not None
+
+
+def _model_runs(out: Path) -> list[tuple[Path, list[str]]]:
+    """(run dir, predict weights arguments) of the model rows: the shipped checkpoint with its
+    Gaussians, the same weights voxelised from its boxes, and the untrained network (same config)."""
+    from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint  # noqa: PLC0415
+
+    ck = str(default_checkpoint())
+    return [(out / "runs" / "guide-tiny-synth", ["--checkpoint", ck]),
+            (out / "runs" / "guide-tiny-synth-boxes", ["--checkpoint", ck, "--voxels-from", "boxes"]),
+            (out / "runs" / "guide-untrained", ["--random-weights", "--config", SHIPPED_CONFIG])]
+
+
 def run(args) -> int:
     from guide_bench.cli import build_parser
 
@@ -85,7 +110,10 @@ def run(args) -> int:
     version, split = "v1.0-trainval", "val"
     t0 = time.perf_counter()
     print(f"guide-bench demo: preset {args.preset}, seed {args.seed}, output {out}", flush=True)
-    st = _Stages(out, {"preset": args.preset, "seed": args.seed}, args.force, 5)
+    model = _has_model()
+    model_runs = _model_runs(out) if model else []
+    st = _Stages(out, {"preset": args.preset, "seed": args.seed, "model": model}, args.force,
+                 5 + 2 * len(model_runs))
     progress = [] if not args.no_progress else ["--no-progress"]
     workers = [] if args.workers is None else ["--workers", str(args.workers)]
     parser = build_parser()
@@ -100,9 +128,11 @@ def run(args) -> int:
     def dataset():
         from guide_bench.synth import generate
 
-        # the chain scores occupancy labels only: no camera images or sweeps (keeps the demo short)
+        # camera images (at the size the shipped model was trained on) only for the model rows;
+        # without them the chain scores occupancy labels only (no images or sweeps: short)
+        sensors = {"camera_size": CAMERA_SIZE} if model else {"sensor_files": False}
         generate(data, args.preset, seed=args.seed, workers=args.workers or 1, progress=not args.no_progress,
-                 sensor_files=False)
+                 **sensors)
 
     def baseline():
         from guide_bench.baseline import write_baseline
@@ -116,7 +146,7 @@ def run(args) -> int:
         from reports.report import bev_sample_from, write_report
 
         bev = bev_sample_from(read_gt_store(store_path), read_predictions(preds))
-        write_report([run_dir], report_dir, paper_rows=True, bev=bev)
+        write_report([run_dir, *[d for d, _ in model_runs]], report_dir, paper_rows=True, bev=bev)
 
     st.run("synth", f"synthetic dataset ({args.preset}) -> {data}", [data / version / "sample.json"], dataset)
     st.run("build-gt", f"instance GT of the {split} split -> {gt}", [store_path],
@@ -129,6 +159,23 @@ def run(args) -> int:
            lambda: command(["score", str(preds), "--gt", str(store_path), "--out", str(run_dir),
                             "--nusc", str(data), "--version", version, "--split", split,
                             "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), *progress]))
+    for d, weights in model_runs:
+        def predict(d=d, weights=weights):
+            command(["predict", *weights, "--nusc", str(data), "--version", version, "--split", split,
+                     "--out", str(d / "predictions.pkl"), *progress])
+
+        def score(d=d):
+            command(["score", str(d / "predictions.pkl"), "--gt", str(store_path), "--out", str(d),
+                     "--nusc", str(data), "--version", version, "--split", split,
+                     "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), *progress])
+
+        st.run(f"predict:{d.name}", f"GUIDE on the {split} camera images -> {d}", [d / "predictions.pkl"],
+               predict)
+        st.run(f"score:{d.name}", f"occupancy + detection/tracking -> {d}", [d / "metrics_summary.json"],
+               score)
+    if not model_runs:
+        print("(no torch or no shipped checkpoint: the GUIDE rows are skipped; "
+              "pip install 'guide-bench[model]')", flush=True)
     st.run("report", f"tables and plots -> {report_dir}", [report_dir / "report.md"], report)
     main_md = (report_dir / "tables" / "main.md").read_text()
     print(f"\n{main_md}\ndemo finished in {time.perf_counter() - t0:.1f} s", flush=True)

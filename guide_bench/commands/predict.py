@@ -38,6 +38,7 @@ def add_arguments(parser) -> None:
                              "guide-tiny-synth weights (trained on the synthetic train scenes)")
     parser.add_argument("--random-weights", action="store_true",
                         help="no checkpoint: the untrained model (random weights), as a reference row")
+    parser.add_argument("--seed", type=int, default=0, help="torch seed of the random weights (default 0)")
     parser.add_argument("--voxels-from", choices=("gaussians", "boxes"), default="gaussians",
                         help="instance voxels from the model's Gaussians (guide-cuda splat, default) or "
                              "from its boxes (voxel centres inside the box): same weights, two shapes")
@@ -113,11 +114,13 @@ def run(args) -> int:
         raise ValueError("--infos needs --data-root DIR (where the image paths start)")
     shard = _parse_shard(args.shard)
     try:
-        import torch  # noqa: F401
+        import torch
     except ImportError:
         raise ValueError("predict needs torch: pip install 'guide-bench[model]'") from None
     from guide_bench.model import runner
-    from guide_bench.model.weights import default_checkpoint
+    from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint
+
+    torch.manual_seed(args.seed)  # the random weights (--random-weights) are reproducible
 
     if args.random_weights and args.checkpoint:
         raise ValueError("give --checkpoint FILE or --random-weights, not both")
@@ -126,9 +129,9 @@ def run(args) -> int:
         checkpoint = default_checkpoint()
         if checkpoint is None:
             log.warning("the shipped checkpoint is not installed: random weights")
-        elif args.config not in (None, "tiny"):
-            raise ValueError(f"--config {args.config}: the shipped checkpoint is tiny; give --checkpoint "
-                             "or --random-weights")
+        elif args.config not in (None, SHIPPED_CONFIG):
+            raise ValueError(f"--config {args.config}: the shipped checkpoint is {SHIPPED_CONFIG}; give "
+                             "--checkpoint FILE or --random-weights with another config")
 
     summary = runner.predict(
         checkpoint=checkpoint, config=None if args.checkpoint is None and checkpoint else args.config,

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-CONFIG_NAMES = ("official", "tiny")
+CONFIG_NAMES = ("official", "tiny", "tiny-synth")
 
 
 @dataclass(frozen=True)

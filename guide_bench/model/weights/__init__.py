@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 SHIPPED = "guide-tiny-synth.safetensors"
+SHIPPED_CONFIG = "tiny-synth"  # its architecture (guide_bench/model/configs/tiny-synth.json)
 
 
 def default_checkpoint() -> Path | None:
