@@ -384,7 +384,9 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
             log.info("resumed from %s (step %d)", ck, start)
     elif resume and rank == 0:
         log.info("no checkpoint in %s: starting from step 0", run)
-    ddp_model = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    # find_unused_parameters: a single-frame step leaves the temporal-only parameters without a gradient
+    ddp_model = (torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+                 if distributed else model)
     csv_log = CsvLog(run / "train_log.csv", start if ck is not None else None) if rank == 0 else None
     if rank == 0:
         with atomic_write(run / "run.json", "w") as f:
