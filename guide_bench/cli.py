@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "report": "report",
     "demo": "demo",
     "predict": "predict",
+    "train": "train",
 }
 
 

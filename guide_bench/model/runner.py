@@ -48,21 +48,23 @@ def scenes_of(records):
 
 
 @torch.no_grad()
-def predict_scene(model: GUIDE, records, writer, protocol, gaussians: bool, device, bar=None) -> None:
+def predict_scene(model: GUIDE, records, writer, protocol, gaussians: bool, device, bar=None,
+                  voxels_from: str = "gaussians") -> None:
     """Run one scene (the bank starts empty; it also resets itself on gaps > 2 s)."""
     model.reset_temporal()
     for rec in records:
         frame = data.load_frame(rec, model.cfg.image_size)
         out = model(data.to_batch([frame], device))
         dec = postprocess.decode(out)[0]
-        writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians))
+        writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians,
+                                                          voxels_from))
         if bar is not None:
             bar.update(1)
 
 
 def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval", split="val", infos=None,
             data_root=None, out, device="cpu", samples=None, gaussians=False, shard=(0, 1), threads=None,
-            protocol=None, progress=True, scheduler=None) -> dict:
+            protocol=None, progress=True, scheduler=None, voxels_from="gaussians") -> dict:
     """``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): the
     scenes run on its workers (each writes its scene's part), merged here in scene order."""
     from tqdm import tqdm
@@ -75,6 +77,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
         torch.set_num_threads(threads)
     model, meta = build(config, checkpoint, device)
     meta["gaussians"] = bool(gaussians)
+    meta["voxels_from"] = voxels_from
     if infos:
         records = data.records_from_infos(infos, data_root)
     else:
@@ -88,8 +91,8 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     done = {p.stem for p in parts.glob("*.pkl")}
     for token in done:
         m = read_predictions(parts / f"{token}.pkl", protocol).meta.get("model") or {}
-        if (m.get("config"), m.get("checkpoint_sha256"), m.get("gaussians")) != \
-                (meta["config"], meta["checkpoint_sha256"], meta["gaussians"]):
+        if (m.get("config"), m.get("checkpoint_sha256"), m.get("gaussians"), m.get("voxels_from")) != \
+                (meta["config"], meta["checkpoint_sha256"], meta["gaussians"], meta["voxels_from"]):
             raise ValueError(f"{parts / (token + '.pkl')}: left by a run with another model or options; "
                              f"delete {parts} to start over")
     todo = [(s, r) for s, r in scenes if s not in done]
@@ -98,12 +101,13 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     t0, interrupted = time.perf_counter(), False
     try:
         if scheduler is not None:
-            common = (str(parts), config, checkpoint, device, gaussians, protocol.to_dict(), threads, meta)
+            common = (str(parts), config, checkpoint, device, gaussians, protocol.to_dict(), threads, meta,
+                      voxels_from)
             _predict_on_cluster(todo, scheduler, common, bar, done)
         else:
             for scene, recs in todo:
                 part = PredictionWriter(parts / f"{scene}.pkl", protocol, meta={"model": meta})
-                predict_scene(model, recs, part, protocol, gaussians, device, bar)
+                predict_scene(model, recs, part, protocol, gaussians, device, bar, voxels_from)
                 part.write()
                 done.add(scene)
     except KeyboardInterrupt:
@@ -139,7 +143,7 @@ def _predict_on_cluster(todo, scheduler: str, common: tuple, bar, done: set) -> 
 
 
 def predict_scene_part(records, parts_dir, config, checkpoint, device, gaussians, protocol_dict, threads,
-                       meta) -> int:
+                       meta, voxels_from="gaussians") -> int:
     """One scene on a cluster worker: write its part ``PARTS/<scene>.pkl`` (atomically) as the serial
     loop does; returns its number of frames. torch runs ``threads`` threads (default 1, what Dask
     gives a worker): its float sums depend on the thread count, so a serial run with the same
@@ -154,7 +158,7 @@ def predict_scene_part(records, parts_dir, config, checkpoint, device, gaussians
                          "client's; the workers must see the same files (docs/cluster.md)")
     protocol = protocol_from_dict(protocol_dict)
     part = PredictionWriter(Path(parts_dir) / f"{records[0].scene_token}.pkl", protocol, meta={"model": meta})
-    predict_scene(model, records, part, protocol, gaussians, device)
+    predict_scene(model, records, part, protocol, gaussians, device, voxels_from=voxels_from)
     part.write()
     return len(records)
 
