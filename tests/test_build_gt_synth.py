@@ -53,11 +53,11 @@ def test_devkit_path_equals_infos_path(built):
 
 def test_sparseocc_devkit_path_equals_infos_path(tiny, tmp_path):
     # The devkit path names boxes as the infos do (detection names), so sparseocc skips no car.
-    dev = load_devkit(tiny, "v1.0-trainval", "val", tiny / "gts")
-    inf, _ = load_infos(tiny / "nuscenes_infos_val.pkl", tiny / "gts")
+    dev = load_devkit(tiny, "v1.0-trainval", "val", tiny / "gts", P)
+    inf, _ = load_infos(tiny / "nuscenes_infos_val.pkl", tiny / "gts", P)
     for samples, d in ((inf, tmp_path / "inf"), (dev, tmp_path / "dev")):
         assert run_build(samples, d, split="val", source="x", convention="sparseocc", workers=1,
-                         progress=False).ok
+                         progress=False, protocol=P).ok
     a, b = tree_bytes(tmp_path / "inf"), tree_bytes(tmp_path / "dev")
     assert sum(k.endswith("labels.npz") for k in a) == len(inf)
     a.pop("gt_store_val.npz"), b.pop("gt_store_val.npz")
