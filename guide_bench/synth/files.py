@@ -8,7 +8,7 @@ import zlib
 
 import numpy as np
 
-from guide_bench import fileio
+from guide_bench.core import fileio
 from guide_bench.core.fileio import atomic_write
 
 
