@@ -51,7 +51,7 @@ def run(quick: bool = False):
 
     scene, frame, look, k, inputs = _scene()
     out = []
-    w, h = (48, 27) if quick else (160, 90)
+    w, h = (48, 27) if quick else (96, 54)  # the reference shades pixel by pixel in Python
     cams = sensors.cameras((w, h))
 
     def fast_small():
