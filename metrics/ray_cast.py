@@ -167,11 +167,6 @@ def _cast(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
             dist[n, k] = np.float32(np.float32(walk_d[n, k]) * vs)
 
 
-def occupied(semantics: np.ndarray, free: int) -> np.ndarray:
-    """Flat uint8 occupancy of a semantic grid: label != free."""
-    return np.ascontiguousarray((np.asarray(semantics) != free).reshape(-1), dtype=np.uint8)
-
-
 def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
               voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
     """Cast every ray of every origin through one or more flat C-order ``[x, y, z]`` occupancy
