@@ -252,7 +252,7 @@ def write_section(run_dirs, names, out: Path, protocol, worst_bevs=()) -> list[s
                  f"{bev.min_score:g} AND-ed with mask_camera (right)")
         figs.append((f"Worst sample {rank}: {bev.token}", plots.plot_bev_instances(
             bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred, out / "plots" / f"bev_worst_{rank}.png",
-            title, bev.camera_columns)))
+            title, bev.camera_columns, protocol=protocol)))
     for caption, path in figs:
         lines += [f"### {caption}", "", f"![{caption}]({os.path.relpath(path, out)})", ""]
     return lines

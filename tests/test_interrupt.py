@@ -154,9 +154,12 @@ def test_ceiling_and_demo_interrupt_messages(tiny, tmp_path, monkeypatch, capsys
     import guide_bench.baseline as baseline
 
     monkeypatch.setattr(baseline, "write_baseline", _raise_on_call(1, baseline.write_baseline))
+    from guide_bench.commands import demo
+
+    stages = 5 + 2 * len(demo._model_runs(tmp_path / "demo")) if demo._has_model() else 5
     assert main(["demo", "--preset", "tiny", "--out", str(tmp_path / "demo"), "--no-progress"]) == 130
     assert capsys.readouterr().err.splitlines()[-1] == \
-        "guide-bench demo: interrupted after 2 of 5 stages; rerun to resume"
+        f"guide-bench demo: interrupted after 2 of {stages} stages; rerun to resume"
 
 
 def test_progress_counts_finished_items_and_forgets_finished_loops():

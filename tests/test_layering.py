@@ -33,7 +33,7 @@ ALLOWED = {
     "core": {"core"},
     "formats": {"core", "formats"},
     **{e: {"core", "formats", e} for e in ENGINES},
-    "model": {"core", "formats", "splat", "model"},
+    "model": {"core", "formats", "splat", "gt_builder", "model"},
     "reports": {"core", "formats", "metrics", "reports"},
     "cli": {"core", "formats", *ENGINES, "model", "reports", "cli"},
 }

@@ -83,7 +83,7 @@ def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
                  "--allow-missing", "--no-progress", "--splat", "guide-cuda"]) == 0
 
 
-def _fake_scene(model, records, writer, protocol, gaussians, device, bar=None):
+def _fake_scene(model, records, writer, protocol, gaussians, device, bar=None, voxels_from="gaussians"):
     for rec in records:
         writer.add(rec.token, [], [], [])
 

@@ -95,7 +95,7 @@ def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False
     keep = occupancy_mask(dec)
     kwargs = {"labels": labels[keep], "scores": dec["scores"][keep], "detections": det}
     if voxels_from == "boxes":
-        from guide_bench.commands.ceiling import box_voxels  # noqa: PLC0415
+        from gt_builder.box_geometry import box_voxels  # noqa: PLC0415
 
         kwargs["voxels"] = box_voxels(boxes[keep, :7], protocol.grid)
         return kwargs

@@ -1,6 +1,6 @@
 """Score checkpoints of a training run on held-out scenes: ``guide-bench predict`` + ``score``.
 
-    python -m guide_bench.model.evaluate_run RUN_DIR --nusc VAL_ROOT --gt GT_DIR [--watch]
+    python -m guide_bench.commands.evaluate_run RUN_DIR --nusc VAL_ROOT --gt GT_DIR [--watch]
 
 For every checkpoint of RUN_DIR/checkpoints not yet evaluated: predict on the split (val by
 default), score it (mAP_occ with scene-bootstrap intervals, nuScenes detection), and append a
@@ -113,7 +113,7 @@ def evaluate_run(run: Path, nusc, gt, split="val", watch=False, voxels_from=("ga
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m guide_bench.model.evaluate_run", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m guide_bench.commands.evaluate_run", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", type=Path)
     p.add_argument("--nusc", required=True)
