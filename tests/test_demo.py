@@ -9,7 +9,11 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
+from guide_bench.commands.demo import _has_model
 from guide_bench.gt_store import read_gt_store
+
+# synth, build-gt, baseline, score, report; with the model: predict + score for three rows
+N_STAGES = 5 + 6 * _has_model()
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +62,7 @@ def test_demo_baseline_is_deterministic_and_boxes_match_the_gt(demo):
 def test_demo_rerun_skips_finished_stages(demo, capsys):
     assert main(["demo", "--preset", "tiny", "--out", str(demo), "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert out.count("done before, skipped") == 5
+    assert out.count("done before, skipped") == N_STAGES
     assert "report: " in out and "| degraded-gt |" in out
 
 
@@ -73,5 +77,19 @@ def test_demo_redoes_stages_after_a_missing_output(demo, capsys):
     (demo / "runs" / "degraded-gt" / "predictions.pkl").unlink()
     assert main(["demo", "--preset", "tiny", "--out", str(demo), "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert out.count("done before, skipped") == 2  # synth and build-gt; baseline, score, report rerun
-    assert "[5/5] report    done in" in out
+    assert out.count("done before, skipped") == 2  # synth and build-gt; every later stage reruns
+    assert f"[{N_STAGES}/{N_STAGES}] report    done in" in out
+
+
+@pytest.mark.skipif(not _has_model(), reason="needs torch and the shipped checkpoint")
+def test_demo_scores_the_shipped_model_next_to_the_baseline(demo):
+    md = (demo / "report" / "tables" / "main.md").read_text()
+    for row in ("| degraded-gt |", "| guide-tiny-synth |", "| guide-tiny-synth-boxes |",
+                "| guide-untrained |"):
+        assert row in md
+    trained = json.loads((demo / "runs" / "guide-tiny-synth" / "metrics_summary.json").read_text())
+    assert trained["inputs"]["predictions"]["model"]["weights"] == "checkpoint"
+    boxes = json.loads((demo / "runs" / "guide-tiny-synth-boxes" / "metrics_summary.json").read_text())
+    assert boxes["inputs"]["predictions"]["model"]["voxels_from"] == "boxes"
+    untrained = json.loads((demo / "runs" / "guide-untrained" / "metrics_summary.json").read_text())
+    assert untrained["inputs"]["predictions"]["model"]["weights"] == "random weights"
