@@ -80,16 +80,12 @@ class SubMConv3d(nn.Module):
         offs, off_id, rows_out, rows_in = subm_pairs(idx, self.kernel, max_quirk)
         counts = torch.bincount(off_id, minlength=len(offs)).tolist()
         xin = x[rows_in]
-        # One view of the weight per offset (offsets are in itertools.product order, i.e. the
-        # C order of the k x k x k axes): unbind's backward stacks the offsets' gradients once,
-        # where indexing weight[:, i, j, k, :] per offset allocated a zero weight-sized gradient
-        # for each of the k^3 offsets (2.6 s of a 7.6 s tiny training step).
-        per_offset = self.weight.flatten(1, 3).unbind(1)              # k^3 x [C_out, C_in]
-        parts, start = [], 0
-        for o, n in enumerate(counts):          # one GEMM per kernel offset that has pairs
-            if n:
-                parts.append(xin[start:start + n] @ per_offset[o].t())
-                start += n
+        # [k^3, C_in, C_out] per offset; unbind keeps one backward op (slicing the weight per
+        # offset would build a full-size zero gradient 125 times)
+        weights = self.weight.permute(1, 2, 3, 4, 0).reshape(len(offs), C, -1).unbind(0)
+        used = [o for o, n in enumerate(counts) if n]
+        chunks = xin.split([counts[o] for o in used])   # split, not slices: one backward op
+        parts = [c @ weights[o] for c, o in zip(chunks, used)]   # one GEMM per kernel offset
         out = x.new_zeros(B * M, self.weight.shape[0])
         if parts:
             out.index_add_(0, rows_out, torch.cat(parts))
