@@ -35,7 +35,8 @@ log = logging.getLogger(__name__)
 def add_arguments(parser) -> None:
     parser.add_argument("--checkpoint", metavar="FILE",
                         help=".pth (released, mmcv) or .safetensors (own); default the shipped "
-                             "guide-tiny-synth weights (trained on the synthetic train scenes)")
+                             "guide-tiny-synth weights (trained on the synthetic train scenes) unless "
+                             "--config names another config (then random weights)")
     parser.add_argument("--random-weights", action="store_true",
                         help="no checkpoint: the untrained model (random weights), as a reference row")
     parser.add_argument("--seed", type=int, default=0, help="torch seed of the random weights (default 0)")
@@ -126,12 +127,13 @@ def run(args) -> int:
         raise ValueError("give --checkpoint FILE or --random-weights, not both")
     checkpoint = args.checkpoint
     if checkpoint is None and not args.random_weights:
-        checkpoint = default_checkpoint()
-        if checkpoint is None:
-            log.warning("the shipped checkpoint is not installed: random weights")
-        elif args.config not in (None, SHIPPED_CONFIG):
-            raise ValueError(f"--config {args.config}: the shipped checkpoint is {SHIPPED_CONFIG}; give "
-                             "--checkpoint FILE or --random-weights with another config")
+        if args.config not in (None, SHIPPED_CONFIG):
+            # the shipped weights are tiny-synth's: another config without a checkpoint is untrained
+            log.warning("no checkpoint for config %s: random weights", args.config)
+        else:
+            checkpoint = default_checkpoint()
+            if checkpoint is None:
+                log.warning("the shipped checkpoint is not installed: random weights")
 
     summary = runner.predict(
         checkpoint=checkpoint, config=None if args.checkpoint is None and checkpoint else args.config,

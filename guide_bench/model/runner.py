@@ -97,7 +97,8 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     try:
         for scene, recs in todo:
             part = PredictionWriter(parts / f"{scene}.pkl", protocol, meta={"model": meta})
-            predict_scene(model, recs, part, protocol, gaussians, device, bar, voxels_from)
+            extra = {} if voxels_from == "gaussians" else {"voxels_from": voxels_from}
+            predict_scene(model, recs, part, protocol, gaussians, device, bar, **extra)
             part.write()
             done.add(scene)
     except KeyboardInterrupt:
