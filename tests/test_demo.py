@@ -20,30 +20,33 @@ from metrics.schema import SUMMARY_SCHEMA
 # Changelog:
 # - 2026-12-16 (refactor, issue 10): pinned; values unchanged by the package layout move,
 #   the config checks, the bootstrap through compute and the module splits.
+# - 2026-12-16 (camera images, issue 13): the synthetic labels' hollowing keeps voxels that hold
+#   a visible surface (synth-3), so GT and baseline change: mAP_occ^10 0.1569 -> 0.1453,
+#   mIoU_10 0.1890 -> 0.1844, NDS 0.6694 -> 0.6740, AMOTA 0.7071 -> 0.7772.
 GOLDEN = {
-    "occupancy.mAP_occ.10": 0.15688198278101026,
-    "occupancy.mAP_occ.8": 0.15754007342075835,
-    "occupancy.mAP_occ.general": 0.15424962022201794,
-    "occupancy.mAP.10.0.1": 0.22606155121627936,
-    "occupancy.mAP.10.0.2": 0.1460085631360255,
-    "occupancy.mAP.10.0.3": 0.09857583399072593,
-    "occupancy.miou.mIoU_10": 0.18896168925638962,
-    "occupancy.miou.general": 0.18859416965633516,
-    "occupancy.crowding.low.mAP_0.1": 0.7229276895943565,
-    "occupancy.crowding.medium.mAP_0.1": 0.21788200345138767,
-    "occupancy.crowding.high.mAP_0.1": 0.24887384068567608,
-    "detection.mAP": 0.6087239016222717,
-    "detection.NDS": 0.6694366579553328,
-    "tracking.AMOTA": 0.7071428571428572,
-    "tracking.IDS": 4.0,
+    "occupancy.mAP_occ.10": 0.14526740928612783,
+    "occupancy.mAP_occ.8": 0.15806208008289538,
+    "occupancy.mAP_occ.general": 0.09408872609905766,
+    "occupancy.mAP.10.0.1": 0.20385512720689522,
+    "occupancy.mAP.10.0.2": 0.13624685850537827,
+    "occupancy.mAP.10.0.3": 0.09570024214610999,
+    "occupancy.miou.mIoU_10": 0.1843626472896181,
+    "occupancy.miou.general": 0.1590544871794872,
+    "occupancy.crowding.low.mAP_0.1": 0.5791887125220461,
+    "occupancy.crowding.medium.mAP_0.1": 0.1882729531759618,
+    "occupancy.crowding.high.mAP_0.1": 0.23381821392776642,
+    "detection.mAP": 0.6292717825252011,
+    "detection.NDS": 0.6739926262029585,
+    "tracking.AMOTA": 0.7772402597402597,
+    "tracking.IDS": 3.0,
 }
 GOLDEN_CI95 = {
-    "occupancy.mAP_occ.10": [0.15688198278101026, 0.16896658643428994],
-    "occupancy.mAP_occ.8": [0.15754007342075835, 0.19061479954394064],
-    "occupancy.miou.mIoU_10": [0.1580859005400989, 0.2073842355856498],
+    "occupancy.mAP_occ.10": [0.14526740928612783, 0.17316740819459409],
+    "occupancy.mAP_occ.8": [0.14299570417850313, 0.22837940073341564],
+    "occupancy.miou.mIoU_10": [0.16807461629843368, 0.1905661166315244],
 }
-GOLDEN_MAIN_ROW = ("| degraded-gt | 60.87 | 66.94 | 70.71 | 4 | 18.90 [15.81, 20.74] | 15.75 [15.75, 19.06] "
-                   "| 15.69 [15.69, 16.90] |")
+GOLDEN_MAIN_ROW = ("| degraded-gt | 62.93 | 67.40 | 77.72 | 3 | 18.44 [16.81, 19.06] "
+                   "| 15.81 [14.30, 22.84] | 14.53 [14.53, 17.32] |")
 
 # synth, build-gt, baseline, score, report; with the model: predict + score for three rows
 N_STAGES = 5 + 6 * _has_model()
