@@ -129,3 +129,20 @@ def block(x0, x1, y0, y1, z0, z1):
     """Sorted linear indices of the voxels [x0, x1) x [y0, y1) x [z0, z1) of the protocol grid."""
     xs, ys, zs = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1), np.arange(z0, z1), indexing="ij")
     return np.sort(lin(xs, ys, zs).ravel())
+
+
+def write_preds(path, preds) -> None:
+    """A guide-bench prediction file of ``preds`` ({token: [(label, score, voxels)]})."""
+    from guide_bench.formats.predictions import PredictionWriter
+
+    with PredictionWriter(path) as w:
+        for token, plist in preds.items():
+            w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
+
+
+def write_case(d, store, preds) -> None:
+    """``d/gt/gt_store_test.npz`` and ``d/preds.pkl``: a random case as the CLI reads it."""
+    from guide_bench.formats.gt_store import write_gt_store
+
+    write_gt_store(d / "gt" / "gt_store_test.npz", store)
+    write_preds(d / "preds.pkl", preds)

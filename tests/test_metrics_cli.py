@@ -8,9 +8,7 @@ import pytest
 from benchmarks.reference.occupancy_eval import reference_map, reference_miou
 from guide_bench.cli import main
 from guide_bench.core.protocol import load_protocol
-from guide_bench.formats.gt_store import write_gt_store
-from guide_bench.formats.predictions import PredictionWriter
-from tests.metrics_helpers import random_case
+from tests.metrics_helpers import random_case, write_case, write_preds
 
 P = load_protocol()
 
@@ -19,14 +17,9 @@ P = load_protocol()
 def case(tmp_path_factory):
     d = tmp_path_factory.mktemp("score")
     store, preds = random_case(21, n_samples=12)
-    write_gt_store(d / "gt" / "gt_store_test.npz", store)
-    with PredictionWriter(d / "preds.pkl") as w:
-        for token, plist in preds.items():
-            w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
+    write_case(d, store, preds)
     worse = {t: [(lbl, s, v[: len(v) // 3]) for lbl, s, v in plist] for t, plist in preds.items()}
-    with PredictionWriter(d / "worse.pkl") as w:
-        for token, plist in list(worse.items())[:-1]:  # one sample left out
-            w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
+    write_preds(d / "worse.pkl", dict(list(worse.items())[:-1]))  # one sample left out
     return d, store, preds
 
 

@@ -8,9 +8,8 @@ import pytest
 
 from guide_bench.cli import main
 from guide_bench.core.protocol import load_protocol
-from guide_bench.formats.gt_store import write_gt_store
 from guide_bench.formats.predictions import PredictionWriter
-from tests.metrics_helpers import random_case
+from tests.metrics_helpers import random_case, write_case
 
 P = load_protocol()
 
@@ -19,10 +18,7 @@ P = load_protocol()
 def case(tmp_path_factory):
     d = tmp_path_factory.mktemp("usability")
     store, preds = random_case(21, n_samples=12)
-    write_gt_store(d / "gt" / "gt_store_test.npz", store)
-    with PredictionWriter(d / "preds.pkl") as w:
-        for token, plist in preds.items():
-            w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
+    write_case(d, store, preds)
     return d, store, preds
 
 
