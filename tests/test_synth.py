@@ -240,6 +240,29 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     assert _tree_digest(other) == first
 
 
+def test_no_train_scene_shares_a_random_stream_with_a_val_scene(tmp_path):
+    # scene indices restart at 0 in every preset: keyed by index alone, the train preset's scene
+    # i and the mini preset's val scene i had the same stream, so the same street layout
+    import numpy as np
+
+    from guide_bench.synth import dataset
+
+    def first_draws(presets, split):
+        out = set()
+        for name in presets:
+            p = dataset.PRESETS[name]
+            for job in dataset.scene_jobs(tmp_path, p, 0, 1.0):
+                if job[4] == split:
+                    rng = np.random.default_rng(dataset.scene_stream(0, job[2], split))
+                    out.add(tuple(rng.random(4)))
+        return out
+
+    train = first_draws(("train", "mini"), "train")
+    val = first_draws(("tiny", "mini", "val"), "val")
+    assert len(train) == 60 and len(val) == 150
+    assert not train & val
+
+
 def test_real_occ3d_fixture_reads():
     labels = read_occ3d_labels(REAL)
     free = load_protocol().occ3d_index("free")

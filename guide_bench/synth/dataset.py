@@ -25,7 +25,8 @@ VERSION = "v1.0-trainval"
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
 CHANNELS = ("LIDAR_TOP",) + tuple(sensors.CAMERAS)
 SAMPLE_PERIOD_US = 500_000
-SCHEMA = "synth-3"  # bump when the generator's output changes, so saved parts are not reused
+SCHEMA = "synth-4"  # bump when the generator's output changes, so saved parts are not reused
+TRAIN_SPAWN_KEY = (1,)  # train scenes draw from a child stream of the val scenes' seed sequence
 FIRST_TIMESTAMP_US = 1_531_883_530_449_377
 
 
@@ -110,8 +111,8 @@ def _dump(obj, f) -> None:
 
 def scene_of_job(job):
     """The annotated scene of a job (and its random stream, positioned after the layout)."""
-    _, seed, index, name, _, density, n_samples, showcase = job[:8]
-    rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
+    _, seed, index, name, split, density, n_samples, showcase = job[:8]
+    rng = np.random.default_rng(scene_stream(seed, index, split))
     scene = build_scene(name, n_samples, rng, density, showcase)
     counts = {}
     for k in range(n_samples):  # which candidates the lidar sees, with all candidates present
@@ -120,6 +121,18 @@ def scene_of_job(job):
             counts[(i, k)] = int(c)
     annotate_seen(scene, counts)
     return scene, rng
+
+
+def scene_stream(seed: int, index: int, split: str) -> np.random.SeedSequence:
+    """The seed sequence of a scene's random stream.
+
+    Keyed by split so that no train scene of any preset shares a street layout with a val scene
+    of any preset at the same seed (scene ``index`` restarts at 0 in every preset: keyed by index
+    alone, the train preset's scene 3 and the mini preset's val scene 3 were laid out alike). A
+    spawn key, not an extra entropy word: SeedSequence([0, 1, 0]) is SeedSequence([0, 1]).
+    """
+    spawn_key = TRAIN_SPAWN_KEY if split == "train" else ()
+    return np.random.SeedSequence([seed, index], spawn_key=spawn_key)
 
 
 def _scene_job(job):
