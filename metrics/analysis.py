@@ -80,7 +80,7 @@ def class_orders(a: AnalysisStats, later_first: bool) -> list[np.ndarray]:
     return cache[later_first]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: runs beside the scoring pass (guide_bench/commands/score.py)
 def _sample_pass(p_label, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, thresholds, owner, ny, nz,
                  out_match, out_iou, out_same, out_other, out_psize, out_raw, out_ij):
     """IoU of every (prediction, GT) pair, any class; then greedy matching per threshold.
@@ -159,7 +159,7 @@ def _sample_pass(p_label, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, 
                 out_match[p, t] = best_g
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _box_visibility(boxes, sample_row, cam_bits, lo, vs, shape):
     """Per box: fraction of the voxel centres inside it (inclusive) that are in mask_camera.
 

@@ -93,7 +93,7 @@ def sample_order(scores: np.ndarray, later_first: bool) -> np.ndarray:
     return np.argsort(-scores, kind="stable").astype(np.int64)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: score runs the analysis pass in a second thread meanwhile
 def _score_sample(p_label, p_class, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, fg_idx, fg_class,
                   n_classes, thresholds, strict, owner, paint, gt_map, out_tp, out_iou, m_tp, m_pred, m_gt):
     """One pass over the predicted voxels: IoU counts, then greedy matching; and the mIoU counts.

@@ -68,6 +68,28 @@ def test_analysis_leaves_the_summary_and_details_unchanged(runs):
     assert not (d / "runs" / "plain" / "metrics_analysis.json").exists()
 
 
+def test_analysis_beside_the_scoring_pass_equals_the_analysis_after_it(runs, tmp_path):
+    # score runs the analysis pass in a second thread; run it after the scoring pass instead
+    from guide_bench.commands.score import _AnalysisBeside, _write_analysis
+    from guide_bench.formats.gt_store import read_gt_store
+    from guide_bench.formats.predictions import read_predictions
+    from metrics import accumulate
+
+    d, _ = runs
+    store = read_gt_store(d / "gt" / "gt_store_test.npz")
+    preds = read_predictions(d / "a.pkl", P)
+    _write_analysis(store, preds, accumulate(store, preds, P), P, tmp_path, False)
+    for f in ("metrics_analysis.json", "per_sample.csv"):
+        assert (tmp_path / f).read_bytes() == (d / "runs" / "a" / f).read_bytes()
+
+    class Broken:  # an error in the thread reaches the caller
+        def get(self, token):
+            raise ValueError(f"bad sample {token}")
+
+    with pytest.raises(ValueError, match="bad sample"):
+        _AnalysisBeside(store, Broken(), P).result()
+
+
 def test_frames_agree_with_the_summary(runs):
     d, store = runs
     r = results.load([d / "runs" / "a", d / "runs" / "b"])

@@ -6,6 +6,7 @@ import json
 import logging
 import math
 import shutil
+import threading
 import time
 from pathlib import Path
 
@@ -153,7 +154,10 @@ def run(args) -> int:
         print(f"note: scoring at {vs:g} m; {store.meta['fine_gt']}")
     if n_missing:
         print(f"note: {n_missing} of {store.n_samples} samples have no predictions; scored as empty")
+    analysis = None
     if scheduler is None:
+        if not getattr(args, "no_analysis", False) and not fine and not preds.has_gaussians:
+            analysis = _AnalysisBeside(store, preds, protocol)
         stats = accumulate(store, preds, protocol, progress=not args.no_progress)
     else:
         from guide_bench.commands.score_cluster import accumulate_by_scene
@@ -193,7 +197,7 @@ def run(args) -> int:
     write_json(out / "metrics_summary.json", summary)
     write_json(out / "metrics_details.json", build_details(result, protocol, store.sample_token))
     if not getattr(args, "no_analysis", False):
-        _write_analysis(store, preds, stats, protocol, out, not args.no_progress)
+        _write_analysis(store, preds, stats, protocol, out, not args.no_progress, analysis)
     print(format_table(result, args.classes, boot))
     if summary.get("detection"):
         d = summary["detection"]
@@ -210,12 +214,42 @@ def run(args) -> int:
     return 0
 
 
-def _write_analysis(store, preds, stats, protocol, out: Path, progress: bool) -> None:
+class _AnalysisBeside:
+    """The analysis pass in a second thread while the scoring pass runs (both kernels release the
+    GIL, so on 2 cores the two passes take the time of one). Only for voxel predictions on the
+    protocol grid: a Gaussian file would splat every sample in both threads at once.
+    A daemon thread: Ctrl-C in the scoring pass ends the process without waiting for it."""
+
+    def __init__(self, store, preds, protocol):
+        from metrics.analysis import accumulate_analysis
+
+        self._result = self._error = None
+
+        def work():
+            try:
+                self._result = accumulate_analysis(store, preds, protocol)
+            except BaseException as e:  # re-raised in the main thread by result()
+                self._error = e
+
+        self._thread = threading.Thread(target=work, name="analysis", daemon=True)
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+
+def _write_analysis(store, preds, stats, protocol, out: Path, progress: bool, beside=None) -> None:
     """Error types, breakdowns by GT property and per-sample results (docs/analysis.md)."""
     from metrics.analysis import accumulate_analysis
     from metrics.analysis_output import build_analysis, write_analysis
 
-    a = accumulate_analysis(store, preds, protocol, samples=stats.sample_index, progress=progress)
+    if beside is not None:
+        a = beside.result()
+    else:
+        a = accumulate_analysis(store, preds, protocol, samples=stats.sample_index, progress=progress)
     write_analysis(out, *build_analysis(stats, a, protocol, store.sample_token))
 
 
