@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from benchmarks.harness import Comparison, Timing, compare, max_rss_mb
@@ -98,8 +99,48 @@ def run(quick: bool = False):
         sample()
     cpu = (time.process_time() - c0) / 3
     per = whole.fast.median_s
-    extra = [f"one sample (8 origins, cast + RayIoU + RayPQ): {per * 1e3:.0f} ms wall, "
-             f"{cpu * 1e3:.0f} ms CPU, peak {whole.fast.peak_mb:.0f} MB",
-             f"val ({VAL_SAMPLES} samples) at this rate: {VAL_SAMPLES * per / 60:.1f} min wall here; "
-             f"{VAL_SAMPLES * cpu / 120:.1f} min with 2 free cores (CPU time / 2)"]
-    return [_Rate(cmp.title, cmp.fast, cmp.reference, n_fast, n_ref, extra)]
+    extra = [f"one sample alone (8 origins, cast + RayIoU + RayPQ): {per * 1e3:.0f} ms wall, "
+             f"{cpu * 1e3:.0f} ms CPU, peak {whole.fast.peak_mb:.0f} MB"]
+    split = _split_timings(cfg, sem, pred, inst_gt, inst_pred, origins, 8 if quick else 24)
+    per_split = split.fast.median_s / split.n
+    extra.append(f"val ({VAL_SAMPLES} samples) at the split rate ({numba.get_num_threads()} threads, GT "
+                 f"read from labels.npz files): {VAL_SAMPLES * per_split / 60:.1f} min wall")
+    return [_Rate(cmp.title, cmp.fast, cmp.reference, n_fast, n_ref, extra), split]
+
+
+class _Split(Comparison):
+    def __init__(self, title, fast, reference, n):
+        super().__init__(title, fast, reference)
+        self.n = n
+
+
+def _split_timings(cfg, sem, pred, inst_gt, inst_pred, origins, n: int) -> Comparison:
+    """evaluate_rays over n samples (the frame n times, GT from labels.npz files as build-gt
+    writes them), samples on numba's threads against one sample at a time."""
+    import tempfile
+    from types import SimpleNamespace
+
+    from metrics.ray_eval import GTSource, evaluate_rays
+
+    root = Path(tempfile.mkdtemp(prefix="bench_ray_"))
+    (root / "build_gt.json").write_text('{"convention": "sparseocc"}')
+    tokens = [f"s{k:04d}" for k in range(n)]
+    for t in tokens:
+        (root / "scene" / t).mkdir(parents=True)
+        np.savez_compressed(root / "scene" / t / "labels.npz", semantics=sem, instances=inst_gt)
+    store = SimpleNamespace(n_samples=n, sample_token=np.array(tokens), scene_name=np.array(["scene"] * n))
+    preds = SimpleNamespace(get=lambda token: (pred, inst_pred))
+    poses = SimpleNamespace(origins=lambda token: origins)
+    gt = GTSource(root, cfg)
+
+    def run(threads):
+        return evaluate_rays(store, gt, preds, poses, cfg, threads=threads)
+
+    def check(a, b):
+        if not (np.array_equal(a.tp, b.tp) and np.array_equal(a.pq_iou, b.pq_iou)):
+            raise AssertionError("threaded and one-thread ray statistics differ")
+
+    c = compare(f"evaluate_rays over {n} samples", lambda: run(None), lambda: run(1), check, repeat=3,
+                reference_repeat=3)
+    c.fast.name, c.reference.name = f"samples on {numba.get_num_threads()} threads", "one sample at a time"
+    return _Split(c.title, c.fast, c.reference, n)

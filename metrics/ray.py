@@ -60,9 +60,10 @@ class SampleRays:
 
 def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_sem: np.ndarray,
                 gt_inst: np.ndarray | None = None, pred_inst: np.ndarray | None = None,
-                rays: np.ndarray | None = None) -> SampleRays:
+                rays: np.ndarray | None = None, parallel: bool = True) -> SampleRays:
     """Cast ``rays`` (default: the 14,040 lidar rays) from every origin (T, 3) in the ego frame
-    (metres) through the GT and the predicted grids; keep the rays whose GT label is not free."""
+    (metres) through the GT and the predicted grids; keep the rays whose GT label is not free.
+    ``parallel``: as for metrics.ray_cast.cast_rays."""
     rays = lidar_rays() if rays is None else np.asarray(rays, np.float32)
     origins_m = np.asarray(origins_m, np.float64).reshape(-1, 3)
     shape = tuple(cfg.shape)
@@ -73,7 +74,8 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
     ov = to_voxel_units(origins_m, cfg.range_min, cfg.voxel_size)
     ev = to_voxel_units(ray_endpoints(origins_m, rays), cfg.range_min, cfg.voxel_size)
     gt_flat, pred_flat = np.asarray(gt_sem).reshape(-1), np.asarray(pred_sem).reshape(-1)
-    dist, vox = cast_rays([gt_flat != cfg.free, pred_flat != cfg.free], shape, ov, ev, cfg.voxel_size)
+    dist, vox = cast_rays([gt_flat != cfg.free, pred_flat != cfg.free], shape, ov, ev, cfg.voxel_size,
+                           parallel)
     g_lab = gt_flat[vox[0]].astype(np.int64)
     keep = g_lab != cfg.free
     gv, pv = vox[0][keep], vox[1][keep]
@@ -87,6 +89,33 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
 
 
 # ----------------------------------------------------------------------------- statistics
+
+
+@dataclass
+class SampleCounts:
+    """One sample's share of :class:`RayStats` (computed on a worker thread, added in order)."""
+
+    gt_cnt: np.ndarray  # (C,)
+    pred_cnt: np.ndarray  # (C,)
+    tp: np.ndarray  # (J, C)
+    pq: tuple | None  # pq_counts' (TP, IoU sum, FP, FN), None without instances
+    n_rays: int
+    n_cast: int
+
+
+def sample_counts(cfg: RayConfig, rays: SampleRays) -> SampleCounts:
+    """RayIoU ray counts (and RayPQ segment counts when both instance arrays are present)."""
+    C = len(cfg.class_names)
+    g, p = rays.gt_label, rays.pred_label
+    l1 = np.abs(rays.pred_dist - rays.gt_dist)  # float32, as the released code subtracts
+    same = g == p
+    tp = np.stack([np.bincount(g[same & (l1 < thr)], minlength=C)[:C] for thr in cfg.thresholds])
+    pq = None
+    if rays.gt_inst is not None and rays.pred_inst is not None:
+        pq = pq_counts(cfg, g, rays.gt_inst, p, rays.pred_inst, l1)
+    return SampleCounts(gt_cnt=np.bincount(g[g < C], minlength=C)[:C],
+                        pred_cnt=np.bincount(p[(p >= 0) & (p < C)], minlength=C)[:C], tp=tp, pq=pq,
+                        n_rays=len(g), n_cast=rays.n_cast)
 
 
 def _zeros(cfg: RayConfig, dtype=np.int64) -> np.ndarray:
@@ -125,24 +154,23 @@ class RayStats:
 
     def add(self, rays: SampleRays, n_origins: int, token: str = "") -> None:
         """Add one sample's kept rays (RayPQ too when both instance arrays are present)."""
-        cfg, C = self.cfg, len(self.cfg.class_names)
-        g, p = rays.gt_label, rays.pred_label
-        l1 = np.abs(rays.pred_dist - rays.gt_dist)  # float32, as the released code subtracts
-        self.gt_cnt += np.bincount(g[g < C], minlength=C)[:C]
-        self.pred_cnt += np.bincount(p[(p >= 0) & (p < C)], minlength=C)[:C]
-        same = g == p
-        for j, thr in enumerate(cfg.thresholds):
-            self.tp[j] += np.bincount(g[same & (l1 < thr)], minlength=C)[:C]
-        if rays.gt_inst is not None and rays.pred_inst is not None:
-            tp, iou, fp, fn = pq_counts(cfg, g, rays.gt_inst, p, rays.pred_inst, l1)
+        self.add_counts(sample_counts(self.cfg, rays), n_origins, token)
+
+    def add_counts(self, c: SampleCounts, n_origins: int, token: str = "") -> None:
+        """Add one sample's counts (:func:`sample_counts`)."""
+        self.gt_cnt += c.gt_cnt
+        self.pred_cnt += c.pred_cnt
+        self.tp += c.tp
+        if c.pq is not None:
+            tp, iou, fp, fn = c.pq
             self.pq_tp += tp
             self.pq_iou += iou
             self.pq_fp += fp
             self.pq_fn += fn
             self.pq_samples += 1
         self.n_samples += 1
-        self.n_rays += len(g)
-        self.n_cast += rays.n_cast
+        self.n_rays += c.n_rays
+        self.n_cast += c.n_cast
         self.n_origins += n_origins
         self.sample_tokens.append(token)
 

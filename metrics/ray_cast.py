@@ -154,26 +154,41 @@ def _cast_one(occ, want, nx, ny, nz, xo, yo, zo, xe, ye, ze, out_d, out_f, n):
         f += step_f
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n):
+    """Ray n (origin n // R, direction n % R): its distances in metres, float32 as the kernel."""
+    R = ends.shape[1]
+    t, r = n // R, n % R
+    _cast_one(occ, want, nx, ny, nz, np.float64(origins[t, 0]), np.float64(origins[t, 1]),
+              np.float64(origins[t, 2]), np.float64(ends[t, r, 0]), np.float64(ends[t, r, 1]),
+              np.float64(ends[t, r, 2]), walk_d, voxel, n)
+    for k in range(dist.shape[1]):
+        dist[n, k] = np.float32(np.float32(walk_d[n, k]) * vs)
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def _cast(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
-    T, R = ends.shape[0], ends.shape[1]
-    walk_d = np.empty((T * R, dist.shape[1]), np.float64)
-    for n in prange(T * R):
-        t, r = n // R, n % R
-        _cast_one(occ, want, nx, ny, nz, np.float64(origins[t, 0]), np.float64(origins[t, 1]),
-                  np.float64(origins[t, 2]), np.float64(ends[t, r, 0]), np.float64(ends[t, r, 1]),
-                  np.float64(ends[t, r, 2]), walk_d, voxel, n)
-        for k in range(dist.shape[1]):
-            dist[n, k] = np.float32(np.float32(walk_d[n, k]) * vs)
+    walk_d = np.empty(dist.shape, np.float64)
+    for n in prange(ends.shape[0] * ends.shape[1]):
+        _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cast_serial(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
+    """_cast on the calling thread, without the GIL: evaluate_rays runs samples on threads."""
+    walk_d = np.empty(dist.shape, np.float64)
+    for n in range(ends.shape[0] * ends.shape[1]):
+        _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n)
 
 
 def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
-              voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+              voxel_size: float, parallel: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Cast every ray of every origin through one or more flat C-order ``[x, y, z]`` occupancy
     grids (a list of up to 8; one walk per ray serves all of them).
 
     ``origins_vox`` (T, 3) and ``ends_vox`` (T, R, 3) are float32 voxel units (to_voxel_units).
     Returns (G, T * R) float32 distances in metres and (G, T * R) int64 flat voxel indices.
+    ``parallel``: rays on numba's threads; False: on the calling thread, without the GIL.
     """
     nx, ny, nz = (int(s) for s in shape)
     grids = [np.asarray(g).reshape(-1) for g in grids]
@@ -197,5 +212,6 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
     n, G = T * ends_vox.shape[1], len(grids)
     dist, voxel = np.empty((n, G), F32), np.empty((n, G), np.int64)
     if n:
-        _cast(bits, np.uint8((1 << G) - 1), nx, ny, nz, origins_vox, ends_vox, F32(voxel_size), dist, voxel)
+        kernel = _cast if parallel else _cast_serial
+        kernel(bits, np.uint8((1 << G) - 1), nx, ny, nz, origins_vox, ends_vox, F32(voxel_size), dist, voxel)
     return np.ascontiguousarray(dist.T), np.ascontiguousarray(voxel.T)

@@ -13,8 +13,10 @@ from __future__ import annotations
 import json
 import logging
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numba
 import numpy as np
 from tqdm import tqdm
 
@@ -148,36 +150,71 @@ class PaintedPredictions:
 
 
 def evaluate_rays(store, gt: GTSource, preds, poses: ScenePoses, cfg, samples=None, progress: bool = False,
-                  panoptic: bool | None = None):
+                  panoptic: bool | None = None, threads: int | None = None):
     """Accumulate RayIoU (and RayPQ when GT and predictions both carry instances) over the
-    store's samples (``samples``: store positions, default all) into a metrics.ray.RayStats."""
-    from metrics.ray import RayStats, cast_sample
+    store's samples (``samples``: store positions, default all) into a metrics.ray.RayStats.
 
-    idx = range(store.n_samples) if samples is None else list(samples)
+    ``threads`` (default numba's thread count): samples run on that many threads, each casting
+    on its own thread without the GIL, so reading, painting and counting overlap the casting
+    of other samples; counts are added in sample order, so the result does not depend on it.
+    """
+    from metrics.ray import RayStats
+
+    idx = list(range(store.n_samples) if samples is None else samples)
+    threads = numba.get_num_threads() if threads is None else max(1, int(threads))
     stats = RayStats(cfg)
+    if not idx:
+        return stats
+    job = _SampleJob(store, gt, preds, poses, cfg, panoptic, parallel=threads == 1)
+    bar = tqdm(total=len(idx), desc="rays", unit="sample", disable=not progress)
     no_origin = 0
-    for s in tqdm(idx, desc="rays", unit="sample", disable=not progress):
-        token, scene = str(store.sample_token[s]), str(store.scene_name[s])
-        origins = poses.origins(token)
-        if not len(origins):
-            no_origin += 1
-        g_sem, g_inst = gt.get(scene, token)
-        p_sem, p_inst = preds.get(token)
-        if panoptic is None:
-            panoptic = g_inst is not None and p_inst is not None
-            if not panoptic:
-                log.info("RayPQ skipped: %s", "the GT has no instances (Occ3D gts, not a sparseocc build-gt)"
-                         if g_inst is None else "the predictions carry no instance grid")
-        if panoptic and (g_inst is None or p_inst is None):
-            which = "GT" if g_inst is None else "prediction"
-            raise ValueError(f"sample {token}: the {which} has no instance grid "
-                             "but earlier samples had one")
-        rays = cast_sample(cfg, origins, g_sem, p_sem, g_inst if panoptic else None,
-                           p_inst if panoptic else None)
-        stats.add(rays, len(origins), token)
+
+    def add(counts, n_origins, token):
+        nonlocal no_origin
+        stats.add_counts(counts, n_origins, token)
+        no_origin += n_origins == 0
+        bar.update()
+
+    add(*job(idx[0]))  # the first sample settles `panoptic` for the others
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    try:
+        for result in (pool.map(job, idx[1:]) if pool else map(job, idx[1:])):
+            add(*result)
+    finally:
+        bar.close()
+        if pool:
+            pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C: drop the samples not started
     if no_origin:
         log.warning("%d samples have no ray origin within |x|, |y| < 39 m (no rays)", no_origin)
     return stats
+
+
+class _SampleJob:
+    """One sample's ray counts: read its GT and prediction grids, cast, count."""
+
+    def __init__(self, store, gt, preds, poses, cfg, panoptic, parallel):
+        self.store, self.gt, self.preds, self.poses, self.cfg = store, gt, preds, poses, cfg
+        self.panoptic, self.parallel = panoptic, parallel
+
+    def __call__(self, s: int):
+        from metrics.ray import cast_sample, sample_counts
+
+        token, scene = str(self.store.sample_token[s]), str(self.store.scene_name[s])
+        origins = self.poses.origins(token)
+        g_sem, g_inst = self.gt.get(scene, token)
+        p_sem, p_inst = self.preds.get(token)
+        if self.panoptic is None:
+            self.panoptic = g_inst is not None and p_inst is not None
+            if not self.panoptic:
+                log.info("RayPQ skipped: %s", "the GT has no instances (Occ3D gts, not a sparseocc build-gt)"
+                         if g_inst is None else "the predictions carry no instance grid")
+        if self.panoptic and (g_inst is None or p_inst is None):
+            which = "GT" if g_inst is None else "prediction"
+            raise ValueError(f"sample {token}: the {which} has no instance grid "
+                             "but earlier samples had one")
+        rays = cast_sample(self.cfg, origins, g_sem, p_sem, g_inst if self.panoptic else None,
+                           p_inst if self.panoptic else None, parallel=self.parallel)
+        return sample_counts(self.cfg, rays), len(origins), token
 
 
 # ----------------------------------------------------------------------------- score --ray
@@ -229,7 +266,9 @@ def score_rays(args, store, store_path: Path, preds, protocol: Protocol) -> tupl
         source = PaintedPredictions(preds, protocol, cfg, bg)
         kind = "painted instances" + (" over a background" if bg else " over free space")
     poses = load_poses(origins, getattr(args, "version", "v1.0-trainval"))
-    stats = evaluate_rays(store, gt, source, poses, cfg, progress=not args.no_progress)
+    # Gaussian predictions are splatted as they are read, on numba's threads already
+    threads = 1 if getattr(preds, "has_gaussians", False) and not args.ray_preds else None
+    stats = evaluate_rays(store, gt, source, poses, cfg, progress=not args.no_progress, threads=threads)
     block = compute(stats)
     block["predictions"] = kind
     inputs = {"gt": str(Path(gt_dir).resolve()), "origins": str(Path(origins).resolve()),

@@ -133,6 +133,8 @@ def test_equals_numpy_reference_on_random_grids(seed, density):
         assert np.array_equal(v[k], rv) and np.array_equal(d[k], rd)
     d1, v1 = cast_rays([b], SHAPE, o, e, VS)  # one grid alone: the same as in the pair
     assert np.array_equal(d1[0], d[1]) and np.array_equal(v1[0], v[1])
+    ds, vs = cast_rays([a, b], SHAPE, o, e, VS, parallel=False)  # the calling-thread kernel
+    assert np.array_equal(ds, d) and np.array_equal(vs, v)
 
 
 def test_equals_numpy_reference_on_the_real_frame():

@@ -87,6 +87,19 @@ def test_painted_instances_match_the_library(tiny, capsys):
     assert "RayIoU" in text and "RayPQ@4" in text
 
 
+def test_samples_on_threads_give_the_one_thread_statistics(tiny):
+    d, store = tiny
+    from guide_bench.formats.predictions import read_predictions
+
+    preds = PaintedPredictions(read_predictions(d / "preds.pkl", P), P, CFG)
+    poses = poses_from_infos(d / "data" / "nuscenes_infos_val.pkl")
+    one, three = (evaluate_rays(store, GTSource(d / "gt", CFG), preds, poses, CFG, threads=n) for n in (1, 3))
+    assert one.pq_samples == store.n_samples and one.sample_tokens == three.sample_tokens
+    for k in ("gt_cnt", "pred_cnt", "tp", "pq_tp", "pq_iou", "pq_fp", "pq_fn"):
+        assert np.array_equal(getattr(one, k), getattr(three, k)), k
+    assert (one.n_rays, one.n_cast, one.n_origins) == (three.n_rays, three.n_cast, three.n_origins)
+
+
 def test_origins_from_tables_equal_origins_from_infos(tiny):
     d, store = tiny
     a = poses_from_infos(d / "data" / "nuscenes_infos_val.pkl")
