@@ -96,3 +96,34 @@ def test_wrong_version_and_corrupt_file(tmp_path):
     r.write_bytes(p.read_bytes()[:200])
     with pytest.raises(ValueError, match="corrupt GT store"):
         read_gt_store(r)
+
+
+def test_npy_members_read_back_exactly(tmp_path):
+    import io
+    import zipfile
+
+    from guide_bench.core.fileio import zip_add_array, zip_add_bytes
+    from guide_bench.formats.gt_store import _npy_member, _read_members
+
+    rng = np.random.default_rng(0)
+    arrays = {"f": np.asfortranarray(rng.random((5, 7))), "u": np.array(["a", "bcd", ""]),
+              "e": np.zeros((0, 3), np.int64), "big": rng.integers(0, 9, 3_000_000).astype(np.uint8)}
+    path = tmp_path / "m.zip"
+    with zipfile.ZipFile(path, "w") as zf:
+        for k, a in arrays.items():
+            if a.flags.f_contiguous and a.ndim > 1:  # the writer writes C order; numpy may write F
+                buf = io.BytesIO()
+                np.save(buf, a)
+                zip_add_bytes(zf, f"{k}.npy", buf.getvalue())
+            else:
+                zip_add_array(zf, f"{k}.npy", a)
+        buf = io.BytesIO()
+        np.save(buf, np.arange(10))
+        zip_add_bytes(zf, "cut.npy", buf.getvalue()[:-64])  # 16 of the 80 data bytes
+    with zipfile.ZipFile(path) as zf:
+        got = _read_members(zf, list(arrays))
+        for k, a in arrays.items():
+            assert got[k].dtype == a.dtype and got[k].shape == a.shape and np.array_equal(got[k], a)
+        assert got["f"].flags.f_contiguous and got["big"].flags.writeable
+        with pytest.raises(EOFError, match="16 of 80 bytes"):
+            _npy_member(zf, "cut.npy", chunk=7)

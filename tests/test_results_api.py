@@ -70,7 +70,7 @@ def test_analysis_leaves_the_summary_and_details_unchanged(runs):
 
 def test_analysis_beside_the_scoring_pass_equals_the_analysis_after_it(runs, tmp_path):
     # score runs the analysis pass in a second thread; run it after the scoring pass instead
-    from guide_bench.commands.score import _AnalysisBeside, _write_analysis
+    from guide_bench.commands.score import _analysis_beside, _write_analysis
     from guide_bench.formats.gt_store import read_gt_store
     from guide_bench.formats.predictions import read_predictions
     from metrics import accumulate
@@ -87,7 +87,7 @@ def test_analysis_beside_the_scoring_pass_equals_the_analysis_after_it(runs, tmp
             raise ValueError(f"bad sample {token}")
 
     with pytest.raises(ValueError, match="bad sample"):
-        _AnalysisBeside(store, Broken(), P).result()
+        _analysis_beside(store, Broken(), P).result()
 
 
 def test_frames_agree_with_the_summary(runs):

@@ -139,9 +139,10 @@ def run(args) -> int:
             and not math.isclose(args.voxel_size, protocol.grid.voxel_size):
         raise ValueError("--ray scores the protocol grid only; drop --voxel-size")
     store_path = resolve_store_path(args.gt)
+    hashes = _hashes(args.preds, store_path)
     store = read_gt_store(store_path)
     out = Path(args.out)
-    preds_sha256, gt_sha256 = sha256_file(args.preds), sha256_file(store_path)
+    preds_sha256, gt_sha256 = hashes.result()
     check_out_dir(out, preds_sha256, gt_sha256, args.overwrite)
     vs = getattr(args, "voxel_size", None)
     fine = vs is not None and not math.isclose(vs, protocol.grid.voxel_size)
@@ -157,7 +158,7 @@ def run(args) -> int:
     analysis = None
     if scheduler is None:
         if not getattr(args, "no_analysis", False) and not fine and not preds.has_gaussians:
-            analysis = _AnalysisBeside(store, preds, protocol)
+            analysis = _analysis_beside(store, preds, protocol)
         stats = accumulate(store, preds, protocol, progress=not args.no_progress)
     else:
         from guide_bench.commands.score_cluster import accumulate_by_scene
@@ -214,24 +215,20 @@ def run(args) -> int:
     return 0
 
 
-class _AnalysisBeside:
-    """The analysis pass in a second thread while the scoring pass runs (both kernels release the
-    GIL, so on 2 cores the two passes take the time of one). Only for voxel predictions on the
-    protocol grid: a Gaussian file would splat every sample in both threads at once.
-    A daemon thread: Ctrl-C in the scoring pass ends the process without waiting for it."""
+class _OnThread:
+    """``fn(*args)`` on a daemon thread (Ctrl-C in the main thread ends the process without
+    waiting for it); ``result()`` joins it and re-raises what it raised."""
 
-    def __init__(self, store, preds, protocol):
-        from metrics.analysis import accumulate_analysis
-
+    def __init__(self, name: str, fn, *args):
         self._result = self._error = None
 
         def work():
             try:
-                self._result = accumulate_analysis(store, preds, protocol)
+                self._result = fn(*args)
             except BaseException as e:  # re-raised in the main thread by result()
                 self._error = e
 
-        self._thread = threading.Thread(target=work, name="analysis", daemon=True)
+        self._thread = threading.Thread(target=work, name=name, daemon=True)
         self._thread.start()
 
     def result(self):
@@ -239,6 +236,20 @@ class _AnalysisBeside:
         if self._error is not None:
             raise self._error
         return self._result
+
+
+def _hashes(*paths) -> _OnThread:
+    """sha256 of the input files, computed while the GT store is read (hashlib frees the GIL)."""
+    return _OnThread("sha256", lambda: tuple(sha256_file(p) for p in paths))
+
+
+def _analysis_beside(store, preds, protocol) -> _OnThread:
+    """The analysis pass on a second thread while the scoring pass runs (both kernels release
+    the GIL, so on 2 cores the two passes take about the time of one). Only for voxel
+    predictions on the protocol grid: a Gaussian file would splat every sample in both threads."""
+    from metrics.analysis import accumulate_analysis
+
+    return _OnThread("analysis", accumulate_analysis, store, preds, protocol)
 
 
 def _write_analysis(store, preds, stats, protocol, out: Path, progress: bool, beside=None) -> None:

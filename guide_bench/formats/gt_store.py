@@ -11,7 +11,6 @@ Voxel indices are linear C-order indices into the grid ``[x, y, z]``:
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import zipfile
@@ -140,7 +139,7 @@ def read_gt_store(path: str | os.PathLike) -> GTStore:
             missing = sorted(f"{k}.npy" for k in _ARRAYS if f"{k}.npy" not in zf.namelist())
             if missing:
                 raise ValueError(f"{path}: GT store lacks {missing}")
-            arrays = {k: _npy_load(zf.read(f"{k}.npy")) for k in _ARRAYS}
+            arrays = _read_members(zf, list(_ARRAYS))
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, EOFError) as e:
         raise ValueError(f"{path}: corrupt GT store ({e})") from None
     store = GTStore(meta=meta, **arrays)
@@ -205,5 +204,35 @@ def _check_offsets(where, name, off, n) -> int:
     return int(off[-1])
 
 
-def _npy_load(data: bytes) -> np.ndarray:
-    return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
+def _read_members(zf: zipfile.ZipFile, names: list[str]) -> dict[str, np.ndarray]:
+    """``<name>.npy`` members, inflated on two threads (zlib releases the GIL; a val store's
+    members inflate to ~1 GB), largest first."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    largest_first = sorted(names, key=lambda n: -zf.getinfo(f"{n}.npy").file_size)
+    with ThreadPoolExecutor(2) as pool:
+        done = dict(zip(largest_first, pool.map(lambda n: _npy_member(zf, f"{n}.npy"), largest_first)))
+    return {n: done[n] for n in names}
+
+
+def _npy_member(zf: zipfile.ZipFile, name: str, chunk: int = 1 << 24) -> np.ndarray:
+    """One .npy member inflated into its array in 16 MB pieces (numpy's reader of a file-like
+    object copies it in 256 kB pieces, several times slower)."""
+    with zf.open(name) as f:
+        version = np.lib.format.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"member {name}: unsupported .npy version {version}")
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read_header(f)
+        if dtype.hasobject:
+            raise ValueError(f"member {name}: object arrays are not allowed")
+        arr = np.empty(shape, dtype, order="F" if fortran else "C")
+        buf = arr.reshape(-1, order="A").view(np.uint8)
+        pos = 0
+        while pos < buf.size:
+            n = f.readinto(memoryview(buf[pos : pos + chunk]))
+            if not n:
+                raise EOFError(f"member {name}: {pos} of {buf.size} bytes")
+            pos += n
+    return arr
