@@ -22,8 +22,16 @@ PER_SAMPLE_FILE = "per_sample.csv"
 ANALYSIS_FILE = "metrics_analysis.json"
 
 
-def build_analysis(stats: OccupancyStats, a: AnalysisStats, protocol, sample_tokens) -> tuple[dict, dict]:
-    """(metrics_analysis.json data, per-sample columns)."""
+def analysis_numbers(a: AnalysisStats, protocol) -> tuple[dict, dict]:
+    """(error breakdown, breakdowns by GT property): the parts that need the analysis pass only."""
+    return error_breakdown(a, protocol), all_breakdowns(a, protocol)
+
+
+def build_analysis(stats: OccupancyStats, a: AnalysisStats, protocol, sample_tokens,
+                   numbers: tuple[dict, dict] | None = None) -> tuple[dict, dict]:
+    """(metrics_analysis.json data, per-sample columns); ``numbers``: analysis_numbers(a, protocol)
+    if already computed."""
+    errors, breakdowns = numbers if numbers is not None else analysis_numbers(a, protocol)
     table = per_sample_table(stats, protocol, sample_tokens, a)
     thr = protocol.crowding.iou_threshold
     worst = worst_samples(table, protocol.analysis.n_worst_samples, thr)
@@ -31,8 +39,8 @@ def build_analysis(stats: OccupancyStats, a: AnalysisStats, protocol, sample_tok
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
         "protocol": protocol.name, "analysis_config": protocol.to_dict()["analysis"],
         "n_samples": stats.n_samples, "n_predictions": int(len(a.pred_label)), "n_gt": int(len(a.gt_label)),
-        "errors": error_breakdown(a, protocol),
-        "breakdowns": all_breakdowns(a, protocol),
+        "errors": errors,
+        "breakdowns": breakdowns,
         "worst_samples": {"threshold": thr, "ranked_by": "fp + fn, then lowest miou_contribution",
                           "samples": [str(table["sample"][i]) for i in worst]},
     }

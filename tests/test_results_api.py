@@ -87,7 +87,26 @@ def test_analysis_beside_the_scoring_pass_equals_the_analysis_after_it(runs, tmp
             raise ValueError(f"bad sample {token}")
 
     with pytest.raises(ValueError, match="bad sample"):
-        _analysis_beside(store, Broken(), P).result()
+        _analysis_beside(store, Broken(), P)[0].result()
+
+
+def test_two_passes_share_each_decoded_sample():
+    from guide_bench.commands.score import _SharedDecode
+
+    calls = []
+
+    class Counting:
+        def get(self, token):
+            calls.append(token)
+            return None if token == "missing" else [token]
+
+    shared = _SharedDecode(Counting())
+    tokens = ["a", "b", "missing", "c"]
+    first = [shared.get(t) for t in tokens[:2]]  # one pass ahead of the other
+    second = [shared.get(t) for t in tokens]
+    first += [shared.get(t) for t in tokens[2:]]
+    assert calls == tokens and first == second == [["a"], ["b"], None, ["c"]]
+    assert first[0] is second[0] and not shared._memo
 
 
 def test_frames_agree_with_the_summary(runs):

@@ -158,8 +158,10 @@ def run(args) -> int:
     analysis = None
     if scheduler is None:
         if not getattr(args, "no_analysis", False) and not fine and not preds.has_gaussians:
-            analysis = _analysis_beside(store, preds, protocol)
-        stats = accumulate(store, preds, protocol, progress=not args.no_progress)
+            analysis, shared = _analysis_beside(store, preds, protocol)
+            stats = accumulate(store, shared, protocol, progress=not args.no_progress)
+        else:
+            stats = accumulate(store, preds, protocol, progress=not args.no_progress)
     else:
         from guide_bench.commands.score_cluster import accumulate_by_scene
 
@@ -243,13 +245,42 @@ def _hashes(*paths) -> _OnThread:
     return _OnThread("sha256", lambda: tuple(sha256_file(p) for p in paths))
 
 
-def _analysis_beside(store, preds, protocol) -> _OnThread:
-    """The analysis pass on a second thread while the scoring pass runs (both kernels release
-    the GIL, so on 2 cores the two passes take about the time of one). Only for voxel
-    predictions on the protocol grid: a Gaussian file would splat every sample in both threads."""
-    from metrics.analysis import accumulate_analysis
+class _SharedDecode:
+    """``get`` for two passes over the same samples on two threads: a sample decoded and
+    validated by one pass is handed to the other instead of being decoded again. Each token
+    is asked for exactly twice; the memo holds what one pass is ahead of the other."""
 
-    return _OnThread("analysis", accumulate_analysis, store, preds, protocol)
+    def __init__(self, preds):
+        self._preds, self._memo, self._lock = preds, {}, threading.Lock()
+
+    def get(self, token: str):
+        with self._lock:
+            if token in self._memo:
+                return self._memo.pop(token)
+        pred = self._preds.get(token)
+        with self._lock:
+            if token in self._memo:  # both decoded it at once: the other one's copy goes
+                del self._memo[token]
+            else:
+                self._memo[token] = pred
+        return pred
+
+
+def _analysis_beside(store, preds, protocol) -> tuple[_OnThread, _SharedDecode]:
+    """The analysis pass (and the numbers that need it alone) on a second thread while the
+    scoring pass runs; both kernels release the GIL, so on 2 cores the two passes take about
+    the time of one. Returns the thread and the ``get`` the scoring pass should use.
+    Only for voxel predictions on the protocol grid: a Gaussian file would splat on both threads."""
+    from metrics.analysis import accumulate_analysis
+    from metrics.analysis_output import analysis_numbers
+
+    shared = _SharedDecode(preds)
+
+    def work():
+        a = accumulate_analysis(store, shared, protocol)
+        return a, analysis_numbers(a, protocol)
+
+    return _OnThread("analysis", work), shared
 
 
 def _write_analysis(store, preds, stats, protocol, out: Path, progress: bool, beside=None) -> None:
@@ -258,10 +289,11 @@ def _write_analysis(store, preds, stats, protocol, out: Path, progress: bool, be
     from metrics.analysis_output import build_analysis, write_analysis
 
     if beside is not None:
-        a = beside.result()
+        a, numbers = beside.result()
     else:
         a = accumulate_analysis(store, preds, protocol, samples=stats.sample_index, progress=progress)
-    write_analysis(out, *build_analysis(stats, a, protocol, store.sample_token))
+        numbers = None
+    write_analysis(out, *build_analysis(stats, a, protocol, store.sample_token, numbers))
 
 
 def _pct(x) -> str:
