@@ -161,3 +161,16 @@ def test_real_guide_trains_two_steps_and_predict_reads_the_checkpoint(tmp_path):
     got = ckpt.config_of_checkpoint(path)
     assert got is not None and got.num_queries == 16
     ckpt.load_weights(GUIDE(got), path)  # strict
+
+
+def test_evaluate_run_reads_the_tracked_numbers_from_a_summary():
+    from guide_bench.commands.evaluate_run import metrics_row
+
+    summary = {"n_samples": 160,
+               "occupancy": {"mAP_occ": {"10": 0.25, "8": 0.3}, "AP": {"car": {"0.1": 0.5, "0.2": 0.4}}},
+               "bootstrap": {"ci95": {"occupancy.mAP_occ.10": [0.2, 0.31]}},
+               "detection": {"mAP": 0.18, "NDS": 0.22}}
+    row = metrics_row(summary)
+    assert row == {"mAP_occ10": 0.25, "mAP_occ10_lo": 0.2, "mAP_occ10_hi": 0.31, "car_AP_occ_0.1": 0.5,
+                   "det_mAP": 0.18, "det_NDS": 0.22}
+    assert metrics_row({"occupancy": {}})["det_mAP"] is None

@@ -49,20 +49,20 @@ def metrics_row(summary: dict) -> dict:
 
 
 def evaluate(checkpoint, nusc, gt, out: Path, split: str = "val", voxels_from: str = "gaussians",
-             bootstrap: int = 100, samples: int | None = None, threads: int = 1) -> dict:
+             bootstrap: int = 100, threads: int = 1, config: str = "tiny-synth") -> dict:
     """Predict + score one checkpoint (None: random weights) into ``out``; returns metrics_row."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     preds = out / "predictions.pkl"
-    weights = ["--checkpoint", str(checkpoint)] if checkpoint else ["--random-weights", "--config", "tiny"]
-    extra = ["--samples", str(samples)] if samples else []
+    weights = ["--checkpoint", str(checkpoint)] if checkpoint else ["--random-weights", "--config", config]
     _cli(["predict", *weights, "--nusc", str(nusc), "--split", split, "--out", str(preds),
-          "--voxels-from", voxels_from, "--threads", str(threads), "--no-progress", *extra])
+          "--voxels-from", voxels_from, "--threads", str(threads), "--no-progress"])
     _cli(["score", str(preds), "--gt", str(gt), "--out", str(out / "score"), "--nusc", str(nusc),
           "--split", split, "--bootstrap", str(bootstrap), "--no-progress"])
     summary = json.loads((out / "score" / "metrics_summary.json").read_text())
     row = metrics_row(summary)
-    row.update(voxels_from=voxels_from, seconds=round(time.perf_counter() - t0, 1), samples=samples or "all")
+    row.update(voxels_from=voxels_from, seconds=round(time.perf_counter() - t0, 1),
+               samples=summary.get("n_samples"))
     return row
 
 
@@ -83,7 +83,7 @@ def _append(path: Path, row: dict) -> None:
 
 
 def evaluate_run(run: Path, nusc, gt, split="val", watch=False, voxels_from=("gaussians",), bootstrap=100,
-                 samples=None, poll=60.0, every: int = 1) -> None:
+                 poll=60.0, every: int = 1) -> None:
     """Evaluate each checkpoint of ``run`` (every ``every``-th) not yet in eval_log.csv."""
     log_path = run / "eval_log.csv"
     while True:
@@ -97,7 +97,7 @@ def evaluate_run(run: Path, nusc, gt, split="val", watch=False, voxels_from=("ga
                     continue
                 (c.parent / "keep").touch()  # the trainer does not delete evaluated checkpoints
                 row = evaluate(c, nusc, gt, run / "eval" / f"step_{int(step):06d}_{vf}", split, vf,
-                               bootstrap, samples)
+                               bootstrap)
                 row["step"] = step
                 _append(log_path, row)
                 log.info("step %s (%s): %s", step, vf, row)
@@ -122,12 +122,11 @@ def main(argv=None) -> int:
     p.add_argument("--watch", action="store_true")
     p.add_argument("--boxes", action="store_true", help="also score --voxels-from boxes")
     p.add_argument("--bootstrap", type=int, default=100)
-    p.add_argument("--samples", type=int, default=None)
     p.add_argument("--every", type=int, default=1, help="only checkpoints whose step is a multiple of N")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     vf = ("gaussians", "boxes") if a.boxes else ("gaussians",)
-    evaluate_run(a.run, a.nusc, a.gt, a.split, a.watch, vf, a.bootstrap, a.samples, every=a.every)
+    evaluate_run(a.run, a.nusc, a.gt, a.split, a.watch, vf, a.bootstrap, every=a.every)
     return 0
 
 
