@@ -100,11 +100,16 @@ def _sample_pass(p_label, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, 
                 overlap = True
             else:
                 owner[g_vox[k]] = g
+    # x, y of a flat index by float products: (v + 0.5) / d stays >= 0.5 / d away from an
+    # integer, far beyond the rounding, so the floors are exact; a 64-bit integer division
+    # per voxel cost more than the rest of the pass
+    inv_yz, inv_z = 1.0 / (ny * nz), 1.0 / nz
     for p in range(P):
         sx, sy, rx, ry = 0.0, 0.0, 0.0, 0.0
         for k in range(p_off[p], p_off[p + 1]):
             v = p_vox[k]
-            ix, iy = v // (ny * nz), (v // nz) % ny
+            ix = int((v + 0.5) * inv_yz)
+            iy = int((v + 0.5) * inv_z) - ix * ny
             out_raw[p] += 1
             rx += ix
             ry += iy

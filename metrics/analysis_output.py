@@ -22,9 +22,20 @@ PER_SAMPLE_FILE = "per_sample.csv"
 ANALYSIS_FILE = "metrics_analysis.json"
 
 
-def analysis_numbers(a: AnalysisStats, protocol) -> tuple[dict, dict]:
-    """(error breakdown, breakdowns by GT property): the parts that need the analysis pass only."""
-    return error_breakdown(a, protocol), all_breakdowns(a, protocol)
+def analysis_numbers(a: AnalysisStats, protocol, parallel: bool = False) -> tuple[dict, dict]:
+    """(error breakdown, breakdowns by GT property): the parts that need the analysis pass only;
+    ``parallel``: the two on two threads (their numpy sorts and reductions release the GIL)."""
+    if not parallel:
+        return error_breakdown(a, protocol), all_breakdowns(a, protocol)
+    from concurrent.futures import ThreadPoolExecutor
+
+    from metrics.analysis import class_orders
+
+    class_orders(a, protocol.occupancy_map.tie_order == "later_first")  # cached once, used by both
+    with ThreadPoolExecutor(1) as pool:
+        breakdowns = pool.submit(all_breakdowns, a, protocol)
+        errors = error_breakdown(a, protocol)
+        return errors, breakdowns.result()
 
 
 def build_analysis(stats: OccupancyStats, a: AnalysisStats, protocol, sample_tokens,

@@ -181,3 +181,27 @@ def test_box_visibility_matches_the_box_voxel_mask_reference():
             else:
                 assert np.isnan(got[n])
     assert 0 < n_empty < 300
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_prediction_centres_equal_numpy_unravel(seed):
+    """The kernel's voxel x, y (float products, no integer division) against np.unravel_index."""
+    store, preds = random_case(seed)
+    sp = to_sample_predictions(preds)
+    a = accumulate_analysis(store, sp, P)
+    shape, lo, vs = P.grid.shape, np.asarray(P.grid.range_min[:2]), P.grid.voxel_size
+    cam_of = {str(t): np.unpackbits(store.camera_bits[i])[:V].astype(bool)
+              for i, t in enumerate(store.sample_token)}
+    want = []
+    for s, inst in zip(a.pred_sample, a.pred_inst):
+        token = str(store.sample_token[s])
+        v = preds[token][inst][2]
+        v = np.asarray(v, np.int64)
+        seen = v[cam_of[token][v]] if len(v) else v
+        use = seen if len(seen) else v
+        if not len(use):
+            want.append(np.nan)
+            continue
+        ij = np.stack(np.unravel_index(use, shape)[:2], 1).mean(0)
+        want.append(float(np.hypot(*(lo + (ij + 0.5) * vs))))
+    assert np.allclose(a.pred_dist, want, rtol=0, atol=1e-9, equal_nan=True)

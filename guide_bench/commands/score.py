@@ -278,7 +278,7 @@ def _analysis_beside(store, preds, protocol) -> tuple[_OnThread, _SharedDecode]:
 
     def work():
         a = accumulate_analysis(store, shared, protocol)
-        return a, analysis_numbers(a, protocol)
+        return a, analysis_numbers(a, protocol, parallel=True)
 
     return _OnThread("analysis", work), shared
 
