@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -39,7 +40,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="guide-bench-demo",
                         help="output directory (default guide-bench-demo)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the dataset and the baseline")
-    parser.add_argument("--workers", type=int, default=None, help="processes for synth and build-gt")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="processes for synth (default 2, or 1 on a 1-core machine; the dataset's "
+                             "bytes do not depend on it) and build-gt (default 1)")
     parser.add_argument("--force", action="store_true", help="redo every stage")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -136,7 +139,8 @@ def run(args) -> int:
         # camera images (at the size the shipped model was trained on) only for the model rows;
         # without them the chain scores occupancy labels only (no images or sweeps: short)
         sensors = {"camera_size": CAMERA_SIZE} if model else {"sensor_files": False}
-        generate(data, args.preset, seed=args.seed, workers=args.workers or 1, progress=not args.no_progress,
+        n_workers = args.workers or min(2, os.cpu_count() or 1)
+        generate(data, args.preset, seed=args.seed, workers=n_workers, progress=not args.no_progress,
                  **sensors)
 
     def baseline():
