@@ -271,6 +271,13 @@ def test_real_occ3d_fixture_reads():
     assert abs(labels.mask_camera.mean() - 0.0677) < 0.001
 
 
+def test_cli_no_progress_writes_no_bar(tmp_path, capsys):
+    assert cli.main(["synth", "--preset", "tiny", "--no-sensor-files", "--out", str(tmp_path / "d"),
+                     "--no-progress"]) == 0
+    out = capsys.readouterr()
+    assert "wrote tiny dataset" in out.out and "synth scenes" not in out.err
+
+
 def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="unknown synth preset"):
         synth.generate(tmp_path, "huge")

@@ -52,6 +52,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-devkit", action="store_true",
                         help="with --check: statistics only, skip the devkit detection/tracking runs")
     parser.add_argument("--json", metavar="FILE", help="with --check: also write the statistics as JSON")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def run(args) -> int:
@@ -69,13 +70,14 @@ def run(args) -> int:
         raise ValueError("give exactly one of --out DIR (generate) or --check DIR (validate)")
     if args.out:
         summary = synth.generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
-                                 density=args.density, progress=True, camera_size=args.camera_size,
+                                 density=args.density, progress=not args.no_progress,
+                                 camera_size=args.camera_size,
                                  sensor_files=False if args.no_sensor_files else None)
         print(f"wrote {summary['preset']} dataset to {summary['out_dir']}: {summary['scenes']} scenes, "
               f"{summary['samples']} samples, {summary['annotations']} annotations, "
               f"{summary['instances']} instances ({summary['seconds']} s)")
         return 0
-    report = synth.check(args.check, devkit=not args.no_devkit, progress=True)
+    report = synth.check(args.check, devkit=not args.no_devkit, progress=not args.no_progress)
     from guide_bench.synth.validate import format_report
 
     print(format_report(report))
