@@ -101,13 +101,18 @@ def test_sigint_stops_build_gt_workers_with_one_line_and_resumes_byte_exact(tiny
 
 
 def _raise_on_call(k: int, real):
-    """A wrapper of ``real`` whose k-th call raises KeyboardInterrupt (a Ctrl-C at that point)."""
+    """A wrapper of ``real`` whose k-th call on the main thread raises KeyboardInterrupt (a Ctrl-C
+    at that point: Python delivers SIGINT to the main thread only; score's analysis thread also
+    reads samples, and its calls neither count nor raise)."""
+    import threading
+
     calls = []
 
     def f(*a, **kw):
-        calls.append(1)
-        if len(calls) == k:
-            raise KeyboardInterrupt
+        if threading.current_thread() is threading.main_thread():
+            calls.append(1)
+            if len(calls) == k:
+                raise KeyboardInterrupt
         return real(*a, **kw)
     return f
 
