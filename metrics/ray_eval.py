@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import zipfile
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -20,6 +21,7 @@ import numba
 import numpy as np
 from tqdm import tqdm
 
+from guide_bench.core.fileio import read_npy_member
 from guide_bench.core.protocol import Protocol
 from guide_bench.formats.ray_origins import ScenePoses
 
@@ -41,10 +43,10 @@ def ray_config(protocol: Protocol):
 def _load_npz(path: Path, where: str) -> dict[str, np.ndarray]:
     if not path.exists():
         raise FileNotFoundError(f"{where}: {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+    try:  # not np.load: samples are read on several threads (core.fileio.read_npy_member)
+        with zipfile.ZipFile(path) as z:
+            return {n[:-4]: read_npy_member(z, n) for n in z.namelist() if n.endswith(".npy")}
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, zlib.error) as e:
         raise ValueError(f"{where}: {path} is unreadable ({e})") from None
 
 

@@ -102,8 +102,9 @@ def test_npy_members_read_back_exactly(tmp_path):
     import io
     import zipfile
 
+    from guide_bench.core.fileio import read_npy_member as _npy_member
     from guide_bench.core.fileio import zip_add_array, zip_add_bytes
-    from guide_bench.formats.gt_store import _npy_member, _read_members
+    from guide_bench.formats.gt_store import _read_members
 
     rng = np.random.default_rng(0)
     arrays = {"f": np.asfortranarray(rng.random((5, 7))), "u": np.array(["a", "bcd", ""]),
@@ -127,3 +128,20 @@ def test_npy_members_read_back_exactly(tmp_path):
         assert got["f"].flags.f_contiguous and got["big"].flags.writeable
         with pytest.raises(EOFError, match="16 of 80 bytes"):
             _npy_member(zf, "cut.npy", chunk=7)
+
+
+def test_npy_members_read_on_many_threads_at_once(tmp_path):
+    # CPython 3.11's ast (numpy's header parser) fails when two threads parse at once
+    import zipfile
+    from concurrent.futures import ThreadPoolExecutor
+
+    from guide_bench.core.fileio import read_npy_member, zip_add_array
+
+    path = tmp_path / "many.npz"
+    with zipfile.ZipFile(path, "w") as zf:
+        for k in range(64):
+            zip_add_array(zf, f"a{k}.npy", np.full((k + 1, 3), k, np.int16))
+    with zipfile.ZipFile(path) as zf, ThreadPoolExecutor(8) as pool:
+        for _ in range(5):
+            got = list(pool.map(lambda k: read_npy_member(zf, f"a{k}.npy"), range(64)))
+            assert all(g.shape == (k + 1, 3) and (g == k).all() for k, g in enumerate(got))

@@ -6,6 +6,7 @@ import contextlib
 import hashlib
 import os
 import tempfile
+import threading
 import zipfile
 from pathlib import Path
 
@@ -78,3 +79,34 @@ def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], compressle
     with atomic_write(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as zf:
         for name, arr in arrays.items():
             zip_add_array(zf, f"{name}.npy", arr, compresslevel)
+
+
+# numpy parses .npy headers with ast.literal_eval, and CPython 3.11's AST constructor is not
+# thread-safe ("SystemError: AST constructor recursion depth mismatch" when two threads parse at
+# once): headers are parsed one at a time, the data is inflated in parallel.
+_NPY_HEADER_LOCK = threading.Lock()
+
+
+def read_npy_member(zf: zipfile.ZipFile, name: str, chunk: int = 1 << 24) -> np.ndarray:
+    """One .npy member of a zip (an npz) inflated into its array in 16 MB pieces (numpy's reader
+    of a file-like object copies it in 256 kB pieces, several times slower). Safe to call from
+    several threads; object arrays (pickles) are refused."""
+    with zf.open(name) as f:
+        with _NPY_HEADER_LOCK:
+            version = np.lib.format.read_magic(f)
+            if version not in ((1, 0), (2, 0)):
+                raise ValueError(f"member {name}: unsupported .npy version {version}")
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(f)
+        if dtype.hasobject:
+            raise ValueError(f"member {name}: object arrays are not allowed")
+        arr = np.empty(shape, dtype, order="F" if fortran else "C")
+        buf = arr.reshape(-1, order="A").view(np.uint8)
+        pos = 0
+        while pos < buf.size:
+            n = f.readinto(memoryview(buf[pos : pos + chunk]))
+            if not n:
+                raise EOFError(f"member {name}: {pos} of {buf.size} bytes")
+            pos += n
+    return arr

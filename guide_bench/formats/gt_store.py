@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.core.fileio import atomic_write, zip_add_array, zip_add_bytes
+from guide_bench.core.fileio import atomic_write, read_npy_member, zip_add_array, zip_add_bytes
 
 FORMAT = "guide-bench-gt-store"
 VERSION = 1
@@ -211,28 +211,5 @@ def _read_members(zf: zipfile.ZipFile, names: list[str]) -> dict[str, np.ndarray
 
     largest_first = sorted(names, key=lambda n: -zf.getinfo(f"{n}.npy").file_size)
     with ThreadPoolExecutor(2) as pool:
-        done = dict(zip(largest_first, pool.map(lambda n: _npy_member(zf, f"{n}.npy"), largest_first)))
+        done = dict(zip(largest_first, pool.map(lambda n: read_npy_member(zf, f"{n}.npy"), largest_first)))
     return {n: done[n] for n in names}
-
-
-def _npy_member(zf: zipfile.ZipFile, name: str, chunk: int = 1 << 24) -> np.ndarray:
-    """One .npy member inflated into its array in 16 MB pieces (numpy's reader of a file-like
-    object copies it in 256 kB pieces, several times slower)."""
-    with zf.open(name) as f:
-        version = np.lib.format.read_magic(f)
-        if version not in ((1, 0), (2, 0)):
-            raise ValueError(f"member {name}: unsupported .npy version {version}")
-        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                       else np.lib.format.read_array_header_2_0)
-        shape, fortran, dtype = read_header(f)
-        if dtype.hasobject:
-            raise ValueError(f"member {name}: object arrays are not allowed")
-        arr = np.empty(shape, dtype, order="F" if fortran else "C")
-        buf = arr.reshape(-1, order="A").view(np.uint8)
-        pos = 0
-        while pos < buf.size:
-            n = f.readinto(memoryview(buf[pos : pos + chunk]))
-            if not n:
-                raise EOFError(f"member {name}: {pos} of {buf.size} bytes")
-            pos += n
-    return arr
