@@ -131,7 +131,8 @@ def test_npy_members_read_back_exactly(tmp_path):
 
 
 def test_npy_members_read_on_many_threads_at_once(tmp_path):
-    # CPython 3.11's ast (numpy's header parser) fails when two threads parse at once
+    # CPython 3.11's ast (numpy's header parser) can fail when two threads parse at once; the race
+    # is rare (not reproduced on demand): this checks the results on 8 threads, the lock prevents it
     import zipfile
     from concurrent.futures import ThreadPoolExecutor
 
