@@ -40,12 +40,15 @@ def ray_config(protocol: Protocol):
                      range_min=tuple(g.range_min), voxel_size=float(g.voxel_size))
 
 
-def _load_npz(path: Path, where: str) -> dict[str, np.ndarray]:
+def _load_npz(path: Path, where: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The members of ``keys`` the file has (an Occ3D labels.npz also holds two masks the ray
+    metrics do not read: they are not inflated)."""
     if not path.exists():
         raise FileNotFoundError(f"{where}: {path} does not exist")
     try:  # not np.load: samples are read on several threads (core.fileio.read_npy_member)
         with zipfile.ZipFile(path) as z:
-            return {n[:-4]: read_npy_member(z, n) for n in z.namelist() if n.endswith(".npy")}
+            wanted = [n for n in z.namelist() if n.endswith(".npy") and n[:-4] in keys]
+            return {n[:-4]: read_npy_member(z, n) for n in wanted}
     except (zipfile.BadZipFile, OSError, EOFError, ValueError, zlib.error) as e:
         raise ValueError(f"{where}: {path} is unreadable ({e})") from None
 
@@ -80,7 +83,7 @@ class GTSource:
 
     def get(self, scene: str, token: str):
         path = self.root / scene / token / "labels.npz"
-        arrays = _load_npz(path, f"ray GT of sample {token}")
+        arrays = _load_npz(path, f"ray GT of sample {token}", ("semantics", "instances"))
         if "semantics" not in arrays:
             raise ValueError(f"{path} (sample {token}): no field semantics")
         sem = _grid(arrays, "semantics", self.cfg.shape, path, token)
@@ -105,7 +108,8 @@ class SparseOccPredictions:
 
     def get(self, token: str):
         path = self.root / f"{token}.npz"
-        arrays = _load_npz(path, f"SparseOcc prediction of sample {token}")
+        arrays = _load_npz(path, f"SparseOcc prediction of sample {token}",
+                           ("pred", "pano_sem", *INSTANCE_KEYS))
         key = "pred" if "pred" in arrays else "pano_sem" if "pano_sem" in arrays else None
         if key is None:
             raise ValueError(f"{path} (sample {token}): no field pred (uint8 semantics {self.cfg.shape})")
