@@ -83,7 +83,8 @@ def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
                  "--allow-missing", "--no-progress", "--splat", "guide-cuda"]) == 0
 
 
-def _fake_scene(model, records, writer, protocol, gaussians, device, bar=None, voxels_from="gaussians"):
+def _fake_scene(model, records, writer, protocol, gaussians, device, bar=None, voxels_from="gaussians",
+                temporal=True):
     for rec in records:
         writer.add(rec.token, [], [], [])
 
@@ -115,6 +116,55 @@ def test_resume_shards_and_merge(world, monkeypatch, tmp_path):
     assert sorted(read_predictions(merged).tokens) == sorted(read_predictions(out).tokens)
     with open(merged, "rb") as f:
         assert pickle.load(f)["meta"]["model"]["weights"] == "random weights"
+
+
+def test_temporal_auto_follows_the_training_clip_length(tmp_path):
+    import json
+
+    from guide_bench.model import checkpoint as ckpt
+    from guide_bench.model.config import load_config
+    from guide_bench.model.guide import GUIDE
+
+    model = GUIDE(load_config("tiny"))
+    paths = {}
+    for name, extra in {"single": {"training": json.dumps({"clip_len": 1})},
+                        "clips": {"training": json.dumps({"clip_len": 3})},
+                        "old": {"training": json.dumps({"step": 5})},
+                        "shipped": {"training": json.dumps({"clip_len": 3}), "temporal": "false"}}.items():
+        paths[name] = tmp_path / f"{name}.safetensors"
+        ckpt.save_checkpoint(model, paths[name], extra=extra)
+    auto = {name: runner.resolve_temporal("auto", p) for name, p in paths.items()}
+    assert auto == {"single": False, "clips": True, "old": True, "shipped": False}
+    assert runner.resolve_temporal("auto", None) is True           # random weights: the model as built
+    assert runner.resolve_temporal("on", paths["single"]) is True
+    assert runner.resolve_temporal("off", paths["clips"]) is False
+    with pytest.raises(ValueError, match="temporal"):
+        runner.resolve_temporal("yes", None)
+
+
+def test_temporal_off_runs_every_frame_alone(world, tmp_path):
+    from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.predictions import PredictionWriter
+
+    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=3)
+    runner.predict(out=tmp_path / "on.pkl", temporal="on", **kw)
+    runner.predict(out=tmp_path / "off.pkl", temporal="off", **kw)
+    on, off = read_predictions(tmp_path / "on.pkl"), read_predictions(tmp_path / "off.pkl")
+    assert on.meta["model"]["temporal"] is True and off.meta["model"]["temporal"] is False
+    recs = data.records_from_nusc(world / "data", "v1.0-trainval", "val")[:3]
+    assert len({r.scene_token for r in recs}) == 1
+    model, _ = runner.build("tiny")
+    protocol = load_protocol()
+    alone = PredictionWriter(tmp_path / "alone.pkl", protocol)
+    runner.predict_scene(model, recs[2:], alone, protocol, False, "cpu")  # the third frame as a scene
+    alone.write()
+    third = recs[2].token
+    want = read_predictions(tmp_path / "alone.pkl").detections(third)
+    assert np.array_equal(off.detections(third)["boxes"], want["boxes"])
+    assert np.array_equal(on.detections(recs[0].token)["boxes"], off.detections(recs[0].token)["boxes"])
+    assert not np.array_equal(on.detections(third)["boxes"], want["boxes"])   # the bank changes it
+    ids = [set(off.detections(r.token)["track_ids"].tolist()) for r in recs]
+    assert not (ids[0] & ids[1]) and not (ids[1] & ids[2])                     # no id lives on
 
 
 def test_bad_inputs_give_one_line(world, tmp_path, capsys):

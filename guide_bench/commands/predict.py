@@ -43,6 +43,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--voxels-from", choices=("gaussians", "boxes"), default="gaussians",
                         help="instance voxels from the model's Gaussians (guide-cuda splat, default) or "
                              "from its boxes (voxel centres inside the box): same weights, two shapes")
+    parser.add_argument("--temporal", choices=("auto", "on", "off"), default="auto",
+                        help="share the instance bank between the frames of a scene (tracking): auto "
+                             "(default) = only for checkpoints trained with it (--clip-len > 1); the "
+                             "shipped single-frame checkpoint runs each frame on its own")
     parser.add_argument("--config", default=None,
                         help="official, tiny or a JSON file (default: the checkpoint's embedded config, "
                              "else tiny)")
@@ -101,7 +105,7 @@ def _model_id(m):
     if not isinstance(m, dict):
         return None
     return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"),
-            m.get("voxels_from"))
+            m.get("voxels_from"), m.get("temporal"))
 
 
 def run(args) -> int:
@@ -148,7 +152,7 @@ def run(args) -> int:
         split=args.split, infos=args.infos, data_root=args.data_root, out=args.out, device=args.device,
         samples=args.samples, gaussians=args.gaussians, shard=shard, threads=args.threads,
         protocol=protocol, progress=not args.no_progress, scheduler=args.scheduler,
-        voxels_from=args.voxels_from)
+        voxels_from=args.voxels_from, temporal=args.temporal)
     if summary["interrupted"]:
         print(f"interrupted: {summary['scenes_done']} finished scene(s) kept in {summary['parts']}; "
               "run the same command again to resume")

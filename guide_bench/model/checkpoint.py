@@ -110,6 +110,28 @@ def config_of_checkpoint(path) -> ModelConfig | None:
     return load_config(json.loads(meta["config"]))
 
 
+def temporal_of_checkpoint(path) -> bool | None:
+    """Whether an own checkpoint was trained with the temporal instance bank (clips of > 1 frame):
+    the ``temporal`` metadata key, else the training record's ``clip_len``; None when unknown
+    (released ``.pth`` files, checkpoints written before the key existed)."""
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        return None
+    _, meta = read_state_dict(path)
+    if "temporal" in meta:
+        return _json_or_none(meta["temporal"]) is True
+    training = _json_or_none(meta.get("training", "{}"))
+    clip_len = training.get("clip_len") if isinstance(training, dict) else None
+    return int(clip_len) > 1 if isinstance(clip_len, int) else None
+
+
+def _json_or_none(text: str):
+    try:
+        return json.loads(text)
+    except ValueError:
+        return None
+
+
 def save_checkpoint(model: torch.nn.Module, path, extra: dict | None = None) -> None:
     """Write ``model``'s weights as safetensors with its config and class names embedded."""
     from safetensors.torch import save

@@ -25,9 +25,14 @@ class GUIDE(nn.Module):
         self.head = GuideHead(cfg)
         self.compute_depth = None   # None: only in training mode
 
-    def reset_temporal(self) -> None:
-        """Forget the instance bank's cache (a new sequence starts)."""
-        self.head.det_head.instance_bank.reset()
+    def reset_temporal(self, keep_ids: bool = False) -> None:
+        """Forget the instance bank's cache (a new sequence starts); ``keep_ids``: track ids go
+        on counting, so ids stay unique within the sequence (frames run without the bank)."""
+        bank = self.head.det_head.instance_bank
+        next_id = bank.prev_id
+        bank.reset()
+        if keep_ids:
+            bank.prev_id = next_id
 
     def extract_features(self, img: torch.Tensor) -> list[torch.Tensor]:
         B, N = img.shape[:2]

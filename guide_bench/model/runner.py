@@ -19,8 +19,24 @@ from guide_bench.model.guide import GUIDE
 log = logging.getLogger(__name__)
 
 
-def build(config=None, checkpoint=None, device="cpu") -> tuple[GUIDE, dict]:
-    """The model in eval mode and its ``meta.model`` record (weights: random or checkpoint)."""
+TEMPORAL_CHOICES = ("auto", "on", "off")
+
+
+def resolve_temporal(temporal: str, checkpoint) -> bool:
+    """``on``/``off``, or ``auto``: the temporal bank only for checkpoints trained with it (a
+    single-frame checkpoint never saw cached instances; measured on guide-tiny-synth, the bank
+    costs it a third of its detection mAP); random weights and released checkpoints use it."""
+    if temporal not in TEMPORAL_CHOICES:
+        raise ValueError(f"temporal must be one of {TEMPORAL_CHOICES}, not {temporal!r}")
+    if temporal != "auto":
+        return temporal == "on"
+    trained = ckpt.temporal_of_checkpoint(checkpoint) if checkpoint is not None else None
+    return True if trained is None else trained
+
+
+def build(config=None, checkpoint=None, device="cpu", temporal="auto") -> tuple[GUIDE, dict]:
+    """The model in eval mode and its ``meta.model`` record (weights: random or checkpoint;
+    ``temporal``: whether frames of a scene share the instance bank, see resolve_temporal)."""
     cfg = None
     if config is None and checkpoint is not None:
         cfg = ckpt.config_of_checkpoint(checkpoint)
@@ -34,6 +50,7 @@ def build(config=None, checkpoint=None, device="cpu") -> tuple[GUIDE, dict]:
         ckpt.load_weights(model, checkpoint)
         meta.update(weights="checkpoint", checkpoint=str(Path(checkpoint).resolve()),
                     checkpoint_sha256=sha256_file(checkpoint))
+    meta["temporal"] = resolve_temporal(temporal, checkpoint)
     return model.to(device).eval(), meta
 
 
@@ -49,10 +66,13 @@ def scenes_of(records):
 
 @torch.no_grad()
 def predict_scene(model: GUIDE, records, writer, protocol, gaussians: bool, device, bar=None,
-                  voxels_from: str = "gaussians") -> None:
-    """Run one scene (the bank starts empty; it also resets itself on gaps > 2 s)."""
+                  voxels_from: str = "gaussians", temporal: bool = True) -> None:
+    """Run one scene (the bank starts empty; it also resets itself on gaps > 2 s; without
+    ``temporal`` every frame starts empty, so track ids are fresh every frame)."""
     model.reset_temporal()
     for rec in records:
+        if not temporal:
+            model.reset_temporal(keep_ids=True)
         frame = data.load_frame(rec, model.cfg.image_size)
         out = model(data.to_batch([frame], device))
         dec = postprocess.decode(out)[0]
@@ -64,7 +84,7 @@ def predict_scene(model: GUIDE, records, writer, protocol, gaussians: bool, devi
 
 def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval", split="val", infos=None,
             data_root=None, out, device="cpu", samples=None, gaussians=False, shard=(0, 1), threads=None,
-            protocol=None, progress=True, scheduler=None, voxels_from="gaussians") -> dict:
+            protocol=None, progress=True, scheduler=None, voxels_from="gaussians", temporal="auto") -> dict:
     """``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): the
     scenes run on its workers (each writes its scene's part), merged here in scene order."""
     from tqdm import tqdm
@@ -75,7 +95,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     protocol = protocol or load_protocol()
     if threads:
         torch.set_num_threads(threads)
-    model, meta = build(config, checkpoint, device)
+    model, meta = build(config, checkpoint, device, temporal)
     meta["gaussians"] = bool(gaussians)
     meta["voxels_from"] = voxels_from
     if infos:
@@ -91,8 +111,8 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     done = {p.stem for p in parts.glob("*.pkl")}
     for token in done:
         m = read_predictions(parts / f"{token}.pkl", protocol).meta.get("model") or {}
-        if (m.get("config"), m.get("checkpoint_sha256"), m.get("gaussians"), m.get("voxels_from")) != \
-                (meta["config"], meta["checkpoint_sha256"], meta["gaussians"], meta["voxels_from"]):
+        keys = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal")
+        if tuple(m.get(k) for k in keys) != tuple(meta[k] for k in keys):
             raise ValueError(f"{parts / (token + '.pkl')}: left by a run with another model or options; "
                              f"delete {parts} to start over")
     todo = [(s, r) for s, r in scenes if s not in done]
@@ -107,7 +127,8 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
         else:
             for scene, recs in todo:
                 part = PredictionWriter(parts / f"{scene}.pkl", protocol, meta={"model": meta})
-                predict_scene(model, recs, part, protocol, gaussians, device, bar, voxels_from)
+                predict_scene(model, recs, part, protocol, gaussians, device, bar, voxels_from,
+                              meta["temporal"])
                 part.write()
                 done.add(scene)
     except KeyboardInterrupt:
@@ -158,7 +179,8 @@ def predict_scene_part(records, parts_dir, config, checkpoint, device, gaussians
                          "client's; the workers must see the same files (docs/cluster.md)")
     protocol = protocol_from_dict(protocol_dict)
     part = PredictionWriter(Path(parts_dir) / f"{records[0].scene_token}.pkl", protocol, meta={"model": meta})
-    predict_scene(model, records, part, protocol, gaussians, device, voxels_from=voxels_from)
+    predict_scene(model, records, part, protocol, gaussians, device, voxels_from=voxels_from,
+                  temporal=meta["temporal"])
     part.write()
     return len(records)
 

@@ -218,7 +218,8 @@ def save_checkpoint(run: Path, step: int, model, opt, sched, opts: TrainOptions,
     tmp = root / f".tmp_{name}_{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    meta = {"step": step, "config": config_name, **(extra_meta or {})}
+    # clip_len tells predict whether the temporal bank was trained (checkpoint.temporal_of_checkpoint)
+    meta = {"step": step, "config": config_name, "clip_len": opts.clip_len, **(extra_meta or {})}
     save_file({k: v.detach().contiguous() for k, v in m.state_dict().items()}, str(tmp / "model.safetensors"),
               metadata=weights_metadata(m, meta))
     torch.save({"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
