@@ -49,7 +49,7 @@ GOLDEN_MAIN_ROW = ("| degraded-gt | 62.93 | 67.40 | 77.72 | 3 | 18.44 [16.81, 19
                    "| 15.81 [14.30, 22.84] | 14.53 [14.53, 17.32] |")
 
 # synth, build-gt, baseline, score, report; with the model: predict + score for three rows
-N_STAGES = 5 + 6 * _has_model()
+N_STAGES = 5 + 5 * _has_model()  # predict (Gaussians + boxes), 2 scores; predict + score untrained
 
 
 @pytest.fixture(scope="module")

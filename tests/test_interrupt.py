@@ -161,7 +161,8 @@ def test_ceiling_and_demo_interrupt_messages(tiny, tmp_path, monkeypatch, capsys
     monkeypatch.setattr(baseline, "write_baseline", _raise_on_call(1, baseline.write_baseline))
     from guide_bench.commands import demo
 
-    stages = 5 + 2 * len(demo._model_runs(tmp_path / "demo")) if demo._has_model() else 5
+    # 5 + predict (Gaussians and boxes in one pass) + 2 scores, + predict and score untrained
+    stages = 10 if demo._has_model() else 5
     assert main(["demo", "--preset", "tiny", "--out", str(tmp_path / "demo"), "--no-progress"]) == 130
     assert capsys.readouterr().err.splitlines()[-1] == \
         f"guide-bench demo: interrupted after 2 of {stages} stages; rerun to resume"

@@ -83,10 +83,10 @@ def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
                  "--allow-missing", "--no-progress", "--splat", "guide-cuda"]) == 0
 
 
-def _fake_scene(model, records, writer, protocol, gaussians, device, bar=None, voxels_from="gaussians",
-                temporal=True):
+def _fake_scene(model, records, sinks, protocol, gaussians, device, bar=None, temporal=True):
     for rec in records:
-        writer.add(rec.token, [], [], [])
+        for writer, _ in sinks:
+            writer.add(rec.token, [], [], [])
 
 
 def test_resume_shards_and_merge(world, monkeypatch, tmp_path):
@@ -156,7 +156,7 @@ def test_temporal_off_runs_every_frame_alone(world, tmp_path):
     model, _ = runner.build("tiny")
     protocol = load_protocol()
     alone = PredictionWriter(tmp_path / "alone.pkl", protocol)
-    runner.predict_scene(model, recs[2:], alone, protocol, False, "cpu")  # the third frame as a scene
+    runner.predict_scene(model, recs[2:], [(alone, "gaussians")], protocol, False, "cpu")  # a scene of one
     alone.write()
     third = recs[2].token
     want = read_predictions(tmp_path / "alone.pkl").detections(third)
@@ -165,6 +165,28 @@ def test_temporal_off_runs_every_frame_alone(world, tmp_path):
     assert not np.array_equal(on.detections(third)["boxes"], want["boxes"])   # the bank changes it
     ids = [set(off.detections(r.token)["track_ids"].tolist()) for r in recs]
     assert not (ids[0] & ids[1]) and not (ids[1] & ids[2])                     # no id lives on
+
+
+def test_boxes_out_equals_a_separate_boxes_run(world, tmp_path):
+    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=3)
+    runner.predict(out=tmp_path / "gs.pkl", boxes_out=tmp_path / "both.pkl", **kw)
+    runner.predict(out=tmp_path / "boxes.pkl", voxels_from="boxes", **kw)
+    runner.predict(out=tmp_path / "gs2.pkl", **kw)
+    both, boxes = read_predictions(tmp_path / "both.pkl"), read_predictions(tmp_path / "boxes.pkl")
+    gs, gs2 = read_predictions(tmp_path / "gs.pkl"), read_predictions(tmp_path / "gs2.pkl")
+    assert both.meta["model"]["voxels_from"] == "boxes" and gs.meta["model"]["voxels_from"] == "gaussians"
+    n_inst = 0
+    for tok in boxes.tokens:
+        a, b = both.get(tok), boxes.get(tok)
+        assert np.array_equal(a.labels, b.labels) and np.array_equal(a.scores, b.scores)
+        for x, y in ((a, b), (gs.get(tok), gs2.get(tok))):
+            assert np.array_equal(x.vox_offsets, y.vox_offsets) and np.array_equal(x.vox_index, y.vox_index)
+        for key in ("boxes", "scores", "track_ids"):
+            assert np.array_equal(both.detections(tok)[key], gs.detections(tok)[key])
+        n_inst += len(b.labels)
+    assert n_inst > 0                                              # instances were compared
+    with pytest.raises(ValueError, match="boxes-out"):
+        runner.predict(out=tmp_path / "x.pkl", boxes_out=tmp_path / "x.pkl", **kw)
 
 
 def test_bad_inputs_give_one_line(world, tmp_path, capsys):

@@ -95,15 +95,15 @@ def _has_model() -> bool:
     return default_checkpoint() is not None
 
 
-def _model_runs(out: Path) -> list[tuple[Path, list[str]]]:
-    """(run dir, predict weights arguments) of the model rows: the shipped checkpoint with its
-    Gaussians, the same weights voxelised from its boxes, and the untrained network (same config)."""
+def _model_runs(out: Path) -> list[tuple[Path, list[str], Path | None]]:
+    """(run dir, predict weights arguments, run dir of the same pass voxelised from its boxes or
+    None) of the model rows: the shipped checkpoint with its Gaussians and, from the same forward
+    pass, its boxes; the untrained network (same config)."""
     from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint  # noqa: PLC0415
 
     ck = str(default_checkpoint())
-    return [(out / "runs" / "guide-tiny-synth", ["--checkpoint", ck]),
-            (out / "runs" / "guide-tiny-synth-boxes", ["--checkpoint", ck, "--voxels-from", "boxes"]),
-            (out / "runs" / "guide-untrained", ["--random-weights", "--config", SHIPPED_CONFIG])]
+    return [(out / "runs" / "guide-tiny-synth", ["--checkpoint", ck], out / "runs" / "guide-tiny-synth-boxes"),
+            (out / "runs" / "guide-untrained", ["--random-weights", "--config", SHIPPED_CONFIG], None)]
 
 
 def run(args) -> int:
@@ -121,7 +121,7 @@ def run(args) -> int:
     model = _has_model()
     model_runs = _model_runs(out) if model else []
     st = _Stages(out, {"preset": args.preset, "seed": args.seed, "model": model}, args.force,
-                 5 + 2 * len(model_runs))
+                 5 + sum(2 + (b is not None) for _, _, b in model_runs))
     progress = [] if not args.no_progress else ["--no-progress"]
     workers = [] if args.workers is None else ["--workers", str(args.workers)]
     parser = build_parser()
@@ -160,7 +160,8 @@ def run(args) -> int:
         store, predictions = read_gt_store(store_path), read_predictions(preds, protocol)
         bev = bev_sample_from(store, predictions, protocol)
         worst = [bev_sample_from(store, predictions, protocol, tok) for tok in worst_tokens(run_dir)]
-        write_report([run_dir, *[d for d, _ in model_runs]], report_dir, protocol, paper_rows=True, bev=bev,
+        model_dirs = [r for d, _, b in model_runs for r in (d, b) if r is not None]
+        write_report([run_dir, *model_dirs], report_dir, protocol, paper_rows=True, bev=bev,
                      worst_bevs=worst)
 
     st.run("synth", f"synthetic dataset ({args.preset}) -> {data}", [data / version / "sample.json"], dataset)
@@ -175,10 +176,12 @@ def run(args) -> int:
                             "--nusc", str(data), "--version", version, "--split", split,
                             "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), "--overwrite",
                             *progress]))
-    for d, weights in model_runs:
-        def predict(d=d, weights=weights):
+    for d, weights, boxes in model_runs:
+        also = ["--boxes-out", str(boxes / "predictions.pkl")] if boxes else []
+
+        def predict(d=d, weights=weights, also=also):
             command(["predict", *weights, "--nusc", str(data), "--version", version, "--split", split,
-                     "--out", str(d / "predictions.pkl"), *progress])
+                     "--out", str(d / "predictions.pkl"), *also, *progress])
 
         def score(d=d):
             command(["score", str(d / "predictions.pkl"), "--gt", str(store_path), "--out", str(d),
@@ -186,10 +189,11 @@ def run(args) -> int:
                      "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), "--overwrite",
                      *progress])
 
-        st.run(f"predict:{d.name}", f"GUIDE on the {split} camera images -> {d}", [d / "predictions.pkl"],
-               predict)
-        st.run(f"score:{d.name}", f"occupancy + detection/tracking -> {d}", [d / "metrics_summary.json"],
-               score)
+        st.run(f"predict:{d.name}", f"GUIDE on the {split} camera images -> {d}" + (f" and {boxes}" if boxes else ""),
+               [d / "predictions.pkl", *([boxes / "predictions.pkl"] if boxes else [])], predict)
+        for run in [d, *([boxes] if boxes else [])]:
+            st.run(f"score:{run.name}", f"occupancy + detection/tracking -> {run}",
+                   [run / "metrics_summary.json"], lambda run=run: score(run))
     if not model_runs:
         print("(no torch or no shipped checkpoint: the GUIDE rows are skipped; "
               "pip install 'guide-bench[model]')", flush=True)

@@ -15,7 +15,9 @@ velocities, scores, cls_scores and track ids; with --gaussians also the raw Gaus
 Without --checkpoint the shipped guide-tiny-synth weights are used (the tiny model trained on
 the synthetic train scenes; docs/model.md); --random-weights runs the untrained model and the
 file says so (meta.model.weights); `score` and `report` repeat it. --voxels-from boxes
-voxelises the model's boxes instead of splatting its Gaussians (same weights). Needs the
+voxelises the model's boxes instead of splatting its Gaussians (same weights); --boxes-out FILE
+writes that file too from the same forward pass. --temporal auto (default) shares the instance
+bank between frames only for checkpoints trained with it (train --clip-len > 1). Needs the
 `model` extra (torch, safetensors).
 
 Finished scenes are kept in OUT.parts/ and skipped on a re-run (resume after Ctrl-C); the
@@ -24,6 +26,7 @@ several machines share a split; combine their files with --merge.
 
 Examples:
   guide-bench predict --config tiny --nusc data/mini --split val --out preds.pkl
+  guide-bench predict --nusc data/mini --split val --out gs.pkl --boxes-out boxes.pkl
   guide-bench predict --checkpoint guide_gs32.pth --config official --nusc /data/nuscenes \\
       --version v1.0-trainval --split val --out preds.pkl --shard 0/4
   guide-bench predict --merge preds.0.pkl preds.1.pkl preds.2.pkl preds.3.pkl --out preds.pkl
@@ -43,6 +46,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--voxels-from", choices=("gaussians", "boxes"), default="gaussians",
                         help="instance voxels from the model's Gaussians (guide-cuda splat, default) or "
                              "from its boxes (voxel centres inside the box): same weights, two shapes")
+    parser.add_argument("--boxes-out", metavar="FILE",
+                        help="also write the same predictions with voxels from the model's boxes to FILE "
+                             "(one forward pass for both files: the same detections, two shapes)")
     parser.add_argument("--temporal", choices=("auto", "on", "off"), default="auto",
                         help="share the instance bank between the frames of a scene (tracking): auto "
                              "(default) = only for checkpoints trained with it (--clip-len > 1); the "
@@ -152,12 +158,13 @@ def run(args) -> int:
         split=args.split, infos=args.infos, data_root=args.data_root, out=args.out, device=args.device,
         samples=args.samples, gaussians=args.gaussians, shard=shard, threads=args.threads,
         protocol=protocol, progress=not args.no_progress, scheduler=args.scheduler,
-        voxels_from=args.voxels_from, temporal=args.temporal)
+        voxels_from=args.voxels_from, temporal=args.temporal, boxes_out=args.boxes_out)
     if summary["interrupted"]:
         print(f"interrupted: {summary['scenes_done']} finished scene(s) kept in {summary['parts']}; "
               "run the same command again to resume")
         return 130
-    print(f"wrote {summary['samples']} samples of {summary['scenes']} scenes to {args.out} "
+    also = f" and {args.boxes_out} (voxels from boxes)" if args.boxes_out else ""
+    print(f"wrote {summary['samples']} samples of {summary['scenes']} scenes to {args.out}{also} "
           f"({summary['weights']}, config {summary['config']}, {summary['frames_per_s']:.2f} frames/s)")
     return 0
 

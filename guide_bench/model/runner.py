@@ -65,10 +65,11 @@ def scenes_of(records):
 
 
 @torch.no_grad()
-def predict_scene(model: GUIDE, records, writer, protocol, gaussians: bool, device, bar=None,
-                  voxels_from: str = "gaussians", temporal: bool = True) -> None:
-    """Run one scene (the bank starts empty; it also resets itself on gaps > 2 s; without
-    ``temporal`` every frame starts empty, so track ids are fresh every frame)."""
+def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, device, bar=None,
+                  temporal: bool = True) -> None:
+    """Run one scene into ``sinks`` [(PredictionWriter, voxels_from)] (one forward pass feeds
+    every sink). The bank starts empty; it also resets itself on gaps > 2 s; without
+    ``temporal`` every frame starts empty, so track ids are fresh every frame."""
     model.reset_temporal()
     for rec in records:
         if not temporal:
@@ -76,17 +77,21 @@ def predict_scene(model: GUIDE, records, writer, protocol, gaussians: bool, devi
         frame = data.load_frame(rec, model.cfg.image_size)
         out = model(data.to_batch([frame], device))
         dec = postprocess.decode(out)[0]
-        writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians,
-                                                          voxels_from))
+        for writer, voxels_from in sinks:
+            writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians,
+                                                              voxels_from))
         if bar is not None:
             bar.update(1)
 
 
 def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval", split="val", infos=None,
             data_root=None, out, device="cpu", samples=None, gaussians=False, shard=(0, 1), threads=None,
-            protocol=None, progress=True, scheduler=None, voxels_from="gaussians", temporal="auto") -> dict:
+            protocol=None, progress=True, scheduler=None, voxels_from="gaussians", temporal="auto",
+            boxes_out=None) -> dict:
     """``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): the
-    scenes run on its workers (each writes its scene's part), merged here in scene order."""
+    scenes run on its workers (each writes its scene's part), merged here in scene order.
+    ``boxes_out``: also write the same predictions with voxels from the boxes there (same
+    forward pass, so both files hold the same detections)."""
     from tqdm import tqdm
 
     from guide_bench.core.protocol import load_protocol
@@ -95,9 +100,14 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     protocol = protocol or load_protocol()
     if threads:
         torch.set_num_threads(threads)
+    outputs = [(Path(out), voxels_from)]
+    if boxes_out is not None:
+        if voxels_from == "boxes" or Path(boxes_out).resolve() == Path(out).resolve():
+            raise ValueError("--boxes-out needs --voxels-from gaussians and another file than --out")
+        outputs.append((Path(boxes_out), "boxes"))
     model, meta = build(config, checkpoint, device, temporal)
     meta["gaussians"] = bool(gaussians)
-    meta["voxels_from"] = voxels_from
+    metas = [{**meta, "voxels_from": vf} for _, vf in outputs]
     if infos:
         records = data.records_from_infos(infos, data_root)
     else:
@@ -105,49 +115,60 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     if samples is not None:
         records = records[:samples]
     scenes = scenes_of(records)[shard[0]::shard[1]]
-    out = Path(out)
-    parts = out.with_name(out.name + ".parts")
-    parts.mkdir(parents=True, exist_ok=True)
-    done = {p.stem for p in parts.glob("*.pkl")}
-    for token in done:
-        m = read_predictions(parts / f"{token}.pkl", protocol).meta.get("model") or {}
-        keys = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal")
-        if tuple(m.get(k) for k in keys) != tuple(meta[k] for k in keys):
-            raise ValueError(f"{parts / (token + '.pkl')}: left by a run with another model or options; "
-                             f"delete {parts} to start over")
+    parts_dirs = [o.with_name(o.name + ".parts") for o, _ in outputs]
+    done = set.intersection(*[_done_parts(d, m, protocol) for d, m in zip(parts_dirs, metas)])
     todo = [(s, r) for s, r in scenes if s not in done]
     n_frames = sum(len(r) for _, r in todo)
     bar = tqdm(total=n_frames, unit="frame", desc="predict", disable=not progress)
     t0, interrupted = time.perf_counter(), False
     try:
         if scheduler is not None:
-            common = (str(parts), config, checkpoint, device, gaussians, protocol.to_dict(), threads, meta,
-                      voxels_from)
+            common = ([str(d) for d in parts_dirs], config, checkpoint, device, gaussians,
+                      protocol.to_dict(), threads, metas)
             _predict_on_cluster(todo, scheduler, common, bar, done)
         else:
             for scene, recs in todo:
-                part = PredictionWriter(parts / f"{scene}.pkl", protocol, meta={"model": meta})
-                predict_scene(model, recs, part, protocol, gaussians, device, bar, voxels_from,
-                              meta["temporal"])
-                part.write()
+                sinks = [(PredictionWriter(d / f"{scene}.pkl", protocol, meta={"model": m}), m["voxels_from"])
+                         for d, m in zip(parts_dirs, metas)]
+                predict_scene(model, recs, sinks, protocol, gaussians, device, bar, meta["temporal"])
+                for part, _ in sinks:
+                    part.write()
                 done.add(scene)
     except KeyboardInterrupt:
         interrupted = True
     finally:
         bar.close()
     elapsed = time.perf_counter() - t0
-    summary = {"interrupted": interrupted, "scenes_done": len(done), "parts": str(parts),
+    summary = {"interrupted": interrupted, "scenes_done": len(done), "parts": str(parts_dirs[0]),
                "scenes": len(scenes), "weights": meta["weights"], "config": meta["config"],
                "frames_per_s": n_frames / elapsed if elapsed > 0 and not interrupted else 0.0}
     if interrupted:
         return summary
-    writer = PredictionWriter(out, protocol, meta={"model": meta})
-    for scene, _ in scenes:
-        writer.add_entries(read_predictions(parts / f"{scene}.pkl", protocol).results)
-    writer.write()
-    shutil.rmtree(parts, ignore_errors=True)
+    for (path, _), parts, m in zip(outputs, parts_dirs, metas):
+        writer = PredictionWriter(path, protocol, meta={"model": m})
+        for scene, _ in scenes:
+            writer.add_entries(read_predictions(parts / f"{scene}.pkl", protocol).results)
+        writer.write()
+        shutil.rmtree(parts, ignore_errors=True)
     summary["samples"] = len(writer.results)
     return summary
+
+
+RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal")
+
+
+def _done_parts(parts: Path, meta: dict, protocol) -> set[str]:
+    """Scenes already written to ``parts`` (made if missing) by a run with the same model and options."""
+    from guide_bench.formats.predictions import read_predictions  # noqa: PLC0415
+
+    parts.mkdir(parents=True, exist_ok=True)
+    done = {p.stem for p in parts.glob("*.pkl")}
+    for token in done:
+        m = read_predictions(parts / f"{token}.pkl", protocol).meta.get("model") or {}
+        if tuple(m.get(k) for k in RESUME_KEYS) != tuple(meta[k] for k in RESUME_KEYS):
+            raise ValueError(f"{parts / (token + '.pkl')}: left by a run with another model or options; "
+                             f"delete {parts} to start over")
+    return done
 
 
 # ----------------------------------------------------------------------------- on a Dask cluster
@@ -163,10 +184,10 @@ def _predict_on_cluster(todo, scheduler: str, common: tuple, bar, done: set) -> 
         bar.update(n_frames)
 
 
-def predict_scene_part(records, parts_dir, config, checkpoint, device, gaussians, protocol_dict, threads,
-                       meta, voxels_from="gaussians") -> int:
-    """One scene on a cluster worker: write its part ``PARTS/<scene>.pkl`` (atomically) as the serial
-    loop does; returns its number of frames. torch runs ``threads`` threads (default 1, what Dask
+def predict_scene_part(records, parts_dirs, config, checkpoint, device, gaussians, protocol_dict, threads,
+                       metas) -> int:
+    """One scene on a cluster worker: write its part ``PARTS/<scene>.pkl`` of every output
+    (atomically) as the serial loop does; returns its number of frames. torch runs ``threads`` threads (default 1, what Dask
     gives a worker): its float sums depend on the thread count, so a serial run with the same
     ``--threads`` writes the same bytes."""
     from guide_bench.core.protocol import protocol_from_dict  # noqa: PLC0415
@@ -174,14 +195,17 @@ def predict_scene_part(records, parts_dir, config, checkpoint, device, gaussians
 
     torch.set_num_threads(threads or 1)
     model, own = _worker_model(config, checkpoint, device)
+    meta = metas[0]
     if own["checkpoint_sha256"] != meta["checkpoint_sha256"] or own["config"] != meta["config"]:
         raise ValueError(f"{checkpoint}: the checkpoint or config this worker reads differs from the "
                          "client's; the workers must see the same files (docs/cluster.md)")
     protocol = protocol_from_dict(protocol_dict)
-    part = PredictionWriter(Path(parts_dir) / f"{records[0].scene_token}.pkl", protocol, meta={"model": meta})
-    predict_scene(model, records, part, protocol, gaussians, device, voxels_from=voxels_from,
-                  temporal=meta["temporal"])
-    part.write()
+    scene = records[0].scene_token
+    sinks = [(PredictionWriter(Path(d) / f"{scene}.pkl", protocol, meta={"model": m}), m["voxels_from"])
+             for d, m in zip(parts_dirs, metas)]
+    predict_scene(model, records, sinks, protocol, gaussians, device, temporal=meta["temporal"])
+    for part, _ in sinks:
+        part.write()
     return len(records)
 
 
