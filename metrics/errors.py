@@ -114,22 +114,21 @@ class _ClassLists:
 
     def insert_positions(self, kept: np.ndarray, added: np.ndarray) -> np.ndarray:
         """Where each of ``added`` (rows in pooled order) goes in ``kept`` (rows in pooled order):
-        the number of kept rows ranked before it (descending score, then the protocol's tie order
-        on (sample, instance))."""
+        the number of kept rows ranked strictly before it (descending score, then the protocol's
+        tie order on (sample, instance)). One pooled sort of both lists: each row gets the dense
+        rank of its (score, sample, instance) key, and kept's ranks are non-decreasing."""
         a = self.a
-        neg = -a.pred_score[kept]  # non-decreasing along the pooled order
-        pos = np.empty(len(added), np.int64)
-        for i, r in enumerate(added):
-            lo = np.searchsorted(neg, -a.pred_score[r], "left")
-            ties = kept[lo:np.searchsorted(neg, -a.pred_score[r], "right")]
-            s, n = a.pred_sample[ties], a.pred_inst[ties]
-            rs, rn = a.pred_sample[r], a.pred_inst[r]
-            if self.later_first:
-                before = (s > rs) | ((s == rs) & (n > rn))
-            else:
-                before = (s < rs) | ((s == rs) & (n < rn))
-            pos[i] = lo + int(before.sum())
-        return pos
+        rows = np.concatenate([kept, added])
+        o = self.order_index(rows)
+        srt = rows[o]
+        new_key = np.ones(len(srt), bool)
+        for col in (a.pred_score, a.pred_sample, a.pred_inst):
+            v = col[srt]
+            new_key[1:] &= v[1:] == v[:-1]
+        new_key[1:] = ~new_key[1:]
+        rank = np.empty(len(rows), np.int64)
+        rank[o] = np.cumsum(new_key) - 1
+        return np.searchsorted(rank[:len(kept)], rank[len(kept):], "left").astype(np.int64)
 
     def order_index(self, rows: np.ndarray) -> np.ndarray:
         a = self.a

@@ -166,6 +166,44 @@ def test_types_partition_the_false_positives():
             assert not np.any(np.isin(c, [FP_TYPES.index("localisation"), FP_TYPES.index("both")]))
 
 
+def _insert_positions_loop(a, later_first, kept, added):
+    """Reference: per added row, count the kept rows strictly before it, one comparison at a time."""
+    pos = []
+    for r in added:
+        before = 0
+        for k in kept:
+            if a.pred_score[k] != a.pred_score[r]:
+                before += a.pred_score[k] > a.pred_score[r]
+            else:
+                kk, rr = (a.pred_sample[k], a.pred_inst[k]), (a.pred_sample[r], a.pred_inst[r])
+                before += (kk > rr) if later_first else (kk < rr)
+        pos.append(before)
+    return np.array(pos, np.int64)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_insert_positions_equal_a_pairwise_count_with_many_ties(seed):
+    from metrics.errors import _ClassLists
+    from tests.metrics_helpers import random_case
+
+    store, preds = random_case(seed, n_samples=16)
+    tied = {t: [(lab, round(score, 1), v) for lab, score, v in p] for t, p in preds.items()}  # many ties
+    a = accumulate_analysis(store, to_sample_predictions(tied), P)
+    lists = _ClassLists(a, P)
+    rng = np.random.default_rng(seed)
+    n_ties = 0
+    for c in range(len(P.detection_classes)):
+        o = lists.orders[c]
+        if len(o) < 4:
+            continue
+        pick = rng.random(len(o)) < 0.3
+        kept, added = o[~pick], o[pick]
+        want = _insert_positions_loop(a, lists.later_first, kept, added)
+        assert np.array_equal(lists.insert_positions(kept, added), want)
+        n_ties += len(o) - len(np.unique(a.pred_score[o]))
+    assert n_ties > 10                                              # ties were exercised
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_classification_oracle_insertion_equals_a_full_resort(seed):
     """Inserting the reclassified TPs by rank gives the list a full pooled re-sort gives."""
