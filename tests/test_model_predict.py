@@ -83,7 +83,7 @@ def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
                  "--allow-missing", "--no-progress", "--splat", "guide-cuda"]) == 0
 
 
-def _fake_scene(model, records, sinks, protocol, gaussians, device, bar=None, temporal=True):
+def _fake_scene(model, records, sinks, protocol, gaussians, device, bar=None, temporal=True, occ_threshold=0.2):
     for rec in records:
         for writer, _ in sinks:
             writer.add(rec.token, [], [], [])
@@ -187,6 +187,30 @@ def test_boxes_out_equals_a_separate_boxes_run(world, tmp_path):
     assert n_inst > 0                                              # instances were compared
     with pytest.raises(ValueError, match="boxes-out"):
         runner.predict(out=tmp_path / "x.pkl", boxes_out=tmp_path / "x.pkl", **kw)
+
+
+def test_occ_threshold_picks_the_instances_that_get_voxels(world, tmp_path):
+    from guide_bench.model.postprocess import OCC_RANGE
+
+    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=2)
+    counts, thresholds = {}, [0.2]
+    for thr in thresholds:
+        runner.predict(out=tmp_path / f"{thr}.pkl", occ_threshold=thr, **kw)
+        p = read_predictions(tmp_path / f"{thr}.pkl")
+        if len(thresholds) == 1:  # then the median detection score: about half the instances
+            thresholds.append(float(np.median(np.concatenate([p.detections(t)["scores"] for t in p.tokens]))))
+        assert p.meta["model"]["occ_threshold"] == thr
+        counts[thr] = 0
+        for tok in p.tokens:
+            det = p.detections(tok)
+            c = det["boxes"][:, :3]
+            inside = np.all((c > np.array(OCC_RANGE[:3])) & (c < np.array(OCC_RANGE[3:])), axis=1)
+            want = np.sort(det["scores"][(det["scores"] > thr) & inside])
+            assert np.array_equal(np.sort(p.get(tok).scores), want)
+            counts[thr] += len(want)
+    assert 0 < counts[thresholds[1]] < counts[0.2]
+    with pytest.raises(ValueError, match="occ-threshold"):
+        runner.predict(out=tmp_path / "x.pkl", occ_threshold=1.5, **kw)
 
 
 def test_bad_inputs_give_one_line(world, tmp_path, capsys):

@@ -49,6 +49,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--boxes-out", metavar="FILE",
                         help="also write the same predictions with voxels from the model's boxes to FILE "
                              "(one forward pass for both files: the same detections, two shapes)")
+    parser.add_argument("--occ-threshold", type=float, default=0.2, metavar="T",
+                        help="instances with a score above T get voxels (default 0.2, the released "
+                             "post-processing; a predictor setting, not the metric's)")
     parser.add_argument("--temporal", choices=("auto", "on", "off"), default="auto",
                         help="share the instance bank between the frames of a scene (tracking): auto "
                              "(default) = only for checkpoints trained with it (--clip-len > 1); the "
@@ -111,7 +114,7 @@ def _model_id(m):
     if not isinstance(m, dict):
         return None
     return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"),
-            m.get("voxels_from"), m.get("temporal"))
+            m.get("voxels_from"), m.get("temporal"), m.get("occ_threshold"))
 
 
 def run(args) -> int:
@@ -158,7 +161,8 @@ def run(args) -> int:
         split=args.split, infos=args.infos, data_root=args.data_root, out=args.out, device=args.device,
         samples=args.samples, gaussians=args.gaussians, shard=shard, threads=args.threads,
         protocol=protocol, progress=not args.no_progress, scheduler=args.scheduler,
-        voxels_from=args.voxels_from, temporal=args.temporal, boxes_out=args.boxes_out)
+        voxels_from=args.voxels_from, temporal=args.temporal, boxes_out=args.boxes_out,
+        occ_threshold=args.occ_threshold)
     if summary["interrupted"]:
         print(f"interrupted: {summary['scenes_done']} finished scene(s) kept in {summary['parts']}; "
               "run the same command again to resume")

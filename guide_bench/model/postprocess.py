@@ -78,10 +78,11 @@ VOXELS_FROM = ("gaussians", "boxes")
 
 
 def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False,
-                  voxels_from: str = "gaussians") -> dict:
+                  voxels_from: str = "gaussians", occ_threshold: float = OCC_SCORE_THRESHOLD) -> dict:
     """Keyword arguments of :meth:`PredictionWriter.add` for one decoded sample. ``voxels_from``
     "boxes" voxelises the model's own boxes (voxel centres inside the box, as the ``box``
-    ceiling does) instead of splatting its Gaussians: the same instances, scores and boxes."""
+    ceiling does) instead of splatting its Gaussians: the same instances, scores and boxes.
+    ``occ_threshold``: instances with a score strictly above it get voxels (the release: 0.2)."""
     from guide_bench.splat import splat_instances
 
     if voxels_from not in VOXELS_FROM:
@@ -92,7 +93,7 @@ def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False
     boxes = dec["boxes"]
     det = {"boxes": boxes[:, :9], "labels": labels, "scores": dec["scores"],
            "cls_scores": dec["cls_scores"], "track_ids": dec["track_ids"]}
-    keep = occupancy_mask(dec)
+    keep = occupancy_mask(dec, occ_threshold)
     kwargs = {"labels": labels[keep], "scores": dec["scores"][keep], "detections": det}
     if voxels_from == "boxes":
         from gt_builder.box_geometry import box_voxels  # noqa: PLC0415

@@ -66,7 +66,7 @@ def scenes_of(records):
 
 @torch.no_grad()
 def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, device, bar=None,
-                  temporal: bool = True) -> None:
+                  temporal: bool = True, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD) -> None:
     """Run one scene into ``sinks`` [(PredictionWriter, voxels_from)] (one forward pass feeds
     every sink). The bank starts empty; it also resets itself on gaps > 2 s; without
     ``temporal`` every frame starts empty, so track ids are fresh every frame."""
@@ -79,7 +79,7 @@ def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, devic
         dec = postprocess.decode(out)[0]
         for writer, voxels_from in sinks:
             writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians,
-                                                              voxels_from))
+                                                              voxels_from, occ_threshold))
         if bar is not None:
             bar.update(1)
 
@@ -87,11 +87,12 @@ def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, devic
 def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval", split="val", infos=None,
             data_root=None, out, device="cpu", samples=None, gaussians=False, shard=(0, 1), threads=None,
             protocol=None, progress=True, scheduler=None, voxels_from="gaussians", temporal="auto",
-            boxes_out=None) -> dict:
+            boxes_out=None, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD) -> dict:
     """``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): the
     scenes run on its workers (each writes its scene's part), merged here in scene order.
     ``boxes_out``: also write the same predictions with voxels from the boxes there (same
-    forward pass, so both files hold the same detections)."""
+    forward pass, so both files hold the same detections). ``occ_threshold``: the score above
+    which an instance gets voxels (the release's post-processing: 0.2)."""
     from tqdm import tqdm
 
     from guide_bench.core.protocol import load_protocol
@@ -100,6 +101,8 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     protocol = protocol or load_protocol()
     if threads:
         torch.set_num_threads(threads)
+    if not 0.0 <= float(occ_threshold) < 1.0:
+        raise ValueError(f"--occ-threshold must be in [0, 1), got {occ_threshold}")
     outputs = [(Path(out), voxels_from)]
     if boxes_out is not None:
         if voxels_from == "boxes" or Path(boxes_out).resolve() == Path(out).resolve():
@@ -107,6 +110,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
         outputs.append((Path(boxes_out), "boxes"))
     model, meta = build(config, checkpoint, device, temporal)
     meta["gaussians"] = bool(gaussians)
+    meta["occ_threshold"] = float(occ_threshold)
     metas = [{**meta, "voxels_from": vf} for _, vf in outputs]
     if infos:
         records = data.records_from_infos(infos, data_root)
@@ -130,7 +134,8 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
             for scene, recs in todo:
                 sinks = [(PredictionWriter(d / f"{scene}.pkl", protocol, meta={"model": m}), m["voxels_from"])
                          for d, m in zip(parts_dirs, metas)]
-                predict_scene(model, recs, sinks, protocol, gaussians, device, bar, meta["temporal"])
+                predict_scene(model, recs, sinks, protocol, gaussians, device, bar, meta["temporal"],
+                              meta["occ_threshold"])
                 for part, _ in sinks:
                     part.write()
                 done.add(scene)
@@ -154,7 +159,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     return summary
 
 
-RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal")
+RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal", "occ_threshold")
 
 
 def _done_parts(parts: Path, meta: dict, protocol) -> set[str]:
@@ -203,7 +208,8 @@ def predict_scene_part(records, parts_dirs, config, checkpoint, device, gaussian
     scene = records[0].scene_token
     sinks = [(PredictionWriter(Path(d) / f"{scene}.pkl", protocol, meta={"model": m}), m["voxels_from"])
              for d, m in zip(parts_dirs, metas)]
-    predict_scene(model, records, sinks, protocol, gaussians, device, temporal=meta["temporal"])
+    predict_scene(model, records, sinks, protocol, gaussians, device, temporal=meta["temporal"],
+                  occ_threshold=meta["occ_threshold"])
     for part, _ in sinks:
         part.write()
     return len(records)
