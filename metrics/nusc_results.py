@@ -242,8 +242,9 @@ def build_results(
 
 
 def write_results(path: str | os.PathLike, results: dict) -> None:
+    text = json.dumps(results)  # dumps, not dump: only the one-shot encoder is json's C one (3x faster)
     with atomic_write(path, "w") as f:
-        json.dump(results, f)
+        f.write(text)
 
 
 def check_results_file(path: str | os.PathLike, samples: list[SampleInfo], task: str,
