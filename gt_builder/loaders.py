@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from gt_builder.box_geometry import global_to_lidar
+from guide_bench.core.geometry import lidar_top_pose
 from guide_bench.core.protocol import Protocol
 from guide_bench.core.safe_pickle import safe_load
 
@@ -254,20 +255,14 @@ def _infos_names(s: SampleInput, protocol: Protocol) -> SampleInput:
 
 def _devkit_sample(nusc, sample, scene, occ3d_dir: Path, where_tables: str) -> SampleInput:
     where = f"{where_tables} (sample {sample['token']})"
-    lidar = sample["data"].get("LIDAR_TOP")
-    if not lidar:
-        raise ValueError(f"{where}: sample has no LIDAR_TOP sample_data")
-    sd = nusc.get("sample_data", lidar)
-    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-    pose = nusc.get("ego_pose", sd["ego_pose_token"])
+    lidar, l2e_t, l2e_r, e2g_t, e2g_r = lidar_top_pose(nusc, sample, where_tables)
     anns = [nusc.get("sample_annotation", t) for t in sample["anns"]]
     n = len(anns)
     f = np.float64
     centre = np.array([a["translation"] for a in anns], f).reshape(n, 3)
     wlh = np.array([a["size"] for a in anns], f).reshape(n, 3)
     q = np.array([a["rotation"] for a in anns], f).reshape(n, 4)
-    gt = global_to_lidar(centre, wlh, q, np.array(pose["translation"], f), np.array(pose["rotation"], f),
-                         np.array(cs["translation"], f), np.array(cs["rotation"], f))
+    gt = global_to_lidar(centre, wlh, q, e2g_t, e2g_r, l2e_t, l2e_r)
     if not np.isfinite(gt).all():
         raise ValueError(f"{where}: an annotation or pose has non-finite values")
     return SampleInput(
@@ -276,10 +271,10 @@ def _devkit_sample(nusc, sample, scene, occ3d_dir: Path, where_tables: str) -> S
         scene_name=scene["name"],
         scene_token=scene["token"],
         timestamp=int(sample["timestamp"]),
-        ego2global_translation=np.array(pose["translation"], f),
-        ego2global_rotation=np.array(pose["rotation"], f),
-        lidar2ego_translation=np.array(cs["translation"], f),
-        lidar2ego_rotation=np.array(cs["rotation"], f),
+        ego2global_translation=e2g_t,
+        ego2global_rotation=e2g_r,
+        lidar2ego_translation=l2e_t,
+        lidar2ego_rotation=l2e_r,
         gt_boxes=gt,
         names=np.array([a["category_name"] for a in anns], dtype=str).reshape(n),
         instance_inds=np.array([nusc.getind("instance", a["instance_token"]) for a in anns],

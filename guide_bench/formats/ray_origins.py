@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.geometry import lidar_top_pose
 from guide_bench.core.safe_pickle import safe_load
 
 MAX_ORIGINS = 8
@@ -131,16 +132,9 @@ def poses_from_tables(dataroot: str | os.PathLike, version: str) -> ScenePoses:
     nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
     frames: dict[str, list[Keyframe]] = {}
     for s in nusc.sample:
-        lidar = s["data"].get("LIDAR_TOP")
-        if not lidar:
-            raise ValueError(f"{dataroot / version} (sample {s['token']}): no LIDAR_TOP sample_data")
-        sd = nusc.get("sample_data", lidar)
-        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        pose = nusc.get("ego_pose", sd["ego_pose_token"])
-        f = np.float64
-        frames.setdefault(s["scene_token"], []).append(Keyframe(
-            s["token"], int(s["timestamp"]), np.array(cs["translation"], f), np.array(cs["rotation"], f),
-            np.array(pose["translation"], f), np.array(pose["rotation"], f)))
+        _, l2e_t, l2e_r, e2g_t, e2g_r = lidar_top_pose(nusc, s, str(dataroot / version))
+        frames.setdefault(s["scene_token"], []).append(Keyframe(s["token"], int(s["timestamp"]),
+                                                                l2e_t, l2e_r, e2g_t, e2g_r))
     return ScenePoses(frames, str(dataroot / version))
 
 
