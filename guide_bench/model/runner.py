@@ -24,8 +24,8 @@ TEMPORAL_CHOICES = ("auto", "on", "off")
 
 def resolve_temporal(temporal: str, checkpoint) -> bool:
     """``on``/``off``, or ``auto``: the temporal bank only for checkpoints trained with it (a
-    single-frame checkpoint never saw cached instances; measured on guide-tiny-synth, the bank
-    costs it a third of its detection mAP); random weights and released checkpoints use it."""
+    single-frame checkpoint never saw cached instances: docs/model.md); random weights and
+    released checkpoints use it."""
     if temporal not in TEMPORAL_CHOICES:
         raise ValueError(f"temporal must be one of {TEMPORAL_CHOICES}, not {temporal!r}")
     if temporal != "auto":
