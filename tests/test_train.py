@@ -161,6 +161,7 @@ def test_real_guide_trains_two_steps_and_predict_reads_the_checkpoint(tmp_path):
     got = ckpt.config_of_checkpoint(path)
     assert got is not None and got.num_queries == 16
     ckpt.load_weights(GUIDE(got), path)  # strict
+    assert ckpt.temporal_of_checkpoint(path) is False  # single-frame clips: predict runs it without the bank
 
 
 def test_evaluate_run_reads_the_tracked_numbers_from_a_summary():
