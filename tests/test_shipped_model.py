@@ -56,3 +56,13 @@ def test_shipped_checkpoint_is_small_and_loads_strictly_with_its_config():
     assert meta.get("dtype") == "float16" and "training" in meta
     key = "head.det_head.instance_bank.anchor"
     assert (model.state_dict()[key] - fresh[key]).abs().max() > 0.1  # trained (k-means + steps), not random
+
+
+def test_shipped_checkpoint_was_trained_single_frame_so_predict_runs_it_without_the_bank():
+    from guide_bench.model import runner
+
+    path = default_checkpoint()
+    _, meta = ckpt.read_state_dict(path)
+    assert '"clip_len": 1' in meta["training"]
+    assert ckpt.temporal_of_checkpoint(path) is False
+    assert runner.resolve_temporal("auto", path) is False
