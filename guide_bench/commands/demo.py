@@ -81,7 +81,8 @@ class _Stages:
         self.counter.advance()
 
 
-# The demo's camera images: the size the shipped checkpoint was trained on (its input is 256 x 128).
+# The demo's camera images: the shipped checkpoint's input scale (it resizes to 256 wide and crops
+# to 128 rows; its training images were 320x180, resized the same way), for a shorter synth.
 CAMERA_SIZE = (256, 144)
 
 
