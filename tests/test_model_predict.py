@@ -83,7 +83,8 @@ def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
                  "--allow-missing", "--no-progress", "--splat", "guide-cuda"]) == 0
 
 
-def _fake_scene(model, records, sinks, protocol, gaussians, device, bar=None, temporal=True, occ_threshold=0.2):
+def _fake_scene(model, records, sinks, protocol, gaussians, device, bar=None, temporal=True,
+                occ_threshold=0.2):
     for rec in records:
         for writer, _ in sinks:
             writer.add(rec.token, [], [], [])

@@ -103,8 +103,9 @@ def _model_runs(out: Path) -> list[tuple[Path, list[str], Path | None]]:
     from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint  # noqa: PLC0415
 
     ck = str(default_checkpoint())
-    return [(out / "runs" / "guide-tiny-synth", ["--checkpoint", ck], out / "runs" / "guide-tiny-synth-boxes"),
-            (out / "runs" / "guide-untrained", ["--random-weights", "--config", SHIPPED_CONFIG], None)]
+    runs = out / "runs"
+    return [(runs / "guide-tiny-synth", ["--checkpoint", ck], runs / "guide-tiny-synth-boxes"),
+            (runs / "guide-untrained", ["--random-weights", "--config", SHIPPED_CONFIG], None)]
 
 
 def run(args) -> int:
@@ -190,7 +191,8 @@ def run(args) -> int:
                      "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), "--overwrite",
                      *progress])
 
-        st.run(f"predict:{d.name}", f"GUIDE on the {split} camera images -> {d}" + (f" and {boxes}" if boxes else ""),
+        where = f"{d} and {boxes}" if boxes else str(d)
+        st.run(f"predict:{d.name}", f"GUIDE on the {split} camera images -> {where}",
                [d / "predictions.pkl", *([boxes / "predictions.pkl"] if boxes else [])], predict)
         for run in [d, *([boxes] if boxes else [])]:
             st.run(f"score:{run.name}", f"occupancy + detection/tracking -> {run}",

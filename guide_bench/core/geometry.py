@@ -72,7 +72,8 @@ def box_voxel_mask(box, grid) -> tuple[tuple[slice, slice, slice], np.ndarray]:
     return (slice(a[0], b[0]), slice(a[1], b[1]), slice(a[2], b[2])), inside
 
 
-def lidar_top_pose(nusc, sample: dict, where: str) -> tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def lidar_top_pose(nusc, sample: dict, where: str) -> tuple[str, np.ndarray, np.ndarray, np.ndarray,
+                                                           np.ndarray]:
     """A nuScenes sample's LIDAR_TOP token, calibration (translation, rotation) and ego pose
     (translation, rotation) as float64 arrays; ``where`` names the tables in the error."""
     lidar = sample["data"].get("LIDAR_TOP")

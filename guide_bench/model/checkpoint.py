@@ -110,14 +110,16 @@ def config_of_checkpoint(path) -> ModelConfig | None:
     return load_config(json.loads(meta["config"]))
 
 
-def temporal_of_checkpoint(path) -> bool | None:
+def temporal_of_checkpoint(path, meta: dict | None = None) -> bool | None:
     """Whether an own checkpoint was trained with the temporal instance bank (clips of > 1 frame):
     the ``temporal`` metadata key, else the training record's ``clip_len``; None when unknown
-    (released ``.pth`` files, checkpoints written before the key existed)."""
+    (released ``.pth`` files, checkpoints written before the key existed). ``meta``: the
+    metadata :func:`load_weights` returned for ``path`` (else the file is read)."""
     path = Path(path)
     if path.suffix != ".safetensors":
         return None
-    _, meta = read_state_dict(path)
+    if meta is None:
+        _, meta = read_state_dict(path)
     if "temporal" in meta:
         return _json_or_none(meta["temporal"]) is True
     training = _json_or_none(meta.get("training", "{}"))

@@ -28,11 +28,7 @@ class GUIDE(nn.Module):
     def reset_temporal(self, keep_ids: bool = False) -> None:
         """Forget the instance bank's cache (a new sequence starts); ``keep_ids``: track ids go
         on counting, so ids stay unique within the sequence (frames run without the bank)."""
-        bank = self.head.det_head.instance_bank
-        next_id = bank.prev_id
-        bank.reset()
-        if keep_ids:
-            bank.prev_id = next_id
+        self.head.det_head.instance_bank.reset(keep_ids)
 
     def extract_features(self, img: torch.Tensor) -> list[torch.Tensor]:
         B, N = img.shape[:2]

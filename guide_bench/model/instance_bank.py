@@ -64,13 +64,15 @@ class InstanceBank(nn.Module):
         self.anchor_handler = BoxKeyPoints(cfg.embed_dims, 0, ((0.0, 0.0, 0.0),))
         self.reset()
 
-    def reset(self):
+    def reset(self, keep_ids: bool = False):
+        """Drop the cache; ``keep_ids``: the track-id counter goes on (ids stay unique)."""
+        next_id = self.prev_id if keep_ids else 0
         self.cached_feature = self.cached_anchor = None
         self.confidence = self.temp_confidence = None
         self.mask = None
         self.instance_id = None
         self.prev = None            # timestamp, T_global, scene of the cached frame
-        self.prev_id = 0
+        self.prev_id = next_id
 
     # ------------------------------------------------------------------ per frame
     def get(self, batch: int, metas: dict):
@@ -95,9 +97,7 @@ class InstanceBank(nn.Module):
                 self.cached_anchor = self.anchor_handler.anchor_projection(self.cached_anchor, T, dt)
                 dt = torch.where((dt != 0) & mask, dt, torch.full_like(dt, self.default_dt))
                 return inst, anchor, gs_feat, gs_anchor, self.cached_feature, self.cached_anchor, dt
-        keep_id = self.prev_id
-        self.reset()
-        self.prev_id = keep_id      # ids stay unique over a whole run
+        self.reset(keep_ids=True)   # ids stay unique over a whole run
         dt = torch.full((batch,), self.default_dt, dtype=anchor.dtype, device=anchor.device)
         return inst, anchor, gs_feat, gs_anchor, None, None, dt
 

@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 TEMPORAL_CHOICES = ("auto", "on", "off")
 
 
-def resolve_temporal(temporal: str, checkpoint) -> bool:
+def resolve_temporal(temporal: str, checkpoint, checkpoint_meta: dict | None = None) -> bool:
     """``on``/``off``, or ``auto``: the temporal bank only for checkpoints trained with it (a
     single-frame checkpoint never saw cached instances: docs/model.md); random weights and
     released checkpoints use it."""
@@ -30,7 +30,7 @@ def resolve_temporal(temporal: str, checkpoint) -> bool:
         raise ValueError(f"temporal must be one of {TEMPORAL_CHOICES}, not {temporal!r}")
     if temporal != "auto":
         return temporal == "on"
-    trained = ckpt.temporal_of_checkpoint(checkpoint) if checkpoint is not None else None
+    trained = ckpt.temporal_of_checkpoint(checkpoint, checkpoint_meta) if checkpoint is not None else None
     return True if trained is None else trained
 
 
@@ -46,11 +46,12 @@ def build(config=None, checkpoint=None, device="cpu", temporal="auto") -> tuple[
         model = GUIDE(cfg)
     meta = {"name": "GUIDE reference (guide_bench.model)", "config": cfg.name, "weights": "random weights",
             "checkpoint": None, "checkpoint_sha256": None}
+    ck_meta = None
     if checkpoint is not None:
-        ckpt.load_weights(model, checkpoint)
+        ck_meta = ckpt.load_weights(model, checkpoint)
         meta.update(weights="checkpoint", checkpoint=str(Path(checkpoint).resolve()),
                     checkpoint_sha256=sha256_file(checkpoint))
-    meta["temporal"] = resolve_temporal(temporal, checkpoint)
+    meta["temporal"] = resolve_temporal(temporal, checkpoint, ck_meta)
     return model.to(device).eval(), meta
 
 
@@ -192,9 +193,9 @@ def _predict_on_cluster(todo, scheduler: str, common: tuple, bar, done: set) -> 
 def predict_scene_part(records, parts_dirs, config, checkpoint, device, gaussians, protocol_dict, threads,
                        metas) -> int:
     """One scene on a cluster worker: write its part ``PARTS/<scene>.pkl`` of every output
-    (atomically) as the serial loop does; returns its number of frames. torch runs ``threads`` threads (default 1, what Dask
-    gives a worker): its float sums depend on the thread count, so a serial run with the same
-    ``--threads`` writes the same bytes."""
+    (atomically) as the serial loop does; returns its number of frames. torch runs ``threads``
+    threads (default 1, what Dask gives a worker): its float sums depend on the thread count, so a
+    serial run with the same ``--threads`` writes the same bytes."""
     from guide_bench.core.protocol import protocol_from_dict  # noqa: PLC0415
     from guide_bench.formats.predictions import PredictionWriter  # noqa: PLC0415
 
