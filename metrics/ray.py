@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from metrics.ray_cast import cast_rays, lidar_rays, ray_endpoints, to_voxel_units
+from metrics import _ray_counts
+from metrics.ray_cast import cast_rays, lidar_end_points, lidar_rays, to_voxel_units
 
 THRESHOLDS = (1.0, 2.0, 4.0)  # metres, on |d_pred - d_gt|
 # PQ "things": each GT instance of these is a segment; every other class is one segment per sample
@@ -21,8 +22,7 @@ THING_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "moto
                  "pedestrian")
 MIN_SEGMENT_RAYS = 10  # an unmatched segment with fewer rays is neither FP nor FN
 PQ_EPS = 1e-5
-_CODE = 1 << 32  # (id, class) pair code = id * _CODE + class
-_DENSE = 1 << 22  # codes below this are counted with a bincount
+_EMPTY = np.zeros(0, np.int64)  # no instance grid
 
 
 @dataclass(frozen=True)
@@ -72,20 +72,15 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
         if g is not None and tuple(np.shape(g)) != shape:
             raise ValueError(f"{name} have shape {tuple(np.shape(g))}, expected {shape}")
     ov = to_voxel_units(origins_m, cfg.range_min, cfg.voxel_size)
-    ev = to_voxel_units(ray_endpoints(origins_m, rays), cfg.range_min, cfg.voxel_size)
+    ev = lidar_end_points(origins_m, rays, cfg.range_min, cfg.voxel_size)
     gt_flat, pred_flat = np.asarray(gt_sem).reshape(-1), np.asarray(pred_sem).reshape(-1)
     dist, vox = cast_rays([gt_flat != cfg.free, pred_flat != cfg.free], shape, ov, ev, cfg.voxel_size,
                            parallel)
-    g_lab = gt_flat[vox[0]].astype(np.int64)
-    keep = g_lab != cfg.free
-    gv, pv = vox[0][keep], vox[1][keep]
-
-    def inst(grid, v):
-        return None if grid is None else np.asarray(grid).reshape(-1)[v].astype(np.int64)
-
-    return SampleRays(gt_label=g_lab[keep], pred_label=pred_flat[pv].astype(np.int64),
-                      gt_dist=dist[0][keep], pred_dist=dist[1][keep], gt_inst=inst(gt_inst, gv),
-                      pred_inst=inst(pred_inst, pv), n_cast=len(g_lab))
+    inst = [_EMPTY if a is None else np.asarray(a).reshape(-1) for a in (gt_inst, pred_inst)]
+    g, p, gd, pd, gi, pi = _ray_counts.kept_rays(gt_flat, pred_flat, inst[0], inst[1], vox, dist, cfg.free)
+    return SampleRays(gt_label=g, pred_label=p, gt_dist=gd, pred_dist=pd,
+                      gt_inst=None if gt_inst is None else gi, pred_inst=None if pred_inst is None else pi,
+                      n_cast=vox.shape[1])
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -105,17 +100,18 @@ class SampleCounts:
 
 def sample_counts(cfg: RayConfig, rays: SampleRays) -> SampleCounts:
     """RayIoU ray counts (and RayPQ segment counts when both instance arrays are present)."""
-    C = len(cfg.class_names)
-    g, p = rays.gt_label, rays.pred_label
-    l1 = np.abs(rays.pred_dist - rays.gt_dist)  # float32, as the released code subtracts
-    same = g == p
-    tp = np.stack([np.bincount(g[same & (l1 < thr)], minlength=C)[:C] for thr in cfg.thresholds])
+    g, p = np.asarray(rays.gt_label, np.int64), np.asarray(rays.pred_label, np.int64)
+    l1 = _ray_counts.l1_errors(np.asarray(rays.gt_dist, np.float32), np.asarray(rays.pred_dist, np.float32))
+    gt_cnt, pred_cnt, tp = _ray_counts.iou_counts(g, p, l1, _thresholds(cfg), len(cfg.class_names))
     pq = None
     if rays.gt_inst is not None and rays.pred_inst is not None:
         pq = pq_counts(cfg, g, rays.gt_inst, p, rays.pred_inst, l1)
-    return SampleCounts(gt_cnt=np.bincount(g[g < C], minlength=C)[:C],
-                        pred_cnt=np.bincount(p[(p >= 0) & (p < C)], minlength=C)[:C], tp=tp, pq=pq,
-                        n_rays=len(g), n_cast=rays.n_cast)
+    return SampleCounts(gt_cnt=gt_cnt, pred_cnt=pred_cnt, tp=tp, pq=pq, n_rays=len(g), n_cast=rays.n_cast)
+
+
+def _thresholds(cfg: RayConfig) -> np.ndarray:
+    # float32: the released code compares its float32 errors with Python floats, in float32
+    return np.asarray(cfg.thresholds, np.float32)
 
 
 def _zeros(cfg: RayConfig, dtype=np.int64) -> np.ndarray:
@@ -193,76 +189,29 @@ def relabel_gt_segments(cfg: RayConfig, gt_label: np.ndarray, gt_inst: np.ndarra
     """Per kept ray, its GT segment id within its class: a thing's instance id when that
     instance's rays all carry one class, else 0 (every other class: one segment per sample;
     a thing ray without a pure instance: the class's pseudo-segment)."""
+    ids = _instance_ids(gt_inst)
+    return _ray_counts.gt_segment_ids(np.asarray(gt_label, np.int64), ids, cfg.things)
+
+
+def _instance_ids(gt_inst) -> np.ndarray:
     ids = np.asarray(gt_inst, np.int64)
-    if not len(ids):
-        return ids.copy()
-    if ids.min() < 0:
+    if len(ids) and ids.min() < 0:
         raise ValueError("GT instance ids must be >= 0 (0: none)")
-    C = len(cfg.class_names)
-    known = (gt_label >= 0) & (gt_label < C)
-    K = int(ids.max()) + 1
-    if known.all() and K * C < _DENSE:
-        n_classes = (np.bincount(ids * C + gt_label, minlength=K * C).reshape(K, C) > 0).sum(axis=1)
-    else:
-        n_classes = np.bincount(np.unique(ids * _CODE + gt_label) // _CODE)  # distinct classes per id
-    thing = np.zeros(len(ids), bool)
-    thing[known] = cfg.things[gt_label[known]]  # (a label outside the classes is no thing)
-    return np.where(thing & (ids > 0) & (n_classes[ids] == 1), ids, 0)
-
-
-def _segments(codes: np.ndarray):
-    """np.unique(codes, return_inverse=True, return_counts=True) for non-negative codes, by a
-    bincount when they are small (they are: per-sample ids), else by sorting."""
-    if not len(codes) or codes.max() >= _DENSE:
-        u, inv, cnt = np.unique(codes, return_inverse=True, return_counts=True)
-        return u, inv.reshape(-1), cnt
-    counts = np.bincount(codes)
-    present = np.flatnonzero(counts)
-    lut = np.zeros(len(counts), np.int64)
-    lut[present] = np.arange(len(present))
-    return present, lut[codes], counts[present]
+    return ids
 
 
 def pq_counts(cfg: RayConfig, gt_label, gt_inst, pred_label, pred_inst, l1):
     """One sample's (TP, sum of TP IoUs, FP, FN) per (threshold, class), classes 0..free-1.
 
-    Segments are (class, id) pairs with their ray counts; intersections count the rays of a
-    GT and a predicted segment of the same class within the distance threshold."""
-    C = len(cfg.class_names)
-    tp, iou_sum, fp, fn = _zeros(cfg), _zeros(cfg, np.float64), _zeros(cfg), _zeros(cfg)
-    free = cfg.free
-    gt_label, pred_label = np.asarray(gt_label, np.int64), np.asarray(pred_label, np.int64)
-    g_seg = relabel_gt_segments(cfg, gt_label, gt_inst)
-    p_id = np.asarray(pred_inst, np.int64) + 1  # the released code shifts ids by one; <= 0: no segment
-    g_ok = (gt_label >= 0) & (gt_label < free)
-    p_ok = (pred_label >= 0) & (pred_label < free) & (p_id > 0)
-    kg = int(g_seg.max()) + 1 if len(g_seg) else 1
-    kp = int(p_id[p_ok].max()) + 1 if p_ok.any() else 1
-    g_code, g_idx, g_area = _segments(gt_label[g_ok] * kg + g_seg[g_ok])
-    p_code, p_idx, p_area = _segments(pred_label[p_ok] * kp + p_id[p_ok])
-    g_cls, p_cls = g_code // kg, p_code // kp
-    g_of_ray = np.full(len(gt_label), -1, np.int64)
-    g_of_ray[g_ok] = g_idx
-    p_of_ray = np.full(len(pred_label), -1, np.int64)
-    p_of_ray[p_ok] = p_idx
-    both = (g_of_ray >= 0) & (p_of_ray >= 0) & (gt_label == pred_label)
-    big_g, big_p = g_area >= MIN_SEGMENT_RAYS, p_area >= MIN_SEGMENT_RAYS
-    n_p = max(len(p_code), 1)
-    for j, thr in enumerate(cfg.thresholds):
-        m = both & (l1 < thr)
-        pair, _, inter = _segments(g_of_ray[m] * n_p + p_of_ray[m])
-        gi, pi = pair // n_p, pair % n_p
-        iou = inter / (g_area[gi] + p_area[pi] - inter)
-        hit = iou > 0.5
-        tp[j] = np.bincount(g_cls[gi[hit]], minlength=C)[:C]
-        iou_sum[j] = np.bincount(g_cls[gi[hit]], weights=iou[hit], minlength=C)[:C]
-        g_matched = np.zeros(len(g_code), bool)
-        g_matched[gi[hit]] = True
-        p_matched = np.zeros(len(p_code), bool)
-        p_matched[pi[hit]] = True
-        fn[j] = np.bincount(g_cls[big_g & ~g_matched], minlength=C)[:C]
-        fp[j] = np.bincount(p_cls[big_p & ~p_matched], minlength=C)[:C]
-    return tp, iou_sum, fp, fn
+    Segments are (class, id) pairs with their ray counts: GT ones from relabel_gt_segments,
+    predicted ones from the ids + 1 (the released code's shift; ids + 1 <= 0 are no segment).
+    Intersections count the rays of a GT and a predicted segment of the same class within the
+    distance threshold; a pair with IoU > 0.5 is a TP, unmatched segments of at least
+    MIN_SEGMENT_RAYS rays are FN / FP."""
+    return _ray_counts.pq_counts(np.asarray(gt_label, np.int64), _instance_ids(gt_inst),
+                                 np.asarray(pred_label, np.int64), np.asarray(pred_inst, np.int64),
+                                 np.asarray(l1, np.float32), cfg.things, cfg.free, _thresholds(cfg),
+                                 MIN_SEGMENT_RAYS, len(cfg.class_names))
 
 
 # ----------------------------------------------------------------------------- numbers

@@ -24,6 +24,7 @@ MAX_STEP = 1000  # the kernel breaks once its step count exceeds this: 1001 step
 N_AZIMUTH = 360
 F32 = np.float32
 _BIG = np.finfo(np.float64).max  # DBL_MAX: an axis the ray never steps along
+_CHUNK = 1024  # rays per parallel task
 
 
 @cache
@@ -166,19 +167,49 @@ def _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n):
         dist[n, k] = np.float32(np.float32(walk_d[n, k]) * vs)
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cast_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, lo, hi):
+    for n in range(lo, hi):
+        _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n)
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def _cast(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
+    # prange over chunks of rays, each a plain loop: the walk inlined into prange's own body
+    # compiled to a loop that ran 2 threads barely faster than one
     walk_d = np.empty(dist.shape, np.float64)
-    for n in prange(ends.shape[0] * ends.shape[1]):
-        _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n)
+    n = ends.shape[0] * ends.shape[1]
+    n_chunks = (n + _CHUNK - 1) // _CHUNK
+    for c in prange(n_chunks):
+        _cast_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, c * _CHUNK,
+                    min(n, (c + 1) * _CHUNK))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _cast_serial(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
     """_cast on the calling thread, without the GIL: evaluate_rays runs samples on threads."""
     walk_d = np.empty(dist.shape, np.float64)
-    for n in range(ends.shape[0] * ends.shape[1]):
-        _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n)
+    n = ends.shape[0] * ends.shape[1]
+    _cast_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, 0, n)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _end_points(origins_m, rays, lo, vs, out):
+    for t in range(out.shape[0]):
+        for r in range(out.shape[1]):
+            for a in range(3):
+                out[t, r, a] = np.float32((np.float64(rays[r, a]) + origins_m[t, a] - lo[a]) / vs)
+
+
+def lidar_end_points(origins_m: np.ndarray, rays: np.ndarray, range_min, voxel_size: float) -> np.ndarray:
+    """``to_voxel_units(ray_endpoints(origins_m, rays), ...)`` in one pass without the GIL:
+    (T, R, 3) float32 voxel units."""
+    origins_m = np.ascontiguousarray(origins_m, np.float64).reshape(-1, 3)
+    rays = np.ascontiguousarray(rays, F32).reshape(-1, 3)
+    out = np.empty((len(origins_m), len(rays), 3), F32)
+    _end_points(origins_m, rays, np.asarray(range_min, F32).astype(np.float64),
+                np.float64(F32(voxel_size)), out)
+    return out
 
 
 def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from benchmarks.reference.ray import reference_cast
-from metrics.ray_cast import cast_rays, lidar_rays, ray_endpoints, to_voxel_units
+from metrics.ray_cast import cast_rays, lidar_end_points, lidar_rays, ray_endpoints, to_voxel_units
 
 SHAPE = (200, 200, 16)
 LO = (-40.0, -40.0, -1.0)
@@ -135,6 +135,13 @@ def test_equals_numpy_reference_on_random_grids(seed, density):
     assert np.array_equal(d1[0], d[1]) and np.array_equal(v1[0], v[1])
     ds, vs = cast_rays([a, b], SHAPE, o, e, VS, parallel=False)  # the calling-thread kernel
     assert np.array_equal(ds, d) and np.array_equal(vs, v)
+
+
+def test_lidar_end_points_equal_the_two_step_conversion():
+    rng = np.random.default_rng(3)
+    origins = np.concatenate([[[0.986, 0.0, 1.84]], rng.uniform(-39, 39, (7, 3))])
+    want = to_voxel_units(ray_endpoints(origins, lidar_rays()), LO, VS)
+    assert np.array_equal(lidar_end_points(origins, lidar_rays(), LO, VS), want)
 
 
 def test_equals_numpy_reference_on_the_real_frame():
