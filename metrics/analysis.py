@@ -65,18 +65,35 @@ class AnalysisStats:
         return out
 
 
-def class_orders(a: AnalysisStats, later_first: bool) -> list[np.ndarray]:
-    """Per class, the prediction rows in pooled score order (computed once per statistics)."""
+def pooled_ranks(a: AnalysisStats, later_first: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All prediction rows in pooled score order (one sort, computed once per statistics), each
+    row's position in it, and each row's dense rank of its (score, sample, instance) key (equal
+    keys share a rank). A class's pooled order is this order restricted to the class: the sort
+    is stable, so a subset keeps the order a sort of the subset alone would give it."""
     from metrics.occupancy import pooled_order
 
+    cache = a.__dict__.setdefault("_ranks", {})
+    if later_first not in cache:
+        order = pooled_order(a.pred_score, a.pred_sample, a.pred_inst, later_first)
+        n = len(order)
+        pos, dense = np.empty(n, np.int64), np.empty(n, np.int64)
+        pos[order] = np.arange(n)
+        new_key = np.zeros(n, bool)
+        for col in (a.pred_score, a.pred_sample, a.pred_inst):
+            v = col[order]
+            new_key[1:] |= v[1:] != v[:-1]
+        dense[order] = np.cumsum(new_key)
+        cache[later_first] = order, pos, dense
+    return cache[later_first]
+
+
+def class_orders(a: AnalysisStats, later_first: bool) -> list[np.ndarray]:
+    """Per class, the prediction rows in pooled score order (computed once per statistics)."""
     cache = a.__dict__.setdefault("_orders", {})
     if later_first not in cache:
-        out = []
-        for c in range(len(a.class_names)):
-            rows = np.flatnonzero(a.pred_label == c)
-            out.append(rows[pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows],
-                                         later_first)])
-        cache[later_first] = out
+        order = pooled_ranks(a, later_first)[0]
+        label = a.pred_label[order]
+        cache[later_first] = [order[label == c] for c in range(len(a.class_names))]
     return cache[later_first]
 
 

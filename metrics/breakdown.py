@@ -66,6 +66,7 @@ def breakdown(a: AnalysisStats, protocol, prop: str) -> dict:
     orders = class_orders(a, later_first)
     B = len(labels)
     gt_bin_or_none = np.append(gt_bin, -1)  # index -1 (no GT) -> no bin
+    bin_dtype = np.int8 if B < 127 else np.int64
     npos = np.zeros((B, len(a.class_names)), np.int64)
     inside = gt_bin >= 0
     np.add.at(npos, (gt_bin[inside], a.gt_label[inside]), 1)
@@ -76,8 +77,8 @@ def breakdown(a: AnalysisStats, protocol, prop: str) -> dict:
         o = orders[c]
         for t in range(len(a.thresholds)):
             m = a.pred_match[o, t]
-            b = np.where(m >= 0, gt_bin_or_none[m], pred_bin[o])
-            perm = np.argsort(b, kind="stable")
+            b = np.where(m >= 0, gt_bin_or_none[m], pred_bin[o]).astype(bin_dtype)
+            perm = np.argsort(b, kind="stable")  # a radix sort for 8-bit bins
             bounds = np.searchsorted(b[perm], np.arange(B + 1))
             tp = (m >= 0)[perm]
             lists[c, t] = [tp[bounds[k]:bounds[k + 1]] for k in range(B)]

@@ -34,9 +34,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from metrics.analysis import AnalysisStats, class_orders
+from metrics.analysis import AnalysisStats, class_orders, pooled_ranks
 from metrics.ap import average_precision
-from metrics.occupancy import nanmean, pooled_order
+from metrics.occupancy import nanmean
 from metrics.schema import thr_key
 
 FP_TYPES = ("classification", "localisation", "both", "duplicate", "background")
@@ -115,24 +115,13 @@ class _ClassLists:
     def insert_positions(self, kept: np.ndarray, added: np.ndarray) -> np.ndarray:
         """Where each of ``added`` (rows in pooled order) goes in ``kept`` (rows in pooled order):
         the number of kept rows ranked strictly before it (descending score, then the protocol's
-        tie order on (sample, instance)). One pooled sort of both lists: each row gets the dense
-        rank of its (score, sample, instance) key, and kept's ranks are non-decreasing."""
-        a = self.a
-        rows = np.concatenate([kept, added])
-        o = self.order_index(rows)
-        srt = rows[o]
-        new_key = np.ones(len(srt), bool)
-        for col in (a.pred_score, a.pred_sample, a.pred_inst):
-            v = col[srt]
-            new_key[1:] &= v[1:] == v[:-1]
-        new_key[1:] = ~new_key[1:]
-        rank = np.empty(len(rows), np.int64)
-        rank[o] = np.cumsum(new_key) - 1
-        return np.searchsorted(rank[:len(kept)], rank[len(kept):], "left").astype(np.int64)
+        tie order on (sample, instance)), from the dense ranks of the one pooled sort."""
+        dense = pooled_ranks(self.a, self.later_first)[2]
+        return np.searchsorted(dense[kept], dense[added], "left").astype(np.int64)
 
     def order_index(self, rows: np.ndarray) -> np.ndarray:
-        a = self.a
-        return pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows], self.later_first)
+        """The permutation that puts ``rows`` (ascending) in pooled order."""
+        return np.argsort(pooled_ranks(self.a, self.later_first)[1][rows], kind="stable")
 
     def reclassified(self, c: int, t: int) -> np.ndarray:
         """Rows of classification errors (any class) whose untaken best GT is of class c, one per GT

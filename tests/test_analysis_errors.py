@@ -23,6 +23,7 @@ from guide_bench.core.protocol import load_protocol
 from metrics import accumulate, compute
 from metrics.analysis import accumulate_analysis
 from metrics.errors import FP_TYPES, error_breakdown, fp_types
+from metrics.occupancy import pooled_order
 from tests.metrics_helpers import V, block, make_store, to_sample_predictions
 
 P = load_protocol()
@@ -224,5 +225,25 @@ def test_classification_oracle_insertion_equals_a_full_resort(seed):
             fast = np.insert(tp[keep], lists.insert_positions(o[keep], added), True)
             rows = np.concatenate([o[keep], added])
             flags = np.concatenate([tp[keep], np.ones(len(added), bool)])
-            assert np.array_equal(fast, flags[lists.order_index(rows)])
+            resort = pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows],
+                                  lists.later_first)
+            assert np.array_equal(fast, flags[resort])
     assert n_added > 0
+
+
+@pytest.mark.parametrize("later_first", [True, False])
+def test_class_orders_equal_a_sort_of_each_class_alone(later_first):
+    """The one pooled sort restricted to a class gives that class's own sort, ties included."""
+    from metrics.analysis import class_orders, pooled_ranks
+    from tests.metrics_helpers import random_case
+
+    store, preds = random_case(1, n_samples=16)
+    tied = {t: [(lab, round(score, 1), v) for lab, score, v in p] for t, p in preds.items()}
+    a = accumulate_analysis(store, to_sample_predictions(tied), P)
+    orders = class_orders(a, later_first)
+    for c in range(len(a.class_names)):
+        rows = np.flatnonzero(a.pred_label == c)
+        want = rows[pooled_order(a.pred_score[rows], a.pred_sample[rows], a.pred_inst[rows], later_first)]
+        assert np.array_equal(orders[c], want)
+        assert np.array_equal(rows[np.argsort(pooled_ranks(a, later_first)[1][rows])], want)
+    assert sum(len(o) for o in orders) == len(a.pred_label) > 20
