@@ -75,3 +75,17 @@ def test_voxel_origin_is_per_sample_and_batch_independent():
     assert torch.allclose(both[1:], one)
     idx = voxel_indices(xyz[:1], 0.2)
     assert idx.min() == 0 and torch.equal(idx[0, 0], ((xyz[0, 0] - xyz[0].min(0).values) / 0.2).long())
+
+
+@pytest.mark.parametrize("max_quirk", [True, False])
+def test_lookup_table_and_binary_search_give_the_same_pairs(monkeypatch, max_quirk):
+    from guide_bench.model import sparse_conv
+
+    g = torch.Generator().manual_seed(4)
+    idx = torch.randint(0, 9, (2, 300, 3), generator=g)          # duplicates and two samples
+    table = sparse_conv.subm_pairs(idx, 5, max_quirk)
+    monkeypatch.setattr(sparse_conv, "_MAX_LOOKUP", 0)
+    search = sparse_conv.subm_pairs(idx, 5, max_quirk)
+    assert len(table[1]) > 1000
+    for a, b in zip(table, search):
+        assert torch.equal(a, b)

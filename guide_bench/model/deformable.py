@@ -173,16 +173,22 @@ class DeformableAggregation(nn.Module):
         self.dense = False  # benchmarks switch to the grid_sample reference
 
     def weights(self, feat, embed, projection_mat):
-        """Softmax over cameras x levels x points per group: [B, M, cams, L, P, G]."""
+        """Softmax over cameras x levels x points per group: [B, M, cams, L, P, G] (a view)."""
         B, M = feat.shape[:2]
-        cam_embed = self.camera_encoder(projection_mat[:, :, :3].reshape(B, self.num_cams, 12))
-        logits = self.weights_fc((feat + embed)[:, :, None] + cam_embed[:, None])
-        w = logits.reshape(B, M, -1, self.num_groups).softmax(dim=-2)
-        w = w.reshape(B, M, self.num_cams, self.num_levels, self.num_pts, self.num_groups)
+        N, L, P, G = self.num_cams, self.num_levels, self.num_pts, self.num_groups
+        cam_embed = self.camera_encoder(projection_mat[:, :, :3].reshape(B, N, 12))
+        # weights_fc(x + e_cam) = weights_fc(x) + W e_cam: one GEMM per instance, not one per
+        # (instance, camera); the logits are laid out [B, M, G, cams, L*P] so that the joint
+        # softmax runs over contiguous memory (2x faster than over a strided dimension)
+        inst = self.weights_fc(feat + embed).view(B, M, L * P, G).transpose(2, 3).contiguous()
+        cam = F.linear(cam_embed, self.weights_fc.weight).view(B, N, L * P, G)
+        cam = cam.permute(0, 3, 1, 2).contiguous()
+        logits = inst[:, :, :, None] + cam[:, None]                  # [B, M, G, cams, L*P]
+        w = logits.view(B, M, G, N * L * P).softmax(dim=-1).view(B, M, G, N, L, P)
         if self.training and self.attn_drop > 0:
-            keep = torch.rand(B, M, self.num_cams, 1, self.num_pts, 1, device=w.device) > self.attn_drop
-            w = w * keep / (1 - self.attn_drop)
-        return w
+            keep = torch.rand(B, M, N, 1, P, 1, device=w.device) > self.attn_drop
+            w = w * keep.permute(0, 1, 5, 2, 3, 4) / (1 - self.attn_drop)
+        return w.permute(0, 1, 3, 4, 5, 2)
 
     def forward(self, feat, anchor, embed, tables: FeatureTables, projection_mat, image_wh):
         pts = self.kps_generator(anchor, feat)

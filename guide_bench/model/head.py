@@ -85,6 +85,7 @@ class DetHead(nn.Module):
         temp_embed = None if temp_anchor is None else self.anchor_encoder(temp_anchor)
         layers_out = []
         gs_feat = gs_anchor = gs_embed = kpt_anchor = cls = None
+        last = len(self.operation_order) - 1
         for i, op in enumerate(self.operation_order):
             layer = self.layers[i]
             if op in ("ffn_ins", "norm_ins"):
@@ -99,7 +100,8 @@ class DetHead(nn.Module):
                 anchor_embed = self.anchor_encoder(anchor)
                 gs_feat = (inst[:, :, None] + gs_feat0[:, None]).flatten(1, 2)
                 gs_anchor = gs_anchor0[:, None].expand(B, N, K, 10)
-                gs_embed = self.gs_anchor_encoder(gs_anchor).flatten(1, 2)
+                # every instance starts from the same template: encode it once
+                gs_embed = self.gs_anchor_encoder(gs_anchor0)[:, None].expand(B, N, K, -1).flatten(1, 2)
             elif op == "temp_gnn":
                 inst = gs_feat.reshape(B, N, K, C).mean(dim=2)
                 inst = self.graph(i, inst, temp_feat, temp_feat, anchor_embed, temp_embed)
@@ -121,7 +123,8 @@ class DetHead(nn.Module):
                 anchor_embed = self.anchor_encoder(anchor)
                 if temp_embed is not None:
                     temp_embed = anchor_embed[:, :cfg.num_cached]
-                gs_embed = self.gs_anchor_encoder(gs_anchor).flatten(1, 2)
+                if i < last:  # the last refinement's Gaussian embedding has no reader
+                    gs_embed = self.gs_anchor_encoder(gs_anchor).flatten(1, 2)
                 inst = gs_feat.reshape(B, N, K, C).mean(dim=2)
         bank.cache(inst, anchor, cls, metas)
         out = {"layers": layers_out, "num_temporal": num_temporal}

@@ -20,6 +20,8 @@ import itertools
 import torch
 from torch import nn
 
+_MAX_LOOKUP = 1 << 25  # key spaces up to this (128 MB of int32) use a lookup table
+
 
 def voxel_indices(xyz: torch.Tensor, voxel: float) -> torch.Tensor:
     """[B, M, 3] metres -> [B, M, 3] int64 voxel indices from each sample's minimum."""
@@ -53,8 +55,15 @@ def subm_pairs(idx: torch.Tensor, kernel: int, max_quirk: bool = True):
     q = flat[None] + (offs - pad)[:, None]                                                 # [k^3, BM, 3]
     ok = ((q >= 0) & (q < lim[None])).all(dim=-1)
     k = _keys(q, bidx, dims)
-    pos = torch.searchsorted(uniq_keys, k.reshape(-1)).clamp(max=len(uniq_keys) - 1).reshape(k.shape)
-    hit = ok & (uniq_keys[pos] == k)
+    n_keys = B * dims[0] * dims[1] * dims[2]
+    if n_keys <= _MAX_LOOKUP:  # a dense key -> site table: one gather instead of a binary search
+        lut = torch.full((n_keys,), -1, dtype=torch.int32, device=idx.device)
+        lut[uniq_keys[uniq_keys >= 0]] = torch.nonzero(uniq_keys >= 0).reshape(-1).to(torch.int32)
+        pos = lut[k.clamp(max=n_keys - 1)]
+        hit = ok & (pos >= 0)
+    else:
+        pos = torch.searchsorted(uniq_keys, k.reshape(-1)).clamp(max=len(uniq_keys) - 1).reshape(k.shape)
+        hit = ok & (uniq_keys[pos] == k)
     off_id, out_rows = hit.nonzero(as_tuple=True)      # sorted by offset, then output row
     return offs, off_id, out_rows, uniq_rows[pos[off_id, out_rows]]
 
