@@ -124,7 +124,7 @@ def test_dfg_matches_float64_loop(setup):
         got = sample_pruned(FeatureTables(maps, 1, 2, G), uv, vis, w).double().numpy()
         out = dfg(feat, pts, embed, FeatureTables(maps, 1, 2, G), proj, wh)
     ref = _reference([m.double().numpy() for m in maps], proj.double().numpy(), pts.double().numpy(),
-                     w.double().numpy(), G)
+                     w.dense().double().numpy(), G)
     assert np.abs(got - ref).max() <= 1e-5
     assert np.abs(ref).max() > 0.1                                  # the case samples something
     # the module output is cat(output_proj(sum), feat)
@@ -153,7 +153,7 @@ def test_softmax_is_joint_over_cameras_levels_points(setup):
         bias = torch.zeros(L * P * G)
         bias[(lvl * P + pt) * G + grp] = 50.0                        # logits laid out (level, point, group)
         dfg.weights_fc.bias.copy_(bias)
-        w = dfg.weights(feat, embed, proj)                          # [B, M, cams, L, P, G]
+        w = dfg.weights(feat, embed, proj).dense()                  # [B, M, cams, L, P, G]
     assert w.shape == (1, 3, 2, L, P, G)
     sums = w.sum(dim=(2, 3, 4))
     assert torch.allclose(sums, torch.ones_like(sums))              # one softmax per group over cams x L x P
@@ -170,3 +170,39 @@ def test_dfg_gradients_reach_features_and_points(setup):
     out = dfg(feat, pts, embed, FeatureTables(maps, 1, 2, G), proj, wh)
     out[..., :8].sum().backward()
     assert maps[0].grad.abs().sum() > 0 and pts.grad.abs().sum() > 0
+
+
+def _released_weights(dfg, feat, embed, proj):
+    """The released computation in float64: weights_fc over feat + embed + camera embedding for
+    every (instance, camera), then one softmax per group over cameras x levels x points."""
+    B, M = feat.shape[:2]
+    N, L, P, G = dfg.num_cams, dfg.num_levels, dfg.num_pts, dfg.num_groups
+    d = {k: v.double() for k, v in dfg.state_dict().items()}
+    cam_embed = dfg.camera_encoder.double()(proj[:, :, :3].reshape(B, N, 12).double())
+    dfg.camera_encoder.float()
+    x = (feat + embed).double()[:, :, None] + cam_embed[:, None]                # [B, M, N, C]
+    logits = x @ d["weights_fc.weight"].T + d["weights_fc.bias"]                # [B, M, N, L*P*G]
+    return logits.reshape(B, M, -1, G).softmax(dim=-2).reshape(B, M, N, L, P, G)
+
+
+@pytest.mark.parametrize("training", [False, True])
+def test_factorised_weights_equal_the_released_softmax(setup, training):
+    dfg, maps, proj, pts, feat, embed, wh, G = setup
+    dfg.train(training)
+    dfg.attn_drop = 0.3
+    with torch.no_grad():
+        torch.manual_seed(5)
+        w = dfg.weights(feat, embed, proj)
+        want = _released_weights(dfg, feat, embed, proj)
+        if training:                          # the same draw the released layer makes
+            torch.manual_seed(5)
+            keep = torch.rand(want.shape[0], want.shape[1], want.shape[2], 1, want.shape[4], 1) > 0.3
+            want = want * keep / 0.7
+            assert 0 < keep.float().mean() < 1
+        dense = w.dense()
+        assert torch.allclose(dense.double(), want, atol=1e-6, rtol=1e-5)
+        b, m, c, p = torch.nonzero(torch.ones(dense.shape[0], dense.shape[1], dense.shape[2], dense.shape[4]),
+                                   as_tuple=True)
+        for lvl in range(dense.shape[3]):
+            assert torch.allclose(w.at(b, m, c, lvl, p), dense[b, m, c, lvl, p], atol=1e-7)
+    assert want.max() > 0.05

@@ -89,3 +89,15 @@ def test_lookup_table_and_binary_search_give_the_same_pairs(monkeypatch, max_qui
     assert len(table[1]) > 1000
     for a, b in zip(table, search):
         assert torch.equal(a, b)
+
+
+def test_inference_gemms_written_in_place_equal_the_autograd_path():
+    torch.manual_seed(2)
+    conv = SubMConv3d(8, 4, kernel=3).double()
+    idx = _sites(80, 6, 2)[None]
+    feat = torch.randn(1, 80, 8, dtype=torch.float64)
+    with_grad = conv(feat, idx)
+    with torch.no_grad():
+        without = conv(feat, idx)
+    assert with_grad.requires_grad and not without.requires_grad
+    assert torch.equal(with_grad.detach(), without) and without.abs().sum() > 0

@@ -107,7 +107,7 @@ class FeatureTables:
 def sample_pruned(tables: FeatureTables, uv, vis, weights):
     """Sum over cameras x levels x points of weights * bilinear(features).
 
-    uv [B, cams, M, P, 2], vis [B, cams, M, P] bool, weights [B, M, cams, L, P, G].
+    uv [B, cams, M, P, 2], vis [B, cams, M, P] bool, weights: JointWeights.
     Returns [B, M, C].
     """
     B, ncam, M, P = vis.shape
@@ -135,7 +135,7 @@ def sample_pruned(tables: FeatureTables, uv, vis, weights):
             bil.append(wgt * ok)
         idx = torch.stack(idx, 1).reshape(-1)                      # [V*4], bag order kept
         bil = torch.stack(bil, 1)                                  # [V, 4]
-        wl = weights[b, m, c, lvl, p]                              # [V, G]
+        wl = weights.at(b, m, c, lvl, p)                            # [V, G]
         for g in range(G):
             psw = (bil * wl[:, g:g + 1]).reshape(-1)
             acc[g] = acc[g] + F.embedding_bag(idx, tables.tables[lvl][g], offsets * 4, mode="sum",
@@ -147,6 +147,7 @@ def sample_dense(tables: FeatureTables, uv, vis, weights):
     """Reference: ``grid_sample`` of every point in every camera and level (materialises it all)."""
     B, ncam, M, P = vis.shape
     G = tables.num_groups
+    weights = weights.dense()
     total = 0
     for lvl, f in enumerate(tables.maps):
         grid = (uv * 2 - 1).reshape(B * ncam, M, P, 2)
@@ -155,6 +156,38 @@ def sample_dense(tables: FeatureTables, uv, vis, weights):
         w = weights[:, :, :, lvl].permute(0, 2, 4, 1, 3)[:, :, :, None]      # [B, cam, G, 1, M, P]
         total = total + (s * w).sum(dim=(1, 5))                               # [B, G, Cg, M]
     return total.permute(0, 3, 1, 2).reshape(B, M, -1)
+
+
+class JointWeights:
+    """DFG's weights, softmax(inst + cam) jointly over cameras x levels x points per group,
+    kept factorised: ``inst`` [B, M, G, L*P] depends on the instance, ``cam`` [B, G, cams, L*P]
+    on the camera. The normaliser factorises over the cameras,
+    ``log Z[b, m, g] = logsumexp_lp(inst[b, m, g, lp] + logsumexp_c cam[b, g, c, lp])``, so only
+    the weights of visible samples are ever computed (not the [B, M, cams, L, P, G] tensor).
+    ``keep`` [B, M, cams, 1, P, 1]: the training's attention dropout (scaled by 1 / (1 - drop))."""
+
+    def __init__(self, inst, cam, sizes, keep=None, drop=0.0):
+        self.inst, self.cam, (self.num_cams, self.num_levels, self.num_pts) = inst, cam, sizes
+        self.keep, self.drop = keep, drop
+        self.log_z = torch.logsumexp(inst + torch.logsumexp(cam, dim=2)[:, None], dim=-1)   # [B, M, G]
+
+    def at(self, b, m, c, lvl: int, p):
+        """[V, G] weights of the samples (b, m, camera c, level lvl, point p)."""
+        lp = lvl * self.num_pts + p
+        w = torch.exp(self.inst[b, m, :, lp] + self.cam[b, :, c, lp] - self.log_z[b, m])
+        if self.keep is not None:
+            w = w * self.keep[b, m, c, 0, p] / (1 - self.drop)
+        return w
+
+    def dense(self):
+        """The whole [B, M, cams, L, P, G] tensor (references and tests)."""
+        B, M, G, _ = self.inst.shape
+        N, L, P = self.num_cams, self.num_levels, self.num_pts
+        logits = self.inst[:, :, :, None] + self.cam[:, None]                      # [B, M, G, cams, L*P]
+        w = torch.exp(logits - self.log_z[..., None, None]).view(B, M, G, N, L, P).permute(0, 1, 3, 4, 5, 2)
+        if self.keep is not None:
+            w = w * self.keep / (1 - self.drop)
+        return w
 
 
 class DeformableAggregation(nn.Module):
@@ -172,23 +205,19 @@ class DeformableAggregation(nn.Module):
         self.weights_fc = nn.Linear(embed_dims, num_groups * num_levels * self.num_pts)
         self.dense = False  # benchmarks switch to the grid_sample reference
 
-    def weights(self, feat, embed, projection_mat):
-        """Softmax over cameras x levels x points per group: [B, M, cams, L, P, G] (a view)."""
+    def weights(self, feat, embed, projection_mat) -> JointWeights:
+        """The joint softmax over cameras x levels x points per group (see JointWeights)."""
         B, M = feat.shape[:2]
         N, L, P, G = self.num_cams, self.num_levels, self.num_pts, self.num_groups
         cam_embed = self.camera_encoder(projection_mat[:, :, :3].reshape(B, N, 12))
         # weights_fc(x + e_cam) = weights_fc(x) + W e_cam: one GEMM per instance, not one per
-        # (instance, camera); the logits are laid out [B, M, G, cams, L*P] so that the joint
-        # softmax runs over contiguous memory (2x faster than over a strided dimension)
-        inst = self.weights_fc(feat + embed).view(B, M, L * P, G).transpose(2, 3).contiguous()
-        cam = F.linear(cam_embed, self.weights_fc.weight).view(B, N, L * P, G)
-        cam = cam.permute(0, 3, 1, 2).contiguous()
-        logits = inst[:, :, :, None] + cam[:, None]                  # [B, M, G, cams, L*P]
-        w = logits.view(B, M, G, N * L * P).softmax(dim=-1).view(B, M, G, N, L, P)
+        # (instance, camera)
+        inst = self.weights_fc(feat + embed).view(B, M, L * P, G).transpose(2, 3)
+        cam = F.linear(cam_embed, self.weights_fc.weight).view(B, N, L * P, G).permute(0, 3, 1, 2)
+        keep = None
         if self.training and self.attn_drop > 0:
-            keep = torch.rand(B, M, N, 1, P, 1, device=w.device) > self.attn_drop
-            w = w * keep.permute(0, 1, 5, 2, 3, 4) / (1 - self.attn_drop)
-        return w.permute(0, 1, 3, 4, 5, 2)
+            keep = torch.rand(B, M, N, 1, P, 1, device=feat.device) > self.attn_drop
+        return JointWeights(inst, cam, (N, L, P), keep, self.attn_drop)
 
     def forward(self, feat, anchor, embed, tables: FeatureTables, projection_mat, image_wh):
         pts = self.kps_generator(anchor, feat)

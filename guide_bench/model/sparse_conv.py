@@ -15,8 +15,6 @@ Several Gaussians in one voxel: the one with the lowest index represents the vox
 
 from __future__ import annotations
 
-import itertools
-
 import torch
 from torch import nn
 
@@ -50,16 +48,25 @@ def subm_pairs(idx: torch.Tensor, kernel: int, max_quirk: bool = True):
     first = torch.ones_like(sorted_keys, dtype=torch.bool)
     first[1:] = sorted_keys[1:] != sorted_keys[:-1]
     uniq_keys, uniq_rows = sorted_keys[first], order[first]
-    pad = kernel // 2
-    offs = torch.tensor(list(itertools.product(range(kernel), repeat=3)), device=idx.device)  # [k^3, 3]
-    q = flat[None] + (offs - pad)[:, None]                                                 # [k^3, BM, 3]
-    ok = ((q >= 0) & (q < lim[None])).all(dim=-1)
-    k = _keys(q, bidx, dims)
+    # neighbour keys by offset: keys are linear in the voxel index, so a neighbour's key is the
+    # site's plus the offset's; whether it lies inside the sample's grid is a per-axis test
+    d = torch.arange(kernel, device=idx.device) - kernel // 2
+    offs = torch.cartesian_prod(d, d, d) + kernel // 2                                  # [k^3, 3]
+    ok = None
+    for a in range(3):
+        q = flat[None, :, a] + d[:, None]                                                # [k, BM]
+        view = [1, 1, 1, -1]
+        view[a] = kernel
+        inside_a = ((q >= 0) & (q < lim[None, :, a])).view(view)                        # [k?, k?, k?, BM]
+        ok = inside_a if ok is None else ok & inside_a
+    ok = ok.reshape(kernel ** 3, -1)                                                     # [k^3, BM]
+    delta = ((d[:, None, None] * dims[1] + d[None, :, None]) * dims[2] + d[None, None, :]).reshape(-1)
+    k = _keys(flat, bidx, dims)[None] + delta[:, None]                 # valid where ok
     n_keys = B * dims[0] * dims[1] * dims[2]
     if n_keys <= _MAX_LOOKUP:  # a dense key -> site table: one gather instead of a binary search
         lut = torch.full((n_keys,), -1, dtype=torch.int32, device=idx.device)
         lut[uniq_keys[uniq_keys >= 0]] = torch.nonzero(uniq_keys >= 0).reshape(-1).to(torch.int32)
-        pos = lut[k.clamp(max=n_keys - 1)]
+        pos = lut[k.clamp(0, n_keys - 1)]
         hit = ok & (pos >= 0)
     else:
         pos = torch.searchsorted(uniq_keys, k.reshape(-1)).clamp(max=len(uniq_keys) - 1).reshape(k.shape)
@@ -94,11 +101,22 @@ class SubMConv3d(nn.Module):
         weights = self.weight.permute(1, 2, 3, 4, 0).reshape(len(offs), C, -1).unbind(0)
         used = [o for o, n in enumerate(counts) if n]
         chunks = xin.split([counts[o] for o in used])   # split, not slices: one backward op
-        parts = [c @ weights[o] for c, o in zip(chunks, used)]   # one GEMM per kernel offset
         out = x.new_zeros(B * M, self.weight.shape[0])
-        if parts:
-            out.index_add_(0, rows_out, torch.cat(parts))
+        if used:
+            out.index_add_(0, rows_out, _offset_gemms(chunks, [weights[o] for o in used]))
         return out.reshape(B, M, -1)
+
+
+def _offset_gemms(chunks, weights):
+    """``cat([c @ w])``, one GEMM per kernel offset; without autograd written in place."""
+    if torch.is_grad_enabled() and (any(c.requires_grad for c in chunks) or weights[0].requires_grad):
+        return torch.cat([c @ w for c, w in zip(chunks, weights)])
+    res = chunks[0].new_empty(sum(len(c) for c in chunks), weights[0].shape[1])
+    start = 0
+    for c, w in zip(chunks, weights):
+        torch.mm(c, w, out=res[start:start + len(c)])
+        start += len(c)
+    return res
 
 
 class SparseConv3D(nn.Module):
