@@ -31,8 +31,9 @@ class GUIDE(nn.Module):
         self.head.det_head.instance_bank.reset(keep_ids)
 
     def extract_features(self, img: torch.Tensor) -> list[torch.Tensor]:
-        B, N = img.shape[:2]
-        return self.img_neck(self.img_backbone(img.flatten(0, 1)))
+        # channels-last: oneDNN's convolutions run ~1.4x faster on it than on NCHW on a CPU
+        x = img.flatten(0, 1).contiguous(memory_format=torch.channels_last)
+        return self.img_neck(self.img_backbone(x))
 
     def forward(self, batch: dict) -> dict:
         missing = [k for k in BATCH_KEYS if k not in batch]
