@@ -91,7 +91,7 @@ def test_lookup_table_and_binary_search_give_the_same_pairs(monkeypatch, max_qui
         assert torch.equal(a, b)
 
 
-def test_inference_gemms_written_in_place_equal_the_autograd_path():
+def test_inference_path_one_offset_at_a_time_equals_the_autograd_path():
     torch.manual_seed(2)
     conv = SubMConv3d(8, 4, kernel=3).double()
     idx = _sites(80, 6, 2)[None]

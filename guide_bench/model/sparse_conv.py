@@ -95,28 +95,23 @@ class SubMConv3d(nn.Module):
         x = feat.reshape(B * M, C)
         offs, off_id, rows_out, rows_in = subm_pairs(idx, self.kernel, max_quirk)
         counts = torch.bincount(off_id, minlength=len(offs)).tolist()
-        xin = x[rows_in]
         # [k^3, C_in, C_out] per offset; unbind keeps one backward op (slicing the weight per
         # offset would build a full-size zero gradient 125 times)
         weights = self.weight.permute(1, 2, 3, 4, 0).reshape(len(offs), C, -1).unbind(0)
-        used = [o for o, n in enumerate(counts) if n]
-        chunks = xin.split([counts[o] for o in used])   # split, not slices: one backward op
         out = x.new_zeros(B * M, self.weight.shape[0])
-        if used:
-            out.index_add_(0, rows_out, _offset_gemms(chunks, [weights[o] for o in used]))
+        if torch.is_grad_enabled() and (x.requires_grad or self.weight.requires_grad):
+            used = [o for o, n in enumerate(counts) if n]
+            chunks = x[rows_in].split([counts[o] for o in used])   # split, not slices: one backward op
+            if used:
+                out.index_add_(0, rows_out, torch.cat([c @ weights[o] for c, o in zip(chunks, used)]))
+        else:  # gather, GEMM and scatter one offset at a time: no pairs x C copies in memory
+            start = 0
+            for o, n in enumerate(counts):
+                if n:
+                    sl = slice(start, start + n)
+                    out.index_add_(0, rows_out[sl], torch.index_select(x, 0, rows_in[sl]) @ weights[o])
+                    start += n
         return out.reshape(B, M, -1)
-
-
-def _offset_gemms(chunks, weights):
-    """``cat([c @ w])``, one GEMM per kernel offset; without autograd written in place."""
-    if torch.is_grad_enabled() and (any(c.requires_grad for c in chunks) or weights[0].requires_grad):
-        return torch.cat([c @ w for c, w in zip(chunks, weights)])
-    res = chunks[0].new_empty(sum(len(c) for c in chunks), weights[0].shape[1])
-    start = 0
-    for c, w in zip(chunks, weights):
-        torch.mm(c, w, out=res[start:start + len(c)])
-        start += len(c)
-    return res
 
 
 class SparseConv3D(nn.Module):
