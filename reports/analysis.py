@@ -212,7 +212,7 @@ def plot_pr_per_bin(res: results_mod.Results, run: str, path, protocol) -> Path:
     fig.suptitle(f"{run}: precision-recall per bin (mean over the classes with GT in the bin; "
                  "legend: bin, mAP x100, GTs)", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
-    return plots._save(fig, path)
+    return plots._save(fig, path, crop=False)
 
 
 # ----------------------------------------------------------------------------- section

@@ -28,12 +28,14 @@ from reports.tables import Run, lookup  # noqa: E402
 _DPI = 110
 
 
-def _save(fig, path: str | os.PathLike) -> Path:
+def _save(fig, path: str | os.PathLike, crop: bool = True) -> Path:
+    """Write the figure as a PNG; ``crop``: to its artists' extent (an extra layout pass; figures
+    laid out by tight_layout with everything inside them skip it)."""
     from guide_bench.core.fileio import atomic_write
 
     path = Path(path)
     with atomic_write(path) as f:
-        fig.savefig(f, format="png", dpi=_DPI, bbox_inches="tight")
+        fig.savefig(f, format="png", dpi=_DPI, bbox_inches="tight" if crop else None)
     plt.close(fig)
     return path
 
@@ -80,7 +82,7 @@ def plot_pr_curves(details: dict, run_name: str, path, protocol: Protocol) -> Pa
                   f"AP {' / '.join(aps)}" if npos is not None else None)
     _pr_finish(fig, axes, len(classes), _pr_legend_handles(ths, colours, p.occupancy_map.ap_min_recall),
                f"Instance occupancy precision-recall: {run_name} (AP x100 at IoU > {' / '.join(ths)})")
-    return _save(fig, path)
+    return _save(fig, path, crop=False)
 
 
 def plot_pr_runs(details_by_run: dict[str, dict], threshold: str, path,
@@ -109,7 +111,7 @@ def plot_pr_runs(details_by_run: dict[str, dict], threshold: str, path,
     handles += _pr_legend_handles([], [], p.occupancy_map.ap_min_recall)
     _pr_finish(fig, axes, len(classes), handles,
                f"Precision-recall at IoU > {threshold}, runs overlaid (AP x100: {' / '.join(names)})")
-    return _save(fig, path)
+    return _save(fig, path, crop=False)
 
 
 def _pr_grid(n_classes: int, ncol: int = 5):
