@@ -84,8 +84,8 @@ def bench_official():
     model = build_model("official").eval()
     batch, protocol = _frame_batch(model.cfg), load_protocol()
     t0 = time.process_time()
-    t = time_call("official frame (fwd+post)", lambda: _frame(model, batch, protocol), repeat=1, warmup=1)
-    cpu = (time.process_time() - t0) / 3          # warmup + timed + tracemalloc run
+    t = time_call("official frame (fwd+post)", lambda: _frame(model, batch, protocol), repeat=3, warmup=1)
+    cpu = (time.process_time() - t0) / 5          # warmup + 3 timed + tracemalloc run
     c = Comparison(f"official config: one frame on {THREADS} threads (2nd frame: temporal); "
                    f"process CPU {cpu:.1f} s/frame", t, None)
     c.title += f"; peak RSS {max_rss_mb():.0f} MB"

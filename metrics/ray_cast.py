@@ -175,8 +175,8 @@ def _cast_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, l
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def _cast(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
-    # prange over chunks of rays, each a plain loop: the walk inlined into prange's own body
-    # compiled to a loop that ran 2 threads barely faster than one
+    # prange over chunks of rays, each a plain loop over _cast_range (the calling-thread kernel's
+    # loop); as fast as a prange over single rays (measured), one loop body for both kernels
     walk_d = np.empty(dist.shape, np.float64)
     n = ends.shape[0] * ends.shape[1]
     n_chunks = (n + _CHUNK - 1) // _CHUNK
