@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from torch import nn
 
+from guide_bench.model.rowwise import rowwise
+
 
 class DecoupledAttention(nn.Module):
     def __init__(self, dims, num_heads, dropout=0.1):
@@ -36,5 +38,8 @@ class AsymmetricFFN(nn.Module):
         self.identity_fc = nn.Linear(in_dims, dims)
 
     def forward(self, x):
+        return rowwise(self._rows, x)
+
+    def _rows(self, x):
         x = self.pre_norm(x)
         return self.identity_fc(x) + self.layers(x)

@@ -15,6 +15,20 @@ def _conv_bn(cin, cout, k, stride=1):
     return nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout)
 
 
+def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: torch.Tensor) -> torch.Tensor:
+    """``bn(conv(x))``. With running statistics (eval mode) BN is an affine map per channel, so
+    it is folded into the convolution's weight and bias: one pass over the output instead of
+    two (the same numbers up to float rounding)."""
+    if bn.training or not bn.track_running_stats:
+        return bn(conv(x))
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    bias = bn.bias - bn.running_mean * scale
+    if conv.bias is not None:
+        bias = bias + conv.bias * scale
+    return F.conv2d(x, conv.weight * scale[:, None, None, None], bias, conv.stride, conv.padding,
+                    conv.dilation, conv.groups)
+
+
 class BasicBlock(nn.Module):
     expansion = 1
 
@@ -26,9 +40,9 @@ class BasicBlock(nn.Module):
         self.downsample = downsample
 
     def forward(self, x):
-        idt = x if self.downsample is None else self.downsample(x)
-        out = self.relu(self.bn1(self.conv1(x)))
-        return self.relu(self.bn2(self.conv2(out)) + idt)
+        idt = x if self.downsample is None else conv_bn(self.downsample[0], self.downsample[1], x)
+        out = self.relu(conv_bn(self.conv1, self.bn1, x))
+        return self.relu(conv_bn(self.conv2, self.bn2, out) + idt)
 
 
 class Bottleneck(nn.Module):
@@ -43,10 +57,10 @@ class Bottleneck(nn.Module):
         self.downsample = downsample
 
     def forward(self, x):
-        idt = x if self.downsample is None else self.downsample(x)
-        out = self.relu(self.bn1(self.conv1(x)))
-        out = self.relu(self.bn2(self.conv2(out)))
-        return self.relu(self.bn3(self.conv3(out)) + idt)
+        idt = x if self.downsample is None else conv_bn(self.downsample[0], self.downsample[1], x)
+        out = self.relu(conv_bn(self.conv1, self.bn1, x))
+        out = self.relu(conv_bn(self.conv2, self.bn2, out))
+        return self.relu(conv_bn(self.conv3, self.bn3, out) + idt)
 
 
 LAYOUTS = {18: (BasicBlock, (2, 2, 2, 2)), 34: (BasicBlock, (3, 4, 6, 3)),
@@ -83,7 +97,7 @@ class ResNet(nn.Module):
         self.out_channels = [self.out_channels[i] for i in self.out_indices]
 
     def forward(self, x):
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.maxpool(self.relu(conv_bn(self.conv1, self.bn1, x)))
         outs = []
         for i in range(4):
             x = getattr(self, f"layer{i + 1}")(x)

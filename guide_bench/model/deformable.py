@@ -75,8 +75,9 @@ class GaussianKeyPoints(nn.Module):
             learn = self.learnable_fc(feat).unflatten(-1, (self.num_learnable, 3)).clamp(-9.21, 9.21)
             pts = torch.cat([pts, learn.sigmoid() - 0.5], dim=-2)
         pts = pts * gs[..., None, 3:6]
-        rot_t = S.quat_matrix(F.normalize(gs[..., 6:10], dim=-1)).transpose(-1, -2)
-        return (rot_t[..., None, :, :] @ pts[..., None]).squeeze(-1) + gs[..., None, 0:3]
+        # R(q)^T applied to each point as a row vector: pts @ R (one [P, 3] x [3, 3] per Gaussian)
+        rot = S.quat_matrix(F.normalize(gs[..., 6:10], dim=-1))
+        return pts @ rot + gs[..., None, 0:3]
 
 
 def project_points(points, projection_mat, image_wh):
@@ -160,31 +161,35 @@ def sample_dense(tables: FeatureTables, uv, vis, weights):
 
 class JointWeights:
     """DFG's weights, softmax(inst + cam) jointly over cameras x levels x points per group,
-    kept factorised: ``inst`` [B, M, G, L*P] depends on the instance, ``cam`` [B, G, cams, L*P]
+    kept factorised: ``inst`` [B, M, L*P, G] depends on the instance, ``cam`` [B, cams, L*P, G]
     on the camera. The normaliser factorises over the cameras,
-    ``log Z[b, m, g] = logsumexp_lp(inst[b, m, g, lp] + logsumexp_c cam[b, g, c, lp])``, so only
+    ``log Z[b, m, g] = logsumexp_lp(inst[b, m, lp, g] + logsumexp_c cam[b, c, lp, g])``, so only
     the weights of visible samples are ever computed (not the [B, M, cams, L, P, G] tensor).
+    ``log Z`` is folded into ``inst`` once; a sample's G weights are then two contiguous rows.
     ``keep`` [B, M, cams, 1, P, 1]: the training's attention dropout (scaled by 1 / (1 - drop))."""
 
     def __init__(self, inst, cam, sizes, keep=None, drop=0.0):
-        self.inst, self.cam, (self.num_cams, self.num_levels, self.num_pts) = inst, cam, sizes
+        self.num_cams, self.num_levels, self.num_pts = sizes
         self.keep, self.drop = keep, drop
-        self.log_z = torch.logsumexp(inst + torch.logsumexp(cam, dim=2)[:, None], dim=-1)   # [B, M, G]
+        log_z = torch.logsumexp(inst + torch.logsumexp(cam, dim=1)[:, None], dim=2)   # [B, M, G]
+        self.inst = (inst - log_z[:, :, None]).contiguous()                          # [B, M, L*P, G]
+        self.cam = cam.contiguous()
 
     def at(self, b, m, c, lvl: int, p):
         """[V, G] weights of the samples (b, m, camera c, level lvl, point p)."""
+        _, M, LP, G = self.inst.shape
         lp = lvl * self.num_pts + p
-        w = torch.exp(self.inst[b, m, :, lp] + self.cam[b, :, c, lp] - self.log_z[b, m])
+        w = torch.exp(self.inst.view(-1, G).index_select(0, (b * M + m) * LP + lp)
+                      + self.cam.view(-1, G).index_select(0, (b * self.num_cams + c) * LP + lp))
         if self.keep is not None:
             w = w * self.keep[b, m, c, 0, p] / (1 - self.drop)
         return w
 
     def dense(self):
         """The whole [B, M, cams, L, P, G] tensor (references and tests)."""
-        B, M, G, _ = self.inst.shape
+        B, M, _, G = self.inst.shape
         N, L, P = self.num_cams, self.num_levels, self.num_pts
-        logits = self.inst[:, :, :, None] + self.cam[:, None]                      # [B, M, G, cams, L*P]
-        w = torch.exp(logits - self.log_z[..., None, None]).view(B, M, G, N, L, P).permute(0, 1, 3, 4, 5, 2)
+        w = torch.exp(self.inst[:, :, None] + self.cam[:, None]).view(B, M, N, L, P, G)
         if self.keep is not None:
             w = w * self.keep / (1 - self.drop)
         return w
@@ -212,8 +217,8 @@ class DeformableAggregation(nn.Module):
         cam_embed = self.camera_encoder(projection_mat[:, :, :3].reshape(B, N, 12))
         # weights_fc(x + e_cam) = weights_fc(x) + W e_cam: one GEMM per instance, not one per
         # (instance, camera)
-        inst = self.weights_fc(feat + embed).view(B, M, L * P, G).transpose(2, 3)
-        cam = F.linear(cam_embed, self.weights_fc.weight).view(B, N, L * P, G).permute(0, 3, 1, 2)
+        inst = self.weights_fc(feat + embed).view(B, M, L * P, G)
+        cam = F.linear(cam_embed, self.weights_fc.weight).view(B, N, L * P, G)
         keep = None
         if self.training and self.attn_drop > 0:
             keep = torch.rand(B, M, N, 1, P, 1, device=feat.device) > self.attn_drop

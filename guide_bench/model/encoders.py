@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 from guide_bench.model import state as S
+from guide_bench.model.rowwise import rowwise
 
 
 def linear_relu_ln(dims: int, in_loops: int, out_loops: int, in_dims: int | None = None) -> list:
@@ -49,8 +50,13 @@ class GaussianEncoder(nn.Module):
         self.rot_fc = _branch(4, dims[2], loops)
 
     def forward(self, gs: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.offset_fc(gs[..., 0:3]), self.scale_fc(gs[..., 3:6]),
-                          self.rot_fc(gs[..., 6:10])], dim=-1)
+        return torch.cat([rowwise(self.offset_fc, gs[..., 0:3]), rowwise(self.scale_fc, gs[..., 3:6]),
+                          rowwise(self.rot_fc, gs[..., 6:10])], dim=-1)
+
+    def with_position(self, xyz: torch.Tensor, embed: torch.Tensor) -> torch.Tensor:
+        """``forward(cat(xyz, gs[..., 3:]))`` given ``embed = forward(gs)``: the scale and rotation
+        parts are the same, so only the position branch runs."""
+        return torch.cat([rowwise(self.offset_fc, xyz), embed[..., self.offset_fc[0].out_features:]], dim=-1)
 
 
 def build_encoders(cfg):

@@ -115,7 +115,9 @@ class DetHead(nn.Module):
                 kpt_anchor = torch.cat([world, gs_anchor[..., 3:]], dim=-1).flatten(1, 2)
                 gs_feat = layer(gs_feat, kpt_anchor)
             elif op == "deformable_gs":
-                gs_feat = layer(gs_feat, kpt_anchor, self.gs_anchor_encoder(kpt_anchor), tables, proj, wh)
+                # kpt_anchor is gs_anchor with world positions: gs_embed has its other parts
+                kpt_embed = self.gs_anchor_encoder.with_position(kpt_anchor[..., 0:3], gs_embed)
+                gs_feat = layer(gs_feat, kpt_anchor, kpt_embed, tables, proj, wh)
             elif op == "refine_gs":
                 anchor, gs_anchor, cls, qt = layer(gs_feat, anchor, anchor_embed, gs_anchor.flatten(1, 2),
                                                    gs_embed, dt)

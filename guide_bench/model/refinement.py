@@ -8,6 +8,7 @@ from torch import nn
 
 from guide_bench.model import state as S
 from guide_bench.model.encoders import linear_relu_ln
+from guide_bench.model.rowwise import rowwise
 
 
 class Scale(nn.Module):
@@ -68,7 +69,7 @@ class GaussianRefinement(nn.Module):
         """gs_feat, gs_embed [B, N*K, C]; gs_anchor [B, N*K, 10] (offsets relative to the box)."""
         B, N = anchor.shape[:2]
         g = gs_feat + gs_embed
-        o = self.layers_gs(g)
+        o = rowwise(self.layers_gs, g)
         step = (2 * torch.sigmoid(o[..., :3].clamp(-9.21, 9.21)) - 1) * self.offset_unit
         offset = gs_anchor[..., :3] + step
         scale = F.softplus(o[..., 3:6], beta=10).clamp(0.01, self.max_scale)
