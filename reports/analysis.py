@@ -211,7 +211,7 @@ def plot_pr_per_bin(res: results_mod.Results, run: str, path, protocol) -> Path:
         ax.set_xlabel("recall")
     fig.suptitle(f"{run}: precision-recall per bin (mean over the classes with GT in the bin; "
                  "legend: bin, mAP x100, GTs)", fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    plots.fixed_layout(fig, left=0.8, right=0.2, bottom=0.55, top=0.75, wspace=0.12, hspace=0.12)
     return plots._save(fig, path, crop=False)
 
 

@@ -40,6 +40,15 @@ def _save(fig, path: str | os.PathLike, crop: bool = True) -> Path:
     return path
 
 
+def fixed_layout(fig, left: float, right: float, bottom: float, top: float, wspace: float = 0.2,
+                 hspace: float = 0.2) -> None:
+    """Margins in inches: the layout tight_layout would find for the report's fixed-size grids,
+    without its text-measuring passes (a second each per figure)."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=wspace, hspace=hspace)
+
+
 def pr_curve(details: dict, class_name: str, threshold: str):
     """(recall, precision) arrays of one class and threshold from metrics_details.json, or None."""
     per_class = (details.get("occupancy") or details).get("per_class") or {}
@@ -138,7 +147,8 @@ def _pr_finish(fig, axes, n_classes: int, handles, title: str) -> None:
     for ax in axes[:, 0]:
         ax.set_ylabel("precision")
     fig.suptitle(title, fontsize=11)
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    # room for the suptitle, two-line panel titles, tick labels and the legend below
+    fixed_layout(fig, left=0.65, right=0.2, bottom=0.95, top=0.85, wspace=0.15, hspace=0.45)
     fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 4), fontsize=8, frameon=False)
 
 
@@ -275,24 +285,32 @@ def _fill_image(shape, instances: list[tuple[str, np.ndarray]], colours: dict) -
     return img
 
 
-def _outline(ax, vox, shape, grid_range, colour) -> None:
-    """The instance's footprint outlined (contour of its column mask at 0.5)."""
-    if not len(vox):
-        return
+def _outline_segments(vox, shape, grid_range) -> np.ndarray:
+    """[n, 2, 2] (y, x) segments in metres of the footprint's boundary: every voxel edge between
+    a column the instance occupies and one it does not."""
     nx, ny, _ = shape
     (x0, y0, _), (x1, y1, _) = grid_range
     xs, ys = _columns(vox, shape)
-    ax0, ax1 = max(xs.min() - 1, 0), min(xs.max() + 2, nx)
-    ay0, ay1 = max(ys.min() - 1, 0), min(ys.max() + 2, ny)
-    mask = np.zeros((ax1 - ax0, ay1 - ay0))
-    mask[xs - ax0, ys - ay0] = 1.0
+    mask = np.zeros((nx + 2, ny + 2), bool)                       # a free border all round
+    mask[xs + 1, ys + 1] = True
     vx, vy = (x1 - x0) / nx, (y1 - y0) / ny
-    yc = y0 + (np.arange(ay0, ay1) + 0.5) * vy
-    xc = x0 + (np.arange(ax0, ax1) + 0.5) * vx
-    if mask.shape[0] < 2 or mask.shape[1] < 2:  # contour needs 2 x 2 points
-        ax.plot(yc.mean(), xc.mean(), "s", mfc="none", mec=colour, ms=4)
-        return
-    ax.contour(yc, xc, mask, levels=[0.5], colors=[colour], linewidths=0.9)
+    segs = []
+    ex, ey = np.nonzero(mask[1:] != mask[:-1])                    # between rows ex - 1 and ex
+    xe = x0 + ex * vx
+    segs.append(np.stack([np.stack([y0 + (ey - 1) * vy, xe], -1), np.stack([y0 + ey * vy, xe], -1)], 1))
+    ex, ey = np.nonzero(mask[:, 1:] != mask[:, :-1])              # between columns ey - 1 and ey
+    ye = y0 + ey * vy
+    segs.append(np.stack([np.stack([ye, x0 + (ex - 1) * vx], -1), np.stack([ye, x0 + ex * vx], -1)], 1))
+    return np.concatenate(segs)
+
+
+def _outline(ax, vox, shape, grid_range, colour) -> None:
+    """The instance's footprint outlined along its voxel edges."""
+    if len(vox):
+        from matplotlib.collections import LineCollection
+
+        ax.add_collection(LineCollection(_outline_segments(vox, shape, grid_range), colors=[colour],
+                                         linewidths=0.9))
 
 
 def _view(shape, grid_range, instances, margin=4.0, min_half=15.0):
@@ -372,5 +390,6 @@ def plot_bev_instances(
     lines = textwrap.wrap(title or "Instance occupancy, bird's-eye view", 110)  # fits the figure width
     fig.suptitle("\n".join(lines), fontsize=10)
     n_rows = int(np.ceil(len(handles) / ncol))
-    fig.tight_layout(rect=(0, 0.03 + 0.035 * n_rows, 1, 1 - 0.035 * len(lines)))
-    return _save(fig, path)
+    fixed_layout(fig, left=0.75, right=0.2, bottom=0.6 + 0.2 * n_rows, top=0.55 + 0.2 * len(lines),
+                 wspace=0.25)
+    return _save(fig, path, crop=False)

@@ -174,6 +174,25 @@ def test_bev_view_is_centred_on_the_ego():
     assert plots._view(shape, (P.grid.range_min, P.grid.range_max), []) == 40.0
 
 
+def test_bev_outline_runs_along_the_footprint_voxel_edges():
+    shape, grid = (4, 5, 2), ((0.0, 0.0, 0.0), (2.0, 2.5, 1.0))   # 0.5 m voxels
+    nx, ny, nz = shape
+
+    def cols(*xy):
+        return np.array([(x * ny + y) * nz + z for x, y in xy for z in range(nz)])   # both z voxels
+
+    def edges(vox):
+        segs = plots._outline_segments(vox, shape, grid)
+        return sorted(tuple(sorted(map(tuple, np.round(s, 9).tolist()))) for s in segs)
+
+    # one column at x index 1, y index 2: the square x in [0.5, 1.0], y in [1.0, 1.5] ((y, x) points)
+    assert edges(cols((1, 2))) == sorted([((1.0, 0.5), (1.5, 0.5)), ((1.0, 1.0), (1.5, 1.0)),
+                                          ((1.0, 0.5), (1.0, 1.0)), ((1.5, 0.5), (1.5, 1.0))])
+    # an L of three columns has a perimeter of 8 voxel edges; the grid's border cells too
+    assert len(edges(cols((0, 0), (1, 0), (1, 1)))) == 8
+    assert len(edges(cols((3, 4)))) == 4
+
+
 def test_report_command_writes_everything(tmp_path, capsys):
     for name, seed in (("run_a", 0), ("run_b", 1)):
         d = tmp_path / name
