@@ -52,78 +52,63 @@ def _fill_boxes(sem, owner, boxes, classes, owners, lo, vs, pad):
                         owner[ix, iy, iz] = owners[i]
 
 
+@njit(cache=True, inline="always")
+def _axis_setup(o, d, start, lo, vs):
+    """Step, parameter per voxel and first boundary parameter along one axis."""
+    if d > 0:
+        return 1, vs / d, (lo + (start + 1) * vs - o) / d
+    if d < 0:
+        return -1, -vs / d, (lo + start * vs - o) / d
+    return 0, np.inf, np.inf
+
+
 @njit(cache=True)
 def _cast_rays(occupied, origin, dirs, lo, vs, mask, hits):
     """Mark in ``mask`` the voxels a ray crosses up to the voxel it hits (none if it hits nothing);
-    hits[i] = flat index of the voxel ray i hit or -1."""
+    hits[i] = flat index of the voxel ray i hit or -1. One walk per ray on flat indices: the
+    voxels it visits are kept in ``path`` and marked only once it hits."""
     nx, ny, nz = occupied.shape
-    n = np.array([nx, ny, nz])
-    start = np.empty(3, np.int64)
-    for a in range(3):
-        start[a] = int(np.floor((origin[a] - lo[a]) / vs))
-        if start[a] < 0 or start[a] >= n[a]:
-            return
-    step = np.empty(3, np.int64)
-    t_delta = np.empty(3)
-    t_max0 = np.empty(3)
+    occ, out = occupied.ravel(), mask.ravel()
+    s0 = int(np.floor((origin[0] - lo[0]) / vs))
+    s1 = int(np.floor((origin[1] - lo[1]) / vs))
+    s2 = int(np.floor((origin[2] - lo[2]) / vs))
+    if not (0 <= s0 < nx and 0 <= s1 < ny and 0 <= s2 < nz):
+        return
+    path = np.empty(nx + ny + nz + 1, np.int64)      # a walk moves one voxel per step, monotonically
     for r in range(dirs.shape[0]):
-        for a in range(3):
-            d = dirs[r, a]
-            if d > 0:
-                step[a] = 1
-                t_delta[a] = vs / d
-                t_max0[a] = (lo[a] + (start[a] + 1) * vs - origin[a]) / d
-            elif d < 0:
-                step[a] = -1
-                t_delta[a] = -vs / d
-                t_max0[a] = (lo[a] + start[a] * vs - origin[a]) / d
-            else:
-                step[a] = 0
-                t_delta[a] = np.inf
-                t_max0[a] = np.inf
-        # pass 1: walk to the first occupied voxel or out of the grid
+        sx, dtx, tx = _axis_setup(origin[0], dirs[r, 0], s0, lo[0], vs)
+        sy, dty, ty = _axis_setup(origin[1], dirs[r, 1], s1, lo[1], vs)
+        sz, dtz, tz = _axis_setup(origin[2], dirs[r, 2], s2, lo[2], vs)
+        ix, iy, iz = s0, s1, s2
+        f = (ix * ny + iy) * nz + iz
         hits[r] = -1
-        ix, iy, iz = start[0], start[1], start[2]
-        tx, ty, tz = t_max0[0], t_max0[1], t_max0[2]
-        count = 0
-        keep = False
+        n = 0
         while True:
-            count += 1
-            if occupied[ix, iy, iz]:
-                hits[r] = (ix * ny + iy) * nz + iz
-                keep = True
+            path[n] = f
+            n += 1
+            if occ[f]:
+                hits[r] = f
+                for k in range(n):
+                    out[path[k]] = 1
                 break
             if tx <= ty and tx <= tz:
-                ix += step[0]
-                tx += t_delta[0]
+                ix += sx
+                tx += dtx
                 if ix < 0 or ix >= nx:
                     break
+                f += sx * ny * nz
             elif ty <= tz:
-                iy += step[1]
-                ty += t_delta[1]
+                iy += sy
+                ty += dty
                 if iy < 0 or iy >= ny:
                     break
+                f += sy * nz
             else:
-                iz += step[2]
-                tz += t_delta[2]
+                iz += sz
+                tz += dtz
                 if iz < 0 or iz >= nz:
                     break
-        if not keep:
-            continue
-        # pass 2: the same walk, marking the ``count`` voxels visited
-        ix, iy, iz = start[0], start[1], start[2]
-        tx, ty, tz = t_max0[0], t_max0[1], t_max0[2]
-        for _ in range(count):
-            mask[ix, iy, iz] = 1
-            if tx <= ty and tx <= tz:
-                ix += step[0]
-                tx += t_delta[0]
-            elif ty <= tz:
-                iy += step[1]
-                ty += t_delta[1]
-            else:
-                iz += step[2]
-                tz += t_delta[2]
+                f += sz
 
 
 @njit(cache=True, inline="always")
@@ -254,6 +239,8 @@ def cast_rays(occupied, origin, dirs, grid, mask=None):
     occupied = np.ascontiguousarray(occupied, np.bool_)
     if mask is None:
         mask = np.zeros(occupied.shape, np.uint8)
+    elif mask.shape != occupied.shape or mask.dtype != np.uint8 or not mask.flags.c_contiguous:
+        raise ValueError("mask must be a C-contiguous uint8 array of the grid's shape")
     origin = np.asarray(origin, np.float64)
     lo = np.asarray(grid.range_min, np.float64)
     inside = np.all((origin >= lo) & (origin < np.asarray(grid.range_max)))
