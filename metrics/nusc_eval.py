@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 from pathlib import Path
 
 from guide_bench.core.protocol import Protocol
@@ -25,7 +26,7 @@ from metrics.nusc_results import (
     split_samples,
     write_results,
 )
-from metrics.nusc_tracking import fast_tracking_metrics
+from metrics.nusc_tracking import classes_in_parallel, fast_tracking_metrics
 
 log = logging.getLogger(__name__)
 
@@ -105,15 +106,24 @@ def detection_from_eval(ev) -> dict:
     return summarize_detection(metrics.serialize(), no_gt)
 
 
-def tracking_from_eval(ev, fast: bool = True) -> dict:
+def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     """Run an initialised devkit ``TrackingEval`` (its ``tracks_gt``, ``tracks_pred``, ``cfg``);
-    ``fast``: with :func:`fast_tracking_metrics` (identical numbers, linear time)."""
-    with fast_tracking_metrics() if fast else contextlib.nullcontext():
+    ``fast``: with :func:`fast_tracking_metrics` (identical numbers, linear time); ``workers``:
+    the classes accumulated in that many processes (:func:`classes_in_parallel`)."""
+    with fast_tracking_metrics() if fast else contextlib.nullcontext(), classes_in_parallel(ev, workers):
         metrics, _ = ev.evaluate()
     gt_names = {b.tracking_name for scene in ev.tracks_gt.values() for boxes in scene.values() for b in boxes}
     no_gt = [c for c in ev.cfg.class_names if c not in gt_names]
     _warn_no_gt("tracking", no_gt, len(ev.cfg.class_names))
     return summarize_tracking(metrics.serialize(), no_gt)
+
+
+def _cores() -> int:
+    """The cores this process may run on (its affinity, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def run_detection_eval(nusc, result_path, split: str, out_dir, protocol: Protocol,
@@ -148,7 +158,7 @@ def run_tracking_eval(nusc, result_path, split: str, out_dir, protocol: Protocol
     cfg = config_factory(p.detection.tracking_config)
     ev = TrackingEval(config=cfg, result_path=str(result_path), eval_set=split, output_dir=str(out_dir),
                       nusc_version=nusc.version, nusc_dataroot=nusc.dataroot, verbose=False)
-    out = tracking_from_eval(ev)
+    out = tracking_from_eval(ev, workers=_cores())
     out.update(eval_config=p.detection.tracking_config, n_samples=len(samples),
                results_json=Path(result_path).name)
     return out

@@ -95,3 +95,64 @@ def fast_tracking_metrics():
         yield
     finally:
         algo.create_motmetrics = original
+
+
+# ----------------------------------------------------------------------------- classes in parallel
+
+_EVAL = None  # the TrackingEval the forked workers read (inherited memory, never pickled)
+
+
+def _accumulate_class(class_name: str):
+    """The devkit's per-class accumulation, as ``TrackingEval.evaluate`` runs it."""
+    from nuscenes.eval.tracking.algo import TrackingEvaluation
+    from nuscenes.eval.tracking.data_classes import TrackingMetricData
+
+    ev = _EVAL
+    with fast_tracking_metrics():
+        return class_name, TrackingEvaluation(
+            ev.tracks_gt, ev.tracks_pred, class_name, ev.cfg.dist_fcn_callable, ev.cfg.dist_th_tp,
+            ev.cfg.min_recall, num_thresholds=TrackingMetricData.nelem, metric_worst=ev.cfg.metric_worst,
+            verbose=False, output_dir=ev.output_dir, render_classes=ev.render_classes).accumulate()
+
+
+def _gt_boxes_per_class(ev) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for scene in ev.tracks_gt.values():
+        for boxes in scene.values():
+            for b in boxes:
+                counts[b.tracking_name] = counts.get(b.tracking_name, 0) + 1
+    return counts
+
+
+@contextlib.contextmanager
+def classes_in_parallel(ev, workers: int):
+    """Inside this block ``ev.evaluate()`` takes each class's accumulated metric data from
+    ``workers`` forked processes that ran the devkit's own per-class accumulation (classes are
+    independent: the same data, the same numbers); the aggregation is the devkit's. Without
+    fork (not Linux) or with one worker it changes nothing."""
+    import multiprocessing as mp
+
+    from nuscenes.eval.tracking.algo import TrackingEvaluation
+
+    global _EVAL
+    if workers <= 1 or "fork" not in mp.get_all_start_methods():
+        yield
+        return
+    counts = _gt_boxes_per_class(ev)
+    classes = sorted(ev.cfg.class_names, key=lambda c: -counts.get(c, 0))   # the long ones first
+    _EVAL = ev
+    try:
+        with mp.get_context("fork").Pool(min(workers, len(classes))) as pool:
+            data = dict(pool.imap_unordered(_accumulate_class, classes))
+    finally:
+        _EVAL = None
+    original = TrackingEvaluation.accumulate
+
+    def accumulate(self):
+        return data[self.class_name] if self.class_name in data else original(self)
+
+    TrackingEvaluation.accumulate = accumulate
+    try:
+        yield
+    finally:
+        TrackingEvaluation.accumulate = original

@@ -384,3 +384,26 @@ def test_fast_tracking_eval_equals_devkit_eval(tmp_path):
     slow = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), fast=False)
     assert json.dumps(nan_to_null(fast)) == json.dumps(nan_to_null(slow))
     assert 0 < fast["AMOTA"] < 1 and fast["FRAG"] > 0
+
+
+def test_tracking_classes_in_parallel_give_the_sequential_numbers(tmp_path):
+    from nuscenes.eval.tracking.algo import TrackingEvaluation
+
+    def two_classes(gt, **kw):
+        tr = _tracks(gt, n_t=10, **kw)
+        for boxes in tr["scene"].values():  # a pedestrian track beside the cars
+            boxes += [TrackingBox(sample_token=b.sample_token, translation=(b.translation[0], 5.0, 0.0),
+                                  size=(0.6, 0.6, 1.7), rotation=b.rotation, velocity=b.velocity,
+                                  tracking_id="p" + b.tracking_id, tracking_name="pedestrian",
+                                  tracking_score=b.tracking_score) for b in boxes[:2]]
+        return tr
+
+    gt, pred = two_classes(True), two_classes(False, jitter=0.6, swap_at=5)
+    seq = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), workers=1)
+    par = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), workers=2)
+    assert json.dumps(nan_to_null(par)) == json.dumps(nan_to_null(seq))
+    assert 0 < seq["per_class"]["pedestrian"]["AMOTA"] <= 1 and 0 < seq["per_class"]["car"]["AMOTA"] < 1
+    original = TrackingEvaluation.accumulate
+    with nt.classes_in_parallel(_tracking_eval(gt, pred, tmp_path), 2):
+        assert TrackingEvaluation.accumulate is not original    # the workers' data is what evaluate reads
+    assert TrackingEvaluation.accumulate is original
