@@ -99,7 +99,28 @@ def fast_tracking_metrics():
 
 # ----------------------------------------------------------------------------- classes in parallel
 
-_EVAL = None  # the TrackingEval the forked workers read (inherited memory, never pickled)
+_WORKER = {}  # in each worker process: the tracks and the config it evaluates
+
+
+def _plain(tracks) -> dict:
+    """The devkit's nested defaultdicts (lambdas: not picklable) as plain dicts, order kept."""
+    return {scene: dict(frames) for scene, frames in tracks.items()}
+
+
+def _as_devkit(tracks: dict):
+    """Back to ``create_tracks``'s type: a missing scene or timestamp reads as empty."""
+    from collections import defaultdict
+
+    return defaultdict(lambda: defaultdict(list), {s: defaultdict(list, f) for s, f in tracks.items()})
+
+
+def _init_worker(tracks_gt, tracks_pred, cfg: dict, output_dir) -> None:
+    from nuscenes.eval.tracking.data_classes import TrackingConfig
+
+    # deserialize runs the config's __init__, which sets the devkit's module globals
+    # (TrackingMetricData.nelem, the tracking names) that the accumulation reads
+    _WORKER.update(gt=_as_devkit(tracks_gt), pred=_as_devkit(tracks_pred),
+                   cfg=TrackingConfig.deserialize(cfg), out=output_dir)
 
 
 def _accumulate_class(class_name: str):
@@ -107,12 +128,13 @@ def _accumulate_class(class_name: str):
     from nuscenes.eval.tracking.algo import TrackingEvaluation
     from nuscenes.eval.tracking.data_classes import TrackingMetricData
 
-    ev = _EVAL
+    w = _WORKER
+    cfg = w["cfg"]
     with fast_tracking_metrics():
         return class_name, TrackingEvaluation(
-            ev.tracks_gt, ev.tracks_pred, class_name, ev.cfg.dist_fcn_callable, ev.cfg.dist_th_tp,
-            ev.cfg.min_recall, num_thresholds=TrackingMetricData.nelem, metric_worst=ev.cfg.metric_worst,
-            verbose=False, output_dir=ev.output_dir, render_classes=ev.render_classes).accumulate()
+            w["gt"], w["pred"], class_name, cfg.dist_fcn_callable, cfg.dist_th_tp, cfg.min_recall,
+            num_thresholds=TrackingMetricData.nelem, metric_worst=cfg.metric_worst, verbose=False,
+            output_dir=w["out"], render_classes=None).accumulate()
 
 
 def _gt_boxes_per_class(ev) -> dict[str, int]:
@@ -127,25 +149,26 @@ def _gt_boxes_per_class(ev) -> dict[str, int]:
 @contextlib.contextmanager
 def classes_in_parallel(ev, workers: int):
     """Inside this block ``ev.evaluate()`` takes each class's accumulated metric data from
-    ``workers`` forked processes that ran the devkit's own per-class accumulation (classes are
-    independent: the same data, the same numbers); the aggregation is the devkit's. Without
-    fork (not Linux) or with one worker it changes nothing."""
+    ``workers`` processes that ran the devkit's own per-class accumulation on the same tracks
+    (classes are independent: the same numbers); the aggregation is the devkit's. The workers
+    are forked (no re-import of the caller's main module, nothing to pickle); a parent that ran
+    numba's OpenMP threads may fork because the children run only the devkit's pandas / numpy
+    code, never an OpenMP region. With one worker, without fork (not Linux) or without GT it
+    changes nothing."""
     import multiprocessing as mp
 
     from nuscenes.eval.tracking.algo import TrackingEvaluation
 
-    global _EVAL
-    if workers <= 1 or "fork" not in mp.get_all_start_methods():
+    from guide_bench.core.interrupt import worker_pool
+
+    counts = _gt_boxes_per_class(ev)
+    if workers <= 1 or not counts or ev.render_classes or "fork" not in mp.get_all_start_methods():
         yield
         return
-    counts = _gt_boxes_per_class(ev)
     classes = sorted(ev.cfg.class_names, key=lambda c: -counts.get(c, 0))   # the long ones first
-    _EVAL = ev
-    try:
-        with mp.get_context("fork").Pool(min(workers, len(classes))) as pool:
-            data = dict(pool.imap_unordered(_accumulate_class, classes))
-    finally:
-        _EVAL = None
+    init = (_plain(ev.tracks_gt), _plain(ev.tracks_pred), ev.cfg.serialize(), ev.output_dir)
+    with worker_pool(min(workers, len(classes)), _init_worker, init, start_method="fork") as pool:
+        data = dict(pool.imap_unordered(_accumulate_class, classes))
     original = TrackingEvaluation.accumulate
 
     def accumulate(self):

@@ -7,6 +7,7 @@ import json
 import logging
 from collections import defaultdict
 
+import numba
 import numpy as np
 import pytest
 from nuscenes.eval.common.config import config_factory
@@ -386,6 +387,14 @@ def test_fast_tracking_eval_equals_devkit_eval(tmp_path):
     assert 0 < fast["AMOTA"] < 1 and fast["FRAG"] > 0
 
 
+@numba.njit(parallel=True)
+def _parallel_numba_sum(a):
+    s = 0.0
+    for i in numba.prange(a.shape[0]):
+        s += a[i]
+    return s
+
+
 def test_tracking_classes_in_parallel_give_the_sequential_numbers(tmp_path):
     from nuscenes.eval.tracking.algo import TrackingEvaluation
 
@@ -399,6 +408,7 @@ def test_tracking_classes_in_parallel_give_the_sequential_numbers(tmp_path):
         return tr
 
     gt, pred = two_classes(True), two_classes(False, jitter=0.6, swap_at=5)
+    _parallel_numba_sum(np.ones(10_000))   # score runs numba's threads before it forks the workers
     seq = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), workers=1)
     par = ne.tracking_from_eval(_tracking_eval(gt, pred, tmp_path), workers=2)
     assert json.dumps(nan_to_null(par)) == json.dumps(nan_to_null(seq))
