@@ -36,7 +36,7 @@ BOOTSTRAP = 100  # scene resamples for the 95% intervals of the occupancy number
 def add_arguments(parser) -> None:
     parser.add_argument("--preset", default="mini", choices=("tiny", "mini"),
                         help="synthetic dataset size: tiny (12 val samples, 1-2 min) or mini "
-                        "(160; on 2 cores ~8 min with the model rows, 45-80 s without torch)")
+                        "(160; on 2 cores ~5 min with the model rows, 45-80 s without torch)")
     parser.add_argument("--out", default="guide-bench-demo",
                         help="output directory (default guide-bench-demo)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the dataset and the baseline")
