@@ -118,6 +118,25 @@ def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     return summarize_tracking(metrics.serialize(), no_gt)
 
 
+@contextlib.contextmanager
+def devkit_bars(enabled: bool):
+    """The devkit draws tqdm bars even with ``verbose=False`` (its loaders pass only ``leave``);
+    with ``enabled`` False, bars created inside this block are disabled (``score --no-progress``)."""
+    if enabled:
+        yield
+        return
+    import functools
+
+    import tqdm
+
+    original = tqdm.tqdm.__init__
+    tqdm.tqdm.__init__ = functools.partialmethod(original, disable=True)
+    try:
+        yield
+    finally:
+        tqdm.tqdm.__init__ = original
+
+
 def _cores() -> int:
     """The cores this process may run on (its affinity, not the machine's count)."""
     try:

@@ -417,3 +417,15 @@ def test_tracking_classes_in_parallel_give_the_sequential_numbers(tmp_path):
     with nt.classes_in_parallel(_tracking_eval(gt, pred, tmp_path), 2):
         assert TrackingEvaluation.accumulate is not original    # the workers' data is what evaluate reads
     assert TrackingEvaluation.accumulate is original
+
+
+def test_devkit_bars_are_disabled_inside_the_block_only():
+    import tqdm
+
+    with ne.devkit_bars(False):
+        bar = tqdm.tqdm(range(3), leave=False)       # the devkit's call: no `disable`
+        assert bar.disable
+        bar.close()
+    bar = tqdm.tqdm(range(3), leave=False)
+    assert not bar.disable
+    bar.close()

@@ -183,10 +183,11 @@ def run(args) -> int:
                             eval_time_s=round(time.perf_counter() - t0, 3))
     clear_scores(out)  # every file of an earlier scoring goes: no directory mixes two runs
     if args.nusc:
-        from metrics.nusc_eval import evaluate_prediction_file
+        from metrics.nusc_eval import devkit_bars, evaluate_prediction_file
 
-        summary.update(evaluate_prediction_file(preds, args.nusc, args.version, args.split, out, protocol,
-                                                args.detection_json, args.tracking_json))
+        with devkit_bars(not args.no_progress):
+            summary.update(evaluate_prediction_file(preds, args.nusc, args.version, args.split, out, protocol,
+                                                    args.detection_json, args.tracking_json))
         inputs["nusc"] = {"dataroot": str(Path(args.nusc).resolve()), "version": args.version,
                           "split": args.split}
         for key in ("detection_json", "tracking_json"):
