@@ -26,7 +26,7 @@ from metrics.nusc_results import (
     split_samples,
     write_results,
 )
-from metrics.nusc_tracking import classes_in_parallel, fast_tracking_metrics
+from metrics.nusc_tracking import classes_in_parallel, fast_tracking_metrics, gt_boxes_per_class
 
 log = logging.getLogger(__name__)
 
@@ -112,8 +112,8 @@ def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     the classes accumulated in that many processes (:func:`classes_in_parallel`)."""
     with fast_tracking_metrics() if fast else contextlib.nullcontext(), classes_in_parallel(ev, workers):
         metrics, _ = ev.evaluate()
-    gt_names = {b.tracking_name for scene in ev.tracks_gt.values() for boxes in scene.values() for b in boxes}
-    no_gt = [c for c in ev.cfg.class_names if c not in gt_names]
+    gt_counts = gt_boxes_per_class(ev)
+    no_gt = [c for c in ev.cfg.class_names if c not in gt_counts]
     _warn_no_gt("tracking", no_gt, len(ev.cfg.class_names))
     return summarize_tracking(metrics.serialize(), no_gt)
 

@@ -137,7 +137,8 @@ def _accumulate_class(class_name: str):
             output_dir=w["out"], render_classes=None).accumulate()
 
 
-def _gt_boxes_per_class(ev) -> dict[str, int]:
+def gt_boxes_per_class(ev) -> dict[str, int]:
+    """GT boxes per tracking class of an initialised TrackingEval (classes without GT absent)."""
     counts: dict[str, int] = {}
     for scene in ev.tracks_gt.values():
         for boxes in scene.values():
@@ -161,7 +162,7 @@ def classes_in_parallel(ev, workers: int):
 
     from guide_bench.core.interrupt import worker_pool
 
-    counts = _gt_boxes_per_class(ev)
+    counts = gt_boxes_per_class(ev)
     if workers <= 1 or not counts or ev.render_classes or "fork" not in mp.get_all_start_methods():
         yield
         return

@@ -30,7 +30,7 @@ _DPI = 110
 
 def _save(fig, path: str | os.PathLike, crop: bool = True) -> Path:
     """Write the figure as a PNG; ``crop``: to its artists' extent (an extra layout pass; figures
-    laid out by tight_layout with everything inside them skip it)."""
+    laid out by :func:`fixed_layout` with everything inside them skip it)."""
     from guide_bench.core.fileio import atomic_write
 
     path = Path(path)
