@@ -20,10 +20,10 @@ from functools import cache
 import numpy as np
 from numba import njit, prange
 
-MAX_STEP = 1000  # the kernel breaks once its step count exceeds this: 1001 steps
+from metrics._ray_walk import walk_range
+
 N_AZIMUTH = 360
 F32 = np.float32
-_BIG = np.finfo(np.float64).max  # DBL_MAX: an axis the ray never steps along
 _CHUNK = 1024  # rays per parallel task
 
 
@@ -59,138 +59,13 @@ def ray_endpoints(origins_m: np.ndarray, rays: np.ndarray) -> np.ndarray:
     return rays[None, :, :] + np.asarray(origins_m, np.float64)[:, None, :]
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _axis(o, d):
-    """Step sign, first boundary parameter and parameter per voxel along one axis."""
-    step = 1 if d >= 0.0 else -1
-    if d != 0.0:
-        v = int(o)
-        bound = v + (0 if step < 0 else 1)
-        return step, (bound - o) / d, step / d
-    return step, _BIG, _BIG
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _cast_one(occ, want, nx, ny, nz, xo, yo, zo, xe, ye, ze, out_d, out_f, n):
-    """Walk one ray through a grid of occupancy bits; for every bit in ``want`` (bit k: grid
-    k occupied) write the exit distance (voxel units) and flat index of its first occupied
-    voxel to ``out_d[n, k]``, ``out_f[n, k]``, or those of the last voxel inside if it has
-    none, or (-1, 0) if the ray never enters the grid. The path does not depend on the
-    occupancy, so one walk serves every grid: it ends when all of them are hit.
-
-    Outside the grid (an origin beyond it) every step checks all three axes; once inside,
-    only the axis just stepped can leave it, and the flat index moves with the voxel."""
-    nbits = out_d.shape[1]
-    rx, ry, rz = xe - xo, ye - yo, ze - zo
-    norm = math.sqrt(rx * rx + ry * ry + rz * rz)
-    dx, dy, dz = rx / norm, ry / norm, rz / norm
-    sx, tx, ddx = _axis(xo, dx)
-    sy, ty, ddy = _axis(yo, dy)
-    sz, tz, ddz = _axis(zo, dz)
-    vx, vy, vz = int(xo), int(yo), int(zo)
-    for k in range(nbits):
-        out_d[n, k] = -1.0
-        out_f[n, k] = 0
-    steps = 0
-    while not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):  # not yet in the grid
-        if tx < ty:
-            if tx < tz:
-                vx += sx
-                tx += ddx
-            else:
-                vz += sz
-                tz += ddz
-        elif ty < tz:
-            vy += sy
-            ty += ddy
-        else:
-            vz += sz
-            tz += ddz
-        steps += 1
-        if steps > MAX_STEP:
-            return
-    f = (vx * ny + vy) * nz + vz
-    fx, fy = sx * ny * nz, sy * nz
-    found = 0
-    while True:  # in the grid: f is the current voxel
-        if tx < ty:
-            if tx < tz:
-                d = tx
-                tx += ddx
-                vx += sx
-                out = vx < 0 or vx >= nx
-                step_f = fx
-            else:
-                d = tz
-                tz += ddz
-                vz += sz
-                out = vz < 0 or vz >= nz
-                step_f = sz
-        elif ty < tz:
-            d = ty
-            ty += ddy
-            vy += sy
-            out = vy < 0 or vy >= ny
-            step_f = fy
-        else:
-            d = tz
-            tz += ddz
-            vz += sz
-            out = vz < 0 or vz >= nz
-            step_f = sz
-        steps += 1
-        new = occ[f] & want & ~found
-        if new:
-            for k in range(nbits):
-                if new & (1 << k):
-                    out_d[n, k] = d
-                    out_f[n, k] = f
-            found |= new
-        if found == want or out or steps > MAX_STEP:
-            for k in range(nbits):
-                if not found & (1 << k):  # no hit: the last voxel inside
-                    out_d[n, k] = d
-                    out_f[n, k] = f
-            return
-        f += step_f
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n):
-    """Ray n (origin n // R, direction n % R): its distances in metres, float32 as the kernel."""
-    R = ends.shape[1]
-    t, r = n // R, n % R
-    _cast_one(occ, want, nx, ny, nz, np.float64(origins[t, 0]), np.float64(origins[t, 1]),
-              np.float64(origins[t, 2]), np.float64(ends[t, r, 0]), np.float64(ends[t, r, 1]),
-              np.float64(ends[t, r, 2]), walk_d, voxel, n)
-    for k in range(dist.shape[1]):
-        dist[n, k] = np.float32(np.float32(walk_d[n, k]) * vs)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _cast_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, lo, hi):
-    for n in range(lo, hi):
-        _cast_ray(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, n)
-
-
 @njit(cache=True, parallel=True, error_model="numpy")
 def _cast(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
-    # prange over chunks of rays, each a plain loop over _cast_range (the calling-thread kernel's
-    # loop); as fast as a prange over single rays (measured), one loop body for both kernels
-    walk_d = np.empty(dist.shape, np.float64)
     n = ends.shape[0] * ends.shape[1]
     n_chunks = (n + _CHUNK - 1) // _CHUNK
     for c in prange(n_chunks):
-        _cast_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, c * _CHUNK,
-                    min(n, (c + 1) * _CHUNK))
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _cast_serial(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel):
-    """_cast on the calling thread, without the GIL: evaluate_rays runs samples on threads."""
-    walk_d = np.empty(dist.shape, np.float64)
-    n = ends.shape[0] * ends.shape[1]
-    _cast_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, walk_d, 0, n)
+        lo = c * _CHUNK
+        walk_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, lo, min(n, lo + _CHUNK))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -215,7 +90,7 @@ def lidar_end_points(origins_m: np.ndarray, rays: np.ndarray, range_min, voxel_s
 def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
               voxel_size: float, parallel: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Cast every ray of every origin through one or more flat C-order ``[x, y, z]`` occupancy
-    grids (a list of up to 8; one walk per ray serves all of them).
+    grids (a list of up to 8; one walk per ray serves two of them).
 
     ``origins_vox`` (T, 3) and ``ends_vox`` (T, R, 3) are float32 voxel units (to_voxel_units).
     Returns (G, T * R) float32 distances in metres and (G, T * R) int64 flat voxel indices.
@@ -225,11 +100,10 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
     grids = [np.asarray(g).reshape(-1) for g in grids]
     if not 1 <= len(grids) <= 8:
         raise ValueError(f"cast_rays takes 1 to 8 occupancy grids, got {len(grids)}")
-    bits = np.zeros(nx * ny * nz, np.uint8)
+    n_vox = nx * ny * nz
     for k, g in enumerate(grids):
-        if g.size != bits.size:
-            raise ValueError(f"occupancy grid {k} has {g.size} voxels, grid {tuple(shape)} needs {bits.size}")
-        bits |= (g != 0).astype(np.uint8) << k
+        if g.size != n_vox:
+            raise ValueError(f"occupancy grid {k} has {g.size} voxels, grid {tuple(shape)} needs {n_vox}")
     origins_vox = np.ascontiguousarray(origins_vox, dtype=F32)
     ends_vox = np.ascontiguousarray(ends_vox, dtype=F32)
     T = len(origins_vox)
@@ -240,9 +114,19 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
         raise ValueError("ray origins or end points are not finite")
     if (ends_vox == origins_vox[:, None, :]).all(axis=2).any():
         raise ValueError("a ray has zero length (end point equals its origin)")
-    n, G = T * ends_vox.shape[1], len(grids)
-    dist, voxel = np.empty((n, G), F32), np.empty((n, G), np.int64)
-    if n:
-        kernel = _cast if parallel else _cast_serial
-        kernel(bits, np.uint8((1 << G) - 1), nx, ny, nz, origins_vox, ends_vox, F32(voxel_size), dist, voxel)
-    return np.ascontiguousarray(dist.T), np.ascontiguousarray(voxel.T)
+    n = T * ends_vox.shape[1]
+    dist, voxel = np.empty((len(grids), n), F32), np.empty((len(grids), n), np.int64)
+    for k in range(0, len(grids), 2):  # the walker follows two grids (bits 0 and 1)
+        pair = grids[k:k + 2]
+        bits = (pair[0] != 0).view(np.uint8).copy()
+        if len(pair) == 2:
+            bits |= (pair[1] != 0).view(np.uint8) << 1
+        d, v = np.empty((n, len(pair)), F32), np.empty((n, len(pair)), np.int64)
+        if n:
+            args = (bits, (1 << len(pair)) - 1, nx, ny, nz, origins_vox, ends_vox, F32(voxel_size), d, v)
+            if parallel:
+                _cast(*args)
+            else:
+                walk_range(*args, 0, n)
+        dist[k:k + 2], voxel[k:k + 2] = d.T, v.T
+    return dist, voxel

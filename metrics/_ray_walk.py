@@ -1,0 +1,229 @@
+"""The voxel walk of metrics.ray_cast, eight rays at a time in vector registers.
+
+A scalar walk spends most of its time on mispredicted branches: which axis steps next is a
+coin flip for most rays. Here ``W`` rays step together: each step is the same compares,
+selects and adds for all of them, with no branch per ray (``_steps``, LLVM IR, because
+numba's loop vectoriser keeps such state in memory). ``LANES`` rays are in flight; every
+``STEPS`` steps the finished ones are written out and replaced by the next rays of the range.
+The arithmetic is the scalar walk's, operation for operation (IEEE adds and compares, no
+fast-math), so the results are the same to the bit on any CPU; LLVM lowers the vectors to
+what the CPU has.
+
+Lane state, one column per ray in flight (rows below): the walk parameters of the next face
+per axis (t), their increments (dt), the voxel's flat index, the faces left per axis before
+the walk leaves the grid (``REM``), the flat-index step per axis, the steps left before the
+step limit, per grid (bits 0 and 1 of ``occ``) the exit parameter and flat index of its
+first occupied voxel and (``DL``, ``VL``) those of the voxel the walk ended in, the result of
+a grid it did not hit; ``FOUND`` the grids hit so far, ``ALIVE`` whether the ray still walks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import llvmlite.ir as ir
+import numpy as np
+from numba import njit, types
+from numba.extending import intrinsic
+
+MAX_STEP = 1000  # the kernel breaks once its step count exceeds this: 1001 steps
+W = 8  # rays per vector
+LANES = 32  # rays in flight: 4 vectors
+STEPS = 8  # steps between refills
+_BIG = np.finfo(np.float64).max  # DBL_MAX: an axis the ray never steps along
+_NEVER = 1 << 62  # faces left along an axis the ray never steps along
+
+TX, TY, TZ, DTX, DTY, DTZ, D0, D1, DL = range(9)  # float64 rows
+N_F = 9
+VOX, REMX, REMY, REMZ, FX, FY, FZ, LEFT, V0, V1, VL, FOUND, ALIVE = range(13)  # int64 rows
+N_I = 13
+
+
+@intrinsic
+def _steps(typingctx, fstate, istate, occ, col, want, n_vox):
+    """STEPS steps of the W rays in columns col..col+W-1 of the lane state (see the module)."""
+    if not (isinstance(fstate, types.Array) and fstate.dtype == types.float64 and fstate.ndim == 2
+            and isinstance(istate, types.Array) and istate.dtype == types.int64 and istate.ndim == 2
+            and isinstance(occ, types.Array) and occ.dtype == types.uint8 and occ.ndim == 1):
+        return None
+    sig = types.void(fstate, istate, occ, col, want, n_vox)
+
+    def codegen(context, builder, signature, args):
+        i64 = ir.IntType(64)
+        vd, vi = ir.VectorType(ir.DoubleType(), W), ir.VectorType(i64, W)
+
+        def scalar(i):
+            return context.cast(builder, args[i], signature.args[i], types.int64)
+
+        def splat(x):
+            v = ir.Constant(vi, ir.Undefined)
+            for k in range(W):
+                v = builder.insert_element(v, x, i64(k))
+            return v
+
+        def const(c):
+            return ir.Constant(vi, [c] * W)
+
+        fs = context.make_array(signature.args[0])(context, builder, args[0])
+        st = context.make_array(signature.args[1])(context, builder, args[1])
+        grid = context.make_array(signature.args[2])(context, builder, args[2]).data
+        lanes = builder.extract_value(fs.shape, 1)  # both states have the same columns
+        col = scalar(3)
+        want = splat(scalar(4))
+        last = splat(builder.sub(scalar(5), i64(1)))
+
+        def row(arr, r, vt):
+            at = builder.gep(arr.data, [builder.add(builder.mul(i64(r), lanes), col)])
+            return builder.bitcast(at, vt.as_pointer())
+
+        f = [builder.load(row(fs, r, vd), align=8) for r in range(N_F)]
+        s = [builder.load(row(st, r, vi), align=8) for r in range(N_I)]
+        alive = builder.icmp_signed("!=", s[ALIVE], const(0))
+        for _ in range(STEPS):
+            tx, ty, tz = f[TX], f[TY], f[TZ]
+            # the scalar walk: x if tx < ty and tx < tz, else y if ty < tz, else z
+            step_x = builder.and_(builder.fcmp_ordered("<", tx, ty), builder.fcmp_ordered("<", tx, tz))
+            step_y = builder.and_(builder.not_(step_x), builder.fcmp_ordered("<", ty, tz))
+            step_z = builder.not_(builder.or_(step_x, step_y))
+            d = builder.select(step_x, tx, builder.select(step_y, ty, tz))  # the current voxel's exit
+            f[TX] = builder.select(step_x, builder.fadd(tx, f[DTX]), tx)
+            f[TY] = builder.select(step_y, builder.fadd(ty, f[DTY]), ty)
+            f[TZ] = builder.select(step_z, builder.fadd(tz, f[DTZ]), tz)
+            # the current voxel's bits (a finished ray's index may have left the grid: clamped)
+            vox = s[VOX]
+            at = builder.select(builder.icmp_unsigned("<=", vox, last), vox, last)
+            bits = ir.Constant(vi, ir.Undefined)
+            for k in range(W):
+                b = builder.load(builder.gep(grid, [builder.extract_element(at, i64(k))]))
+                bits = builder.insert_element(bits, builder.zext(b, i64), i64(k))
+            before = s[FOUND]
+            new = builder.and_(builder.and_(bits, want), builder.not_(before))
+            new = builder.select(alive, new, const(0))
+            s[FOUND] = builder.or_(before, new)
+            for axis, go in zip((REMX, REMY, REMZ), (step_x, step_y, step_z)):
+                s[axis] = builder.sub(s[axis], builder.zext(go, vi))
+            s[LEFT] = builder.sub(s[LEFT], const(1))
+            out = builder.or_(builder.or_(builder.icmp_signed("==", s[REMX], const(0)),
+                                          builder.icmp_signed("==", s[REMY], const(0))),
+                              builder.icmp_signed("==", s[REMZ], const(0)))
+            done = builder.or_(builder.or_(builder.icmp_signed("==", s[FOUND], want), out),
+                               builder.icmp_signed("==", s[LEFT], const(0)))
+            done = builder.and_(alive, done)
+            for k, (dk, vk) in enumerate(((D0, V0), (D1, V1))):  # a grid's first occupied voxel
+                hit = builder.icmp_signed("!=", builder.and_(new, const(1 << k)), const(0))
+                f[dk] = builder.select(hit, d, f[dk])
+                s[vk] = builder.select(hit, vox, s[vk])
+            f[DL] = builder.select(done, d, f[DL])  # where the walk ends: the others' result
+            s[VL] = builder.select(done, vox, s[VL])
+            alive = builder.and_(alive, builder.not_(done))
+            s[VOX] = builder.add(vox, builder.select(step_x, s[FX], builder.select(step_y, s[FY], s[FZ])))
+        s[ALIVE] = builder.zext(alive, vi)
+        for r in range(N_F):
+            builder.store(f[r], row(fs, r, vd), align=8)
+        for r in range(N_I):
+            builder.store(s[r], row(st, r, vi), align=8)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _axis(o, d):
+    """Step sign, first face parameter and parameter per voxel along one axis."""
+    step = 1 if d >= 0.0 else -1
+    if d != 0.0:
+        v = int(o)
+        bound = v + (0 if step < 0 else 1)
+        return step, (bound - o) / d, step / d
+    return step, _BIG, _BIG
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _faces_left(v, step, n, dt):
+    """Faces the walk crosses along an axis before it leaves the grid there."""
+    if dt == _BIG:
+        return _NEVER
+    return n - v if step > 0 else v + 1
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _start(fs, st, i, nx, ny, nz, xo, yo, zo, xe, ye, ze):
+    """Put the ray from (xo, yo, zo) towards (xe, ye, ze) into lane i at its first voxel
+    inside the grid; False if it does not get there within the step limit."""
+    rx, ry, rz = xe - xo, ye - yo, ze - zo
+    norm = math.sqrt(rx * rx + ry * ry + rz * rz)
+    sx, tx, dtx = _axis(xo, rx / norm)
+    sy, ty, dty = _axis(yo, ry / norm)
+    sz, tz, dtz = _axis(zo, rz / norm)
+    vx, vy, vz = int(xo), int(yo), int(zo)
+    steps = 0
+    while not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):  # an origin outside the grid
+        if tx < ty:
+            if tx < tz:
+                vx += sx
+                tx += dtx
+            else:
+                vz += sz
+                tz += dtz
+        elif ty < tz:
+            vy += sy
+            ty += dty
+        else:
+            vz += sz
+            tz += dtz
+        steps += 1
+        if steps > MAX_STEP:
+            return False
+    fs[TX, i], fs[TY, i], fs[TZ, i] = tx, ty, tz
+    fs[DTX, i], fs[DTY, i], fs[DTZ, i] = dtx, dty, dtz
+    st[VOX, i] = (vx * ny + vy) * nz + vz
+    st[REMX, i] = _faces_left(vx, sx, nx, dtx)
+    st[REMY, i] = _faces_left(vy, sy, ny, dty)
+    st[REMZ, i] = _faces_left(vz, sz, nz, dtz)
+    st[FX, i], st[FY, i], st[FZ, i] = sx * ny * nz, sy * nz, sz
+    st[LEFT, i] = MAX_STEP + 1 - steps
+    st[FOUND, i] = 0
+    st[ALIVE, i] = 1
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def walk_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, lo, hi):
+    """Rays lo..hi-1 (ray n: origin n // R, end point n % R) through the bits ``want`` (1 or
+    3) of ``occ``: per grid k, ``dist[n, k]`` the exit distance of its first occupied voxel
+    (metres, float32 as the CUDA kernel: ``f32(f32(t) * vs)``) and ``voxel[n, k]`` its flat
+    index; the last voxel inside when there is none; (-vs, 0) for a ray that never enters."""
+    R = ends.shape[1]
+    n_grids = dist.shape[1]
+    fs = np.zeros((N_F, LANES))
+    st = np.zeros((N_I, LANES), np.int64)
+    ray = np.full(LANES, -1, np.int64)
+    nxt, walking = lo, 0
+    while True:
+        for i in range(LANES):
+            if st[ALIVE, i]:
+                continue
+            n = ray[i]
+            if n >= 0:  # finished: write it out
+                for k in range(n_grids):
+                    hit = st[FOUND, i] & (1 << k)
+                    dist[n, k] = np.float32(np.float32(fs[D0 + k, i] if hit else fs[DL, i]) * vs)
+                    voxel[n, k] = st[V0 + k, i] if hit else st[VL, i]
+                ray[i] = -1
+                walking -= 1
+            while nxt < hi:  # the next ray that enters the grid
+                n, nxt = nxt, nxt + 1
+                t, r = n // R, n % R
+                if _start(fs, st, i, nx, ny, nz, np.float64(origins[t, 0]), np.float64(origins[t, 1]),
+                          np.float64(origins[t, 2]), np.float64(ends[t, r, 0]), np.float64(ends[t, r, 1]),
+                          np.float64(ends[t, r, 2])):
+                    ray[i] = n
+                    walking += 1
+                    break
+                for k in range(n_grids):
+                    dist[n, k] = np.float32(np.float32(-1.0) * vs)
+                    voxel[n, k] = 0
+        if walking == 0:
+            return
+        for c in range(0, LANES, W):
+            _steps(fs, st, occ, c, want, nx * ny * nz)
