@@ -33,10 +33,11 @@ STEPS = 8  # steps between refills
 _BIG = np.finfo(np.float64).max  # DBL_MAX: an axis the ray never steps along
 _NEVER = 1 << 62  # faces left along an axis the ray never steps along
 
+BLOCK = 256  # rays whose start states are computed at a time
 TX, TY, TZ, DTX, DTY, DTZ, D0, D1, DL = range(9)  # float64 rows
-N_F = 9
+N_F, N_START_F = 9, 6  # rows; those of a start state
 VOX, REMX, REMY, REMZ, FX, FY, FZ, LEFT, V0, V1, VL, FOUND, ALIVE = range(13)  # int64 rows
-N_I = 13
+N_I, N_START_I = 13, 8
 
 
 @intrinsic
@@ -128,101 +129,146 @@ def _steps(typingctx, fstate, istate, occ, col, want, n_vox):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _axis(o, d):
-    """Step sign, first face parameter and parameter per voxel along one axis."""
-    step = 1 if d >= 0.0 else -1
-    if d != 0.0:
-        v = int(o)
-        bound = v + (0 if step < 0 else 1)
-        return step, (bound - o) / d, step / d
-    return step, _BIG, _BIG
+def _axis(o, v, d, n):
+    """Along one axis, from coordinate o in voxel v of n, direction component d: the first face's
+    parameter, the parameter per voxel, the flat-index step's sign, the faces left in the grid."""
+    up = d >= 0.0
+    if d == 0.0:
+        return _BIG, _BIG, 1, _NEVER
+    return (v + up - o) / d, (1.0 if up else -1.0) / d, 1 if up else -1, n - v if up else v + 1
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _faces_left(v, step, n, dt):
-    """Faces the walk crosses along an axis before it leaves the grid there."""
-    if dt == _BIG:
-        return _NEVER
-    return n - v if step > 0 else v + 1
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _start(fs, st, i, nx, ny, nz, xo, yo, zo, xe, ye, ze):
-    """Put the ray from (xo, yo, zo) towards (xe, ye, ze) into lane i at its first voxel
-    inside the grid; False if it does not get there within the step limit."""
+def _start(P, Q, j, xo, yo, zo, xe, ye, ze, nx, ny, nz):
+    """Row j of the start states: the ray from (xo, yo, zo) towards (xe, ye, ze) at its first
+    voxel inside the grid; False if it does not get there within the step limit."""
     rx, ry, rz = xe - xo, ye - yo, ze - zo
     norm = math.sqrt(rx * rx + ry * ry + rz * rz)
-    sx, tx, dtx = _axis(xo, rx / norm)
-    sy, ty, dty = _axis(yo, ry / norm)
-    sz, tz, dtz = _axis(zo, rz / norm)
     vx, vy, vz = int(xo), int(yo), int(zo)
+    tx, dtx, sx, remx = _axis(xo, vx, rx / norm, nx)
+    ty, dty, sy, remy = _axis(yo, vy, ry / norm, ny)
+    tz, dtz, sz, remz = _axis(zo, vz, rz / norm, nz)
     steps = 0
-    while not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):  # an origin outside the grid
-        if tx < ty:
-            if tx < tz:
-                vx += sx
-                tx += dtx
+    if not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):  # an origin outside the grid
+        while not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):
+            if tx < ty:
+                if tx < tz:
+                    vx += sx
+                    tx += dtx
+                else:
+                    vz += sz
+                    tz += dtz
+            elif ty < tz:
+                vy += sy
+                ty += dty
             else:
                 vz += sz
                 tz += dtz
-        elif ty < tz:
-            vy += sy
-            ty += dty
-        else:
-            vz += sz
-            tz += dtz
-        steps += 1
-        if steps > MAX_STEP:
-            return False
-    fs[TX, i], fs[TY, i], fs[TZ, i] = tx, ty, tz
-    fs[DTX, i], fs[DTY, i], fs[DTZ, i] = dtx, dty, dtz
-    st[VOX, i] = (vx * ny + vy) * nz + vz
-    st[REMX, i] = _faces_left(vx, sx, nx, dtx)
-    st[REMY, i] = _faces_left(vy, sy, ny, dty)
-    st[REMZ, i] = _faces_left(vz, sz, nz, dtz)
-    st[FX, i], st[FY, i], st[FZ, i] = sx * ny * nz, sy * nz, sz
-    st[LEFT, i] = MAX_STEP + 1 - steps
-    st[FOUND, i] = 0
-    st[ALIVE, i] = 1
+            steps += 1
+            if steps > MAX_STEP:
+                return False
+        remx = _NEVER if dtx == _BIG else nx - vx if sx > 0 else vx + 1
+        remy = _NEVER if dty == _BIG else ny - vy if sy > 0 else vy + 1
+        remz = _NEVER if dtz == _BIG else nz - vz if sz > 0 else vz + 1
+    P[j, TX], P[j, TY], P[j, TZ], P[j, DTX], P[j, DTY], P[j, DTZ] = tx, ty, tz, dtx, dty, dtz
+    Q[j, VOX], Q[j, REMX], Q[j, REMY], Q[j, REMZ] = (vx * ny + vy) * nz + vz, remx, remy, remz
+    Q[j, FX], Q[j, FY], Q[j, FZ], Q[j, LEFT] = sx * ny * nz, sy * nz, sz, MAX_STEP + 1 - steps
     return True
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _first_face(below, above, d):
+    """The first face's parameter and the parameter per voxel along an axis (``below``,
+    ``above``: the voxel's faces minus the coordinate), as _axis."""
+    if d == 0.0:
+        return _BIG, _BIG
+    return (above if d >= 0.0 else below) / d, (1.0 if d >= 0.0 else -1.0) / d
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _prepare(origins, ends, n0, n1, nx, ny, nz, vs, dist, voxel, P, Q, ids):
+    """Start states of rays n0..n1-1 (one origin) into P, Q and their ray numbers into ids; a
+    ray that never enters the grid gets its result (-vs, 0) at once. Returns how many start."""
+    R = ends.shape[1]
+    t = n0 // R
+    xo, yo, zo = np.float64(origins[t, 0]), np.float64(origins[t, 1]), np.float64(origins[t, 2])
+    vx, vy, vz = int(xo), int(yo), int(zo)
+    if not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):  # outside: each ray walks in
+        m = 0
+        for n in range(n0, n1):
+            r = n - t * R
+            if _start(P, Q, m, xo, yo, zo, np.float64(ends[t, r, 0]), np.float64(ends[t, r, 1]),
+                      np.float64(ends[t, r, 2]), nx, ny, nz):
+                ids[m] = n
+                m += 1
+            else:
+                for k in range(dist.shape[0]):
+                    dist[k, n] = np.float32(np.float32(-1.0) * vs)
+                    voxel[k, n] = 0
+        return m
+    # inside (the usual case): _start without the walk in, what depends on the origin only once
+    bx, by, bz = vx - xo, vy - yo, vz - zo
+    ax, ay, az = vx + 1 - xo, vy + 1 - yo, vz + 1 - zo
+    f0 = (vx * ny + vy) * nz + vz
+    for j in range(n1 - n0):
+        r = n0 - t * R + j
+        e = ends[t, r]
+        rx, ry, rz = np.float64(e[0]) - xo, np.float64(e[1]) - yo, np.float64(e[2]) - zo
+        norm = math.sqrt(rx * rx + ry * ry + rz * rz)
+        dx, dy, dz = rx / norm, ry / norm, rz / norm
+        P[j, TX], P[j, DTX] = _first_face(bx, ax, dx)
+        P[j, TY], P[j, DTY] = _first_face(by, ay, dy)
+        P[j, TZ], P[j, DTZ] = _first_face(bz, az, dz)
+        Q[j, VOX], Q[j, LEFT] = f0, MAX_STEP + 1
+        Q[j, REMX] = _NEVER if dx == 0.0 else nx - vx if dx >= 0.0 else vx + 1
+        Q[j, REMY] = _NEVER if dy == 0.0 else ny - vy if dy >= 0.0 else vy + 1
+        Q[j, REMZ] = _NEVER if dz == 0.0 else nz - vz if dz >= 0.0 else vz + 1
+        Q[j, FX] = ny * nz if dx >= 0.0 else -ny * nz
+        Q[j, FY] = nz if dy >= 0.0 else -nz
+        Q[j, FZ] = 1 if dz >= 0.0 else -1
+        ids[j] = n0 + j
+    return n1 - n0
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def walk_range(occ, want, nx, ny, nz, origins, ends, vs, dist, voxel, lo, hi):
     """Rays lo..hi-1 (ray n: origin n // R, end point n % R) through the bits ``want`` (1 or
-    3) of ``occ``: per grid k, ``dist[n, k]`` the exit distance of its first occupied voxel
-    (metres, float32 as the CUDA kernel: ``f32(f32(t) * vs)``) and ``voxel[n, k]`` its flat
+    3) of ``occ``: per grid k, ``dist[k, n]`` the exit distance of its first occupied voxel
+    (metres, float32 as the CUDA kernel: ``f32(f32(t) * vs)``) and ``voxel[k, n]`` its flat
     index; the last voxel inside when there is none; (-vs, 0) for a ray that never enters."""
     R = ends.shape[1]
-    n_grids = dist.shape[1]
+    n_grids = dist.shape[0]
     fs = np.zeros((N_F, LANES))
     st = np.zeros((N_I, LANES), np.int64)
     ray = np.full(LANES, -1, np.int64)
-    nxt, walking = lo, 0
+    P, Q = np.empty((BLOCK, N_START_F)), np.empty((BLOCK, N_START_I), np.int64)
+    ids = np.empty(BLOCK, np.int64)
+    nxt, pos, ready, walking = lo, 0, 0, 0
     while True:
         for i in range(LANES):
             if st[ALIVE, i]:
                 continue
             n = ray[i]
             if n >= 0:  # finished: write it out
+                found = st[FOUND, i]
                 for k in range(n_grids):
-                    hit = st[FOUND, i] & (1 << k)
-                    dist[n, k] = np.float32(np.float32(fs[D0 + k, i] if hit else fs[DL, i]) * vs)
-                    voxel[n, k] = st[V0 + k, i] if hit else st[VL, i]
+                    hit = found & (1 << k)
+                    dist[k, n] = np.float32(np.float32(fs[D0 + k, i] if hit else fs[DL, i]) * vs)
+                    voxel[k, n] = st[V0 + k, i] if hit else st[VL, i]
                 ray[i] = -1
                 walking -= 1
-            while nxt < hi:  # the next ray that enters the grid
-                n, nxt = nxt, nxt + 1
-                t, r = n // R, n % R
-                if _start(fs, st, i, nx, ny, nz, np.float64(origins[t, 0]), np.float64(origins[t, 1]),
-                          np.float64(origins[t, 2]), np.float64(ends[t, r, 0]), np.float64(ends[t, r, 1]),
-                          np.float64(ends[t, r, 2])):
-                    ray[i] = n
-                    walking += 1
-                    break
-                for k in range(n_grids):
-                    dist[n, k] = np.float32(np.float32(-1.0) * vs)
-                    voxel[n, k] = 0
+            while pos == ready and nxt < hi:  # the next block of rays, within one origin
+                end = min(hi, nxt + BLOCK, (nxt // R + 1) * R)
+                ready, pos = _prepare(origins, ends, nxt, end, nx, ny, nz, vs, dist, voxel, P, Q, ids), 0
+                nxt = end
+            if pos < ready:
+                for r in range(N_START_F):
+                    fs[r, i] = P[pos, r]
+                for r in range(N_START_I):
+                    st[r, i] = Q[pos, r]
+                st[FOUND, i], st[ALIVE, i], ray[i] = 0, 1, ids[pos]
+                pos += 1
+                walking += 1
         if walking == 0:
             return
         for c in range(0, LANES, W):

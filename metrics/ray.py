@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from metrics import _ray_counts
-from metrics.ray_cast import cast_rays, lidar_end_points, lidar_rays, to_voxel_units
+from metrics.ray_cast import check_rays, lidar_end_points, lidar_rays, occupancy_bits, to_voxel_units, walk
 
 THRESHOLDS = (1.0, 2.0, 4.0)  # metres, on |d_pred - d_gt|
 # PQ "things": each GT instance of these is a segment; every other class is one segment per sample
@@ -73,9 +73,11 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
             raise ValueError(f"{name} have shape {tuple(np.shape(g))}, expected {shape}")
     ov = to_voxel_units(origins_m, cfg.range_min, cfg.voxel_size)
     ev = lidar_end_points(origins_m, rays, cfg.range_min, cfg.voxel_size)
+    check_rays(ov, ev)
     gt_flat, pred_flat = np.asarray(gt_sem).reshape(-1), np.asarray(pred_sem).reshape(-1)
-    dist, vox = cast_rays([gt_flat != cfg.free, pred_flat != cfg.free], shape, ov, ev, cfg.voxel_size,
-                           parallel)
+    n = ev.shape[0] * ev.shape[1]
+    dist, vox = np.empty((2, n), np.float32), np.empty((2, n), np.int64)
+    walk(occupancy_bits(gt_flat, pred_flat, cfg.free), 2, shape, ov, ev, cfg.voxel_size, dist, vox, parallel)
     inst = [_EMPTY if a is None else np.asarray(a).reshape(-1) for a in (gt_inst, pred_inst)]
     g, p, gd, pd, gi, pi = _ray_counts.kept_rays(gt_flat, pred_flat, inst[0], inst[1], vox, dist, cfg.free)
     return SampleRays(gt_label=g, pred_label=p, gt_dist=gd, pred_dist=pd,

@@ -87,6 +87,40 @@ def lidar_end_points(origins_m: np.ndarray, rays: np.ndarray, range_min, voxel_s
     return out
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _bad_ray(origins, ends):
+    """The first problem of the rays as a code: 1 not finite, 2 of zero length, 0 none."""
+    R = ends.shape[1]
+    e = ends.reshape(-1)
+    for t in range(origins.shape[0]):
+        x, y, z = origins[t, 0], origins[t, 1], origins[t, 2]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            return 1
+        for i in range(3 * t * R, 3 * (t + 1) * R, 3):
+            if not (np.isfinite(e[i]) and np.isfinite(e[i + 1]) and np.isfinite(e[i + 2])):
+                return 1
+            if e[i] == x and e[i + 1] == y and e[i + 2] == z:
+                return 2
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def occupancy_bits(a, b, free):
+    """Per voxel: bit 0 ``a != free``, bit 1 ``b != free`` (flat label grids; b may be empty)."""
+    out = np.empty(len(a), np.uint8)
+    for i in range(len(a)):
+        out[i] = (a[i] != free) | ((len(b) > 0 and b[i] != free) << 1)
+    return out
+
+
+def check_rays(origins_vox: np.ndarray, ends_vox: np.ndarray) -> None:
+    """ValueError unless every origin and end point is finite and no ray has zero length."""
+    bad = _bad_ray(origins_vox, ends_vox)
+    if bad:
+        raise ValueError("ray origins or end points are not finite" if bad == 1
+                         else "a ray has zero length (end point equals its origin)")
+
+
 def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
               voxel_size: float, parallel: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Cast every ray of every origin through one or more flat C-order ``[x, y, z]`` occupancy
@@ -110,10 +144,7 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
     if origins_vox.shape != (T, 3) or ends_vox.ndim != 3 or ends_vox.shape[0] != T or ends_vox.shape[2] != 3:
         raise ValueError(f"origins {origins_vox.shape} and end points {ends_vox.shape}: "
                          "expected (T, 3) and (T, R, 3)")
-    if not (np.isfinite(origins_vox).all() and np.isfinite(ends_vox).all()):
-        raise ValueError("ray origins or end points are not finite")
-    if (ends_vox == origins_vox[:, None, :]).all(axis=2).any():
-        raise ValueError("a ray has zero length (end point equals its origin)")
+    check_rays(origins_vox, ends_vox)
     n = T * ends_vox.shape[1]
     dist, voxel = np.empty((len(grids), n), F32), np.empty((len(grids), n), np.int64)
     for k in range(0, len(grids), 2):  # the walker follows two grids (bits 0 and 1)
@@ -121,12 +152,19 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
         bits = (pair[0] != 0).view(np.uint8).copy()
         if len(pair) == 2:
             bits |= (pair[1] != 0).view(np.uint8) << 1
-        d, v = np.empty((n, len(pair)), F32), np.empty((n, len(pair)), np.int64)
-        if n:
-            args = (bits, (1 << len(pair)) - 1, nx, ny, nz, origins_vox, ends_vox, F32(voxel_size), d, v)
-            if parallel:
-                _cast(*args)
-            else:
-                walk_range(*args, 0, n)
-        dist[k:k + 2], voxel[k:k + 2] = d.T, v.T
+        walk(bits, len(pair), shape, origins_vox, ends_vox, voxel_size, dist[k:k + 2], voxel[k:k + 2],
+             parallel)
     return dist, voxel
+
+
+def walk(bits: np.ndarray, n_grids: int, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
+         voxel_size: float, dist: np.ndarray, voxel: np.ndarray, parallel: bool = True) -> None:
+    """cast_rays for checked inputs: the rays through bits 0 (and 1, ``n_grids`` = 2) of the
+    uint8 grid ``bits`` into ``dist`` and ``voxel`` (n_grids, T * R)."""
+    nx, ny, nz = (int(s) for s in shape)
+    if dist.shape[1]:
+        args = (bits, (1 << n_grids) - 1, nx, ny, nz, origins_vox, ends_vox, F32(voxel_size), dist, voxel)
+        if parallel:
+            _cast(*args)
+        else:
+            walk_range(*args, 0, dist.shape[1])
