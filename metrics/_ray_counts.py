@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit
 
 _DENSE = 1 << 22  # value ranges up to this are compacted through a lookup table, larger by sorting
+_TABLE = 1 << 20  # RayPQ's segment and pair tables up to this size; beyond, segments are sorted
 
 
 @njit(cache=True, nogil=True)
@@ -167,13 +168,29 @@ def _intersections(g_seg, p_seg, same, l1, thr, n_p):
 def pq_counts(g_label, g_inst, p_label, p_inst, l1, things, free, thr, min_rays, n_classes):
     """One sample's RayPQ (TP, sum of TP IoUs, FP, FN) per (threshold, class), see
     metrics.ray.pq_counts."""
-    J, n = len(thr), len(g_label)
+    n = len(g_label)
     g_ok, p_ok = np.empty(n, np.bool_), np.empty(n, np.bool_)
     p_id = np.empty(n, np.int64)
+    g_max, p_max = 0, 0
     for i in range(n):
         p_id[i] = p_inst[i] + 1  # the released code shifts ids by one; <= 0: no segment
         g_ok[i] = 0 <= g_label[i] < free
         p_ok[i] = 0 <= p_label[i] < free and p_id[i] > 0
+        g_max = max(g_max, g_inst[i])
+        if p_ok[i]:
+            p_max = max(p_max, p_id[i])
+    if free * (g_max + 1) <= _TABLE and free * (p_max + 1) <= _TABLE:
+        out = _pq_tables(g_label, g_inst, p_label, p_id, g_ok, p_ok, l1, things, free, thr, min_rays,
+                         n_classes, g_max + 1, p_max + 1)
+        if out[0]:
+            return out[1:]
+    return _pq_sorted(g_label, g_inst, p_label, p_id, g_ok, p_ok, l1, things, free, thr, min_rays, n_classes)
+
+
+@njit(cache=True, nogil=True)
+def _pq_sorted(g_label, g_inst, p_label, p_id, g_ok, p_ok, l1, things, free, thr, min_rays, n_classes):
+    """pq_counts for any ids: segments and pairs compacted (by sorting when their codes spread)."""
+    J = len(thr)
     g_seg, g_area, g_cls = _segments(g_label, gt_segment_ids(g_label, g_inst, things), g_ok)
     p_seg, p_area, p_cls = _segments(p_label, p_id, p_ok)
     same = g_ok & p_ok & (g_label == p_label)
@@ -194,10 +211,104 @@ def pq_counts(g_label, g_inst, p_label, p_inst, l1, things, free, thr, min_rays,
                 tp[j, g_cls[g]] += 1
                 iou_sum[j, g_cls[g]] += iou
                 g_hit[g], p_hit[p] = True, True
-        for g in range(len(g_area)):
-            if g_area[g] >= min_rays and not g_hit[g]:
-                fn[j, g_cls[g]] += 1
-        for p in range(len(p_area)):
-            if p_area[p] >= min_rays and not p_hit[p]:
-                fp[j, p_cls[p]] += 1
+        _unmatched(g_area, g_cls, g_hit, min_rays, fn[j])
+        _unmatched(p_area, p_cls, p_hit, min_rays, fp[j])
     return tp, iou_sum, fp, fn
+
+
+@njit(cache=True, nogil=True)
+def _unmatched(area, cls, hit, min_rays, out):
+    for s in range(len(area)):
+        if area[s] >= min_rays and not hit[s]:
+            out[cls[s]] += 1
+
+
+@njit(cache=True, nogil=True)
+def _dense_segments(area_of_key, K, free):
+    """The segments of a (class * K + id) ray-count table, in increasing key order: per key its
+    segment (-1: none), per segment its rays and class, per class its first segment (free + 1)."""
+    index = np.full(len(area_of_key), -1, np.int64)
+    n = 0
+    for key in range(len(area_of_key)):
+        if area_of_key[key]:
+            index[key] = n
+            n += 1
+    area, cls = np.empty(n, np.int64), np.empty(n, np.int64)
+    start = np.zeros(free + 1, np.int64)
+    for key in range(len(area_of_key)):
+        s = index[key]
+        if s >= 0:
+            area[s], cls[s] = area_of_key[key], key // K
+    for c in range(free):
+        start[c + 1] = start[c]
+    for s in range(n):
+        start[cls[s] + 1] = s + 1
+    for c in range(free):  # classes without segments start where the previous one ended
+        start[c + 1] = max(start[c + 1], start[c])
+    return index, area, cls, start
+
+
+@njit(cache=True, nogil=True)
+def _pq_tables(g_label, g_inst, p_label, p_id, g_ok, p_ok, l1, things, free, thr, min_rays, n_classes,
+               KG, KP):
+    """pq_counts when the ids are small: segments keyed class * K + id in tables, the pairs of
+    each class in a (GT x predicted segments) block. The same numbers as _pq_sorted: segments
+    in increasing (class, id) order, so TP IoUs add up in the same order. First item False when
+    the blocks would be too large."""
+    n, J = len(g_label), len(thr)
+    label_of_id = np.full(KG, -1, np.int64)  # a GT id's class, -2 once it has two
+    for i in range(n):
+        c, gid = g_label[i], g_inst[i]
+        if label_of_id[gid] == -1:
+            label_of_id[gid] = c
+        elif label_of_id[gid] != c:
+            label_of_id[gid] = -2
+    g_key, p_key = np.empty(n, np.int64), np.empty(n, np.int64)
+    g_area_of, p_area_of = np.zeros(free * KG, np.int64), np.zeros(free * KP, np.int64)
+    for i in range(n):
+        c, gid = g_label[i], g_inst[i]
+        if g_ok[i]:
+            pure = things[c] and gid > 0 and label_of_id[gid] != -2  # else the class's pseudo-segment
+            g_key[i] = c * KG + (gid if pure else 0)
+            g_area_of[g_key[i]] += 1
+        if p_ok[i]:
+            p_key[i] = p_label[i] * KP + p_id[i]
+            p_area_of[p_key[i]] += 1
+    g_index, g_area, g_cls, g_start = _dense_segments(g_area_of, KG, free)
+    p_index, p_area, p_cls, p_start = _dense_segments(p_area_of, KP, free)
+    offset = np.zeros(free + 1, np.int64)  # class c's block of pairs
+    for c in range(free):
+        offset[c + 1] = offset[c] + (g_start[c + 1] - g_start[c]) * (p_start[c + 1] - p_start[c])
+    tp = np.zeros((J, n_classes), np.int64)
+    fp, fn = np.zeros_like(tp), np.zeros_like(tp)
+    iou_sum = np.zeros((J, n_classes), np.float64)
+    if offset[free] > _TABLE:
+        return False, tp, iou_sum, fp, fn
+    inter = np.zeros((J, offset[free]), np.int64)
+    for i in range(n):
+        c = g_label[i]
+        if g_ok[i] and p_ok[i] and c == p_label[i]:
+            g, p = g_index[g_key[i]] - g_start[c], p_index[p_key[i]] - p_start[c]
+            k = offset[c] + g * (p_start[c + 1] - p_start[c]) + p
+            for j in range(J):
+                if l1[i] < thr[j]:
+                    inter[j, k] += 1
+    for j in range(J):
+        g_hit, p_hit = np.zeros(len(g_area), np.bool_), np.zeros(len(p_area), np.bool_)
+        for c in range(free):
+            n_p = p_start[c + 1] - p_start[c]
+            for g in range(g_start[c], g_start[c + 1]):
+                row = offset[c] + (g - g_start[c]) * n_p
+                for q in range(n_p):
+                    shared = inter[j, row + q]
+                    if shared == 0:
+                        continue
+                    p = p_start[c] + q
+                    iou = shared / (g_area[g] + p_area[p] - shared)
+                    if iou > 0.5:
+                        tp[j, c] += 1
+                        iou_sum[j, c] += iou
+                        g_hit[g], p_hit[p] = True, True
+        _unmatched(g_area, g_cls, g_hit, min_rays, fn[j])
+        _unmatched(p_area, p_cls, p_hit, min_rays, fp[j])
+    return True, tp, iou_sum, fp, fn

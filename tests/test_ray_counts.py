@@ -102,3 +102,22 @@ def test_kept_rays_equal_the_numpy_gather():
     for a, b in zip((full.gt_label, full.pred_label, full.gt_dist, full.pred_dist, full.gt_inst,
                      full.pred_inst), want):
         assert np.array_equal(a, b)
+
+
+def test_pq_counts_with_more_pairs_than_the_tables_hold():
+    # One class with 1100 GT and 1000 predicted instances: 1.1 M (GT, predicted) pairs, beyond
+    # the table path's 2^20, so the sorting path counts them; both equal the reference.
+    rng = np.random.default_rng(11)
+    n = 1100
+    g = np.full(n, 4, np.int64)  # car
+    gi = np.arange(1, n + 1, dtype=np.int64)
+    pi = np.concatenate([np.arange(1000), rng.integers(0, 1000, n - 1000)]).astype(np.int64)
+    pi[:20] = -1  # rays without a predicted instance
+    gd = rng.uniform(0, 40, n).astype(np.float32)
+    l1 = _ray_counts.l1_errors(gd, gd + rng.normal(0, 1, n).astype(np.float32))
+    got = pq_counts(CFG, g, gi, g, pi, l1)
+    want = ref.reference_pq_counts(CFG.things, FREE, CFG.thresholds, MIN_SEGMENT_RAYS, g, gi, g, pi, l1)
+    for a, b in zip(got, want):
+        assert np.array_equal(a, b)
+    assert len(np.unique(gi)) * len(np.unique(pi[pi >= 0])) > _ray_counts._TABLE  # the sorting path
+    assert got[0].sum() > 0  # a predicted instance on one ray matches its ray's GT instance
