@@ -162,9 +162,14 @@ def walk(bits: np.ndarray, n_grids: int, shape, origins_vox: np.ndarray, ends_vo
     """cast_rays for checked inputs: the rays through bits 0 (and 1, ``n_grids`` = 2) of the
     uint8 grid ``bits`` into ``dist`` and ``voxel`` (n_grids, T * R)."""
     nx, ny, nz = (int(s) for s in shape)
-    if dist.shape[1]:
+    n = ends_vox.shape[0] * ends_vox.shape[1]
+    if not (bits.dtype == np.uint8 and bits.shape == (nx * ny * nz,) and n_grids in (1, 2)
+            and dist.shape == voxel.shape == (n_grids, n) and dist.dtype == F32 and voxel.dtype == np.int64):
+        raise ValueError("walk: bits must be a flat uint8 grid, dist and voxel (n_grids, T * R) "
+                         "float32 and int64")
+    if n:
         args = (bits, (1 << n_grids) - 1, nx, ny, nz, origins_vox, ends_vox, F32(voxel_size), dist, voxel)
         if parallel:
             _cast(*args)
         else:
-            walk_range(*args, 0, dist.shape[1])
+            walk_range(*args, 0, n)
