@@ -11,10 +11,11 @@ what the CPU has.
 
 Lane state, one column per ray in flight (rows below): the walk parameters of the next face
 per axis (t), their increments (dt), the voxel's flat index, the faces left per axis before
-the walk leaves the grid (``REM``), the flat-index step per axis, the steps left before the
-step limit, per grid (bits 0 and 1 of ``occ``) the exit parameter and flat index of its
-first occupied voxel and (``DL``, ``VL``) those of the voxel the walk ended in, the result of
-a grid it did not hit; ``FOUND`` the grids hit so far, ``ALIVE`` whether the ray still walks.
+the walk leaves the grid and the steps left before the step limit (packed in ``COUNTS``),
+the flat-index step per axis, per grid (bits 0 and 1 of ``occ``) the exit parameter and flat
+index of its first occupied voxel and (``DL``, ``VL``) those of the voxel the walk ended in,
+the result of a grid it did not hit; ``FOUND`` the grids hit so far, ``ALIVE`` whether the
+ray still walks.
 """
 
 from __future__ import annotations
@@ -36,8 +37,14 @@ _NEVER = 1 << 62  # faces left along an axis the ray never steps along
 BLOCK = 256  # rays whose start states are computed at a time
 TX, TY, TZ, DTX, DTY, DTZ, D0, D1, DL = range(9)  # float64 rows
 N_F, N_START_F = 9, 6  # rows; those of a start state
-VOX, REMX, REMY, REMZ, FX, FY, FZ, LEFT, V0, V1, VL, FOUND, ALIVE = range(13)  # int64 rows
-N_I, N_START_I = 13, 8
+VOX, COUNTS, FX, FY, FZ, V0, V1, VL, FOUND, ALIVE = range(10)  # int64 rows
+N_I, N_START_I = 10, 5
+# COUNTS packs four counters, each with a guard bit that the step which ends the walk clears:
+# the faces left per axis before the grid's end (x, y, z: bits 0-15, 16-31, 32-47, guard the
+# top bit; a field holds guard | count - 1) and the steps left (bits 48-62, guard bit 62).
+_GUARDS = (1 << 15) | (1 << 31) | (1 << 47) | (1 << 62)
+_ONE_X, _ONE_Y, _ONE_Z = 1 + (1 << 48), (1 << 16) + (1 << 48), (1 << 32) + (1 << 48)
+MAX_FACES = (1 << 15) - 1  # the grid's largest dimension the counters hold
 
 
 @intrinsic
@@ -101,14 +108,11 @@ def _steps(typingctx, fstate, istate, occ, col, want, n_vox):
             new = builder.and_(builder.and_(bits, want), builder.not_(before))
             new = builder.select(alive, new, const(0))
             s[FOUND] = builder.or_(before, new)
-            for axis, go in zip((REMX, REMY, REMZ), (step_x, step_y, step_z)):
-                s[axis] = builder.sub(s[axis], builder.zext(go, vi))
-            s[LEFT] = builder.sub(s[LEFT], const(1))
-            out = builder.or_(builder.or_(builder.icmp_signed("==", s[REMX], const(0)),
-                                          builder.icmp_signed("==", s[REMY], const(0))),
-                              builder.icmp_signed("==", s[REMZ], const(0)))
-            done = builder.or_(builder.or_(builder.icmp_signed("==", s[FOUND], want), out),
-                               builder.icmp_signed("==", s[LEFT], const(0)))
+            # one step less for the axis stepped and the step limit; a cleared guard bit: over
+            s[COUNTS] = builder.sub(s[COUNTS], builder.select(step_x, const(_ONE_X), builder.select(
+                step_y, const(_ONE_Y), const(_ONE_Z))))
+            over = builder.icmp_signed("!=", builder.and_(s[COUNTS], const(_GUARDS)), const(_GUARDS))
+            done = builder.or_(builder.icmp_signed("==", s[FOUND], want), over)
             done = builder.and_(alive, done)
             for k, (dk, vk) in enumerate(((D0, V0), (D1, V1))):  # a grid's first occupied voxel
                 hit = builder.icmp_signed("!=", builder.and_(new, const(1 << k)), const(0))
@@ -136,6 +140,15 @@ def _axis(o, v, d, n):
     if d == 0.0:
         return _BIG, _BIG, 1, _NEVER
     return (v + up - o) / d, (1.0 if up else -1.0) / d, 1 if up else -1, n - v if up else v + 1
+
+
+@njit(cache=True, inline="always")
+def _counts(faces_x, faces_y, faces_z, steps_left):
+    """The COUNTS word (all counts >= 1; _NEVER: an axis never stepped along)."""
+    word = ((steps_left - 1) | (1 << 14)) << 48
+    for shift, faces in ((0, faces_x), (16, faces_y), (32, faces_z)):
+        word |= (0xFFFF if faces == _NEVER else (faces - 1) | (1 << 15)) << shift
+    return word
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -170,9 +183,9 @@ def _start(P, Q, j, xo, yo, zo, xe, ye, ze, nx, ny, nz):
         remx = _NEVER if dtx == _BIG else nx - vx if sx > 0 else vx + 1
         remy = _NEVER if dty == _BIG else ny - vy if sy > 0 else vy + 1
         remz = _NEVER if dtz == _BIG else nz - vz if sz > 0 else vz + 1
+    Q[j, COUNTS] = _counts(remx, remy, remz, MAX_STEP + 1 - steps)
     P[j, TX], P[j, TY], P[j, TZ], P[j, DTX], P[j, DTY], P[j, DTZ] = tx, ty, tz, dtx, dty, dtz
-    Q[j, VOX], Q[j, REMX], Q[j, REMY], Q[j, REMZ] = (vx * ny + vy) * nz + vz, remx, remy, remz
-    Q[j, FX], Q[j, FY], Q[j, FZ], Q[j, LEFT] = sx * ny * nz, sy * nz, sz, MAX_STEP + 1 - steps
+    Q[j, VOX], Q[j, FX], Q[j, FY], Q[j, FZ] = (vx * ny + vy) * nz + vz, sx * ny * nz, sy * nz, sz
     return True
 
 
@@ -219,10 +232,10 @@ def _prepare(origins, ends, n0, n1, nx, ny, nz, vs, dist, voxel, P, Q, ids):
         P[j, TX], P[j, DTX] = _first_face(bx, ax, dx)
         P[j, TY], P[j, DTY] = _first_face(by, ay, dy)
         P[j, TZ], P[j, DTZ] = _first_face(bz, az, dz)
-        Q[j, VOX], Q[j, LEFT] = f0, MAX_STEP + 1
-        Q[j, REMX] = _NEVER if dx == 0.0 else nx - vx if dx >= 0.0 else vx + 1
-        Q[j, REMY] = _NEVER if dy == 0.0 else ny - vy if dy >= 0.0 else vy + 1
-        Q[j, REMZ] = _NEVER if dz == 0.0 else nz - vz if dz >= 0.0 else vz + 1
+        Q[j, VOX] = f0
+        Q[j, COUNTS] = _counts(_NEVER if dx == 0.0 else nx - vx if dx >= 0.0 else vx + 1,
+                               _NEVER if dy == 0.0 else ny - vy if dy >= 0.0 else vy + 1,
+                               _NEVER if dz == 0.0 else nz - vz if dz >= 0.0 else vz + 1, MAX_STEP + 1)
         Q[j, FX] = ny * nz if dx >= 0.0 else -ny * nz
         Q[j, FY] = nz if dy >= 0.0 else -nz
         Q[j, FZ] = 1 if dz >= 0.0 else -1

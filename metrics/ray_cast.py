@@ -20,7 +20,7 @@ from functools import cache
 import numpy as np
 from numba import njit, prange
 
-from metrics._ray_walk import walk_range
+from metrics._ray_walk import MAX_FACES, walk_range
 
 N_AZIMUTH = 360
 F32 = np.float32
@@ -131,6 +131,8 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
     ``parallel``: rays on numba's threads; False: on the calling thread, without the GIL.
     """
     nx, ny, nz = (int(s) for s in shape)
+    if not all(0 < s <= MAX_FACES for s in (nx, ny, nz)):
+        raise ValueError(f"grid {tuple(shape)}: each dimension must be 1 to {MAX_FACES}")
     grids = [np.asarray(g).reshape(-1) for g in grids]
     if not 1 <= len(grids) <= 8:
         raise ValueError(f"cast_rays takes 1 to 8 occupancy grids, got {len(grids)}")
@@ -164,6 +166,7 @@ def walk(bits: np.ndarray, n_grids: int, shape, origins_vox: np.ndarray, ends_vo
     nx, ny, nz = (int(s) for s in shape)
     n = ends_vox.shape[0] * ends_vox.shape[1]
     if not (bits.dtype == np.uint8 and bits.shape == (nx * ny * nz,) and n_grids in (1, 2)
+            and all(0 < s <= MAX_FACES for s in (nx, ny, nz))
             and dist.shape == voxel.shape == (n_grids, n) and dist.dtype == F32 and voxel.dtype == np.int64):
         raise ValueError("walk: bits must be a flat uint8 grid, dist and voxel (n_grids, T * R) "
                          "float32 and int64")

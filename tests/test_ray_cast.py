@@ -166,6 +166,8 @@ def test_bad_input():
         cast_rays([occ[:10]], SHAPE, o, o[:, None, :] + 1, VS)
     with pytest.raises(ValueError, match="not finite"):
         cast_rays([occ], SHAPE, o + np.nan, o[:, None, :] + 1, VS)
+    with pytest.raises(ValueError, match="each dimension"):  # the walk's packed face counters
+        cast_rays([np.zeros(40000, np.uint8)], (40000, 1, 1), o, o[:, None, :] + 1, VS)
 
 
 def test_equals_numpy_reference_on_exact_ties():
