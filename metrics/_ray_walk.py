@@ -28,7 +28,7 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 MAX_STEP = 1000  # the kernel breaks once its step count exceeds this: 1001 steps
-W = 8  # rays per vector
+W = 8  # rays per vector (their occupancy bytes make one 64-bit word)
 LANES = 32  # rays in flight: 4 vectors
 STEPS = 8  # steps between refills
 _BIG = np.finfo(np.float64).max  # DBL_MAX: an axis the ray never steps along
@@ -100,10 +100,13 @@ def _steps(typingctx, fstate, istate, occ, col, want, n_vox):
             # the current voxel's bits (a finished ray's index may have left the grid: clamped)
             vox = s[VOX]
             at = builder.select(builder.icmp_unsigned("<=", vox, last), vox, last)
-            bits = ir.Constant(vi, ir.Undefined)
+            # the W bytes gathered into one word, then widened: byte inserts and one zero-extend
+            # (inserting each byte into the vector's lane is twice the shuffles)
+            word = i64(0)
             for k in range(W):
                 b = builder.load(builder.gep(grid, [builder.extract_element(at, i64(k))]))
-                bits = builder.insert_element(bits, builder.zext(b, i64), i64(k))
+                word = builder.or_(word, builder.shl(builder.zext(b, i64), i64(8 * k)))
+            bits = builder.zext(builder.bitcast(word, ir.VectorType(ir.IntType(8), W)), vi)
             before = s[FOUND]
             new = builder.and_(builder.and_(bits, want), builder.not_(before))
             new = builder.select(alive, new, const(0))
