@@ -1,4 +1,4 @@
-"""The voxel walk of metrics.ray_cast, eight rays at a time in vector registers.
+"""The voxel walk of metrics.ray_cast, four rays at a time in vector registers.
 
 A scalar walk spends most of its time on mispredicted branches: which axis steps next is a
 coin flip for most rays. Here ``W`` rays step together: each step is the same compares,
@@ -28,8 +28,8 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 MAX_STEP = 1000  # the kernel breaks once its step count exceeds this: 1001 steps
-W = 8  # rays per vector (their occupancy bytes make one 64-bit word)
-LANES = 32  # rays in flight: 4 vectors
+W = 4  # rays per vector: 256-bit registers (8 rays in 512-bit ones were ~14% slower here)
+LANES = 32  # rays in flight: 8 vectors
 STEPS = 8  # steps between refills
 _BIG = np.finfo(np.float64).max  # DBL_MAX: an axis the ray never steps along
 _NEVER = 1 << 62  # faces left along an axis the ray never steps along
@@ -102,10 +102,11 @@ def _steps(typingctx, fstate, istate, occ, col, want, n_vox):
             at = builder.select(builder.icmp_unsigned("<=", vox, last), vox, last)
             # the W bytes gathered into one word, then widened: byte inserts and one zero-extend
             # (inserting each byte into the vector's lane is twice the shuffles)
-            word = i64(0)
+            word_t = ir.IntType(8 * W)
+            word = word_t(0)
             for k in range(W):
                 b = builder.load(builder.gep(grid, [builder.extract_element(at, i64(k))]))
-                word = builder.or_(word, builder.shl(builder.zext(b, i64), i64(8 * k)))
+                word = builder.or_(word, builder.shl(builder.zext(b, word_t), word_t(8 * k)))
             bits = builder.zext(builder.bitcast(word, ir.VectorType(ir.IntType(8), W)), vi)
             before = s[FOUND]
             new = builder.and_(builder.and_(bits, want), builder.not_(before))
