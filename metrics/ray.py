@@ -20,6 +20,7 @@ THRESHOLDS = (1.0, 2.0, 4.0)  # metres, on |d_pred - d_gt|
 # PQ "things": each GT instance of these is a segment; every other class is one segment per sample
 THING_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle",
                  "pedestrian")
+MAX_ORIGIN_M = 1e4  # the lidar rays' origins, metres from the ego (they are within 39 m)
 MIN_SEGMENT_RAYS = 10  # an unmatched segment with fewer rays is neither FP nor FN
 PQ_EPS = 1e-5
 _EMPTY = np.zeros(0, np.int64)  # no instance grid
@@ -64,7 +65,8 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
     """Cast ``rays`` (default: the 14,040 lidar rays) from every origin (T, 3) in the ego frame
     (metres) through the GT and the predicted grids; keep the rays whose GT label is not free.
     ``parallel``: as for metrics.ray_cast.cast_rays."""
-    rays = lidar_rays() if rays is None else np.asarray(rays, np.float32)
+    lidar = rays is None
+    rays = lidar_rays() if lidar else np.asarray(rays, np.float32)
     origins_m = np.asarray(origins_m, np.float64).reshape(-1, 3)
     shape = tuple(cfg.shape)
     for name, g in (("GT semantics", gt_sem), ("predicted semantics", pred_sem), ("GT instances", gt_inst),
@@ -73,7 +75,11 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
             raise ValueError(f"{name} have shape {tuple(np.shape(g))}, expected {shape}")
     ov = to_voxel_units(origins_m, cfg.range_min, cfg.voxel_size)
     ev = lidar_end_points(origins_m, rays, cfg.range_min, cfg.voxel_size)
-    check_rays(ov, ev)
+    if not lidar:
+        check_rays(ov, ev)
+    elif not (np.isfinite(origins_m).all() and (np.abs(origins_m) <= MAX_ORIGIN_M).all()):
+        # within this, an origin plus a unit direction differs from the origin in float32
+        raise ValueError(f"ray origins must be finite and within {MAX_ORIGIN_M:g} m of the ego")
     gt_flat, pred_flat = np.asarray(gt_sem).reshape(-1), np.asarray(pred_sem).reshape(-1)
     n = ev.shape[0] * ev.shape[1]
     dist, vox = np.empty((2, n), np.float32), np.empty((2, n), np.int64)

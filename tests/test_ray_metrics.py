@@ -215,3 +215,15 @@ def _same(x, y):
         return True
     assert x == y or x == pytest.approx(y, rel=1e-12), (x, y)
     return True
+
+
+def test_bad_origins_and_rays():
+    sem = np.full(CFG.shape, CFG.free, np.uint8)
+    for origin in ([np.nan, 0.0, 1.8], [2e4, 0.0, 1.8]):  # the lidar rays: only the origins are checked
+        with pytest.raises(ValueError, match="finite and within"):
+            cast_sample(CFG, np.array([origin]), sem, sem)
+    rays = np.array([[1, 0, 0], [0, 0, 0]], np.float32)  # given rays are checked in full
+    with pytest.raises(ValueError, match="zero length"):
+        cast_sample(CFG, np.array([[0.5, 0.5, 1.8]]), sem, sem, rays=rays)
+    got = cast_sample(CFG, np.array([[0.5, 0.5, 1.8]]), sem, sem, rays=rays[:1])
+    assert got.n_cast == 1 and len(got.gt_label) == 0  # all free: the ray is dropped
