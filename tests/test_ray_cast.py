@@ -184,3 +184,17 @@ def test_equals_numpy_reference_on_exact_ties():
     d, v = cast_rays([occ], SHAPE, o, e, VS)
     rd, rv = reference_cast(occ, SHAPE, o, e, VS)
     assert np.array_equal(v[0], rv) and np.array_equal(d[0], rd)
+
+
+def test_three_grids_walk_as_a_pair_and_a_single():
+    # The walker follows two grids at a time; a third is walked on its own. Every grid's
+    # result equals the reference's, on the calling thread and on numba's threads.
+    rng = np.random.default_rng(5)
+    grids = [(rng.random(SHAPE) < d).astype(np.uint8) for d in (0.01, 0.003, 0.05)]
+    o, e = random_rays(rng, 5, 333)  # 333 rays an origin: the lanes' last refill is partial
+    for parallel in (True, False):
+        d, v = cast_rays(grids, SHAPE, o, e, VS, parallel=parallel)
+        assert d.shape == v.shape == (3, 5 * 333)
+        for k, g in enumerate(grids):
+            rd, rv = reference_cast(g, SHAPE, o, e, VS)
+            assert np.array_equal(v[k], rv) and np.array_equal(d[k], rd)
