@@ -82,6 +82,8 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="sample threads (default: numba's)")
     parser.add_argument("--workdir", default=None, help="where the split is written (default: a temp dir)")
     args = parser.parse_args(argv)
+    if args.samples < 1:
+        parser.error("--samples must be at least 1")
     from guide_bench.core.protocol import load_protocol
     from metrics.ray import compute
     from metrics.ray_eval import GTSource, SparseOccPredictions, evaluate_rays, ray_config
@@ -93,7 +95,7 @@ def main(argv=None) -> int:
         store, gt_dir, pred_dir, poses = build_split(root, args.samples)
         setup = time.perf_counter() - t0
         gt, preds = GTSource(gt_dir, cfg), SparseOccPredictions(pred_dir, cfg)
-        evaluate_rays(store, gt, preds, poses, cfg, samples=range(2))  # compile (numba's cache)
+        evaluate_rays(store, gt, preds, poses, cfg, samples=range(min(2, args.samples)))  # compile
         threads = numba.get_num_threads() if args.threads is None else args.threads
         w0, c0 = time.perf_counter(), time.process_time()
         stats = evaluate_rays(store, gt, preds, poses, cfg, progress=True, threads=threads)
