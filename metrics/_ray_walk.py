@@ -137,13 +137,19 @@ def _steps(typingctx, fstate, istate, occ, col, want, n_vox):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _axis(o, v, d, n):
-    """Along one axis, from coordinate o in voxel v of n, direction component d: the first face's
-    parameter, the parameter per voxel, the flat-index step's sign, the faces left in the grid."""
-    up = d >= 0.0
+def _first_face(below, above, d):
+    """Along an axis with direction component d, from a voxel whose faces lie ``below`` and
+    ``above`` the coordinate (face minus coordinate): the first face's parameter and the
+    parameter per voxel (DBL_MAX for an axis the ray never steps along)."""
     if d == 0.0:
-        return _BIG, _BIG, 1, _NEVER
-    return (v + up - o) / d, (1.0 if up else -1.0) / d, 1 if up else -1, n - v if up else v + 1
+        return _BIG, _BIG
+    return (above if d >= 0.0 else below) / d, (1.0 if d >= 0.0 else -1.0) / d
+
+
+@njit(cache=True, inline="always")
+def _faces_left(v, d, n):
+    """Faces the walk crosses from voxel v of n before it leaves the grid along this axis."""
+    return _NEVER if d == 0.0 else n - v if d >= 0.0 else v + 1
 
 
 @njit(cache=True, inline="always")
@@ -155,51 +161,51 @@ def _counts(faces_x, faces_y, faces_z, steps_left):
     return word
 
 
+@njit(cache=True, inline="always")
+def _put(P, Q, j, tx, ty, tz, dtx, dty, dtz, dx, dy, dz, vx, vy, vz, steps, nx, ny, nz):
+    """Row j of the start states: the ray in voxel (vx, vy, vz) after ``steps`` steps."""
+    P[j, TX], P[j, TY], P[j, TZ], P[j, DTX], P[j, DTY], P[j, DTZ] = tx, ty, tz, dtx, dty, dtz
+    Q[j, VOX] = (vx * ny + vy) * nz + vz
+    Q[j, COUNTS] = _counts(_faces_left(vx, dx, nx), _faces_left(vy, dy, ny), _faces_left(vz, dz, nz),
+                           MAX_STEP + 1 - steps)
+    Q[j, FX] = ny * nz if dx >= 0.0 else -ny * nz
+    Q[j, FY] = nz if dy >= 0.0 else -nz
+    Q[j, FZ] = 1 if dz >= 0.0 else -1
+
+
 @njit(cache=True, inline="always", error_model="numpy")
-def _start(P, Q, j, xo, yo, zo, xe, ye, ze, nx, ny, nz):
-    """Row j of the start states: the ray from (xo, yo, zo) towards (xe, ye, ze) at its first
-    voxel inside the grid; False if it does not get there within the step limit."""
+def _start_outside(P, Q, j, xo, yo, zo, xe, ye, ze, nx, ny, nz):
+    """Row j of the start states for a ray from an origin outside the grid: walked (as the
+    vector walk steps) to its first voxel inside; False if it does not get there within the
+    step limit."""
     rx, ry, rz = xe - xo, ye - yo, ze - zo
     norm = math.sqrt(rx * rx + ry * ry + rz * rz)
+    dx, dy, dz = rx / norm, ry / norm, rz / norm
     vx, vy, vz = int(xo), int(yo), int(zo)
-    tx, dtx, sx, remx = _axis(xo, vx, rx / norm, nx)
-    ty, dty, sy, remy = _axis(yo, vy, ry / norm, ny)
-    tz, dtz, sz, remz = _axis(zo, vz, rz / norm, nz)
+    tx, dtx = _first_face(vx - xo, vx + 1 - xo, dx)
+    ty, dty = _first_face(vy - yo, vy + 1 - yo, dy)
+    tz, dtz = _first_face(vz - zo, vz + 1 - zo, dz)
+    sx, sy, sz = (1 if dx >= 0.0 else -1), (1 if dy >= 0.0 else -1), (1 if dz >= 0.0 else -1)
     steps = 0
-    if not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):  # an origin outside the grid
-        while not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):
-            if tx < ty:
-                if tx < tz:
-                    vx += sx
-                    tx += dtx
-                else:
-                    vz += sz
-                    tz += dtz
-            elif ty < tz:
-                vy += sy
-                ty += dty
+    while not (0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz):
+        if tx < ty:
+            if tx < tz:
+                vx += sx
+                tx += dtx
             else:
                 vz += sz
                 tz += dtz
-            steps += 1
-            if steps > MAX_STEP:
-                return False
-        remx = _NEVER if dtx == _BIG else nx - vx if sx > 0 else vx + 1
-        remy = _NEVER if dty == _BIG else ny - vy if sy > 0 else vy + 1
-        remz = _NEVER if dtz == _BIG else nz - vz if sz > 0 else vz + 1
-    Q[j, COUNTS] = _counts(remx, remy, remz, MAX_STEP + 1 - steps)
-    P[j, TX], P[j, TY], P[j, TZ], P[j, DTX], P[j, DTY], P[j, DTZ] = tx, ty, tz, dtx, dty, dtz
-    Q[j, VOX], Q[j, FX], Q[j, FY], Q[j, FZ] = (vx * ny + vy) * nz + vz, sx * ny * nz, sy * nz, sz
+        elif ty < tz:
+            vy += sy
+            ty += dty
+        else:
+            vz += sz
+            tz += dtz
+        steps += 1
+        if steps > MAX_STEP:
+            return False
+    _put(P, Q, j, tx, ty, tz, dtx, dty, dtz, dx, dy, dz, vx, vy, vz, steps, nx, ny, nz)
     return True
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _first_face(below, above, d):
-    """The first face's parameter and the parameter per voxel along an axis (``below``,
-    ``above``: the voxel's faces minus the coordinate), as _axis."""
-    if d == 0.0:
-        return _BIG, _BIG
-    return (above if d >= 0.0 else below) / d, (1.0 if d >= 0.0 else -1.0) / d
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -214,8 +220,8 @@ def _prepare(origins, ends, n0, n1, nx, ny, nz, vs, dist, voxel, P, Q, ids):
         m = 0
         for n in range(n0, n1):
             r = n - t * R
-            if _start(P, Q, m, xo, yo, zo, np.float64(ends[t, r, 0]), np.float64(ends[t, r, 1]),
-                      np.float64(ends[t, r, 2]), nx, ny, nz):
+            if _start_outside(P, Q, m, xo, yo, zo, np.float64(ends[t, r, 0]), np.float64(ends[t, r, 1]),
+                              np.float64(ends[t, r, 2]), nx, ny, nz):
                 ids[m] = n
                 m += 1
             else:
@@ -223,26 +229,18 @@ def _prepare(origins, ends, n0, n1, nx, ny, nz, vs, dist, voxel, P, Q, ids):
                     dist[k, n] = np.float32(np.float32(-1.0) * vs)
                     voxel[k, n] = 0
         return m
-    # inside (the usual case): _start without the walk in, what depends on the origin only once
+    # inside (the usual case): the voxel and its faces are the origin's, computed once
     bx, by, bz = vx - xo, vy - yo, vz - zo
     ax, ay, az = vx + 1 - xo, vy + 1 - yo, vz + 1 - zo
-    f0 = (vx * ny + vy) * nz + vz
     for j in range(n1 - n0):
-        r = n0 - t * R + j
-        e = ends[t, r]
+        e = ends[t, n0 - t * R + j]
         rx, ry, rz = np.float64(e[0]) - xo, np.float64(e[1]) - yo, np.float64(e[2]) - zo
         norm = math.sqrt(rx * rx + ry * ry + rz * rz)
         dx, dy, dz = rx / norm, ry / norm, rz / norm
-        P[j, TX], P[j, DTX] = _first_face(bx, ax, dx)
-        P[j, TY], P[j, DTY] = _first_face(by, ay, dy)
-        P[j, TZ], P[j, DTZ] = _first_face(bz, az, dz)
-        Q[j, VOX] = f0
-        Q[j, COUNTS] = _counts(_NEVER if dx == 0.0 else nx - vx if dx >= 0.0 else vx + 1,
-                               _NEVER if dy == 0.0 else ny - vy if dy >= 0.0 else vy + 1,
-                               _NEVER if dz == 0.0 else nz - vz if dz >= 0.0 else vz + 1, MAX_STEP + 1)
-        Q[j, FX] = ny * nz if dx >= 0.0 else -ny * nz
-        Q[j, FY] = nz if dy >= 0.0 else -nz
-        Q[j, FZ] = 1 if dz >= 0.0 else -1
+        tx, dtx = _first_face(bx, ax, dx)
+        ty, dty = _first_face(by, ay, dy)
+        tz, dtz = _first_face(bz, az, dz)
+        _put(P, Q, j, tx, ty, tz, dtx, dty, dtz, dx, dy, dz, vx, vy, vz, 0, nx, ny, nz)
         ids[j] = n0 + j
     return n1 - n0
 

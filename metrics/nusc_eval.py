@@ -110,9 +110,10 @@ def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     """Run an initialised devkit ``TrackingEval`` (its ``tracks_gt``, ``tracks_pred``, ``cfg``);
     ``fast``: with :func:`fast_tracking_metrics` (identical numbers, linear time); ``workers``:
     the classes accumulated in that many processes (:func:`classes_in_parallel`)."""
-    with fast_tracking_metrics() if fast else contextlib.nullcontext(), classes_in_parallel(ev, workers):
-        metrics, _ = ev.evaluate()
     gt_counts = gt_boxes_per_class(ev)
+    with (fast_tracking_metrics() if fast else contextlib.nullcontext(),
+          classes_in_parallel(ev, workers, gt_counts)):
+        metrics, _ = ev.evaluate()
     no_gt = [c for c in ev.cfg.class_names if c not in gt_counts]
     _warn_no_gt("tracking", no_gt, len(ev.cfg.class_names))
     return summarize_tracking(metrics.serialize(), no_gt)

@@ -148,21 +148,21 @@ def gt_boxes_per_class(ev) -> dict[str, int]:
 
 
 @contextlib.contextmanager
-def classes_in_parallel(ev, workers: int):
+def classes_in_parallel(ev, workers: int, gt_counts: dict[str, int] | None = None):
     """Inside this block ``ev.evaluate()`` takes each class's accumulated metric data from
     ``workers`` processes that ran the devkit's own per-class accumulation on the same tracks
     (classes are independent: the same numbers); the aggregation is the devkit's. The workers
     are forked (no re-import of the caller's main module, nothing to pickle); a parent that ran
     numba's OpenMP threads may fork because the children run only the devkit's pandas / numpy
     code, never an OpenMP region. With one worker, without fork (not Linux) or without GT it
-    changes nothing."""
+    changes nothing. ``gt_counts``: :func:`gt_boxes_per_class` of ``ev`` if the caller has it."""
     import multiprocessing as mp
 
     from nuscenes.eval.tracking.algo import TrackingEvaluation
 
     from guide_bench.core.interrupt import worker_pool
 
-    counts = gt_boxes_per_class(ev)
+    counts = gt_boxes_per_class(ev) if gt_counts is None else gt_counts
     if workers <= 1 or not counts or ev.render_classes or "fork" not in mp.get_all_start_methods():
         yield
         return

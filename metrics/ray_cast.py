@@ -151,9 +151,7 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
     dist, voxel = np.empty((len(grids), n), F32), np.empty((len(grids), n), np.int64)
     for k in range(0, len(grids), 2):  # the walker follows two grids (bits 0 and 1)
         pair = grids[k:k + 2]
-        bits = (pair[0] != 0).view(np.uint8).copy()
-        if len(pair) == 2:
-            bits |= (pair[1] != 0).view(np.uint8) << 1
+        bits = occupancy_bits(pair[0], pair[1] if len(pair) == 2 else pair[0][:0], 0)  # occupied: != 0
         walk(bits, len(pair), shape, origins_vox, ends_vox, voxel_size, dist[k:k + 2], voxel[k:k + 2],
              parallel)
     return dist, voxel
