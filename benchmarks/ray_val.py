@@ -80,7 +80,8 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=6019, help="samples (default: val's 6019)")
     parser.add_argument("--threads", type=int, default=None, help="sample threads (default: numba's)")
-    parser.add_argument("--workdir", default=None, help="where the split is written (default: a temp dir)")
+    parser.add_argument("--workdir", default=None,
+                        help="folder (made if missing) the split is written under (default: the temp dir)")
     args = parser.parse_args(argv)
     if args.samples < 1:
         parser.error("--samples must be at least 1")
@@ -89,6 +90,8 @@ def main(argv=None) -> int:
     from metrics.ray_eval import GTSource, SparseOccPredictions, evaluate_rays, ray_config
 
     cfg = ray_config(load_protocol())
+    if args.workdir is not None:
+        Path(args.workdir).mkdir(parents=True, exist_ok=True)
     root = Path(tempfile.mkdtemp(prefix="ray_val_", dir=args.workdir))
     try:
         t0 = time.perf_counter()

@@ -25,3 +25,12 @@ def test_val_split_scores_as_its_grids_in_memory(tmp_path):
     assert stats.n_samples == 9 and stats.n_cast == 9 * 8 * 14040
     assert len({str(t) for t in store.scene_name}) > 1  # samples spread over scenes
     assert 0 < compute(stats)["RayPQ"] < compute(stats)["RayIoU"] < 1
+
+
+def test_main_makes_a_missing_workdir_and_cleans_it(tmp_path, capsys):
+    from benchmarks.ray_val import main
+
+    workdir = tmp_path / "not" / "yet"
+    assert main(["--samples", "2", "--workdir", str(workdir)]) == 0
+    assert workdir.is_dir() and list(workdir.iterdir()) == []  # the split is removed after
+    assert "over 2 samples" in capsys.readouterr().out
