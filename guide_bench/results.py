@@ -14,6 +14,7 @@ standard library, numpy and pandas are used: reading results never needs the GT 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass
@@ -48,16 +49,23 @@ def _read_json(path: Path, schema: str, strict: bool = True) -> dict:
 
 
 def _run_dir(path) -> Path:
+    """The run directory ``path`` names: the directory itself, or the one holding a file of it."""
     p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"run directory {p} does not exist")
     d = p if p.is_dir() else p.parent
     if not (d / SUMMARY).exists():
         raise FileNotFoundError(f"{d / SUMMARY} does not exist (run `guide-bench score` first)")
     return d
 
 
-def load(run_dirs, names=None) -> Results:
+def load(run_dirs, names=None, mixed_gt: bool = False) -> Results:
     """Results of one run directory, or of several (a list); runs are named by their directory
-    (the full path where two names clash) unless ``names`` are given."""
+    (the full path where two names clash) unless ``names`` are given.
+
+    Runs scored on different GT stores do not compare: they are refused (ValueError) unless
+    ``mixed_gt``, which appends ``[GT <hash>]`` to every run's name so no frame mixes them silently.
+    """
     dirs = [run_dirs] if isinstance(run_dirs, (str, os.PathLike)) else list(run_dirs)
     dirs = [_run_dir(d) for d in dirs]
     if names is None:
@@ -73,17 +81,55 @@ def load(run_dirs, names=None) -> Results:
             str(name), d, _read_json(d / SUMMARY, "guide-bench-metrics-summary"),
             _read_json(details, "guide-bench-metrics-details", strict=False) if details.exists() else None,
             _read_json(analysis, "guide-bench-metrics-analysis") if analysis.exists() else None))
-    return Results(runs)
+    return Results(runs, mixed_gt)
+
+
+def gt_store_sha256(summary: dict) -> str | None:
+    """The sha256 of the GT store a run was scored on (None in summaries that lack it)."""
+    gt = (summary.get("inputs") or {}).get("gt_store") or {}
+    return gt.get("sha256") if isinstance(gt, dict) else None
+
+
+def gt_store_labels(named_summaries, mixed_gt: bool = False,
+                    advice: str = "load them separately, or pass mixed_gt=True to mark each run with its "
+                                  "GT store") -> list[str]:
+    """The names of (name, summary) runs, checked to share one GT store: runs scored on different
+    stores are refused (ValueError naming each run's store, then ``advice``), or with ``mixed_gt``
+    named ``<name> [GT <first 8 hex digits>]`` (a name already marked stays as it is). Summaries
+    without the hash (older runs) pass."""
+    named = list(named_summaries)
+    if len({gt_store_sha256(s) for _, s in named} - {None}) <= 1:
+        return [n for n, _ in named]
+    if not mixed_gt:
+        which = ", ".join(f"{n} (GT store {(gt_store_sha256(s) or 'unknown')[:8]}, "
+                          f"{s.get('n_samples')} samples)" for n, s in named)
+        raise ValueError(f"the runs were scored on different GT stores: {which}; {advice}")
+    marks = [f" [GT {(gt_store_sha256(s) or 'unknown')[:8]}]" for _, s in named]
+    return [n if n.endswith(m) else n + m for (n, _), m in zip(named, marks)]
+
+
+# Summary fields that are not numbers of the run: the protocol is its configuration (named by the
+# ``protocol`` column), the intervals become ``<key>_lo`` / ``<key>_hi`` columns.
+_NOT_FLATTENED = ("protocol", "bootstrap.ci95")
 
 
 def summary_frame(named_summaries) -> pd.DataFrame:
-    """One row per (name, metrics_summary dict): its numbers as dotted-path columns, NaN for null,
-    ``<key>_lo`` / ``<key>_hi`` for bootstrap intervals (what the report's tables are cut from)."""
+    """One row per (name, metrics_summary dict): every number of the summary (the protocol's
+    configuration aside) as a column named by its dotted path (``occupancy.mAP_occ.10``,
+    ``ray.RayIoU``, ``eval_time_s``; list items by their index), NaN for null; ``<key>_lo`` /
+    ``<key>_hi`` for bootstrap intervals; and the ``protocol`` name, ``gt_store_sha256`` and
+    ``predictions_sha256`` (what the report's tables are cut from)."""
     rows = []
     for name, summary in named_summaries:
-        row = {"run": name, "n_samples": summary.get("n_samples")}
-        for block in ("occupancy", "detection", "tracking"):
-            _flatten(summary.get(block), block, row)
+        proto = summary.get("protocol")
+        inputs = summary.get("inputs") or {}
+        row = {"run": name, "n_samples": summary.get("n_samples"),
+               "protocol": proto.get("name") if isinstance(proto, dict) else proto,
+               "gt_store_sha256": gt_store_sha256(summary),
+               "predictions_sha256": (inputs.get("predictions") or {}).get("sha256")}
+        for k, v in summary.items():
+            if k != "n_samples":
+                _flatten(v, k, row)
         for key, ci in ((summary.get("bootstrap") or {}).get("ci95") or {}).items():
             if ci is not None and None not in ci:
                 row[f"{key}_lo"], row[f"{key}_hi"] = float(ci[0]), float(ci[1])
@@ -102,11 +148,15 @@ def _frame(rows: list[dict], columns: list[str]) -> pd.DataFrame:
 class Results:
     """One or more scored runs; every method returns a new DataFrame."""
 
-    def __init__(self, runs: list[RunFiles]):
-        self.runs = list(runs)
+    def __init__(self, runs: list[RunFiles], mixed_gt: bool = False):
+        runs = list(runs)
+        labels = gt_store_labels([(r.name, r.summary) for r in runs], mixed_gt)
+        self.runs = [r if r.name == n else dataclasses.replace(r, name=n) for r, n in zip(runs, labels)]
+        self.mixed_gt = mixed_gt
 
     def __add__(self, other: Results) -> Results:
-        return Results(self.runs + other.runs)
+        """Both runs' lists (refused if their GT stores differ, unless either allows mixed GT)."""
+        return Results(self.runs + other.runs, self.mixed_gt or other.mixed_gt)
 
     @property
     def names(self) -> list[str]:
@@ -124,9 +174,11 @@ class Results:
     # ------------------------------------------------------------------ headline numbers
 
     def summary(self) -> pd.DataFrame:
-        """One row per run: every number of metrics_summary.json's occupancy, detection and
-        tracking blocks as a column named by its dotted path (``occupancy.mAP_occ.10``), plus
-        ``<key>_lo`` / ``<key>_hi`` where the run has bootstrap intervals."""
+        """One row per run: every number of metrics_summary.json (its occupancy, detection,
+        tracking and ray blocks, eval time, bootstrap settings; not the protocol's configuration)
+        as a column named by its dotted path (``occupancy.mAP_occ.10``, ``ray.RayIoU``), plus
+        ``<key>_lo`` / ``<key>_hi`` where the run has bootstrap intervals, and the ``protocol``,
+        ``gt_store_sha256`` and ``predictions_sha256`` of the run."""
         return summary_frame([(r.name, r.summary) for r in self.runs])
 
     def per_class(self) -> pd.DataFrame:
@@ -296,10 +348,16 @@ def _bin_order(runs, by) -> list[str]:
 
 
 def _flatten(node, prefix: str, row: dict) -> None:
-    """Numbers of nested dicts as dotted-path columns; null -> NaN; a missing block adds nothing."""
+    """Numbers of nested dicts and lists as dotted-path columns (list items by index); null -> NaN
+    below the top level; strings, booleans and a missing block add nothing."""
+    if prefix in _NOT_FLATTENED:
+        return
     if isinstance(node, dict):
         for k, v in node.items():
             _flatten(v, f"{prefix}.{k}", row)
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            _flatten(v, f"{prefix}.{i}", row)
     elif node is None:
         if "." in prefix:
             row[prefix] = float("nan")

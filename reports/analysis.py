@@ -227,11 +227,11 @@ def _write(path: Path, text: str) -> None:
         f.write(text)
 
 
-def write_section(run_dirs, names, out: Path, protocol, worst_bevs=()) -> list[str]:
+def write_section(run_dirs, names, out: Path, protocol, worst_bevs=(), mixed_gt: bool = False) -> list[str]:
     """Write the analysis tables and plots of the runs that have metrics_analysis.json; return the
-    report.md lines of the section (empty when no run has it)."""
-    res = results_mod.load(run_dirs, names)
-    res = results_mod.Results([r for r in res.runs if r.analysis is not None])
+    report.md lines of the section (empty when no run has it). ``mixed_gt``: as results.load."""
+    res = results_mod.load(run_dirs, names, mixed_gt)
+    res = results_mod.Results([r for r in res.runs if r.analysis is not None], mixed_gt)
     if not res.runs:
         log.info("no run has metrics_analysis.json: no analysis section")
         return []

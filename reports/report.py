@@ -20,6 +20,7 @@ import numpy as np
 
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import Protocol
+from guide_bench.results import gt_store_labels, gt_store_sha256
 from reports import analysis, plots, tables
 from reports.tables import Run
 
@@ -81,22 +82,15 @@ def _write_text(path: Path, text: str) -> None:
 
 def gt_store_of(run: Run) -> str | None:
     """The sha256 of the GT store a run was scored on (None in summaries that lack it)."""
-    gt = (run.summary.get("inputs") or {}).get("gt_store") or {}
-    return gt.get("sha256")
+    return gt_store_sha256(run.summary)
 
 
 def check_gt_stores(runs: list[Run], mixed_gt: bool = False) -> list[Run]:
     """Runs scored on different GT stores are not comparable: refuse them, or with
     ``mixed_gt`` mark every row with its store's hash."""
-    stores = {gt_store_of(r) for r in runs} - {None}
-    if len(stores) <= 1:
-        return runs
-    if not mixed_gt:
-        which = ", ".join(f"{r.name} (GT store {(gt_store_of(r) or 'unknown')[:8]}, "
-                          f"{r.summary.get('n_samples')} samples)" for r in runs)
-        raise ValueError(f"the runs were scored on different GT stores: {which}; report them "
-                         "separately, or pass --mixed-gt to mark each row with its GT store")
-    return [Run(f"{r.name} [GT {(gt_store_of(r) or 'unknown')[:8]}]", r.summary) for r in runs]
+    labels = gt_store_labels([(r.name, r.summary) for r in runs], mixed_gt,
+                             "report them separately, or pass --mixed-gt to mark each row with its GT store")
+    return [Run(n, r.summary) for r, n in zip(runs, labels)]
 
 
 def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False,
@@ -118,7 +112,7 @@ def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False
     _write_text(out / "tables.json", raw + "\n")
     figures = _plots(runs, run_dirs, out / "plots", bev, p)
     md = _markdown(runs, all_tables, figures, out)
-    section = analysis.write_section(run_dirs, [r.name for r in runs], out, p, worst_bevs)
+    section = analysis.write_section(run_dirs, [r.name for r in runs], out, p, worst_bevs, mixed_gt)
     if section:
         md = md.rstrip("\n") + "\n\n" + "\n".join(section)
     path = out / "report.md"

@@ -87,6 +87,29 @@ def test_painted_instances_match_the_library(tiny, capsys):
     assert "RayIoU" in text and "RayPQ@4" in text
 
 
+def test_ray_numbers_reach_the_report_and_the_frame(tiny):
+    import csv
+
+    from guide_bench import results
+    from tests.test_results_api import assert_every_number_reaches_the_frame
+
+    d, _ = tiny
+    s = score(d, "painted_r")
+    assert assert_every_number_reaches_the_frame(d / "painted_r") > 100
+    row = results.load(d / "painted_r").summary().iloc[0]
+    assert (row["ray.RayIoU"], row["ray.RayPQ"]) == (s["ray"]["RayIoU"], s["ray"]["RayPQ"])
+    assert main(["report", str(d / "painted_r"), "--out", str(d / "report_r")]) == 0
+    ray_csv = list(csv.DictReader((d / "report_r" / "tables" / "ray.csv").open()))
+    assert len(ray_csv) == 1
+    for k in ("RayIoU", "RayIoU@1", "RayIoU@4", "RayPQ", "RayPQ@2"):
+        assert float(ray_csv[0][f"ray.{k}"]) == s["ray"][k]
+    main_csv = next(csv.DictReader((d / "report_r" / "tables" / "main.csv").open()))
+    assert float(main_csv["ray.RayIoU"]) == s["ray"]["RayIoU"]
+    assert float(main_csv["ray.RayPQ"]) == s["ray"]["RayPQ"]
+    md = (d / "report_r" / "tables" / "main.md").read_text()
+    assert f"| {100 * s['ray']['RayIoU']:.2f} | {100 * s['ray']['RayPQ']:.2f} |" in md
+
+
 def test_samples_on_threads_give_the_one_thread_statistics(tiny):
     d, store = tiny
     from guide_bench.formats.predictions import read_predictions

@@ -179,3 +179,93 @@ def test_report_has_the_analysis_section(runs, capsys):
     got = e[e.run == "a"].set_index("type")["dmAP_occ"]
     assert np.allclose(got.loc[frame.type].to_numpy(), frame.dmAP_occ.to_numpy(), equal_nan=True, rtol=0,
                        atol=0)
+
+
+def numeric_leaves(node, prefix=""):
+    """(dotted path, value) of every number and null in a JSON tree, list items by index."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from numeric_leaves(v, f"{prefix}.{k}" if prefix else k)
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from numeric_leaves(v, f"{prefix}.{i}")
+    elif node is None or isinstance(node, (int, float)) and not isinstance(node, bool):
+        yield prefix, node
+
+
+def assert_every_number_reaches_the_frame(run_dir):
+    """Every number of the run's metrics_summary.json outside the protocol's configuration is a
+    column of results.load(run).summary() with the same value; intervals as _lo/_hi; and the GT
+    store's hash is there."""
+    s = json.loads((run_dir / "metrics_summary.json").read_text())
+    row = results.load(run_dir).summary().iloc[0]
+    n = 0
+    for path, v in numeric_leaves(s):
+        if path.startswith("protocol.") or (v is None and "." not in path):  # a block not computed
+            continue
+        if path.startswith("bootstrap.ci95."):
+            if v is None:  # no interval (every replicate NaN): no column, asserted below
+                continue
+            key, i = path[len("bootstrap.ci95."):].rsplit(".", 1)
+            path = f"{key}_{('lo', 'hi')[int(i)]}"
+        assert path in row.index, path
+        assert row[path] == v or (v is None and math.isnan(row[path])), path
+        n += 1
+    assert row["gt_store_sha256"] == s["inputs"]["gt_store"]["sha256"]
+    assert row["predictions_sha256"] == s["inputs"]["predictions"]["sha256"]
+    return n
+
+
+def test_every_number_of_the_summary_reaches_the_frame(runs, tmp_path):
+    d, _ = runs
+    assert assert_every_number_reaches_the_frame(d / "runs" / "a") > 60
+    # with a bootstrap and a ray block as score --bootstrap --ray writes them
+    s = json.loads((d / "runs" / "a" / "metrics_summary.json").read_text())
+    s["bootstrap"] = {"n": 20, "seed": 3, "unit": "scene", "n_scenes": 4,
+                      "ci95": {"occupancy.mAP_occ.10": [0.125, 0.5], "occupancy.miou.general": None}}
+    s["ray"] = {"n_samples": 10, "n_origins": 31, "n_rays_cast": 1000, "n_rays_kept": 900,
+                "thresholds_m": [1, 2, 4], "RayIoU": 0.25, "RayIoU@1": 0.125, "RayIoU@2": 0.25,
+                "RayIoU@4": 0.375, "RayIoU_per_class": {"car": {"1": 0.5, "2": None, "4": 0.75}},
+                "ray_counts": {"car": {"gt": 7, "pred": 9, "tp": {"1": 3, "2": 4, "4": 5}}},
+                "RayPQ": 0.0625, "RayPQ@1": 0.03125, "RayPQ@2": 0.0625, "RayPQ@4": 0.09375,
+                "RayPQ_per_class": {"car": {"1": {"PQ": 0.5, "SQ": 0.625, "RQ": 0.8, "TP": 2, "FP": 1,
+                                                  "FN": 0}}},
+                "predictions": "painted instances over free space"}
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "metrics_summary.json").write_text(json.dumps(s))
+    assert assert_every_number_reaches_the_frame(tmp_path / "r") > 90
+    row = results.load(tmp_path / "r").summary().iloc[0]
+    assert (row["ray.RayIoU"], row["ray.RayPQ@4"]) == (0.25, 0.09375)
+    assert math.isnan(row["ray.RayIoU_per_class.car.2"])  # null -> NaN
+    assert (row["occupancy.mAP_occ.10_lo"], row["occupancy.mAP_occ.10_hi"]) == (0.125, 0.5)
+    assert "occupancy.miou.general_lo" not in row.index  # no interval: no column
+
+
+def test_load_names_the_missing_path(tmp_path):
+    missing = tmp_path / "missing" / "dir"
+    with pytest.raises(FileNotFoundError, match=f"^run directory {missing} does not exist$"):
+        results.load(tmp_path / "missing" / "dir")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="empty/metrics_summary.json does not exist"):
+        results.load(tmp_path / "empty")
+
+
+def test_load_refuses_runs_on_different_gt_stores_or_marks_them(runs, tmp_path):
+    d, _ = runs
+    s = json.loads((d / "runs" / "a" / "metrics_summary.json").read_text())
+    other = dict(s, inputs=dict(s["inputs"], gt_store={"path": "x", "sha256": "f" * 64}))
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "metrics_summary.json").write_text(json.dumps(other))
+    mine = s["inputs"]["gt_store"]["sha256"][:8]
+    with pytest.raises(ValueError, match=f"different GT stores: a \\(GT store {mine}, 10 samples\\), "
+                                         "other \\(GT store ffffffff, 10 samples\\)"):
+        results.load([d / "runs" / "a", tmp_path / "other"])
+    with pytest.raises(ValueError, match="different GT stores"):
+        results.load(d / "runs" / "a") + results.load(tmp_path / "other")
+    r = results.load([d / "runs" / "a", tmp_path / "other"], mixed_gt=True)
+    assert r.names == [f"a [GT {mine}]", "other [GT ffffffff]"]
+    assert list(r.summary().gt_store_sha256) == [s["inputs"]["gt_store"]["sha256"], "f" * 64]
+    assert (r + results.load(d / "runs" / "b")).names == [f"a [GT {mine}]", "other [GT ffffffff]",
+                                                          f"b [GT {mine}]"]
+    # the same store: nothing marked
+    assert results.load([d / "runs" / "a", d / "runs" / "b"]).names == ["a", "b"]
