@@ -1,5 +1,8 @@
 """Pins the GT store format: byte-identical round trip, path resolution, refusal of bad files."""
 
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -55,13 +58,64 @@ def test_resolve_store_path(tmp_path):
     write_gt_store(tmp_path / "a" / "gt_store_val.npz", tiny_store())
     assert resolve_store_path(tmp_path / "a") == tmp_path / "a" / "gt_store_val.npz"
     assert resolve_store_path(str(tmp_path / "a" / "gt_store_val.npz")) == tmp_path / "a" / "gt_store_val.npz"
-    with pytest.raises(ValueError, match="expected one gt_store\\*.npz in the directory, found 0"):
+    assert resolve_store_path(tmp_path / "a", "val") == tmp_path / "a" / "gt_store_val.npz"
+    # a single store is taken whatever the split (the commands check the samples it holds)
+    assert resolve_store_path(tmp_path / "a", "train") == tmp_path / "a" / "gt_store_val.npz"
+    with pytest.raises(ValueError, match="no gt_store\\*.npz in the directory"):
         resolve_store_path(tmp_path)
-    write_gt_store(tmp_path / "a" / "gt_store_train.npz", tiny_store())
-    with pytest.raises(ValueError, match="found 2"):
-        read_gt_store(tmp_path / "a")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         resolve_store_path(tmp_path / "nope.npz")
+
+
+def test_resolve_store_path_picks_the_split_beside_another(tmp_path):
+    # build-gt --split val and --split train into one directory, as docs/model.md does
+    write_gt_store(tmp_path / "gt" / "gt_store_val.npz", tiny_store())
+    write_gt_store(tmp_path / "gt" / "gt_store_train.npz", tiny_store())
+    assert resolve_store_path(tmp_path / "gt", "train") == tmp_path / "gt" / "gt_store_train.npz"
+    assert resolve_store_path(tmp_path / "gt", "val") == tmp_path / "gt" / "gt_store_val.npz"
+    with pytest.raises(ValueError, match="^" + re.escape(f"{tmp_path / 'gt'}: 2 GT stores in the directory "
+                                                         "(gt_store_train.npz, gt_store_val.npz); none is "
+                                                         "gt_store_test.npz") + "$"):
+        resolve_store_path(tmp_path / "gt", "test")
+    with pytest.raises(ValueError, match="2 GT stores in the directory .*name the file, or give the split"):
+        read_gt_store(tmp_path / "gt")
+
+
+def test_train_resolves_gt_by_its_split(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    from guide_bench.cli import main
+    from guide_bench.model import train_data
+
+    write_gt_store(tmp_path / "gt" / "gt_store_val.npz", tiny_store())
+    write_gt_store(tmp_path / "gt" / "gt_store_train.npz", tiny_store())
+    (tmp_path / "nusc").mkdir()
+    seen = []
+
+    def fake_cache(cache_dir, nusc, infos, split, gt, config, progress=True):
+        seen.append((split, gt))
+        Path(cache_dir).mkdir(parents=True)
+        (Path(cache_dir) / "manifest.json").write_text("{}")
+
+    monkeypatch.setattr(train_data, "ensure_cache", fake_cache)
+    args = ["train", "--nusc", str(tmp_path / "nusc"), "--gt", str(tmp_path / "gt"), "--cache-only"]
+    assert main([*args, "--out", str(tmp_path / "r1")]) == 0
+    assert main([*args, "--out", str(tmp_path / "r2"), "--split", "val"]) == 0
+    assert seen == [("train", tmp_path / "gt" / "gt_store_train.npz"),
+                    ("val", tmp_path / "gt" / "gt_store_val.npz")]
+
+
+@pytest.mark.xfail(strict=True, reason="score.py must call resolve_store_path(args.gt, args.split) (lead)")
+def test_score_resolves_gt_by_its_split(tmp_path):
+    from guide_bench.cli import main
+    from guide_bench.formats.predictions import PredictionWriter
+
+    write_gt_store(tmp_path / "gt" / "gt_store_val.npz", tiny_store())
+    write_gt_store(tmp_path / "gt" / "gt_store_train.npz", tiny_store(sample_token=np.array(["x", "y"])))
+    with PredictionWriter(tmp_path / "p.pkl") as w:
+        for token in tiny_store().sample_token:
+            w.add(str(token), [], [], [])
+    assert main(["score", str(tmp_path / "p.pkl"), "--gt", str(tmp_path / "gt"), "--out", str(tmp_path / "r"),
+                 "--no-progress", "--no-analysis"]) == 0
 
 
 def test_bad_offsets_rejected(tmp_path):

@@ -64,6 +64,7 @@ def run(args) -> int:
         import torch  # noqa: F401, PLC0415
     except ImportError:
         raise ValueError("train needs torch: pip install 'guide-bench[model]'") from None
+    from guide_bench.formats.gt_store import resolve_store_path  # noqa: PLC0415
     from guide_bench.model import train as T  # noqa: PLC0415
     from guide_bench.model.config import load_config  # noqa: PLC0415
     from guide_bench.model.train_data import ensure_cache  # noqa: PLC0415
@@ -76,8 +77,9 @@ def run(args) -> int:
     if not nusc.is_dir():
         raise FileNotFoundError(f"--nusc {nusc}: not a directory")
     infos = Path(args.infos) if args.infos else nusc / f"nuscenes_infos_{args.split}.pkl"
+    gt = resolve_store_path(args.gt, args.split) if args.gt else None
     if rank == 0:
-        ensure_cache(cache_dir, nusc, infos, args.split, args.gt, config, progress=not args.no_progress)
+        ensure_cache(cache_dir, nusc, infos, args.split, gt, config, progress=not args.no_progress)
     _barrier_file(cache_dir / "manifest.json")
     if args.cache_only:
         print(f"training cache: {cache_dir}")

@@ -147,15 +147,23 @@ def read_gt_store(path: str | os.PathLike) -> GTStore:
     return store
 
 
-def resolve_store_path(path: str | os.PathLike) -> Path:
-    """The GT store file ``path`` names: the file itself, or the one ``gt_store*.npz`` of a
-    directory (ValueError if it holds none or several; FileNotFoundError if nothing is there)."""
+def resolve_store_path(path: str | os.PathLike, split: str | None = None) -> Path:
+    """The GT store file ``path`` names: the file itself, or in a directory the store of
+    ``split`` (``gt_store_<split>.npz``, as build-gt names it), else its only ``gt_store*.npz``.
+    ValueError if a directory holds none, or several and none of ``split``; FileNotFoundError if
+    nothing is at ``path``."""
     path = Path(path)
     if path.is_dir():
         found = sorted(path.glob("gt_store*.npz"))
-        if len(found) != 1:
-            raise ValueError(f"{path}: expected one gt_store*.npz in the directory, found {len(found)}")
-        return found[0]
+        if split is not None and (path / f"gt_store_{split}.npz") in found:
+            return path / f"gt_store_{split}.npz"
+        if len(found) == 1:
+            return found[0]
+        if not found:
+            raise ValueError(f"{path}: no gt_store*.npz in the directory (`guide-bench build-gt` writes one)")
+        names = ", ".join(f.name for f in found)
+        which = f"none is gt_store_{split}.npz" if split is not None else "name the file, or give the split"
+        raise ValueError(f"{path}: {len(found)} GT stores in the directory ({names}); {which}")
     if not path.exists():
         raise FileNotFoundError(f"GT store {path} does not exist")
     return path
