@@ -56,19 +56,33 @@ def bootstrap(stats: OccupancyStats, protocol, n: int, seed: int = 0, progress: 
 def paired_bootstrap(stats_a: OccupancyStats, stats_b: OccupancyStats, protocol, key: str, n: int,
                      seed: int = 0, progress: bool = False) -> dict:
     """Does run A beat run B on ``key``? Both resampled with the same scenes in every replicate."""
+    return paired_bootstrap_all(stats_a, stats_b, protocol, n, seed, progress)[key]
+
+
+def paired_bootstrap_all(stats_a: OccupancyStats, stats_b: OccupancyStats, protocol, n: int,
+                         seed: int = 0, progress: bool = False) -> dict[str, dict]:
+    """:func:`paired_bootstrap` of every headline number at once (a replicate scores them all):
+    key -> {key, a, b, diff, ci95 [lo, hi] of A - B, n, seed, p_a_not_better, n_scenes}."""
+    if n < 2:
+        raise ValueError(f"the paired bootstrap needs at least 2 replicates, got {n}")
     if not np.array_equal(stats_a.sample_index, stats_b.sample_index):
         raise ValueError("paired bootstrap needs both runs scored on the same samples")
     pa, pb = _Prepared(stats_a, protocol), _Prepared(stats_b, protocol)
     ones = np.ones(stats_a.n_samples, np.int64)
-    va, vb = pa.values(ones)[key], pb.values(ones)[key]
+    va, vb = pa.values(ones), pb.values(ones)
     rng = np.random.default_rng(seed)
-    diffs = []
+    diffs = {k: [] for k in va}
     for _ in Progress(range(n), unit="resamples", desc="paired bootstrap", disable=not progress):
         w = pa.draw(rng)
-        diffs.append(pa.values(w)[key] - pb.values(w)[key])
-    d = np.array(diffs, dtype=float)
-    d = d[~np.isnan(d)]
-    lo, hi = (float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))) if len(d) else (np.nan, np.nan)
-    return {"key": key, "a": va, "b": vb, "diff": va - vb, "ci95": [lo, hi], "n": n, "seed": seed,
-            "p_a_not_better": float(np.mean(d <= 0)) if len(d) else float("nan"),
-            "n_scenes": int(len(pa.scenes))}
+        ra, rb = pa.values(w), pb.values(w)
+        for k in diffs:
+            diffs[k].append(ra[k] - rb[k])
+    out = {}
+    for k, values in diffs.items():
+        d = np.array(values, dtype=float)
+        d = d[~np.isnan(d)]
+        lo, hi = (float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))) if len(d) else (np.nan, np.nan)
+        out[k] = {"key": k, "a": va[k], "b": vb[k], "diff": va[k] - vb[k], "ci95": [lo, hi], "n": n,
+                  "seed": seed, "p_a_not_better": float(np.mean(d <= 0)) if len(d) else float("nan"),
+                  "n_scenes": int(len(pa.scenes))}
+    return out

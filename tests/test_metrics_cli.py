@@ -70,12 +70,12 @@ def test_missing_samples_error_or_allowed(case, capsys):
 def test_compare_paired_bootstrap(case, capsys):
     d, _, _ = case
     rc = main(["compare", str(d / "preds.pkl"), str(d / "preds.pkl"), "--gt", str(d / "gt"), "--n", "30",
-               "--no-progress"])
+               "--no-progress", "--out", str(d / "cmp_same")])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "A-B +0.00" in out and "no significant difference" in out
+    assert "A-B 0.00 (95% CI [0.00, 0.00]" in out and "no significant difference" in out  # exact zeros
     rc = main(["compare", str(d / "preds.pkl"), str(d / "worse.pkl"), "--gt", str(d / "gt"), "--n", "30",
-               "--no-progress", "--allow-missing"])
+               "--no-progress", "--allow-missing", "--out", str(d / "cmp")])
     assert rc == 0
     out = capsys.readouterr().out
     assert "occupancy.mAP_occ.10: A 7.54  B 2.52  A-B +5.02 (95% CI [+4.11, +10.11]" in out

@@ -7,6 +7,7 @@ import logging
 import time
 from pathlib import Path
 
+from guide_bench.commands._args import at_least
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "build instance occupancy GT (GUIDE or SparseOcc convention) and the compact GT store"
@@ -45,7 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="guide convention, pass 2: last box wins (the released behaviour, protocol "
                    "default) or nearest box centre")
     p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol config name or JSON path")
-    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--workers", type=at_least(1), default=None,
+                   help="parallel processes (default: all cores)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="run the scenes on a Dask cluster: tcp://HOST:PORT, a scheduler file .json, "
                    "or local:N worker processes (docs/cluster.md)")
@@ -60,8 +62,6 @@ def run(args) -> int:
 
     if bool(args.nusc) == bool(args.infos):
         raise ValueError("give exactly one of --nusc DIR or --infos PKL")
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.scheduler is not None:
         from guide_bench.core.cluster import parse_scheduler
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.commands._args import int_list, number_in
 from guide_bench.core.fileio import atomic_write, sha256_file
 from guide_bench.core.interrupt import Progress
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, Grid, load_protocol
@@ -55,9 +56,9 @@ def add_arguments(p) -> None:
     p.add_argument("--gt", required=True, help="GT store file, or the directory holding it")
     p.add_argument("--repr", nargs="+", choices=("box", "gaussians"), default=["box", "gaussians"],
                    help="representations to evaluate (default both)")
-    p.add_argument("--k", default="16,32,48",
+    p.add_argument("--k", type=int_list(1), default="16,32,48",
                    help="Gaussians per instance, comma separated (default 16,32,48)")
-    p.add_argument("--voxel-size", type=float, default=None,
+    p.add_argument("--voxel-size", type=number_in(0, lo_open=True), default=None,
                    help="voxel size in m (default: the protocol grid's, 0.4); 0.2 or 0.1 score against "
                         "the GT with each 0.4 m voxel split into its sub-voxels")
     p.add_argument("--out", required=True, help="output directory")
@@ -173,23 +174,13 @@ def mean_iou_per_class(labels: np.ndarray, ious: np.ndarray, protocol) -> dict:
 # ------------------------------------------------------------------------------------ command
 
 
-def parse_ks(text: str) -> list[int]:
-    try:
-        ks = [int(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise ValueError(f"--k must be comma-separated positive integers, got {text!r}") from None
-    if not ks or min(ks) < 1:
-        raise ValueError(f"--k must be comma-separated positive integers, got {text!r}")
-    return ks
-
-
 def run(args) -> int:
     from metrics import evaluate_occupancy  # noqa: PLC0415
     from metrics.summary import build_details, build_summary, write_json  # noqa: PLC0415
 
     protocol = load_protocol(args.protocol)
     vs = protocol.grid.voxel_size if args.voxel_size is None else args.voxel_size
-    ks = parse_ks(args.k)
+    ks = args.k
     split_factor(protocol.grid.voxel_size, vs)  # fail early on a size that does not divide 0.4 m
     store_file = resolve_store_path(args.gt)
     store = read_gt_store(store_file)

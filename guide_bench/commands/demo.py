@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from guide_bench.baseline import NAME as RUN_NAME
+from guide_bench.commands._args import at_least
 
 HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baseline, score, report"
 DESCRIPTION = """\
@@ -39,8 +40,8 @@ def add_arguments(parser) -> None:
                         "(160; on 2 cores ~5 min with the model rows, 45-80 s without torch)")
     parser.add_argument("--out", default="guide-bench-demo",
                         help="output directory (default guide-bench-demo)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the dataset and the baseline")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--seed", type=at_least(0), default=0, help="seed of the dataset and the baseline")
+    parser.add_argument("--workers", type=at_least(1), default=None,
                         help="processes for synth (default 2, or 1 on a 1-core machine; the dataset's "
                              "bytes do not depend on it) and build-gt (default 1)")
     parser.add_argument("--force", action="store_true", help="redo every stage")
@@ -111,8 +112,6 @@ def _model_runs(out: Path) -> list[tuple[Path, list[str], Path | None]]:
 def run(args) -> int:
     from guide_bench.cli import build_parser
 
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     out = Path(args.out).resolve()
     data, gt, run_dir, report_dir = out / "dataset", out / "gt", out / "runs" / RUN_NAME, out / "report"
     preds = run_dir / "predictions.pkl"

@@ -17,6 +17,8 @@ import logging
 import time
 from pathlib import Path
 
+from guide_bench.commands._args import at_least
+
 log = logging.getLogger(__name__)
 
 FIELDS = ("step", "voxels_from", "det_mAP", "det_NDS", "mAP_occ10", "mAP_occ10_lo", "mAP_occ10_hi",
@@ -121,8 +123,9 @@ def main(argv=None) -> int:
     p.add_argument("--split", default="val")
     p.add_argument("--watch", action="store_true")
     p.add_argument("--boxes", action="store_true", help="also score --voxels-from boxes")
-    p.add_argument("--bootstrap", type=int, default=100)
-    p.add_argument("--every", type=int, default=1, help="only checkpoints whose step is a multiple of N")
+    p.add_argument("--bootstrap", type=at_least(2, or_zero=True), default=100)
+    p.add_argument("--every", type=at_least(1), default=1,
+                   help="only checkpoints whose step is a multiple of N")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     vf = ("gaussians", "boxes") if a.boxes else ("gaussians",)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from guide_bench.commands._args import number_in
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
@@ -28,7 +29,7 @@ def add_arguments(parser) -> None:
                         help="GT store (gt_store_<split>.npz or its directory) for the bird's-eye view")
     parser.add_argument("--predictions", help="prediction file of the first run, for the bird's-eye view")
     parser.add_argument("--sample", help="sample token of the bird's-eye view (default: the most crowded)")
-    parser.add_argument("--bev-min-score", type=float, default=0.3,
+    parser.add_argument("--bev-min-score", type=number_in(0, 1), default=0.3,
                         help="predictions shown in the bird's-eye view need at least this score "
                         "(default 0.3)")
     parser.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")

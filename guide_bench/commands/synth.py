@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from guide_bench.commands._args import at_least, number_in
+
 HELP = "write a synthetic nuScenes + Occ3D dataset (or --check one)"
 DESCRIPTION = """\
 Write a synthetic dataset that the real tools read as nuScenes + Occ3D:
@@ -40,10 +42,11 @@ def add_arguments(parser) -> None:
                              "tiny and train 320x180, mini 1600x900)")
     parser.add_argument("--no-sensor-files", action="store_true",
                         help="write no camera images and lidar sweeps (the val preset writes none)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    parser.add_argument("--density", type=float, default=1.0,
+    parser.add_argument("--seed", type=at_least(0), default=0, help="random seed (default: 0)")
+    parser.add_argument("--density", type=number_in(0, lo_open=True), default=1.0,
                         help="multiplies the number of objects per scene (default: 1.0)")
-    parser.add_argument("--workers", type=int, default=1, help="processes generating scenes (default: 1)")
+    parser.add_argument("--workers", type=at_least(1), default=1,
+                        help="processes generating scenes (default: 1)")
     parser.add_argument("--preview", metavar="DIR",
                         help="write a contact sheet of one sample's six cameras (--out FILE.png) and a "
                              "bird's-eye view of its lidar sweep (FILE_lidar.png), GT boxes drawn")
