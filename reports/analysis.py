@@ -105,11 +105,20 @@ def analysis_tables(res: results_mod.Results, protocol) -> list[FrameTable]:
 
 
 def plot_errors(res: results_mod.Results, path) -> Path:
-    """Per run: mAP_occ^10 gain of each oracle (left) and false positives by type per threshold (right)."""
+    """Per run: mAP_occ^10 gain of each oracle (left) and false positives by type per threshold
+    (right). The runs share one gain axis and one count axis, so their rows compare at a glance."""
     e = res.errors()
     e = e[e["class_set"] == "10"]
     runs = res.names
     fig, axes = plots.plt.subplots(len(runs), 2, figsize=(12, 3.4 * len(runs)), squeeze=False)
+    for ax in axes[1:, 0]:
+        ax.sharex(axes[0, 0])
+    for ax in axes[1:, 1]:
+        ax.sharey(axes[0, 1])
+    gains = 100 * e["dmAP_occ"].dropna().to_numpy(float)
+    lo, hi = float(np.min(np.r_[0.0, gains])), float(np.max(np.r_[0.0, gains]))
+    pad = 0.18 * (hi - lo) if hi > lo else 1.0  # room for the value labels; all zero: 0..1
+    axes[0, 0].set_xlim(lo - (pad if lo < 0 else 0), hi + pad)
     for ax_d, ax_c, run in zip(axes[:, 0], axes[:, 1], runs):
         d = e[e["run"] == run]
         ax_d.barh(d["type"], 100 * d["dmAP_occ"].fillna(0), color="tab:red")
@@ -141,6 +150,9 @@ def plot_errors(res: results_mod.Results, path) -> Path:
     return plots._save(fig, path)
 
 
+COUNT_BAND, COUNT_Y = (102, 116), 109  # AP x100 axis: the GT counts' band, above every line (AP <= 100)
+
+
 def plot_ap_by_distance(res: results_mod.Results, path, protocol) -> Path:
     """AP (mean over IoU thresholds) per distance bin, a panel per class, a line per run."""
     b = res.bins("distance", per_class=True)
@@ -159,20 +171,25 @@ def plot_ap_by_distance(res: results_mod.Results, path, protocol) -> Path:
             ax.plot(x, 100 * s.to_numpy(float), marker="o", ms=4, label=run)
         n = npos[(npos["run"] == res.names[0]) & (npos["class"] == c)].set_index("bin")["npos"].reindex(bins)
         ax.set_title(f"{c} (GT {int(np.nansum(n.to_numpy(float)))})", fontsize=10)
-        for xi, ni in zip(x, n.to_numpy(float)):
-            ax.text(xi, 2, "" if math.isnan(ni) else f"{int(ni)}", ha="center", fontsize=6, color="0.4")
+        for xi, ni in zip(x, n.to_numpy(float)):  # in a band above AP 100, where no line goes
+            ax.text(xi, COUNT_Y, "" if math.isnan(ni) else f"n={int(ni)}", ha="center", va="center",
+                    fontsize=6.5, color="0.3")
+        ax.axhspan(*COUNT_BAND, color="0.95", zorder=0)
         ax.grid(alpha=0.3)
-        ax.set_ylim(0, 102)
+        ax.set_xlim(-0.5, len(bins) - 0.5)
+        ax.set_ylim(-3, COUNT_BAND[1])
+        ax.set_yticks(range(0, 101, 20))
     for ax in axes[-1]:
         ax.set_xticks(x)
         ax.set_xticklabels([lab.replace(" m", "") for lab in bins], rotation=30)
         ax.set_xlabel("distance (m)")
     for ax in axes[:, 0]:
         ax.set_ylabel("AP_occ x100")
-    axes.flat[0].legend(fontsize=7)
-    fig.suptitle("AP_occ (mean over IoU thresholds) by BEV distance; small numbers: GTs per bin "
-                 "(missing point: no GT)", fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="lower center", ncol=min(len(res.names), 6),
+               fontsize=8, frameon=False)
+    fig.suptitle("AP_occ (mean over IoU thresholds) by BEV distance; n = GTs per bin (grey band; "
+                 "missing point: no GT)", fontsize=11)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
     return plots._save(fig, path)
 
 
@@ -248,11 +265,11 @@ def write_section(run_dirs, names, out: Path, protocol, worst_bevs=(), mixed_gt:
                      plot_pr_per_bin(res, r, out / "plots" / f"pr_bins_{_safe(r)}.png", protocol)))
     g = protocol.grid
     for rank, bev in enumerate(worst_bevs, 1):
-        title = (f"Worst sample {rank} of {res.names[0]}: {bev.token}; GT (left), predictions with score >= "
-                 f"{bev.min_score:g} AND-ed with mask_camera (right)")
+        title = (f"Worst sample {rank} of {res.names[0]}: {bev.token}; GT (left), predictions of "
+                 f"{bev.source} with score >= {bev.min_score:g} AND-ed with mask_camera (right)")
         figs.append((f"Worst sample {rank}: {bev.token}", plots.plot_bev_instances(
             bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred, out / "plots" / f"bev_worst_{rank}.png",
-            title, bev.camera_columns, protocol=protocol)))
+            title, bev.camera_columns, protocol=protocol, pred_label=bev.source)))
     for caption, path in figs:
         lines += [f"### {caption}", "", f"![{caption}]({os.path.relpath(path, out)})", ""]
     return lines

@@ -158,20 +158,47 @@ def _ci(run: Run, key: str):
     return None if ci is None or any(v is None for v in ci) else ci
 
 
+def needs_sqrt_scale(series: dict[str, list]) -> bool:
+    """True when a series' largest value is under a tenth of the largest of all: on a linear axis
+    its bars would all but vanish (a near-oracle baseline beside models at AP 0-2.5)."""
+    tops = [max((a for a in vals if a is not None and np.isfinite(a)), default=0.0)
+            for vals in series.values()]
+    top = max(tops, default=0.0)
+    return top > 0 and any(0 < t < top / 10 for t in tops)
+
+
+def _sqrt_axis(ax, top: float) -> None:
+    ax.set_yscale("function", functions=(lambda v: np.sqrt(np.clip(v, 0, None)), np.square))
+    steps = (0, 1, 2.5, 5, 10, 25, 50, 100) if top < 20 else (0, 1, 5, 10, 25, 50, 75, 100)
+    ticks = [t for t in steps if t <= max(top, 1) * 1.05]
+    ax.set_yticks(ticks)
+    ax.set_yticklabels([f"{t:g}" for t in ticks])
+
+
+ZERO_MARK, MISSING_MARK = "0", "n/a"  # bar-less values: an AP of 0 and an undefined one
+
+
 def _grouped_bars(ax, labels, series: dict[str, list], ylabel: str, errors: dict[str, list] | None = None):
     """Bars per label and series (x100); ``errors``: per series, per label a (lo, hi) interval or
-    None, drawn as error bars."""
+    None, drawn as error bars. A value of 0 is marked "0" in its series' colour, a missing one
+    "n/a" in grey; where one series would vanish beside another the axis is square-root scaled."""
     n = max(len(series), 1)
     width = 0.8 / n
     x = np.arange(len(labels))
     any_ci = False
+    sqrt = needs_sqrt_scale(series)
     for i, (name, vals) in enumerate(series.items()):
         v = np.array([np.nan if a is None else 100 * a for a in vals], dtype=float)
         xs = x + (i - (n - 1) / 2) * width
-        ax.bar(xs, np.nan_to_num(v), width, label=name)
+        bars = ax.bar(xs, np.nan_to_num(v), width, label=name)
+        colour = bars.patches[0].get_facecolor() if bars.patches else "k"
         for xi, vi in zip(xs, v):
             if np.isnan(vi):
-                ax.text(xi, 0.5, "n/a", ha="center", va="bottom", fontsize=6, rotation=90, color="0.4")
+                ax.text(xi, 0, MISSING_MARK, ha="center", va="bottom", fontsize=6.5, rotation=90,
+                        color="0.45")
+            elif vi == 0:
+                ax.text(xi, 0, ZERO_MARK, ha="center", va="bottom", fontsize=7, fontweight="bold",
+                        color=colour)
         cis = (errors or {}).get(name) or [None] * len(vals)
         for xi, vi, ci in zip(xs, v, cis):
             if ci is not None and not np.isnan(vi):
@@ -180,6 +207,9 @@ def _grouped_bars(ax, labels, series: dict[str, list], ylabel: str, errors: dict
                             color="k", lw=0.9, capsize=2)
     ax.set_xticks(x)
     ax.set_xticklabels(labels, rotation=30, ha="right")
+    if sqrt:
+        _sqrt_axis(ax, ax.get_ylim()[1])
+        ylabel += "\n(square-root scale)"
     ax.set_ylabel(ylabel)
     ax.grid(axis="y", alpha=0.3)
     # beside the axes, never over a bar
@@ -233,9 +263,11 @@ def plot_crowding(runs: list[Run], path, protocol: Protocol) -> Path:
 
 
 MATCHED, UNMATCHED = "#00a000", "#e00000"  # outline colours: matched / not matched
-# fill colours per class in the protocol's order: no pure green or red (the outlines' colours)
-CLASS_PALETTE = ("#1f77b4", "#ff7f0e", "#8c564b", "#9467bd", "#bcbd22", "#7f7f7f", "#e377c2",
+# fill colours per class in the protocol's order: no pure green or red (the outlines' colours) and
+# no grey (the shade of the columns outside the camera view); barrier (6th) is black
+CLASS_PALETTE = ("#1f77b4", "#ff7f0e", "#8c564b", "#9467bd", "#bcbd22", "#000000", "#e377c2",
                  "#17becf", "#f0c000", "#393b79")
+OUTSIDE_CAMERA = (0.85, 0.85, 0.85)  # background of the columns no camera sees
 
 
 def match_instances(gt: list[tuple[str, np.ndarray]], pred: list[tuple[str, float, np.ndarray]],
@@ -274,26 +306,39 @@ def _columns(vox, shape) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _fill_image(shape, instances: list[tuple[str, np.ndarray]], colours: dict) -> np.ndarray:
-    """RGB bird's-eye image, rows x and columns y: each occupied column in its instance's class
-    colour (later instances drawn over earlier ones); white where none."""
+    """RGBA bird's-eye image, rows x and columns y: each occupied column in its instance's class
+    colour (later instances drawn over earlier ones); transparent where none."""
     nx, ny, _ = shape
-    img = np.ones((nx, ny, 3))
+    img = np.zeros((nx, ny, 4))
     for cls, vox in instances:
         if len(vox):
             xs, ys = _columns(vox, shape)
-            img[xs, ys] = colours[cls][:3]
+            img[xs, ys] = colours[cls]
     return img
 
 
-def _outline_segments(vox, shape, grid_range) -> np.ndarray:
+def _background_image(shape, camera_columns: np.ndarray | None) -> np.ndarray:
+    """RGB: white, :data:`OUTSIDE_CAMERA` grey on the columns no camera sees."""
+    img = np.ones((shape[0], shape[1], 3))
+    if camera_columns is not None:
+        img[~camera_columns] = OUTSIDE_CAMERA
+    return img
+
+
+def _outline_segments(vox, shape, grid_range, grow: int = 0) -> np.ndarray:
     """[n, 2, 2] (y, x) segments in metres of the footprint's boundary: every voxel edge between
-    a column the instance occupies and one it does not."""
+    a column the instance occupies and one it does not; ``grow``: of the footprint grown by that
+    many columns all round (8-neighbours), so the line runs outside the instance's own columns."""
     nx, ny, _ = shape
     (x0, y0, _), (x1, y1, _) = grid_range
     xs, ys = _columns(vox, shape)
-    mask = np.zeros((nx + 2, ny + 2), bool)                       # a free border all round
-    mask[xs + 1, ys + 1] = True
+    pad = grow + 1                                                # a free border all round
+    mask = np.zeros((nx + 2 * pad, ny + 2 * pad), bool)
+    for dx in range(-grow, grow + 1):
+        for dy in range(-grow, grow + 1):
+            mask[xs + pad + dx, ys + pad + dy] = True
     vx, vy = (x1 - x0) / nx, (y1 - y0) / ny
+    x0, y0 = x0 - (pad - 1) * vx, y0 - (pad - 1) * vy              # metres of mask row / column 1
     segs = []
     ex, ey = np.nonzero(mask[1:] != mask[:-1])                    # between rows ex - 1 and ex
     xe = x0 + ex * vx
@@ -304,13 +349,17 @@ def _outline_segments(vox, shape, grid_range) -> np.ndarray:
     return np.concatenate(segs)
 
 
+Z_BACKGROUND, Z_FILL, Z_OUTLINE = 0, 1, 2
+OUTLINE_GROW = 1  # outlines run one column outside the footprint: a small instance keeps its fill
+
+
 def _outline(ax, vox, shape, grid_range, colour) -> None:
-    """The instance's footprint outlined along its voxel edges."""
+    """The instance's footprint outlined one column outside its voxel edges (never over its fill)."""
     if len(vox):
         from matplotlib.collections import LineCollection
 
-        ax.add_collection(LineCollection(_outline_segments(vox, shape, grid_range), colors=[colour],
-                                         linewidths=0.9))
+        ax.add_collection(LineCollection(_outline_segments(vox, shape, grid_range, OUTLINE_GROW),
+                                         colors=[colour], linewidths=0.9, zorder=Z_OUTLINE))
 
 
 def _view(shape, grid_range, instances, margin=4.0, min_half=15.0):
@@ -338,6 +387,7 @@ def plot_bev_instances(
     match_iou: float = 0.1,
     *,
     protocol: Protocol,
+    pred_label: str = "prediction",
 ) -> Path:
     """GT instance voxels (left) and predicted instance voxels (right), seen from above.
 
@@ -346,6 +396,7 @@ def plot_bev_instances(
     Fill colour: the class (legend below). Outline: green where the instance is matched
     (one-to-one, same class, IoU > ``match_iou``, see :func:`match_instances`), red where not.
     ``camera_columns`` (nx, ny) bool, optional, shades the columns no camera sees.
+    ``pred_label`` names the right panel's predictions (the run, or the file).
     """
     import textwrap
 
@@ -363,13 +414,14 @@ def plot_bev_instances(
     panels = ((axes[0], gt_instances, pred_of_gt,
                f"GT: {len(gt_instances)} instances, {n_match} matched"),
               (axes[1], pred_inst, gt_of_pred,
-               f"prediction: {len(pred_inst)} instances, {n_match} matched"))
+               f"{pred_label}: {len(pred_inst)} instances, {n_match} matched"))
     for ax, insts, match, name in panels:
-        img = _fill_image(shape, insts, colours)
-        if camera_columns is not None:
-            img[~camera_columns] *= 0.85
-        # x forward up, y left to the left: rows of img are x, columns y
-        ax.imshow(img, origin="lower", extent=(y0, y1, x0, x1), interpolation="nearest")
+        # x forward up, y left to the left: rows of the images are x, columns y
+        extent = (y0, y1, x0, x1)
+        ax.imshow(_background_image(shape, camera_columns), origin="lower", extent=extent,
+                  interpolation="nearest", zorder=Z_BACKGROUND)
+        ax.imshow(_fill_image(shape, insts, colours), origin="lower", extent=extent,
+                  interpolation="nearest", zorder=Z_FILL)
         for (_, vox), m in zip(insts, match):
             _outline(ax, vox, shape, grid_range, MATCHED if m >= 0 else UNMATCHED)
         ax.set_xlim(half, -half)
@@ -377,14 +429,15 @@ def plot_bev_instances(
         ax.set_xlabel("y (m, left)")
         ax.set_ylabel("x (m, forward)")
         ax.set_title(name, fontsize=10)
-        ax.plot([0], [0], marker="^", color="k", ms=8)
+        ax.plot([0], [0], marker="^", color="k", ms=8, zorder=Z_FILL + 1)
         ax.set_aspect("equal")
     present = [c for c in p.detection_classes if any(c == k for k, _ in gt_instances + pred_inst)]
     handles = [Patch(color=colours[c], label=c) for c in present]
     handles += [Line2D([], [], color=MATCHED, lw=1.5, label=f"matched (same class, IoU > {match_iou:g})"),
                 Line2D([], [], color=UNMATCHED, lw=1.5, label="not matched")]
     if camera_columns is not None:
-        handles.append(Patch(color=(0.85, 0.85, 0.85), label="outside the camera view"))
+        handles.append(Patch(facecolor=OUTSIDE_CAMERA, edgecolor="0.6", lw=0.5,
+                             label="outside the camera view"))
     ncol = 7
     fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), ncol), fontsize=8, frameon=False)
     lines = textwrap.wrap(title or "Instance occupancy, bird's-eye view", 110)  # fits the figure width

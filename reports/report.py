@@ -37,13 +37,15 @@ class BEVSample:
     pred: list[tuple[str, float, np.ndarray]]
     camera_columns: np.ndarray | None = None
     min_score: float = 0.0
+    source: str = "prediction"  # whose predictions: the run's name, or the file's
 
 
 def bev_sample_from(store, predictions, protocol: Protocol, token: str | None = None,
-                    min_score: float = 0.3) -> BEVSample:
+                    min_score: float = 0.3, source: str = "prediction") -> BEVSample:
     """Pick a sample (default: the one with the most GT instances) from a GT store and a
     mapping token -> {"labels", "scores", "voxels"} (or an object with ``get(token)``
-    returning a prediction with labels, scores, vox_offsets, vox_index)."""
+    returning a prediction with labels, scores, vox_offsets, vox_index); ``source`` names whose
+    predictions they are (the plots' titles say it)."""
     p = protocol
     names = p.detection_classes
     if token is None:
@@ -72,7 +74,7 @@ def bev_sample_from(store, predictions, protocol: Protocol, token: str | None = 
     # what the metric sees: predicted voxels AND-ed with mask_camera (docs/protocol.md section 3)
     pred = [(c, sc, v[camera[v]]) for c, sc, v in pred]
     cam = camera.reshape(shape).any(axis=2)
-    return BEVSample(token, shape, gt, pred, cam, min_score)
+    return BEVSample(token, shape, gt, pred, cam, min_score, source)
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -142,11 +144,12 @@ def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: 
                     plots.plot_crowding(runs, plot_dir / "crowding.png", p)))
     if bev is not None:
         g = p.grid
-        title = (f"Sample {bev.token}: GT instances (left); predictions with score >= {bev.min_score:g}, "
-                 "AND-ed with mask_camera (right)")
-        figures.append((f"Bird's-eye view of sample {bev.token}", plots.plot_bev_instances(
-            bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred, plot_dir / "bev_sample.png", title,
-            bev.camera_columns, protocol=p)))
+        title = (f"Sample {bev.token}: GT instances (left); predictions of {bev.source} with score >= "
+                 f"{bev.min_score:g}, AND-ed with mask_camera (right)")
+        figures.append((f"Bird's-eye view of sample {bev.token}, predictions of {bev.source}",
+                        plots.plot_bev_instances(bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred,
+                                                 plot_dir / "bev_sample.png", title, bev.camera_columns,
+                                                 protocol=p, pred_label=bev.source)))
     return figures
 
 

@@ -38,6 +38,18 @@ def add_arguments(parser) -> None:
                         "its store's hash (default: refused)")
 
 
+def predictions_owner(predictions, run_dirs) -> str:
+    """The name of the run scored on this prediction file (by sha256), else the file's name."""
+    from guide_bench.core.fileio import sha256_file
+    from reports.tables import load_runs
+
+    sha = sha256_file(predictions)
+    for run in load_runs(run_dirs):
+        if ((run.summary.get("inputs") or {}).get("predictions") or {}).get("sha256") == sha:
+            return run.name
+    return Path(predictions).name
+
+
 def run(args) -> int:
     from guide_bench.core.protocol import load_protocol
     from reports.report import bev_sample_from, write_report
@@ -55,8 +67,9 @@ def run(args) -> int:
         from reports.analysis import worst_tokens
 
         store, preds = read_gt_store(args.gt), read_predictions(args.predictions, protocol)
-        bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score)
-        worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score)
+        source = predictions_owner(args.predictions, args.runs)
+        bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score, source)
+        worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score, source)
                  for tok in worst_tokens(args.runs[0])]
     path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst, mixed_gt=args.mixed_gt)
     print(f"report: {path}")

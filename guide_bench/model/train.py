@@ -297,15 +297,26 @@ class CsvLog:
 
 
 def plot_curve(csv_path: Path, png: Path) -> None:
-    import matplotlib  # noqa: PLC0415
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
     with open(csv_path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
         return
+    fig = curve_figure(rows)
+    with atomic_write(png, "wb") as f:
+        fig.savefig(f, format="png", dpi=90)
+    plt.close(fig)
+
+
+def curve_figure(rows: list[dict]):
+    """The loss curves of train_log.csv rows: total loss (left), the terms (right, log scale),
+    each a moving mean over 1/50 of the steps (raw values, said so, for under 100 steps)."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
     steps = np.array([int(r["step"]) for r in rows])
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     groups = {}
@@ -314,21 +325,22 @@ def plot_curve(csv_path: Path, png: Path) -> None:
             continue
         base = k.rsplit("_", 1)[0] if k[-1].isdigit() else k
         groups.setdefault(base, []).append(k)
+    win = max(1, len(rows) // 50)
     for base, keys in groups.items():
         v = np.array([[float(r[k]) for k in keys] for r in rows]).sum(1)
-        win = max(1, len(v) // 50)
         sm = np.convolve(v, np.ones(win) / win, mode="valid")
         (ax[0] if base == "total" else ax[1]).plot(steps[win - 1:], sm, label=base)
-    ax[0].set_title("total loss (moving mean)")
-    ax[1].set_title("terms (summed over layers)")
+    how = "per step" if win == 1 else f"moving mean over {win} steps"
+    ax[0].set_title(f"total loss ({how})")
+    ax[1].set_title(f"terms, summed over layers ({how})")
+    ax[0].set_ylabel("loss")
+    ax[1].set_ylabel("loss (log scale)")
     ax[1].set_yscale("log")
     for a in ax:
         a.set_xlabel("step")
         a.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_write(png, "wb") as f:
-        fig.savefig(f, format="png", dpi=90)
-    plt.close(fig)
+    return fig
 
 
 def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> dict:
