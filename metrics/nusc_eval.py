@@ -13,10 +13,13 @@ devkit's number).
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import logging
 import os
+import types
 from pathlib import Path
 
+from guide_bench.core.interrupt import Progress
 from guide_bench.core.protocol import Protocol
 from metrics.nusc_results import (
     SampleInfo,
@@ -119,23 +122,35 @@ def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     return summarize_tracking(metrics.serialize(), no_gt)
 
 
+_PROGRESS = contextvars.ContextVar("devkit_progress", default=False)
+DEVKIT_UNIT = "nuScenes devkit evaluations"  # what Ctrl-C's message counts (core.interrupt)
+
+
 @contextlib.contextmanager
 def devkit_bars(enabled: bool):
-    """The devkit draws tqdm bars even with ``verbose=False`` (its loaders pass only ``leave``);
-    with ``enabled`` False, bars created inside this block are disabled (``score --no-progress``)."""
-    if enabled:
-        yield
-        return
-    import functools
-
-    import tqdm
-
-    original = tqdm.tqdm.__init__
-    tqdm.tqdm.__init__ = functools.partialmethod(original, disable=True)
+    """Whether :func:`evaluate_boxes` inside this block draws its one bar over the devkit
+    evaluations (detection, tracking); ``score`` passes ``not --no-progress``. The devkit's own
+    bars are never drawn (:func:`_devkit_quiet`)."""
+    token = _PROGRESS.set(bool(enabled))
     try:
         yield
     finally:
-        tqdm.tqdm.__init__ = original
+        _PROGRESS.reset(token)
+
+
+@contextlib.contextmanager
+def _devkit_quiet():
+    """The devkit's loaders draw a tqdm bar per pass over the samples even with ``verbose=False``
+    (they pass only ``leave``), between our bar's lines: their module's ``tqdm`` is swapped for
+    one that only iterates while the block runs."""
+    from nuscenes.eval.common import loaders
+
+    original = loaders.tqdm
+    loaders.tqdm = types.SimpleNamespace(tqdm=lambda iterable, *args, **kwargs: iterable)
+    try:
+        yield
+    finally:
+        loaders.tqdm = original
 
 
 def _cores() -> int:
@@ -205,6 +220,7 @@ def evaluate_boxes(
     detection_json=None,
     tracking_json=None,
     nusc=None,
+    progress: bool | None = None,
 ) -> dict:
     """Detection and tracking of one run: what ``score --nusc`` calls.
 
@@ -212,6 +228,7 @@ def evaluate_boxes(
     ``out_dir/results_nusc_detection.json`` (and ``results_nusc_tracking.json`` when they carry
     track ids); a user's own results JSON can be given instead as ``detection_json`` /
     ``tracking_json``. Returns ``{"detection": dict | None, "tracking": dict | None}``.
+    ``progress``: one bar over the evaluations (None: as :func:`devkit_bars` says).
     """
     p = protocol
     out_dir = Path(out_dir)
@@ -227,14 +244,22 @@ def evaluate_boxes(
         elif tracking_json is None:
             log.info("no track ids in the predictions: tracking not evaluated")
     result = {"detection": None, "tracking": None}
-    if detection_json is not None:
-        log.info("nuScenes detection eval (%s) on %d samples", p.detection.eval_config, len(samples))
-        result["detection"] = run_detection_eval(nusc, detection_json, split, out_dir / "nusc_detection", p,
-                                                 samples)
-    if tracking_json is not None:
-        log.info("nuScenes tracking eval (%s) on %d samples", p.detection.tracking_config, len(samples))
-        result["tracking"] = run_tracking_eval(nusc, tracking_json, split, out_dir / "nusc_tracking", p,
-                                               samples)
+    tasks = [(task, path) for task, path in (("detection", detection_json), ("tracking", tracking_json))
+             if path is not None]
+    show = _PROGRESS.get() if progress is None else progress
+    # one bar of ours, the devkit's silenced; Ctrl-C says "interrupted after k of n nuScenes devkit
+    # evaluations" (core.interrupt)
+    with _devkit_quiet():
+        for task, path in Progress(tasks, unit=DEVKIT_UNIT, desc="nuScenes devkit", disable=not show):
+            if task == "detection":
+                log.debug("nuScenes detection eval (%s) on %d samples", p.detection.eval_config, len(samples))
+                result["detection"] = run_detection_eval(nusc, path, split, out_dir / "nusc_detection", p,
+                                                         samples)
+            else:
+                log.debug("nuScenes tracking eval (%s) on %d samples", p.detection.tracking_config,
+                          len(samples))
+                result["tracking"] = run_tracking_eval(nusc, path, split, out_dir / "nusc_tracking", p,
+                                                       samples)
     return result
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections import defaultdict
 
 import numba
@@ -419,13 +420,36 @@ def test_tracking_classes_in_parallel_give_the_sequential_numbers(tmp_path):
     assert TrackingEvaluation.accumulate is original
 
 
-def test_devkit_bars_are_disabled_inside_the_block_only():
-    import tqdm
-
+def test_devkit_draws_no_bars_of_its_own_and_ours_says_devkit(synth_nusc, tmp_path, capfd):
+    samples = nr.split_samples(synth_nusc, "val")
+    dets, _ = _gt_copy(synth_nusc, samples)
+    for d in dets.values():
+        del d["track_ids"]  # detection only (the devkit's tracking eval is slow)
+    capfd.readouterr()
+    with ne.devkit_bars(True):
+        ne.evaluate_boxes(dets, None, "v1.0-trainval", "val", tmp_path / "a", P, nusc=synth_nusc)
+    bars = [seg for seg in re.split(r"[\r\n]", capfd.readouterr().err) if "|" in seg]
+    assert bars and all(seg.startswith("nuScenes devkit:") for seg in bars), bars
     with ne.devkit_bars(False):
-        bar = tqdm.tqdm(range(3), leave=False)       # the devkit's call: no `disable`
-        assert bar.disable
-        bar.close()
-    bar = tqdm.tqdm(range(3), leave=False)
-    assert not bar.disable
-    bar.close()
+        ne.evaluate_boxes(dets, None, "v1.0-trainval", "val", tmp_path / "b", P, nusc=synth_nusc)
+    assert "|" not in capfd.readouterr().err
+    from nuscenes.eval.common import loaders
+
+    assert loaders.tqdm is __import__("tqdm")  # the devkit's module is given back its tqdm
+
+
+def test_ctrl_c_in_the_devkit_says_where(synth_nusc, tmp_path, monkeypatch):
+    from guide_bench.core import interrupt
+
+    samples = nr.split_samples(synth_nusc, "val")
+    dets, _ = _gt_copy(synth_nusc, samples)
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ne, "run_tracking_eval", stop)
+    interrupt.reset()
+    with pytest.raises(KeyboardInterrupt):
+        ne.evaluate_boxes(dets, None, "v1.0-trainval", "val", tmp_path, P, nusc=synth_nusc)
+    assert interrupt.message() == "interrupted after 1 of 2 nuScenes devkit evaluations; nothing written"
+    interrupt.reset()
