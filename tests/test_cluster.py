@@ -4,6 +4,7 @@ fail on a bad scene with the serial run's message. Skipped without the cluster e
 
 import dataclasses
 import json
+import logging
 import os
 import pickle
 import signal
@@ -54,6 +55,20 @@ def test_dask_is_imported_only_with_scheduler():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env=dict(os.environ, PYTHONPATH=os.getcwd()))
     assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
+
+
+def test_the_kill_of_a_worker_slow_to_exit_at_shutdown_is_not_warned(caplog):
+    from guide_bench.core.cluster import _quiet_distributed
+
+    nanny = logging.getLogger("distributed.nanny")
+    with caplog.at_level(logging.WARNING, logger="distributed"), _quiet_distributed():
+        nanny.warning("Worker process still alive after %.1f seconds, killing", 4.0)
+        nanny.warning("Worker exceeded 95% memory budget. Restarting")
+    assert [r.getMessage() for r in caplog.records] == ["Worker exceeded 95% memory budget. Restarting"]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="distributed"):  # the filter is gone afterwards
+        nanny.warning("Worker process still alive after 4.0 seconds, killing")
+    assert len(caplog.records) == 1
 
 
 def test_scene_shards_keep_serial_order_within_and_first_appearance_across():

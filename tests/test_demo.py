@@ -148,3 +148,23 @@ def test_demo_scores_the_shipped_model_next_to_the_baseline(demo):
     assert boxes["inputs"]["predictions"]["model"]["voxels_from"] == "boxes"
     untrained = json.loads((demo / "runs" / "guide-untrained" / "metrics_summary.json").read_text())
     assert untrained["inputs"]["predictions"]["model"]["weights"] == "random weights"
+
+
+def test_docs_list_the_demo_stages_it_runs():
+    """docs/report.md's stage table names every stage `demo` runs, in order (10 with the model)."""
+    import re
+    from pathlib import Path
+
+    from guide_bench.commands.demo import stage_names
+
+    root = Path(__file__).resolve().parent.parent
+    demo_doc = (root / "docs" / "report.md").read_text().split("# The demo", 1)[1]
+    rows = re.findall(r"^\| (\d+) ([\w:-]+) \|", demo_doc, flags=re.M)
+    assert [int(k) for k, _ in rows] == list(range(1, len(rows) + 1))
+    assert [name for _, name in rows] == stage_names(True) and len(rows) == 10
+    assert len(stage_names(False)) == 5 and "stage 5 of 5" in demo_doc
+    # the extras install from the clone (the package is not on an index); predict and train's
+    # messages are another change's
+    others = {"predict.py", "train.py"}
+    for path in [root / "README.md", *(root / "docs").glob("*.md"), *(root / "guide_bench").rglob("*.py")]:
+        assert path.name in others or "pip install 'guide-bench[" not in path.read_text(), path

@@ -21,7 +21,13 @@ Runs every stage in this process, as a user would run the commands one by one:
                 quality-correlated scores, velocities and track ids); NOT a model
   4. score      mAP_occ, mIoU, crowding (with scene-bootstrap 95% intervals), nuScenes
                 detection and tracking (devkit)
-  5. report     tables (markdown, CSV) and plots
+  with the model extra (torch and the shipped checkpoint), the GUIDE rows:
+  5. predict    the shipped checkpoint on the val camera images (its Gaussians, and from the
+                same pass its boxes voxelised); the longest stage with the next predict
+  6-7. score    both
+  8. predict    the same network with random weights
+  9. score      it
+  10. report    tables (markdown, CSV) and plots (stage 5 without the model extra)
 
 A stage whose outputs exist (same preset and seed) is skipped; --force redoes everything.
 The numbers measure the baseline on synthetic data: they say nothing about any method.
@@ -97,6 +103,18 @@ def _has_model() -> bool:
     return default_checkpoint() is not None
 
 
+# the model rows: (run, run of the same pass voxelised from its boxes or None)
+MODEL_RUNS = (("guide-tiny-synth", "guide-tiny-synth-boxes"), ("guide-untrained", None))
+
+
+def stage_names(model: bool) -> list[str]:
+    """The demo's stages in order (with the model rows when ``model``)."""
+    names = ["synth", "build-gt", "baseline", "score"]
+    for run, boxes in MODEL_RUNS if model else ():
+        names += [f"predict:{run}", f"score:{run}", *([f"score:{boxes}"] if boxes else [])]
+    return [*names, "report"]
+
+
 def _model_runs(out: Path) -> list[tuple[Path, list[str], Path | None]]:
     """(run dir, predict weights arguments, run dir of the same pass voxelised from its boxes or
     None) of the model rows: the shipped checkpoint with its Gaussians and, from the same forward
@@ -105,8 +123,8 @@ def _model_runs(out: Path) -> list[tuple[Path, list[str], Path | None]]:
 
     ck = str(default_checkpoint())
     runs = out / "runs"
-    return [(runs / "guide-tiny-synth", ["--checkpoint", ck], runs / "guide-tiny-synth-boxes"),
-            (runs / "guide-untrained", ["--random-weights", "--config", SHIPPED_CONFIG], None)]
+    weights = (["--checkpoint", ck], ["--random-weights", "--config", SHIPPED_CONFIG])
+    return [(runs / run, w, runs / boxes if boxes else None) for (run, boxes), w in zip(MODEL_RUNS, weights)]
 
 
 def run(args) -> int:
@@ -122,7 +140,7 @@ def run(args) -> int:
     model = _has_model()
     model_runs = _model_runs(out) if model else []
     st = _Stages(out, {"preset": args.preset, "seed": args.seed, "model": model}, args.force,
-                 5 + sum(2 + (b is not None) for _, _, b in model_runs))
+                 len(stage_names(model)))
     progress = [] if not args.no_progress else ["--no-progress"]
     workers = [] if args.workers is None else ["--workers", str(args.workers)]
     parser = build_parser()
@@ -159,8 +177,9 @@ def run(args) -> int:
 
         protocol = load_protocol(DEFAULT_PROTOCOL)
         store, predictions = read_gt_store(store_path), read_predictions(preds, protocol)
-        bev = bev_sample_from(store, predictions, protocol)
-        worst = [bev_sample_from(store, predictions, protocol, tok) for tok in worst_tokens(run_dir)]
+        bev = bev_sample_from(store, predictions, protocol, source=RUN_NAME)
+        worst = [bev_sample_from(store, predictions, protocol, tok, source=RUN_NAME)
+                 for tok in worst_tokens(run_dir)]
         model_dirs = [r for d, _, b in model_runs for r in (d, b) if r is not None]
         write_report([run_dir, *model_dirs], report_dir, protocol, paper_rows=True, bev=bev,
                      worst_bevs=worst)
@@ -198,7 +217,7 @@ def run(args) -> int:
                    [run / "metrics_summary.json"], lambda run=run: score(run))
     if not model_runs:
         print("(no torch or no shipped checkpoint: the GUIDE rows are skipped; "
-              "pip install 'guide-bench[model]')", flush=True)
+              "pip install -e '.[model]' in the guide-bench clone)", flush=True)
     st.run("report", f"tables and plots -> {report_dir}", [report_dir / "report.md"], report)
     st.counter.finish()
     main_md = (report_dir / "tables" / "main.md").read_text()

@@ -76,20 +76,34 @@ def _distributed():
     try:
         import distributed  # noqa: PLC0415 (lazy: only with --scheduler)
     except ImportError:
-        raise ValueError("--scheduler needs Dask distributed: pip install 'guide-bench[cluster]'") from None
+        raise ValueError("--scheduler needs Dask distributed: pip install -e '.[cluster]' in the guide-bench "
+                         "clone") from None
     return distributed
+
+
+class _NoShutdownKills(logging.Filter):
+    """Drops the nanny's "Worker process still alive after 4.0 seconds, killing": a local:N
+    cluster is closed after every result is in, and a worker slow to exit on a busy machine is
+    then killed by design; the warning only alarms (two of them ended every busy run)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Worker process still alive")
 
 
 @contextmanager
 def _quiet_distributed():
-    """Dask's INFO lines (and its shutdown chatter) only with -v; its warnings always."""
+    """Dask's INFO lines (and its shutdown chatter) only with -v; its warnings always, but for
+    the kill of a worker slow to exit at the end (:class:`_NoShutdownKills`)."""
     logger = logging.getLogger("distributed")
+    nanny, kills = logging.getLogger("distributed.nanny"), _NoShutdownKills()
     level = logger.level
     if not logging.getLogger().isEnabledFor(logging.DEBUG):
         logger.setLevel(logging.WARNING)
+    nanny.addFilter(kills)
     try:
         yield
     finally:
+        nanny.removeFilter(kills)
         logger.setLevel(level)
 
 
