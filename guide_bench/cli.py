@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "compare": "compare",
     "ceiling": "ceiling",
     "report": "report",
+    "show": "show",
     "demo": "demo",
     "predict": "predict",
     "train": "train",

@@ -300,6 +300,29 @@ class Results:
             frames.append(sub[["run", "rank", *[c for c in sub.columns if c not in ("run", "rank")]]])
         return pd.concat(frames, ignore_index=True)
 
+    # ------------------------------------------------------------------ pictures
+
+    def show(self, sample, ax=None, gt=None, predictions=None, threshold=None):
+        """Draw the bird's-eye panel of one sample of a one-run Results into ``ax`` (a new
+        figure when None) and return the axis: voxels by outcome (TP, FP, missed GT) at IoU >
+        ``threshold`` (default the protocol's crowding threshold), GT outlines, labels, rings.
+        ``sample``: a token or a position in the GT store; ``gt`` / ``predictions`` default to
+        the files the run was scored on (docs/api.md; reports/show.py)."""
+        from reports import show as show_mod
+
+        if len(self.runs) != 1:
+            raise ValueError(f"show() draws one run; this Results holds {len(self.runs)} (index it: "
+                             "results.load(run).show(...))")
+        run = self.runs[0]
+        view, _, _ = show_mod.load_view(run.path, run.summary, sample, gt, predictions, threshold)
+        if ax is None:
+            import matplotlib.pyplot as plt
+
+            _, ax = plt.subplots(figsize=(8, 7))
+        show_mod.draw_bev(ax, view, f"{run.name}: sample {view.token} ({view.scene}) at IoU > "
+                                    f"{view.match.threshold:g}")
+        return ax
+
     # ------------------------------------------------------------------ devkit
 
     def detection(self, per_class: bool = False) -> pd.DataFrame:

@@ -15,6 +15,7 @@ LAYER_OF = (
     ("guide_bench", "core"),  # the bare package: __version__ only
     ("guide_bench.core", "core"),
     ("guide_bench.formats", "formats"),
+    ("guide_bench.results", "reports"),  # run folders as frames, and their pictures (reports.show)
     ("guide_bench.splat", "splat"),
     ("guide_bench.synth", "synth"),
     ("guide_bench.baseline", "baseline"),

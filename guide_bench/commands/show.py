@@ -1,0 +1,56 @@
+"""``guide-bench show``: the bird's-eye view of one sample of a scored run, by outcome."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from guide_bench.commands._args import number_in
+
+HELP = "draw one sample of a scored run: voxels by outcome (TP, FP, missed GT), bird's-eye view"
+DESCRIPTION = """\
+Draw one sample of a run scored by `guide-bench score`: every voxel column coloured by its
+outcome at one IoU threshold (true positive, false positive, missed GT voxel; matched as the
+metric matches), GT instances outlined, each instance labelled with class, score and IoU,
+distance rings, the ego and the columns no camera sees. The GT store and the prediction file
+are the ones the run was scored on (metrics_summary.json records them) unless --gt and
+--predictions are given. --sample worst:K draws the run's K worst samples into the folder --out.
+
+examples:
+  guide-bench show runs/mine --sample 12 --out sample12.png
+  guide-bench show runs/mine --sample worst:5 --out runs/mine/worst
+"""
+
+
+def add_arguments(p) -> None:
+    p.add_argument("run", metavar="RUN_DIR", help="a directory written by `guide-bench score`")
+    p.add_argument("--sample", required=True,
+                   help="a sample token, a position in the GT store, or worst:K (the run's K worst samples)")
+    p.add_argument("--out", required=True, help="PNG file (a folder for worst:K)")
+    p.add_argument("--gt", help="GT store file or directory (default: the one the run was scored on)")
+    p.add_argument("--predictions", help="prediction file (default: the one the run was scored on)")
+    p.add_argument("--iou", type=number_in(0, 1, hi_open=True), default=None,
+                   help="IoU threshold of the matching (default: the protocol's crowding threshold, 0.1)")
+
+
+def run(args) -> int:
+    from guide_bench import results
+    from reports import plots
+    from reports import show as show_mod
+
+    res = results.load(args.run)
+    r = res.runs[0]
+    if args.sample.startswith("worst:"):
+        k = args.sample[len("worst:"):]
+        if not k.isdigit() or int(k) < 1:
+            raise ValueError(f"--sample {args.sample}: worst:K needs a count K >= 1")
+        tokens = res.worst_samples()["sample"].tolist()[: int(k)]
+        outs = [Path(args.out) / f"worst_{i}_{t}.png" for i, t in enumerate(tokens, 1)]
+    else:
+        tokens, outs = [args.sample], [Path(args.out)]
+    for token, out in zip(tokens, outs):
+        view, _, row = show_mod.load_view(r.path, r.summary, token, args.gt, args.predictions, args.iou)
+        fig, n = show_mod.figure(view, r.name, row)
+        plots._save(fig, out)
+        print(f"{out}: sample {view.token}, {n['tp']} TP, {n['fp']} FP, {n['fn']} missed at IoU > "
+              f"{view.match.threshold:g}")
+    return 0

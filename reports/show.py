@@ -1,0 +1,285 @@
+"""Look at one sample of a scored run (``guide-bench show``, ``results.load(run).show(token)``).
+
+The bird's-eye panel of instance occupancy: every voxel column coloured by its outcome at one
+IoU threshold, matched as the metric matches (metrics.matching: the sample's predictions in
+score order, ties as the protocol says, each taking the free GT of its class with the highest
+IoU, a TP above the threshold), GT instances outlined, each instance labelled with its class,
+score and IoU; distance rings, the ego and the columns no camera sees.
+
+Outcomes, of the voxels the metric sees (predictions AND-ed with mask_camera when the protocol
+says so): **TP** a predicted voxel of a matched prediction inside its GT; **FP** any other
+predicted voxel; **missed** a GT voxel no matched prediction covers (all voxels of a missed GT).
+A column shows the first of TP, FP, missed that it holds. Colours are Okabe-Ito (readable with
+the common colour-vision deficiencies).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from guide_bench.core.protocol import Protocol
+from metrics.matching import sample_order
+from reports import plots
+
+OUTCOMES = ("TP", "FP", "missed")
+OUTCOME_COLOURS = {"TP": "#0072B2", "FP": "#E69F00", "missed": "#CC79A7"}  # blue, orange, purple
+OUTCOME_LABELS = {"TP": "true positive voxels", "FP": "false positive voxels", "missed": "missed GT voxels"}
+RINGS_M = (10, 20, 30, 40)
+
+
+@dataclass
+class Match:
+    """One sample matched at one threshold: per prediction its GT (-1: FP) and best IoU."""
+
+    threshold: float
+    gt_of_pred: list[int]
+    pred_of_gt: list[int]
+    iou: list[float]
+
+
+@dataclass
+class SampleView:
+    """What the panel draws of one sample: GT and predicted instances (class, [score,] voxels)."""
+
+    token: str
+    scene: str
+    index: int
+    shape: tuple[int, int, int]
+    grid_range: tuple[tuple[float, float, float], tuple[float, float, float]]
+    camera_columns: np.ndarray
+    gt: list[tuple[str, np.ndarray]]
+    pred: list[tuple[str, float, np.ndarray]]
+    match: Match
+
+
+def match_sample(gt, pred, threshold: float, protocol: Protocol) -> Match:
+    """The metric's greedy matching of one sample (metrics.matching._greedy, in Python)."""
+    occ = protocol.occupancy_map
+    later_first = occ.tie_order == "later_first"
+    order = sample_order(np.array([s for _, s, _ in pred], dtype=np.float64), later_first)
+    gt_sets = [set(np.asarray(v).tolist()) for _, v in gt]
+    pred_of_gt, gt_of_pred, ious = [-1] * len(gt), [-1] * len(pred), [0.0] * len(pred)
+    for k in order.tolist():
+        cls, _, v = pred[k]
+        pv = set(np.asarray(v).tolist())
+        best, best_g = 0.0, -1
+        for g, gs in enumerate(gt_sets):
+            if gt[g][0] != cls or pred_of_gt[g] >= 0:
+                continue
+            union = len(pv) + len(gs) - len(pv & gs)
+            iou = len(pv & gs) / union if union else 0.0
+            if iou > best:
+                best, best_g = iou, g
+        ious[k] = best
+        if best_g >= 0 and (best > threshold if occ.tp_iou_strictly_greater else best >= threshold):
+            gt_of_pred[k], pred_of_gt[best_g] = best_g, k
+    return Match(threshold, gt_of_pred, pred_of_gt, ious)
+
+
+def sample_view(store, predictions, protocol: Protocol, index: int, threshold: float) -> SampleView:
+    """Sample ``index`` of a GT store with all its predictions (``predictions.get(token)``: flat
+    labels, scores, vox_offsets, vox_index), matched at ``threshold``."""
+    p = protocol
+    names = p.detection_classes
+    token = str(store.sample_token[index])
+    sl = store.instances(index)
+    gt = [(names[store.inst_label[n]], np.asarray(store.voxels(n), np.int64))
+          for n in range(sl.start, sl.stop)]
+    camera = store.camera_mask(index)
+    entry = predictions.get(token)
+    pred = []
+    if entry is not None:
+        off = entry.vox_offsets
+        for i in range(len(entry.labels)):
+            v = np.asarray(entry.vox_index[off[i]:off[i + 1]], np.int64)
+            if p.occupancy_map.mask_predictions_with_camera:
+                v = v[camera[v]]
+            pred.append((names[int(entry.labels[i])], float(entry.scores[i]), v))
+    match = match_sample(gt, pred, threshold, p)
+    shape = tuple(store.grid_shape)
+    return SampleView(token, str(store.scene_name[index]), int(index), shape,
+                      (tuple(p.grid.range_min), tuple(p.grid.range_max)),
+                      camera.reshape(shape).any(axis=2), gt, pred, match)
+
+
+def outcome_voxels(view: SampleView) -> dict[str, np.ndarray]:
+    """The linear voxel indices of each outcome (TP, FP, missed), as defined above."""
+    tp = [np.intersect1d(v, view.gt[g][1])
+          for (_, _, v), g in zip(view.pred, view.match.gt_of_pred) if g >= 0]
+    tp = np.unique(np.concatenate(tp)) if tp else np.zeros(0, np.int64)
+    pred_all = [v for _, _, v in view.pred]
+    pred_all = np.unique(np.concatenate(pred_all)) if pred_all else np.zeros(0, np.int64)
+    gt_all = [v for _, v in view.gt]
+    gt_all = np.unique(np.concatenate(gt_all)) if gt_all else np.zeros(0, np.int64)
+    return {"TP": tp, "FP": np.setdiff1d(pred_all, tp), "missed": np.setdiff1d(gt_all, tp)}
+
+
+def outcome_columns(view: SampleView) -> np.ndarray:
+    """(nx, ny) int8: per column the index in OUTCOMES of the first outcome it holds, -1 none."""
+    nx, ny, nz = view.shape
+    out = np.full(nx * ny, -1, np.int8)
+    for k in reversed(range(len(OUTCOMES))):  # TP last: it wins
+        out[np.unique(outcome_voxels(view)[OUTCOMES[k]] // nz)] = k
+    return out.reshape(nx, ny)
+
+
+def counts(view: SampleView) -> dict[str, int]:
+    """Instances and voxels by outcome: tp, fp, fn (missed GTs) and the voxel counts."""
+    vox = outcome_voxels(view)
+    return {"tp": sum(g >= 0 for g in view.match.gt_of_pred), "fp": sum(g < 0 for g in view.match.gt_of_pred),
+            "fn": sum(k < 0 for k in view.match.pred_of_gt),
+            **{f"{k}_voxels": int(len(v)) for k, v in vox.items()}}
+
+
+def _centre(vox, view: SampleView) -> tuple[float, float]:
+    """(y, x) metres of the middle of an instance's columns (the panel's axes)."""
+    xs, ys = plots._columns(vox, view.shape)
+    (x0, y0, _), (x1, y1, _) = view.grid_range
+    nx, ny, _ = view.shape
+    return y0 + (ys.mean() + 0.5) * (y1 - y0) / ny, x0 + (xs.mean() + 0.5) * (x1 - x0) / nx
+
+
+def draw_bev(ax, view: SampleView, title: str | None = None) -> dict[str, int]:
+    """Draw the panel into ``ax``; returns :func:`counts`. Artists: the background and outcome
+    images (gids ``background``, ``outcomes``), GT outlines (``gt-outline:<i>``), labels
+    (``gt:<i>``, ``pred:<k>``), rings (``ring:<m>``)."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import to_rgba
+    from matplotlib.patches import Circle, Patch
+
+    (x0, y0, _), (x1, y1, _) = view.grid_range
+    extent = (y0, y1, x0, x1)  # x forward up, y left to the left: rows of the images are x
+    n = counts(view)
+    bg = plots._background_image(view.shape, view.camera_columns)
+    ax.imshow(bg, origin="lower", extent=extent, interpolation="nearest", zorder=0, gid="background")
+    cols = outcome_columns(view)
+    img = np.zeros((*cols.shape, 4))
+    for k, name in enumerate(OUTCOMES):
+        img[cols == k] = to_rgba(OUTCOME_COLOURS[name])
+    ax.imshow(img, origin="lower", extent=extent, interpolation="nearest", zorder=1, gid="outcomes")
+    for i, (_, vox) in enumerate(view.gt):
+        if len(vox):
+            ax.add_collection(LineCollection(plots._outline_segments(vox, view.shape, view.grid_range),
+                                             colors="k", linewidths=0.8, zorder=2, gid=f"gt-outline:{i}"))
+    for i, (cls, vox) in enumerate(view.gt):
+        if not len(vox):
+            continue
+        k = view.match.pred_of_gt[i]
+        text = f"{cls} IoU {view.match.iou[k]:.2f}" if k >= 0 else f"{cls} missed"
+        ax.text(*_centre(vox, view), text, fontsize=6.5, ha="center", va="top", zorder=3, gid=f"gt:{i}")
+    for k, (cls, score, vox) in enumerate(view.pred):
+        if not len(vox):
+            continue
+        g = view.match.gt_of_pred[k]
+        text = f"{cls} {score:.2f}" + (" TP" if g >= 0 else f" FP (IoU {view.match.iou[k]:.2f})")
+        ax.text(*_centre(vox, view), text, fontsize=6.5, ha="center", va="bottom", zorder=3,
+                color=OUTCOME_COLOURS["TP" if g >= 0 else "FP"], gid=f"pred:{k}")
+    half = plots._view(view.shape, view.grid_range, [v for _, v in view.gt] + [v for _, _, v in view.pred])
+    for r in RINGS_M:
+        if r < half * 1.5:
+            ax.add_patch(Circle((0, 0), r, fill=False, ls=":", lw=0.6, color="0.45", zorder=2,
+                                gid=f"ring:{r}"))
+            ax.text(r * 0.7071, r * 0.7071, f"{r} m", fontsize=6, color="0.45", zorder=2)
+    ax.plot([0], [0], marker="^", color="k", ms=7, zorder=4)
+    ax.set_xlim(half, -half)
+    ax.set_ylim(-half, half)
+    ax.set_aspect("equal")
+    ax.set_xlabel("y (m, left)")
+    ax.set_ylabel("x (m, forward)")
+    t = view.match.threshold
+    ax.set_title(title or f"sample {view.token}: at IoU > {t:g}, {n['tp']} TP, {n['fp']} FP, "
+                          f"{n['fn']} missed of {len(view.gt)} GT", fontsize=9)
+    handles = [Patch(color=OUTCOME_COLOURS[k], label=f"{OUTCOME_LABELS[k]} ({n[f'{k}_voxels']})")
+               for k in OUTCOMES]
+    handles += [Patch(facecolor="none", edgecolor="k", label="GT instance"),
+                Patch(facecolor=plots.OUTSIDE_CAMERA, edgecolor="0.6", lw=0.5,
+                      label="outside the camera view")]
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    return n
+
+
+def resolve_sample(store, spec: str) -> int:
+    """A sample position from a token or a position in the store (ValueError naming it)."""
+    hits = np.flatnonzero(store.sample_token == spec)
+    if len(hits):
+        return int(hits[0])
+    if spec.lstrip("-").isdigit():
+        i = int(spec)
+        if not 0 <= i < store.n_samples:
+            raise ValueError(f"--sample {spec}: the GT store has samples 0..{store.n_samples - 1}")
+        return i
+    raise ValueError(f"--sample {spec!r}: not a sample token of the GT store, nor a position")
+
+
+def run_inputs(summary: dict, run_dir) -> tuple[Path, Path]:
+    """The GT store and prediction file a run was scored on (metrics_summary.json's inputs)."""
+    inputs = summary.get("inputs") or {}
+    found = []
+    for key, option in (("gt_store", "--gt"), ("predictions", "--predictions")):
+        path = (inputs.get(key) or {}).get("path")
+        if not path or not Path(path).exists():
+            raise FileNotFoundError(f"{Path(run_dir) / 'metrics_summary.json'}: its {key} "
+                                    f"{path or '(not recorded)'} is not there; pass {option}")
+        found.append(Path(path))
+    return found[0], found[1]
+
+
+def check_against_run(n: dict, per_sample_rows, where: str) -> None:
+    """The drawn instance counts must be the run's (per_sample.csv rows of the sample at the
+    threshold): else the files changed since the run was scored."""
+    for _, row in per_sample_rows.iterrows():
+        got = (n["tp"], n["fp"], n["fn"])
+        want = (int(row["tp"]), int(row["fp"]), int(row["fn"]))
+        if got != want:
+            raise ValueError(f"{where}: drawn TP/FP/missed {got} but the run scored {want}: the GT store or "
+                             "the predictions changed since the run was scored; pass the files it scored")
+
+
+def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, threshold=None):
+    """The view of one sample of a scored run: its GT store and prediction file (default: the
+    ones metrics_summary.json records), its protocol, matched at ``threshold`` (default the
+    crowding threshold, the one per_sample.csv's worst samples use); checked against the run's
+    per_sample.csv when it has one. Returns (view, protocol, the sample's per_sample.csv row or None)."""
+    import pandas as pd
+
+    from guide_bench.core.protocol import protocol_from_dict
+    from guide_bench.formats.gt_store import read_gt_store
+    from guide_bench.formats.predictions import read_predictions
+
+    run_dir = Path(run_dir)
+    protocol = protocol_from_dict(summary["protocol"], f"{run_dir / 'metrics_summary.json'}: protocol")
+    if gt is None or predictions is None:
+        rec_gt, rec_preds = run_inputs(summary, run_dir)
+        gt, predictions = gt or rec_gt, predictions or rec_preds
+    store = read_gt_store(gt)
+    preds = read_predictions(predictions, protocol)
+    if preds.carries_gaussians:
+        raise ValueError(f"{predictions}: Gaussian predictions; show draws voxel predictions (score writes "
+                         "them with --write-preds / predict --boxes-out)")
+    t = protocol.crowding.iou_threshold if threshold is None else float(threshold)
+    view = sample_view(store, preds, protocol, resolve_sample(store, str(sample)), t)
+    row = None
+    csv = run_dir / "per_sample.csv"
+    if csv.exists():
+        ps = pd.read_csv(csv, dtype={"sample": str, "crowding_level": str})
+        rows = ps[(ps["sample"] == view.token) & ((ps["threshold"] - t).abs() < 1e-9)]
+        check_against_run(counts(view), rows, f"{run_dir} sample {view.token}")
+        row = rows.iloc[0] if len(rows) else None
+    return view, protocol, row
+
+
+def figure(view: SampleView, run_name: str, per_sample_row=None):
+    """A one-panel figure of ``view`` whose title names the run, the sample, its scene and its
+    headline numbers (from the run's per_sample.csv row when given)."""
+    fig, ax = plots.plt.subplots(figsize=(9.5, 7.2))
+    n = draw_bev(ax, view)
+    head = f"{run_name}: sample {view.token} (#{view.index}, {view.scene}), {len(view.gt)} GT"
+    if per_sample_row is not None:
+        head += (f", crowding {per_sample_row['crowding_level']}, mIoU contribution "
+                 f"{100 * float(per_sample_row['miou_contribution']):+.2f} (x100)")
+    fig.suptitle(head, fontsize=10)
+    fig.tight_layout()
+    return fig, n

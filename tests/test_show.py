@@ -1,0 +1,144 @@
+"""``guide-bench show`` / ``results.load(run).show()``: one sample's voxels by outcome, matched
+as the metric matches, read back through the figure's artists."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from matplotlib.colors import to_rgba
+
+from guide_bench import results
+from guide_bench.cli import main
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats.gt_store import read_gt_store
+from guide_bench.formats.predictions import SamplePrediction, read_predictions
+from reports import plots
+from reports import show as S
+from tests.metrics_helpers import SHAPE, V, block, make_store
+from tests.test_results_api import runs  # noqa: F401 (scored runs a and b with per_sample.csv)
+
+P = load_protocol()
+CAR, PED = P.detection_classes.index("car"), P.detection_classes.index("pedestrian")
+
+
+def _preds(entries):
+    """{token: [(label, score, voxels)]} as the flat SamplePrediction the reader gives."""
+    out = {}
+    for token, plist in entries.items():
+        vox = [np.asarray(v, np.int64) for _, _, v in plist]
+        out[token] = SamplePrediction(np.array([lab for lab, _, _ in plist], np.int64),
+                                      np.array([s for _, s, _ in plist], np.float64),
+                                      np.cumsum([0, *map(len, vox)]).astype(np.int64),
+                                      np.concatenate(vox) if vox else np.zeros(0, np.int64))
+    return out
+
+
+def hand_view():
+    """One TP (a car predicted with 2 voxels too many: IoU 8 / 10), one FP (a car where there is
+    none) and one miss (a pedestrian nobody predicted)."""
+    car = block(100, 102, 120, 122, 4, 6)            # 2 x 2 columns, 2 high: 8 voxels
+    ped = block(80, 81, 90, 91, 4, 8)                # 1 column, 4 voxels
+    extra = block(102, 103, 120, 121, 4, 6)          # 1 more column, 2 voxels
+    fp = block(130, 131, 70, 73, 4, 5)               # 3 columns, 1 voxel each
+    store = make_store([{"gts": [(CAR, car), (PED, ped)], "cam": np.ones(V, bool)}])
+    preds = _preds({"tok0000": [(CAR, 0.9, np.union1d(car, extra)), (CAR, 0.5, fp)]})
+    return S.sample_view(store, preds, P, 0, 0.1), car, ped, extra, fp
+
+
+def _columns(vox):
+    return set((np.unique(np.asarray(vox) // SHAPE[2])).tolist())
+
+
+def test_hand_built_sample_colours_each_outcome():
+    view, car, ped, extra, fp = hand_view()
+    assert view.match.gt_of_pred == [0, -1] and view.match.pred_of_gt == [0, -1]
+    assert view.match.iou[0] == 8 / 10
+    n = S.counts(view)
+    assert (n["tp"], n["fp"], n["fn"]) == (1, 1, 1)
+    assert (n["TP_voxels"], n["FP_voxels"], n["missed_voxels"]) == (8, 2 + 3, 4)
+    fig, ax = plots.plt.subplots()
+    S.draw_bev(ax, view, "hand")
+    img = next(im for im in ax.images if im.get_gid() == "outcomes").get_array()
+    flat = img.reshape(-1, 4)
+    expected = (("TP", _columns(car)), ("FP", _columns(extra) | _columns(fp)), ("missed", _columns(ped)))
+    for outcome, cols in expected:
+        want = np.array(to_rgba(S.OUTCOME_COLOURS[outcome]))
+        got = {int(c) for c in np.flatnonzero(np.all(np.isclose(flat, want), axis=1))}
+        assert got == cols, outcome
+    assert int((flat[:, 3] > 0).sum()) == 4 + 1 + 3 + 1  # nothing else is coloured
+    labels = {t.get_gid(): t.get_text() for t in ax.texts if t.get_gid()}
+    assert labels == {"gt:0": "car IoU 0.80", "gt:1": "pedestrian missed", "pred:0": "car 0.90 TP",
+                      "pred:1": "car 0.50 FP (IoU 0.00)"}
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert legend[:3] == ["true positive voxels (8)", "false positive voxels (5)", "missed GT voxels (4)"]
+    assert {c.get_gid() for c in ax.collections} == {"gt-outline:0", "gt-outline:1"}
+    assert any(p.get_gid() == "ring:10" for p in ax.patches)
+    plots.plt.close(fig)
+
+
+def test_a_tie_and_a_strict_threshold_match_as_the_metric():
+    car = block(100, 102, 120, 122, 4, 6)
+    half = car[:4]                                   # IoU 4 / 8 = 0.5 exactly
+    store = make_store([{"gts": [(CAR, car)], "cam": np.ones(V, bool)}])
+    preds = _preds({"tok0000": [(CAR, 0.5, half), (CAR, 0.5, car)]})  # a score tie
+    view = S.sample_view(store, preds, P, 0, 0.5)
+    # later_first: the second instance ranks first, takes the GT with IoU 1; strict: 0.5 is no TP
+    assert P.occupancy_map.tie_order == "later_first" and P.occupancy_map.tp_iou_strictly_greater
+    assert view.match.gt_of_pred == [-1, 0]
+    alone = S.sample_view(store, _preds({"tok0000": [(CAR, 0.5, half)]}), P, 0, 0.5)
+    assert alone.match.gt_of_pred == [-1] and alone.match.iou == [0.5]
+
+
+def test_drawn_counts_equal_the_runs_per_sample_results(runs):  # noqa: F811
+    d, store = runs
+    preds = read_predictions(d / "a.pkl", P)
+    ps = pd.read_csv(d / "runs" / "a" / "per_sample.csv", dtype={"sample": str})
+    for t in P.occupancy_map.iou_thresholds:
+        for s in range(store.n_samples):
+            n = S.counts(S.sample_view(store, preds, P, s, t))
+            row = ps[(ps["sample"] == store.sample_token[s]) & ((ps["threshold"] - t).abs() < 1e-9)].iloc[0]
+            assert (n["tp"], n["fp"], n["fn"]) == (row.tp, row.fp, row.fn), (s, t)
+
+
+def test_results_show_draws_into_an_axis_and_names_run_and_sample(runs):  # noqa: F811
+    d, store = runs
+    r = results.load(d / "runs" / "a")
+    fig, ax = plots.plt.subplots()
+    token = str(store.sample_token[3])
+    assert r.show(token, ax=ax) is ax
+    assert ax.get_title().startswith(f"a: sample {token} (") and "IoU > 0.1" in ax.get_title()
+    sl = store.instances(3)
+    gt_ids = {f"gt:{i}" for i in range(sl.stop - sl.start) if len(store.voxels(sl.start + i))}
+    entry = read_predictions(d / "a.pkl", P).get(token)
+    camera = store.camera_mask(3)
+    off = entry.vox_offsets
+    pred_ids = {f"pred:{k}" for k in range(len(entry.labels))
+                if camera[entry.vox_index[off[k]:off[k + 1]]].any()}
+    assert {t.get_gid() for t in ax.texts if t.get_gid()} == gt_ids | pred_ids  # every instance labelled
+    assert r.show(3).get_title() == ax.get_title()  # a position works as well as the token
+    plots.plt.close("all")
+    with pytest.raises(ValueError, match="show\\(\\) draws one run"):
+        results.load([d / "runs" / "a", d / "runs" / "b"]).show(token)
+
+
+def test_show_command_writes_the_figures_and_refuses_other_files(runs, tmp_path, capsys):  # noqa: F811
+    d, store = runs
+    assert main(["show", str(d / "runs" / "a"), "--sample", "worst:2", "--out", str(tmp_path / "w")]) == 0
+    pngs = sorted((tmp_path / "w").glob("*.png"))
+    assert len(pngs) == 2 and all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
+    worst = json.loads((d / "runs" / "a" / "metrics_analysis.json").read_text())["worst_samples"]["samples"]
+    assert [p.name for p in pngs] == [f"worst_{i}_{t}.png" for i, t in enumerate(worst[:2], 1)]
+    assert "TP" in capsys.readouterr().out
+    assert main(["show", str(d / "runs" / "a"), "--sample", "nope", "--out", str(tmp_path / "x.png")]) == 1
+    assert "--sample 'nope': not a sample token" in capsys.readouterr().err
+    # b's predictions drawn as a's run: where their counts differ, refused
+    a, b = (pd.read_csv(d / "runs" / r / "per_sample.csv", dtype={"sample": str}).query("threshold == 0.3")
+            for r in ("a", "b"))
+    differ = a["sample"][(a[["tp", "fp", "fn"]].to_numpy() != b[["tp", "fp", "fn"]].to_numpy()).any(1)]
+    assert main(["show", str(d / "runs" / "a"), "--sample", differ.iloc[0], "--predictions", str(d / "b.pkl"),
+                 "--iou", "0.3", "--out", str(tmp_path / "x.png")]) == 1
+    assert "changed since the run was scored" in capsys.readouterr().err
+    assert read_gt_store(d / "gt").n_samples == store.n_samples
