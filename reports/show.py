@@ -214,6 +214,17 @@ def resolve_sample(store, spec: str) -> int:
     raise ValueError(f"--sample {spec!r}: not a sample token of the GT store, nor a position")
 
 
+def store_of_run(gt, summary: dict) -> Path:
+    """The GT store file ``gt`` names for a run: in a directory holding several splits' stores,
+    the one of the run's recorded file name (else as ``resolve_store_path`` finds it)."""
+    from guide_bench.formats.gt_store import resolve_store_path
+
+    recorded = ((summary.get("inputs") or {}).get("gt_store") or {}).get("path")
+    if recorded and Path(gt).is_dir() and (Path(gt) / Path(recorded).name).is_file():
+        return Path(gt) / Path(recorded).name
+    return resolve_store_path(gt)
+
+
 def run_inputs(summary: dict, run_dir) -> tuple[Path, Path]:
     """The GT store and prediction file a run was scored on (metrics_summary.json's inputs)."""
     inputs = summary.get("inputs") or {}
@@ -254,7 +265,7 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
     if gt is None or predictions is None:
         rec_gt, rec_preds = run_inputs(summary, run_dir)
         gt, predictions = gt or rec_gt, predictions or rec_preds
-    store = read_gt_store(gt)
+    store = read_gt_store(store_of_run(gt, summary))
     preds = read_predictions(predictions, protocol)
     if preds.carries_gaussians:
         raise ValueError(f"{predictions}: Gaussian predictions; show draws voxel predictions (score writes "

@@ -142,3 +142,21 @@ def test_show_command_writes_the_figures_and_refuses_other_files(runs, tmp_path,
                  "--iou", "0.3", "--out", str(tmp_path / "x.png")]) == 1
     assert "changed since the run was scored" in capsys.readouterr().err
     assert read_gt_store(d / "gt").n_samples == store.n_samples
+
+
+def test_a_gt_directory_with_two_splits_gives_the_runs_store(runs, tmp_path):  # noqa: F811
+    import shutil
+
+    from guide_bench.formats.gt_store import write_gt_store
+
+    d, store = runs
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    shutil.copy(d / "gt" / "gt_store_test.npz", gt / "gt_store_test.npz")
+    write_gt_store(gt / "gt_store_train.npz", store)  # another split beside it
+    summary = json.loads((d / "runs" / "a" / "metrics_summary.json").read_text())
+    assert S.store_of_run(gt, summary) == gt / "gt_store_test.npz"
+    assert main(["report", str(d / "runs" / "a"), "--out", str(tmp_path / "rep"), "--gt", str(gt),
+                 "--predictions", str(d / "a.pkl")]) == 0
+    assert main(["show", str(d / "runs" / "a"), "--sample", "0", "--gt", str(gt),
+                 "--out", str(tmp_path / "s.png")]) == 0

@@ -26,7 +26,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--paper-rows", action="store_true",
                         help="add the paper's reported figures as reference rows (clearly marked)")
     parser.add_argument("--gt",
-                        help="GT store (gt_store_<split>.npz or its directory) for the bird's-eye view")
+                        help="GT store (gt_store_<split>.npz, or its directory: the store of the first "
+                        "run's split) for the bird's-eye view")
     parser.add_argument("--predictions", help="prediction file of the first run, for the bird's-eye view")
     parser.add_argument("--sample", help="sample token of the bird's-eye view (default: the most crowded)")
     parser.add_argument("--bev-min-score", type=number_in(0, 1), default=0.3,
@@ -65,8 +66,11 @@ def run(args) -> int:
         from guide_bench.formats.gt_store import read_gt_store
         from guide_bench.formats.predictions import read_predictions
         from reports.analysis import worst_tokens
+        from reports.show import store_of_run
+        from reports.tables import load_summary
 
-        store, preds = read_gt_store(args.gt), read_predictions(args.predictions, protocol)
+        store = read_gt_store(store_of_run(args.gt, load_summary(args.runs[0])))
+        preds = read_predictions(args.predictions, protocol)
         source = predictions_owner(args.predictions, args.runs)
         bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score, source)
         worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score, source)
