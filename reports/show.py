@@ -145,7 +145,8 @@ def _centre(vox, view: SampleView) -> tuple[float, float]:
 def draw_bev(ax, view: SampleView, title: str | None = None) -> dict[str, int]:
     """Draw the panel into ``ax``; returns :func:`counts`. Artists: the background and outcome
     images (gids ``background``, ``outcomes``), GT outlines (``gt-outline:<i>``), labels
-    (``gt:<i>``, ``pred:<k>``), rings (``ring:<m>``)."""
+    (``gt:<i> pred:<k>`` a matched pair, ``gt:<i>`` a missed GT, ``pred:<k>`` a false positive),
+    rings (``ring:<m>``)."""
     from matplotlib.collections import LineCollection
     from matplotlib.colors import to_rgba
     from matplotlib.patches import Circle, Patch
@@ -164,19 +165,21 @@ def draw_bev(ax, view: SampleView, title: str | None = None) -> dict[str, int]:
         if len(vox):
             ax.add_collection(LineCollection(plots._outline_segments(vox, view.shape, view.grid_range),
                                              colors="k", linewidths=0.8, zorder=2, gid=f"gt-outline:{i}"))
+    # one label per matched pair (at its GT), per missed GT and per false positive
     for i, (cls, vox) in enumerate(view.gt):
         if not len(vox):
             continue
         k = view.match.pred_of_gt[i]
-        text = f"{cls} IoU {view.match.iou[k]:.2f}" if k >= 0 else f"{cls} missed"
-        ax.text(*_centre(vox, view), text, fontsize=6.5, ha="center", va="top", zorder=3, gid=f"gt:{i}")
+        if k >= 0:
+            text, gid = f"{cls} {view.pred[k][1]:.2f} IoU {view.match.iou[k]:.2f}", f"gt:{i} pred:{k}"
+        else:
+            text, gid = f"{cls} missed", f"gt:{i}"
+        ax.text(*_centre(vox, view), text, fontsize=6, ha="center", va="top", zorder=3, gid=gid,
+                color="k" if k >= 0 else "#7a3b64")
     for k, (cls, score, vox) in enumerate(view.pred):
-        if not len(vox):
-            continue
-        g = view.match.gt_of_pred[k]
-        text = f"{cls} {score:.2f}" + (" TP" if g >= 0 else f" FP (IoU {view.match.iou[k]:.2f})")
-        ax.text(*_centre(vox, view), text, fontsize=6.5, ha="center", va="bottom", zorder=3,
-                color=OUTCOME_COLOURS["TP" if g >= 0 else "FP"], gid=f"pred:{k}")
+        if len(vox) and view.match.gt_of_pred[k] < 0:
+            ax.text(*_centre(vox, view), f"{cls} {score:.2f} FP (IoU {view.match.iou[k]:.2f})", fontsize=6,
+                    ha="center", va="bottom", zorder=3, color="#a36f00", gid=f"pred:{k}")
     half = plots._view(view.shape, view.grid_range, [v for _, v in view.gt] + [v for _, _, v in view.pred])
     for r in RINGS_M:
         if r < half * 1.5:
@@ -285,7 +288,7 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
 def figure(view: SampleView, run_name: str, per_sample_row=None):
     """A one-panel figure of ``view`` whose title names the run, the sample, its scene and its
     headline numbers (from the run's per_sample.csv row when given)."""
-    fig, ax = plots.plt.subplots(figsize=(9.5, 7.2))
+    fig, ax = plots.plt.subplots(figsize=(11, 8.4))
     n = draw_bev(ax, view)
     head = f"{run_name}: sample {view.token} (#{view.index}, {view.scene}), {len(view.gt)} GT"
     if per_sample_row is not None:

@@ -70,7 +70,7 @@ def test_hand_built_sample_colours_each_outcome():
         assert got == cols, outcome
     assert int((flat[:, 3] > 0).sum()) == 4 + 1 + 3 + 1  # nothing else is coloured
     labels = {t.get_gid(): t.get_text() for t in ax.texts if t.get_gid()}
-    assert labels == {"gt:0": "car IoU 0.80", "gt:1": "pedestrian missed", "pred:0": "car 0.90 TP",
+    assert labels == {"gt:0 pred:0": "car 0.90 IoU 0.80", "gt:1": "pedestrian missed",
                       "pred:1": "car 0.50 FP (IoU 0.00)"}
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend[:3] == ["true positive voxels (8)", "false positive voxels (5)", "missed GT voxels (4)"]
@@ -117,7 +117,8 @@ def test_results_show_draws_into_an_axis_and_names_run_and_sample(runs):  # noqa
     off = entry.vox_offsets
     pred_ids = {f"pred:{k}" for k in range(len(entry.labels))
                 if camera[entry.vox_index[off[k]:off[k + 1]]].any()}
-    assert {t.get_gid() for t in ax.texts if t.get_gid()} == gt_ids | pred_ids  # every instance labelled
+    labelled = {part for t in ax.texts if t.get_gid() for part in t.get_gid().split()}
+    assert labelled == gt_ids | pred_ids  # every instance labelled (a matched pair once)
     assert r.show(3).get_title() == ax.get_title()  # a position works as well as the token
     plots.plt.close("all")
     with pytest.raises(ValueError, match="show\\(\\) draws one run"):
