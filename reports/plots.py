@@ -158,13 +158,16 @@ def _ci(run: Run, key: str):
     return None if ci is None or any(v is None for v in ci) else ci
 
 
+SQRT_BELOW = 0.2  # a series whose largest bar is under this share of the largest of all
+
+
 def needs_sqrt_scale(series: dict[str, list]) -> bool:
-    """True when a series' largest value is under a tenth of the largest of all: on a linear axis
-    its bars would all but vanish (a near-oracle baseline beside models at AP 0-2.5)."""
+    """True when a series' largest value is under :data:`SQRT_BELOW` of the largest of all: on a
+    linear axis its bars would all but vanish (a near-oracle baseline beside models at AP 0-2.5)."""
     tops = [max((a for a in vals if a is not None and np.isfinite(a)), default=0.0)
             for vals in series.values()]
     top = max(tops, default=0.0)
-    return top > 0 and any(0 < t < top / 10 for t in tops)
+    return top > 0 and any(0 < t < SQRT_BELOW * top for t in tops)
 
 
 def _sqrt_axis(ax, top: float) -> None:
