@@ -66,6 +66,7 @@ BAD = {  # command: [(option, out-of-range value)]; the positional arguments the
     "ceiling": (["--gt", "g", "--out", "o"], [("--voxel-size", "0"), ("--k", "0"), ("--k", "16,x")]),
     "demo": ([], [("--seed", "-1"), ("--workers", "0")]),
     "synth": ([], [("--seed", "-2"), ("--workers", "0"), ("--density", "0")]),
+    "show": (["r", "--sample", "0", "--out", "o"], [("--iou", "1"), ("--iou", "-0.1")]),
 }
 
 
