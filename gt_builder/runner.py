@@ -32,8 +32,9 @@ from gt_builder.build import (
 from gt_builder.loaders import SampleInput
 from gt_builder.store import write_store
 from guide_bench import __version__
-from guide_bench.core.fileio import atomic_write
+from guide_bench.core.fileio import atomic_write, sweep_temps
 from guide_bench.core.interrupt import Progress, worker_pool
+from guide_bench.core.outdir import own_out_dir
 from guide_bench.core.protocol import Protocol, protocol_from_dict
 from guide_bench.formats.occ3d import read_occ3d_labels
 
@@ -74,6 +75,7 @@ def process_sample(sample: SampleInput, out_dir: Path, protocol: Protocol, conve
     built = build_sample(sample, labels, protocol, convention, pass2_rule)
     path = output_path(out_dir, sample, convention)
     status = "built"
+    sweep_temps(path)  # a killed run's half-written labels.npz temp (this run owns OUT)
     if path.exists():
         try:
             old = read_built(path, convention, built.semantics.shape, sample.token)
@@ -84,9 +86,6 @@ def process_sample(sample: SampleInput, out_dir: Path, protocol: Protocol, conve
         except ValueError as e:
             log.info("rebuilding %s", e)
     if status == "built":
-        for stale in path.parent.glob(f".{path.name}.*.tmp"):  # litter of a killed run
-            with contextlib.suppress(FileNotFoundError):
-                stale.unlink()
         write_labels(path, built, convention)
     return status, store_part(sample, built, labels.semantics, protocol, convention)
 
@@ -160,7 +159,14 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
     if len(set(tokens)) != len(tokens):
         dup = sorted({t for t in tokens if tokens.count(t) > 1})[:5]
         raise ValueError(f"duplicate sample tokens in the input: {dup}")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with own_out_dir(out_dir, "build-gt"):  # one run per OUT; temps of a killed run are removed
+        return _build(samples, out_dir, split=split, source=source, protocol=protocol,
+                      convention=convention, pass2_rule=pass2_rule, rule=rule, workers=workers,
+                      progress=progress, inputs=inputs, after_sample=after_sample, scheduler=scheduler)
+
+
+def _build(samples, out_dir: Path, *, split, source, protocol, convention, pass2_rule, rule, workers,
+           progress, inputs, after_sample, scheduler) -> BuildSummary:
     check_manifest(out_dir, convention, rule, protocol)
     if convention == "sparseocc" and (raw := sparseocc_skipped_raw(samples, protocol)):
         log.warning("sparseocc convention: skipping %d boxes named by a raw nuScenes category (e.g. "

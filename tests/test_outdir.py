@@ -18,27 +18,15 @@ from guide_bench.core.outdir import (
     LOCK_NAME,
     OutDirInUse,
     own_out_dir,
+    own_out_file,
     private_temp_dir,
     stage_and_replace,
 )
-
-REPO = Path(__file__).resolve().parents[1]
-
-# a child that holds OUT's lock until its stdin closes (or it is killed)
-HOLDER = textwrap.dedent("""
-    import sys
-    from guide_bench.core.outdir import own_out_dir
-    with own_out_dir(sys.argv[1], "score"):
-        print("held", flush=True)
-        sys.stdin.read()
-""")
+from tests.outdir_helpers import REPO, held, start_holder
 
 
 def _holder(out: Path) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-c", HOLDER, str(out)], cwd=REPO, text=True,
-                         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-    assert p.stdout.readline() == "held\n"
-    return p
+    return start_holder(out, "score")
 
 
 def _dead_pid() -> int:
@@ -157,6 +145,34 @@ def test_stale_temps_removed_on_acquisition(tmp_path, caplog):
         assert sorted(p.name for p in out.iterdir()) == sorted([*keep, LOCK_NAME])
     assert "removed 3 temporary file(s)" in caplog.text
     assert ".gt_store_val.npz.k3j2.tmp" in caplog.text
+
+
+def test_atomic_temps_below_out_removed_but_not_in_another_runs_dir(tmp_path):
+    out = tmp_path / "out"
+    (out / "scene-1" / "tok").mkdir(parents=True)
+    (out / "scene-1" / "tok" / ".labels.npz.x1y2.tmp").write_text("half")
+    (out / "scene-1" / "tok" / "labels.npz").write_text("keep")
+    with held(out / "gt", "build-gt"):
+        (out / "gt" / "s").mkdir(parents=True)
+        (out / "gt" / "s" / ".labels.npz.live.tmp").write_text("a live run's")
+        with own_out_dir(out, "demo"):
+            assert not (out / "scene-1" / "tok" / ".labels.npz.x1y2.tmp").exists()
+            assert (out / "scene-1" / "tok" / "labels.npz").exists()
+            assert (out / "gt" / "s" / ".labels.npz.live.tmp").exists()
+
+
+def test_out_file_lock_and_its_temps(tmp_path):
+    preds = tmp_path / "preds.pkl"
+    (tmp_path / ".preds.pkl.ab12cd.tmp").write_text("half")
+    (tmp_path / ".other.pkl.ab12cd.tmp").write_text("another file's")
+    with held(preds, "predict", "file") as holder:
+        with pytest.raises(OutDirInUse, match=rf"^{preds} is in use by `guide-bench predict` "
+                                              rf"\(pid {holder.pid}, since .*\); wait for it"), \
+                own_out_file(preds, "predict"):
+            pass
+    assert not (tmp_path / ".preds.pkl.ab12cd.tmp").exists()  # the holder removed it
+    assert (tmp_path / ".other.pkl.ab12cd.tmp").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.pkl.ab12cd.tmp"]
 
 
 def test_private_temp_dir_removed_also_on_error(tmp_path):

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from pathlib import Path
 
 HELP = "run the reference GUIDE model (torch) on a nuScenes split and write a prediction file"
 DESCRIPTION = """\
@@ -118,9 +120,21 @@ def _model_id(m):
 
 
 def run(args) -> int:
+    from guide_bench.core.outdir import own_out_file, sweep_stale
     from guide_bench.core.protocol import load_protocol
 
     protocol = load_protocol(args.protocol) if args.protocol else load_protocol()
+    with contextlib.ExitStack() as owned:  # one run per output file (and its FILE.parts/)
+        for out in sorted({Path(args.out).absolute(), *([Path(args.boxes_out).absolute()]
+                                                        if args.boxes_out and not args.merge else [])}):
+            owned.enter_context(own_out_file(out, "predict"))
+            parts = out.with_name(out.name + ".parts")
+            if parts.is_dir():
+                sweep_stale(parts)  # half-written parts of a killed run; finished parts are kept
+        return _run(args, protocol)
+
+
+def _run(args, protocol) -> int:
     if args.merge:
         n = merge(args.merge, args.out, protocol)
         print(f"merged {len(args.merge)} files, {n} samples -> {args.out}")

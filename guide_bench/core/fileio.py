@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import hashlib
 import os
 import tempfile
@@ -20,9 +21,11 @@ _LEVEL_ATTR = "compress_level" if "compress_level" in zipfile.ZipInfo.__slots__ 
 
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb"):
-    """Open a temporary file beside ``path``; rename it onto ``path`` only on success.
+    """Open a temporary file ``.NAME.<rand>.tmp`` beside ``path``; rename it onto ``path`` only
+    on success.
 
-    A killed or failing writer never leaves a half-written ``path`` behind.
+    A killed or failing writer never leaves a half-written ``path`` behind; a SIGKILL leaves the
+    temp, which the next writer of ``path`` that owns it removes (``sweep_temps``).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -36,6 +39,24 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def temp_glob(path: str | os.PathLike) -> str:
+    """The glob of ``atomic_write``'s temps of ``path`` (beside it)."""
+    return f".{glob.escape(Path(path).name)}.*.tmp"
+
+
+def sweep_temps(path: str | os.PathLike) -> list[str]:
+    """Remove the temps ``atomic_write`` left beside ``path`` when its writer was killed; returns
+    their names. Only for a caller that owns ``path`` (holds its lock, guide_bench.core.outdir),
+    so that no live writer's temp is among them."""
+    path = Path(path)
+    removed = []
+    for stale in sorted(path.parent.glob(temp_glob(path))):
+        with contextlib.suppress(FileNotFoundError):
+            stale.unlink()
+            removed.append(stale.name)
+    return removed
 
 
 def _umask() -> int:

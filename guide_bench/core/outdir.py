@@ -86,11 +86,12 @@ def _describe(info: dict | None) -> str:
 
 
 class OutDirLock:
-    """``OUT/.guide-bench.lock``, held by this process from ``acquire`` to ``release``."""
+    """``OUT/.guide-bench.lock`` (or ``lock_path``), held by this process from ``acquire`` to
+    ``release``; ``out`` is what the refusal names."""
 
-    def __init__(self, out: str | os.PathLike, command: str):
+    def __init__(self, out: str | os.PathLike, command: str, lock_path: str | os.PathLike | None = None):
         self.out, self.command = Path(out), command
-        self.path = self.out / LOCK_NAME
+        self.path = Path(lock_path) if lock_path is not None else self.out / LOCK_NAME
         self._fd: int | None = None
         self._depth = 0
 
@@ -100,7 +101,7 @@ class OutDirLock:
         return {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command, "since": since}
 
     def acquire(self) -> OutDirLock:
-        self.out.mkdir(parents=True, exist_ok=True)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         if fcntl is None:  # pragma: no cover
             self._acquire_excl()
             return self
@@ -202,6 +203,29 @@ def own_out_dir(out: str | os.PathLike, command: str) -> Iterator[OutDirLock]:
         lock.release()
 
 
+def file_lock_path(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    return path.with_name(f".{path.name}{LOCK_NAME}")
+
+
+@contextlib.contextmanager
+def own_out_file(path: str | os.PathLike, command: str) -> Iterator[OutDirLock]:
+    """``own_out_dir`` for a command whose output is one file (and what it keeps beside it, e.g.
+    ``FILE.parts/``): the lock is ``.FILE.guide-bench.lock`` beside it, and acquiring it removes
+    the atomic-write temps of FILE a killed run left (``.FILE.<rand>.tmp``)."""
+    from guide_bench.core.fileio import sweep_temps  # noqa: PLC0415 (fileio imports nothing of ours)
+
+    path = Path(path)
+    lock = OutDirLock(path, command, file_lock_path(path)).acquire()
+    try:
+        if removed := sweep_temps(path):
+            log.info("%s: removed %d temporary file(s) of an interrupted run: %s", path.parent,
+                     len(removed), ", ".join(removed))
+        yield lock
+    finally:
+        lock.release()
+
+
 def _holder(out: Path) -> OutDirLock:
     lock = _HELD.get(Path(out).resolve())
     if lock is None:
@@ -210,17 +234,25 @@ def _holder(out: Path) -> OutDirLock:
 
 
 def sweep_stale(out: str | os.PathLike) -> list[str]:
-    """Remove every temp of a dead run directly in OUT (the caller holds OUT's lock, so no live
-    run owns any): ``.tmp-*`` and ``.staging-*`` entries and ``.*.tmp`` files. Returns their names."""
+    """Remove every temp of a dead run in OUT (the caller holds OUT's lock, so no live run owns
+    any): ``.tmp-*`` and ``.staging-*`` entries directly in OUT, and atomic-write temps ``.*.tmp``
+    anywhere below it, except in subdirectories holding a lock of their own (another run's output
+    directory, which that run sweeps). Returns their paths relative to OUT."""
     out, removed, size = Path(out), [], 0
-    for p in sorted(out.iterdir()):
-        name = p.name
-        atomic_temp = name.startswith(".") and name.endswith(".tmp")
-        if not (name.startswith((TMP_PREFIX, STAGING_PREFIX)) or atomic_temp):
+    for root, dirs, files in os.walk(out):
+        here = Path(root)
+        if here != out and LOCK_NAME in files:
+            dirs.clear()
             continue
-        size += _size(p)
-        _remove(p)
-        removed.append(name + ("/" if p.is_dir() else ""))
+        stale = [f for f in files if f.startswith(".") and f.endswith(".tmp")]
+        if here == out:
+            stale += [n for n in dirs + files if n.startswith((TMP_PREFIX, STAGING_PREFIX))]
+            dirs[:] = [d for d in dirs if d not in stale]
+        for name in sorted(set(stale)):
+            p = here / name
+            size, tail = size + _size(p), "/" if p.is_dir() else ""
+            _remove(p)
+            removed.append(p.relative_to(out).as_posix() + tail)
     if removed:
         shown = ", ".join(removed[:5]) + (f" and {len(removed) - 5} more" if len(removed) > 5 else "")
         log.info("%s: removed %d temporary file(s) of an interrupted run (%.1f MB): %s",

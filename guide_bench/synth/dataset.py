@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from guide_bench.core.fileio import atomic_write
+from guide_bench.core.outdir import own_out_dir
 from guide_bench.synth import catalog, sensors
 from guide_bench.synth.camera import render_cameras, scene_look
 from guide_bench.synth.files import write_json, write_npz, write_png_gray
@@ -359,13 +360,13 @@ def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, den
     p = PRESETS[preset]
     size = _camera_size(p, camera_size, sensor_files)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    results = _run_jobs(scene_jobs(out, p, seed, density, size), workers, progress)
-    summary = _write_tables_and_infos(out, results)
-    _remove_stale_labels(out, results)
-    _remove_stale_sensor_files(out, results if size else [])
-    shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
+    with own_out_dir(out, "synth"):  # one run per OUT; temps of a killed run are removed
+        results = _run_jobs(scene_jobs(out, p, seed, density, size), workers, progress)
+        summary = _write_tables_and_infos(out, results)
+        _remove_stale_labels(out, results)
+        _remove_stale_sensor_files(out, results if size else [])
+        shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
     summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2),
                     "camera_size": list(size) if size else None})
     log.info("synth %s: %d scenes, %d samples, %d annotations in %.1f s", preset, summary["scenes"],
