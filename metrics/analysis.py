@@ -231,69 +231,123 @@ def _xy_distance(ij: np.ndarray, grid) -> np.ndarray:
     return np.hypot(*(lo + (ij + 0.5) * vs).T) if len(ij) else np.zeros(0)
 
 
-def accumulate_analysis(store, predictions, protocol, samples: Iterable[int] | None = None,
-                        progress: bool = False) -> AnalysisStats:
-    """The analysis pass over ``samples`` (store positions, default all); predictions as for scoring."""
-    from metrics.occupancy import _get, _SampleScorer  # the scoring pass's checks and GT slices
+class AnalysisAccumulator:
+    """The analysis facts (:class:`AnalysisStats`) of the samples it is given (metrics/sample.py).
 
-    scorer = _SampleScorer(store, protocol)
-    if not protocol.occupancy_map.tp_iou_strictly_greater:
-        raise ValueError(f"protocol {protocol.name}: analysis implements the strict IoU > t rule only")
-    idx = np.arange(store.n_samples) if samples is None else np.asarray(list(samples), dtype=np.int64)
-    if len(idx) and (idx.min() < 0 or idx.max() >= store.n_samples or len(np.unique(idx)) != len(idx)):
-        raise ValueError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
-    grid = protocol.grid
-    _, ny, nz = grid.shape
-    T, C = len(scorer.thresholds), len(scorer.classes)
-    owner = np.full(scorer.V, -1, np.int64)
-    parts, gt_rows, vis, n_gt_seen = [], [], [], 0
-    lo, shape = np.asarray(grid.range_min, np.float64), np.asarray(grid.shape, np.int64)
-    for s in tqdm(idx.tolist(), desc="analysis", unit="sample", disable=not progress):
-        pred = _get(predictions, str(store.sample_token[s]), C, scorer.V)
-        g_label, g_off, g_vox = scorer.gt(s)
-        P = len(pred)
+    GT rows are numbered when ``result()`` is called, in the order the samples were added, so
+    merged shards number them as one pass over the same order would."""
+
+    name = "analysis"
+
+    def __init__(self, store, protocol, scorer=None):
+        from metrics.occupancy import SampleScorer  # the scoring pass's checks and GT slices
+
+        if protocol is not None and not protocol.occupancy_map.tp_iou_strictly_greater:
+            raise ValueError(f"protocol {protocol.name}: analysis implements the strict IoU > t rule only")
+        self.scorer = scorer or SampleScorer(store, protocol)
+        self.protocol = protocol
+        self._rows: list[tuple] = []
+        self._owner: np.ndarray | None = None
+
+    def update(self, sample) -> None:
+        sc = self.scorer
+        store, grid = sc.store, self.protocol.grid
+        s = int(sample.position)
+        pred = sc.check(sample.pred, sample.token)
+        g_label, g_off, g_vox = sc.gt(s)
+        _, ny, nz = grid.shape
+        P, T = len(pred), len(sc.thresholds)
         match, iou = np.zeros((P, T), np.int64), np.zeros((P, T))
         same, other = np.zeros((P, 2)), np.zeros((P, 2))
         psize, raw, ij = np.zeros(P, np.int64), np.zeros(P, np.int64), np.zeros((P, 2))
-        order = sample_order(pred.scores, scorer.later_first)
+        order = sample_order(pred.scores, sc.later_first)
         cam = store.camera_bits[s]  # one sample's packed mask (the fine grid builds it on demand)
+        if self._owner is None:  # the kernel leaves it all -1 again: one per accumulator
+            self._owner = np.full(sc.V, -1, np.int64)
         _sample_pass(pred.labels, order, pred.vox_offsets, pred.vox_index, g_label, g_off, g_vox,
-                     cam, scorer.thresholds, owner, ny, nz, match, iou, same, other, psize, raw, ij)
+                     cam, sc.thresholds, self._owner, ny, nz, match, iou, same, other, psize, raw, ij)
         local = np.column_stack([match, same[:, 1].astype(np.int64), other[:, 1].astype(np.int64)])
-        glob = np.where(local >= 0, local + n_gt_seen, -1)  # local GT index -> analysed-GT row
-        parts.append((np.full(P, s, np.int64), np.arange(P, dtype=np.int64), pred.labels, pred.scores,
-                      glob, iou, same[:, 0], other[:, 0], ij, psize, raw))
-        gt_rows.append(np.arange(int(store.inst_offsets[s]), int(store.inst_offsets[s + 1])))
-        vis.append(_box_visibility(np.ascontiguousarray(store.inst_box[gt_rows[-1]], np.float64),
-                                   np.zeros(len(g_label), np.int64), cam[None, :], lo, float(grid.voxel_size),
-                                   shape))
-        n_gt_seen += len(g_label)
-    if parts:
-        cols = [np.concatenate(c) for c in zip(*parts)]
-    else:
-        cols = [np.zeros(0, np.int64)] * 3 + [np.zeros(0), np.zeros((0, T + 2), np.int64), np.zeros((0, T)),
-                                              np.zeros(0), np.zeros(0), np.zeros((0, 2)),
-                                              np.zeros(0, np.int64), np.zeros(0, np.int64)]
-    sample_of, inst, label, score, glob, iou, same_iou, other_iou, ij, psize, raw = cols
-    rows = np.concatenate(gt_rows) if gt_rows else np.zeros(0, np.int64)
-    n_inst = np.diff(store.inst_offsets)[idx]
-    gt_sample = np.repeat(idx, n_inst)
-    gsize = np.diff(store.vox_offsets)[rows]
-    boxes = store.inst_box[rows]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        pred_vis = np.where(raw > 0, psize / np.maximum(raw, 1), np.nan)
-    return AnalysisStats(
-        class_names=scorer.classes, thresholds=tuple(float(t) for t in scorer.thresholds),
-        sample_index=idx, sample_n_gt=n_inst,
-        sample_level=crowding_mod.sample_levels(n_inst, protocol.crowding),
-        pred_sample=sample_of.astype(np.int64), pred_inst=inst.astype(np.int64),
-        pred_label=label.astype(np.int64),
-        pred_score=score.astype(np.float64), pred_match=glob[:, :T].reshape(-1, T),
-        pred_iou=iou.reshape(-1, T), pred_same_iou=same_iou, pred_same_gt=glob[:, T],
-        pred_other_iou=other_iou, pred_other_gt=glob[:, T + 1],
-        pred_dist=_xy_distance(ij.reshape(-1, 2), grid),
-        pred_size=psize.astype(np.int64), pred_visibility=pred_vis,
-        gt_sample=gt_sample, gt_label=store.inst_label[rows].astype(np.int64),
-        gt_dist=np.hypot(boxes[:, 0], boxes[:, 1]), gt_size=gsize.astype(np.int64),
-        gt_visibility=np.concatenate(vis) if vis else np.zeros(0),
-    )
+        gt_rows = np.arange(int(store.inst_offsets[s]), int(store.inst_offsets[s + 1]))
+        lo, shape = np.asarray(grid.range_min, np.float64), np.asarray(grid.shape, np.int64)
+        vis = _box_visibility(np.ascontiguousarray(store.inst_box[gt_rows], np.float64),
+                              np.zeros(len(g_label), np.int64), cam[None, :], lo, float(grid.voxel_size),
+                              shape)
+        self._rows.append((s, pred.labels, pred.scores, local, iou, same[:, 0], other[:, 0], ij, psize, raw,
+                           gt_rows, vis))
+
+    def merge(self, other: AnalysisAccumulator) -> AnalysisAccumulator:
+        out = AnalysisAccumulator(None, self.protocol, self.scorer)
+        out._rows = self._rows + other._rows
+        return out
+
+    def shard(self) -> list[tuple]:
+        """The per-sample records, plain arrays (what a cluster worker sends back; no GT store)."""
+        return self._rows
+
+    def add_shard(self, records: list[tuple]) -> AnalysisAccumulator:
+        """Add the records of another process's :meth:`shard` (its samples must be new here)."""
+        self._rows.extend(records)
+        return self
+
+    def in_position_order(self) -> AnalysisAccumulator:
+        """The same samples sorted by position (shards of scenes put back in store order)."""
+        self._rows.sort(key=lambda r: r[0])
+        return self
+
+    def result(self) -> AnalysisStats:
+        sc, protocol, store = self.scorer, self.protocol, self.scorer.store
+        T = len(sc.thresholds)
+        idx = np.array([r[0] for r in self._rows], np.int64)
+        n_inst = np.diff(store.inst_offsets)[idx]
+        first_gt = np.concatenate([[0], np.cumsum(n_inst)[:-1]]).astype(np.int64)
+        parts = []
+        for (s, label, score, local, iou, same, other, ij, psize, raw, _, _), g0 in zip(self._rows, first_gt):
+            P = len(label)
+            glob = np.where(local >= 0, local + g0, -1)  # local GT index -> analysed-GT row
+            parts.append((np.full(P, s, np.int64), np.arange(P, dtype=np.int64), label, score, glob, iou,
+                          same, other, ij, psize, raw))
+        if parts:
+            cols = [np.concatenate(c) for c in zip(*parts)]
+        else:
+            i64, f64 = np.zeros(0, np.int64), np.zeros(0)
+            cols = [i64, i64, i64, f64, np.zeros((0, T + 2), np.int64), np.zeros((0, T)), f64, f64,
+                    np.zeros((0, 2)), i64, i64]
+        sample_of, inst, label, score, glob, iou, same_iou, other_iou, ij, psize, raw = cols
+        rows = np.concatenate([r[10] for r in self._rows]).astype(np.int64) if self._rows else \
+            np.zeros(0, np.int64)
+        vis = [r[11] for r in self._rows]
+        gt_sample = np.repeat(idx, n_inst)
+        gsize = np.diff(store.vox_offsets)[rows]
+        boxes = store.inst_box[rows]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pred_vis = np.where(raw > 0, psize / np.maximum(raw, 1), np.nan)
+        return AnalysisStats(
+            class_names=sc.classes, thresholds=tuple(float(t) for t in sc.thresholds),
+            sample_index=idx, sample_n_gt=n_inst,
+            sample_level=crowding_mod.sample_levels(n_inst, protocol.crowding),
+            pred_sample=sample_of.astype(np.int64), pred_inst=inst.astype(np.int64),
+            pred_label=label.astype(np.int64),
+            pred_score=score.astype(np.float64), pred_match=glob[:, :T].reshape(-1, T),
+            pred_iou=iou.reshape(-1, T), pred_same_iou=same_iou, pred_same_gt=glob[:, T],
+            pred_other_iou=other_iou, pred_other_gt=glob[:, T + 1],
+            pred_dist=_xy_distance(ij.reshape(-1, 2), protocol.grid),
+            pred_size=psize.astype(np.int64), pred_visibility=pred_vis,
+            gt_sample=gt_sample, gt_label=store.inst_label[rows].astype(np.int64),
+            gt_dist=np.hypot(boxes[:, 0], boxes[:, 1]), gt_size=gsize.astype(np.int64),
+            gt_visibility=np.concatenate(vis) if vis else np.zeros(0),
+        )
+
+
+def accumulate_analysis(store, predictions, protocol, samples: Iterable[int] | None = None,
+                        progress: bool = False) -> AnalysisStats:
+    """The analysis pass over ``samples`` (store positions, default all); predictions as for scoring."""
+    from metrics.sample import EvalSample
+
+    acc = AnalysisAccumulator(store, protocol)
+    idx = np.arange(store.n_samples) if samples is None else np.asarray(list(samples), dtype=np.int64)
+    if len(idx) and (idx.min() < 0 or idx.max() >= store.n_samples or len(np.unique(idx)) != len(idx)):
+        raise ValueError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
+    for s in tqdm(idx.tolist(), desc="analysis", unit="sample", disable=not progress):
+        token = str(store.sample_token[s])
+        acc.update(EvalSample(s, token, str(store.scene_name[s]), predictions.get(token)))
+    return acc.result()

@@ -9,6 +9,9 @@ import numpy as np
 
 from guide_bench import __version__
 from guide_bench.core.fileio import atomic_write
+from guide_bench.formats.run_dir import ANALYSIS as ANALYSIS_FILE
+from guide_bench.formats.run_dir import ANALYSIS_SCHEMA as SCHEMA
+from guide_bench.formats.run_dir import PER_SAMPLE as PER_SAMPLE_FILE
 from metrics.analysis import AnalysisStats
 from metrics.breakdown import all_breakdowns
 from metrics.data_classes import OccupancyStats
@@ -16,10 +19,7 @@ from metrics.errors import error_breakdown
 from metrics.per_sample import per_sample_table, worst_samples
 from metrics.summary import write_json
 
-SCHEMA = "guide-bench-metrics-analysis"
 SCHEMA_VERSION = 1
-PER_SAMPLE_FILE = "per_sample.csv"
-ANALYSIS_FILE = "metrics_analysis.json"
 
 
 def analysis_numbers(a: AnalysisStats, protocol, parallel: bool = False) -> tuple[dict, dict]:

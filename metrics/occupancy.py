@@ -19,6 +19,7 @@ from metrics.ap import average_precision
 from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats
 from metrics.matching import score_sample
 from metrics.miou import iou_per_class
+from metrics.sample import EvalSample
 from metrics.schema import GENERAL_MIOU, miou_name
 
 log = logging.getLogger(__name__)
@@ -30,9 +31,9 @@ def evaluate_occupancy(store, predictions, protocol, samples: Iterable[int] | No
     return compute(accumulate(store, predictions, protocol, samples, progress), protocol)
 
 
-def _get(predictions, token: str, n_classes: int, n_voxels: int) -> SamplePrediction:
-    """The sample's predictions, checked enough that the kernels cannot index out of bounds."""
-    pred = predictions.get(token)
+def checked_prediction(pred: SamplePrediction | None, token: str, n_classes: int,
+                       n_voxels: int) -> SamplePrediction:
+    """``pred`` (None: no predictions) checked enough that the kernels cannot index out of bounds."""
     if pred is None:
         return SamplePrediction.empty()
     n = len(pred.labels)
@@ -45,8 +46,8 @@ def _get(predictions, token: str, n_classes: int, n_voxels: int) -> SamplePredic
     return pred
 
 
-class _SampleScorer:
-    """Protocol lookups and scratch buffers shared by every sample of one ``accumulate`` call."""
+class SampleScorer:
+    """Protocol lookups and scratch buffers shared by every sample of one scoring pass."""
 
     def __init__(self, store, protocol):
         occ = protocol.occupancy_map  # (mask_predictions_with_camera: the loader admits true only)
@@ -76,6 +77,9 @@ class _SampleScorer:
         max_gt = int(np.diff(store.inst_offsets).max()) if store.n_samples else 0
         owner = np.full(self.V, -1, np.int16 if max_gt < 2**15 else np.int64)
         self.buffers = (owner, np.full(self.V, -1, np.int8), np.full(self.V, -1, np.int8))
+
+    def check(self, pred: SamplePrediction | None, token: str) -> SamplePrediction:
+        return checked_prediction(pred, token, len(self.classes), self.V)
 
     def gt(self, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Labels, voxel offsets (from 0) and voxels of sample s's evaluation GT instances."""
@@ -111,38 +115,91 @@ def _sample_positions(store, samples) -> np.ndarray:
     return np.asarray(samples, dtype=np.int64)
 
 
+class OccupancyAccumulator:
+    """mAP_occ / mIoU / crowding statistics of the samples it is given (metrics/sample.py):
+    ``update(sample)`` matches one sample's predictions against its GT store entry (the
+    sample's ``position``), ``result()`` is the :class:`OccupancyStats` of every sample so far
+    (shards in any order: the tie order keys on (sample, instance), not on arrival)."""
+
+    name = "occupancy"
+
+    def __init__(self, store, protocol, scorer: SampleScorer | None = None):
+        self.scorer = scorer or SampleScorer(store, protocol)
+        self._rows: list[tuple] = []
+
+    def update(self, sample) -> None:
+        sc = self.scorer
+        s = int(sample.position)
+        pred = sc.check(sample.pred, sample.token)
+        K = sc.K
+        miou = (np.zeros(K, np.int64), np.zeros(K, np.int64), np.zeros(K, np.int64))
+        n_gt, tp, iou = sc(s, pred, miou)
+        self._rows.append((s, n_gt, miou, pred.labels, pred.scores, tp, iou))
+
+    def merge(self, other: OccupancyAccumulator) -> OccupancyAccumulator:
+        out = OccupancyAccumulator(None, None, self.scorer)
+        out._rows = self._rows + other._rows
+        return out
+
+    def shard(self) -> list[tuple]:
+        """The per-sample records, plain arrays (what a cluster worker sends back; no GT store)."""
+        return self._rows
+
+    def add_shard(self, records: list[tuple]) -> OccupancyAccumulator:
+        """Add the records of another process's :meth:`shard` (its samples must be new here)."""
+        self._rows.extend(records)
+        return self
+
+    def in_position_order(self) -> OccupancyAccumulator:
+        """The same samples sorted by position (shards of scenes put back in store order)."""
+        self._rows.sort(key=lambda r: r[0])
+        return self
+
+    def result(self) -> OccupancyStats:
+        sc, rows = self.scorer, self._rows
+        C, K, T = len(sc.classes), sc.K, len(sc.thresholds)
+        idx = np.array([r[0] for r in rows], np.int64)
+        if len(np.unique(idx)) != len(idx):
+            raise ValueError("occupancy statistics: a sample was scored twice")
+        n_gt = np.array([r[1] for r in rows], np.int64).reshape(-1, C)
+        m_tp, m_pred, m_gt = (np.array([r[2][i] for r in rows], np.int64).reshape(-1, K) for i in range(3))
+        n = [len(r[3]) for r in rows]
+        if rows:
+            pred_sample = np.repeat(idx, n)
+            pred_inst = np.concatenate([np.arange(k, dtype=np.int64) for k in n])
+            label = np.concatenate([r[3] for r in rows]).astype(np.int64)
+            score = np.concatenate([r[4] for r in rows]).astype(np.float64)
+            tp = np.concatenate([r[5] for r in rows]).astype(bool).reshape(-1, T)
+            iou = np.concatenate([r[6] for r in rows]).astype(np.float64).reshape(-1, T)
+        else:
+            pred_sample = pred_inst = label = np.zeros(0, np.int64)
+            score, tp, iou = np.zeros(0), np.zeros((0, T), bool), np.zeros((0, T))
+        return OccupancyStats(
+            class_names=sc.classes, thresholds=tuple(float(t) for t in sc.thresholds),
+            miou_classes=sc.miou_classes, sample_index=idx,
+            sample_scene=np.asarray(sc.store.scene_name)[idx], n_gt=n_gt, pred_sample=pred_sample,
+            pred_inst=pred_inst, pred_label=label, pred_score=score, pred_tp=tp, pred_iou=iou,
+            miou_tp=m_tp, miou_pred=m_pred, miou_gt=m_gt,
+        )
+
+
 def accumulate(store, predictions, protocol, samples: Iterable[int] | None = None,
                progress: bool = False) -> OccupancyStats:
     """Match every sample's predictions against its GT; keep per-prediction and per-sample counts.
 
-    ``samples``: the samples to score (default all), as store positions (ints) or as sample
+    ``predictions``: anything with ``get(token) -> SamplePrediction | None`` (a prediction file, a
+    dict). ``samples``: the samples to score (default all), as store positions (ints) or as sample
     tokens (strings). A sample absent from ``predictions`` counts as one with no predictions;
     checking coverage is the caller's job.
     """
-    scorer = _SampleScorer(store, protocol)
+    acc = OccupancyAccumulator(store, protocol)
     idx = np.arange(store.n_samples) if samples is None else _sample_positions(store, samples)
     if len(idx) and (idx.min() < 0 or idx.max() >= store.n_samples or len(np.unique(idx)) != len(idx)):
         raise ValueError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
-    S, C, K, T = len(idx), len(scorer.classes), scorer.K, len(scorer.thresholds)
-    n_gt = np.zeros((S, C), np.int64)
-    m_tp, m_pred, m_gt = (np.zeros((S, K), np.int64) for _ in range(3))
-    parts = []
-    for row, s in enumerate(Progress(idx.tolist(), desc="score", disable=not progress)):
-        pred = _get(predictions, str(store.sample_token[s]), C, scorer.V)
-        n_gt[row], tp, iou = scorer(s, pred, (m_tp[row], m_pred[row], m_gt[row]))
-        n = len(pred)
-        parts.append((np.full(n, s, np.int64), np.arange(n, dtype=np.int64), pred.labels, pred.scores,
-                      tp, iou))
-    cols = [np.concatenate(c) for c in zip(*parts)] if parts else \
-        [np.zeros(0, np.int64)] * 3 + [np.zeros(0), np.zeros((0, T), bool), np.zeros((0, T))]
-    return OccupancyStats(
-        class_names=scorer.classes, thresholds=tuple(float(t) for t in scorer.thresholds),
-        miou_classes=scorer.miou_classes, sample_index=idx, sample_scene=np.asarray(store.scene_name)[idx],
-        n_gt=n_gt, pred_sample=cols[0].astype(np.int64), pred_inst=cols[1].astype(np.int64),
-        pred_label=cols[2].astype(np.int64), pred_score=cols[3].astype(np.float64),
-        pred_tp=cols[4].astype(bool).reshape(-1, T), pred_iou=cols[5].astype(np.float64).reshape(-1, T),
-        miou_tp=m_tp, miou_pred=m_pred, miou_gt=m_gt,
-    )
+    for s in Progress(idx.tolist(), desc="score", disable=not progress):
+        token = str(store.sample_token[s])
+        acc.update(EvalSample(s, token, str(store.scene_name[s]), predictions.get(token)))
+    return acc.result()
 
 
 def pooled_order(score: np.ndarray, sample: np.ndarray, inst: np.ndarray, later_first: bool) -> np.ndarray:

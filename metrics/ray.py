@@ -9,6 +9,7 @@ vegetation, 17 free); the tables cover the 17 non-free classes.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -140,10 +141,12 @@ class RayStats:
     tp: np.ndarray | None = None  # (J, C)
     pq_samples: int = 0  # samples with instance grids
     pq_tp: np.ndarray | None = None
-    pq_iou: np.ndarray | None = None  # float64
     pq_fp: np.ndarray | None = None
     pq_fn: np.ndarray | None = None
     sample_tokens: list = field(default_factory=list)
+    # per-sample IoU sums: their total is rounded once (math.fsum), so it does not depend on the
+    # order samples arrive in: shards on threads or workers merge to the one-pass number exactly
+    pq_iou_parts: list = field(default_factory=list, repr=False)
 
     def __post_init__(self):
         C = len(self.cfg.class_names)
@@ -153,8 +156,6 @@ class RayStats:
         for k in ("tp", "pq_tp", "pq_fp", "pq_fn"):
             if getattr(self, k) is None:
                 setattr(self, k, _zeros(self.cfg))
-        if self.pq_iou is None:
-            self.pq_iou = _zeros(self.cfg, np.float64)
 
     def add(self, rays: SampleRays, n_origins: int, token: str = "") -> None:
         """Add one sample's kept rays (RayPQ too when both instance arrays are present)."""
@@ -168,7 +169,7 @@ class RayStats:
         if c.pq is not None:
             tp, iou, fp, fn = c.pq
             self.pq_tp += tp
-            self.pq_iou += iou
+            self.pq_iou_parts.append(np.asarray(iou, np.float64))
             self.pq_fp += fp
             self.pq_fn += fn
             self.pq_samples += 1
@@ -187,10 +188,20 @@ class RayStats:
             raise ValueError(f"ray statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
         out = RayStats(self.cfg)
         for k in ("n_samples", "n_rays", "n_cast", "n_origins", "pq_samples", "gt_cnt", "pred_cnt", "tp",
-                  "pq_tp", "pq_iou", "pq_fp", "pq_fn"):
+                  "pq_tp", "pq_fp", "pq_fn"):
             setattr(out, k, getattr(self, k) + getattr(other, k))
         out.sample_tokens = self.sample_tokens + other.sample_tokens
+        out.pq_iou_parts = self.pq_iou_parts + other.pq_iou_parts
         return out
+
+    @property
+    def pq_iou(self) -> np.ndarray:
+        """(J, C) float64: the sum over samples of the matched segments' IoUs, rounded once."""
+        parts = self.pq_iou_parts
+        if not parts:
+            return _zeros(self.cfg, np.float64)
+        stacked = np.stack(parts).reshape(len(parts), -1)
+        return np.array([math.fsum(col) for col in stacked.T]).reshape(parts[0].shape)
 
 
 def relabel_gt_segments(cfg: RayConfig, gt_label: np.ndarray, gt_inst: np.ndarray) -> np.ndarray:

@@ -14,12 +14,10 @@ import json
 import logging
 import zipfile
 import zlib
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numba
 import numpy as np
-from tqdm import tqdm
 
 from guide_bench.core.fileio import read_npy_member
 from guide_bench.core.protocol import Protocol
@@ -124,12 +122,17 @@ class PaintedPredictions:
     instance covering it (descending score, equal scores: the later instance first, the
     protocol's tie order), over ``background`` semantics (default: all free, instance 0)."""
 
-    def __init__(self, predictions, protocol: Protocol, cfg, background=None):
-        self.preds, self.cfg, self.background = predictions, cfg, background
+    def __init__(self, protocol: Protocol, cfg, background=None, predictions=None):
+        self.cfg, self.background, self.predictions = cfg, background, predictions
         self.later_first = protocol.occupancy_map.tie_order == "later_first"
         self.to_occ3d = np.array([protocol.occ3d_index(c) for c in protocol.detection_classes], np.int64)
 
     def get(self, token: str):
+        """The painted grids of ``predictions.get(token)`` (the source given at construction)."""
+        return self.paint(token, self.predictions.get(token) if self.predictions is not None else None)
+
+    def paint(self, token: str, pred):
+        """(semantics, instance ids) grids of one sample's instance predictions ``pred`` (or None)."""
         cfg = self.cfg
         if self.background is not None:
             sem, _ = self.background.get(token)
@@ -137,7 +140,6 @@ class PaintedPredictions:
         else:
             sem = np.full(int(np.prod(cfg.shape)), cfg.free, np.uint8)
         inst = np.zeros(sem.size, np.int32)
-        pred = self.preds.get(token)
         if pred is not None and len(pred.labels):
             n = len(pred.labels)
             k = np.arange(n)
@@ -155,135 +157,87 @@ class PaintedPredictions:
         return sem.reshape(cfg.shape), inst.reshape(cfg.shape)
 
 
-def evaluate_rays(store, gt: GTSource, preds, poses: ScenePoses, cfg, samples=None, progress: bool = False,
-                  panoptic: bool | None = None, threads: int | None = None):
-    """Accumulate RayIoU (and RayPQ when GT and predictions both carry instances) over the
-    store's samples (``samples``: store positions, default all) into a metrics.ray.RayStats.
+class RayAccumulator:
+    """RayIoU / RayPQ counts of the samples it is given (metrics/sample.py): the GT grids come
+    from the sample's ``ray_gt`` grid, the prediction grids from ``ray_pred``, the origins from
+    ``poses``. RayPQ runs when the first sample's GT and prediction both carry instances; every
+    later sample must then carry them too. ``parallel``: cast each sample's rays on numba's
+    threads (when samples are not already spread over threads)."""
 
-    ``threads`` (default numba's thread count): samples run on that many threads, each casting
-    on its own thread without the GIL, so reading, painting and counting overlap the casting
-    of other samples; counts are added in sample order, so the result does not depend on it.
-    """
-    from metrics.ray import RayStats
+    name = "ray"
+
+    def __init__(self, cfg, poses: ScenePoses, parallel: bool = True):
+        from metrics.ray import RayStats
+
+        self.cfg, self.poses, self.parallel = cfg, poses, parallel
+        self.stats = RayStats(cfg)
+        self.panoptic: bool | None = None
+        self.no_origin = 0
+
+    def update(self, sample) -> None:
+        from metrics.ray import cast_sample, sample_counts
+
+        token = sample.token
+        origins = self.poses.origins(token)
+        g_sem, g_inst = sample.grid("ray_gt")
+        p_sem, p_inst = sample.grid("ray_pred")
+        if self.panoptic is None:
+            self.panoptic = g_inst is not None and p_inst is not None
+        if self.panoptic and (g_inst is None or p_inst is None):
+            which = "GT" if g_inst is None else "prediction"
+            raise ValueError(f"sample {token}: the {which} has no instance grid but earlier samples had one")
+        rays = cast_sample(self.cfg, origins, g_sem, p_sem, g_inst if self.panoptic else None,
+                           p_inst if self.panoptic else None, parallel=self.parallel)
+        self.stats.add_counts(sample_counts(self.cfg, rays), len(origins), token)
+        self.no_origin += len(origins) == 0
+
+    def merge(self, other: RayAccumulator) -> RayAccumulator:
+        if None not in (self.panoptic, other.panoptic) and self.panoptic != other.panoptic:
+            raise ValueError("ray statistics: some samples carry instance grids and others do not")
+        out = RayAccumulator(self.cfg, self.poses, self.parallel)
+        out.stats = self.stats.merge(other.stats)
+        out.panoptic = self.panoptic if self.panoptic is not None else other.panoptic
+        out.no_origin = self.no_origin + other.no_origin
+        return out
+
+    def result(self):
+        return self.stats
+
+
+def ray_block(acc: RayAccumulator, kind: str) -> dict:
+    """The ``ray`` block of metrics_summary.json."""
+    from metrics.ray import compute
+
+    if acc.no_origin:
+        log.warning("%d samples have no ray origin within |x|, |y| < 39 m (no rays)", acc.no_origin)
+    if acc.panoptic is False:
+        log.info("RayPQ skipped: the GT or the predictions carry no instance grid (RayPQ needs a sparseocc "
+                 "build-gt and instance predictions)")
+    block = compute(acc.stats)
+    block["predictions"] = kind
+    return block
+
+
+def evaluate_rays(store, gt: GTSource, preds, poses: ScenePoses, cfg, samples=None, progress: bool = False,
+                  threads: int | None = None):
+    """RayIoU (and RayPQ when GT and predictions both carry instances) over the store's samples
+    (``samples``: store positions, default all) into a metrics.ray.RayStats; ``preds.get(token)
+    -> (semantics, instances | None)``. ``threads`` (default numba's): samples on that many
+    threads, each casting without the GIL; shards merge in sample order."""
+    from guide_bench.core.walk import walk
+    from metrics.sample import EvalSample
 
     idx = list(range(store.n_samples) if samples is None else samples)
     threads = numba.get_num_threads() if threads is None else max(1, int(threads))
-    stats = RayStats(cfg)
-    if not idx:
-        return stats
-    job = _SampleJob(store, gt, preds, poses, cfg, panoptic, parallel=threads == 1)
-    bar = tqdm(total=len(idx), desc="rays", unit="sample", disable=not progress)
-    no_origin = 0
+    loaders = {"ray_gt": lambda s: gt.get(s.scene, s.token), "ray_pred": lambda s: preds.get(s.token)}
 
-    def add(counts, n_origins, token):
-        nonlocal no_origin
-        stats.add_counts(counts, n_origins, token)
-        no_origin += n_origins == 0
-        bar.update()
+    def read(i: int) -> EvalSample:
+        s = idx[i]
+        return EvalSample(s, str(store.sample_token[s]), str(store.scene_name[s]), loaders=loaders)
 
-    add(*job(idx[0]))  # the first sample settles `panoptic` for the others
-    pool = ThreadPoolExecutor(threads) if threads > 1 else None
-    try:
-        for result in (pool.map(job, idx[1:]) if pool else map(job, idx[1:])):
-            add(*result)
-    finally:
-        bar.close()
-        if pool:
-            pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C: drop the samples not started
-    if no_origin:
-        log.warning("%d samples have no ray origin within |x|, |y| < 39 m (no rays)", no_origin)
-    return stats
-
-
-class _SampleJob:
-    """One sample's ray counts: read its GT and prediction grids, cast, count."""
-
-    def __init__(self, store, gt, preds, poses, cfg, panoptic, parallel):
-        self.store, self.gt, self.preds, self.poses, self.cfg = store, gt, preds, poses, cfg
-        self.panoptic, self.parallel = panoptic, parallel
-
-    def __call__(self, s: int):
-        from metrics.ray import cast_sample, sample_counts
-
-        token, scene = str(self.store.sample_token[s]), str(self.store.scene_name[s])
-        origins = self.poses.origins(token)
-        g_sem, g_inst = self.gt.get(scene, token)
-        p_sem, p_inst = self.preds.get(token)
-        if self.panoptic is None:
-            self.panoptic = g_inst is not None and p_inst is not None
-            if not self.panoptic:
-                log.info("RayPQ skipped: %s", "the GT has no instances (Occ3D gts, not a sparseocc build-gt)"
-                         if g_inst is None else "the predictions carry no instance grid")
-        if self.panoptic and (g_inst is None or p_inst is None):
-            which = "GT" if g_inst is None else "prediction"
-            raise ValueError(f"sample {token}: the {which} has no instance grid "
-                             "but earlier samples had one")
-        rays = cast_sample(self.cfg, origins, g_sem, p_sem, g_inst if self.panoptic else None,
-                           p_inst if self.panoptic else None, parallel=self.parallel)
-        return sample_counts(self.cfg, rays), len(origins), token
-
-
-# ----------------------------------------------------------------------------- score --ray
-
-
-def add_ray_arguments(p) -> None:
-    ray = p.add_argument_group("SparseOcc's RayIoU / RayPQ (docs/ray_metrics.md)")
-    ray.add_argument("--ray", action="store_true", help="also compute RayIoU (and RayPQ with instance GT)")
-    ray.add_argument("--ray-gt", metavar="DIR",
-                     help="labels.npz tree <scene>/<sample_token>/labels.npz: a `build-gt --convention "
-                          "sparseocc` output (RayIoU and RayPQ) or the Occ3D gts (RayIoU); default: the GT "
-                          "store's directory when it was built in the sparseocc convention")
-    ray.add_argument("--ray-preds", metavar="DIR",
-                     help="SparseOcc-format predictions <sample_token>.npz (pred, optional pano_inst) "
-                          "instead of PREDS' instances")
-    ray.add_argument("--ray-background", metavar="DIR",
-                     help="SparseOcc-format folder whose `pred` semantics lie under PREDS' painted instances")
-    ray.add_argument("--ray-origins", metavar="PKL|DIR",
-                     help="keyframe poses: an infos .pkl or a nuScenes dataroot "
-                          "(default: --infos, else --nusc)")
-
-
-def score_rays(args, store, store_path: Path, preds, protocol: Protocol) -> tuple[dict, dict]:
-    """The ``ray`` block of metrics_summary.json and the inputs it read, for ``score --ray``."""
-    from guide_bench.core.fileio import sha256_file
-    from guide_bench.formats.ray_origins import load_poses
-    from metrics.ray import compute
-
-    cfg = ray_config(protocol)
-    gt_dir = args.ray_gt
-    if gt_dir is None:
-        if store.meta.get("convention") != "sparseocc":
-            raise ValueError("--ray needs --ray-gt DIR (the Occ3D gts or a sparseocc build-gt output): "
-                             f"the GT store {store_path} was built in the "
-                             f"{store.meta.get('convention')!r} convention")
-        gt_dir = store_path.parent
-    origins = args.ray_origins or args.infos or args.nusc
-    if origins is None:
-        raise ValueError("--ray needs the keyframe poses: --ray-origins (infos .pkl or nuScenes dataroot), "
-                         "--infos or --nusc")
-    if args.ray_preds and args.ray_background:
-        raise ValueError("--ray-preds and --ray-background exclude each other")
-    gt = GTSource(gt_dir, cfg)
-    if args.ray_preds:
-        source = SparseOccPredictions(args.ray_preds, cfg)
-        kind = "sparseocc folder"
-    else:
-        bg = SparseOccPredictions(args.ray_background, cfg) if args.ray_background else None
-        source = PaintedPredictions(preds, protocol, cfg, bg)
-        kind = "painted instances" + (" over a background" if bg else " over free space")
-    poses = load_poses(origins, getattr(args, "version", "v1.0-trainval"))
-    # Gaussian predictions are splatted as they are read, on numba's threads already
-    threads = 1 if getattr(preds, "has_gaussians", False) and not args.ray_preds else None
-    stats = evaluate_rays(store, gt, source, poses, cfg, progress=not args.no_progress, threads=threads)
-    block = compute(stats)
-    block["predictions"] = kind
-    inputs = {"gt": str(Path(gt_dir).resolve()), "origins": str(Path(origins).resolve()),
-              "predictions": str(Path(args.ray_preds).resolve()) if args.ray_preds else "PREDS"}
-    if Path(origins).is_file():
-        inputs["origins_sha256"] = sha256_file(origins)
-    if args.ray_background:
-        inputs["background"] = str(Path(args.ray_background).resolve())
-    return block, inputs
+    acc, = walk(len(idx), read, [lambda: RayAccumulator(cfg, poses, parallel=threads == 1)], threads=threads,
+                progress=progress, desc="rays")
+    return acc.stats
 
 
 def format_ray(block: dict) -> str:

@@ -8,8 +8,8 @@ reports look numbers and intervals up with them.
 
 from __future__ import annotations
 
-SUMMARY_SCHEMA = "guide-bench-metrics-summary"
-DETAILS_SCHEMA = "guide-bench-metrics-details"
+from guide_bench.formats.run_dir import DETAILS_SCHEMA, SUMMARY_SCHEMA  # noqa: F401 (one place: the run dir)
+
 SCHEMA_VERSION = 1
 READABLE_VERSIONS = (1,)  # summary versions the reports read
 

@@ -49,7 +49,7 @@ def test_bad_scheduler_is_one_line_before_any_work(tmp_path, capsys):
 
 def test_dask_is_imported_only_with_scheduler():
     code = ("import sys, guide_bench.cli, gt_builder.runner, guide_bench.commands.score\n"
-            "import guide_bench.core.cluster, guide_bench.commands.score_cluster\n"
+            "import guide_bench.core.cluster, guide_bench.evaluation.cluster\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env=dict(os.environ, PYTHONPATH=os.getcwd()))
@@ -64,8 +64,9 @@ def test_scene_shards_keep_serial_order_within_and_first_appearance_across():
 
 def test_scene_shards_merged_in_any_order_equal_one_accumulate():
     """What score --scheduler does with the per-scene results, on interleaved scenes."""
-    from guide_bench.commands.score_cluster import in_store_order
     from metrics import accumulate
+    from metrics.occupancy import OccupancyAccumulator
+    from metrics.sample import EvalSample
     from tests.metrics_helpers import to_sample_predictions
 
     protocol = P
@@ -74,8 +75,14 @@ def test_scene_shards_merged_in_any_order_equal_one_accumulate():
     preds = to_sample_predictions(raw)
     whole = accumulate(store, preds, protocol)
     shards = scene_shards(range(10), lambda s: store.scene_name[s])
-    parts = [accumulate(store, preds, protocol, sh.items) for sh in shards[::-1]]
-    merged = in_store_order(parts[0].merge(*parts[1:]))
+    client = OccupancyAccumulator(store, protocol)
+    for sh in shards[::-1]:  # each shard on its own "worker", records sent back in any order
+        worker = OccupancyAccumulator(store, protocol)
+        for s in sh.items:
+            token = str(store.sample_token[s])
+            worker.update(EvalSample(s, token, str(store.scene_name[s]), preds.get(token)))
+        client.add_shard(worker.shard())
+    merged = client.in_position_order().result()
     assert len(whole.pred_sample) > 0
     for f in dataclasses.fields(whole):
         a, b = getattr(whole, f.name), getattr(merged, f.name)

@@ -4,6 +4,7 @@ line and status 130, and the rerun resumes to the same bytes; every command's me
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -135,12 +136,32 @@ def test_score_interrupt_message(tiny, tmp_path, monkeypatch, capsys):
     assert main(build_args(tiny, gt, 1)) == 0
     write_baseline(read_gt_store(gt), tmp_path / "p.pkl", seed=0)
     capsys.readouterr()
-    monkeypatch.setattr(occ, "_get", _raise_on_call(5, occ._get))
+    monkeypatch.setattr(occ, "checked_prediction", _sigint_on_call(5, occ.checked_prediction))
     assert main(["score", str(tmp_path / "p.pkl"), "--gt", str(gt), "--out", str(tmp_path / "run"),
                  "--no-progress"]) == 130
-    assert capsys.readouterr().err.splitlines() == \
-        ["guide-bench score: interrupted after 4 of 12 samples; nothing written"]
-    assert not (tmp_path / "run").exists()
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and re.fullmatch(r"guide-bench score: interrupted after [2-9] of 12 samples; "
+                                          r"nothing written", err[0]), err
+    assert not (tmp_path / "run" / "metrics_summary.json").exists()  # the lock's folder may stay
+
+
+def _sigint_on_call(k: int, real):
+    """A wrapper of ``real`` whose k-th call, on whichever thread, sends this process a real
+    SIGINT (Ctrl-C) and waits for the main thread to take it: score walks samples on threads."""
+    import threading
+
+    calls, lock = [], threading.Lock()
+
+    def f(*a, **kw):
+        with lock:
+            calls.append(1)
+            n = len(calls)
+        if n == k:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)
+        return real(*a, **kw)
+
+    return f
 
 
 def test_ceiling_and_demo_interrupt_messages(tiny, tmp_path, monkeypatch, capsys):

@@ -21,6 +21,7 @@ LAYER_OF = (
     ("gt_builder", "gt_builder"),
     ("metrics", "metrics"),
     ("guide_bench.model", "model"),
+    ("guide_bench.evaluation", "evaluation"),
     ("reports", "reports"),
     ("guide_bench.commands", "cli"),
     ("guide_bench.cli", "cli"),
@@ -35,7 +36,8 @@ ALLOWED = {
     **{e: {"core", "formats", e} for e in ENGINES},
     "model": {"core", "formats", "splat", "gt_builder", "model"},
     "reports": {"core", "formats", "metrics", "reports"},
-    "cli": {"core", "formats", *ENGINES, "model", "reports", "cli"},
+    "evaluation": {"core", "formats", "splat", "metrics", "evaluation"},
+    "cli": {"core", "formats", *ENGINES, "model", "reports", "evaluation", "cli"},
 }
 # Third-party packages only some layers may import.
 RESTRICTED = {"torch": {"model", "cli"}}

@@ -72,7 +72,7 @@ def test_painted_instances_match_the_library(tiny, capsys):
     from guide_bench.formats.predictions import read_predictions
 
     preds = read_predictions(d / "preds.pkl", P)
-    stats = evaluate_rays(store, GTSource(d / "gt", CFG), PaintedPredictions(preds, P, CFG),
+    stats = evaluate_rays(store, GTSource(d / "gt", CFG), PaintedPredictions(P, CFG, predictions=preds),
                           poses_from_infos(d / "data" / "nuscenes_infos_val.pkl"), CFG)
     want = json.loads(json.dumps(compute(stats), allow_nan=True).replace("NaN", "null"))
     got = dict(s["ray"])
@@ -91,7 +91,7 @@ def test_samples_on_threads_give_the_one_thread_statistics(tiny):
     d, store = tiny
     from guide_bench.formats.predictions import read_predictions
 
-    preds = PaintedPredictions(read_predictions(d / "preds.pkl", P), P, CFG)
+    preds = PaintedPredictions(P, CFG, predictions=read_predictions(d / "preds.pkl", P))
     poses = poses_from_infos(d / "data" / "nuscenes_infos_val.pkl")
     one, three = (evaluate_rays(store, GTSource(d / "gt", CFG), preds, poses, CFG, threads=n) for n in (1, 3))
     assert one.pq_samples == store.n_samples and one.sample_tokens == three.sample_tokens

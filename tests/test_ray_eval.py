@@ -25,14 +25,14 @@ def test_painting_by_descending_score_later_first_on_ties():
     car, truck, ped = (P.detection_classes.index(c) for c in ("car", "truck", "pedestrian"))
     # instance 0 car 0.5 on voxels 10, 11; 1 truck 0.9 on 11, 12; 2 pedestrian 0.9 on 12, 13
     p = pred([car, truck, ped], [0.5, 0.9, 0.9], [[10, 11], [11, 12], [12, 13]])
-    sem, inst = PaintedPredictions({"t": p}, P, CFG).get("t")
+    sem, inst = PaintedPredictions(P, CFG, predictions={"t": p}).get("t")
     sem, inst = sem.reshape(-1), inst.reshape(-1)
     occ = {c: P.occ3d_index(c) for c in ("car", "truck", "pedestrian", "free")}
     # ranks: pedestrian (0.9, later) 0, truck 1, car 2; ids = rank + 1
     assert list(sem[10:14]) == [occ["car"], occ["truck"], occ["pedestrian"], occ["pedestrian"]]
     assert list(inst[10:14]) == [3, 2, 1, 1]
     assert sem[9] == occ["free"] and inst[9] == 0 and (sem != occ["free"]).sum() == 4
-    sem, inst = PaintedPredictions({}, P, CFG).get("missing")  # no prediction: all free
+    sem, inst = PaintedPredictions(P, CFG, predictions={}).get("missing")  # no prediction: all free
     assert (sem == occ["free"]).all() and not inst.any()
 
 

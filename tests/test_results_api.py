@@ -68,45 +68,60 @@ def test_analysis_leaves_the_summary_and_details_unchanged(runs):
     assert not (d / "runs" / "plain" / "metrics_analysis.json").exists()
 
 
-def test_analysis_beside_the_scoring_pass_equals_the_analysis_after_it(runs, tmp_path):
-    # score runs the analysis pass in a second thread; run it after the scoring pass instead
-    from guide_bench.commands.score import _analysis_beside, _write_analysis
+def test_one_walk_on_threads_equals_separate_passes(runs, tmp_path):
+    # score's walk feeds occupancy and analysis from one read per sample, on 2 threads in chunks;
+    # the separate single-threaded passes must give the same files byte for byte
     from guide_bench.formats.gt_store import read_gt_store
     from guide_bench.formats.predictions import read_predictions
     from metrics import accumulate
+    from metrics.analysis import accumulate_analysis
+    from metrics.analysis_output import build_analysis, write_analysis
 
     d, _ = runs
     store = read_gt_store(d / "gt" / "gt_store_test.npz")
     preds = read_predictions(d / "a.pkl", P)
-    _write_analysis(store, preds, accumulate(store, preds, P), P, tmp_path, False)
+    stats = accumulate(store, preds, P)
+    analysis = accumulate_analysis(store, preds, P)
+    write_analysis(tmp_path, *build_analysis(stats, analysis, P, store.sample_token))
     for f in ("metrics_analysis.json", "per_sample.csv"):
         assert (tmp_path / f).read_bytes() == (d / "runs" / "a" / f).read_bytes()
 
-    class Broken:  # an error in the thread reaches the caller
-        def get(self, token):
-            raise ValueError(f"bad sample {token}")
 
-    with pytest.raises(ValueError, match="bad sample"):
-        _analysis_beside(store, Broken(), P)[0].result()
+def test_an_error_in_a_walk_thread_reaches_the_caller():
+    from guide_bench.core.walk import walk
+
+    class Acc:
+        def update(self, sample):
+            if sample == 7:
+                raise ValueError(f"bad sample {sample}")
+
+        def merge(self, other):
+            return self
+
+    with pytest.raises(ValueError, match="bad sample 7"):
+        walk(20, lambda i: i, [Acc], threads=2, progress=False)
 
 
-def test_two_passes_share_each_decoded_sample():
-    from guide_bench.commands.score import _SharedDecode
+def test_the_walk_reads_each_sample_once_and_merges_chunks_in_order():
+    from guide_bench.core.walk import walk
 
-    calls = []
+    reads = []
 
-    class Counting:
-        def get(self, token):
-            calls.append(token)
-            return None if token == "missing" else [token]
+    class Seen:
+        def __init__(self):
+            self.items = []
 
-    shared = _SharedDecode(Counting())
-    tokens = ["a", "b", "missing", "c"]
-    first = [shared.get(t) for t in tokens[:2]]  # one pass ahead of the other
-    second = [shared.get(t) for t in tokens]
-    first += [shared.get(t) for t in tokens[2:]]
-    assert calls == tokens and first == second == [["a"], ["b"], None, ["c"]]
-    assert first[0] is second[0] and not shared._memo
+        def update(self, sample):
+            self.items.append(sample)
+
+        def merge(self, other):
+            out = Seen()
+            out.items = self.items + other.items
+            return out
+
+    a, b = walk(50, lambda i: reads.append(i) or i, [Seen, Seen], threads=2, progress=False)
+    assert sorted(reads) == list(range(50))  # one read per sample, however many families
+    assert a.items == b.items == list(range(50))  # chunks merged in sample order
 
 
 def test_frames_agree_with_the_summary(runs):

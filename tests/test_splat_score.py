@@ -103,3 +103,29 @@ def test_voxelizers_of_the_splat_module_checked():
     np.testing.assert_array_equal(got, want)
     with pytest.raises(ValueError, match="unknown keys"):
         voxelizer("exact", PROTO)({**g, "opacity": 1}, np.array([0]))
+
+
+def test_score_splats_each_gaussian_sample_once(tmp_path, monkeypatch):
+    # one walk: occupancy and the analysis read the same decoded (splatted) sample
+    import guide_bench.splat.splatting as splatting
+
+    cars = [block(100 + 6 * i, 104 + 6 * i, 100, 102, 2, 4) for i in range(3)]
+    st = make_store([{"gts": [(0, c)], "cam": np.ones(V, bool)} for c in cars])
+    write_gt_store(tmp_path / "gt_store_t.npz", st)
+    results = {f"tok{i:04d}": {"labels": [0], "scores": [0.9], "gaussians": per_voxel_gaussians(c)}
+               for i, c in enumerate(cars)}
+    preds = write_preds(tmp_path / "p.pkl", results)
+    calls = []
+    real = splatting.splat_instances
+
+    def counting(means, *a, **k):
+        calls.append(len(means))
+        return real(means, *a, **k)
+
+    monkeypatch.setattr(splatting, "splat_instances", counting)
+    assert main(["score", str(preds), "--gt", str(tmp_path), "--out", str(tmp_path / "o"),
+                 "--splat", "exact", "--no-progress"]) == 0
+    assert len(calls) == 3  # one splat per sample, though two families read it
+    assert (tmp_path / "o" / "metrics_analysis.json").is_file()
+    s = json.loads((tmp_path / "o" / "metrics_summary.json").read_text())
+    assert s["occupancy"]["AP"]["car"]["0.3"] == pytest.approx(1.0)

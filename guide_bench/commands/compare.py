@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from guide_bench.commands.score import load_run
+from pathlib import Path
+
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
-from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
 
 HELP = "paired bootstrap over scenes: does run A beat run B on mAP_occ?"
 DESCRIPTION = """\
@@ -51,7 +51,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from metrics import accumulate, schema
+    from guide_bench.evaluation import EvalOptions, evaluate
+    from metrics import schema
     from metrics.bootstrap import paired_bootstrap
 
     protocol = load_protocol(args.protocol)
@@ -62,11 +63,12 @@ def run(args) -> int:
                          f"valid: {', '.join(keys)}")
     if args.n < 2:
         raise ValueError(f"--n needs at least 2 replicates, got {args.n}")
-    store = read_gt_store(resolve_store_path(args.gt))
     stats = []
     for path, infos in ((args.a, args.infos_a), (args.b, args.infos_b)):
-        preds, _ = load_run(path, store, protocol, infos, args.allow_missing, args.splat)
-        stats.append(accumulate(store, preds, protocol, progress=not args.no_progress))
+        o = EvalOptions(preds=Path(path), protocol=protocol, gt=Path(args.gt), infos=infos and Path(infos),
+                        allow_missing=args.allow_missing, splat=args.splat, analysis=False,
+                        progress=not args.no_progress)
+        stats.append(evaluate(o).stats)
     key = args.metric or schema.key(schema.map_occ_path(args.classes))
     r = paired_bootstrap(stats[0], stats[1], protocol, key, args.n, args.seed, not args.no_progress)
     lo, hi = r["ci95"]

@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import shutil
-import threading
 import time
 from pathlib import Path
 
-from guide_bench.core.fileio import sha256_file
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
-from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
-from guide_bench.formats.predictions import read_predictions
 
 log = logging.getLogger(__name__)
 
@@ -32,7 +26,14 @@ example:
 
 def add_arguments(p) -> None:
     p.add_argument("preds", help="prediction file (.pkl)")
-    p.add_argument("--gt", required=True, help="GT store file, or the directory holding it")
+    p.add_argument("--gt", help="GT store file, or the directory holding it (--split picks one of several); "
+                   "needed for the instance metrics")
+    p.add_argument("--occ3d", metavar="DIR", help="the Occ3D gts tree <scene>/<token>/labels.npz: the Occ3D "
+                   "semantic metrics (mIoU, geometry IoU, F-score; docs/occ3d_metrics.md)")
+    p.add_argument("--mask", default="camera", choices=("camera", "lidar", "both", "none"),
+                   help="visibility mask of the semantic metrics (default camera, as Occ3D evaluates)")
+    p.add_argument("--pred-key", metavar="K", help="npz key of the semantic grid in a prediction directory "
+                   "(default: pred, arr_0 or semantics, found automatically)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
     p.add_argument("--classes", default="10", help="class set of the headline row printed (10, 8, general)")
@@ -53,9 +54,7 @@ def add_arguments(p) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="replace the scores of another run in --out (default: refused; the same "
                         "predictions and GT store may always be scored again)")
-    from metrics.ray_eval import add_ray_arguments
-
-    add_ray_arguments(p)
+    _add_ray_arguments(p)
     p.add_argument("--no-analysis", action="store_true",
                    help="skip the error analysis (metrics_analysis.json, per_sample.csv; docs/analysis.md)")
     det = p.add_argument_group("nuScenes detection and tracking (devkit; docs/detection.md)")
@@ -69,232 +68,80 @@ def add_arguments(p) -> None:
                      help="a nuScenes tracking results JSON to evaluate instead of the boxes")
 
 
-def load_run(preds_path, store, protocol, infos=None, allow_missing=False, splat=None, grid=None):
-    """Read, check and (if Gaussian) materialize one prediction file; returns (preds, n_missing).
-
-    Gaussians are splatted on ``grid`` (default the protocol's; a finer one for --voxel-size)."""
-    preds = read_predictions(preds_path, protocol, infos)
-    if preds.has_gaussians or (splat is not None and preds.carries_gaussians):
-        if splat is None:
-            raise ValueError(f"{preds_path}: this prediction carries Gaussians; pass --splat")
-        from guide_bench.splat import voxelizer  # noqa: PLC0415 (numba compile only when needed)
-
-        grid = grid or protocol.grid
-        preds.materialize(voxelizer(splat, protocol, grid), grid)
-    elif splat is not None:
-        raise ValueError(f"--splat {splat}: {preds_path} holds voxel predictions, not Gaussians; "
-                         "drop --splat")
-    n_missing = preds.check_coverage(store.sample_token.tolist(), allow_missing)
-    return preds, n_missing
+def _add_ray_arguments(p) -> None:
+    ray = p.add_argument_group("SparseOcc's RayIoU / RayPQ (docs/ray_metrics.md)")
+    ray.add_argument("--ray", action="store_true", help="also compute RayIoU (and RayPQ with instance GT)")
+    ray.add_argument("--ray-gt", metavar="DIR",
+                     help="labels.npz tree <scene>/<sample_token>/labels.npz: a `build-gt --convention "
+                          "sparseocc` output (RayIoU and RayPQ) or the Occ3D gts (RayIoU); default: the GT "
+                          "store's directory when it was built in the sparseocc convention")
+    ray.add_argument("--ray-preds", metavar="DIR",
+                     help="SparseOcc-format predictions <sample_token>.npz (pred, optional pano_inst) "
+                          "instead of PREDS' instances")
+    ray.add_argument("--ray-background", metavar="DIR",
+                     help="SparseOcc-format folder whose `pred` semantics lie under PREDS' painted instances")
+    ray.add_argument("--ray-origins", metavar="PKL|DIR",
+                     help="keyframe poses: an infos .pkl or a nuScenes dataroot "
+                          "(default: --infos, else --nusc)")
 
 
-# What `score` writes into --out (the devkit writes the nusc_* directories).
-SCORE_FILES = ("metrics_summary.json", "metrics_details.json", "results_nusc_detection.json",
-               "results_nusc_tracking.json")
-SCORE_DIRS = ("nusc_detection", "nusc_tracking")
+def _path(x) -> Path | None:
+    return None if x is None else Path(x)
 
 
-def check_out_dir(out: Path, preds_sha256: str, gt_sha256: str, overwrite: bool) -> None:
-    """Refuse an --out that holds the finished scores of another run (other predictions or
-    another GT store) unless ``overwrite``; the same run may be scored again."""
-    path = out / "metrics_summary.json"
-    if overwrite or not path.is_file():
-        return
-    try:
-        inputs = json.loads(path.read_text()).get("inputs", {})
-    except (OSError, json.JSONDecodeError, AttributeError):
-        inputs = {}
-    have = (inputs.get("predictions", {}).get("sha256"), inputs.get("gt_store", {}).get("sha256"))
-    if have != (preds_sha256, gt_sha256):
-        what = "predictions" if have[0] != preds_sha256 else "GT store"
-        raise ValueError(f"--out {out} holds the scores of another run (other {what}); "
-                         "choose another --out, or --overwrite to replace them")
+def options(args):
+    """The evaluation these arguments ask for (nothing is read here)."""
+    from guide_bench.evaluation import EvalOptions, NuscOptions, RayOptions
 
-
-def clear_scores(out: Path) -> None:
-    """Remove what an earlier `score` wrote into ``out`` (the summary first: no half run looks done)."""
-    for name in SCORE_FILES:
-        (out / name).unlink(missing_ok=True)
-    for name in SCORE_DIRS:
-        if (out / name).is_dir():
-            shutil.rmtree(out / name)
+    nusc = ray = None
+    if args.nusc:
+        nusc = NuscOptions(Path(args.nusc), args.version, args.split, _path(args.detection_json),
+                           _path(args.tracking_json))
+    elif args.detection_json or args.tracking_json:
+        raise ValueError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
+    if args.ray:
+        ray = RayOptions(_path(args.ray_gt), _path(args.ray_preds), _path(args.ray_background),
+                         _path(args.ray_origins))
+    elif args.ray_gt or args.ray_preds or args.ray_background or args.ray_origins:
+        raise ValueError("--ray-gt / --ray-preds / --ray-background / --ray-origins need --ray")
+    return EvalOptions(
+        preds=Path(args.preds), protocol=load_protocol(args.protocol), gt=_path(args.gt),
+        gt_split=args.split if args.gt and Path(args.gt).is_dir() else None, occ3d=_path(args.occ3d),
+        infos=_path(args.infos), allow_missing=args.allow_missing, splat=args.splat,
+        voxel_size=args.voxel_size, pred_key=args.pred_key, mask=args.mask, analysis=not args.no_analysis,
+        bootstrap=args.bootstrap, seed=args.seed, nusc=nusc, ray=ray, scheduler=args.scheduler,
+        progress=not args.no_progress, classes=args.classes)
 
 
 def run(args) -> int:
-    from metrics import accumulate, compute
-    from metrics.bootstrap import bootstrap
-    from metrics.summary import build_details, build_summary, write_json
+    from guide_bench.evaluation import save
 
     t0 = time.perf_counter()
-    protocol = base_protocol = load_protocol(args.protocol)
-    scheduler = getattr(args, "scheduler", None)
-    if scheduler is not None:
-        from guide_bench.core.cluster import parse_scheduler
-
-        parse_scheduler(scheduler)  # fail before reading the inputs
-    if (args.detection_json or args.tracking_json) and not args.nusc:
-        raise ValueError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
-    protocol.class_set(args.classes)  # fail early on an unknown set
-    if getattr(args, "ray", False) and getattr(args, "voxel_size", None) is not None \
-            and not math.isclose(args.voxel_size, protocol.grid.voxel_size):
-        raise ValueError("--ray scores the protocol grid only; drop --voxel-size")
-    store_path = resolve_store_path(args.gt)
-    hashes = _hashes(args.preds, store_path)
-    store = read_gt_store(store_path)
     out = Path(args.out)
-    preds_sha256, gt_sha256 = hashes.result()
-    check_out_dir(out, preds_sha256, gt_sha256, args.overwrite)
-    vs = getattr(args, "voxel_size", None)
-    fine = vs is not None and not math.isclose(vs, protocol.grid.voxel_size)
-    grid = protocol.grid.scaled(vs) if fine else protocol.grid
-    preds, n_missing = load_run(args.preds, store, protocol, args.infos, args.allow_missing, args.splat, grid)
-    if fine:
-        from guide_bench.splat.fine_gt import at_voxel_size  # noqa: PLC0415
-
-        protocol, store = at_voxel_size(preds, store, protocol, vs)
-        print(f"note: scoring at {vs:g} m; {store.meta['fine_gt']}")
-    if n_missing:
-        print(f"note: {n_missing} of {store.n_samples} samples have no predictions; scored as empty")
-    analysis = None
-    if scheduler is None:
-        if not getattr(args, "no_analysis", False) and not fine and not preds.has_gaussians:
-            analysis, shared = _analysis_beside(store, preds, protocol)
-            stats = accumulate(store, shared, protocol, progress=not args.no_progress)
-        else:
-            stats = accumulate(store, preds, protocol, progress=not args.no_progress)
-    else:
-        from guide_bench.commands.score_cluster import accumulate_by_scene
-
-        stats = accumulate_by_scene(store, protocol, preds, store_path, base_protocol, vs, args.splat,
-                                    scheduler, progress=not args.no_progress)
-    result = compute(stats, protocol)
-    boot = None
-    if args.bootstrap:
-        boot = bootstrap(stats, protocol, args.bootstrap, args.seed, not args.no_progress)
-    if preds.model_label == "random weights":
-        print("note: these predictions come from a model with random weights (no trained checkpoint)")
-    inputs = {"predictions": {"path": str(Path(args.preds).resolve()), "sha256": preds_sha256,
-                              "source": preds.source, **({"model": preds.meta["model"]}
-                                                         if preds.model_label else {})},
-              "gt_store": {"path": str(store_path.resolve()), "sha256": gt_sha256}}
-    if args.infos:
-        inputs["infos"] = {"path": str(Path(args.infos).resolve()), "sha256": sha256_file(args.infos)}
-    summary = build_summary(result, protocol, inputs, boot, n_samples_without_predictions=n_missing,
-                            eval_time_s=round(time.perf_counter() - t0, 3))
-    clear_scores(out)  # every file of an earlier scoring goes: no directory mixes two runs
-    if args.nusc:
-        from metrics.nusc_eval import devkit_bars, evaluate_prediction_file
-
-        with devkit_bars(not args.no_progress):
-            summary.update(evaluate_prediction_file(preds, args.nusc, args.version, args.split, out, protocol,
-                                                    args.detection_json, args.tracking_json))
-        inputs["nusc"] = {"dataroot": str(Path(args.nusc).resolve()), "version": args.version,
-                          "split": args.split}
-        for key in ("detection_json", "tracking_json"):
-            if getattr(args, key):
-                path = getattr(args, key)
-                inputs["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
-    if getattr(args, "ray", False):
-        from metrics.ray_eval import score_rays
-
-        summary["ray"], inputs["ray"] = score_rays(args, store, store_path, preds, protocol)
-    write_json(out / "metrics_summary.json", summary)
-    write_json(out / "metrics_details.json", build_details(result, protocol, store.sample_token))
-    if not getattr(args, "no_analysis", False):
-        _write_analysis(store, preds, stats, protocol, out, not args.no_progress, analysis)
-    print(format_table(result, args.classes, boot))
-    if summary.get("detection"):
-        d = summary["detection"]
-        print(f"  nuScenes detection: mAP {_pct(d['mAP']).strip()}  NDS {_pct(d['NDS']).strip()}")
-    if summary.get("tracking"):
-        t = summary["tracking"]
-        print(f"  nuScenes tracking: AMOTA {_pct(t['AMOTA']).strip()}  IDS {t['IDS']:.0f}")
-    if summary.get("ray"):
-        from metrics.ray_eval import format_ray
-
-        print(format_ray(summary["ray"]))
-    print(f"wrote {out / 'metrics_summary.json'} and metrics_details.json "
-          f"({time.perf_counter() - t0:.1f} s)")
+    ev = save(options(args), out, args.overwrite)
+    for note in ev.notes:
+        print(f"note: {note}")
+    print(format_run(ev, args.classes))
+    print(f"wrote {out / 'metrics_summary.json'} and its companions ({time.perf_counter() - t0:.1f} s)")
     return 0
 
 
-class _OnThread:
-    """``fn(*args)`` on a daemon thread (Ctrl-C in the main thread ends the process without
-    waiting for it); ``result()`` joins it and re-raises what it raised."""
+def format_run(ev, classes: str) -> str:
+    """What score prints: the occupancy table, then one line per other family."""
+    from metrics.ray_eval import format_ray
 
-    def __init__(self, name: str, fn, *args):
-        self._result = self._error = None
-
-        def work():
-            try:
-                self._result = fn(*args)
-            except BaseException as e:  # re-raised in the main thread by result()
-                self._error = e
-
-        self._thread = threading.Thread(target=work, name=name, daemon=True)
-        self._thread.start()
-
-    def result(self):
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._result
-
-
-def _hashes(*paths) -> _OnThread:
-    """sha256 of the input files, computed while the GT store is read (hashlib frees the GIL)."""
-    return _OnThread("sha256", lambda: tuple(sha256_file(p) for p in paths))
-
-
-class _SharedDecode:
-    """``get`` for two passes over the same samples on two threads: a sample decoded and
-    validated by one pass is handed to the other instead of being decoded again. Each token
-    is asked for exactly twice; the memo holds what one pass is ahead of the other."""
-
-    def __init__(self, preds):
-        self._preds, self._memo, self._lock = preds, {}, threading.Lock()
-
-    def get(self, token: str):
-        with self._lock:
-            if token in self._memo:
-                return self._memo.pop(token)
-        pred = self._preds.get(token)
-        with self._lock:
-            if token in self._memo:  # both decoded it at once: the other one's copy goes
-                del self._memo[token]
-            else:
-                self._memo[token] = pred
-        return pred
-
-
-def _analysis_beside(store, preds, protocol) -> tuple[_OnThread, _SharedDecode]:
-    """The analysis pass (and the numbers that need it alone) on a second thread while the
-    scoring pass runs; both kernels release the GIL, so on 2 cores the two passes take about
-    the time of one. Returns the thread and the ``get`` the scoring pass should use.
-    Only for voxel predictions on the protocol grid: a Gaussian file would splat on both threads."""
-    from metrics.analysis import accumulate_analysis
-    from metrics.analysis_output import analysis_numbers
-
-    shared = _SharedDecode(preds)
-
-    def work():
-        a = accumulate_analysis(store, shared, protocol)
-        return a, analysis_numbers(a, protocol, parallel=True)
-
-    return _OnThread("analysis", work), shared
-
-
-def _write_analysis(store, preds, stats, protocol, out: Path, progress: bool, beside=None) -> None:
-    """Error types, breakdowns by GT property and per-sample results (docs/analysis.md)."""
-    from metrics.analysis import accumulate_analysis
-    from metrics.analysis_output import build_analysis, write_analysis
-
-    if beside is not None:
-        a, numbers = beside.result()
-    else:
-        a = accumulate_analysis(store, preds, protocol, samples=stats.sample_index, progress=progress)
-        numbers = None
-    write_analysis(out, *build_analysis(stats, a, protocol, store.sample_token, numbers))
+    s, lines = ev.summary, []
+    if ev.occupancy is not None:
+        lines.append(format_table(ev.occupancy, classes, ev.bootstrap))
+    if s.get("detection"):
+        d = s["detection"]
+        lines.append(f"  nuScenes detection: mAP {_pct(d['mAP']).strip()}  NDS {_pct(d['NDS']).strip()}")
+    if s.get("tracking"):
+        t = s["tracking"]
+        lines.append(f"  nuScenes tracking: AMOTA {_pct(t['AMOTA']).strip()}  IDS {t['IDS']:.0f}")
+    if s.get("ray"):
+        lines.append(format_ray(s["ray"]))
+    return "\n".join(lines)
 
 
 def _pct(x) -> str:

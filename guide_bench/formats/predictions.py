@@ -102,6 +102,11 @@ class PredictionFile:
         return any(isinstance(e, dict) and e.get("gaussians") is not None for e in self.results.values())
 
     @property
+    def has_detections(self) -> bool:
+        """Some sample carries boxes (what ``score --nusc`` evaluates)."""
+        return any(isinstance(e, dict) and e.get("detections") is not None for e in self.results.values())
+
+    @property
     def model_label(self) -> str | None:
         """``meta.model.weights`` of a file written by ``predict``: "random weights" or "checkpoint"."""
         model = self.meta.get("model") if isinstance(self.meta, dict) else None

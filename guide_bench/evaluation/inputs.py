@@ -1,0 +1,175 @@
+"""The inputs of one evaluation, opened and checked before the first sample: the GT store, the
+prediction file (Gaussians bound to their splat), the grid trees, the keyframe poses, and the
+list of samples the walk visits.
+
+``Inputs.sample(i)`` builds the ``EvalSample`` of the i-th sample: the prediction entry is
+decoded (and splatted) once there, and the grids every family may read are registered as
+loaders that run at most once per sample (metrics/sample.py).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from guide_bench.core.errors import UserError
+from guide_bench.core.fileio import sha256_file
+from guide_bench.evaluation.options import EvalOptions
+from metrics.sample import EvalSample
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Inputs:
+    """Everything the walk reads. ``tokens``/``scenes``: the evaluated samples in order; with a GT
+    store they are the store's and a sample's position is its store position."""
+
+    options: EvalOptions
+    protocol: object  # the scoring protocol (at --voxel-size for a finer grid)
+    base_protocol: object  # the GT store's (what workers rebuild from)
+    tokens: list[str]
+    scenes: list[str]
+    store: object | None = None
+    store_path: Path | None = None
+    preds: object | None = None  # a PredictionFile (instances), or None
+    semantic_preds: object | None = None  # a directory of semantic grids, or None
+    n_missing: int = 0
+    hashes: dict = field(default_factory=dict)
+    loaders: dict = field(default_factory=dict)  # grid name -> (sample -> tuple)
+    poses: object | None = None
+    ray_gt: object | None = None
+    notes: list[str] = field(default_factory=list)
+    nusc: object | None = None  # the devkit's NuScenes tables (--nusc)
+    ray_kind: str = ""  # what the ray metrics' prediction grids are (recorded in the summary)
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.tokens)
+
+    @property
+    def has_gaussians(self) -> bool:
+        return self.preds is not None and self.preds.has_gaussians
+
+    def sample(self, i: int, want_boxes: bool = False) -> EvalSample:
+        """The i-th sample with its prediction decoded once (its boxes too if ``want_boxes``)."""
+        token, scene = self.tokens[i], self.scenes[i]
+        pred = det = None
+        if self.preds is not None:
+            pred = self.preds.get(token)
+            if want_boxes:
+                det = self.preds.detections(token)
+        return EvalSample(i, token, scene, pred, det, self.loaders)
+
+
+def open_inputs(o: EvalOptions) -> Inputs:
+    """Open and check every input; raises UserError before any sample is scored."""
+    from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
+
+    store = store_path = None
+    hashes = {}
+    if o.gt is not None:
+        store_path = resolve_store_path(o.gt)  # TODO(merge): the split picks one of several stores
+        store = read_gt_store(store_path)
+        hashes["gt_store"] = sha256_file(store_path)
+    if o.semantic_preds:
+        inputs = _semantic_inputs(o, store, store_path, hashes)
+    else:
+        inputs = _instance_inputs(o, store, store_path, hashes)
+    if o.nusc is not None:
+        _open_nusc(inputs)
+    if o.ray is not None:
+        _open_rays(inputs)
+    return inputs
+
+
+def _open_nusc(inputs: Inputs) -> None:
+    """The devkit's tables and the evaluated split, refused now rather than after the walk."""
+    from metrics.nusc_eval import load_nusc
+    from metrics.nusc_results import split_samples
+
+    n, preds = inputs.options.nusc, inputs.preds
+    inputs.nusc = load_nusc(n.dataroot, n.version)
+    split_samples(inputs.nusc, n.split)
+    if n.detection_json is None and n.tracking_json is None and not preds.has_detections:
+        raise UserError(f"--nusc given but {preds.where} has no 'detections' (boxes) in any sample and no "
+                        "results JSON was passed: nothing to evaluate with the nuScenes devkit")
+
+
+def _instance_inputs(o: EvalOptions, store, store_path, hashes) -> Inputs:
+    from guide_bench.formats.predictions import read_predictions
+
+    protocol = o.protocol
+    if store is None:
+        raise UserError(f"{o.preds}: an instance prediction file needs --gt GT_STORE")
+    preds = read_predictions(o.preds, protocol, o.infos)
+    hashes["predictions"] = sha256_file(o.preds)
+    grid = protocol.grid.scaled(o.voxel_size) if o.fine else protocol.grid
+    if preds.has_gaussians or (o.splat is not None and preds.carries_gaussians):
+        if o.splat is None:
+            raise UserError(f"{o.preds}: this prediction carries Gaussians; pass --splat")
+        from guide_bench.splat import voxelizer  # noqa: PLC0415 (numba compile only when needed)
+
+        preds.materialize(voxelizer(o.splat, protocol, grid), grid)
+    elif o.splat is not None:
+        raise UserError(f"--splat {o.splat}: {o.preds} holds voxel predictions, not Gaussians; drop --splat")
+    n_missing = preds.check_coverage(store.sample_token.tolist(), o.allow_missing)
+    scoring, scoring_store, notes = protocol, store, []
+    if o.fine:
+        from guide_bench.splat.fine_gt import at_voxel_size  # noqa: PLC0415
+
+        scoring, scoring_store = at_voxel_size(preds, store, protocol, o.voxel_size)
+        notes.append(f"scoring at {o.voxel_size:g} m; {scoring_store.meta['fine_gt']}")
+    if n_missing:
+        notes.append(f"{n_missing} of {store.n_samples} samples have no predictions; scored as empty")
+    if preds.model_label == "random weights":
+        notes.append("these predictions come from a model with random weights (no trained checkpoint)")
+    return Inputs(o, scoring, protocol, [str(t) for t in store.sample_token],
+                  [str(s) for s in store.scene_name], scoring_store, store_path, preds, None, n_missing,
+                  hashes, notes=notes)
+
+
+def _semantic_inputs(o: EvalOptions, store, store_path, hashes) -> Inputs:
+    raise UserError(f"{o.preds}: directories of semantic grids are not supported yet")
+
+
+def _open_rays(inputs: Inputs) -> None:
+    """The ray GT tree, the keyframe poses and the prediction grids of ``score --ray``."""
+    from guide_bench.formats.ray_origins import load_poses
+    from metrics.ray_eval import GTSource, PaintedPredictions, SparseOccPredictions, ray_config
+
+    o, r = inputs.options, inputs.options.ray
+    cfg = ray_config(inputs.protocol)
+    gt_dir = r.gt
+    if gt_dir is None and inputs.store is not None and inputs.store.meta.get("convention") == "sparseocc":
+        gt_dir = inputs.store_path.parent
+    gt_dir = gt_dir or o.occ3d
+    if gt_dir is None:
+        raise UserError("--ray needs --ray-gt DIR (the Occ3D gts or a sparseocc build-gt output): the GT "
+                        f"store {inputs.store_path} was built in the "
+                        f"{inputs.store.meta.get('convention')!r} convention")
+    inputs.ray_gt = GTSource(gt_dir, cfg)
+    inputs.loaders["ray_gt"] = lambda s: inputs.ray_gt.get(s.scene, s.token)
+    if r.preds is not None:
+        source = SparseOccPredictions(r.preds, cfg)
+        inputs.loaders["ray_pred"] = lambda s: source.get(s.token)
+    else:
+        bg = SparseOccPredictions(r.background, cfg) if r.background else None
+        painter = PaintedPredictions(inputs.protocol, cfg, bg)
+        inputs.loaders["ray_pred"] = lambda s: painter.paint(s.token, s.pred)
+    origins = r.origins or o.infos or (o.nusc.dataroot if o.nusc else None)
+    inputs.poses = load_poses(origins, o.nusc.version if o.nusc else "v1.0-trainval")
+    missing = [t for t in inputs.tokens if t not in inputs.poses.index]
+    if missing:
+        raise UserError(f"ray origins {origins}: no keyframe pose for {len(missing)} of {len(inputs.tokens)} "
+                        f"samples, e.g. {missing[0]}")
+    inputs.hashes["ray"] = {"gt": str(Path(gt_dir).resolve()), "origins": str(Path(origins).resolve()),
+                            "predictions": str(Path(r.preds).resolve()) if r.preds else "PREDS"}
+    if Path(origins).is_file():
+        inputs.hashes["ray"]["origins_sha256"] = sha256_file(origins)
+    if r.background:
+        inputs.hashes["ray"]["background"] = str(Path(r.background).resolve())
+    painted = "painted instances" + (" over a background" if r.background else " over free space")
+    inputs.ray_kind = "sparseocc folder" if r.preds else painted
+

@@ -1,0 +1,107 @@
+"""The walk's accumulators -> the numbers of every family -> the run directory's contents.
+
+Each family's block of metrics_summary.json is computed here from its statistics; the file
+names and schemas are the run directory's (guide_bench/formats/run_dir.py).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+from guide_bench.core.fileio import sha256_file
+from guide_bench.evaluation.inputs import Inputs
+from guide_bench.formats import run_dir
+
+log = logging.getLogger(__name__)
+
+
+def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float):
+    """The Evaluation of a finished walk (``accs``: family name -> merged accumulator)."""
+    from guide_bench.evaluation.evaluate import Evaluation
+    from metrics.summary import build_details, build_summary
+
+    o, protocol = inputs.options, inputs.protocol
+    result = stats = boot = None
+    files: dict = {}
+    if "occupancy" in accs:
+        from metrics import compute
+
+        stats = accs["occupancy"].result()
+        result = compute(stats, protocol)
+        if o.bootstrap:
+            from metrics.bootstrap import bootstrap
+
+            boot = bootstrap(stats, protocol, o.bootstrap, o.seed, o.progress)
+    summary = build_summary(result, protocol, _inputs_block(inputs), boot,
+                            n_samples_without_predictions=inputs.n_missing)
+    if result is not None:
+        files[run_dir.DETAILS] = build_details(result, protocol, inputs.store.sample_token)
+    if "analysis" in accs:
+        from metrics.analysis_output import build_analysis
+
+        data, table = build_analysis(stats, accs["analysis"].result(), protocol, inputs.store.sample_token)
+        files[run_dir.ANALYSIS] = data
+        files[run_dir.PER_SAMPLE] = table
+    if o.nusc is not None:
+        summary.update(_devkit(inputs, accs.get("boxes"), workdir))
+    if "ray" in accs:
+        from metrics.ray_eval import ray_block
+
+        summary["ray"] = ray_block(accs["ray"], inputs.ray_kind)
+    summary["eval_time_s"] = round(time.perf_counter() - t0, 3)
+    files[run_dir.SUMMARY] = summary
+    return Evaluation(summary, files, result, stats, boot, list(inputs.notes), inputs)
+
+
+def _inputs_block(inputs: Inputs) -> dict:
+    """The summary's ``inputs``: every file the numbers depend on, with its sha256."""
+    o, preds = inputs.options, inputs.preds
+    block = {"predictions": {"path": str(Path(o.preds).resolve()), "sha256": inputs.hashes.get("predictions"),
+                             "source": preds.source if preds is not None else "semantic grids"}}
+    if preds is not None and preds.model_label:
+        block["predictions"]["model"] = preds.meta["model"]
+    if inputs.store_path is not None:
+        block["gt_store"] = {"path": str(inputs.store_path.resolve()), "sha256": inputs.hashes["gt_store"]}
+    if o.infos is not None:
+        block["infos"] = {"path": str(Path(o.infos).resolve()), "sha256": sha256_file(o.infos)}
+    if o.nusc is not None:
+        n = o.nusc
+        block["nusc"] = {"dataroot": str(Path(n.dataroot).resolve()), "version": n.version, "split": n.split}
+        for key, path in (("detection_json", n.detection_json), ("tracking_json", n.tracking_json)):
+            if path is not None:
+                block["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
+    if "ray" in inputs.hashes:
+        block["ray"] = inputs.hashes["ray"]
+    return block
+
+
+def _devkit(inputs: Inputs, boxes, workdir: Path) -> dict:
+    """Detection and tracking through the devkit; its JSONs and output folders go to ``workdir``
+    (this run's private directory: a concurrent run cannot read them)."""
+    from metrics.nusc_eval import devkit_bars, evaluate_boxes
+
+    n = inputs.options.nusc
+    detections = boxes.result() if boxes is not None else None
+    with devkit_bars(inputs.options.progress):
+        return evaluate_boxes(detections, n.dataroot, n.version, n.split, workdir, inputs.protocol,
+                              n.detection_json, n.tracking_json, nusc=inputs.nusc)
+
+
+def write_files(directory: Path, files: dict, workdir: Path | None = None) -> None:
+    """Write an Evaluation's ``files`` into ``directory`` (the run's staging directory), with what
+    the devkit wrote into ``workdir`` (the boxes' results JSONs and its output folders)."""
+    import shutil
+
+    from metrics.analysis_output import write_per_sample_csv
+    from metrics.summary import write_json
+
+    for name, content in files.items():
+        if name == run_dir.PER_SAMPLE:
+            write_per_sample_csv(directory / name, content)
+        else:
+            write_json(directory / name, content)
+    for name in (*run_dir.NUSC_RESULTS, *run_dir.NUSC_DIRS) if workdir is not None else ():
+        if (workdir / name).exists():
+            shutil.move(workdir / name, directory / name)
