@@ -68,15 +68,16 @@ def open_inputs(o: EvalOptions) -> Inputs:
     from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
 
     store = store_path = None
-    hashes = {}
-    if o.gt is not None:
-        store_path = resolve_store_path(o.gt)  # TODO(merge): the split picks one of several stores
+    store_path = resolve_store_path(o.gt) if o.gt is not None else None  # TODO(merge): --split
+    files = {"gt_store": store_path, "predictions": None if o.semantic_preds else Path(o.preds)}
+    hashes = _hash_beside({k: p for k, p in files.items() if p is not None})
+    if store_path is not None:
         store = read_gt_store(store_path)
-        hashes["gt_store"] = sha256_file(store_path)
     if o.semantic_preds:
-        inputs = _semantic_inputs(o, store, store_path, hashes)
+        inputs = _semantic_inputs(o, store, store_path)
     else:
-        inputs = _instance_inputs(o, store, store_path, hashes)
+        inputs = _instance_inputs(o, store, store_path)
+    inputs.hashes.update(hashes.result())
     if o.nusc is not None:
         _open_nusc(inputs)
     if o.ray is not None:
@@ -97,14 +98,24 @@ def _open_nusc(inputs: Inputs) -> None:
                         "results JSON was passed: nothing to evaluate with the nuScenes devkit")
 
 
-def _instance_inputs(o: EvalOptions, store, store_path, hashes) -> Inputs:
+def _hash_beside(paths: dict):
+    """sha256 of the input files on a thread while they are read (hashlib releases the GIL);
+    ``.result()`` -> {name: hex digest}."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(1, thread_name_prefix="sha256")
+    future = pool.submit(lambda: {k: sha256_file(p) for k, p in paths.items()})
+    pool.shutdown(wait=False)
+    return future
+
+
+def _instance_inputs(o: EvalOptions, store, store_path) -> Inputs:
     from guide_bench.formats.predictions import read_predictions
 
     protocol = o.protocol
     if store is None:
         raise UserError(f"{o.preds}: an instance prediction file needs --gt GT_STORE")
     preds = read_predictions(o.preds, protocol, o.infos)
-    hashes["predictions"] = sha256_file(o.preds)
     grid = protocol.grid.scaled(o.voxel_size) if o.fine else protocol.grid
     if preds.has_gaussians or (o.splat is not None and preds.carries_gaussians):
         if o.splat is None:
@@ -127,10 +138,10 @@ def _instance_inputs(o: EvalOptions, store, store_path, hashes) -> Inputs:
         notes.append("these predictions come from a model with random weights (no trained checkpoint)")
     return Inputs(o, scoring, protocol, [str(t) for t in store.sample_token],
                   [str(s) for s in store.scene_name], scoring_store, store_path, preds, None, n_missing,
-                  hashes, notes=notes)
+                  notes=notes)
 
 
-def _semantic_inputs(o: EvalOptions, store, store_path, hashes) -> Inputs:
+def _semantic_inputs(o: EvalOptions, store, store_path) -> Inputs:
     raise UserError(f"{o.preds}: directories of semantic grids are not supported yet")
 
 

@@ -25,6 +25,7 @@ def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float):
     o, protocol = inputs.options, inputs.protocol
     result = stats = boot = None
     files: dict = {}
+    numbers = _analysis_numbers_beside(accs.get("analysis"), protocol)
     if "occupancy" in accs:
         from metrics import compute
 
@@ -41,7 +42,8 @@ def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float):
     if "analysis" in accs:
         from metrics.analysis_output import build_analysis
 
-        data, table = build_analysis(stats, accs["analysis"].result(), protocol, inputs.store.sample_token)
+        analysis, nums = numbers.result()
+        data, table = build_analysis(stats, analysis, protocol, inputs.store.sample_token, nums)
         files[run_dir.ANALYSIS] = data
         files[run_dir.PER_SAMPLE] = table
     if o.nusc is not None:
@@ -53,6 +55,25 @@ def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float):
     summary["eval_time_s"] = round(time.perf_counter() - t0, 3)
     files[run_dir.SUMMARY] = summary
     return Evaluation(summary, files, result, stats, boot, list(inputs.notes), inputs)
+
+
+def _analysis_numbers_beside(acc, protocol):
+    """The analysis' error and property breakdowns on their own thread while the occupancy numbers
+    are computed (numpy's sorts and reductions release the GIL); ``.result()`` -> (stats, numbers)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from metrics.analysis_output import analysis_numbers
+
+    def work():
+        a = acc.result()
+        return a, analysis_numbers(a, protocol, parallel=True)
+
+    if acc is None:
+        return None
+    pool = ThreadPoolExecutor(1, thread_name_prefix="analysis")
+    future = pool.submit(work)
+    pool.shutdown(wait=False)  # the thread ends with the work; the future keeps its result
+    return future
 
 
 def _inputs_block(inputs: Inputs) -> dict:
