@@ -125,6 +125,29 @@ class Analysis:
     n_worst_samples: int  # samples the report lists and draws
 
 
+MASK_MODES = ("camera", "lidar", "both", "none")  # which Occ3D visibility masks select the scored voxels
+
+
+@dataclass(frozen=True)
+class Semantic:
+    """Occ3D semantic metrics (docs/occ3d_metrics.md): mIoU, geometry IoU, F-score, voxel PQ.
+
+    The values are the released code's (the challenge kit's Metric_mIoU and Metric_FScore, SparseOcc's
+    Metric_Panoptic). Distance bin edges e0 < ... < en give BEV rings [e_i, e_i+1) and [en, inf).
+    """
+
+    ignore_label: int  # GT voxels with this label are not scored; predicted, it means "nothing here"
+    default_mask: str  # one of MASK_MODES
+    fscore_threshold_acc_m: float  # a predicted point is accurate if a GT point is closer than this
+    fscore_threshold_complete_m: float  # a GT point is complete if a predicted point is closer
+    fscore_eps: float  # F = 2 / (1 / (acc + eps) + 1 / (completeness + eps))
+    distance_bins_m: tuple[float, ...]  # BEV distance of the voxel centre from the ego
+    panoptic_thing_classes: tuple[str, ...]  # split by instance; every other class is one segment
+    panoptic_min_segment_voxels: int  # an unmatched segment smaller than this is neither FP nor FN
+    panoptic_iou_above: float  # a (GT, predicted) segment pair is a TP when its IoU is above this
+    panoptic_eps: float  # floor of the SQ and RQ denominators
+
+
 @dataclass(frozen=True)
 class Protocol:
     name: str
@@ -140,6 +163,7 @@ class Protocol:
     splat: Splat
     detection: Detection
     analysis: Analysis
+    semantic: Semantic
 
     def __post_init__(self):
         _check_protocol(self)
@@ -195,6 +219,7 @@ def _check_protocol(p: Protocol) -> None:
         ("miou.classes", p.miou.classes),
         ("detection.tracking_classes", p.detection.tracking_classes),
         ("splat.guide_cuda_class_thresholds", p.splat.guide_cuda_class_thresholds),
+        ("semantic.panoptic_thing_classes", p.semantic.panoptic_thing_classes),
         *[(f"occupancy_map.class_sets[{k}]", v) for k, v in p.occupancy_map.class_sets.items()],
     ]:
         bad = sorted(set(names) - known)
@@ -210,6 +235,25 @@ def _check_protocol(p: Protocol) -> None:
         edges = getattr(p.analysis, key)
         if not edges or any(b <= a for a, b in zip(edges, edges[1:])):
             raise ValueError(f"protocol {p.name}: analysis.{key} must be increasing bin edges")
+    _check_semantic(p)
+
+
+def _check_semantic(p: Protocol) -> None:
+    s = p.semantic
+    if p.occ3d_classes[-1] != "free":
+        raise ValueError(f"protocol {p.name}: the last Occ3D class must be 'free' (the semantic free id)")
+    if not len(p.occ3d_classes) <= s.ignore_label <= 255:
+        raise ValueError(f"protocol {p.name}: semantic.ignore_label must be in {len(p.occ3d_classes)}..255")
+    if s.default_mask not in MASK_MODES:
+        raise ValueError(f"protocol {p.name}: semantic.default_mask must be one of {list(MASK_MODES)}")
+    edges = s.distance_bins_m
+    if not edges or edges[0] < 0 or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise ValueError(f"protocol {p.name}: semantic.distance_bins_m must be increasing edges >= 0")
+    positive = ("fscore_threshold_acc_m", "fscore_threshold_complete_m", "fscore_eps", "panoptic_eps")
+    if any(getattr(s, k) <= 0 for k in positive) or s.panoptic_min_segment_voxels < 0:
+        raise ValueError(f"protocol {p.name}: semantic thresholds and eps must be > 0")
+    if not 0 <= s.panoptic_iou_above < 1:
+        raise ValueError(f"protocol {p.name}: semantic.panoptic_iou_above must be in [0, 1)")
 
 
 def _build(cls, value, where: str):
