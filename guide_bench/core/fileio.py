@@ -92,21 +92,31 @@ def read_npy_member(zf: zipfile.ZipFile, name: str, chunk: int = 1 << 24) -> np.
     of a file-like object copies it in 256 kB pieces, several times slower). Safe to call from
     several threads; object arrays (pickles) are refused."""
     with zf.open(name) as f:
-        with _NPY_HEADER_LOCK:
-            version = np.lib.format.read_magic(f)
-            if version not in ((1, 0), (2, 0)):
-                raise ValueError(f"member {name}: unsupported .npy version {version}")
-            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                           else np.lib.format.read_array_header_2_0)
-            shape, fortran, dtype = read_header(f)
-        if dtype.hasobject:
-            raise ValueError(f"member {name}: object arrays are not allowed")
-        arr = np.empty(shape, dtype, order="F" if fortran else "C")
-        buf = arr.reshape(-1, order="A").view(np.uint8)
-        pos = 0
-        while pos < buf.size:
-            n = f.readinto(memoryview(buf[pos : pos + chunk]))
-            if not n:
-                raise EOFError(f"member {name}: {pos} of {buf.size} bytes")
-            pos += n
+        return _read_npy(f, f"member {name}", chunk)
+
+
+def read_npy_file(path: str | os.PathLike, chunk: int = 1 << 24) -> np.ndarray:
+    """A .npy file's array, like :func:`read_npy_member`: thread-safe, object arrays refused."""
+    with open(path, "rb") as f:
+        return _read_npy(f, f"file {Path(path).name}", chunk)
+
+
+def _read_npy(f, what: str, chunk: int) -> np.ndarray:
+    with _NPY_HEADER_LOCK:
+        version = np.lib.format.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"{what}: unsupported .npy version {version}")
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read_header(f)
+    if dtype.hasobject:
+        raise ValueError(f"{what}: object arrays are not allowed")
+    arr = np.empty(shape, dtype, order="F" if fortran else "C")
+    buf = arr.reshape(-1, order="A").view(np.uint8)
+    pos = 0
+    while pos < buf.size:
+        n = f.readinto(memoryview(buf[pos : pos + chunk]))
+        if not n:
+            raise EOFError(f"{what}: {pos} of {buf.size} bytes")
+        pos += n
     return arr
