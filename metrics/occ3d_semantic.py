@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from functools import cache
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from guide_bench.core.protocol import MASK_MODES, Protocol
@@ -302,22 +303,66 @@ def _confusion_by_bin(g, p, m, vbin, cfg: SemanticConfig) -> np.ndarray:
     return np.bincount(code, minlength=(cfg.n_bins + 1) * C * C).reshape(cfg.n_bins + 1, C, C)
 
 
-def sample_fscore(g, p, m, cfg: SemanticConfig) -> tuple[float, float, float]:
-    """(F, accuracy, completeness) of one sample: flat GT and predicted labels, flat bool mask."""
+def sample_fscore(g, p, m, cfg: SemanticConfig, use_lattice: bool = True) -> tuple[float, float, float]:
+    """(F, accuracy, completeness) of one sample: flat GT and predicted labels, flat bool mask.
+
+    The points are voxel centres, so "a point of the other set closer than t" is "an occupied
+    voxel of the other set at one of the lattice offsets shorter than t": checked on the grid
+    (``use_lattice``) unless t is, within rounding, the length of a lattice offset (e.g. 0.4 m,
+    one voxel), where the released result hangs on the last bit of its float distances and a
+    KD-tree on the same float centres reproduces it.
+    """
     void = (cfg.free, cfg.ignore)
-    pred_idx = np.flatnonzero(m & (p != void[0]) & (p != void[1]))
+    pred_occ = m & (p != void[0]) & (p != void[1])
+    pred_idx = np.flatnonzero(pred_occ)
     if pred_idx.size == 0:
         return 0.0, 0.0, 0.0  # the released rule
-    gt_idx = np.flatnonzero(m & (g != void[0]) & (g != void[1]))
+    gt_occ = m & (g != void[0]) & (g != void[1])
+    gt_idx = np.flatnonzero(gt_occ)
     if gt_idx.size == 0:
         return 0.0, 0.0, 0.0  # the released code raises here (a KD-tree of no points); no point is accurate
-    pred_pts, gt_pts = voxel_centres(cfg, pred_idx), voxel_centres(cfg, gt_idx)
-    d_complete = cKDTree(pred_pts).query(gt_pts, k=1)[0]
-    d_accuracy = cKDTree(gt_pts).query(pred_pts, k=1)[0]
-    completeness = float(np.mean(d_complete < cfg.fscore_threshold_complete))
-    accuracy = float(np.mean(d_accuracy < cfg.fscore_threshold_acc))
+    t_acc, t_cmpl = cfg.fscore_threshold_acc, cfg.fscore_threshold_complete
+    off_acc, off_cmpl = _lattice_offsets(cfg.voxel_size, t_acc), _lattice_offsets(cfg.voxel_size, t_cmpl)
+    if use_lattice and off_acc is not None and off_cmpl is not None:
+        shape = np.asarray(cfg.shape, np.int64)
+        accuracy = _n_near(pred_idx, gt_occ, off_acc, shape) / pred_idx.size
+        completeness = _n_near(gt_idx, pred_occ, off_cmpl, shape) / gt_idx.size
+    else:
+        pred_pts, gt_pts = voxel_centres(cfg, pred_idx), voxel_centres(cfg, gt_idx)
+        completeness = float(np.mean(cKDTree(pred_pts).query(gt_pts, k=1)[0] < t_cmpl))
+        accuracy = float(np.mean(cKDTree(gt_pts).query(pred_pts, k=1)[0] < t_acc))
     eps = cfg.fscore_eps
     return 2.0 / (1.0 / (accuracy + eps) + 1.0 / (completeness + eps)), accuracy, completeness
+
+
+@cache
+def _lattice_offsets(voxel: float, t: float) -> np.ndarray | None:
+    """(K, 3) integer offsets d with voxel * |d| < t, shortest first; None when some |d| is within
+    1e-9 m of t (the float comparison of the released code decides those)."""
+    r = int(np.ceil(t / voxel)) + 1
+    d = np.stack(np.meshgrid(*[np.arange(-r, r + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    length = voxel * np.sqrt((d * d).sum(axis=1))
+    if (np.abs(length - t) <= 1e-9).any():
+        return None
+    keep = d[length < t]
+    out = keep[np.argsort((keep * keep).sum(axis=1), kind="stable")].astype(np.int64)
+    out.flags.writeable = False
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _n_near(idx, occ, offsets, shape):
+    """How many of the flat voxels ``idx`` have an ``occ`` voxel at one of ``offsets``."""
+    X, Y, Z = shape[0], shape[1], shape[2]
+    n = 0
+    for v in idx:
+        i, j, k = v // (Y * Z), (v // Z) % Y, v % Z
+        for o in range(offsets.shape[0]):
+            a, b, c = i + offsets[o, 0], j + offsets[o, 1], k + offsets[o, 2]
+            if 0 <= a < X and 0 <= b < Y and 0 <= c < Z and occ[(a * Y + b) * Z + c]:
+                n += 1
+                break
+    return n
 
 
 # ----------------------------------------------------------------------------- numbers
