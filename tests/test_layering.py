@@ -18,6 +18,7 @@ LAYER_OF = (
     ("guide_bench.splat", "splat"),
     ("guide_bench.synth", "synth"),
     ("guide_bench.baseline", "baseline"),
+    ("guide_bench.baseline_semantic", "baseline"),
     ("gt_builder", "gt_builder"),
     ("metrics", "metrics"),
     ("guide_bench.model", "model"),
