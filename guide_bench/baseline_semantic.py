@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 NAME = "degraded-gt-semantic"
 
 
-def paint(background: np.ndarray, labels, scores, voxels, protocol: Protocol) -> tuple[np.ndarray, np.ndarray]:
+def paint(background: np.ndarray, labels, scores, voxels, protocol: Protocol):
     """Flat (semantics, instance ids) of ``background`` with the instances painted: the best
     ranked instance covering a voxel gives it its Occ3D class and its rank + 1."""
     sem = np.asarray(background, np.uint8).reshape(-1).copy()
@@ -66,7 +66,8 @@ def semantic_background(semantics: np.ndarray, rng, cfg: BaselineConfig, protoco
     return sem
 
 
-def write_semantic_baseline(store: GTStore, gts_dir, out_dir, seed: int = 0, config: BaselineConfig | None = None,
+def write_semantic_baseline(store: GTStore, gts_dir, out_dir, seed: int = 0,
+                            config: BaselineConfig | None = None,
                             protocol: Protocol | None = None) -> list[str]:
     """Write the baseline's ``<token>.npz`` per sample of ``store`` into ``out_dir``, from the
     Occ3D gts tree ``gts_dir``; returns the tokens written."""
@@ -86,7 +87,8 @@ def write_semantic_baseline(store: GTStore, gts_dir, out_dir, seed: int = 0, con
         background = semantic_background(tree.get(scene, token).semantics, rng, cfg, p)
         e = preds[token]
         sem, inst = paint(background, e["labels"], e["scores"], e["voxels"], p)
-        write_npz(out / f"{token}.npz", {"pred": sem.reshape(p.grid.shape), "pano_inst": inst.reshape(p.grid.shape)})
+        shape = p.grid.shape
+        write_npz(out / f"{token}.npz", {"pred": sem.reshape(shape), "pano_inst": inst.reshape(shape)})
         tokens.append(token)
     log.info("%s baseline (seed %d): %d samples -> %s", NAME, seed, len(tokens), out)
     return tokens

@@ -53,8 +53,9 @@ def test_written_directory_reads_back_and_scores_between_0_and_1(tiny):
     tokens = write_semantic_baseline(store, d / "data" / "gts", d / "sem", seed=0)
     assert tokens == [str(t) for t in store.sample_token]
     again = write_semantic_baseline(store, d / "data" / "gts", d / "sem2", seed=0)
-    assert again == tokens and all((d / "sem" / f"{t}.npz").read_bytes() == (d / "sem2" / f"{t}.npz").read_bytes()
-                                   for t in tokens)  # same seed, same bytes
+    for t in tokens:  # same seed, same bytes
+        assert (d / "sem" / f"{t}.npz").read_bytes() == (d / "sem2" / f"{t}.npz").read_bytes()
+    assert again == tokens
     preds = open_semantic_predictions(d / "sem", P.grid.shape)
     assert preds.layout == "token_npz" and preds.match_tokens(tokens) == []
     tree = Occ3DTree(d / "data" / "gts")
