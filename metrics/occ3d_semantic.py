@@ -156,7 +156,7 @@ def _voxel_geometry(cfg: SemanticConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def voxel_centres(cfg: SemanticConfig, flat_index: np.ndarray) -> np.ndarray:
     """(N, 3) metres of flat voxel indices, computed as the released F-score does
-    (``i * voxel + voxel / 2 + lo`` per axis, float64), so distances match it bit for bit."""
+    (``i * voxel + voxel / 2 + lo`` per axis, float64): the released coordinates bit for bit."""
     ijk = np.unravel_index(np.asarray(flat_index, np.int64), cfg.shape)
     v = cfg.voxel_size
     return np.stack([ijk[a] * v + v / 2 + cfg.range_min[a] for a in range(3)], axis=1)
