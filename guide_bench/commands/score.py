@@ -7,6 +7,7 @@ import math
 import time
 from pathlib import Path
 
+from guide_bench.commands._args import at_least, number_in
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
 
 log = logging.getLogger(__name__)
@@ -40,11 +41,11 @@ def add_arguments(p) -> None:
     p.add_argument("--infos", help="mmdet3d infos .pkl (needed for the released GUIDE dump)")
     p.add_argument("--allow-missing", action="store_true",
                    help="score samples of the split that have no predictions as empty")
-    p.add_argument("--bootstrap", type=int, default=0, metavar="N",
+    p.add_argument("--bootstrap", type=at_least(2, or_zero=True), default=0, metavar="N",
                    help="95%% confidence intervals from N scene resamples")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--seed", type=at_least(0), default=0, help="bootstrap seed")
     p.add_argument("--splat", help="voxelize Gaussian predictions with this registered splat convention")
-    p.add_argument("--voxel-size", type=float, default=None,
+    p.add_argument("--voxel-size", type=number_in(0, lo_open=True), default=None,
                    help="score Gaussian predictions on a finer grid (0.2, 0.1 m); the GT is the 0.4 m GT "
                         "with each voxel split into its sub-voxels (docs/splat.md)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
@@ -106,7 +107,7 @@ def options(args):
         raise ValueError("--ray-gt / --ray-preds / --ray-background / --ray-origins need --ray")
     return EvalOptions(
         preds=Path(args.preds), protocol=load_protocol(args.protocol), gt=_path(args.gt),
-        gt_split=args.split if args.gt and Path(args.gt).is_dir() else None, occ3d=_path(args.occ3d),
+        gt_split=args.split, occ3d=_path(args.occ3d),
         infos=_path(args.infos), allow_missing=args.allow_missing, splat=args.splat,
         voxel_size=args.voxel_size, pred_key=args.pred_key, mask=args.mask, analysis=not args.no_analysis,
         bootstrap=args.bootstrap, seed=args.seed, nusc=nusc, ray=ray, scheduler=args.scheduler,

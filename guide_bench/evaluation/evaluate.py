@@ -92,7 +92,7 @@ def save(o: EvalOptions, out: str | Path, overwrite: bool = False) -> Evaluation
         with private_temp_dir(out) as tmp:
             ev = evaluate(inputs, tmp)
             with stage_and_replace(out, run_dir.RESULT_PATTERNS) as stage:
-                write_files(stage, ev.files, Path(tmp))
+                write_files(stage, ev, Path(tmp))
         run_dir.remove_empty_result_dirs(out)
     return ev
 

@@ -68,7 +68,7 @@ def open_inputs(o: EvalOptions) -> Inputs:
     from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
 
     store = store_path = None
-    store_path = resolve_store_path(o.gt) if o.gt is not None else None  # TODO(merge): --split
+    store_path = resolve_store_path(o.gt, o.gt_split) if o.gt is not None else None
     files = {"gt_store": store_path, "predictions": None if o.semantic_preds else Path(o.preds)}
     hashes = _hash_beside({k: p for k, p in files.items() if p is not None})
     if store_path is not None:

@@ -39,6 +39,8 @@ def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float):
                             n_samples_without_predictions=inputs.n_missing)
     if result is not None:
         files[run_dir.DETAILS] = build_details(result, protocol, inputs.store.sample_token)
+        if not o.fine:
+            files[run_dir.STATS] = stats
     if "analysis" in accs:
         from metrics.analysis_output import build_analysis
 
@@ -110,17 +112,25 @@ def _devkit(inputs: Inputs, boxes, workdir: Path) -> dict:
                               n.detection_json, n.tracking_json, nusc=inputs.nusc)
 
 
-def write_files(directory: Path, files: dict, workdir: Path | None = None) -> None:
+def write_files(directory: Path, ev, workdir: Path | None = None) -> None:
     """Write an Evaluation's ``files`` into ``directory`` (the run's staging directory), with what
     the devkit wrote into ``workdir`` (the boxes' results JSONs and its output folders)."""
     import shutil
 
     from metrics.analysis_output import write_per_sample_csv
+    from metrics.stats_file import write_occupancy_stats
     from metrics.summary import write_json
+
+    files, inputs = ev.files, ev.inputs
+    sample_tokens = inputs.store.sample_token if inputs.store is not None else None
+    stats_inputs = {"gt_store_sha256": inputs.hashes.get("gt_store"),
+                    "predictions_sha256": inputs.hashes.get("predictions")}
 
     for name, content in files.items():
         if name == run_dir.PER_SAMPLE:
             write_per_sample_csv(directory / name, content)
+        elif name == run_dir.STATS:
+            write_occupancy_stats(directory / name, content, sample_tokens, stats_inputs)
         else:
             write_json(directory / name, content)
     for name in (*run_dir.NUSC_RESULTS, *run_dir.NUSC_DIRS) if workdir is not None else ():

@@ -5,6 +5,7 @@ versions, one reader that checks them, and the one staged write that replaces a 
     OUT/metrics_details.json    per class / threshold / crowding level detail, PR curves
     OUT/metrics_analysis.json   error types, breakdowns by GT property (unless --no-analysis)
     OUT/per_sample.csv          one row per sample and threshold (with the analysis)
+    OUT/occupancy_stats.npz     the occupancy statistics: `compare` resamples them, nothing re-scored
     OUT/results_nusc_detection.json, results_nusc_tracking.json   the boxes given to the devkit
     OUT/nusc_detection/, nusc_tracking/                           the devkit's own output
 
@@ -27,10 +28,12 @@ SUMMARY = "metrics_summary.json"
 DETAILS = "metrics_details.json"
 ANALYSIS = "metrics_analysis.json"
 PER_SAMPLE = "per_sample.csv"
+STATS = "occupancy_stats.npz"  # the occupancy statistics, for `compare` (metrics/stats_file.py)
 NUSC_RESULTS = ("results_nusc_detection.json", "results_nusc_tracking.json")
 NUSC_DIRS = ("nusc_detection", "nusc_tracking")
 # every file a `score` may write (globs relative to OUT): a new run replaces all of them
-RESULT_PATTERNS = (SUMMARY, DETAILS, ANALYSIS, PER_SAMPLE, *NUSC_RESULTS, *(f"{d}/**/*" for d in NUSC_DIRS))
+RESULT_PATTERNS = (SUMMARY, DETAILS, ANALYSIS, PER_SAMPLE, STATS, *NUSC_RESULTS,
+                   *(f"{d}/**/*" for d in NUSC_DIRS))
 
 SUMMARY_SCHEMA = "guide-bench-metrics-summary"
 DETAILS_SCHEMA = "guide-bench-metrics-details"
