@@ -58,8 +58,8 @@ def test_score_numeric_options_are_checked():
 
 
 BAD = {  # command: [(option, out-of-range value)]; the positional arguments the parser needs
-    "score": (["p", "--gt", "g", "--out", "o"], [("--bootstrap", "1"), ("--bootstrap", "-2"), ("--seed", "-1"),
-                                                ("--voxel-size", "0")]),
+    "score": (["p", "--gt", "g", "--out", "o"],
+              [("--bootstrap", "1"), ("--bootstrap", "-2"), ("--seed", "-1"), ("--voxel-size", "0")]),
     "compare": (["a", "b"], [("--n", "1"), ("--n", "-5"), ("--seed", "-1")]),
     "report": (["r", "--out", "o"], [("--bev-min-score", "1.5"), ("--bev-min-score", "-0.1")]),
     "build-gt": (["--out", "o"], [("--workers", "0")]),
