@@ -420,3 +420,44 @@ def _choices(cfg: SemanticConfig) -> dict:
         "fscore_eps": cfg.fscore_eps, "distance_bins_m": list(cfg.distance_bins_m),
         "distance_filter_m": [cfg.min_distance_m, cfg.max_distance_m], "distance_at": cfg.distance_at,
     }
+
+
+class SemanticAccumulator:
+    """The Occ3D semantic metrics of the samples it is given (metrics/sample.py): the GT from the
+    sample's ``occ3d_gt`` grid (an Occ3D labels record: semantics, mask_camera, mask_lidar), the
+    prediction from ``pred_grids`` (semantics, instances or None); the mask is the config's."""
+
+    name = "semantic"
+
+    def __init__(self, cfg: SemanticConfig):
+        self.cfg, self.stats = cfg, SemanticStats(cfg)
+
+    def update(self, sample) -> None:
+        gt = sample.grid("occ3d_gt")
+        sem, _ = sample.grid("pred_grids")
+        mask = combine_masks(gt.mask_camera, gt.mask_lidar, self.cfg.mask)
+        self.stats.update(gt.semantics, sem, mask, sample.token)
+
+    def merge(self, other: SemanticAccumulator) -> SemanticAccumulator:
+        out = SemanticAccumulator(self.cfg)
+        out.stats = self.stats.merge(other.stats)
+        return out
+
+    def result(self) -> SemanticStats:
+        return self.stats
+
+
+def semantic_blocks(stats: SemanticStats) -> tuple[dict, dict]:
+    """(the ``semantic`` block of metrics_summary.json, its detail for metrics_details.json: the
+    confusion matrices and the per-sample table)."""
+    numbers = stats.compute()
+    per_sample = numbers.pop("per_sample")
+    numbers.pop("confusion")  # the matrices go to the details file
+    for b in numbers["per_distance_bin"]:
+        b.pop("confusion")
+    detail = {"classes": list(stats.cfg.class_names), "axes": "confusion[gt, pred]",
+              "confusion": stats.confusion.tolist(),
+              "confusion_per_distance_bin": [{"range_m": list(r), "confusion": cm.tolist()}
+                                             for r, cm in zip(stats.cfg.bin_ranges(), stats.confusion_bins)],
+              "per_sample": per_sample}
+    return numbers, detail

@@ -37,7 +37,7 @@ class EvalSample:
     scene: str
     pred: SamplePrediction | None = None
     detections: dict | None = None
-    loaders: dict[str, Callable[[EvalSample], tuple]] = field(default_factory=dict, repr=False)
+    loaders: dict[str, Callable[[EvalSample], tuple] | str] = field(default_factory=dict, repr=False)
     _grids: dict[str, tuple] = field(default_factory=dict, repr=False)
 
     def grid(self, name: str) -> tuple:
@@ -47,7 +47,8 @@ class EvalSample:
                 load = self.loaders[name]
             except KeyError:
                 raise KeyError(f"sample {self.token}: no grid source {name!r} in this evaluation") from None
-            self._grids[name] = load(self)
+            # a loader may be the name of another grid: both names share one load
+            self._grids[name] = self.grid(load) if isinstance(load, str) else load(self)
         return self._grids[name]
 
     def has_grid(self, name: str) -> bool:

@@ -17,21 +17,24 @@ from metrics.data_classes import OccupancyResult
 from metrics.schema import DETAILS_SCHEMA, SCHEMA_VERSION, SUMMARY_SCHEMA
 
 
-def build_summary(result: OccupancyResult, protocol, inputs: dict, bootstrap: dict | None = None,
-                  **extra) -> dict:
-    """The summary dict; ``inputs``: {"predictions": {"path", "sha256"}, "gt_store": {...}}."""
+def build_summary(result: OccupancyResult | None, protocol, inputs: dict, bootstrap: dict | None = None,
+                  n_samples: int | None = None, **extra) -> dict:
+    """The summary dict; ``inputs``: {"predictions": {"path", "sha256"}, "gt_store": {...}}.
+    ``result`` None: a run without instance metrics (``occupancy`` null, ``n_samples`` given)."""
     return {
         "schema": SUMMARY_SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
         "protocol": protocol.to_dict(), "inputs": inputs, "voxel_size": protocol.grid.voxel_size,
-        "n_samples": result.n_samples, "occupancy": result.summary(),
+        "n_samples": result.n_samples if result is not None else n_samples,
+        "occupancy": result.summary() if result is not None else None,
         "detection": None, "tracking": None, "bootstrap": bootstrap, **extra,
     }
 
 
-def build_details(result: OccupancyResult, protocol, sample_tokens=None) -> dict:
+def build_details(result: OccupancyResult | None, protocol, sample_tokens=None,
+                  n_samples: int | None = None) -> dict:
     return {"schema": DETAILS_SCHEMA, "schema_version": SCHEMA_VERSION, "toolkit_version": __version__,
-            "protocol": protocol.name, "n_samples": result.n_samples,
-            "occupancy": result.details(sample_tokens)}
+            "protocol": protocol.name, "n_samples": result.n_samples if result is not None else n_samples,
+            "occupancy": result.details(sample_tokens) if result is not None else None}
 
 
 def nan_to_null(x):

@@ -142,7 +142,20 @@ def format_run(ev, classes: str) -> str:
         lines.append(f"  nuScenes tracking: AMOTA {_pct(t['AMOTA']).strip()}  IDS {t['IDS']:.0f}")
     if s.get("ray"):
         lines.append(format_ray(s["ray"]))
+    if s.get("semantic"):
+        lines.append(format_semantic(s["semantic"], s["n_samples"]))
     return "\n".join(lines)
+
+
+def format_semantic(block: dict, n_samples: int) -> str:
+    """The Occ3D semantic numbers with the choices that define them (which mean, which mask)."""
+    p, g, f = block["protocol"], block["geometry"], block["fscore"]
+    left_out = ", ".join(block["nan_classes"])
+    nan = f"; no GT or prediction of {left_out} (left out)" if left_out else ""
+    return (f"  Occ3D semantic ({n_samples} samples, mask {p['mask']}, mIoU over {p['miou_divisor']} classes"
+            f"{nan}): mIoU {_pct(block['mIoU']).strip()}   geometry IoU {_pct(g['IoU']).strip()} "
+            f"(P {_pct(g['precision']).strip()}, R {_pct(g['recall']).strip()})   "
+            f"F-score {_pct(f['F']).strip()}")
 
 
 def _pct(x) -> str:

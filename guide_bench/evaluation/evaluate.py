@@ -115,6 +115,11 @@ def _families(inputs: Inputs) -> list[tuple[str, object]]:
             from metrics.analysis import AnalysisAccumulator
 
             out.append(("analysis", lambda: AnalysisAccumulator(inputs.store, inputs.protocol)))
+    if o.occ3d is not None:
+        from metrics.occ3d_semantic import SemanticAccumulator, semantic_config
+
+        sem_cfg = semantic_config(inputs.protocol, o.mask)
+        out.append(("semantic", lambda: SemanticAccumulator(sem_cfg)))
     if o.ray is not None:
         from metrics.ray_eval import RayAccumulator, ray_config
 

@@ -13,6 +13,8 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import sha256_file
 from guide_bench.evaluation.options import EvalOptions
@@ -39,7 +41,7 @@ class Inputs:
     hashes: dict = field(default_factory=dict)
     loaders: dict = field(default_factory=dict)  # grid name -> (sample -> tuple)
     poses: object | None = None
-    ray_gt: object | None = None
+    occ3d: object | None = None  # the Occ3D gts tree (--occ3d)
     notes: list[str] = field(default_factory=list)
     nusc: object | None = None  # the devkit's NuScenes tables (--nusc)
     ray_kind: str = ""  # what the ray metrics' prediction grids are (recorded in the summary)
@@ -80,6 +82,15 @@ def open_inputs(o: EvalOptions) -> Inputs:
     inputs.hashes.update(hashes.result())
     if o.nusc is not None:
         _open_nusc(inputs)
+    if o.occ3d is not None:
+        _open_occ3d(inputs)
+    if inputs.preds is not None and not o.fine:
+        background = None
+        if o.ray is not None and o.ray.background is not None:
+            from metrics.ray_eval import SparseOccPredictions, ray_config
+
+            background = SparseOccPredictions(o.ray.background, ray_config(inputs.protocol))
+        _paint_instances(inputs, background)
     if o.ray is not None:
         _open_rays(inputs)
     return inputs
@@ -142,13 +153,58 @@ def _instance_inputs(o: EvalOptions, store, store_path) -> Inputs:
 
 
 def _semantic_inputs(o: EvalOptions, store, store_path) -> Inputs:
-    raise UserError(f"{o.preds}: directories of semantic grids are not supported yet")
+    """PREDS is a directory of per-sample semantic grids: the samples are the GT store's, or the
+    Occ3D tree's when there is no store."""
+    from guide_bench.formats.semantic_preds import open_semantic_predictions
+
+    protocol = o.protocol
+    preds = open_semantic_predictions(o.preds, protocol.grid.shape, o.pred_key, len(protocol.occ3d_classes),
+                                      protocol.semantic.ignore_label)
+    if store is not None:
+        tokens, scenes = [str(t) for t in store.sample_token], [str(s) for s in store.scene_name]
+    else:
+        tree = _occ3d_tree(o)
+        tokens, scenes = tree.tokens, [s for s, _ in tree.samples]
+    missing = preds.match_tokens(tokens, o.allow_missing)
+    notes = [f"{len(missing)} of {len(tokens)} samples have no prediction file; scored as all free"] \
+        if missing else []
+    free = np.full(tuple(protocol.grid.shape), len(protocol.occ3d_classes) - 1, np.uint8)
+    inputs = Inputs(o, protocol, protocol, tokens, scenes, store, store_path, None, preds, len(missing),
+                    notes=notes)
+    inputs.loaders["pred_grids"] = lambda s: preds.get(s.token) or (free, None)
+    return inputs
+
+
+def _occ3d_tree(o: EvalOptions):
+    from guide_bench.formats.occ3d import Occ3DTree
+
+    return Occ3DTree(o.occ3d, o.protocol.grid.shape)
+
+
+def _open_occ3d(inputs: Inputs) -> None:
+    """The Occ3D gts tree of the semantic metrics; every evaluated sample must be in it."""
+    tree = _occ3d_tree(inputs.options)
+    missing = [t for t in inputs.tokens if tree.scene_of(t) is None]
+    if missing:
+        raise UserError(f"--occ3d {tree.root}: no labels.npz for {len(missing)} of {inputs.n_samples} "
+                        f"samples, e.g. {missing[0]} (expected {tree.root}/<scene>/{missing[0]}/labels.npz)")
+    inputs.occ3d = tree
+    inputs.loaders["occ3d_gt"] = lambda s: tree.get(tree.scene_of(s.token), s.token)
+
+
+def _paint_instances(inputs: Inputs, background=None) -> None:
+    """PREDS' instances as grids (``pred_grids``): painted by descending score over free space or
+    ``background`` semantics (what RayIoU and the semantic metrics read of an instance file)."""
+    from metrics.ray_eval import PaintedPredictions, ray_config
+
+    painter = PaintedPredictions(inputs.protocol, ray_config(inputs.protocol), background)
+    inputs.loaders["pred_grids"] = lambda s: painter.paint(s.token, s.pred)
 
 
 def _open_rays(inputs: Inputs) -> None:
     """The ray GT tree, the keyframe poses and the prediction grids of ``score --ray``."""
     from guide_bench.formats.ray_origins import load_poses
-    from metrics.ray_eval import GTSource, PaintedPredictions, SparseOccPredictions, ray_config
+    from metrics.ray_eval import GTSource, SparseOccPredictions, ray_config
 
     o, r = inputs.options, inputs.options.ray
     cfg = ray_config(inputs.protocol)
@@ -160,15 +216,16 @@ def _open_rays(inputs: Inputs) -> None:
         raise UserError("--ray needs --ray-gt DIR (the Occ3D gts or a sparseocc build-gt output): the GT "
                         f"store {inputs.store_path} was built in the "
                         f"{inputs.store.meta.get('convention')!r} convention")
-    inputs.ray_gt = GTSource(gt_dir, cfg)
-    inputs.loaders["ray_gt"] = lambda s: inputs.ray_gt.get(s.scene, s.token)
+    if inputs.occ3d is not None and Path(gt_dir).resolve() == inputs.occ3d.root.resolve():
+        inputs.loaders["ray_gt"] = lambda s: (s.grid("occ3d_gt").semantics, None)  # one read of the file
+    else:
+        ray_gt = GTSource(gt_dir, cfg)
+        inputs.loaders["ray_gt"] = lambda s: ray_gt.get(s.scene, s.token)
     if r.preds is not None:
         source = SparseOccPredictions(r.preds, cfg)
         inputs.loaders["ray_pred"] = lambda s: source.get(s.token)
     else:
-        bg = SparseOccPredictions(r.background, cfg) if r.background else None
-        painter = PaintedPredictions(inputs.protocol, cfg, bg)
-        inputs.loaders["ray_pred"] = lambda s: painter.paint(s.token, s.pred)
+        inputs.loaders["ray_pred"] = "pred_grids"  # the grids the semantic metrics read
     origins = r.origins or o.infos or (o.nusc.dataroot if o.nusc else None)
     inputs.poses = load_poses(origins, o.nusc.version if o.nusc else "v1.0-trainval")
     missing = [t for t in inputs.tokens if t not in inputs.poses.index]
@@ -182,5 +239,6 @@ def _open_rays(inputs: Inputs) -> None:
     if r.background:
         inputs.hashes["ray"]["background"] = str(Path(r.background).resolve())
     painted = "painted instances" + (" over a background" if r.background else " over free space")
-    inputs.ray_kind = "sparseocc folder" if r.preds else painted
+    inputs.ray_kind = ("sparseocc folder" if r.preds else "semantic grids" if inputs.preds is None
+                       else painted)
 

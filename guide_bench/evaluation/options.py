@@ -86,6 +86,8 @@ def check(o: EvalOptions) -> None:
     p = o.protocol
     if not Path(o.preds).exists():
         raise FileNotFoundError(f"{o.preds}: no such prediction file or directory")
+    if o.semantic_preds:
+        _check_semantic_run(o)
     if o.gt is None and o.occ3d is None:
         raise UserError("nothing to score against: pass --gt GT_STORE (instance metrics) and/or "
                         "--occ3d DIR (the Occ3D gts tree: semantic metrics)")
@@ -100,8 +102,11 @@ def check(o: EvalOptions) -> None:
         raise UserError(f"--voxel-size {o.voxel_size}: expected a positive size in metres")
     if o.threads is not None and o.threads < 1:
         raise UserError(f"--threads {o.threads}: expected at least 1")
-    if o.semantic_preds:
-        _check_semantic_run(o)
+    if o.occ3d is not None:
+        if not Path(o.occ3d).is_dir():
+            raise UserError(f"--occ3d {o.occ3d}: no such directory (the Occ3D gts tree)")
+        if o.fine:
+            raise UserError("--occ3d scores the protocol grid only; drop --voxel-size")
     if o.analysis and o.gt is not None and not o.fine and not p.occupancy_map.tp_iou_strictly_greater:
         raise UserError(f"protocol {p.name}: the error analysis implements the strict IoU > t rule only "
                         "(tp_iou_strictly_greater: true); pass --no-analysis to score without it")

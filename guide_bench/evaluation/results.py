@@ -35,12 +35,17 @@ def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float):
             from metrics.bootstrap import bootstrap
 
             boot = bootstrap(stats, protocol, o.bootstrap, o.seed, o.progress)
-    summary = build_summary(result, protocol, _inputs_block(inputs), boot,
+    summary = build_summary(result, protocol, _inputs_block(inputs), boot, n_samples=inputs.n_samples,
                             n_samples_without_predictions=inputs.n_missing)
-    if result is not None:
-        files[run_dir.DETAILS] = build_details(result, protocol, inputs.store.sample_token)
-        if not o.fine:
-            files[run_dir.STATS] = stats
+    details = build_details(result, protocol, inputs.store.sample_token if inputs.store is not None else None,
+                            n_samples=inputs.n_samples)
+    files[run_dir.DETAILS] = details
+    if result is not None and not o.fine:
+        files[run_dir.STATS] = stats
+    if "semantic" in accs:
+        from metrics.occ3d_semantic import semantic_blocks
+
+        summary["semantic"], details["semantic"] = semantic_blocks(accs["semantic"].result())
     if "analysis" in accs:
         from metrics.analysis_output import build_analysis
 
