@@ -62,14 +62,18 @@ def main(argv: list[str] | None = None) -> int:
     interrupt.reset()
     command = None
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
-        command = args.command
-        return _run(parser, args)
+        with interrupt.sigterm_as_interrupt():  # SIGTERM stops as cleanly as Ctrl-C
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            command = args.command
+            code = _run(parser, args)
     except KeyboardInterrupt:
-        # Ctrl-C: one line saying how far the work got, the status shells expect (130).
+        # Ctrl-C: one line saying how far the work got, the status shells expect (130; 143 for SIGTERM).
         print(f"guide-bench{' ' + command if command else ''}: {interrupt.message()}", file=sys.stderr)
-        return interrupt.EXIT_INTERRUPTED
+        code = interrupt.EXIT_INTERRUPTED
+    if code == interrupt.EXIT_INTERRUPTED and interrupt.terminated():
+        return interrupt.EXIT_TERMINATED
+    return code
 
 
 def _run(parser: argparse.ArgumentParser, args) -> int:

@@ -5,21 +5,30 @@ far it got) or a manual ``Counter``. When the user presses Ctrl-C, the CLI catch
 ``KeyboardInterrupt``, asks ``message()`` for the innermost unfinished counter and prints
 one line, e.g. ``interrupted after 3 of 160 samples; rerun to resume``, exit status 130.
 
+SIGTERM (what ``kill``, systemd and batch schedulers send) is handled like Ctrl-C while the CLI
+runs (``sigterm_as_interrupt``): the same clean stop and one line, exit status 143 (128 + SIGTERM).
+
 Worker processes come from ``worker_pool``: the workers ignore SIGINT (a terminal's Ctrl-C
 goes to the whole process group; only the main process should react), and when the main
 process leaves the pool by an exception the workers are terminated first and the pool is
-torn down with a time limit, so a stuck result handler cannot hang the exit.
+torn down with a time limit, so a stuck result handler cannot hang the exit. Workers die with
+their parent however it dies (SIGKILL included): on Linux the kernel kills them
+(``PR_SET_PDEATHSIG``), elsewhere a watchdog thread ends them when the pipe multiprocessing keeps
+to the parent closes; either way they exit without a traceback.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing as mp
+import os
 import signal
 import sys
 import threading
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for a command stopped by Ctrl-C
+EXIT_TERMINATED = 143  # 128 + SIGTERM
 STOP_TIMEOUT_S = 5.0
 
 _ACTIVE: list[Counter] = []  # unfinished counters, innermost last
@@ -90,6 +99,40 @@ class Progress(Counter):
 def reset() -> None:
     """Forget counters left by earlier commands in this process (the CLI calls it first)."""
     _ACTIVE.clear()
+    _TERMINATED.clear()
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised in the main thread by SIGTERM while ``sigterm_as_interrupt`` is active: every
+    ``except KeyboardInterrupt`` (clean stops, resumable counters, pool teardown) handles it."""
+
+
+_TERMINATED: list[bool] = []  # set once SIGTERM arrived in this CLI run
+
+
+def terminated() -> bool:
+    """SIGTERM arrived (a command that turned the interrupt into its own return code still
+    reports status 143)."""
+    return bool(_TERMINATED)
+
+
+def _raise_terminated(signum, frame):
+    _TERMINATED.append(True)
+    raise Terminated
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM stops the main thread as Ctrl-C does (raises ``Terminated``).
+    A no-op outside the main thread (signal handlers can only be set there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def message() -> str:
@@ -106,8 +149,36 @@ def message() -> str:
 # ------------------------------------------------------------------------------------ workers
 
 
-def _init_worker(initializer, initargs) -> None:
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make this (worker) process end when its parent ends, quietly: SIGKILL from the kernel
+    on Linux, else a watchdog thread on the pipe multiprocessing keeps to the parent."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0:
+                if os.getppid() != parent_pid:  # the parent died before prctl took effect
+                    os._exit(1)
+                return
+    sentinel = getattr(mp.parent_process(), "sentinel", None)
+    if sentinel is None:
+        return
+
+    def watch():
+        from multiprocessing.connection import wait  # noqa: PLC0415
+
+        wait([sentinel])
+        os._exit(1)  # no cleanup, no traceback: nobody is left to read either
+
+    threading.Thread(target=watch, daemon=True, name="guide-bench-parent-watchdog").start()
+
+
+def _init_worker(parent_pid, initializer, initargs) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's business
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # Pool.terminate's SIGTERM ends a worker at once
+    die_with_parent(parent_pid)
     if initializer is not None:
         initializer(*initargs)
 
@@ -118,7 +189,8 @@ def worker_pool(workers: int, initializer=None, initargs: tuple = (), start_meth
     ignore SIGINT; leaving the block by an exception (Ctrl-C included) stops the workers within
     seconds."""
     method = start_method or ("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    pool = mp.get_context(method).Pool(workers, initializer=_init_worker, initargs=(initializer, initargs))
+    pool = mp.get_context(method).Pool(workers, initializer=_init_worker,
+                                       initargs=(os.getpid(), initializer, initargs))
     try:
         yield pool
     except BaseException:
@@ -132,7 +204,8 @@ def stop_pool(pool, timeout: float = STOP_TIMEOUT_S) -> None:
     """Terminate the workers, then tear the pool down in a thread given ``timeout`` seconds
     (Pool.terminate can wait forever on a result handler whose workers died mid-message)."""
     in_main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None  # a 2nd Ctrl-C waits
+    # a 2nd Ctrl-C or SIGTERM waits for the teardown
+    old = [signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)] if in_main else None
     try:
         procs = list(getattr(pool, "_pool", []))
         for p in procs:
@@ -148,4 +221,5 @@ def stop_pool(pool, timeout: float = STOP_TIMEOUT_S) -> None:
                     p.kill()
     finally:
         if in_main:
-            signal.signal(signal.SIGINT, old)
+            signal.signal(signal.SIGINT, old[0])
+            signal.signal(signal.SIGTERM, old[1])
