@@ -4,6 +4,7 @@ the labels.npz it writes, and the sample's part of the compact GT store."""
 from __future__ import annotations
 
 import zipfile
+import zlib
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -151,12 +152,12 @@ def read_built(path: Path, convention: str, shape: tuple, sample: str) -> dict[s
     where = f"{path} (sample {sample})"
     try:
         with np.load(path, allow_pickle=False) as z:
-            if sorted(z.files) != sorted(_KEYS[convention]):
-                want = sorted(_KEYS[convention])
-                raise ValueError(f"{where}: has fields {sorted(z.files)}, expected {want}")
-            arrays = {k: z[k] for k in _KEYS[convention]}
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
+            files = sorted(z.files)
+            arrays = {k: z[k] for k in _KEYS[convention] if k in files}
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, zlib.error) as e:
         raise ValueError(f"{where}: unreadable ({e})") from None
+    if files != sorted(_KEYS[convention]):
+        raise ValueError(f"{where}: has fields {files}, expected {sorted(_KEYS[convention])}")
     for k, a in arrays.items():
         want = _INSTANCE_DTYPE[convention] if k == "instances" else np.uint8
         if a.shape != shape or a.dtype != want:

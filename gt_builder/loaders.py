@@ -219,15 +219,12 @@ def _split_scene_names(nusc, version: str, split: str) -> set[str] | None:
 def load_devkit(dataroot: str | os.PathLike, version: str, split: str,
                 occ3d_dir: str | os.PathLike, protocol: Protocol) -> list[SampleInput]:
     """Samples of ``split`` read through nuscenes-devkit tables (boxes global -> LIDAR frame)."""
-    from nuscenes.nuscenes import NuScenes
+    from guide_bench.formats.nusc_tables import load_tables
 
     dataroot, occ3d_dir = Path(dataroot), Path(occ3d_dir)
     if not (dataroot / version).is_dir():
         raise FileNotFoundError(f"nuScenes tables {dataroot / version} do not exist")
-    try:
-        nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
-    except (AssertionError, KeyError, OSError) as e:
-        raise ValueError(f"{dataroot / version}: cannot load the nuScenes tables ({e!r})") from None
+    nusc = load_tables(dataroot, version)  # checked: broken tables fail here in one line
     names = _split_scene_names(nusc, version, split)
     where_tables = str(dataroot / version)
     out = []

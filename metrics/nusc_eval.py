@@ -185,14 +185,15 @@ def run_tracking_eval(nusc, result_path, split: str, out_dir, protocol: Protocol
 
 
 def load_nusc(nusc_dir, version: str):
-    """A devkit NuScenes object, quietly, with a clear error for a wrong directory."""
-    from nuscenes import NuScenes
+    """A devkit NuScenes object, quietly, with a clear error for a wrong directory or a broken
+    table (guide_bench.formats.nusc_tables)."""
+    from guide_bench.formats.nusc_tables import load_tables
 
     table_dir = Path(nusc_dir) / version
     if not (table_dir / "sample.json").exists():
         raise FileNotFoundError(f"{table_dir}/sample.json not found: --nusc must be the nuScenes root that "
                                 f"holds the {version}/ tables")
-    return NuScenes(version=version, dataroot=str(nusc_dir), verbose=False)
+    return load_tables(nusc_dir, version)
 
 
 def evaluate_boxes(

@@ -4,15 +4,21 @@ with their parent, one line for bad input."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
+import shutil
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
 import time
+import zipfile
+import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gt_builder.runner import run_build
@@ -193,3 +199,135 @@ def test_sigterm_stops_like_ctrl_c_and_the_rerun_resumes(tmp_path):
     assert again.ok and again.skipped >= 2
     ref = build(samples, tmp_path / "ref")
     assert ref.ok and tree_bytes(out) == tree_bytes(tmp_path / "ref")
+
+
+# ------------------------------------------------------------------------ bad input: one line
+
+
+def corrupt_deflate(path: Path, member: str) -> None:
+    """Make ``member``'s deflate stream invalid (first block type 3, which deflate reserves),
+    keeping the zip's directory intact: reading it raises zlib.error, not BadZipFile."""
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo(member)
+    with open(path, "r+b") as f:
+        f.seek(info.header_offset + 26)
+        name_len, extra_len = struct.unpack("<HH", f.read(4))
+        f.seek(info.header_offset + 30 + name_len + extra_len)
+        f.write(b"\x07")
+
+
+def test_corrupt_deflate_in_labels_fails_that_sample_only(tmp_path):
+    samples, _, _ = small_dataset(tmp_path / "data")
+    victim = samples[1]
+    corrupt_deflate(Path(victim.labels_path), "semantics.npy")
+    with pytest.raises(zlib.error):  # what the readers met before
+        np.load(victim.labels_path)["semantics"]
+    summary = build(samples, tmp_path / "gt", workers=2)
+    assert [t for t, _ in summary.failed] == [victim.token] and summary.built == len(samples) - 1
+    msg = summary.failed[0][1]
+    assert msg.startswith(f"{victim.labels_path} (sample {victim.token}): corrupt labels.npz (")
+    assert "\n" not in msg and summary.store is None
+
+
+def test_corrupt_deflate_in_an_output_labels_is_rebuilt(tmp_path):
+    samples, _, _ = small_dataset(tmp_path / "data")
+    build(samples, tmp_path / "gt")
+    want = tree_bytes(tmp_path / "gt")
+    corrupt_deflate(next((tmp_path / "gt").rglob("labels.npz")), "instances.npy")
+    again = build(samples, tmp_path / "gt")
+    assert again.ok and again.built == 1
+    assert tree_bytes(tmp_path / "gt") == want
+
+
+def test_gt_store_with_corrupt_deflate_or_list_meta_named_in_one_line(tmp_path):
+    from guide_bench.formats.gt_store import read_gt_store
+
+    samples, _, _ = small_dataset(tmp_path / "data")
+    store = build(samples, tmp_path / "gt").store
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(store.read_bytes())
+    corrupt_deflate(bad, "vox_index.npy")
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(bad))}: corrupt GT store \(Error -3"):
+        read_gt_store(bad)
+    listed = tmp_path / "list_meta.npz"
+    with zipfile.ZipFile(store) as src, zipfile.ZipFile(listed, "w") as dst:
+        for info in src.infolist():
+            dst.writestr(info, b"[1, 2]" if info.filename == "meta.json" else src.read(info))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(listed))}: GT store member meta.json holds a "
+                                         r"list, expected an object$"):
+        read_gt_store(listed)
+
+
+@pytest.fixture(scope="module")
+def tiny_tables(tmp_path_factory):
+    from guide_bench import synth
+
+    root = tmp_path_factory.mktemp("tiny_tables")
+    synth.generate(root, "tiny", sensor_files=False)
+    return root
+
+
+def _broken_tables(tiny_tables, tmp_path, edit) -> Path:
+    """A copy of the tiny tables (labels and maps linked, not copied) with ``edit(table_dir)`` applied."""
+    root = tmp_path / "nusc"
+    shutil.copytree(tiny_tables / "v1.0-trainval", root / "v1.0-trainval")
+    for linked in ("gts", "maps"):
+        (root / linked).symlink_to(tiny_tables / linked)
+    edit(root / "v1.0-trainval")
+    return root
+
+
+def _edit_table(name, fn):
+    def edit(table_dir):
+        path = table_dir / f"{name}.json"
+        path.write_text(json.dumps(fn(json.loads(path.read_text()))))
+    return edit
+
+
+def _drop_translation(recs):
+    del recs[3]["translation"]
+    return recs
+
+
+def _dangling_instance(recs):
+    recs[3]["instance_token"] = "f" * 32
+    return recs
+
+
+def _duplicate_annotation(recs):
+    dup = dict(recs[3], translation=[x + 1.0 for x in recs[3]["translation"]])
+    return [*recs, dup]
+
+
+def _truncate(table_dir):
+    path = table_dir / "sample_annotation.json"
+    path.write_bytes(path.read_bytes()[: 5000])
+
+
+BROKEN_TABLES = {
+    "no translation": (_edit_table("sample_annotation", _drop_translation),
+                       r"sample_annotation\.json: record 3 \(token '\w+', sample '\w+'\): lacks field\(s\) "
+                       r"\['translation'\]$"),
+    "dangling instance": (_edit_table("sample_annotation", _dangling_instance),
+                          r"sample_annotation\.json: record 3 \(token '\w+'\): field instance_token "
+                          r"'f{32}' names no record of instance\.json$"),
+    "duplicated token": (_edit_table("sample_annotation", _duplicate_annotation),
+                         r"sample_annotation\.json: token '\w+' is used by more than one record$"),
+    "truncated": (_truncate, r"sample_annotation\.json: not valid JSON, truncated or damaged\? \("),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN_TABLES))
+def test_broken_tables_refused_in_one_line_by_build_gt_and_score(tiny_tables, tmp_path, capsys, case):
+    from metrics.nusc_eval import load_nusc
+
+    edit, pattern = BROKEN_TABLES[case]
+    root = _broken_tables(tiny_tables, tmp_path, edit)
+    code = main(["build-gt", "--nusc", str(root), "--occ3d", str(root / "gts"), "--out", str(tmp_path / "gt"),
+                 "--no-progress", "--workers", "1"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and "\n" not in err, err
+    assert err.startswith(f"guide-bench build-gt: error: {root / 'v1.0-trainval'}"), err
+    assert re.search(pattern, err), err
+    with pytest.raises(ValueError, match=pattern):  # what score --nusc reads the tables with
+        load_nusc(root, "v1.0-trainval")

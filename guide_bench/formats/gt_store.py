@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -128,7 +129,7 @@ def read_gt_store(path: str | os.PathLike) -> GTStore:
     path = resolve_store_path(path)
     try:
         with zipfile.ZipFile(path) as zf:
-            meta = json.loads(zf.read("meta.json"))
+            meta = _read_meta(zf, path)
             if meta.get("format") != FORMAT:
                 raise ValueError(f"{path}: not a guide-bench GT store (format {meta.get('format')!r})")
             if meta.get("version") != VERSION:
@@ -140,11 +141,22 @@ def read_gt_store(path: str | os.PathLike) -> GTStore:
             if missing:
                 raise ValueError(f"{path}: GT store lacks {missing}")
             arrays = _read_members(zf, list(_ARRAYS))
-    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, EOFError) as e:
+    except (zipfile.BadZipFile, KeyError, EOFError, OSError, zlib.error) as e:  # zlib: a broken deflate
         raise ValueError(f"{path}: corrupt GT store ({e})") from None
     store = GTStore(meta=meta, **arrays)
     _validate(store, str(path))
     return store
+
+
+def _read_meta(zf: zipfile.ZipFile, path) -> dict:
+    try:
+        meta = json.loads(zf.read("meta.json"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: corrupt GT store (meta.json: {e})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: GT store member meta.json holds a {type(meta).__name__}, "
+                         "expected an object")
+    return meta
 
 
 def resolve_store_path(path: str | os.PathLike) -> Path:
@@ -210,6 +222,10 @@ def _read_members(zf: zipfile.ZipFile, names: list[str]) -> dict[str, np.ndarray
     from concurrent.futures import ThreadPoolExecutor
 
     largest_first = sorted(names, key=lambda n: -zf.getinfo(f"{n}.npy").file_size)
-    with ThreadPoolExecutor(2) as pool:
-        done = dict(zip(largest_first, pool.map(lambda n: read_npy_member(zf, f"{n}.npy"), largest_first)))
+    try:
+        with ThreadPoolExecutor(2) as pool:
+            done = dict(zip(largest_first, pool.map(lambda n: read_npy_member(zf, f"{n}.npy"),
+                                                    largest_first)))
+    except ValueError as e:  # a bad .npy header (read_npy_member names the member)
+        raise ValueError(f"{zf.filename}: corrupt GT store ({e})") from None
     return {n: done[n] for n in names}

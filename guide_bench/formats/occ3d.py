@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,12 +32,14 @@ def read_occ3d_labels(path: str | os.PathLike, sample: str | None = None, shape=
         if not zipfile.is_zipfile(path):
             raise zipfile.BadZipFile("not a zip archive")
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in KEYS if k not in z.files]
-            if missing:
-                raise ValueError(f"{where}: missing field(s) {missing} (has {sorted(z.files)})")
-            arrays = {k: z[k] for k in KEYS}
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
+            files = list(z.files)
+            arrays = {k: z[k] for k in KEYS if k in files}
+    # zlib.error: a broken deflate stream; ValueError: a broken .npy header or an object array
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, zlib.error) as e:
         raise ValueError(f"{where}: corrupt labels.npz ({e})") from None
+    missing = [k for k in KEYS if k not in files]
+    if missing:
+        raise ValueError(f"{where}: missing field(s) {missing} (has {sorted(files)})")
     for k, a in arrays.items():
         if a.shape != shape:
             raise ValueError(f"{where}: field {k} has shape {a.shape}, expected {shape}")
