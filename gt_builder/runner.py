@@ -145,11 +145,12 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
               protocol: Protocol, convention: str = "guide", pass2_rule: str | None = None,
               workers: int | None = None, progress: bool = True, inputs: dict | None = None,
               after_sample: Callable[[int], None] | None = None,
-              scheduler: str | None = None) -> BuildSummary:
+              scheduler: str | None = None, dataset: dict | None = None) -> BuildSummary:
     """Build every sample, then the GT store ``OUT/gt_store_<split>.npz`` if none failed.
 
     ``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): scenes run on
-    its workers instead of ``workers`` local processes; same files, same store.
+    its workers instead of ``workers`` local processes; same files, same store. ``dataset``: the
+    tables' fingerprint (guide_bench.formats.dataset_id), kept in the store's meta.
     ``after_sample(k)`` is called in the main process after the k-th finished sample (tests
     use it to interrupt a run)."""
     check_convention(convention, pass2_rule)
@@ -162,11 +163,12 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
     with own_out_dir(out_dir, "build-gt"):  # one run per OUT; temps of a killed run are removed
         return _build(samples, out_dir, split=split, source=source, protocol=protocol,
                       convention=convention, pass2_rule=pass2_rule, rule=rule, workers=workers,
-                      progress=progress, inputs=inputs, after_sample=after_sample, scheduler=scheduler)
+                      progress=progress, inputs=inputs, after_sample=after_sample, scheduler=scheduler,
+                      dataset=dataset)
 
 
 def _build(samples, out_dir: Path, *, split, source, protocol, convention, pass2_rule, rule, workers,
-           progress, inputs, after_sample, scheduler) -> BuildSummary:
+           progress, inputs, after_sample, scheduler, dataset) -> BuildSummary:
     check_manifest(out_dir, convention, rule, protocol)
     if convention == "sparseocc" and (raw := sparseocc_skipped_raw(samples, protocol)):
         log.warning("sparseocc convention: skipping %d boxes named by a raw nuScenes category (e.g. "
@@ -200,6 +202,8 @@ def _build(samples, out_dir: Path, *, split, source, protocol, convention, pass2
             "inputs": inputs or {},
             "toolkit": f"guide-bench {__version__}",
         }
+        if dataset is not None:
+            meta["dataset"] = dataset
         summary.store = write_store(out_dir, split, parts, meta)
     return summary
 

@@ -205,7 +205,8 @@ def write_baseline(store: GTStore, path, seed: int = 0, config: BaselineConfig |
     preds = degraded_gt_predictions(store, seed, config, p)
     from guide_bench.formats.predictions import PredictionWriter
 
-    with PredictionWriter(path, p) as w:
+    dataset = store.meta.get("dataset")  # the GT's dataset is the baseline's (formats.dataset_id)
+    with PredictionWriter(path, p, meta={"dataset": dataset} if dataset else None) as w:
         for token, e in preds.items():
             w.add(token, e["labels"], e["scores"], e["voxels"], detections=e["detections"])
     log.info("%s baseline (seed %d): %d samples -> %s", NAME, seed, len(preds), path)

@@ -4,6 +4,8 @@ with their parent, one line for bad input."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -331,3 +333,118 @@ def test_broken_tables_refused_in_one_line_by_build_gt_and_score(tiny_tables, tm
     assert re.search(pattern, err), err
     with pytest.raises(ValueError, match=pattern):  # what score --nusc reads the tables with
         load_nusc(root, "v1.0-trainval")
+
+
+# ------------------------------------------------------------------------ bad input: silent acceptance
+
+
+def test_camera_image_of_the_wrong_size_refused(tmp_path):
+    from PIL import Image
+
+    from guide_bench import synth
+    from guide_bench.model import data
+
+    synth.generate(tmp_path, "tiny")  # 320 x 180 images
+    recs = data.records_from_nusc(tmp_path, "v1.0-trainval", "val")
+    cam = recs[2].cams[4]
+    assert cam.size == (320, 180)
+    data.load_frame(recs[2], (256, 128))  # the right size loads
+    Image.new("RGB", (640, 360)).save(cam.path)  # e.g. replaced by a full-size image
+    with pytest.raises(ValueError) as e:
+        data.load_frame(recs[2], (256, 128))
+    assert str(e.value) == (f"{cam.path}: camera image of sample {recs[2].token} ({data.CAMERAS[4]}) is "
+                            "640x360 pixels, its sample_data (and intrinsic) 320x180")
+
+
+def test_synthetic_tokens_differ_between_presets_and_seeds(tmp_path, monkeypatch):
+    from guide_bench import synth
+    from guide_bench.synth import dataset
+
+    # a preset identical to tiny but for its name: same scene names, same seed
+    monkeypatch.setitem(dataset.PRESETS, "tiny2", dataclasses.replace(dataset.PRESETS["tiny"], name="tiny2"))
+
+    def tokens(out, preset, seed):
+        synth.generate(out, preset, seed=seed, sensor_files=False)
+        tables = out / "v1.0-trainval"
+        return {r["token"] for t in ("sample", "scene", "sample_annotation", "instance")
+                for r in json.loads((tables / f"{t}.json").read_text())}
+
+    a = tokens(tmp_path / "a", "tiny", 0)
+    assert tokens(tmp_path / "a_again", "tiny", 0) == a  # same preset and seed: the same tokens
+    assert not a & tokens(tmp_path / "b", "tiny2", 0)
+    assert not a & tokens(tmp_path / "c", "tiny", 1)
+
+
+def test_dataset_fingerprint_written_by_build_gt_and_baseline_and_checked(tiny_tables, tmp_path):
+    from guide_bench.baseline import write_baseline
+    from guide_bench.formats.dataset_id import check_same_dataset, tables_fingerprint
+    from guide_bench.formats.gt_store import read_gt_store
+    from guide_bench.formats.predictions import read_predictions
+
+    assert main(["build-gt", "--nusc", str(tiny_tables), "--occ3d", str(tiny_tables / "gts"),
+                 "--out", str(tmp_path / "gt"), "--no-progress", "--workers", "1"]) == 0
+    store = read_gt_store(tmp_path / "gt")
+    fp = tables_fingerprint(tiny_tables, "v1.0-trainval")
+    assert store.meta["dataset"] == fp and fp["n_samples"] == 12
+    write_baseline(store, tmp_path / "base.pkl")
+    preds = read_predictions(tmp_path / "base.pkl")
+    assert preds.meta["dataset"] == fp
+    assert check_same_dataset(store.meta, preds.meta, "gt", "preds") is True
+    other = {**preds.meta, "dataset": {**fp, "n_samples": 200, "sha256": "0" * 64}}
+    with pytest.raises(ValueError) as e:
+        check_same_dataset(store.meta, other, str(tmp_path / "gt"), "p.pkl")
+    assert str(e.value) == (f"p.pkl: made from another dataset (v1.0-trainval, 200 samples, sha256 "
+                            f"000000000000) than the GT store {tmp_path / 'gt'} (v1.0-trainval, 12 samples, "
+                            f"sha256 {fp['sha256'][:12]}); score predictions against the GT of their dataset")
+    # a file without a fingerprint (from infos, or an older toolkit) is not checked
+    assert check_same_dataset(store.meta, {"format": "guide-bench-preds"}, "gt", "p") is False
+
+
+def test_fingerprint_is_that_of_the_whole_tables(tmp_path):
+    from guide_bench.formats.dataset_id import tables_fingerprint
+
+    tables = tmp_path / "v"
+    tables.mkdir()
+    rows = [{"token": "b", "timestamp": 2, "scene_token": "s"},
+            {"token": "a", "timestamp": 1, "scene_token": "s"}]
+    (tables / "sample.json").write_text(json.dumps(rows))
+    want = hashlib.sha256(b"a 1 s\nb 2 s").hexdigest()  # sorted lines: token timestamp scene_token
+    assert tables_fingerprint(tmp_path, "v") == {"version": "v", "n_samples": 2, "sha256": want}
+    (tables / "sample.json").write_text(json.dumps(rows[::-1]))  # record order does not matter
+    assert tables_fingerprint(tmp_path, "v")["sha256"] == want
+    (tables / "sample.json").write_text(json.dumps(rows[:1]))
+    assert tables_fingerprint(tmp_path, "v")["sha256"] != want
+
+
+def test_predict_writes_the_fingerprint_and_merge_keeps_or_refuses_it(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("torch")
+    from guide_bench import synth
+    from guide_bench.formats.dataset_id import tables_fingerprint
+    from guide_bench.formats.predictions import PredictionWriter, read_predictions
+    from guide_bench.model import runner
+
+    def fake_scene(model, records, sinks, *a, **k):  # the model's forward pass is not the point here
+        for rec in records:
+            for writer, _ in sinks:
+                writer.add(rec.token, [], [], [])
+
+    synth.generate(tmp_path / "data", "tiny")
+    monkeypatch.setattr(runner, "predict_scene", fake_scene)
+    kw = dict(nusc=tmp_path / "data", split="val", progress=False, config="tiny")
+    runner.predict(out=tmp_path / "a.pkl", shard=(0, 2), **kw)
+    runner.predict(out=tmp_path / "b.pkl", shard=(1, 2), **kw)
+    fp = tables_fingerprint(tmp_path / "data", "v1.0-trainval")
+    assert read_predictions(tmp_path / "a.pkl").meta["dataset"] == fp
+    assert main(["predict", "--merge", str(tmp_path / "a.pkl"), str(tmp_path / "b.pkl"),
+                 "--out", str(tmp_path / "m.pkl")]) == 0
+    assert read_predictions(tmp_path / "m.pkl").meta["dataset"] == fp
+    b = read_predictions(tmp_path / "b.pkl")
+    other = {**fp, "sha256": "1"}
+    w = PredictionWriter(tmp_path / "c.pkl", meta={"model": b.meta["model"], "dataset": other})
+    w.add_entries(b.results)
+    w.write()
+    capsys.readouterr()
+    assert main(["predict", "--merge", str(tmp_path / "a.pkl"), str(tmp_path / "c.pkl"),
+                 "--out", str(tmp_path / "m2.pkl")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"{tmp_path / 'c.pkl'}: made from another dataset" in err

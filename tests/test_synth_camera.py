@@ -116,8 +116,8 @@ def test_box_centres_project_onto_their_objects(nusc, scene0):
     from nuscenes.utils.geometry_utils import view_points
 
     scene, job, k, frame, look, images = scene0
-    seed, name = job[1], job[3]
-    inst_of = {dataset.token(seed, name, "instance", i): i for i in range(len(scene.instances))}
+    key, name = dataset.token_key(job[9], job[1]), job[3]
+    inst_of = {dataset.token(key, name, "instance", i): i for i in range(len(scene.instances))}
     shape_inst = _instance_of_shape(frame, look)
     shapes = frame.layout.shapes()
     sample = nusc.get("sample", _sample_token(nusc, scene.name, k))

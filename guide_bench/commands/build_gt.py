@@ -57,6 +57,7 @@ def run(args) -> int:
     from gt_builder.runner import run_build
     from guide_bench.core.fileio import sha256_file
     from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.dataset_id import tables_fingerprint
 
     if bool(args.nusc) == bool(args.infos):
         raise ValueError("give exactly one of --nusc DIR or --infos PKL")
@@ -79,10 +80,12 @@ def run(args) -> int:
         split = args.split or "val"
         samples = load_devkit(args.nusc, args.version, split, args.occ3d, protocol)
         source, inputs = "devkit", {"version": args.version}
+        dataset = tables_fingerprint(args.nusc, args.version)
     else:
         split = args.split or split_from_infos_name(args.infos)
         samples, _ = load_infos(args.infos, args.occ3d, protocol)
         source, inputs = "infos", {"infos_sha256": sha256_file(args.infos)}
+        dataset = None  # an infos pickle holds one split, not the tables
     if samples and not any(Path(s.labels_path).is_file() for s in samples):
         raise FileNotFoundError(f"--occ3d {args.occ3d}: holds no labels of the {len(samples)} samples of "
                                 f"split {split!r} (expected <scene>/<token>/labels.npz)")
@@ -91,6 +94,7 @@ def run(args) -> int:
         samples, args.out, split=split, source=source, convention=args.convention,
         pass2_rule=None if args.convention == "sparseocc" else args.pass2_rule, protocol=protocol,
         workers=args.workers, progress=not args.no_progress, inputs=inputs, scheduler=args.scheduler,
+        dataset=dataset,
     )
     print(summary.format())
     print(f"build-gt: {time.perf_counter() - t0:.1f} s")

@@ -95,18 +95,22 @@ def _parse_shard(text):
 
 def merge(files, out, protocol=None) -> int:
     """Combine prediction files of disjoint samples (same model) into ``out``; returns #samples."""
+    from guide_bench.formats.dataset_id import check_same_dataset
     from guide_bench.formats.predictions import PredictionWriter, read_predictions
 
-    model_meta, writer = None, None
+    model_meta, writer, first = None, None, None
     for f in files:
         preds = read_predictions(f, protocol)
         m = preds.meta.get("model")
         if writer is None:
-            model_meta = m
-            writer = PredictionWriter(out, preds.protocol, meta={"model": m} if m else None)
+            model_meta, first = m, preds.meta
+            keep = {k: preds.meta[k] for k in ("model", "dataset") if preds.meta.get(k)}
+            writer = PredictionWriter(out, preds.protocol, meta=keep or None)
         elif _model_id(m) != _model_id(model_meta):
             raise ValueError(f"{f}: made by another model ({_model_id(m)}) than {files[0]} "
                              f"({_model_id(model_meta)})")
+        else:
+            check_same_dataset(first, preds.meta, files[0], f)
         writer.add_entries(preds.results)
     writer.write()
     return len(writer.results)

@@ -36,6 +36,7 @@ class CameraRecord:
     intrinsic: np.ndarray        # 3x3
     sensor2ego: np.ndarray       # 4x4 camera -> ego(t_cam)
     ego2global: np.ndarray       # 4x4 ego(t_cam) -> global
+    size: tuple[int, int] | None = None  # (W, H) the intrinsic is for (sample_data), if known
 
 
 @dataclass
@@ -111,9 +112,11 @@ def records_from_nusc(root, version: str = "v1.0-trainval", split: str = "val") 
             p = pose[sd["ego_pose_token"]]
             if not c.get("camera_intrinsic"):
                 raise ValueError(f"{where}: field camera_intrinsic of {cam} is empty")
+            wh = (sd.get("width"), sd.get("height"))
             rec.cams.append(CameraRecord(root / sd["filename"], np.asarray(c["camera_intrinsic"], np.float64),
                                          rigid(c["rotation"], c["translation"]),
-                                         rigid(p["rotation"], p["translation"])))
+                                         rigid(p["rotation"], p["translation"]),
+                                         (int(wh[0]), int(wh[1])) if all(wh) else None))
         out.append(rec)
     return order_records(out)
 
@@ -189,6 +192,10 @@ def load_frame(rec: SampleRecord, image_size) -> dict:
             raise FileNotFoundError(f"{cam.path}: camera image of sample {rec.token} ({name}) not found")
         try:
             with Image.open(cam.path) as im:
+                if cam.size is not None and im.size != cam.size:  # the intrinsic would not match the pixels
+                    raise ValueError(f"{cam.path}: camera image of sample {rec.token} ({name}) is "
+                                     f"{im.size[0]}x{im.size[1]} pixels, its sample_data (and intrinsic) "
+                                     f"{cam.size[0]}x{cam.size[1]}")
                 im = im.convert("RGB")
                 s, top, new = augmentation(im.size, (W, H))
                 im = im.resize(new, Image.BICUBIC).crop((0, top, W, top + H))  # PIL default, as released

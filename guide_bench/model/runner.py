@@ -97,6 +97,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     from tqdm import tqdm
 
     from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.dataset_id import tables_fingerprint
     from guide_bench.formats.predictions import PredictionWriter, read_predictions
 
     protocol = protocol or load_protocol()
@@ -114,9 +115,10 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     meta["occ_threshold"] = float(occ_threshold)
     metas = [{**meta, "voxels_from": vf} for _, vf in outputs]
     if infos:
-        records = data.records_from_infos(infos, data_root)
+        records, dataset = data.records_from_infos(infos, data_root), {}
     else:
         records = data.records_from_nusc(nusc, version, split)
+        dataset = {"dataset": tables_fingerprint(nusc, version)}  # score checks it against the GT's
     if samples is not None:
         records = records[:samples]
     scenes = scenes_of(records)[shard[0]::shard[1]]
@@ -151,7 +153,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     if interrupted:
         return summary
     for (path, _), parts, m in zip(outputs, parts_dirs, metas):
-        writer = PredictionWriter(path, protocol, meta={"model": m})
+        writer = PredictionWriter(path, protocol, meta={"model": m, **dataset})
         for scene, _ in scenes:
             writer.add_entries(read_predictions(parts / f"{scene}.pkl", protocol).results)
         writer.write()

@@ -26,7 +26,7 @@ VERSION = "v1.0-trainval"
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
 CHANNELS = ("LIDAR_TOP",) + tuple(sensors.CAMERAS)
 SAMPLE_PERIOD_US = 500_000
-SCHEMA = "synth-4"  # bump when the generator's output changes, so saved parts are not reused
+SCHEMA = "synth-5"  # bump when the generator's output changes, so saved parts are not reused
 TRAIN_SPAWN_KEY = (1,)  # train scenes draw from a child stream of the val scenes' seed sequence
 FIRST_TIMESTAMP_US = 1_531_883_530_449_377
 
@@ -54,6 +54,12 @@ PRESETS = {
 def token(*parts) -> str:
     """A deterministic 32-hex-digit token for a record named by ``parts``."""
     return hashlib.md5("|".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def token_key(preset: str, seed: int) -> str:
+    """What a scene's tokens are derived from besides its name: the presets share scene names
+    (official nuScenes ones), so the preset is part of it and no two datasets share a token."""
+    return f"{preset}/{int(seed)}"
 
 
 def scene_names(preset: Preset) -> list[tuple[str, str]]:
@@ -138,23 +144,24 @@ def scene_stream(seed: int, index: int, split: str) -> np.random.SeedSequence:
 
 def _scene_job(job):
     """Generate one scene: write its labels, return its table records and infos (plain data)."""
-    out_dir, seed, index, name, split, density, n_samples, showcase, camera_size = job
+    out_dir, seed, index, name, split, density, n_samples, showcase, camera_size, preset = job
+    key = token_key(preset, seed)
     scene, rng = scene_of_job(job)
-    st = token(seed, name, "scene")
-    log_token = token(seed, name, "log")
+    st = token(key, name, "scene")
+    log_token = token(key, name, "log")
     location = LOCATIONS[int(rng.integers(len(LOCATIONS)))]
     t0 = FIRST_TIMESTAMP_US + index * 40_000_000 + int(rng.integers(0, 1_000_000))
     size = tuple(camera_size) if camera_size else sensors.IMAGE_SIZE
     cams = sensors.cameras(size)
     look = scene_look(scene) if camera_size else None
-    calib = {c: token(seed, name, "calibrated_sensor", c) for c in CHANNELS}
+    calib = {c: token(key, name, "calibrated_sensor", c) for c in CHANNELS}
     recs = {k: [] for k in ("calibrated_sensor", "sample", "sample_data", "ego_pose", "instance",
                             "sample_annotation")}
     recs["calibrated_sensor"] = _calibration_records(calib, cams)
     inst_ids = [i for i, inst in enumerate(scene.instances) if inst.samples]
     local = {i: j for j, i in enumerate(inst_ids)}
-    ann_tok = {(i, k): token(seed, name, "ann", i, k) for i in inst_ids for k in scene.instances[i].samples}
-    sample_tokens = [token(seed, name, "sample", k) for k in range(n_samples)]
+    ann_tok = {(i, k): token(key, name, "ann", i, k) for i in inst_ids for k in scene.instances[i].samples}
+    sample_tokens = [token(key, name, "sample", k) for k in range(n_samples)]
     timestamps = [t0 + k * SAMPLE_PERIOD_US for k in range(n_samples)]
     ann_records: dict[tuple[int, int], dict] = {}
     items = []
@@ -171,15 +178,15 @@ def _scene_job(job):
                                "next": sample_tokens[k + 1] if k + 1 < n_samples else "", "scene_token": st})
         ex, ey, eyaw = frame.ego
         pose = {"translation": [ex, ey, 0.0], "rotation": sensors.quat_z(eyaw)}
-        sd = {c: token(seed, name, "sample_data", c, k) for c in CHANNELS}
+        sd = {c: token(key, name, "sample_data", c, k) for c in CHANNELS}
         for c in CHANNELS:
             recs["ego_pose"].append({"token": sd[c], "timestamp": timestamps[k], **pose})
-            recs["sample_data"].append(_sample_data_record(seed, name, c, k, n_samples, sd[c], stok, calib[c],
+            recs["sample_data"].append(_sample_data_record(key, name, c, k, n_samples, sd[c], stok, calib[c],
                                                            timestamps[k], size))
         anns = []
         for j, i in enumerate(frame.ann):
             inst = scene.instances[i]
-            rec = _annotation_record(frame, j, inst, ann_tok[(i, k)], stok, token(seed, name, "instance", i),
+            rec = _annotation_record(frame, j, inst, ann_tok[(i, k)], stok, token(key, name, "instance", i),
                                      ann_tok.get((i, k - 1), ""), ann_tok.get((i, k + 1), ""))
             ann_records[(i, k)] = rec
             recs["sample_annotation"].append(rec)
@@ -188,7 +195,7 @@ def _scene_job(job):
                       "pose": pose, "k": k})
     for i in inst_ids:
         inst = scene.instances[i]
-        recs["instance"].append({"token": token(seed, name, "instance", i),
+        recs["instance"].append({"token": token(key, name, "instance", i),
                                  "category_token": token("category", inst.category),
                                  "nbr_annotations": len(inst.samples),
                                  "first_annotation_token": ann_tok[(i, inst.samples[0])],
@@ -249,7 +256,7 @@ def _sample_filename(name: str, channel: str, timestamp: int) -> str:
     return f"samples/{channel}/{name}__{channel}__{timestamp}.{ext}"
 
 
-def _sample_data_record(seed, name, channel, k, n_samples, sd, sample_token, calib_token, timestamp,
+def _sample_data_record(key, name, channel, k, n_samples, sd, sample_token, calib_token, timestamp,
                         size) -> dict:
     is_lidar = channel == "LIDAR_TOP"
     return {"token": sd, "sample_token": sample_token, "ego_pose_token": sd,
@@ -258,8 +265,8 @@ def _sample_data_record(seed, name, channel, k, n_samples, sd, sample_token, cal
             "height": 0 if is_lidar else int(size[1]),
             "width": 0 if is_lidar else int(size[0]),
             "filename": _sample_filename(name, channel, timestamp),
-            "prev": token(seed, name, "sample_data", channel, k - 1) if k else "",
-            "next": token(seed, name, "sample_data", channel, k + 1) if k + 1 < n_samples else ""}
+            "prev": token(key, name, "sample_data", channel, k - 1) if k else "",
+            "next": token(key, name, "sample_data", channel, k + 1) if k + 1 < n_samples else ""}
 
 
 def _annotation_record(frame, j, inst, ann_token, sample_token, instance_token, prev, nxt) -> dict:
@@ -411,12 +418,14 @@ def _remove_stale_sensor_files(out: Path, results: list[dict]) -> None:
 
 
 def scene_jobs(out: Path, p: Preset, seed: int, density: float, camera_size=None) -> list[tuple]:
-    """One job per scene: (out_dir, seed, index, name, split, density, samples, showcase, camera_size)."""
+    """One job per scene: (out_dir, seed, index, name, split, density, samples, showcase, camera_size,
+    preset name)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 10**6]))
     names = scene_names(p)
     jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
     return [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
-             p.samples_per_scene, p.showcase_first and i == 0, camera_size) for i, (n, s) in enumerate(names)]
+             p.samples_per_scene, p.showcase_first and i == 0, camera_size, p.name)
+            for i, (n, s) in enumerate(names)]
 
 
 def _one_thread() -> None:
