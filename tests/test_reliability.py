@@ -448,3 +448,28 @@ def test_predict_writes_the_fingerprint_and_merge_keeps_or_refuses_it(tmp_path, 
                  "--out", str(tmp_path / "m2.pkl")]) == 1
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and f"{tmp_path / 'c.pkl'}: made from another dataset" in err
+
+
+# ------------------------------------------------------------------------ one line naming the place
+
+
+@pytest.mark.parametrize("bad", ["nan", "zero quaternion"])
+def test_splat_errors_name_the_file_and_the_sample(tmp_path, capsys, bad):
+    from guide_bench.formats.gt_store import write_gt_store
+    from tests.metrics_helpers import V, block, make_store
+    from tests.test_splat_score import per_voxel_gaussians, write_preds
+
+    car = block(100, 104, 100, 102, 2, 4)
+    write_gt_store(tmp_path / "gt_store_t.npz", make_store([{"gts": [(0, car)], "cam": np.ones(V, bool)}]))
+    g = per_voxel_gaussians(car)
+    if bad == "nan":
+        g["means"][0, 1, 0] = np.nan
+    else:
+        g["rotations"][0, 1] = 0.0
+    preds = write_preds(tmp_path / "p.pkl", {"tok0000": {"labels": [0], "scores": [0.9], "gaussians": g}})
+    code = main(["score", str(preds), "--gt", str(tmp_path), "--out", str(tmp_path / "o"), "--splat", "exact",
+                 "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and "\n" not in err, err
+    want = f"guide-bench score: error: {preds}: sample tok0000: splat: instance 0, Gaussian 1"
+    assert err.startswith(want), err

@@ -307,7 +307,10 @@ def sample_from_entry(entry, protocol: Protocol, at: str, voxelizer: Callable | 
     if given[0] == "gaussians":
         if voxelizer is None:
             raise ValueError(f"{at}: this prediction carries Gaussians; pass --splat")
-        voxels = voxelizer(entry["gaussians"], labels)
+        try:
+            voxels = voxelizer(entry["gaussians"], labels)
+        except ValueError as e:  # the splat's own message names the instance and Gaussian, not the file
+            raise ValueError(f"{at}: {e}") from None
         off, vox = _from_voxel_list(voxels, len(labels), shape, at, "gaussians (splatted)")
     elif given[0] == "voxels":
         off, vox = _from_voxel_list(entry["voxels"], len(labels), shape, at, "voxels")
