@@ -8,6 +8,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import pickle
 import re
 import shutil
 import signal
@@ -473,3 +474,17 @@ def test_splat_errors_name_the_file_and_the_sample(tmp_path, capsys, bad):
     assert code == 1 and "\n" not in err, err
     want = f"guide-bench score: error: {preds}: sample tok0000: splat: instance 0, Gaussian 1"
     assert err.startswith(want), err
+
+
+def test_py2_pickle_with_non_ascii_bytes_named(tmp_path):
+    from guide_bench.core.safe_pickle import safe_load
+
+    path = tmp_path / "infos_py2.pkl"
+    path.write_bytes(b"\x80\x02U\x01\xe9q\x00.")  # protocol 2: SHORT_BINSTRING "\xe9" (a py2 str)
+    with pytest.raises(UnicodeDecodeError):  # what pickle itself says, naming nothing
+        pickle.loads(path.read_bytes())
+    with pytest.raises(ValueError) as e:
+        safe_load(path)
+    want = f"{path}: not a readable pickle (a Python 2 string holds non-ASCII bytes: "
+    assert str(e.value).startswith(want)
+    assert str(e.value).endswith("save the file again with Python 3")

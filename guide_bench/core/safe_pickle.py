@@ -68,6 +68,9 @@ def _load(file, where: str, extra: dict | None):
     except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError,
             KeyError) as e:
         raise ValueError(f"{where}: not a readable pickle ({type(e).__name__}: {e})") from None
+    except UnicodeDecodeError as e:  # a Python 2 str is read as ASCII text
+        raise ValueError(f"{where}: not a readable pickle (a Python 2 string holds non-ASCII bytes: {e}); "
+                         "save the file again with Python 3") from None
 
 
 def safe_load(path: str | os.PathLike, extra: dict | None = None, torch_tensors: bool = False):
