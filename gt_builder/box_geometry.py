@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from guide_bench.core.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times
+from guide_bench.core.geometry import quat_mul, quat_to_matrix, rows_times
 from guide_bench.core.protocol import Grid
 
 if TYPE_CHECKING:
@@ -96,20 +96,6 @@ def ego_box_geometry(sample: SampleInput) -> EgoBoxes:
     yaw = np.arctan2(heading[:, 1], heading[:, 0])
     box7 = np.concatenate([centre, gt[:, 3:6], yaw[:, None]], axis=1)
     return EgoBoxes(centre.reshape(n, 3), rotation.reshape(n, 3, 3), half.reshape(n, 3), box7.reshape(n, 7))
-
-
-def global_to_lidar(centre_g, wlh, q_g, pose_t, pose_q, cs_t, cs_q) -> np.ndarray:
-    """Global annotation boxes -> mmdet3d infos ``gt_boxes`` in the LIDAR_TOP frame, as
-    ``nusc.get_sample_data`` + the converter do: centre through the inverse ego pose and
-    inverse calibrated sensor, size reordered to (l, w, h), yaw = pyquaternion's
-    ``yaw_pitch_roll[0]`` of the sensor-frame orientation (pitch and roll dropped)."""
-    R_p, R_c = quat_to_matrix(pose_q), quat_to_matrix(cs_q)
-    c = rows_times(rows_times(centre_g - pose_t, R_p) - cs_t, R_c)  # row-vector form of R^T (x - t)
-    q = quat_mul(quat_conj(cs_q), quat_mul(quat_conj(pose_q), q_g))
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q.T
-    yaw = np.arctan2(2 * (w * z - x * y), 1 - 2 * (y ** 2 + z ** 2))  # pyquaternion's formula
-    return np.concatenate([c, wlh[:, [1, 0, 2]], yaw[:, None]], axis=1).reshape(-1, 7)
 
 
 def box_voxels(boxes: np.ndarray, grid: Grid, centres: tuple | None = None) -> list[np.ndarray]:

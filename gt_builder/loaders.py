@@ -2,7 +2,9 @@
 
 Both sources end in the same record, :class:`SampleInput`, whose boxes are in the LIDAR_TOP
 sensor frame as mmdet3d infos carry them (``[x, y, z, l, w, h, yaw]``, pitch and roll
-dropped). The box geometry (ego frame, voxel tests) is in :mod:`gt_builder.box_geometry`.
+dropped): tables are read through :mod:`guide_bench.formats.nuscenes` (the split rule and
+the keyframe poses) and their global boxes taken into that frame (:func:`global_to_lidar`).
+The box geometry (ego frame, voxel tests) is in :mod:`gt_builder.box_geometry`.
 """
 
 from __future__ import annotations
@@ -16,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gt_builder.box_geometry import global_to_lidar
-from guide_bench.core.geometry import lidar_top_pose
+from guide_bench.core.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times
 from guide_bench.core.protocol import Protocol
 from guide_bench.core.safe_pickle import safe_load
+from guide_bench.formats import nuscenes
 
 log = logging.getLogger(__name__)
 
@@ -201,48 +203,19 @@ def split_from_infos_name(path: str | os.PathLike) -> str:
     return m.group(1) if m else Path(path).stem
 
 
-# ----------------------------------------------------------------------------- devkit
-
-
-def _split_scene_names(nusc, version: str, split: str) -> set[str] | None:
-    if split == "all":
-        return None
-    from nuscenes.utils.splits import create_splits_scenes
-
-    splits = create_splits_scenes()
-    key = f"mini_{split}" if version.endswith("mini") and split in ("train", "val") else split
-    if key not in splits:
-        raise ValueError(f"unknown split {split!r} for {version}; known: train, val, all")
-    return set(splits[key])
+# ----------------------------------------------------------------------------- tables
 
 
 def load_devkit(dataroot: str | os.PathLike, version: str, split: str,
                 occ3d_dir: str | os.PathLike, protocol: Protocol) -> list[SampleInput]:
-    """Samples of ``split`` read through nuscenes-devkit tables (boxes global -> LIDAR frame)."""
-    from nuscenes.nuscenes import NuScenes
-
-    dataroot, occ3d_dir = Path(dataroot), Path(occ3d_dir)
-    if not (dataroot / version).is_dir():
-        raise FileNotFoundError(f"nuScenes tables {dataroot / version} do not exist")
-    try:
-        nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
-    except (AssertionError, KeyError, OSError) as e:
-        raise ValueError(f"{dataroot / version}: cannot load the nuScenes tables ({e!r})") from None
-    names = _split_scene_names(nusc, version, split)
-    where_tables = str(dataroot / version)
+    """Samples of ``split`` read from the nuScenes tables (boxes global -> LIDAR frame), in the
+    order of :func:`guide_bench.formats.nuscenes.keyframes` (the split rule is there)."""
+    tables = nuscenes.Tables(dataroot, version)
+    occ3d_dir = Path(occ3d_dir)
     out = []
-    for scene in nusc.scene:
-        if names is not None and scene["name"] not in names:
-            continue
-        token = scene["first_sample_token"]
-        while token:
-            sample = nusc.get("sample", token)
-            out.append(_infos_names(_devkit_sample(nusc, sample, scene, occ3d_dir, where_tables),
-                                    protocol))
-            box_classes(out[-1].names, protocol, out[-1].where)
-            token = sample["next"]
-    if names is not None and not out:
-        raise ValueError(f"{where_tables}: no scene of split {split!r} in the tables")
+    for k in nuscenes.keyframes(tables, split):
+        out.append(_infos_names(_devkit_sample(tables, k, occ3d_dir), protocol))
+        box_classes(out[-1].names, protocol, out[-1].where)
     return out
 
 
@@ -253,34 +226,48 @@ def _infos_names(s: SampleInput, protocol: Protocol) -> SampleInput:
     return dataclasses.replace(s, names=np.array(names, dtype=str).reshape(len(names)))
 
 
-def _devkit_sample(nusc, sample, scene, occ3d_dir: Path, where_tables: str) -> SampleInput:
-    where = f"{where_tables} (sample {sample['token']})"
-    lidar, l2e_t, l2e_r, e2g_t, e2g_r = lidar_top_pose(nusc, sample, where_tables)
-    anns = [nusc.get("sample_annotation", t) for t in sample["anns"]]
+def _devkit_sample(tables: nuscenes.Tables, k: nuscenes.Keyframe, occ3d_dir: Path) -> SampleInput:
+    where = f"{tables.where} (sample {k.token})"
+    anns = tables.annotations(k.token)
     n = len(anns)
     f = np.float64
     centre = np.array([a["translation"] for a in anns], f).reshape(n, 3)
     wlh = np.array([a["size"] for a in anns], f).reshape(n, 3)
     q = np.array([a["rotation"] for a in anns], f).reshape(n, 4)
-    gt = global_to_lidar(centre, wlh, q, e2g_t, e2g_r, l2e_t, l2e_r)
+    gt = global_to_lidar(centre, wlh, q, k.ego2global_translation, k.ego2global_rotation,
+                         k.lidar2ego_translation, k.lidar2ego_rotation)
     if not np.isfinite(gt).all():
         raise ValueError(f"{where}: an annotation or pose has non-finite values")
     return SampleInput(
-        token=sample["token"],
-        lidar_token=lidar,
-        scene_name=scene["name"],
-        scene_token=scene["token"],
-        timestamp=int(sample["timestamp"]),
-        ego2global_translation=e2g_t,
-        ego2global_rotation=e2g_r,
-        lidar2ego_translation=l2e_t,
-        lidar2ego_rotation=l2e_r,
+        token=k.token,
+        lidar_token=k.lidar_token,
+        scene_name=k.scene_name,
+        scene_token=k.scene_token,
+        timestamp=k.timestamp,
+        ego2global_translation=k.ego2global_translation,
+        ego2global_rotation=k.ego2global_rotation,
+        lidar2ego_translation=k.lidar2ego_translation,
+        lidar2ego_rotation=k.lidar2ego_rotation,
         gt_boxes=gt,
-        names=np.array([a["category_name"] for a in anns], dtype=str).reshape(n),
-        instance_inds=np.array([nusc.getind("instance", a["instance_token"]) for a in anns],
+        names=np.array([tables.category_name(a) for a in anns], dtype=str).reshape(n),
+        instance_inds=np.array([tables.index("instance", a["instance_token"]) for a in anns],
                                np.int64).reshape(n),
         num_lidar_pts=np.array([a["num_lidar_pts"] for a in anns], np.int64).reshape(n),
         ann_tokens=np.array([a["token"] for a in anns], dtype=str).reshape(n),
-        labels_path=str(occ3d_dir / scene["name"] / sample["token"] / "labels.npz"),
+        labels_path=str(occ3d_dir / k.scene_name / k.token / "labels.npz"),
         where=where,
     )
+
+
+def global_to_lidar(centre_g, wlh, q_g, pose_t, pose_q, cs_t, cs_q) -> np.ndarray:
+    """Global annotation boxes -> mmdet3d infos ``gt_boxes`` in the LIDAR_TOP frame, as
+    ``nusc.get_sample_data`` + the converter do: centre through the inverse ego pose and
+    inverse calibrated sensor, size reordered to (l, w, h), yaw = pyquaternion's
+    ``yaw_pitch_roll[0]`` of the sensor-frame orientation (pitch and roll dropped)."""
+    R_p, R_c = quat_to_matrix(pose_q), quat_to_matrix(cs_q)
+    c = rows_times(rows_times(centre_g - pose_t, R_p) - cs_t, R_c)  # row-vector form of R^T (x - t)
+    q = quat_mul(quat_conj(cs_q), quat_mul(quat_conj(pose_q), q_g))
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q.T
+    yaw = np.arctan2(2 * (w * z - x * y), 1 - 2 * (y ** 2 + z ** 2))  # pyquaternion's formula
+    return np.concatenate([c, wlh[:, [1, 0, 2]], yaw[:, None]], axis=1).reshape(-1, 7)

@@ -18,6 +18,7 @@ import os
 from pathlib import Path
 
 from guide_bench.core.protocol import Protocol
+from guide_bench.formats.nuscenes import eval_set
 from metrics.nusc_results import (
     SampleInfo,
     build_results,
@@ -157,7 +158,7 @@ def run_detection_eval(nusc, result_path, split: str, out_dir, protocol: Protoco
     samples = split_samples(nusc, split) if samples is None else samples
     check_results_file(result_path, samples, "detection", p)
     cfg = config_factory(p.detection.eval_config)
-    ev = DetectionEval(nusc, config=cfg, result_path=str(result_path), eval_set=split,
+    ev = DetectionEval(nusc, config=cfg, result_path=str(result_path), eval_set=eval_set(nusc.version, split),
                        output_dir=str(out_dir), verbose=False)
     out = detection_from_eval(ev)
     out.update(eval_config=p.detection.eval_config, n_samples=len(samples),
@@ -176,7 +177,8 @@ def run_tracking_eval(nusc, result_path, split: str, out_dir, protocol: Protocol
     samples = split_samples(nusc, split) if samples is None else samples
     check_results_file(result_path, samples, "tracking", p)
     cfg = config_factory(p.detection.tracking_config)
-    ev = TrackingEval(config=cfg, result_path=str(result_path), eval_set=split, output_dir=str(out_dir),
+    ev = TrackingEval(config=cfg, result_path=str(result_path), eval_set=eval_set(nusc.version, split),
+                      output_dir=str(out_dir),
                       nusc_version=nusc.version, nusc_dataroot=nusc.dataroot, verbose=False)
     out = tracking_from_eval(ev, workers=_cores())
     out.update(eval_config=p.detection.tracking_config, n_samples=len(samples),

@@ -15,13 +15,13 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.geometry import quat_mul, quat_to_matrix
 from guide_bench.core.protocol import Protocol
+from guide_bench.formats import nuscenes
 
 # Keyframes are ~0.5 s apart; accept 10 ms .. 10 s when read as microseconds.
 _KEYFRAME_SPACING_US = (1e4, 1e7)
@@ -64,41 +64,15 @@ def ego_boxes_to_global(boxes: np.ndarray, translation, rotation) -> dict[str, n
 
 
 def split_samples(nusc, split: str) -> list[SampleInfo]:
-    """Samples of ``split`` (devkit split name or a custom split in splits.json), ordered
-    by timestamp, with their LIDAR_TOP ego poses. Checks what the devkit leaves to asserts."""
-    from nuscenes.utils.splits import get_scenes_of_split, is_predefined_split
-
-    where = f"nuScenes {nusc.version} at {nusc.dataroot}"
-    if is_predefined_split(split):
-        need = {"train": "trainval", "val": "trainval", "train_detect": "trainval",
-                "train_track": "trainval", "mini_train": "mini", "mini_val": "mini", "test": "test"}[split]
-        if not nusc.version.endswith(need):
-            raise ValueError(
-                f"{where}: split {split!r} needs a v1.0-{need} dataset, got version {nusc.version!r}"
-            )
-    else:
-        splits_json = Path(nusc.dataroot) / nusc.version / "splits.json"
-        if not splits_json.exists():
-            raise ValueError(f"{where}: {split!r} is not a devkit split and {splits_json} does not exist")
-    scene_names = set(get_scenes_of_split(split_name=split, nusc=nusc))
-    scenes = {s["token"] for s in nusc.scene if s["name"] in scene_names}
-    if not scenes:
-        names = sorted(s["name"] for s in nusc.scene)[:5]
-        raise ValueError(
-            f"{where}: no scene belongs to split {split!r} (the devkit matches scene names; "
-            f"this dataset has e.g. {names})"
-        )
-    out = []
-    for rec in nusc.sample:
-        if rec["scene_token"] not in scenes:
-            continue
-        sd = nusc.get("sample_data", rec["data"]["LIDAR_TOP"])
-        pose = nusc.get("ego_pose", sd["ego_pose_token"])
-        out.append(SampleInfo(rec["token"], rec["scene_token"], int(rec["timestamp"]),
-                              np.asarray(pose["translation"], dtype=np.float64),
-                              np.asarray(pose["rotation"], dtype=np.float64)))
+    """Samples of ``split`` of a devkit ``NuScenes`` (the split rule of
+    :mod:`guide_bench.formats.nuscenes`; ``all`` is refused, the devkit evaluates named splits),
+    ordered by timestamp, with their LIDAR_TOP ego poses. Checks what the devkit leaves to asserts."""
+    tables = nuscenes.Tables.of_devkit(nusc)
+    nuscenes.eval_set(nusc.version, split)
+    out = [SampleInfo(k.token, k.scene_token, k.timestamp, k.ego2global_translation, k.ego2global_rotation)
+           for k in nuscenes.keyframes(tables, split)]
     out.sort(key=lambda s: (s.timestamp, s.token))
-    check_timestamps(out, where)
+    check_timestamps(out, f"nuScenes {nusc.version} at {nusc.dataroot}")
     return out
 
 

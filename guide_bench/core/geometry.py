@@ -70,18 +70,3 @@ def box_voxel_mask(box, grid) -> tuple[tuple[slice, slice, slice], np.ndarray]:
     inside_xy = (np.abs(u) <= 0.5 * ln) & (np.abs(v) <= 0.5 * w)
     inside = inside_xy[:, :, None] & (np.abs(zs) <= 0.5 * h)[None, None, :]
     return (slice(a[0], b[0]), slice(a[1], b[1]), slice(a[2], b[2])), inside
-
-
-def lidar_top_pose(nusc, sample: dict, where: str) -> tuple[str, np.ndarray, np.ndarray, np.ndarray,
-                                                           np.ndarray]:
-    """A nuScenes sample's LIDAR_TOP token, calibration (translation, rotation) and ego pose
-    (translation, rotation) as float64 arrays; ``where`` names the tables in the error."""
-    lidar = sample["data"].get("LIDAR_TOP")
-    if not lidar:
-        raise ValueError(f"{where} (sample {sample['token']}): sample has no LIDAR_TOP sample_data")
-    sd = nusc.get("sample_data", lidar)
-    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-    pose = nusc.get("ego_pose", sd["ego_pose_token"])
-    f = np.float64
-    return (lidar, np.array(cs["translation"], f), np.array(cs["rotation"], f),
-            np.array(pose["translation"], f), np.array(pose["rotation"], f))

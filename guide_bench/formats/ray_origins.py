@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.core.geometry import lidar_top_pose
 from guide_bench.core.safe_pickle import safe_load
+from guide_bench.formats import nuscenes
 
 MAX_ORIGINS = 8
 XY_BOUND = 39.0  # metres: origins with |x| or |y| >= this are dropped
@@ -124,18 +124,13 @@ def poses_from_infos(path: str | os.PathLike) -> ScenePoses:
 
 def poses_from_tables(dataroot: str | os.PathLike, version: str) -> ScenePoses:
     """Keyframe poses of every sample of the nuScenes tables (LIDAR_TOP ego pose and calibration)."""
-    from nuscenes.nuscenes import NuScenes
-
-    dataroot = Path(dataroot)
-    if not (dataroot / version).is_dir():
-        raise FileNotFoundError(f"nuScenes tables {dataroot / version} do not exist")
-    nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    tables = nuscenes.Tables(dataroot, version)
     frames: dict[str, list[Keyframe]] = {}
-    for s in nusc.sample:
-        _, l2e_t, l2e_r, e2g_t, e2g_r = lidar_top_pose(nusc, s, str(dataroot / version))
-        frames.setdefault(s["scene_token"], []).append(Keyframe(s["token"], int(s["timestamp"]),
-                                                                l2e_t, l2e_r, e2g_t, e2g_r))
-    return ScenePoses(frames, str(dataroot / version))
+    for k in nuscenes.keyframes(tables, nuscenes.ALL):
+        frames.setdefault(k.scene_token, []).append(Keyframe(
+            k.token, k.timestamp, k.lidar2ego_translation, k.lidar2ego_rotation,
+            k.ego2global_translation, k.ego2global_rotation))
+    return ScenePoses(frames, tables.where)
 
 
 def load_poses(source: str | os.PathLike, version: str = "v1.0-trainval") -> ScenePoses:

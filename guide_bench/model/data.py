@@ -5,18 +5,19 @@ Everything is in the ego frame of the LIDAR_TOP keyframe: ``projection_mat`` map
 H_out rows: the released ResizeCropFlipImage at test time). Samples come back grouped by scene,
 scenes in timestamp order, samples in timestamp order (the instance bank needs it).
 
-Only the nuScenes JSON tables are read (no devkit); images are decoded with PIL.
+The nuScenes JSON tables are read by :mod:`guide_bench.formats.nuscenes` (no devkit object);
+images are decoded with PIL.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from guide_bench.core.geometry import quat_to_matrix
+from guide_bench.formats import nuscenes
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 MEAN = np.array([123.675, 116.28, 103.53], np.float32)
@@ -50,70 +51,22 @@ class SampleRecord:
 # ------------------------------------------------------------------------------------- records
 
 
-def _read_table(root: Path, version: str, name: str) -> list:
-    path = root / version / f"{name}.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: nuScenes table missing (is {root} a nuScenes root with {version}?)")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
-
-
-def split_scene_names(root: Path, version: str, split: str) -> set[str]:
-    """Scene names of a devkit split, or of a custom split in ``<version>/splits.json``."""
-    custom = root / version / "splits.json"
-    if custom.is_file():
-        splits = json.loads(custom.read_text())
-        if split in splits:
-            return set(splits[split])
-    from nuscenes.utils.splits import create_splits_scenes
-
-    splits = create_splits_scenes()
-    if split not in splits:
-        raise ValueError(f"{root}: unknown split {split!r} (devkit splits: {sorted(splits)})")
-    return set(splits[split])
-
-
 def records_from_nusc(root, version: str = "v1.0-trainval", split: str = "val") -> list[SampleRecord]:
-    """Sample records of a split from the nuScenes tables, ordered by (scene start, timestamp)."""
+    """Sample records of a split from the nuScenes tables, ordered by (scene start, timestamp);
+    the split rule and the keyframe poses are :mod:`guide_bench.formats.nuscenes`'."""
     root = Path(root)
-    t = {n: _read_table(root, version, n) for n in
-         ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")}
-    names = split_scene_names(root, version, split)
-    scenes = {s["token"] for s in t["scene"] if s["name"] in names}
-    if not scenes:
-        raise ValueError(f"{root}/{version}: no scene of split {split!r}")
-    channel = {s["token"]: s["channel"] for s in t["sensor"]}
-    calib = {c["token"]: c for c in t["calibrated_sensor"]}
-    pose = {p["token"]: p for p in t["ego_pose"]}
-    by_sample: dict[str, dict] = {}
-    for sd in t["sample_data"]:
-        if not sd.get("is_key_frame"):
-            continue
-        ch = channel.get(calib[sd["calibrated_sensor_token"]]["sensor_token"])
-        by_sample.setdefault(sd["sample_token"], {})[ch] = sd
+    tables = nuscenes.Tables(root, version)
     out = []
-    for s in t["sample"]:
-        if s["scene_token"] not in scenes:
-            continue
-        sds = by_sample.get(s["token"], {})
-        where = f"{root}/{version}: sample {s['token']}"
-        missing = [c for c in ("LIDAR_TOP", *CAMERAS) if c not in sds]
-        if missing:
-            raise ValueError(f"{where}: no keyframe sample_data for {missing}")
-        lp = pose[sds["LIDAR_TOP"]["ego_pose_token"]]
-        rec = SampleRecord(s["token"], s["scene_token"], int(s["timestamp"]),
-                           rigid(lp["rotation"], lp["translation"]))
-        for cam in CAMERAS:
-            sd = sds[cam]
-            c = calib[sd["calibrated_sensor_token"]]
-            p = pose[sd["ego_pose_token"]]
-            if not c.get("camera_intrinsic"):
-                raise ValueError(f"{where}: field camera_intrinsic of {cam} is empty")
-            rec.cams.append(CameraRecord(root / sd["filename"], np.asarray(c["camera_intrinsic"], np.float64),
-                                         rigid(c["rotation"], c["translation"]),
-                                         rigid(p["rotation"], p["translation"])))
+    for k in nuscenes.keyframes(tables, split):
+        rec = SampleRecord(k.token, k.scene_token, k.timestamp,
+                           rigid(k.ego2global_rotation, k.ego2global_translation))
+        for cam, c in nuscenes.sensor_records(tables, k.sample, CAMERAS).items():
+            if c.intrinsic.shape != (3, 3):
+                raise ValueError(f"{tables.where}: sample {k.token}: field camera_intrinsic of {cam} is "
+                                 f"{c.intrinsic.tolist()}, expected a 3x3 matrix")
+            rec.cams.append(CameraRecord(root / c.filename, c.intrinsic,
+                                         rigid(c.sensor2ego_rotation, c.sensor2ego_translation),
+                                         rigid(c.ego2global_rotation, c.ego2global_translation)))
         out.append(rec)
     return order_records(out)
 
