@@ -9,8 +9,8 @@ from pyquaternion import Quaternion
 
 from benchmarks.reference.released_gt import ego_boxes, reference_guide, reference_sparseocc
 from gt_builder.box_geometry import ego_box_geometry
-from gt_builder.loaders import global_to_lidar
 from gt_builder.build import build_sample
+from gt_builder.loaders import global_to_lidar
 from guide_bench.formats.occ3d import Occ3DLabels
 from tests.build_gt_helpers import OCC, SHAPE, P, sample
 

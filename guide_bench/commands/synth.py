@@ -7,7 +7,8 @@ import json
 HELP = "write a synthetic nuScenes + Occ3D dataset (or --check one)"
 DESCRIPTION = """\
 Write a synthetic dataset that the real tools read as nuScenes + Occ3D:
-  DIR/v1.0-trainval/*.json     the 13 nuScenes tables (+ splits.json)
+  DIR/v1.0-trainval/*.json     the 13 nuScenes tables (+ splits.json); with --version v1.0-mini
+                               DIR/v1.0-mini/*.json, the mini release's scene names and splits
   DIR/gts/<scene>/<sample>/labels.npz   Occ3D semantics, mask_lidar, mask_camera
   DIR/nuscenes_infos_{train,val}.pkl    mmdet3d-style infos
   DIR/maps/*.png               map masks
@@ -26,6 +27,7 @@ Examples:
   guide-bench synth --out data/mini --preset mini
   guide-bench synth --out data/val --preset val --workers 2
   guide-bench synth --check data/mini
+  guide-bench synth --out data/v1-mini --preset tiny --version v1.0-mini
   guide-bench synth --preview data/mini --sample 40 --out sample40.png
 """
 
@@ -40,6 +42,9 @@ def add_arguments(parser) -> None:
                              "tiny and train 320x180, mini 1600x900)")
     parser.add_argument("--no-sensor-files", action="store_true",
                         help="write no camera images and lidar sweeps (the val preset writes none)")
+    parser.add_argument("--version", default="v1.0-trainval", choices=["v1.0-trainval", "v1.0-mini"],
+                        help="layout: the full dataset's (default) or the mini release's (its 8 mini_train "
+                             "and 2 mini_val scene names; presets with more scenes are refused)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument("--density", type=float, default=1.0,
                         help="multiplies the number of objects per scene (default: 1.0)")
@@ -72,7 +77,8 @@ def run(args) -> int:
         summary = synth.generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
                                  density=args.density, progress=not args.no_progress,
                                  camera_size=args.camera_size,
-                                 sensor_files=False if args.no_sensor_files else None)
+                                 sensor_files=False if args.no_sensor_files else None,
+                                 version=args.version)
         print(f"wrote {summary['preset']} dataset to {summary['out_dir']}: {summary['scenes']} scenes, "
               f"{summary['samples']} samples, {summary['annotations']} annotations, "
               f"{summary['instances']} instances ({summary['seconds']} s)")

@@ -22,6 +22,7 @@ from guide_bench.synth.world import annotate_seen, build_scene
 log = logging.getLogger(__name__)
 
 VERSION = "v1.0-trainval"
+VERSIONS = ("v1.0-trainval", "v1.0-mini")  # the layouts written: the full dataset's or the mini one's
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
 CHANNELS = ("LIDAR_TOP",) + tuple(sensors.CAMERAS)
 SAMPLE_PERIOD_US = 500_000
@@ -55,13 +56,29 @@ def token(*parts) -> str:
     return hashlib.md5("|".join(str(p) for p in parts).encode()).hexdigest()
 
 
-def scene_names(preset: Preset) -> list[tuple[str, str]]:
-    """(name, split) of the preset's scenes: official nuScenes names so eval_set 'val' works."""
-    from nuscenes.utils.splits import create_splits_scenes
+def scene_names(preset: Preset, version: str = VERSION) -> list[tuple[str, str]]:
+    """(name, split) of the preset's scenes: official nuScenes names, so the devkit's splits hold
+    them (eval_set ``val``, or ``mini_val`` on the mini layout, works). The mini layout has the
+    devkit's 8 mini_train and 2 mini_val scenes: a preset with more is refused."""
+    from guide_bench.formats.nuscenes import devkit_split_name, devkit_splits
 
-    splits = create_splits_scenes()
-    return [(n, "train") for n in splits["train"][: preset.n_train]] + [
-        (n, "val") for n in splits["val"][: preset.n_val]]
+    splits = devkit_splits()
+    train, val = (devkit_split_name(version, s) for s in ("train", "val"))
+    for split, n in ((train, preset.n_train), (val, preset.n_val)):
+        if n > len(splits[split]):
+            raise ValueError(f"synth preset {preset.name!r} has {n} {split.split('_')[-1]} scenes; {version} "
+                             f"has {len(splits[split])} ({split}): choose a smaller preset (tiny) or "
+                             f"{VERSION}")
+    return [(n, "train") for n in splits[train][: preset.n_train]] + [
+        (n, "val") for n in splits[val][: preset.n_val]]
+
+
+def dataset_version(root) -> str:
+    """The version whose tables a synthetic dataset at ``root`` holds (the first of VERSIONS found)."""
+    for v in VERSIONS:
+        if (Path(root) / v).is_dir():
+            return v
+    raise FileNotFoundError(f"{root}: no {' or '.join(VERSIONS)} tables directory; not a synth dataset")
 
 
 def _static_tables() -> dict[str, list[dict]]:
@@ -341,34 +358,42 @@ def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, l
     }
 
 
-def generate(out_dir, preset: str = "tiny", seed: int = 0, workers: int = 1, density: float = 1.0,
-             progress: bool = False, camera_size=None, sensor_files: bool | None = None) -> dict:
-    """Write the synthetic dataset of ``preset`` into ``out_dir``; returns a summary dict.
+def generate(out_dir, preset: str | Preset = "tiny", seed: int = 0, workers: int = 1, density: float = 1.0,
+             progress: bool = False, camera_size=None, sensor_files: bool | None = None,
+             version: str = VERSION) -> dict:
+    """Write the synthetic dataset of ``preset`` (a name of PRESETS or a :class:`Preset`) into
+    ``out_dir``; returns a summary dict.
 
     ``camera_size`` (W, H) overrides the preset's image size; ``sensor_files`` False writes no
     images and sweeps (True with a preset that has none: 1600 x 900 unless ``camera_size``).
+    ``version`` ``v1.0-mini`` writes the layout of nuScenes' mini release: tables in
+    ``v1.0-mini/``, the devkit's mini scene names, its mini_train / mini_val splits (no
+    splits.json, as the release has none).
     """
-    if preset not in PRESETS:
+    if isinstance(preset, str) and preset not in PRESETS:
         raise ValueError(f"unknown synth preset {preset!r}; choose from {sorted(PRESETS)}")
+    if version not in VERSIONS:
+        raise ValueError(f"unknown synth version {version!r}; choose from {list(VERSIONS)}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if not density > 0:
         raise ValueError(f"density must be > 0, got {density}")
-    p = PRESETS[preset]
+    p = PRESETS[preset] if isinstance(preset, str) else preset
     size = _camera_size(p, camera_size, sensor_files)
+    jobs = scene_jobs(Path(out_dir), p, seed, density, size, version)  # refuses before writing anything
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    results = _run_jobs(scene_jobs(out, p, seed, density, size), workers, progress)
-    summary = _write_tables_and_infos(out, results)
+    results = _run_jobs(jobs, workers, progress)
+    summary = _write_tables_and_infos(out, results, version)
     _remove_stale_labels(out, results)
     _remove_stale_sensor_files(out, results if size else [])
     shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
-    summary.update({"preset": preset, "seed": int(seed), "seconds": round(time.time() - start, 2),
+    summary.update({"preset": p.name, "seed": int(seed), "seconds": round(time.time() - start, 2),
                     "camera_size": list(size) if size else None})
-    log.info("synth %s: %d scenes, %d samples, %d annotations in %.1f s", preset, summary["scenes"],
+    log.info("synth %s: %d scenes, %d samples, %d annotations in %.1f s", p.name, summary["scenes"],
              summary["samples"], summary["annotations"], summary["seconds"])
     return summary
 
@@ -409,10 +434,11 @@ def _remove_stale_sensor_files(out: Path, results: list[dict]) -> None:
                 path.unlink()
 
 
-def scene_jobs(out: Path, p: Preset, seed: int, density: float, camera_size=None) -> list[tuple]:
+def scene_jobs(out: Path, p: Preset, seed: int, density: float, camera_size=None,
+               version: str = VERSION) -> list[tuple]:
     """One job per scene: (out_dir, seed, index, name, split, density, samples, showcase, camera_size)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 10**6]))
-    names = scene_names(p)
+    names = scene_names(p, version)
     jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
     return [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
              p.samples_per_scene, p.showcase_first and i == 0, camera_size) for i, (n, s) in enumerate(names)]
@@ -440,7 +466,7 @@ def _run_jobs(jobs, workers, progress):
         return [r for r in track(pool.imap(_scene_job_resumable, jobs))]
 
 
-def _write_tables_and_infos(out: Path, results: list[dict]) -> dict:
+def _write_tables_and_infos(out: Path, results: list[dict], version: str) -> dict:
     tables = _static_tables()
     for key in ("instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene", "sample",
                 "sample_data", "sample_annotation", "map"):
@@ -469,15 +495,16 @@ def _write_tables_and_infos(out: Path, results: list[dict]) -> dict:
             img[24:40, :] = 255
             img[:, 24:40] = 255
             write_png_gray(out / "maps" / f"{mt}.png", img)
-    root = out / VERSION
+    root = out / version
     for key, recs in tables.items():
         write_json(root / f"{key}.json", recs)
-    write_json(root / "splits.json", splits)
+    if version == VERSION:
+        write_json(root / "splits.json", splits)
     for split in ("train", "val"):
-        data = {"infos": sorted(infos[split], key=lambda d: d["timestamp"]), "metadata": {"version": VERSION}}
+        data = {"infos": sorted(infos[split], key=lambda d: d["timestamp"]), "metadata": {"version": version}}
         with atomic_write(out / f"nuscenes_infos_{split}.pkl") as f:
             _dump(data, f)
-    return {"out_dir": str(out), "version": VERSION, "tables": str(root),
+    return {"out_dir": str(out), "version": version, "tables": str(root),
             "infos": {s: str(out / f"nuscenes_infos_{s}.pkl") for s in ("train", "val")},
             "labels": str(out / "gts"), "scenes": len(tables["scene"]), "samples": len(tables["sample"]),
             "annotations": len(tables["sample_annotation"]), "instances": len(tables["instance"]),

@@ -10,7 +10,6 @@ import numpy as np
 
 from guide_bench.core.fileio import atomic_write
 
-VERSION = "v1.0-trainval"
 SHEET = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 
 
@@ -41,9 +40,9 @@ def preview(root, sample: str, out) -> tuple[Path, Path]:
     from PIL import Image
 
     root = Path(root)
-    if not (root / VERSION).is_dir():
-        raise FileNotFoundError(f"{root}: no {VERSION}/ tables directory; not a synth dataset")
-    nusc = NuScenes(VERSION, str(root), verbose=False)
+    from guide_bench.synth.dataset import dataset_version
+
+    nusc = NuScenes(dataset_version(root), str(root), verbose=False)
     token = _sample_token(nusc, str(sample))
     rec = nusc.get("sample", token)
     out = Path(out)

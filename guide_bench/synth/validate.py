@@ -24,7 +24,6 @@ from guide_bench.formats.occ3d import read_occ3d_labels
 
 log = logging.getLogger(__name__)
 
-VERSION = "v1.0-trainval"
 REAL_FRAME = Path(__file__).resolve().parents[2] / "tests" / "data" / "occ3d_real_frame" / "labels.npz"
 
 
@@ -174,22 +173,24 @@ def devkit_gt_copy_scores(root, eval_set: str = "val", verbose: bool = False) ->
     from nuscenes.eval.tracking.evaluate import TrackingEval
     from nuscenes.eval.tracking.utils import print_final_metrics  # noqa: F401  (import check: motmetrics)
 
+    from guide_bench.formats import nuscenes
+    from guide_bench.synth.dataset import dataset_version
+
     p = load_protocol()
+    version = dataset_version(root)
+    scenes = sorted(nuscenes.split_scene_names(nuscenes.Tables(root, version), eval_set))
+    eval_set = nuscenes.eval_set(version, eval_set)
     root = str(root)
-    splits = json.loads((Path(root) / VERSION / "splits.json").read_text())
-    if not splits.get(eval_set):
-        raise ValueError(f"{root}: split {eval_set!r} has no scenes (splits.json: "
-                         f"{ {k: len(v) for k, v in splits.items()} })")
     sink = io.StringIO()
     out = {}
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as quiet:
         if not verbose:  # the devkit prints and draws progress bars; keep the report readable
             quiet.enter_context(contextlib.redirect_stdout(sink))
             quiet.enter_context(contextlib.redirect_stderr(sink))
-        nusc = NuScenes(VERSION, root, verbose=False)
+        nusc = NuScenes(version, root, verbose=False)
         det_path = os.path.join(tmp, "det.json")
         with open(det_path, "w") as f:
-            json.dump(_gt_copy_results(nusc, splits[eval_set], tracking=False), f)
+            json.dump(_gt_copy_results(nusc, scenes, tracking=False), f)
         de = DetectionEval(nusc, config_factory(p.detection.eval_config), det_path, eval_set=eval_set,
                            output_dir=os.path.join(tmp, "det"), verbose=verbose)
         summary = de.main(plot_examples=0, render_curves=False)
@@ -199,9 +200,9 @@ def devkit_gt_copy_scores(root, eval_set: str = "val", verbose: bool = False) ->
         out["AP_per_class"] = {k: float(v) for k, v in summary["mean_dist_aps"].items()}
         trk_path = os.path.join(tmp, "trk.json")
         with open(trk_path, "w") as f:
-            json.dump(_gt_copy_results(nusc, splits[eval_set], tracking=True), f)
+            json.dump(_gt_copy_results(nusc, scenes, tracking=True), f)
         te = TrackingEval(config_factory(p.detection.tracking_config), trk_path, eval_set=eval_set,
-                          output_dir=os.path.join(tmp, "trk"), nusc_version=VERSION, nusc_dataroot=root,
+                          output_dir=os.path.join(tmp, "trk"), nusc_version=version, nusc_dataroot=root,
                           verbose=verbose)
         tsum = te.main(render_curves=False)
         out["AMOTA"] = float(tsum["amota"])
@@ -221,7 +222,9 @@ def sensor_file_report(root, progress: bool = False) -> dict:
     from tqdm import tqdm
 
     root = Path(root)
-    records = json.loads((root / VERSION / "sample_data.json").read_text())
+    from guide_bench.synth.dataset import dataset_version
+
+    records = json.loads((root / dataset_version(root) / "sample_data.json").read_text())
     present = [r for r in records if (root / r["filename"]).is_file()]
     out = {"files": len(records), "present": len(present), "images": 0, "sweeps": 0, "points_per_sweep": 0.0,
            "missing": [], "bad": []}
@@ -263,10 +266,11 @@ def _sensor_ok(rep: dict) -> bool:
 
 def check(out_dir, devkit: bool = True, progress: bool = False) -> dict:
     """Validate a synthetic dataset; ``report['ok']`` is True when GT-copy scores are all 1.0."""
+    from guide_bench.synth.dataset import dataset_version
+
     root = Path(out_dir)
-    if not (root / VERSION).is_dir():
-        raise FileNotFoundError(f"{root}: no {VERSION}/ tables directory; not a synth dataset")
-    report = {"dir": str(root), "version": VERSION, "statistics": dataset_statistics(root, progress)}
+    report = {"dir": str(root), "version": dataset_version(root),
+              "statistics": dataset_statistics(root, progress)}
     report["sensor_files"] = sensor_file_report(root, progress)
     report["ok"] = _sensor_ok(report["sensor_files"])
     if devkit:
