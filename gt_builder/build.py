@@ -10,10 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gt_builder.box_geometry import ego_box_geometry, voxel_centres
+from gt_builder.box_geometry import ego_box_geometry
 from gt_builder.kernels import run_passes
 from gt_builder.loaders import SampleInput, box_classes
 from guide_bench.core.fileio import write_npz
+from guide_bench.core.geometry import voxel_centres
 from guide_bench.core.protocol import Protocol
 from guide_bench.formats.occ3d import Occ3DLabels
 

@@ -1,7 +1,7 @@
 """The "degraded-gt" baseline predictor: the GT, degraded the way a detector errs.
 
-Until the reference model exists, the demo needs predictions whose scores are neither 0 nor
-1. This predictor reads the GT store and, deterministically from a seed:
+The demo's predictions, made in seconds without a network: scores neither 0 nor 1, errors of
+known kinds. This predictor reads the GT store and, deterministically from a seed:
 
 - misses objects (per-class miss rate, higher for small and rare classes, and with distance);
 - adds false positives (random class, position and heading, class-typical size, low scores);
@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from guide_bench.core.geometry import box_voxel_mask, quat_to_matrix, rows_times
+from guide_bench.core import geometry
+from guide_bench.core.geometry import quat_to_matrix, rows_times
 from guide_bench.core.protocol import Protocol, load_protocol
 from guide_bench.formats.gt_store import GTStore
 
@@ -55,11 +56,10 @@ class BaselineConfig:
 
 
 def box_voxels(box: np.ndarray, protocol: Protocol) -> np.ndarray:
-    """Linear indices of the voxels whose centres lie inside ``box`` [x,y,z,l,w,h,yaw] (ego)."""
-    shape = protocol.grid.shape
-    win, inside = box_voxel_mask(box[:7], protocol.grid)
-    ii = np.argwhere(inside) + np.array([w.start for w in win])
-    return np.sort((ii[:, 0] * shape[1] + ii[:, 1]) * shape[2] + ii[:, 2])
+    """Linear indices of the voxels whose centres lie inside ``box`` [x,y,z,l,w,h,yaw,...] (ego):
+    :func:`guide_bench.core.geometry.box_voxels` in its ``"centred"`` convention (float64 centres,
+    ``|u| <= l/2``), the one this baseline has always used: its numbers stay the same."""
+    return geometry.box_voxels(box[:7], protocol.grid, boundary="centred")[0]
 
 
 def _perturb_voxels(vox: np.ndarray, shift_m: np.ndarray, cfg: BaselineConfig, rng, protocol) -> np.ndarray:

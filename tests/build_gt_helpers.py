@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gt_builder.box_geometry import voxel_centres
 from gt_builder.loaders import SampleInput
+from guide_bench.core.geometry import voxel_centres
 from guide_bench.core.protocol import load_protocol
 
 P = load_protocol()

@@ -4,9 +4,10 @@ written out voxel by voxel."""
 import numpy as np
 import pytest
 
-from gt_builder.box_geometry import ego_box_geometry, voxel_centres
+from gt_builder.box_geometry import ego_box_geometry
 from gt_builder.build import build_sample, store_part
 from gt_builder.kernels import _pass1
+from guide_bench.core.geometry import voxel_centres
 from guide_bench.formats.occ3d import Occ3DLabels
 from tests.build_gt_helpers import CX, OCC, SHAPE, P, box_on_bounds, box_on_centres, grid, sample
 

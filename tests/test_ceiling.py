@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from benchmarks.reference.splat import rotation_matrix
-from gt_builder.box_geometry import box_voxels
 from guide_bench.cli import main
 from guide_bench.commands.ceiling import ceiling_predictions, iou, voxel_centres_of
+from guide_bench.core.geometry import box_voxels
 from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.gt_store import write_gt_store
 from guide_bench.splat import splat_instances

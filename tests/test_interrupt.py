@@ -144,13 +144,13 @@ def test_score_interrupt_message(tiny, tmp_path, monkeypatch, capsys):
 
 
 def test_ceiling_and_demo_interrupt_messages(tiny, tmp_path, monkeypatch, capsys):
-    from gt_builder import box_geometry
+    from guide_bench.core import geometry
 
     gt = tmp_path / "gt"
     assert main(build_args(tiny, gt, 1)) == 0
     capsys.readouterr()
     # ceiling --repr box calls box_voxels once per sample
-    monkeypatch.setattr(box_geometry, "box_voxels", _raise_on_call(3, box_geometry.box_voxels))
+    monkeypatch.setattr(geometry, "box_voxels", _raise_on_call(3, geometry.box_voxels))
     assert main(["ceiling", "--gt", str(gt), "--repr", "box", "--out", str(tmp_path / "c"),
                  "--no-progress"]) == 130
     assert capsys.readouterr().err.splitlines() == \

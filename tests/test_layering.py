@@ -152,3 +152,59 @@ def test_library_functions_take_the_protocol_explicitly():
                     == "load_protocol":
                 bad.append(f"{module_name(p)}: calls load_protocol")
     assert not bad, "\n".join(bad)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Project module -> the project modules it imports (any depth, TYPE_CHECKING blocks included)."""
+    names = {module_name(p) for p in project_modules()}
+    graph = {}
+    for p in project_modules():
+        mod = module_name(p)
+        graph[mod] = {imp for imp in imported_modules(p.read_text(), mod, p.name == "__init__.py")
+                      if imp in names and imp != mod}
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_no_import_cycles_between_project_modules():
+    cycles = import_cycles(import_graph())
+    assert not cycles, "import cycles: " + "; ".join(" <-> ".join(c) for c in cycles)
+
+
+def test_the_cycle_finder_sees_a_type_checking_cycle():
+    a = "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from gt_builder.loaders import SampleInput\n"
+    graph = {"gt_builder.box_geometry": set(imported_modules(a, "gt_builder.box_geometry", False)),
+             "gt_builder.loaders": {"gt_builder.box_geometry"}, "gt_builder.build": {"gt_builder.loaders"}}
+    assert import_cycles(graph) == [["gt_builder.box_geometry", "gt_builder.loaders"]]
+    graph["gt_builder.loaders"] = set()
+    assert import_cycles(graph) == []

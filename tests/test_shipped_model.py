@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from gt_builder.box_geometry import box_voxels  # noqa: E402
+from guide_bench.core.geometry import box_voxels  # noqa: E402
 from guide_bench.core.protocol import load_protocol  # noqa: E402
 from guide_bench.model import checkpoint as ckpt  # noqa: E402
 from guide_bench.model.postprocess import to_prediction  # noqa: E402

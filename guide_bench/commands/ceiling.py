@@ -122,7 +122,7 @@ def ceiling_predictions(store, protocol, representation: str, k: int | None, cal
     grid = protocol.grid
     centres = None
     if representation == "box":
-        from gt_builder.box_geometry import box_voxels, voxel_centres  # noqa: PLC0415
+        from guide_bench.core.geometry import box_voxels, voxel_centres  # noqa: PLC0415
 
         centres = voxel_centres(grid)
     preds, labels_out, ious_out = {}, [], []

@@ -96,7 +96,7 @@ def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False
     keep = occupancy_mask(dec, occ_threshold)
     kwargs = {"labels": labels[keep], "scores": dec["scores"][keep], "detections": det}
     if voxels_from == "boxes":
-        from gt_builder.box_geometry import box_voxels  # noqa: PLC0415
+        from guide_bench.core.geometry import box_voxels  # noqa: PLC0415  (points_in_box, as build-gt)
 
         kwargs["voxels"] = box_voxels(boxes[keep, :7], protocol.grid)
         return kwargs
