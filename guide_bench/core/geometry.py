@@ -127,8 +127,8 @@ def box_index_ranges(centre: np.ndarray, rotation: np.ndarray, half: np.ndarray,
     return np.ascontiguousarray(np.stack([first, last], axis=2))
 
 
-def box_voxels(boxes: np.ndarray, grid, boundary: str = "points_in_box",
-               centres: tuple | None = None) -> list[np.ndarray]:
+def box_voxels(boxes: np.ndarray, grid, centres: tuple | None = None, *,
+               boundary: str = "points_in_box") -> list[np.ndarray]:
     """Sorted linear voxel indices (int64, C order of ``grid.shape``) of each ego-frame box
     ``[x, y, z, l, w, h, yaw]`` (yaw about +z of the length axis): the voxels whose centre is
     inside the box, boundary included. Two conventions, which differ only for a centre on a face
