@@ -202,7 +202,8 @@ def test_no_import_cycles_between_project_modules():
 
 
 def test_the_cycle_finder_sees_a_type_checking_cycle():
-    a = "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from gt_builder.loaders import SampleInput\n"
+    a = ("from typing import TYPE_CHECKING\n"
+         "if TYPE_CHECKING:\n    from gt_builder.loaders import SampleInput\n")
     graph = {"gt_builder.box_geometry": set(imported_modules(a, "gt_builder.box_geometry", False)),
              "gt_builder.loaders": {"gt_builder.box_geometry"}, "gt_builder.build": {"gt_builder.loaders"}}
     assert import_cycles(graph) == [["gt_builder.box_geometry", "gt_builder.loaders"]]
