@@ -1,5 +1,5 @@
 """Speed of one training step of the reference model (forward, all losses, backward, AdamW):
-the shipped ``tiny-synth`` config against ``tiny`` (MODEL.md's starting point), one thread,
+the shipped ``tiny-synth`` config against ``tiny`` (the starting point in docs/model.md), one thread,
 batch 1, on a synthetic training cache at 256 x 128 (docs/model.md, section Training).
 
     python -m benchmarks train [--quick]

@@ -1,4 +1,4 @@
-"""RayIoU and RayPQ (SparseOcc's ray-based metrics, RAYMETRICS.md) as sufficient statistics.
+"""RayIoU and RayPQ (SparseOcc's ray-based metrics, docs/ray_metrics.md) as sufficient statistics.
 
 Per sample, the prediction and the GT are cast from the same origins (metrics.ray_cast);
 rays whose GT label is free are dropped. :func:`cast_sample` casts one sample,

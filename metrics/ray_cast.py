@@ -1,4 +1,4 @@
-"""Lidar-like rays through a semantic grid, as SparseOcc's RayIoU casts them (RAYMETRICS.md).
+"""Lidar-like rays through a semantic grid, as SparseOcc's RayIoU casts them (docs/ray_metrics.md).
 
 Rays: 39 pitches x 360 azimuths of unit directions (float32) from each origin. Casting is a
 voxel walk (Amanatides-Woo) in voxel units: origin and end point ``origin + direction`` are

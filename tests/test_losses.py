@@ -1,4 +1,4 @@
-"""Matching and losses of the training (MODEL.md section 4) on hand-built cases."""
+"""Matching and losses of the training (docs/model.md, "What a step computes") on hand-built cases."""
 
 from __future__ import annotations
 

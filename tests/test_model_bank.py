@@ -1,4 +1,5 @@
-"""Instance bank: ego-motion projection, resets, track ids (MODEL.md section 2)."""
+"""Instance bank: ego-motion projection, resets, track ids (docs/model.md, "Semantics kept from
+the release")."""
 
 from __future__ import annotations
 

@@ -16,8 +16,7 @@ from guide_bench.model import build_model  # noqa: E402
 from guide_bench.model import checkpoint as ckpt  # noqa: E402
 from guide_bench.model.backbone import ResNet  # noqa: E402
 
-SPEC = Path("/work/shared/spec/guide_state_dict.tsv")
-SPEC = SPEC if SPEC.exists() else Path(__file__).parent / "data" / "guide_state_dict.tsv"
+SPEC = Path(__file__).parent / "data" / "guide_state_dict.tsv"
 
 
 def _spec():

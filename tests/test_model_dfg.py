@@ -1,4 +1,4 @@
-"""Deformable feature aggregation against a float64 per-sample loop (MODEL.md section 7)."""
+"""Deformable feature aggregation against a float64 per-sample loop (docs/model.md, "Tests")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Ray origins from keyframe poses (RAYMETRICS.md): every keyframe's lidar position in the
+"""Ray origins from keyframe poses (docs/ray_metrics.md): every keyframe's lidar position in the
 sample's ego frame, |x|, |y| < 39 m, at most 8 by round(linspace), worked out by hand."""
 
 import pickle

@@ -1,4 +1,5 @@
-"""A tiny training cache and a stand-in model that follows MODEL_CONTRACT.md's output, so the
+"""A tiny training cache and a stand-in model that follows the output of docs/model.md ("The model
+batch and its outputs"), so the
 training loop (resume, NaN stop, DDP) is tested fast and independently of the network."""
 
 from __future__ import annotations

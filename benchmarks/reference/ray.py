@@ -1,6 +1,6 @@
 """A plain numpy ray caster: the slow, obviously-correct reference for metrics.ray_cast.
 
-Written from RAYMETRICS.md and the released CUDA kernel's structure: every ray walks its
+Written from docs/ray_metrics.md and the released CUDA kernel's structure: every ray walks its
 whole path (all rays one voxel per iteration, vectorised over rays), the voxels inside the
 grid and their exit parameters are recorded, and only afterwards is the first occupied one
 picked (the fast caster instead stops at the first occupied voxel).

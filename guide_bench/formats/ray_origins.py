@@ -1,4 +1,4 @@
-"""Ray origins of SparseOcc's RayIoU (RAYMETRICS.md): the LIDAR_TOP positions of every keyframe
+"""Ray origins of SparseOcc's RayIoU (docs/ray_metrics.md): the LIDAR_TOP positions of every keyframe
 of the sample's scene, in the sample's ego frame, at most 8.
 
 Poses come from an mmdet3d infos pickle or the nuScenes tables. The arithmetic follows the

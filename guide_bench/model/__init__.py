@@ -1,6 +1,7 @@
 """The reference GUIDE model in plain torch (the ``model`` extra; docs/model.md).
 
-Importing this package imports torch; ``score`` and ``build-gt`` never do.
+Importing this package does not import torch (only the configs); ``build_model`` and
+the module files do. ``score`` and ``build-gt`` never import it.
 """
 
 from guide_bench.model.config import ModelConfig, load_config

@@ -1,7 +1,7 @@
 """Model configuration: one frozen dataclass, loaded from frozen JSON files (like the protocols).
 
 ``official`` is the released GUIDE architecture (loads ``guide_gs32.pth`` with strict=True);
-``tiny`` is the same module tree at CPU size (docs/model.md, MODEL.md section 6).
+``tiny`` is the same module tree at CPU size (docs/model.md, "The two configurations").
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Camera inputs of the model from a nuScenes root (tables) or mmdet3d infos (MODEL.md section 1).
+"""Camera inputs of the model from a nuScenes root (tables) or mmdet3d infos (docs/model.md,
+"Inputs and frames").
 
 Everything is in the ego frame of the LIDAR_TOP keyframe: ``projection_mat`` maps ego(t_lidar)
 -> global -> ego(t_cam) -> camera -> augmented pixels (resize by W_out / W_src, keep the bottom
@@ -166,7 +167,8 @@ def frames_from_nusc(root, version="v1.0-trainval", split="val", image_size=(256
 
 
 def to_batch(frames: list[dict], device="cpu") -> dict:
-    """Stack frames into the model batch (MODEL_CONTRACT.md): normalised float images etc."""
+    """Stack frames into the model batch (docs/model.md, "The model batch and its outputs"):
+    normalised float images etc."""
     import torch
 
     img = np.stack([f["img"] for f in frames]).astype(np.float32)           # [B, 6, H, W, 3]

@@ -1,6 +1,7 @@
 """Key-point generators and deformable feature aggregation (DFG) over 6 cameras x FPN levels.
 
-Semantics (MODEL.md section 2): per camera, weights_fc(feat + embed + camera_encoder(P[:3]))
+Semantics (docs/model.md, "Semantics kept from the release"): per camera,
+weights_fc(feat + embed + camera_encoder(P[:3]))
 gives (level, point, group) logits; the softmax runs *jointly* over cameras x levels x points
 per group, invisible cameras included. A sample counts only if its normalised pixel (u, v) is
 strictly inside (0, 1); it is bilinear at ``u * W_l - 0.5`` with zero padding (what

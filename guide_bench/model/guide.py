@@ -14,7 +14,8 @@ BATCH_KEYS = ("img", "projection_mat", "image_wh", "T_global", "T_global_inv", "
 
 
 class GUIDE(nn.Module):
-    """``forward(batch) -> {"layers", "depth", "track_ids", "num_temporal"}`` (MODEL_CONTRACT.md)."""
+    """``forward(batch) -> {"layers", "depth", "track_ids", "num_temporal"}`` (docs/model.md,
+    "The model batch and its outputs")."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()

@@ -1,6 +1,7 @@
 """Instance bank: learnable anchors and Gaussian template, temporal cache and track ids.
 
-Per frame (MODEL.md section 2): cached anchors are moved into the current ego frame with
+Per frame (docs/model.md, "Semantics kept from the release"): cached anchors are moved into
+the current ego frame with
 ``T_global^-1(now) T_global(prev)`` after ``centre += v dt``; after the first refine the
 current frame's top ``num_queries - num_cached`` (by max logit) follow the cached ones. The
 cache is dropped when the scene changes or ``|dt| > max_time_interval`` (intended behaviour:

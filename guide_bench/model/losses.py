@@ -1,4 +1,4 @@
-"""GUIDE's training losses (MODEL.md section 4).
+"""GUIDE's training losses (docs/model.md, "What a step computes").
 
 Per decoder layer, after Hungarian matching (``matching.py``):
 - classification: sigmoid focal (alpha 0.25, gamma 2), weight 2, averaged over max(#pos, 1);

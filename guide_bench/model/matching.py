@@ -1,4 +1,5 @@
-"""Hungarian matching of queries to GT boxes (MODEL.md section 4), one decoder layer at a time.
+"""Hungarian matching of queries to GT boxes (docs/model.md, "What a step computes"), one decoder
+layer at a time.
 
 Cost of query i for GT j: ``2 * focal(i, c_j) + 0.25 * sum_d |pred_d - gt_d| * w_d`` on the
 10-d target ``[x, y, z, log l, log w, log h, sin yaw, cos yaw, vx, vy]`` with

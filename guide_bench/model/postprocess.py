@@ -1,4 +1,4 @@
-"""Model output -> guide-bench predictions (MODEL.md section 3, the released decoder).
+"""Model output -> guide-bench predictions (docs/model.md, "Post-processing": the released decoder).
 
 Last layer; top ``top_k`` queries by max sigmoid; ``score = cls * sigmoid(centerness)``
 re-sorted; boxes ``[x, y, z, l, w, h, yaw, vx, vy, vz]`` (ego); ``cls_scores`` = max sigmoid.

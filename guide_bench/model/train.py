@@ -80,7 +80,8 @@ def build_model(config):
 
 
 def init_for_training(model) -> None:
-    """MODEL.md section 4's init (the network's constructors keep torch defaults): xavier_uniform
+    """The init of docs/model.md, "What a step computes" (the network's constructors keep torch
+    defaults): xavier_uniform
     on every >1-d parameter of the head's non-refine layers (not the sparse conv, whose 5-d
     kernel has its own fan), DFG ``weights_fc`` zero, classifier biases -log(99) (p = 0.01)."""
     head = getattr(getattr(model, "head", None), "det_head", None)
@@ -119,7 +120,8 @@ def reset_bank(model) -> None:
 
 
 def to_batch(frames: list[dict], scene_suffix: str = "") -> dict:
-    """Model batch (MODEL_CONTRACT.md) from cache frames; images normalised here."""
+    """Model batch (docs/model.md, "The model batch and its outputs") from cache frames; images
+    normalised here."""
     img = torch.from_numpy(np.stack([f["img"] for f in frames])).float()  # B, 6, H, W, 3
     mean = torch.tensor(IMAGENET_MEAN).view(1, 1, 1, 1, 3)
     std = torch.tensor(IMAGENET_STD).view(1, 1, 1, 1, 3)

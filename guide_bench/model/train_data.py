@@ -1,7 +1,7 @@
 """The training cache of one split: everything a step needs, already in model coordinates.
 
 Built once per (dataset, split, image size) so that a training step never decodes a JPEG or
-projects a point (MODEL.md section 6):
+projects a point (docs/model.md, "The training cache"):
 
 - ``images.u8``: memory-mapped uint8 ``[S, 6, H, W, 3]`` (RGB, resized/cropped to the
   config's image size by ``guide_bench.model.data``);
