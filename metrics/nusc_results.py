@@ -67,8 +67,8 @@ def split_samples(nusc, split: str) -> list[SampleInfo]:
     """Samples of ``split`` of a devkit ``NuScenes`` (the split rule of
     :mod:`guide_bench.formats.nuscenes`; ``all`` is refused, the devkit evaluates named splits),
     ordered by timestamp, with their LIDAR_TOP ego poses. Checks what the devkit leaves to asserts."""
+    nuscenes.eval_set(nusc.version, split)  # refuses a split the devkit cannot evaluate
     tables = nuscenes.Tables.of_devkit(nusc)
-    nuscenes.eval_set(nusc.version, split)
     out = [SampleInfo(k.token, k.scene_token, k.timestamp, k.ego2global_translation, k.ego2global_rotation)
            for k in nuscenes.keyframes(tables, split)]
     out.sort(key=lambda s: (s.timestamp, s.token))

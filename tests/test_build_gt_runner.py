@@ -6,7 +6,7 @@ import pickle
 import numpy as np
 import pytest
 
-from gt_builder.loaders import _devkit_sample, load_infos
+from gt_builder.loaders import load_devkit, load_infos
 from gt_builder.runner import run_build
 from guide_bench.cli import main
 from guide_bench.formats.gt_store import read_gt_store
@@ -128,14 +128,21 @@ def test_infos_errors_name_the_file_sample_and_field(tmp_path):
         load_infos(tmp_path / "evil.pkl", tmp_path, P)
 
 
-def test_devkit_sample_without_lidar_top():
-    class Tables:
-        def get(self, table, token):
-            raise AssertionError("not reached")
+def test_devkit_sample_without_lidar_top(tmp_path):
+    import json
 
-    rec = {"token": "tokB", "data": {"CAM_FRONT": "c"}, "anns": [], "timestamp": 0}
-    with pytest.raises(ValueError, match=r"tables \(sample tokB\): sample has no LIDAR_TOP"):
-        _devkit_sample(Tables(), rec, {"name": "scene-0001", "token": "st"}, None, "tables")
+    tables = {"scene": [{"token": "st", "name": "scene-0001", "first_sample_token": "tokB"}],
+              "sample": [{"token": "tokB", "scene_token": "st", "timestamp": 0, "next": "", "prev": ""}],
+              "sensor": [{"token": "cam", "channel": "CAM_FRONT"}],
+              "calibrated_sensor": [{"token": "cs", "sensor_token": "cam"}],
+              "sample_data": [{"token": "c", "sample_token": "tokB", "calibrated_sensor_token": "cs",
+                               "is_key_frame": True}]}
+    (tmp_path / "v1.0-trainval").mkdir()
+    for name, recs in tables.items():
+        (tmp_path / "v1.0-trainval" / f"{name}.json").write_text(json.dumps(recs))
+    with pytest.raises(ValueError, match=r"v1.0-trainval \(sample tokB\): no keyframe sample_data for "
+                                         r"\['LIDAR_TOP'\]"):
+        load_devkit(tmp_path, "v1.0-trainval", "all", tmp_path / "gts", P)
 
 
 def test_conventions_do_not_mix_in_one_output(tmp_path):

@@ -123,6 +123,11 @@ def test_a_broken_chain_is_an_error(tmp_path):
     path.write_text(json.dumps(recs))
     with pytest.raises(ValueError, match=f"sample chain of scene {VAL[0]} loops"):
         keyframes(Tables(tmp_path, "v1.0-trainval"), "val")
+    del recs[1]["timestamp"]
+    recs[1]["next"] = ""
+    path.write_text(json.dumps(recs))
+    with pytest.raises(ValueError, match=f"scene {VAL[0]}\\): a table record lacks field 'timestamp'"):
+        keyframes(Tables(tmp_path, "v1.0-trainval"), "val")
     with pytest.raises(FileNotFoundError, match="nuScenes table missing"):
         Tables(tmp_path, "v1.0-mini")
 

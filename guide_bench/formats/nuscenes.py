@@ -51,12 +51,13 @@ _VERSION_OF_SPLIT = {"train": "trainval", "val": "trainval", "train_detect": "tr
 class Tables:
     """The nuScenes tables of ``<root>/<version>/``, each read when first used."""
 
-    def __init__(self, root: str | os.PathLike, version: str):
+    def __init__(self, root: str | os.PathLike, version: str, devkit=None):
         self.root, self.version = Path(root), version
         self.where = str(self.root / version)
-        if not (self.root / version).is_dir():
+        if devkit is None and not (self.root / version).is_dir():
             raise FileNotFoundError(f"{self.where}: nuScenes table missing: the directory does not exist (is "
                                     f"{self.root} a nuScenes root with {version}?)")
+        self._devkit = devkit
         self._tables: dict[str, list[dict]] = {}
         self._by_token: dict[str, dict[str, int]] = {}
         self._keyframe_data: dict[str, dict[str, str]] | None = None
@@ -64,18 +65,12 @@ class Tables:
 
     @classmethod
     def of_devkit(cls, nusc) -> Tables:
-        """The tables a devkit ``NuScenes`` object has loaded (not read again)."""
-        t = cls.__new__(cls)
-        t.root, t.version = Path(nusc.dataroot), nusc.version
-        t.where = str(t.root / t.version)
-        t._tables, t._by_token, t._keyframe_data, t._annotations = {}, {}, None, None
-        t._nusc = nusc
-        return t
+        """The tables a devkit ``NuScenes`` object has loaded (not read again; its indices used)."""
+        return cls(nusc.dataroot, nusc.version, devkit=nusc)
 
     def table(self, name: str) -> list[dict]:
         if name not in self._tables:
-            nusc = getattr(self, "_nusc", None)
-            self._tables[name] = getattr(nusc, name) if nusc is not None else self._read(name)
+            self._tables[name] = getattr(self._devkit, name) if self._devkit else self._read(name)
         return self._tables[name]
 
     def _read(self, name: str) -> list[dict]:
@@ -93,6 +88,11 @@ class Tables:
 
     def index(self, name: str, token: str) -> int:
         """Position of record ``token`` in table ``name`` (the devkit's ``getind``)."""
+        if self._devkit is not None:
+            try:
+                return self._devkit.getind(name, token)
+            except KeyError:
+                raise ValueError(f"{self.where}: table {name} has no record {token!r}") from None
         if name not in self._by_token:
             self._by_token[name] = {r["token"]: i for i, r in enumerate(self.table(name))}
         i = self._by_token[name].get(token)
@@ -123,9 +123,8 @@ class Tables:
         return self.get("category", instance["category_token"])["name"]
 
     def _build_keyframe_data(self) -> dict[str, dict[str, str]]:
-        nusc = getattr(self, "_nusc", None)
-        if nusc is not None:  # the devkit made this index when it loaded the tables
-            return {s["token"]: s["data"] for s in nusc.sample}
+        if self._devkit is not None:  # the devkit made this index when it loaded the tables
+            return {s["token"]: s["data"] for s in self._devkit.sample}
         channel = {s["token"]: s["channel"] for s in self.table("sensor")}
         sensor_of = {c["token"]: c["sensor_token"] for c in self.table("calibrated_sensor")}
         out: dict[str, dict[str, str]] = {}
@@ -298,5 +297,11 @@ def scene_samples(tables: Tables, scene: dict) -> list[dict]:
 
 def keyframes(tables: Tables, split: str) -> list[Keyframe]:
     """Every sample of ``split``: scenes in table order, each along its sample chain."""
-    return [keyframe(tables, sample, scene) for scene in split_scenes(tables, split)
-            for sample in scene_samples(tables, scene)]
+    out = []
+    for scene in split_scenes(tables, split):
+        try:
+            out += [keyframe(tables, sample, scene) for sample in scene_samples(tables, scene)]
+        except KeyError as e:
+            raise ValueError(f"{tables.where} (scene {scene.get('name')}): a table record lacks "
+                             f"field {e}") from None
+    return out

@@ -54,7 +54,7 @@ class SampleRecord:
 
 def records_from_nusc(root, version: str = "v1.0-trainval", split: str = "val") -> list[SampleRecord]:
     """Sample records of a split from the nuScenes tables, ordered by (scene start, timestamp);
-    the split rule and the keyframe poses are :mod:`guide_bench.formats.nuscenes`'."""
+    the split rule and the keyframe poses come from :mod:`guide_bench.formats.nuscenes`."""
     root = Path(root)
     tables = nuscenes.Tables(root, version)
     out = []
