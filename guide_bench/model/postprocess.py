@@ -1,4 +1,4 @@
-"""Model output -> guide-bench predictions (MODEL.md section 3, the released decoder).
+"""Model output -> guide-bench predictions (docs/model.md, "Post-processing": the released decoder).
 
 Last layer; top ``top_k`` queries by max sigmoid; ``score = cls * sigmoid(centerness)``
 re-sorted; boxes ``[x, y, z, l, w, h, yaw, vx, vy, vz]`` (ego); ``cls_scores`` = max sigmoid.
@@ -96,7 +96,7 @@ def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False
     keep = occupancy_mask(dec, occ_threshold)
     kwargs = {"labels": labels[keep], "scores": dec["scores"][keep], "detections": det}
     if voxels_from == "boxes":
-        from gt_builder.box_geometry import box_voxels  # noqa: PLC0415
+        from guide_bench.core.geometry import box_voxels  # noqa: PLC0415  (points_in_box, as build-gt)
 
         kwargs["voxels"] = box_voxels(boxes[keep, :7], protocol.grid)
         return kwargs
