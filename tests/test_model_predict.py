@@ -222,3 +222,50 @@ def test_bad_inputs_give_one_line(world, tmp_path, capsys):
     assert main(["predict", "--nusc", str(tmp_path), "--out", str(tmp_path / "x.pkl")]) == 1
     err = capsys.readouterr().err
     assert "0 <= I < N" in err and "table missing" in err
+
+
+def test_predict_threads_default_passive_and_kept_on_resume(world, monkeypatch, tmp_path):
+    """No --threads: the free CPUs (from the load average), OpenMP threads wait passively, the
+    count is recorded in meta.model.threads and a resumed run keeps it."""
+    import os
+
+    from guide_bench.model import threads
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    monkeypatch.setattr(threads, "usable_cpus", lambda: 2)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (2.0, 2.0, 2.0))   # two busy processes: 1 thread
+    before = torch.get_num_threads()
+    out = tmp_path / "p.pkl"
+    args = ["predict", "--random-weights", "--config", "tiny", "--nusc", str(world / "data"), "--split",
+            "val", "--out", str(out), "--samples", "1", "--no-progress"]
+    try:
+        assert main(args) == 0
+        assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE" and torch.get_num_threads() == 1
+        assert read_predictions(out).meta["model"]["threads"] == 1
+        # interrupted after one scene at that load, resumed when the machine is idle: still 1 thread
+        resumed = [*args[:-5], "--out", str(tmp_path / "r.pkl"), "--samples", "7", "--no-progress"]
+        monkeypatch.setattr(runner, "predict_scene", _interrupt_second_scene(runner.predict_scene))
+        assert main(resumed) == 130
+        monkeypatch.setattr(runner, "predict_scene", _interrupt_second_scene.real)
+        monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+        assert main(resumed) == 0
+        assert torch.get_num_threads() == 1
+        assert read_predictions(tmp_path / "r.pkl").meta["model"]["threads"] == 1
+        assert main(args) == 0                                          # a new run when idle: 2
+        assert read_predictions(out).meta["model"]["threads"] == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def _interrupt_second_scene(real):
+    _interrupt_second_scene.real = real
+    calls = []
+
+    def run(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    return run

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 
+from guide_bench.commands.ranges import real, whole
+
 HELP = "run the reference GUIDE model (torch) on a nuScenes split and write a prediction file"
 DESCRIPTION = """\
 Run the bundled GUIDE model (docs/model.md) over the camera images of a nuScenes split, scene
@@ -42,14 +44,15 @@ def add_arguments(parser) -> None:
                              "--config names another config (then random weights)")
     parser.add_argument("--random-weights", action="store_true",
                         help="no checkpoint: the untrained model (random weights), as a reference row")
-    parser.add_argument("--seed", type=int, default=0, help="torch seed of the random weights (default 0)")
+    parser.add_argument("--seed", type=whole(0), default=0,
+                        help="torch seed of the random weights (default 0)")
     parser.add_argument("--voxels-from", choices=("gaussians", "boxes"), default="gaussians",
                         help="instance voxels from the model's Gaussians (guide-cuda splat, default) or "
                              "from its boxes (voxel centres inside the box): same weights, two shapes")
     parser.add_argument("--boxes-out", metavar="FILE",
                         help="also write the same predictions with voxels from the model's boxes to FILE "
                              "(one forward pass for both files: the same detections, two shapes)")
-    parser.add_argument("--occ-threshold", type=float, default=0.2, metavar="T",
+    parser.add_argument("--occ-threshold", type=real(0, 1, below=True), default=0.2, metavar="T",
                         help="instances with a score above T get voxels (default 0.2, the released "
                              "post-processing; a predictor setting, not the metric's)")
     parser.add_argument("--temporal", choices=("auto", "on", "off"), default="auto",
@@ -67,11 +70,13 @@ def add_arguments(parser) -> None:
     src.add_argument("--data-root", metavar="DIR", help="with --infos: root of the image paths")
     parser.add_argument("--out", metavar="FILE", required=True, help="prediction file to write (.pkl)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    parser.add_argument("--samples", type=int, metavar="N", help="only the first N samples (in order)")
+    parser.add_argument("--samples", type=whole(1), metavar="N", help="only the first N samples (in order)")
     parser.add_argument("--gaussians", action="store_true", help="also store the raw Gaussians")
     parser.add_argument("--shard", metavar="I/N", help="run only every N-th scene starting at I")
     parser.add_argument("--merge", nargs="+", metavar="FILE", help="merge shard files into --out and exit")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--threads", type=whole(1), metavar="N",
+                        help="CPU threads (default: the CPUs this process may use that the load leaves "
+                             "free; a resumed run keeps its first count; docs/model.md)")
     parser.add_argument("--protocol", default=None, help="evaluation protocol (default guide-occ-v1)")
     parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
                         help="run the scenes on a Dask cluster: tcp://HOST:PORT, a scheduler file .json, "
@@ -134,6 +139,9 @@ def run(args) -> int:
         from guide_bench.core.cluster import parse_scheduler
 
         parse_scheduler(args.scheduler)  # fail before loading the model
+    from guide_bench.model import threads
+
+    threads.prepare()  # before torch loads its OpenMP runtime
     try:
         import torch
     except ImportError:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from guide_bench.commands.ranges import real, whole
+
 HELP = "train the reference GUIDE model on a nuScenes(-like) dataset (needs the model extra: torch)"
 DESCRIPTION = """\
 Trains the GUIDE reference model with the paper's losses (Hungarian matching per decoder
@@ -36,30 +38,37 @@ def add_arguments(parser) -> None:
                         "without it the voxel loss is off")
     parser.add_argument("--out", required=True, help="run directory (log, curves, checkpoints)")
     parser.add_argument("--cache", default=None, help="training cache directory (default OUT/cache)")
-    parser.add_argument("--steps", type=int, default=4000, help="optimizer steps (default 4000)")
-    parser.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (default 2e-4)")
-    parser.add_argument("--warmup", type=int, default=200, help="warm-up steps (default 200)")
-    parser.add_argument("--weight-decay", type=float, default=0.01)
-    parser.add_argument("--grad-clip", type=float, default=10.0)
-    parser.add_argument("--batch-size", type=int, default=1, help="clips per micro-batch (default 1)")
-    parser.add_argument("--accum", type=int, default=1, help="micro-batches per process per step")
-    parser.add_argument("--clip-len", type=int, default=1,
+    parser.add_argument("--steps", type=whole(1), default=4000, help="optimizer steps (default 4000)")
+    parser.add_argument("--lr", type=real(0, above=True), default=2e-4,
+                        help="peak learning rate (default 2e-4)")
+    parser.add_argument("--warmup", type=whole(0), default=200, help="warm-up steps (default 200)")
+    parser.add_argument("--weight-decay", type=real(0), default=0.01)
+    parser.add_argument("--grad-clip", type=real(0, above=True), default=10.0)
+    parser.add_argument("--batch-size", type=whole(1), default=1, help="clips per micro-batch (default 1)")
+    parser.add_argument("--accum", type=whole(1), default=1, help="micro-batches per process per step")
+    parser.add_argument("--clip-len", type=whole(1), default=1,
                         help="frames per clip; > 1 trains the temporal instance bank (default 1)")
-    parser.add_argument("--voxel-loss-from", type=int, default=0, help="step the voxel loss starts at")
+    parser.add_argument("--voxel-loss-from", type=whole(0), default=0, help="step the voxel loss starts at")
     parser.add_argument("--no-depth-loss", action="store_true", help="no dense depth supervision")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--ckpt-every", type=int, default=100, help="checkpoint every N steps")
-    parser.add_argument("--keep-ckpts", type=int, default=5, help="checkpoints kept (default 5)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch's)")
+    parser.add_argument("--seed", type=whole(0), default=0)
+    parser.add_argument("--ckpt-every", type=whole(1), default=100, help="checkpoint every N steps")
+    parser.add_argument("--keep-ckpts", type=whole(0), default=5,
+                        help="checkpoints kept (default 5; 0: all)")
+    parser.add_argument("--threads", type=whole(1), default=None, metavar="N",
+                        help="CPU threads per process (default: the free CPUs shared among the local "
+                             "processes; --resume keeps the run's count; docs/model.md)")
     parser.add_argument("--init-from", default=None, help="start from these weights (a checkpoint)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint")
-    parser.add_argument("--samples", type=int, default=None,
+    parser.add_argument("--samples", type=whole(1), default=None,
                         help="train on the first N samples only (scene order), e.g. an overfit check")
     parser.add_argument("--cache-only", action="store_true", help="build the training cache and stop")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
+    from guide_bench.model import threads  # noqa: PLC0415
+
+    threads.prepare()  # before torch loads its OpenMP runtime
     try:
         import torch  # noqa: F401, PLC0415
     except ImportError:

@@ -15,6 +15,7 @@ from guide_bench.model import checkpoint as ckpt
 from guide_bench.model import data, postprocess
 from guide_bench.model.config import load_config
 from guide_bench.model.guide import GUIDE
+from guide_bench.model.threads import check_threads, default_threads, use_threads
 
 log = logging.getLogger(__name__)
 
@@ -100,16 +101,18 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     from guide_bench.formats.predictions import PredictionWriter, read_predictions
 
     protocol = protocol or load_protocol()
-    if threads:
-        torch.set_num_threads(threads)
-    if not 0.0 <= float(occ_threshold) < 1.0:
-        raise ValueError(f"--occ-threshold must be in [0, 1), got {occ_threshold}")
+    check_predict_options(samples, threads, occ_threshold)
     outputs = [(Path(out), voxels_from)]
     if boxes_out is not None:
         if voxels_from == "boxes" or Path(boxes_out).resolve() == Path(out).resolve():
             raise ValueError("--boxes-out needs --voxels-from gaussians and another file than --out")
         outputs.append((Path(boxes_out), "boxes"))
+    parts_dirs = [o.with_name(o.name + ".parts") for o, _ in outputs]
+    # cluster workers run the explicit count or 1 (what Dask gives a worker): record what they use
+    n_threads = (threads or 1) if scheduler is not None else _run_threads(threads, parts_dirs[0], protocol)
+    use_threads(n_threads)
     model, meta = build(config, checkpoint, device, temporal)
+    meta["threads"] = n_threads
     meta["gaussians"] = bool(gaussians)
     meta["occ_threshold"] = float(occ_threshold)
     metas = [{**meta, "voxels_from": vf} for _, vf in outputs]
@@ -120,7 +123,6 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     if samples is not None:
         records = records[:samples]
     scenes = scenes_of(records)[shard[0]::shard[1]]
-    parts_dirs = [o.with_name(o.name + ".parts") for o, _ in outputs]
     done = set.intersection(*[_done_parts(d, m, protocol) for d, m in zip(parts_dirs, metas)])
     todo = [(s, r) for s, r in scenes if s not in done]
     n_frames = sum(len(r) for _, r in todo)
@@ -158,6 +160,30 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
         shutil.rmtree(parts, ignore_errors=True)
     summary["samples"] = len(writer.results)
     return summary
+
+
+def check_predict_options(samples, threads, occ_threshold) -> None:
+    """One line for a numeric option out of range (before any work)."""
+    if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int) or samples < 1):
+        raise ValueError(f"--samples must be a whole number >= 1, got {samples!r}")
+    check_threads(threads)
+    if not 0.0 <= float(occ_threshold) < 1.0:
+        raise ValueError(f"--occ-threshold must be in [0, 1), got {occ_threshold}")
+
+
+def _run_threads(threads, parts: Path, protocol) -> int:
+    """The explicit count, else the one the finished parts were written with (a resumed file
+    has one count throughout: torch's float sums depend on it), else the free CPUs."""
+    if threads:
+        return threads
+    from guide_bench.formats.predictions import read_predictions  # noqa: PLC0415
+
+    for part in sorted(parts.glob("*.pkl")) if parts.is_dir() else []:
+        recorded = (read_predictions(part, protocol).meta.get("model") or {}).get("threads")
+        if isinstance(recorded, int) and recorded >= 1:
+            return recorded
+        break
+    return default_threads()
 
 
 RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal", "occ_threshold")
@@ -199,7 +225,7 @@ def predict_scene_part(records, parts_dirs, config, checkpoint, device, gaussian
     from guide_bench.core.protocol import protocol_from_dict  # noqa: PLC0415
     from guide_bench.formats.predictions import PredictionWriter  # noqa: PLC0415
 
-    torch.set_num_threads(threads or 1)
+    use_threads(threads or 1)
     model, own = _worker_model(config, checkpoint, device)
     meta = metas[0]
     if own["checkpoint_sha256"] != meta["checkpoint_sha256"] or own["config"] != meta["config"]:

@@ -23,7 +23,7 @@ import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +32,7 @@ import torch
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import load_protocol
 from guide_bench.model.losses import LossWeights, guide_loss
+from guide_bench.model.threads import check_threads, default_threads, local_processes, use_threads
 from guide_bench.model.train_data import TrainCache, clips, kmeans_anchors
 
 log = logging.getLogger(__name__)
@@ -63,11 +64,40 @@ class TrainOptions:
     keep_ckpts: int = 3
     voxel_loss_from: int = 0  # step from which the voxel loss is on
     depth_loss: bool = True
-    threads: int = 0  # torch threads (0: leave)
+    threads: int | None = None  # CPU threads (None: a resumed run's count, else threads.default_threads)
     progress: bool = True
     init_from: str | None = None  # a checkpoint to start the weights from
     samples: int | None = None  # only the first N samples of the cache (scene order): overfit runs
     extra: dict = field(default_factory=dict)
+
+
+def check_options(opts: TrainOptions) -> None:
+    """One line for a numeric option out of range (the command's argparse checks the same)."""
+    at_least = {"steps": 1, "warmup": 0, "batch_size": 1, "accum": 1, "clip_len": 1, "seed": 0,
+                "ckpt_every": 1, "keep_ckpts": 0, "voxel_loss_from": 0}
+    for name, lo in at_least.items():
+        v = getattr(opts, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f"--{name.replace('_', '-')} must be a whole number >= {lo}, got {v!r}")
+    if opts.samples is not None and (not isinstance(opts.samples, int) or opts.samples < 1):
+        raise ValueError(f"--samples must be a whole number >= 1, got {opts.samples!r}")
+    for name in ("lr", "grad_clip", "weight_decay", "min_lr_ratio"):
+        v = float(getattr(opts, name))
+        if not math.isfinite(v) or v < 0 or (v == 0 and name in ("lr", "grad_clip")):
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number "
+                             f"{'>= 0' if name in ('weight_decay', 'min_lr_ratio') else '> 0'}, got {v!r}")
+    check_threads(opts.threads or None)
+
+
+def recorded_threads(checkpoint_dir: Path | None) -> int | None:
+    """The thread count a checkpoint's run trained with (its meta.json options), else None."""
+    if checkpoint_dir is None:
+        return None
+    try:
+        n = json.loads((checkpoint_dir / "meta.json").read_text())["options"]["threads"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return n if isinstance(n, int) and not isinstance(n, bool) and n >= 1 else None
 
 
 # ---------------------------------------------------------------- model plumbing
@@ -335,13 +365,16 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
     """Run (or resume, when ``opts.extra['resume']``) a training run; returns a summary."""
     from tqdm import tqdm  # noqa: PLC0415
 
+    check_options(opts)
     distributed = init_distributed()
     rank, world = dist_info()
-    if opts.threads:
-        torch.set_num_threads(opts.threads)
-    torch.use_deterministic_algorithms(True, warn_only=True)
     run = Path(opts.out)
     run.mkdir(parents=True, exist_ok=True)
+    resume = bool(opts.extra.get("resume"))
+    ck = latest_checkpoint(run) if resume else None
+    opts = replace(opts, threads=opts.threads or recorded_threads(ck) or default_threads(local_processes()))
+    use_threads(opts.threads)
+    torch.use_deterministic_algorithms(True, warn_only=True)
     if config is None:
         from guide_bench.model.config import load_config  # noqa: PLC0415
 
@@ -372,8 +405,6 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
     opt = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_lambda(s, opts))
     start = 0
-    resume = bool(opts.extra.get("resume"))
-    ck = latest_checkpoint(run) if resume else None
     if ck is not None:
         load_weights(model, ck / "model.safetensors")
         state = torch.load(ck / "state.pt", weights_only=True)
