@@ -26,6 +26,8 @@ COMMANDS: dict[str, str] = {
     "demo": "demo",
     "predict": "predict",
     "train": "train",
+    "ship": "ship",
+    "evaluate-run": "evaluate_run",
 }
 
 
@@ -70,6 +72,13 @@ def main(argv: list[str] | None = None) -> int:
         # Ctrl-C: one line saying how far the work got, the status shells expect (130).
         print(f"guide-bench{' ' + command if command else ''}: {interrupt.message()}", file=sys.stderr)
         return interrupt.EXIT_INTERRUPTED
+
+
+def run(argv: list[str]) -> int:
+    """Run one subcommand in this process exactly as the command line does (its logging,
+    one-line errors and exit codes), e.g. ``run(["predict", "--nusc", "D", "--out", "p.pkl"])``;
+    returns the exit code."""
+    return main(list(argv))
 
 
 def _run(parser: argparse.ArgumentParser, args) -> int:

@@ -1,21 +1,27 @@
-"""Score checkpoints of a training run on held-out scenes: ``guide-bench predict`` + ``score``.
-
-    python -m guide_bench.commands.evaluate_run RUN_DIR --nusc VAL_ROOT --gt GT_DIR [--watch]
-
-For every checkpoint of RUN_DIR/checkpoints not yet evaluated: predict on the split (val by
-default), score it (mAP_occ with scene-bootstrap intervals, nuScenes detection), and append a
-row to RUN_DIR/eval_log.csv (step, detection mAP / NDS, mAP_occ^10 and its interval, car AP_occ
-at IoU 0.1). ``--watch`` keeps polling for new checkpoints until the run's last step.
-"""
+"""``guide-bench evaluate-run``: score the checkpoints of a training run on held-out scenes
+(``predict`` + ``score`` for each)."""
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import logging
 import time
 from pathlib import Path
+
+from guide_bench.commands.ranges import whole
+
+HELP = "predict + score every checkpoint of a training run on held-out scenes (model extra)"
+DESCRIPTION = """\
+For every checkpoint of RUN_DIR/checkpoints not yet evaluated: predict on the split (val by
+default), score it (mAP_occ with scene-bootstrap intervals, nuScenes detection), and append a
+row to RUN_DIR/eval_log.csv (step, detection mAP / NDS, mAP_occ^10 and its interval, car AP_occ
+at IoU 0.1). --watch keeps polling for new checkpoints until the run's last step. An evaluated
+checkpoint gets a file named `keep`, so the trainer does not delete it.
+
+example:
+  guide-bench evaluate-run RUN --nusc D --gt D/gt --split val --watch
+"""
 
 log = logging.getLogger(__name__)
 
@@ -24,12 +30,14 @@ FIELDS = ("step", "voxels_from", "det_mAP", "det_NDS", "mAP_occ10", "mAP_occ10_l
 
 
 def _cli(argv: list[str]) -> None:
-    from guide_bench.cli import build_parser  # noqa: PLC0415
+    """One subcommand in this process, through the command line's logging and error handling."""
+    from guide_bench.cli import run  # noqa: PLC0415
 
-    a = build_parser().parse_args(argv)
-    code = a._run(a)
+    code = run(argv)
+    if code == 130:
+        raise KeyboardInterrupt
     if code:
-        raise RuntimeError(f"guide-bench {' '.join(argv)} failed with exit code {code}")
+        raise ValueError(f"guide-bench {argv[0]} failed with exit code {code} (its error is above)")
 
 
 def metrics_row(summary: dict) -> dict:
@@ -112,23 +120,22 @@ def evaluate_run(run: Path, nusc, gt, split="val", watch=False, voxels_from=("ga
         time.sleep(poll)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m guide_bench.commands.evaluate_run", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run", type=Path)
-    p.add_argument("--nusc", required=True)
-    p.add_argument("--gt", required=True)
-    p.add_argument("--split", default="val")
-    p.add_argument("--watch", action="store_true")
-    p.add_argument("--boxes", action="store_true", help="also score --voxels-from boxes")
-    p.add_argument("--bootstrap", type=int, default=100)
-    p.add_argument("--every", type=int, default=1, help="only checkpoints whose step is a multiple of N")
-    a = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    vf = ("gaussians", "boxes") if a.boxes else ("gaussians",)
-    evaluate_run(a.run, a.nusc, a.gt, a.split, a.watch, vf, a.bootstrap, every=a.every)
+def add_arguments(parser) -> None:
+    parser.add_argument("run", type=Path, help="training run directory (holds checkpoints/)")
+    parser.add_argument("--nusc", required=True, help="nuScenes(-like) root of the held-out scenes")
+    parser.add_argument("--gt", required=True, help="build-gt output of that split")
+    parser.add_argument("--split", default="val", help="split to evaluate on (default val)")
+    parser.add_argument("--watch", action="store_true", help="keep polling until the run's last step")
+    parser.add_argument("--boxes", action="store_true", help="also score --voxels-from boxes")
+    parser.add_argument("--bootstrap", type=whole(0), default=100, help="bootstrap resamples (default 100)")
+    parser.add_argument("--every", type=whole(1), default=1,
+                        help="only checkpoints whose step is a multiple of N")
+
+
+def run(args) -> int:
+    if not (args.run / "checkpoints").is_dir():
+        raise FileNotFoundError(f"{args.run}: no checkpoints/ directory (not a training run)")
+    vf = ("gaussians", "boxes") if args.boxes else ("gaussians",)
+    evaluate_run(args.run, args.nusc, args.gt, args.split, args.watch, vf, args.bootstrap, every=args.every)
+    print(f"evaluated {args.run}: {args.run / 'eval_log.csv'}")
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -75,9 +75,10 @@ def run(args) -> int:
         raise ValueError("train needs torch: pip install 'guide-bench[model]'") from None
     from guide_bench.model import train as T  # noqa: PLC0415
     from guide_bench.model.config import load_config  # noqa: PLC0415
+    from guide_bench.model.distributed import rank_world, wait_for_file  # noqa: PLC0415
     from guide_bench.model.train_data import ensure_cache  # noqa: PLC0415
 
-    rank, _ = _rank()
+    rank, _ = rank_world()
     config = load_config(args.config)
     out = Path(args.out)
     cache_dir = Path(args.cache) if args.cache else out / "cache"
@@ -87,7 +88,7 @@ def run(args) -> int:
     infos = Path(args.infos) if args.infos else nusc / f"nuscenes_infos_{args.split}.pkl"
     if rank == 0:
         ensure_cache(cache_dir, nusc, infos, args.split, args.gt, config, progress=not args.no_progress)
-    _barrier_file(cache_dir / "manifest.json")
+    wait_for_file(cache_dir / "manifest.json")
     if args.cache_only:
         print(f"training cache: {cache_dir}")
         return 0
@@ -107,7 +108,10 @@ def run(args) -> int:
         print(f"guide-bench train: stopped: {e}")
         return 3
     except KeyboardInterrupt:
-        ck = T.latest_checkpoint(out)
+        try:
+            ck = T.latest_checkpoint(out)
+        except ValueError:
+            ck = None
         print(f"guide-bench train: interrupted; latest checkpoint {ck} (continue with --resume)")
         return 130
     if rank == 0:
@@ -115,20 +119,3 @@ def run(args) -> int:
         print(f"  log {out / 'train_log.csv'}, curve {out / 'loss_curve.png'}, "
               f"checkpoint {T.latest_checkpoint(out)}")
     return 0
-
-
-def _rank() -> tuple[int, int]:
-    import os  # noqa: PLC0415
-
-    return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
-
-
-def _barrier_file(path: Path, timeout: float = 7200.0) -> None:
-    """Other ranks wait for rank 0's cache (the process group is not up yet)."""
-    import time  # noqa: PLC0415
-
-    t0 = time.time()
-    while not path.exists():
-        if time.time() - t0 > timeout:
-            raise FileNotFoundError(f"{path}: the training cache did not appear")
-        time.sleep(2.0)

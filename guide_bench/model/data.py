@@ -19,8 +19,8 @@ import numpy as np
 from guide_bench.core.geometry import quat_to_matrix
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-MEAN = np.array([123.675, 116.28, 103.53], np.float32)
-STD = np.array([58.395, 57.12, 57.375], np.float32)
+IMAGENET_MEAN = np.array([123.675, 116.28, 103.53], np.float32)  # RGB, of 0..255 pixels
+IMAGENET_STD = np.array([58.395, 57.12, 57.375], np.float32)
 
 
 def rigid(rotation_wxyz, translation) -> np.ndarray:
@@ -212,21 +212,30 @@ def frames_from_nusc(root, version="v1.0-trainval", split="val", image_size=(256
         yield load_frame(rec, image_size)
 
 
-def to_batch(frames: list[dict], device="cpu") -> dict:
-    """Stack frames into the model batch (MODEL_CONTRACT.md): normalised float images etc."""
+def to_batch(frames: list[dict], device="cpu", scene_suffix: str = "") -> dict:
+    """Stack frames (:func:`load_frame` or training-cache dicts) into the model batch: images
+    normalised by the ImageNet mean and std, [B, 6, 3, H, W] float32; ``T_global_inv`` from the
+    frame or inverted here in float64; ``scene_suffix`` appended to the scene tokens (training
+    runs each micro-batch as its own scene)."""
     import torch
 
-    img = np.stack([f["img"] for f in frames]).astype(np.float32)           # [B, 6, H, W, 3]
-    img = (img - MEAN) / STD
+    img = torch.from_numpy(np.stack([f["img"] for f in frames])).float()          # [B, 6, H, W, 3]
+    img = (img - torch.from_numpy(IMAGENET_MEAN)) / torch.from_numpy(IMAGENET_STD)
+    tg64 = torch.from_numpy(np.stack([f["T_global"] for f in frames]).astype(np.float64))
+    if all("T_global_inv" in f for f in frames):
+        inv = torch.from_numpy(np.stack([f["T_global_inv"] for f in frames]).astype(np.float64))
+    else:
+        inv = torch.linalg.inv(tg64)
 
     def stack(key):
         return torch.from_numpy(np.stack([f[key] for f in frames])).float().to(device)
 
     return {
-        "img": torch.from_numpy(img).permute(0, 1, 4, 2, 3).contiguous().to(device),
+        "img": img.permute(0, 1, 4, 2, 3).contiguous().to(device),
         "projection_mat": stack("projection_mat"), "image_wh": stack("image_wh"),
-        "T_global": stack("T_global"), "T_global_inv": stack("T_global_inv"),
-        "timestamp": torch.tensor([f["timestamp"] for f in frames], dtype=torch.float64, device=device),
-        "scene": [f["scene_token"] for f in frames],
-        "sample_token": [f["sample_token"] for f in frames],
+        "T_global": tg64.float().to(device), "T_global_inv": inv.float().to(device),
+        "timestamp": torch.tensor([float(f["timestamp"]) for f in frames], dtype=torch.float64,
+                                  device=device),
+        "scene": [str(f["scene_token"]) + scene_suffix for f in frames],
+        "sample_token": [str(f["sample_token"]) for f in frames],
     }

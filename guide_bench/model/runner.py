@@ -10,9 +10,8 @@ from pathlib import Path
 
 import torch
 
-from guide_bench.core.fileio import sha256_file
+from guide_bench.model import build_model, data, postprocess
 from guide_bench.model import checkpoint as ckpt
-from guide_bench.model import data, postprocess
 from guide_bench.model.config import load_config
 from guide_bench.model.guide import GUIDE
 from guide_bench.model.threads import check_threads, default_threads, use_threads
@@ -26,7 +25,7 @@ TEMPORAL_CHOICES = ("auto", "on", "off")
 def resolve_temporal(temporal: str, checkpoint, checkpoint_meta: dict | None = None) -> bool:
     """``on``/``off``, or ``auto``: the temporal bank only for checkpoints trained with it (a
     single-frame checkpoint never saw cached instances: docs/model.md); random weights and
-    released checkpoints use it."""
+    released checkpoints use it. ``checkpoint_meta``: the file's metadata if already read."""
     if temporal not in TEMPORAL_CHOICES:
         raise ValueError(f"temporal must be one of {TEMPORAL_CHOICES}, not {temporal!r}")
     if temporal != "auto":
@@ -36,23 +35,22 @@ def resolve_temporal(temporal: str, checkpoint, checkpoint_meta: dict | None = N
 
 
 def build(config=None, checkpoint=None, device="cpu", temporal="auto") -> tuple[GUIDE, dict]:
-    """The model in eval mode and its ``meta.model`` record (weights: random or checkpoint;
-    ``temporal``: whether frames of a scene share the instance bank, see resolve_temporal)."""
-    cfg = None
-    if config is None and checkpoint is not None:
-        cfg = ckpt.config_of_checkpoint(checkpoint)
+    """The model in eval mode and its ``meta.model`` record (weights: random or checkpoint, the
+    file read once; ``temporal``: whether frames of a scene share the instance bank, see
+    resolve_temporal)."""
+    ck = ckpt.read_checkpoint(checkpoint) if checkpoint is not None else None
+    cfg = ck.config if ck is not None and config is None else None
     cfg = cfg or load_config(config or "tiny")
     with torch.random.fork_rng(devices=[]):  # random weights are the same in every process and run
         torch.manual_seed(0)
-        model = GUIDE(cfg)
+        model = build_model(cfg)
     meta = {"name": "GUIDE reference (guide_bench.model)", "config": cfg.name, "weights": "random weights",
             "checkpoint": None, "checkpoint_sha256": None}
-    ck_meta = None
-    if checkpoint is not None:
-        ck_meta = ckpt.load_weights(model, checkpoint)
+    if ck is not None:
+        ckpt.load_state_dict(model, ck.state_dict, str(checkpoint))
         meta.update(weights="checkpoint", checkpoint=str(Path(checkpoint).resolve()),
-                    checkpoint_sha256=sha256_file(checkpoint))
-    meta["temporal"] = resolve_temporal(temporal, checkpoint, ck_meta)
+                    checkpoint_sha256=ck.sha256)
+    meta["temporal"] = resolve_temporal(temporal, checkpoint, ck.meta if ck is not None else None)
     return model.to(device).eval(), meta
 
 

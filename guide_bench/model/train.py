@@ -16,12 +16,12 @@ Run directory: ``train_log.csv`` (one row per step: lr, grad norm, every loss te
 
 from __future__ import annotations
 
-import csv
+import contextlib
 import json
 import logging
 import math
-import os
-import shutil
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -31,14 +31,25 @@ import torch
 
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import load_protocol
+from guide_bench.model import build_model
+from guide_bench.model.checkpoint import (
+    latest_checkpoint,
+    load_weights,
+    read_training_state,
+    remove_stale_temps,
+    save_run_checkpoint,
+)
+from guide_bench.model.data import to_batch
+from guide_bench.model.distributed import all_mean, barrier, init_distributed, rank_world
 from guide_bench.model.losses import LossWeights, guide_loss
 from guide_bench.model.threads import check_threads, default_threads, local_processes, use_threads
 from guide_bench.model.train_data import TrainCache, clips, kmeans_anchors
+from guide_bench.model.train_log import CsvLog, plot_curve
+
+__all__ = ["TrainOptions", "TrainingDiverged", "train", "latest_checkpoint", "build_model", "clip_loss",
+           "init_for_training"]
 
 log = logging.getLogger(__name__)
-
-IMAGENET_MEAN = (123.675, 116.28, 103.53)
-IMAGENET_STD = (58.395, 57.12, 57.375)
 
 
 class TrainingDiverged(RuntimeError):
@@ -103,12 +114,6 @@ def recorded_threads(checkpoint_dir: Path | None) -> int | None:
 # ---------------------------------------------------------------- model plumbing
 
 
-def build_model(config):
-    from guide_bench.model.guide import GUIDE  # noqa: PLC0415
-
-    return GUIDE(config)
-
-
 def init_for_training(model) -> None:
     """MODEL.md section 4's init (the network's constructors keep torch defaults): xavier_uniform
     on every >1-d parameter of the head's non-refine layers (not the sparse conv, whose 5-d
@@ -146,21 +151,6 @@ def reset_bank(model) -> None:
     m = model.module if hasattr(model, "module") else model
     if hasattr(m, "reset_temporal"):
         m.reset_temporal()
-
-
-def to_batch(frames: list[dict], scene_suffix: str = "") -> dict:
-    """Model batch (MODEL_CONTRACT.md) from cache frames; images normalised here."""
-    img = torch.from_numpy(np.stack([f["img"] for f in frames])).float()  # B, 6, H, W, 3
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 1, 1, 1, 3)
-    std = torch.tensor(IMAGENET_STD).view(1, 1, 1, 1, 3)
-    img = ((img - mean) / std).permute(0, 1, 4, 2, 3).contiguous()
-    tg64 = torch.from_numpy(np.stack([f["T_global"] for f in frames]).astype(np.float64))
-    return {"img": img,
-            "projection_mat": torch.from_numpy(np.stack([f["projection_mat"] for f in frames])).float(),
-            "image_wh": torch.from_numpy(np.stack([f["image_wh"] for f in frames])).float(),
-            "T_global": tg64.float(), "T_global_inv": torch.linalg.inv(tg64).float(),
-            "timestamp": torch.from_numpy(np.array([f["timestamp"] for f in frames], dtype=np.float64)),
-            "scene": [f["scene_token"] + scene_suffix for f in frames]}
 
 
 def gt_tensors(frame: dict) -> dict:
@@ -204,161 +194,7 @@ class ClipOrder:
         return out
 
 
-# ---------------------------------------------------------------- distributed
-
-
-def dist_info() -> tuple[int, int]:
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        return torch.distributed.get_rank(), torch.distributed.get_world_size()
-    return 0, 1
-
-
-def init_distributed() -> bool:
-    """Join the torchrun group when WORLD_SIZE > 1 (gloo on CPU, nccl on GPUs)."""
-    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
-        return False
-    if not torch.distributed.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend)
-    return True
-
-
-def all_mean(values: np.ndarray) -> np.ndarray:
-    rank, world = dist_info()
-    if world == 1:
-        return values
-    t = torch.as_tensor(values, dtype=torch.float64)
-    torch.distributed.all_reduce(t)
-    return (t / world).numpy()
-
-
-# ---------------------------------------------------------------- checkpoints
-
-
-def save_checkpoint(run: Path, step: int, model, opt, sched, opts: TrainOptions, config_name: str,
-                    extra_meta: dict | None = None) -> Path:
-    """checkpoints/step_NNNNNN (weights + state), written in a temp dir and renamed, then
-    latest.json updated atomically; keeps the last ``keep_ckpts``."""
-    from safetensors.torch import save_file  # noqa: PLC0415
-
-    m = model.module if hasattr(model, "module") else model
-    root = run / "checkpoints"
-    root.mkdir(parents=True, exist_ok=True)
-    name = f"step_{step:06d}"
-    tmp = root / f".tmp_{name}_{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    # clip_len tells predict whether the temporal bank was trained (checkpoint.temporal_of_checkpoint)
-    meta = {"step": step, "config": config_name, "clip_len": opts.clip_len, **(extra_meta or {})}
-    save_file({k: v.detach().contiguous() for k, v in m.state_dict().items()}, str(tmp / "model.safetensors"),
-              metadata=weights_metadata(m, meta))
-    torch.save({"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
-                "torch_rng": torch.get_rng_state()}, tmp / "state.pt")
-    (tmp / "meta.json").write_text(json.dumps({**meta, "options": asdict(opts)}, indent=1))
-    final = root / name
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    with atomic_write(root / "latest.json", "w") as f:
-        json.dump({"step": step, "dir": name}, f)
-    kept = sorted(p for p in root.glob("step_*") if p.is_dir())
-    for old in kept[:-opts.keep_ckpts] if opts.keep_ckpts > 0 else []:
-        if old.name != name and not (old / "keep").exists():
-            shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def weights_metadata(model, extra: dict) -> dict:
-    """safetensors metadata as ``guide_bench.model.checkpoint`` writes it (format, config, class
-    names), so ``predict --checkpoint RUN/checkpoints/step_N/model.safetensors`` reads the config."""
-    meta = {"training": json.dumps(extra)}
-    cfg = getattr(model, "cfg", None)
-    if cfg is not None and hasattr(cfg, "to_dict"):
-        meta.update({"format": "guide-bench-model", "config": json.dumps(cfg.to_dict()),
-                     "class_names": json.dumps(list(cfg.class_names))})
-    return meta
-
-
-def latest_checkpoint(run: Path) -> Path | None:
-    p = run / "checkpoints" / "latest.json"
-    if not p.exists():
-        return None
-    d = run / "checkpoints" / json.loads(p.read_text())["dir"]
-    return d if (d / "model.safetensors").exists() else None
-
-
-def load_weights(model, path: Path, strict: bool = True) -> None:
-    from safetensors.torch import load_file  # noqa: PLC0415
-
-    sd = load_file(str(path))
-    m = model.module if hasattr(model, "module") else model
-    m.load_state_dict(sd, strict=strict)
-
-
 # ---------------------------------------------------------------- the loop
-
-
-class CsvLog:
-    def __init__(self, path: Path, resume_step: int | None):
-        self.path = path
-        self.rows: list[dict] = []
-        if resume_step is not None and path.exists():
-            with open(path, newline="") as f:
-                self.rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
-        self.fields: list[str] | None = list(self.rows[0].keys()) if self.rows else None
-        self._rewrite()
-
-    def _rewrite(self):
-        with atomic_write(self.path, "w") as f:
-            if self.fields:
-                w = csv.DictWriter(f, fieldnames=self.fields)
-                w.writeheader()
-                w.writerows(self.rows)
-
-    def add(self, row: dict) -> None:
-        row = {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}
-        if self.fields is None:
-            self.fields = list(row.keys())
-            self.rows.append(row)
-            self._rewrite()
-            return
-        self.rows.append(row)
-        with open(self.path, "a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore").writerow(row)
-
-
-def plot_curve(csv_path: Path, png: Path) -> None:
-    import matplotlib  # noqa: PLC0415
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    with open(csv_path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return
-    steps = np.array([int(r["step"]) for r in rows])
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    groups = {}
-    for k in rows[0]:
-        if k in ("step", "lr", "grad_norm", "time", "steps_per_s"):
-            continue
-        base = k.rsplit("_", 1)[0] if k[-1].isdigit() else k
-        groups.setdefault(base, []).append(k)
-    for base, keys in groups.items():
-        v = np.array([[float(r[k]) for k in keys] for r in rows]).sum(1)
-        win = max(1, len(v) // 50)
-        sm = np.convolve(v, np.ones(win) / win, mode="valid")
-        (ax[0] if base == "total" else ax[1]).plot(steps[win - 1:], sm, label=base)
-    ax[0].set_title("total loss (moving mean)")
-    ax[1].set_title("terms (summed over layers)")
-    ax[1].set_yscale("log")
-    for a in ax:
-        a.set_xlabel("step")
-        a.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_write(png, "wb") as f:
-        fig.savefig(f, format="png", dpi=90)
-    plt.close(fig)
 
 
 def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> dict:
@@ -367,9 +203,12 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
 
     check_options(opts)
     distributed = init_distributed()
-    rank, world = dist_info()
+    rank, world = rank_world()
     run = Path(opts.out)
     run.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        for p in remove_stale_temps(run):
+            log.info("removed %s (left by a killed run)", p)
     resume = bool(opts.extra.get("resume"))
     ck = latest_checkpoint(run) if resume else None
     opts = replace(opts, threads=opts.threads or recorded_threads(ck) or default_threads(local_processes()))
@@ -406,12 +245,7 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_lambda(s, opts))
     start = 0
     if ck is not None:
-        load_weights(model, ck / "model.safetensors")
-        state = torch.load(ck / "state.pt", weights_only=True)
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["torch_rng"])
-        start = int(state["step"])
+        start = _resume(ck, model, opt, sched, opts.steps)
         if rank == 0:
             log.info("resumed from %s (step %d)", ck, start)
     elif resume and rank == 0:
@@ -473,17 +307,70 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
             if on_step is not None:
                 on_step(step + 1, row_terms)
             if (step + 1) % opts.ckpt_every == 0 or step + 1 == opts.steps:
-                if rank == 0:
-                    save_checkpoint(run, step + 1, model, opt, sched, opts, opts.config,
-                                    {"class_names": list(getattr(config, "class_names", []))})
-                    plot_curve(run / "train_log.csv", run / "loss_curve.png")
-                last_good = step + 1
-                if distributed:
-                    torch.distributed.barrier()
+                with _sigint_deferred(final=step + 1 == opts.steps):  # a checkpoint is written whole
+                    if rank == 0:
+                        _save(run, step + 1, model, opt, sched, opts, config)
+                        plot_curve(run / "train_log.csv", run / "loss_curve.png")
+                    last_good = step + 1
+                    barrier()
     finally:
         bar.close()
     summary.update({"end_step": opts.steps, "run": str(run)})
     return summary
+
+
+def _resume(ck: Path, model, opt, sched, steps: int) -> int:
+    """Load a run checkpoint's weights, optimizer, scheduler and RNG; returns its step."""
+    state = read_training_state(ck)
+    start = state["step"]
+    if start > steps:
+        raise ValueError(f"{ck}: the run is at step {start}, beyond --steps {steps}")
+    load_weights(model, ck / "model.safetensors")
+    try:
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+    except (ValueError, KeyError, TypeError, RuntimeError) as e:
+        raise ValueError(f"{ck / 'state.pt'}: does not fit this model and optimizer ({e})") from None
+    return start
+
+
+def _save(run: Path, step: int, model, opt, sched, opts: TrainOptions, config) -> Path:
+    # clip_len tells predict whether the temporal bank was trained (checkpoint.temporal_of_checkpoint)
+    training = {"step": step, "config": opts.config, "clip_len": opts.clip_len,
+                "class_names": list(getattr(config, "class_names", []))}
+    state = {"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
+             "torch_rng": torch.get_rng_state()}
+    return save_run_checkpoint(run, step, model, state, {"training": training,
+                                                         "record": {**training, "options": _record(opts)}},
+                               opts.keep_ckpts)
+
+
+def _record(opts: TrainOptions) -> dict:
+    """The options as meta.json records them: without ``resume``, so a resumed run's checkpoints
+    are byte for byte an uninterrupted run's."""
+    d = asdict(opts)
+    d["extra"] = {k: v for k, v in d["extra"].items() if k != "resume"}
+    return d
+
+
+@contextlib.contextmanager
+def _sigint_deferred(final: bool):
+    """Ctrl-C inside the block takes effect at its end, so a checkpoint is never cut short;
+    after the final checkpoint the run is complete, and the interrupt is only logged."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    previous = signal.signal(signal.SIGINT, lambda *_: got.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if got and not final:
+        raise KeyboardInterrupt
+    if got:
+        log.info("Ctrl-C after the final checkpoint was written: the run is complete")
 
 
 def hash_seed(*parts: int) -> int:
