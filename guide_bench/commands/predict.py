@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import logging
-
 from guide_bench.commands.ranges import real, whole
 
 HELP = "run the reference GUIDE model (torch) on a nuScenes split and write a prediction file"
@@ -15,8 +13,9 @@ velocities, scores, cls_scores and track ids; with --gaussians also the raw Gaus
 `score --splat exact|guide-cuda --voxel-size 0.2` voxelizes those).
 
 Without --checkpoint the shipped guide-tiny-synth weights are used (the tiny model trained on
-the synthetic train scenes; docs/model.md); --random-weights runs the untrained model and the
-file says so (meta.model.weights); `score` and `report` repeat it. --voxels-from boxes
+the synthetic train scenes; docs/model.md); another --config needs --checkpoint FILE;
+--random-weights runs the untrained model and the file says so (meta.model.weights); `score`
+and `report` repeat it. --voxels-from boxes
 voxelises the model's boxes instead of splatting its Gaussians (same weights); --boxes-out FILE
 writes that file too from the same forward pass. --temporal auto (default) shares the instance
 bank between frames only for checkpoints trained with it (train --clip-len > 1). Needs the
@@ -27,21 +26,19 @@ parts are merged into OUT at the end. --shard i/n runs scenes i, i+n, ... (0 <= 
 several machines share a split; combine their files with --merge.
 
 Examples:
-  guide-bench predict --config tiny --nusc data/mini --split val --out preds.pkl
+  guide-bench predict --nusc data/mini --split val --out preds.pkl
   guide-bench predict --nusc data/mini --split val --out gs.pkl --boxes-out boxes.pkl
+  guide-bench predict --random-weights --config tiny --nusc data/mini --split val --out untrained.pkl
   guide-bench predict --checkpoint guide_gs32.pth --config official --nusc /data/nuscenes \\
       --version v1.0-trainval --split val --out preds.pkl --shard 0/4
   guide-bench predict --merge preds.0.pkl preds.1.pkl preds.2.pkl preds.3.pkl --out preds.pkl
 """
 
-log = logging.getLogger(__name__)
-
-
 def add_arguments(parser) -> None:
     parser.add_argument("--checkpoint", metavar="FILE",
                         help=".pth (released, mmcv) or .safetensors (own); default the shipped "
-                             "guide-tiny-synth weights (trained on the synthetic train scenes) unless "
-                             "--config names another config (then random weights)")
+                             "guide-tiny-synth weights (trained on the synthetic train scenes); another "
+                             "--config needs a checkpoint or --random-weights")
     parser.add_argument("--random-weights", action="store_true",
                         help="no checkpoint: the untrained model (random weights), as a reference row")
     parser.add_argument("--seed", type=whole(0), default=0,
@@ -147,21 +144,26 @@ def run(args) -> int:
     except ImportError:
         raise ValueError("predict needs torch: pip install 'guide-bench[model]'") from None
     from guide_bench.model import runner
+    from guide_bench.model.config import load_config
     from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint
 
     torch.manual_seed(args.seed)  # the random weights (--random-weights) are reproducible
 
     if args.random_weights and args.checkpoint:
         raise ValueError("give --checkpoint FILE or --random-weights, not both")
+    if args.config is not None:
+        load_config(args.config)  # a typo fails here, before anything is said about weights
     checkpoint = args.checkpoint
     if checkpoint is None and not args.random_weights:
         if args.config not in (None, SHIPPED_CONFIG):
             # the shipped weights are tiny-synth's: another config without a checkpoint is untrained
-            log.warning("no checkpoint for config %s: random weights", args.config)
-        else:
-            checkpoint = default_checkpoint()
-            if checkpoint is None:
-                log.warning("the shipped checkpoint is not installed: random weights")
+            raise ValueError(f"no weights for config {args.config} (the shipped checkpoint is "
+                             f"{SHIPPED_CONFIG}'s): give --checkpoint FILE, or --random-weights to run "
+                             "it untrained")
+        checkpoint = default_checkpoint()
+        if checkpoint is None:
+            raise ValueError("the shipped checkpoint is not installed: give --checkpoint FILE, or "
+                             "--random-weights to run the model untrained")
 
     summary = runner.predict(
         checkpoint=checkpoint, config=None if args.checkpoint is None and checkpoint else args.config,

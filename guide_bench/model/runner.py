@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import torch
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from guide_bench.model import build_model, data, postprocess
 from guide_bench.model import checkpoint as ckpt
@@ -135,10 +136,10 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
             for scene, recs in todo:
                 sinks = [(PredictionWriter(d / f"{scene}.pkl", protocol, meta={"model": m}), m["voxels_from"])
                          for d, m in zip(parts_dirs, metas)]
-                predict_scene(model, recs, sinks, protocol, gaussians, device, bar, meta["temporal"],
-                              meta["occ_threshold"])
-                for part, _ in sinks:
-                    part.write()
+                with logging_redirect_tqdm():  # a warning while the bar is up is printed above it
+                    predict_scene(model, recs, sinks, protocol, gaussians, device, bar, meta["temporal"],
+                                  meta["occ_threshold"])
+                _write_parts(sinks)
                 done.add(scene)
     except KeyboardInterrupt:
         interrupted = True
@@ -182,6 +183,19 @@ def _run_threads(threads, parts: Path, protocol) -> int:
             return recorded
         break
     return default_threads()
+
+
+def _write_parts(sinks) -> None:
+    """Write a scene's parts without the writer's INFO line (one per scene would break the
+    progress bar; the merged file is announced)."""
+    writer_log = logging.getLogger("guide_bench.formats.predictions")
+    level = writer_log.level
+    writer_log.setLevel(max(level, logging.WARNING))
+    try:
+        for part, _ in sinks:
+            part.write()
+    finally:
+        writer_log.setLevel(level)
 
 
 RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal", "occ_threshold")
@@ -235,8 +249,7 @@ def predict_scene_part(records, parts_dirs, config, checkpoint, device, gaussian
              for d, m in zip(parts_dirs, metas)]
     predict_scene(model, records, sinks, protocol, gaussians, device, temporal=meta["temporal"],
                   occ_threshold=meta["occ_threshold"])
-    for part, _ in sinks:
-        part.write()
+    _write_parts(sinks)
     return len(records)
 
 

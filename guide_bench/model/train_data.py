@@ -19,6 +19,7 @@ projects a point (MODEL.md section 6):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -360,19 +361,57 @@ def ensure_cache(cache_dir, nusc, infos_path, split: str, gt, config, progress: 
     infos = data.get("infos") if isinstance(data, dict) else data
     if not isinstance(infos, list) or not infos:
         raise ValueError(f"{infos_path}: no infos (expected a dict with a non-empty list 'infos')")
+    check_infos(infos, infos_path)
     by_token = {str(i["token"]): i for i in infos}
     store = None
     if gt is not None:
         store = read_gt_store(gt)
     records = records_from_infos(infos_path, nusc)
     frames = _LazyFrames(records, image_size)
-    cache = build_cache(frames, by_token, store, cache_dir, image_size, nusc, progress=progress)
+    try:
+        cache = build_cache(frames, by_token, store, cache_dir, image_size, nusc, progress=progress)
+    except BaseException:
+        _remove_partial(cache_dir)  # a cache without its manifest is of no use to anyone
+        raise
     m = json.loads(man.read_text())
     m["source"] = want
     m["split"] = split
     with atomic_write(man, "w") as f:
         json.dump(m, f, indent=1)
     return cache
+
+
+# what a training cache reads from each info (GT boxes, lidar sweep, lidar -> ego)
+INFO_FIELDS = ("token", "lidar_path", "gt_boxes", "gt_names", "lidar2ego_rotation", "lidar2ego_translation")
+CACHE_FILES = ("images.u8", "depth.f16", "meta.npz")
+
+
+def check_infos(infos: list, where) -> None:
+    """One line naming the file, the sample and the field an info lacks (before any work)."""
+    for i, info in enumerate(infos):
+        if not isinstance(info, dict):
+            raise ValueError(f"{where}: infos[{i}] is a {type(info).__name__}, not a dict")
+        missing = [k for k in INFO_FIELDS if k not in info]
+        if missing:
+            sample = info.get("token", f"infos[{i}]")
+            raise ValueError(f"{where}: sample {sample}: field {missing[0]} missing (training needs "
+                             f"{', '.join(INFO_FIELDS)})")
+        n = len(np.asarray(info["gt_names"]).reshape(-1))
+        shape = np.shape(info["gt_boxes"])
+        if shape != (n, 7) and not (n == 0 and np.size(info["gt_boxes"]) == 0):
+            raise ValueError(f"{where}: sample {info['token']}: field gt_boxes has shape {shape}, expected "
+                             f"({n}, 7) for its {n} gt_names")
+
+
+def _remove_partial(cache_dir: Path) -> None:
+    if (cache_dir / "manifest.json").exists():
+        return
+    for name in CACHE_FILES:
+        (cache_dir / name).unlink(missing_ok=True)
+    for tmp in cache_dir.glob(".*.tmp"):
+        tmp.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        cache_dir.rmdir()  # only if nothing else is in it
 
 
 class _LazyFrames:
