@@ -197,8 +197,9 @@ def test_predict_on_cluster_equals_serial(cluster, tiny, tmp_path):
     outs = []
     for name, extra in (("serial", []), ("dist", ["--scheduler", cluster.scheduler_address])):
         out = tmp_path / f"{name}.pkl"
-        assert main(["predict", "--config", "tiny", "--infos", str(tmp_path / "infos.pkl"), "--data-root",
-                     str(tiny), "--out", str(out), "--threads", "1", "--no-progress", *extra]) == 0
+        assert main(["predict", "--random-weights", "--config", "tiny", "--infos",
+                     str(tmp_path / "infos.pkl"), "--data-root", str(tiny), "--out", str(out),
+                     "--threads", "1", "--no-progress", *extra]) == 0
         outs.append(out.read_bytes())
         assert not (tmp_path / f"{name}.pkl.parts").exists()
     assert outs[0] == outs[1]

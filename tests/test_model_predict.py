@@ -56,8 +56,9 @@ def test_records_are_scene_ordered_with_projections(world):
 
 def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
     out = world / "preds.pkl"
-    assert main(["predict", "--config", "tiny", "--nusc", str(world / "data"), "--split", "val",
-                 "--out", str(out), "--samples", "2", "--gaussians", "--no-progress", "--threads", "1"]) == 0
+    assert main(["predict", "--random-weights", "--config", "tiny", "--nusc", str(world / "data"), "--split",
+                 "val", "--out", str(out), "--samples", "2", "--gaussians", "--no-progress", "--threads",
+                 "1"]) == 0
     assert "random weights" in capsys.readouterr().out
     preds = read_predictions(out)
     assert len(preds) == 2 and preds.model_label == "random weights"
@@ -269,3 +270,74 @@ def _interrupt_second_scene(real):
         return real(*a, **k)
 
     return run
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--samples", "0"], "argument --samples: must be a whole number >= 1, got 0"),
+    (["--samples=-3"], "argument --samples: must be a whole number >= 1, got -3"),
+    (["--threads", "0"], "argument --threads: must be a whole number >= 1, got 0"),
+    (["--occ-threshold", "1"], "argument --occ-threshold: must be a number >= 0 and < 1, got '1'"),
+    (["--occ-threshold", "nan"], "argument --occ-threshold: must be a number >= 0 and < 1, got 'nan'"),
+    (["--seed=-1"], "argument --seed: must be a whole number >= 0, got -1"),
+])
+def test_numeric_options_out_of_range_are_refused_before_work(world, tmp_path, capsys, argv, message):
+    out = tmp_path / "x.pkl"
+    with pytest.raises(SystemExit) as e:
+        main(["predict", "--nusc", str(world / "data"), "--out", str(out), *argv])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "x.pkl.parts").exists()
+    with pytest.raises(ValueError, match="--samples must be a whole number >= 1, got 0"):
+        runner.predict(out=out, nusc=world / "data", split="val", samples=0, config="tiny")
+
+
+def test_a_text_file_as_checkpoint_says_what_it_is(world, tmp_path, capsys):
+    bad = tmp_path / "x.pth"
+    bad.write_text("12345678")
+    assert main(["predict", "--checkpoint", str(bad), "--nusc", str(world / "data"), "--out",
+                 str(tmp_path / "x.pkl")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == (f"guide-bench predict: error: {bad}: not a torch checkpoint (neither a torch zip archive "
+                   "nor a pickle; 8 bytes starting b'12345678')")
+
+
+def test_config_typo_and_missing_weights_fail_before_any_warning(world, tmp_path, capsys, caplog):
+    out = tmp_path / "x.pkl"
+    assert main(["predict", "--config", "tiny-synht", "--nusc", str(world / "data"), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "tiny-synht" in err and "random weights" not in err and "random weights" not in caplog.text
+    assert main(["predict", "--config", "tiny", "--nusc", str(world / "data"), "--out", str(out)]) == 1
+    assert ("no weights for config tiny (the shipped checkpoint is tiny-synth's): give --checkpoint FILE, or "
+            "--random-weights") in capsys.readouterr().err
+    assert not out.exists()
+    from guide_bench.commands import predict as command
+    first = command.DESCRIPTION.split("Examples:")[1].strip().splitlines()[0]
+    assert first == "guide-bench predict --nusc data/mini --split val --out preds.pkl"   # the default path
+
+
+def test_part_writes_do_not_log_under_the_progress_bar(world, tmp_path, caplog):
+    import logging
+
+    caplog.set_level(logging.INFO)
+    out = tmp_path / "p.pkl"
+    assert main(["predict", "--random-weights", "--config", "tiny", "--nusc", str(world / "data"), "--out",
+                 str(out), "--samples", "7", "--threads", "1"]) == 0
+    wrote = [r.getMessage() for r in caplog.records if r.getMessage().startswith("wrote")]
+    assert wrote == [f"wrote 7 samples to {out}"]                      # the merged file only, no parts
+
+
+def test_build_reads_the_checkpoint_once(tmp_path, monkeypatch):
+    from guide_bench.core.fileio import sha256_file
+    from guide_bench.model import checkpoint as ckpt
+    from guide_bench.model.weights import default_checkpoint
+
+    path = default_checkpoint()
+    reads = []
+    real = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda self: reads.append(self) or real(self))
+    for name in ("read_header", "read_state_dict", "config_of_checkpoint"):
+        monkeypatch.setattr(ckpt, name, lambda *a, **k: pytest.fail("read the checkpoint again"))
+    monkeypatch.setattr(runner, "sha256_file", lambda *a: pytest.fail("hashed the file again"), raising=False)
+    model, meta = runner.build(None, path)
+    assert reads == [path]
+    assert meta["checkpoint_sha256"] == sha256_file(path) and meta["config"] == "tiny-synth"
+    assert meta["temporal"] is False

@@ -95,8 +95,8 @@ class _Evil:
 
 def test_resume_refuses_a_hostile_state_pt_in_one_line(cache, tmp_path):
     ck = _two_steps(cache, tmp_path / "run")
-    torch.save({"optimizer": _Evil(), "scheduler": {}, "step": 2, "torch_rng": torch.zeros(1)}, ck / "state.pt",
-               pickle_module=pickle)
+    hostile = {"optimizer": _Evil(), "scheduler": {}, "step": 2, "torch_rng": torch.zeros(1)}
+    torch.save(hostile, ck / "state.pt", pickle_module=pickle)
     with pytest.raises(ValueError) as e:
         train(cache, tmp_path / "run", extra={"resume": True})
     text = _one_line(e)
@@ -134,8 +134,8 @@ def test_train_refuses_infos_without_gt_boxes_before_any_work(tmp_path):
     cache_dir = tmp_path / "cache"
     with pytest.raises(ValueError) as e:
         ensure_cache(cache_dir, tmp_path, infos, "train", None, load_config("tiny"), progress=False)
-    assert _one_line(e) == (f"{infos}: sample tok0: field gt_boxes missing (training needs token, lidar_path, "
-                            "gt_boxes, gt_names, lidar2ego_rotation, lidar2ego_translation)")
+    assert _one_line(e) == (f"{infos}: sample tok0: field gt_boxes missing (training needs token, "
+                            "lidar_path, gt_boxes, gt_names, lidar2ego_rotation, lidar2ego_translation)")
     assert not cache_dir.exists()
     with open(infos, "wb") as f:
         pickle.dump({"infos": [{**info, "gt_boxes": np.zeros((1, 9))}]}, f)
@@ -159,7 +159,8 @@ def test_a_failed_cache_build_leaves_no_files(tmp_path, monkeypatch):
     monkeypatch.setattr(data, "records_from_infos", lambda *a: [])
     infos = tmp_path / "infos.pkl"
     info = {"token": "t", "scene_token": "s", "timestamp": 0, "lidar_path": "x.bin", "gt_names": [],
-            "gt_boxes": np.zeros((0, 7)), "lidar2ego_rotation": [1, 0, 0, 0], "lidar2ego_translation": [0, 0, 0]}
+            "gt_boxes": np.zeros((0, 7)), "lidar2ego_rotation": [1, 0, 0, 0],
+            "lidar2ego_translation": [0, 0, 0]}
     with open(infos, "wb") as f:
         pickle.dump({"infos": [info]}, f)
     from guide_bench.model.config import load_config
@@ -253,8 +254,10 @@ def _sigint_in(fn):
 def test_ctrl_c_during_the_final_checkpoint_completes_the_run(cache, tmp_path, monkeypatch):
     run = tmp_path / "run"
     monkeypatch.setattr(T, "plot_curve", _sigint_in(T.plot_curve))
-    monkeypatch.setattr(T, "save_run_checkpoint", lambda *a, **k: _sigint_in(ckpt.save_run_checkpoint)(*a, **k)
-                        if a[1] == 4 else ckpt.save_run_checkpoint(*a, **k))
+    def save(*a, **k):
+        return (_sigint_in(ckpt.save_run_checkpoint) if a[1] == 4 else ckpt.save_run_checkpoint)(*a, **k)
+
+    monkeypatch.setattr(T, "save_run_checkpoint", save)
     summary = T.train(opts(cache, run, ckpt_every=4), model_factory=FakeGUIDE, config=FakeConfig())
     assert summary["end_step"] == 4
     assert ckpt.latest_checkpoint(run).name == "step_000004" and (run / "loss_curve.png").is_file()
