@@ -127,3 +127,114 @@ def test_safetensors_round_trip_embeds_config_and_classes(tmp_path):
     other = build_model(cfg)
     ckpt.load_weights(other, path)
     assert all(torch.equal(a, b) for a, b in zip(other.state_dict().values(), model.state_dict().values()))
+
+
+def test_a_text_file_or_truncated_zip_says_what_it_is(tmp_path):
+    text = tmp_path / "x.pth"
+    text.write_text("12345678")
+    with pytest.raises(ValueError) as e:
+        ckpt.read_state_dict(text)
+    assert str(e.value) == (f"{text}: not a torch checkpoint (neither a torch zip archive nor a pickle; "
+                            "8 bytes starting b'12345678')")
+    good = tmp_path / "good.pth"
+    torch.save({"a": torch.zeros(3)}, good)
+    cut = tmp_path / "cut.pth"
+    cut.write_bytes(good.read_bytes()[:200])
+    with pytest.raises(ValueError) as e:
+        ckpt.read_state_dict(cut)
+    assert str(e.value).startswith(f"{cut}: truncated or corrupt torch checkpoint")
+    assert "weights_only" not in str(e.value)
+
+
+def test_refusal_names_the_global_and_never_relays_the_unsafe_advice(tmp_path):
+    path = tmp_path / "evil.pth"
+    torch.save({"state_dict": {"a": torch.zeros(1)}, "meta": {"x": _Evil()}}, path, pickle_module=pickle)
+    with pytest.raises(ValueError) as e:
+        ckpt.read_state_dict(path)
+    msg = str(e.value)
+    assert "posix.system" in msg and "weights_only" not in msg and "\n" not in msg
+
+
+def test_header_is_read_without_the_tensors(tmp_path, monkeypatch):
+    import safetensors.torch
+
+    model = build_model("tiny")
+    path = tmp_path / "m.safetensors"
+    ckpt.save_checkpoint(model, path, {"training": '{"clip_len": 3}'})
+    monkeypatch.setattr(safetensors.torch, "load", lambda *a: pytest.fail("loaded the tensors"))
+    monkeypatch.setattr(safetensors.torch, "load_file", lambda *a: pytest.fail("loaded the tensors"))
+    meta, entries = ckpt.read_header(path)
+    assert meta["format"] == ckpt.FORMAT and set(entries) == set(model.state_dict())
+    assert ckpt.config_of_checkpoint(path) == model.cfg and ckpt.temporal_of_checkpoint(path) is True
+    # the header of a file cut inside its tensor data already says it is truncated
+    cut = tmp_path / "cut.safetensors"
+    cut.write_bytes(path.read_bytes()[:-4])
+    with pytest.raises(ValueError, match=r"cut.safetensors: truncated safetensors file \(\d+ bytes, its"):
+        ckpt.read_header(cut)
+
+
+def test_written_safetensors_read_back_by_the_library_exactly(tmp_path):
+    from safetensors import safe_open
+
+    g = torch.Generator().manual_seed(0)
+    tensors = {"b.f16": torch.randn(3, 2, generator=g).half(), "a.f32": torch.randn(5, generator=g),
+               "c.i64": torch.arange(4), "d.bool": torch.tensor([True, False, True]),
+               "e.u8": torch.arange(3).byte(),
+               "f.bf16": torch.randn(2, generator=g).bfloat16()}
+    path = tmp_path / "t.safetensors"
+    ckpt.write_safetensors(path, tensors, {"z": "1", "a": "2"})
+    with safe_open(str(path), framework="pt") as f:
+        assert f.metadata() == {"z": "1", "a": "2"}
+        for k, v in tensors.items():
+            got = f.get_tensor(k)
+            assert got.dtype == v.dtype and torch.equal(got, v), k
+    assert ckpt.read_header(path)[0] == {"a": "2", "z": "1"}
+
+
+def test_ship_writes_float16_with_the_config_and_the_same_bytes_twice(tmp_path):
+    from guide_bench.cli import run
+
+    model = build_model("tiny")
+    src = tmp_path / "model.safetensors"
+    ckpt.save_checkpoint(model, src, {"training": '{"step": 3}'})
+    outs = [tmp_path / "a.safetensors", tmp_path / "b.safetensors"]
+    for out in outs:
+        assert run(["ship", str(src), str(out), "--note", '{"temporal": false}']) == 0
+    assert outs[0].read_bytes() == outs[1].read_bytes()
+    sd, meta = ckpt.read_state_dict(outs[0])
+    assert meta["dtype"] == "float16" and meta["temporal"] == "false"
+    assert meta["source"] == "model.safetensors"
+    assert all(v.dtype == torch.float16 for v in sd.values() if v.is_floating_point())
+    assert ckpt.config_of_checkpoint(outs[0]) == model.cfg
+    other = build_model("tiny")
+    ckpt.load_weights(other, outs[0])                                   # float16 -> the float32 model
+    for (k, a), b in zip(other.state_dict().items(), model.state_dict().values()):
+        assert torch.equal(a, b.half().to(b.dtype)) if b.is_floating_point() else torch.equal(a, b), k
+    assert run(["ship", str(src), str(outs[0]), "--note", "{oops"]) == 1
+
+
+def test_evaluate_run_is_a_subcommand(tmp_path, capsys):
+    from guide_bench.cli import COMMANDS, run
+
+    assert {"ship", "evaluate-run"} <= set(COMMANDS)
+    assert run(["evaluate-run", str(tmp_path), "--nusc", str(tmp_path), "--gt", str(tmp_path)]) == 1
+    assert "no checkpoints/ directory" in capsys.readouterr().err
+
+
+def test_one_to_batch_for_predict_and_training_frames():
+    from guide_bench.model.data import IMAGENET_MEAN, IMAGENET_STD, to_batch
+
+    rng = np.random.default_rng(0)
+    t = np.eye(4)
+    t[:3, 3] = [10.0, -5.0, 1.0]
+    frame = {"img": rng.integers(0, 256, (6, 4, 8, 3), dtype=np.uint8),
+             "projection_mat": np.eye(4)[None].repeat(6, 0),
+             "image_wh": np.tile([8.0, 4.0], (6, 1)), "T_global": t, "timestamp": 1.5, "scene_token": "s",
+             "sample_token": "k"}
+    train_batch = to_batch([frame], scene_suffix="#0.1")
+    predict_batch = to_batch([{**frame, "T_global_inv": np.linalg.inv(t)}])
+    want = (frame["img"].astype(np.float32) - IMAGENET_MEAN) / IMAGENET_STD      # [6, H, W, 3]
+    assert np.array_equal(train_batch["img"][0].permute(0, 2, 3, 1).numpy(), want)
+    assert torch.equal(train_batch["img"], predict_batch["img"])
+    assert torch.allclose(train_batch["T_global_inv"][0, :3, 3], torch.tensor([-10.0, 5.0, -1.0]))
+    assert train_batch["scene"] == ["s#0.1"] and predict_batch["scene"] == ["s"]
