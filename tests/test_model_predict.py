@@ -233,6 +233,7 @@ def test_predict_threads_default_passive_and_kept_on_resume(world, monkeypatch, 
     from guide_bench.model import threads
 
     monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setattr(threads, "usable_cpus", lambda: 2)
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     monkeypatch.setattr(os, "getloadavg", lambda: (2.0, 2.0, 2.0))   # two busy processes: 1 thread

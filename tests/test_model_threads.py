@@ -23,8 +23,16 @@ from guide_bench.model import threads  # noqa: E402
     (0.0, 4, 4, 2, 2),       # torchrun, 2 local processes share the 4 CPUs
     (0.0, 3, 3, 2, 1),       # 3 // 2
 ])
-def test_default_threads_from_usable_cpus_and_load(load, cpus, online, processes, want):
+def test_default_threads_from_usable_cpus_and_load(load, cpus, online, processes, want, monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert threads.default_threads(processes, load=load, cpus=cpus, online=online) == want
+
+
+def test_a_users_omp_num_threads_caps_the_default(monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert threads.default_threads(load=0.0, cpus=4, online=4) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "junk")
+    assert threads.default_threads(load=0.0, cpus=4, online=4) == 4
 
 
 def test_cgroup_quota(tmp_path):

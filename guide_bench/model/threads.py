@@ -8,8 +8,8 @@ other processes, a region's barrier waits for a thread that is not scheduled whi
 burns the CPU spinning. So:
 
 - the default thread count is the CPUs this process may use (``sched_getaffinity``, a cgroup
-  CPU quota) that the 1-minute load average leaves free, at least 1 (:func:`default_threads`);
-  under ``torchrun`` each local process takes its share;
+  CPU quota, a user's ``OMP_NUM_THREADS``) that the 1-minute load average leaves free, at
+  least 1 (:func:`default_threads`); under ``torchrun`` each local process takes its share;
 - idle OpenMP threads sleep instead of spinning (``OMP_WAIT_POLICY=PASSIVE`` unless the user set
   a policy; libgomp reads it when torch is imported, so :func:`prepare` runs before that);
 - torch's intra-op pool, numba's pool and torch's inter-op pool never hold more threads than
@@ -62,8 +62,17 @@ def default_threads(processes: int = 1, load: float | None = None, cpus: int | N
             load = os.getloadavg()[0]
         except OSError:
             load = 0.0
-    free = min(cpus, math.floor(online - load + 0.5))
+    free = min(cpus, math.floor(online - load + 0.5), _omp_num_threads() or cpus)
     return max(1, free // max(1, processes))
+
+
+def _omp_num_threads() -> int | None:
+    """A user's ``OMP_NUM_THREADS`` (its first value), which caps the default."""
+    try:
+        n = int(os.environ.get("OMP_NUM_THREADS", "").split(",")[0])
+    except ValueError:
+        return None
+    return n if n >= 1 else None
 
 
 def check_threads(threads, option: str = "--threads") -> int | None:
