@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 from pathlib import Path
 
 from guide_bench.commands.ranges import real, whole
@@ -115,7 +117,17 @@ def run(args) -> int:
         print(f"guide-bench train: interrupted; latest checkpoint {ck} (continue with --resume)")
         return 130
     if rank == 0:
-        print(f"trained steps {summary['start_step']}..{summary['end_step']}: {out}")
-        print(f"  log {out / 'train_log.csv'}, curve {out / 'loss_curve.png'}, "
-              f"checkpoint {T.latest_checkpoint(out)}")
+        # the run is complete: a Ctrl-C now must not turn the report into "interrupted" (exit 130)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:
+            print(f"trained steps {summary['start_step']}..{summary['end_step']}: {out}")
+            print(f"  log {out / 'train_log.csv'}, curve {out / 'loss_curve.png'}, "
+                  f"checkpoint {T.latest_checkpoint(out)}")
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
     return 0
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
