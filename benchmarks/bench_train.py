@@ -14,6 +14,7 @@ import torch
 
 from benchmarks.harness import compare
 from guide_bench.core.protocol import load_protocol
+from guide_bench.model import build_model
 from guide_bench.model import train as T
 from guide_bench.model.config import load_config
 from guide_bench.model.losses import LossWeights
@@ -22,7 +23,7 @@ from guide_bench.model.losses import LossWeights
 def _stepper(config_name, cache):
     cfg = load_config(config_name)
     torch.manual_seed(0)
-    model = T.build_model(cfg)
+    model = build_model(cfg)
     T.init_for_training(model)
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)

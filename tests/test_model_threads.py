@@ -92,3 +92,20 @@ def test_train_resume_keeps_the_runs_thread_count(tmp_path, monkeypatch):
     T.train(T.TrainOptions(**base, threads=2, extra={"resume": True}), model_factory=FakeGUIDE,
             config=FakeConfig())                                         # an explicit count wins
     assert used[-1] == 2
+
+
+def test_the_command_line_loads_no_openmp_runtime_before_the_command_runs():
+    """``threads.prepare()`` in predict/train can only set the wait policy if torch (and with it
+    libgomp, which reads the policy once) is not loaded yet when the command starts."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import re, sys\n"
+            "from guide_bench import cli\n"
+            "cli.build_parser()\n"
+            "maps = open('/proc/self/maps').read()\n"
+            "print('torch' in sys.modules, bool(re.search(r'libgomp|libiomp', maps)))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+                       capture_output=True, text=True, check=True)
+    assert r.stdout.split() == ["False", "False"]

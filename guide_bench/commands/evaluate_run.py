@@ -93,6 +93,8 @@ def _append(path: Path, row: dict) -> None:
 def evaluate_run(run: Path, nusc, gt, split="val", watch=False, voxels_from=("gaussians",), bootstrap=100,
                  poll=60.0, every: int = 1) -> None:
     """Evaluate each checkpoint of ``run`` (every ``every``-th) not yet in eval_log.csv."""
+    from guide_bench.model import checkpoint as ckpt  # noqa: PLC0415 (torch)
+
     log_path = run / "eval_log.csv"
     while True:
         ckpts = sorted((run / "checkpoints").glob("step_*/model.safetensors"))
@@ -111,9 +113,9 @@ def evaluate_run(run: Path, nusc, gt, split="val", watch=False, voxels_from=("ga
                 log.info("step %s (%s): %s", step, vf, row)
         if not watch:
             return
-        latest = run / "checkpoints" / "latest.json"
+        latest = ckpt.latest_checkpoint(run)
         opts = json.loads((run / "run.json").read_text())["options"] if (run / "run.json").exists() else {}
-        if latest.exists() and json.loads(latest.read_text())["step"] >= opts.get("steps", 1 << 60):
+        if latest is not None and int(latest.name[5:]) >= opts.get("steps", 1 << 60):
             done = _done_steps(log_path)
             if all((str(int(c.parent.name[5:])), vf) in done for c in todo for vf in voxels_from):
                 return
