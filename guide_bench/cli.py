@@ -26,6 +26,8 @@ COMMANDS: dict[str, str] = {
     "demo": "demo",
     "predict": "predict",
     "train": "train",
+    "ship": "ship",
+    "evaluate-run": "evaluate_run",
 }
 
 
@@ -74,6 +76,13 @@ def main(argv: list[str] | None = None) -> int:
     if code == interrupt.EXIT_INTERRUPTED and interrupt.terminated():
         return interrupt.EXIT_TERMINATED
     return code
+
+
+def run(argv: list[str]) -> int:
+    """Run one subcommand in this process exactly as the command line does (its logging,
+    one-line errors and exit codes), e.g. ``run(["predict", "--nusc", "D", "--out", "p.pkl"])``;
+    returns the exit code."""
+    return main(list(argv))
 
 
 def _run(parser: argparse.ArgumentParser, args) -> int:
