@@ -60,6 +60,7 @@ def test_score_numeric_options_are_checked():
 BAD = {  # command: [(option, out-of-range value)]; the positional arguments the parser needs
     "score": (["p", "--gt", "g", "--out", "o"],
               [("--bootstrap", "1"), ("--bootstrap", "-2"), ("--seed", "-1"), ("--voxel-size", "0")]),
+    "evaluate-run": (["run", "--nusc", "n", "--gt", "g"], [("--bootstrap", "1"), ("--every", "0")]),
     "compare": (["a", "b"], [("--n", "1"), ("--n", "-5"), ("--seed", "-1")]),
     "report": (["r", "--out", "o"], [("--bev-min-score", "1.5"), ("--bev-min-score", "-0.1")]),
     "build-gt": (["--out", "o"], [("--workers", "0")]),
@@ -91,9 +92,8 @@ def test_every_checked_option_has_a_bad_case():
 
 
 def test_evaluate_run_checks_its_counts(capsys):
-    from guide_bench.commands.evaluate_run import main as evaluate_main
-
+    parser, _ = _subparsers()
     for option, value in (("--every", "0"), ("--bootstrap", "1")):
         with pytest.raises(SystemExit):
-            evaluate_main(["run", "--nusc", "n", "--gt", "g", option, value])
+            parser.parse_args(["evaluate-run", "run", "--nusc", "n", "--gt", "g", option, value])
         assert f"argument {option}: must be" in capsys.readouterr().err
