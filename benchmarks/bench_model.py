@@ -162,7 +162,7 @@ def bench_subm(quick):
 
     with torch.no_grad():
         c = compare(f"SubM k=5, {idx.shape[1]} sites, C={C} (grid {shape}): torch pairs+GEMM (fast) vs dense "
-                    "conv3d (reference)", lambda: conv(feat, idx, max_quirk=False), dense, check, repeat=3,
+                    "conv3d (reference)", lambda: conv(feat, idx, shape=shape), dense, check, repeat=3,
                     reference_repeat=2)
     out.append(c)
     # the official point count alone
