@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +15,8 @@ torch = pytest.importorskip("torch")
 from guide_bench.model import state as S  # noqa: E402
 from guide_bench.model.config import load_config  # noqa: E402
 from guide_bench.model.instance_bank import InstanceBank  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
 
 CFG = dataclasses.replace(load_config("tiny"), num_queries=4, num_cached=2, embed_dims=128)
 
@@ -109,3 +113,67 @@ def test_update_puts_cached_instances_first_then_top_current():
     cls[0, 2, 0], cls[0, 0, 0] = 3.0, 2.0
     _, new_anchor = bank.update(torch.zeros(1, 4, 128), cur, cls)
     assert new_anchor[0, :, 0].tolist() == [1.0, 2.0, 12.0, 10.0]
+
+
+def _released_get_update(cached_anchor, cached_feat, T, gap, cur_feat, cur_anchor):
+    """The released bank on one sample after a gap: mask = |dt| <= 2 (no scene test); the
+    cache is still projected (centre + v dt, then T) and returned; update keeps the current
+    instances where the mask is false; time_interval falls back to the default."""
+    mask = abs(gap) <= CFG.max_time_interval
+    a = cached_anchor.clone()
+    a[..., S.POS] = a[..., S.POS] + a[..., S.VEL] * gap
+    a[..., S.POS] = a[..., S.POS] @ T[:3, :3].T + T[:3, 3]
+    if mask:
+        n = CFG.num_queries - CFG.num_cached
+        cur_feat = torch.cat([cached_feat, cur_feat[:, :n]], 1)
+        cur_anchor = torch.cat([a, cur_anchor[:, :n]], 1)
+    dt = gap if (gap != 0 and mask) else CFG.default_time_interval
+    return cached_feat, a, dt, cur_feat, cur_anchor
+
+
+@pytest.mark.parametrize("gap, scene", [(3.0, "s"), (0.5, "other")])
+def test_release_quirks_keep_and_project_the_stale_cache(gap, scene):
+    bank = InstanceBank(CFG)
+    bank.quirks = "release"
+    T = _pose(0.0, 0.0, 0.0)
+    row = [1.0, 2.0, 0.0, 0, 0, 0, 0, 1, 4.0, -2.0, 0.0]
+    _cache_one(bank, [row, row], T, 10.0)
+    cached_feat = bank.cached_feature.clone()
+    cached_anchor = bank.cached_anchor.clone()
+    *_, temp_feat, temp_anchor, dt = bank.get(1, _metas(T, 10.0 + gap, scene))
+    cur_feat = torch.arange(4 * 128, dtype=torch.float32).reshape(1, 4, 128)
+    cur_anchor = torch.arange(44, dtype=torch.float32).reshape(1, 4, 11)
+    cls = torch.zeros(1, 4, 10)
+    cls[0, :, 0] = torch.tensor([4.0, 3.0, 2.0, 1.0])            # the current top 2 are slots 0, 1
+    feat, anchor = bank.update(cur_feat, cur_anchor, cls)
+    want = _released_get_update(cached_anchor, cached_feat, torch.eye(4), gap, cur_feat, cur_anchor)
+    assert torch.equal(temp_feat, want[0]) and torch.allclose(temp_anchor, want[1])
+    assert temp_anchor[0, 0, :3].tolist() == pytest.approx([1.0 + 4 * gap, 2.0 - 2 * gap, 0.0])
+    assert dt.item() == pytest.approx(want[2])
+    assert torch.equal(feat, want[3]) and torch.equal(anchor, want[4])
+    if gap > 2:   # the stale slots lose their confidence and ids
+        assert bank.confidence.abs().sum() == 0
+
+
+def test_fixed_quirks_drop_the_stale_cache_and_release_quirks_attend_to_it():
+    from model_helpers import tiny_batch
+
+    from guide_bench.model.guide import GUIDE
+
+    torch.manual_seed(0)
+    model = GUIDE(dataclasses.replace(load_config("tiny"), num_queries=12, num_cached=4,
+                                      num_gaussians=2, num_gs_decoders=1)).eval()
+    outs = {}
+    for quirks in ("fixed", "release"):
+        model.set_quirks(quirks)
+        model.reset_temporal()
+        with torch.no_grad():
+            first = model(tiny_batch(model.cfg, ts=0.0))
+            outs[quirks] = model(tiny_batch(model.cfg, ts=3.0))           # a 3 s gap
+        assert not set(first["track_ids"][0].tolist()) & set(outs[quirks]["track_ids"][0].tolist())
+    assert outs["fixed"]["num_temporal"] == 0 and outs["release"]["num_temporal"] == 4
+    a, b = outs["fixed"]["layers"][-1]["cls"], outs["release"]["layers"][-1]["cls"]
+    assert torch.equal(outs["fixed"]["layers"][0]["cls"], outs["release"]["layers"][0]["cls"])
+    assert not torch.allclose(a, b)       # the stale cache reaches the outputs through temp_gnn
+    with pytest.raises(ValueError, match="quirks"):
+        model.set_quirks("paper")

@@ -81,3 +81,41 @@ def test_to_prediction_fields_and_voxels():
     assert kw["gaussians"]["means"].shape == (keep.sum(), 2, 3)
     # the query on x = 45 m is a detection but has no voxels
     assert 45.0 in det["boxes"][:, 0] and 45.0 not in kw["gaussians"]["boxes"][:, 0]
+
+
+def test_release_quirks_emit_cls_scores_in_the_top_k_order():
+    out, probs, labels, cent = _out()
+    fixed, release = pp.decode(out, top_k=4)[0], pp.decode(out, top_k=4, quirks="release")[0]
+    # the same boxes, labels, scores and ids; cls_scores stay in the max-sigmoid top-k order
+    # (queries 4, 0, 2, 1), so cls_scores[j] is not box j's: boxes are in the order 1, 2, 4, 0
+    for key in ("boxes", "labels", "scores", "track_ids", "gs_means"):
+        assert np.array_equal(fixed[key], release[key])
+    assert release["cls_scores"] == pytest.approx([0.95, 0.9, 0.8, 0.6], abs=1e-6)
+    assert fixed["cls_scores"] == pytest.approx([0.6, 0.8, 0.95, 0.9], abs=1e-6)
+    with pytest.raises(ValueError, match="quirks"):
+        pp.decode(out, quirks="paper")
+
+
+def _released_decoder(cls, quality, box, k):
+    """The released decoder's order of operations (squeezed classes, quality present)."""
+    cls_scores, cls_ids = cls.sigmoid().max(dim=-1)
+    cls_scores, indices = cls_scores.topk(k, dim=1, sorted=True)
+    origin = cls_scores.clone()
+    cls_scores = cls_scores * quality[..., 0].gather(1, indices).sigmoid()
+    cls_scores, idx = torch.sort(cls_scores, dim=1, descending=True)
+    indices = indices.gather(1, idx)
+    return {"scores": cls_scores[0], "labels": cls_ids[0, indices[0]], "cls_scores": origin[0],
+            "boxes": pp.decode_boxes(box[0, indices[0]])}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_release_decode_equals_the_released_decoder_on_random_outputs(dtype):
+    g = torch.Generator().manual_seed(3)
+    n = 40
+    layer = {"cls": torch.randn(1, n, 10, generator=g, dtype=dtype) * 3,
+             "quality": torch.randn(1, n, 2, generator=g, dtype=dtype),
+             "box": torch.randn(1, n, 11, generator=g, dtype=dtype)}
+    dec = pp.decode({"layers": [layer]}, top_k=25, quirks="release")[0]
+    want = _released_decoder(layer["cls"], layer["quality"], layer["box"], 25)
+    for key, value in want.items():
+        assert np.array_equal(dec[key], value.numpy().astype(dec[key].dtype)), key

@@ -84,7 +84,7 @@ def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
 
 
 def _fake_scene(model, records, sinks, protocol, gaussians, device, bar=None, temporal=True,
-                occ_threshold=0.2):
+                occ_threshold=0.2, quirks="fixed"):
     for rec in records:
         for writer, _ in sinks:
             writer.add(rec.token, [], [], [])
@@ -222,3 +222,33 @@ def test_bad_inputs_give_one_line(world, tmp_path, capsys):
     assert main(["predict", "--nusc", str(tmp_path), "--out", str(tmp_path / "x.pkl")]) == 1
     err = capsys.readouterr().err
     assert "0 <= I < N" in err and "table missing" in err
+
+
+def test_quirks_default_follows_the_checkpoint_format():
+    assert runner.resolve_quirks(None, "guide_gs32.pth") == "release"      # the released checkpoint
+    assert runner.resolve_quirks(None, "model.safetensors") == "fixed"     # guide-bench's own
+    assert runner.resolve_quirks(None, None) == "fixed"                    # random weights
+    assert runner.resolve_quirks("fixed", "guide_gs32.pth") == "fixed"
+    assert runner.resolve_quirks("release", None) == "release"
+    with pytest.raises(ValueError, match="quirks"):
+        runner.resolve_quirks("paper", None)
+
+
+def test_quirks_are_recorded_and_release_emits_cls_scores_in_the_top_k_order(world, tmp_path):
+    args = ["predict", "--config", "tiny", "--nusc", str(world / "data"), "--split", "val", "--samples", "2",
+            "--no-progress", "--threads", "1"]
+    assert main(args + ["--out", str(tmp_path / "f.pkl")]) == 0
+    assert main(args + ["--out", str(tmp_path / "r.pkl"), "--quirks", "release"]) == 0
+    fixed, release = read_predictions(tmp_path / "f.pkl"), read_predictions(tmp_path / "r.pkl")
+    assert fixed.meta["model"]["quirks"] == "fixed" and release.meta["model"]["quirks"] == "release"
+    for tok in fixed.tokens:
+        f, r = fixed.detections(tok), release.detections(tok)
+        for key in ("boxes", "scores", "labels", "track_ids"):
+            assert np.array_equal(f[key], r[key])
+        # the same max sigmoids, in the top-k (descending) order instead of the boxes' order
+        assert np.array_equal(r["cls_scores"], np.sort(f["cls_scores"])[::-1])
+        assert not np.array_equal(r["cls_scores"], f["cls_scores"])
+    from guide_bench.commands.predict import merge
+
+    with pytest.raises(ValueError, match="another model"):     # files of both quirks do not merge
+        merge([tmp_path / "f.pkl", tmp_path / "r.pkl"], tmp_path / "m.pkl")

@@ -17,8 +17,9 @@ the synthetic train scenes; docs/model.md); --random-weights runs the untrained 
 file says so (meta.model.weights); `score` and `report` repeat it. --voxels-from boxes
 voxelises the model's boxes instead of splatting its Gaussians (same weights); --boxes-out FILE
 writes that file too from the same forward pass. --temporal auto (default) shares the instance
-bank between frames only for checkpoints trained with it (train --clip-len > 1). Needs the
-`model` extra (torch, safetensors).
+bank between frames only for checkpoints trained with it (train --clip-len > 1). --quirks
+release keeps the released code's bugs (the default for a released .pth), fixed the intended
+behaviour (the default otherwise). Needs the `model` extra (torch, safetensors).
 
 Finished scenes are kept in OUT.parts/ and skipped on a re-run (resume after Ctrl-C); the
 parts are merged into OUT at the end. --shard i/n runs scenes i, i+n, ... (0 <= i < n) so
@@ -56,6 +57,11 @@ def add_arguments(parser) -> None:
                         help="share the instance bank between the frames of a scene (tracking): auto "
                              "(default) = only for checkpoints trained with it (--clip-len > 1); the "
                              "shipped single-frame checkpoint runs each frame on its own")
+    parser.add_argument("--quirks", choices=("release", "fixed"), default=None,
+                        help="the released code's bugs (stale cache attended after a gap > 2 s, "
+                             "cls_scores in the top-k order) kept or fixed; default release for a "
+                             "released .pth checkpoint, fixed otherwise (docs/model.md); recorded in "
+                             "the file's meta.model.quirks")
     parser.add_argument("--config", default=None,
                         help="official, tiny or a JSON file (default: the checkpoint's embedded config, "
                              "else tiny)")
@@ -114,7 +120,7 @@ def _model_id(m):
     if not isinstance(m, dict):
         return None
     return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"),
-            m.get("voxels_from"), m.get("temporal"), m.get("occ_threshold"))
+            m.get("voxels_from"), m.get("temporal"), m.get("occ_threshold"), m.get("quirks"))
 
 
 def run(args) -> int:
@@ -162,7 +168,7 @@ def run(args) -> int:
         samples=args.samples, gaussians=args.gaussians, shard=shard, threads=args.threads,
         protocol=protocol, progress=not args.no_progress, scheduler=args.scheduler,
         voxels_from=args.voxels_from, temporal=args.temporal, boxes_out=args.boxes_out,
-        occ_threshold=args.occ_threshold)
+        occ_threshold=args.occ_threshold, quirks=args.quirks)
     if summary["interrupted"]:
         print(f"interrupted: {summary['scenes_done']} finished scene(s) kept in {summary['parts']}; "
               "run the same command again to resume")

@@ -11,6 +11,9 @@ from guide_bench.model.deformable import FeatureTables
 from guide_bench.model.head import GuideHead
 
 BATCH_KEYS = ("img", "projection_mat", "image_wh", "T_global", "T_global_inv", "timestamp", "scene")
+# "release": the released code's bugs kept (a stale cache is attended to; cls_scores in the
+# top-k order, postprocess.decode); "fixed": the intended behaviour (docs/model.md)
+QUIRKS = ("release", "fixed")
 
 
 class GUIDE(nn.Module):
@@ -24,6 +27,14 @@ class GUIDE(nn.Module):
         self.depth_branch = build_depth_branch(cfg)
         self.head = GuideHead(cfg)
         self.compute_depth = None   # None: only in training mode
+        self.quirks = "fixed"
+
+    def set_quirks(self, quirks: str) -> None:
+        """``release`` or ``fixed`` (QUIRKS): which behaviour of the instance bank runs."""
+        if quirks not in QUIRKS:
+            raise ValueError(f"quirks must be one of {list(QUIRKS)}, not {quirks!r}")
+        self.quirks = quirks
+        self.head.det_head.instance_bank.quirks = quirks
 
     def reset_temporal(self, keep_ids: bool = False) -> None:
         """Forget the instance bank's cache (a new sequence starts); ``keep_ids``: track ids go

@@ -56,6 +56,7 @@ class InstanceBank(nn.Module):
         self.num_queries, self.num_cached = cfg.num_queries, cfg.num_cached
         self.decay, self.max_dt = cfg.confidence_decay, cfg.max_time_interval
         self.default_dt = cfg.default_time_interval
+        self.quirks = "fixed"       # or "release": GUIDE.set_quirks
         self.anchor = nn.Parameter(default_anchors(cfg.num_queries, cfg.pc_range))
         self.instance_feature = nn.Parameter(torch.zeros(cfg.num_queries, cfg.embed_dims),
                                              requires_grad=False)
@@ -85,10 +86,14 @@ class InstanceBank(nn.Module):
         ts = torch.as_tensor(metas["timestamp"], dtype=torch.float64, device=anchor.device)
         if self.cached_anchor is not None and self.cached_anchor.shape[0] == batch:
             dt64 = ts - self.prev["timestamp"]
-            same = torch.tensor([a == b for a, b in zip(metas["scene"], self.prev["scene"])],
-                                device=anchor.device)
-            mask = (dt64.abs() <= self.max_dt) & same
-            if bool(mask.any()):
+            release = self.quirks == "release"
+            if release:  # the released mask: the gap in the features' dtype, no scene test
+                mask = dt64.to(anchor.dtype).abs() <= self.max_dt
+            else:
+                same = torch.tensor([a == b for a, b in zip(metas["scene"], self.prev["scene"])],
+                                    device=anchor.device)
+                mask = (dt64.abs() <= self.max_dt) & same
+            if release or bool(mask.any()):
                 self.mask = mask
                 dt = dt64.to(anchor.dtype)
                 t_now_inv = torch.as_tensor(metas["T_global_inv"], dtype=torch.float64,

@@ -1,7 +1,9 @@
 """Model output -> guide-bench predictions (MODEL.md section 3, the released decoder).
 
 Last layer; top ``top_k`` queries by max sigmoid; ``score = cls * sigmoid(centerness)``
-re-sorted; boxes ``[x, y, z, l, w, h, yaw, vx, vy, vz]`` (ego); ``cls_scores`` = max sigmoid.
+re-sorted; boxes ``[x, y, z, l, w, h, yaw, vx, vy, vz]`` (ego); ``cls_scores`` = max sigmoid of
+the same query (quirks "fixed") or, as the released decoder emits them, in the earlier top-k
+order, so ``cls_scores[j]`` is the j-th largest max sigmoid, not box j's (quirks "release").
 Occupancy: instances with ``score > occ_score_threshold`` and centre strictly inside the
 post-filter range, splatted with the ``guide-cuda`` convention (guide_bench.splat).
 """
@@ -24,21 +26,31 @@ def decode_boxes(box: torch.Tensor) -> torch.Tensor:
     return torch.cat([box[..., S.POS], box[..., S.SIZE].exp(), yaw[..., None], box[..., S.VEL]], dim=-1)
 
 
+def _wide(t: torch.Tensor) -> torch.Tensor:
+    """Half precision to float32; float32 and float64 kept (float64 runs stay exact)."""
+    return t.float() if t.dtype in (torch.float16, torch.bfloat16) else t
+
+
 @torch.no_grad()
-def decode(out: dict, top_k: int = TOP_K, layer: int = -1) -> list[dict]:
+def decode(out: dict, top_k: int = TOP_K, layer: int = -1, quirks: str = "fixed") -> list[dict]:
     """Per sample numpy arrays: boxes (n, 10), labels, scores, cls_scores, track_ids and,
-    for a Gaussian layer, gs_means / gs_scales / gs_quats (n, K, .)."""
+    for a Gaussian layer, gs_means / gs_scales / gs_quats (n, K, .). ``quirks``: "release"
+    emits cls_scores in the top-k order (the released decoder), "fixed" aligned with the boxes."""
+    if quirks not in ("release", "fixed"):
+        raise ValueError(f"quirks must be 'release' or 'fixed', not {quirks!r}")
     last = out["layers"][layer]
-    prob = last["cls"].float().sigmoid()
+    prob = _wide(last["cls"]).sigmoid()
     cls_scores, labels = prob.max(dim=-1)
     k = min(top_k, prob.shape[1])
     top, idx = cls_scores.topk(k, dim=1)
     scores = top
     if last.get("quality") is not None:
-        centerness = last["quality"][..., 0].float().gather(1, idx).sigmoid()
+        centerness = _wide(last["quality"][..., 0]).gather(1, idx).sigmoid()
         scores, order = (top * centerness).sort(dim=1, descending=True)
-        idx, top = idx.gather(1, order), top.gather(1, order)
-    boxes = decode_boxes(last["box"].float())
+        idx = idx.gather(1, order)
+        if quirks == "fixed":
+            top = top.gather(1, order)
+    boxes = decode_boxes(_wide(last["box"]))
     ids = out.get("track_ids")
     result = []
     for b in range(prob.shape[0]):
@@ -50,9 +62,9 @@ def decode(out: dict, top_k: int = TOP_K, layer: int = -1) -> list[dict]:
              "track_ids": (ids[b, i].cpu().numpy().astype(np.int64) if ids is not None
                            else np.full(len(i), -1, np.int64))}
         if last.get("gs_mean") is not None:
-            d["gs_means"] = last["gs_mean"][b, i].float().cpu().numpy().astype(np.float64)
-            d["gs_scales"] = last["gs_scale"][b, i].float().cpu().numpy().astype(np.float64)
-            d["gs_quats"] = last["gs_quat"][b, i].float().cpu().numpy().astype(np.float64)
+            d["gs_means"] = _wide(last["gs_mean"][b, i]).cpu().numpy().astype(np.float64)
+            d["gs_scales"] = _wide(last["gs_scale"][b, i]).cpu().numpy().astype(np.float64)
+            d["gs_quats"] = _wide(last["gs_quat"][b, i]).cpu().numpy().astype(np.float64)
         result.append(d)  # a fresh dict per sample (the release aliases one dict over the batch)
     return result
 

@@ -14,7 +14,7 @@ from guide_bench.core.fileio import sha256_file
 from guide_bench.model import checkpoint as ckpt
 from guide_bench.model import data, postprocess
 from guide_bench.model.config import load_config
-from guide_bench.model.guide import GUIDE
+from guide_bench.model.guide import GUIDE, QUIRKS
 
 log = logging.getLogger(__name__)
 
@@ -34,9 +34,21 @@ def resolve_temporal(temporal: str, checkpoint, checkpoint_meta: dict | None = N
     return True if trained is None else trained
 
 
-def build(config=None, checkpoint=None, device="cpu", temporal="auto") -> tuple[GUIDE, dict]:
+def resolve_quirks(quirks: str | None, checkpoint) -> str:
+    """``release`` or ``fixed``; None: ``release`` for a released ``.pth`` checkpoint (so it
+    reproduces the release's outputs), ``fixed`` for own safetensors checkpoints and random weights."""
+    if quirks is None:
+        released = checkpoint is not None and Path(checkpoint).suffix != ".safetensors"
+        return "release" if released else "fixed"
+    if quirks not in QUIRKS:
+        raise ValueError(f"--quirks must be one of {list(QUIRKS)}, not {quirks!r}")
+    return quirks
+
+
+def build(config=None, checkpoint=None, device="cpu", temporal="auto", quirks=None) -> tuple[GUIDE, dict]:
     """The model in eval mode and its ``meta.model`` record (weights: random or checkpoint;
-    ``temporal``: whether frames of a scene share the instance bank, see resolve_temporal)."""
+    ``temporal``: whether frames of a scene share the instance bank, see resolve_temporal;
+    ``quirks``: see resolve_quirks)."""
     cfg = None
     if config is None and checkpoint is not None:
         cfg = ckpt.config_of_checkpoint(checkpoint)
@@ -52,6 +64,8 @@ def build(config=None, checkpoint=None, device="cpu", temporal="auto") -> tuple[
         meta.update(weights="checkpoint", checkpoint=str(Path(checkpoint).resolve()),
                     checkpoint_sha256=sha256_file(checkpoint))
     meta["temporal"] = resolve_temporal(temporal, checkpoint, ck_meta)
+    meta["quirks"] = resolve_quirks(quirks, checkpoint)
+    model.set_quirks(meta["quirks"])
     return model.to(device).eval(), meta
 
 
@@ -67,17 +81,20 @@ def scenes_of(records):
 
 @torch.no_grad()
 def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, device, bar=None,
-                  temporal: bool = True, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD) -> None:
+                  temporal: bool = True, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD,
+                  quirks: str = "fixed") -> None:
     """Run one scene into ``sinks`` [(PredictionWriter, voxels_from)] (one forward pass feeds
-    every sink). The bank starts empty; it also resets itself on gaps > 2 s; without
-    ``temporal`` every frame starts empty, so track ids are fresh every frame."""
+    every sink). The bank starts empty; on gaps > 2 s it drops the cache (quirks "fixed") or
+    keeps attending to it (quirks "release"); without ``temporal`` every frame starts empty, so
+    track ids are fresh every frame."""
+    model.set_quirks(quirks)
     model.reset_temporal()
     for rec in records:
         if not temporal:
             model.reset_temporal(keep_ids=True)
         frame = data.load_frame(rec, model.cfg.image_size)
         out = model(data.to_batch([frame], device))
-        dec = postprocess.decode(out)[0]
+        dec = postprocess.decode(out, quirks=quirks)[0]
         for writer, voxels_from in sinks:
             writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians,
                                                               voxels_from, occ_threshold))
@@ -88,12 +105,13 @@ def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, devic
 def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval", split="val", infos=None,
             data_root=None, out, device="cpu", samples=None, gaussians=False, shard=(0, 1), threads=None,
             protocol=None, progress=True, scheduler=None, voxels_from="gaussians", temporal="auto",
-            boxes_out=None, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD) -> dict:
+            boxes_out=None, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD, quirks=None) -> dict:
     """``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): the
     scenes run on its workers (each writes its scene's part), merged here in scene order.
     ``boxes_out``: also write the same predictions with voxels from the boxes there (same
     forward pass, so both files hold the same detections). ``occ_threshold``: the score above
-    which an instance gets voxels (the release's post-processing: 0.2)."""
+    which an instance gets voxels (the release's post-processing: 0.2). ``quirks``: release|fixed
+    or None (resolve_quirks), recorded as ``meta.model.quirks``."""
     from tqdm import tqdm
 
     from guide_bench.core.protocol import load_protocol
@@ -109,7 +127,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
         if voxels_from == "boxes" or Path(boxes_out).resolve() == Path(out).resolve():
             raise ValueError("--boxes-out needs --voxels-from gaussians and another file than --out")
         outputs.append((Path(boxes_out), "boxes"))
-    model, meta = build(config, checkpoint, device, temporal)
+    model, meta = build(config, checkpoint, device, temporal, quirks)
     meta["gaussians"] = bool(gaussians)
     meta["occ_threshold"] = float(occ_threshold)
     metas = [{**meta, "voxels_from": vf} for _, vf in outputs]
@@ -136,7 +154,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
                 sinks = [(PredictionWriter(d / f"{scene}.pkl", protocol, meta={"model": m}), m["voxels_from"])
                          for d, m in zip(parts_dirs, metas)]
                 predict_scene(model, recs, sinks, protocol, gaussians, device, bar, meta["temporal"],
-                              meta["occ_threshold"])
+                              meta["occ_threshold"], meta["quirks"])
                 for part, _ in sinks:
                     part.write()
                 done.add(scene)
@@ -160,7 +178,8 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     return summary
 
 
-RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal", "occ_threshold")
+RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal", "occ_threshold",
+               "quirks")
 
 
 def _done_parts(parts: Path, meta: dict, protocol) -> set[str]:
@@ -210,7 +229,7 @@ def predict_scene_part(records, parts_dirs, config, checkpoint, device, gaussian
     sinks = [(PredictionWriter(Path(d) / f"{scene}.pkl", protocol, meta={"model": m}), m["voxels_from"])
              for d, m in zip(parts_dirs, metas)]
     predict_scene(model, records, sinks, protocol, gaussians, device, temporal=meta["temporal"],
-                  occ_threshold=meta["occ_threshold"])
+                  occ_threshold=meta["occ_threshold"], quirks=meta["quirks"])
     for part, _ in sinks:
         part.write()
     return len(records)
