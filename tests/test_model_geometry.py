@@ -65,3 +65,25 @@ def test_a_yaw_change_leaves_gaussian_world_positions_unchanged():
     # offsets move by at most the unit per layer, in ego axes
     step = (g1[0].reshape(-1, 10)[:, :3] - gs_anchor[0, :, :3]).abs().max(dim=0).values
     assert (step <= torch.tensor([0.03125, 0.03125, 0.0769]).double() + 1e-12).all()
+
+
+def test_float64_runs_use_the_float64_constants():
+    # 0.45 and 1/13 are not float32 numbers: a float32 constant cast up would be off by ~1e-8
+    gen = GaussianKeyPoints(8, num_learnable=0).double()
+    gs = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64)[None, None]
+    pts = gen(gs)[0, 0]
+    assert pts[1, 0].item() == 0.45 and pts[1].dtype == torch.float64
+    assert abs(float(torch.tensor(0.45, dtype=torch.float32)) - 0.45) > 1e-9       # the test can fail
+    unit = (0.03125, 0.03125, 1 / 13)
+    ref = GaussianRefinement(4, 10, 1, unit, 100.0).double()
+    torch.nn.init.zeros_(ref.layers_gs[-2].weight)
+    with torch.no_grad():
+        ref.layers_gs[-2].bias.copy_(torch.tensor([0.0, 0.0, 20.0] + [0.0] * 7))  # z offset saturates
+    z = torch.zeros(1, 1, 4, dtype=torch.float64)
+    box, gs0 = torch.zeros(1, 1, 11, dtype=torch.float64), torch.zeros(1, 1, 10, dtype=torch.float64)
+    _, g, _, _ = ref(z, box, z, gs0, z, torch.ones(1, dtype=torch.float64))
+    want = (2 / (1 + math.exp(-9.21)) - 1) * (1 / 13)
+    assert g[0, 0, 0, 2].item() == pytest.approx(want, rel=1e-15, abs=0)
+    assert float(torch.tensor(1 / 13, dtype=torch.float32)) != pytest.approx(1 / 13, rel=1e-9, abs=0)
+    # and the state dict is unchanged: the constants are no buffers
+    assert not any("offset_unit" in k for k in ref.state_dict()) and "fix_scale" not in gen.state_dict()

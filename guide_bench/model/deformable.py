@@ -62,15 +62,16 @@ class GaussianKeyPoints(nn.Module):
 
     def __init__(self, embed_dims, num_learnable=2, fix_scale=FIX_SCALE):
         super().__init__()
-        # not a parameter in the released code: kept out of the state dict
-        self.register_buffer("fix_scale", torch.tensor(fix_scale, dtype=torch.float32), persistent=False)
+        # not a parameter in the released code (a float64 array made a tensor of the input's
+        # dtype at use): python floats, out of the state dict, exact in float64 runs
+        self.fix_scale = tuple(tuple(float(v) for v in p) for p in fix_scale)
         self.num_learnable = num_learnable
         if num_learnable:
             self.learnable_fc = nn.Linear(embed_dims, num_learnable * 3)
         self.num_pts = len(fix_scale) + num_learnable
 
     def forward(self, gs, feat=None):
-        pts = self.fix_scale.expand(*gs.shape[:-1], -1, -1)
+        pts = gs.new_tensor(self.fix_scale).expand(*gs.shape[:-1], -1, -1)
         if self.num_learnable and feat is not None:
             learn = self.learnable_fc(feat).unflatten(-1, (self.num_learnable, 3)).clamp(-9.21, 9.21)
             pts = torch.cat([pts, learn.sigmoid() - 0.5], dim=-2)

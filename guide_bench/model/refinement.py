@@ -59,7 +59,8 @@ class GaussianRefinement(nn.Module):
         super().__init__()
         self.k = num_gaussians
         self.max_scale = max_scale
-        self.register_buffer("offset_unit", torch.tensor(offset_unit, dtype=torch.float32), persistent=False)
+        # the released unit is a list of python floats: kept so, exact in float64 runs
+        self.offset_unit = tuple(float(v) for v in offset_unit)
         self.layers_gs = _regressor(dims, 10)
         self.layers_ins = _regressor(dims, 11)
         self.cls_layers = _classifier(dims, num_classes)
@@ -70,7 +71,7 @@ class GaussianRefinement(nn.Module):
         B, N = anchor.shape[:2]
         g = gs_feat + gs_embed
         o = rowwise(self.layers_gs, g)
-        step = (2 * torch.sigmoid(o[..., :3].clamp(-9.21, 9.21)) - 1) * self.offset_unit
+        step = (2 * torch.sigmoid(o[..., :3].clamp(-9.21, 9.21)) - 1) * o.new_tensor(self.offset_unit)
         offset = gs_anchor[..., :3] + step
         scale = F.softplus(o[..., 3:6], beta=10).clamp(0.01, self.max_scale)
         quat = F.normalize(o[..., 6:10], dim=-1)
