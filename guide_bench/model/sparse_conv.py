@@ -33,7 +33,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-_MAX_LOOKUP = 1 << 25  # key spaces up to this (256 MB of int64) use a lookup table
+_MAX_LOOKUP = 1 << 25  # key spaces up to this (128 MB of int32) use a lookup table
 
 
 def voxel_indices(xyz: torch.Tensor, voxel: float) -> torch.Tensor:
@@ -94,8 +94,8 @@ def _half_pairs(idx: torch.Tensor, kernel: int, shape=None):
     rows = torch.arange(flat.shape[0], device=idx.device)
     n_keys = B * span
     if n_keys <= _MAX_LOOKUP:  # a dense key -> row table: one gather instead of a binary search
-        lut = torch.full((n_keys,), flat.shape[0], dtype=torch.int64, device=idx.device)
-        lut.scatter_reduce_(0, keys, rows, reduce="amin")                 # first inserted wins
+        lut = torch.full((n_keys,), flat.shape[0], dtype=torch.int32, device=idx.device)
+        lut.scatter_reduce_(0, keys, rows.to(torch.int32), reduce="amin")  # first inserted wins
         pos = lut[qkeys.clamp(0, n_keys - 1)]
         hit = ok & (pos < flat.shape[0])
     else:
@@ -109,7 +109,7 @@ def _half_pairs(idx: torch.Tensor, kernel: int, shape=None):
         hit = ok & (uniq_keys[at] == qkeys)
         pos = uniq_rows[at]
     off_id, i = hit.nonzero(as_tuple=True)                             # sorted by offset, then row
-    return torch.bincount(off_id, minlength=half), i, pos[off_id, i]
+    return torch.bincount(off_id, minlength=half), i, pos[off_id, i].long()
 
 
 def subm_pairs(idx: torch.Tensor, kernel: int, shape=None):
