@@ -84,7 +84,7 @@ def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
 
 
 def _fake_scene(model, records, sinks, protocol, gaussians, device, bar=None, temporal=True,
-                occ_threshold=0.2, quirks="fixed"):
+                occ_threshold=0.2, quirks=None):
     for rec in records:
         for writer, _ in sinks:
             writer.add(rec.token, [], [], [])

@@ -82,11 +82,12 @@ def scenes_of(records):
 @torch.no_grad()
 def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, device, bar=None,
                   temporal: bool = True, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD,
-                  quirks: str = "fixed") -> None:
+                  quirks: str | None = None) -> None:
     """Run one scene into ``sinks`` [(PredictionWriter, voxels_from)] (one forward pass feeds
     every sink). The bank starts empty; on gaps > 2 s it drops the cache (quirks "fixed") or
-    keeps attending to it (quirks "release"); without ``temporal`` every frame starts empty, so
-    track ids are fresh every frame."""
+    keeps attending to it (quirks "release"; None: the model's setting, see build); without
+    ``temporal`` every frame starts empty, so track ids are fresh every frame."""
+    quirks = quirks or model.quirks
     model.set_quirks(quirks)
     model.reset_temporal()
     for rec in records:
