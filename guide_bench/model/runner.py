@@ -14,7 +14,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from guide_bench.model import build_model, data, postprocess
 from guide_bench.model import checkpoint as ckpt
 from guide_bench.model.config import load_config
-from guide_bench.model.guide import GUIDE
+from guide_bench.model.guide import GUIDE, QUIRKS
 from guide_bench.model.threads import check_threads, default_threads, use_threads
 
 log = logging.getLogger(__name__)
@@ -35,10 +35,21 @@ def resolve_temporal(temporal: str, checkpoint, checkpoint_meta: dict | None = N
     return True if trained is None else trained
 
 
-def build(config=None, checkpoint=None, device="cpu", temporal="auto") -> tuple[GUIDE, dict]:
+def resolve_quirks(quirks: str | None, checkpoint) -> str:
+    """``release`` or ``fixed``; None: ``release`` for a released ``.pth`` checkpoint (so it
+    reproduces the release's outputs), ``fixed`` for own safetensors checkpoints and random weights."""
+    if quirks is None:
+        released = checkpoint is not None and Path(checkpoint).suffix != ".safetensors"
+        return "release" if released else "fixed"
+    if quirks not in QUIRKS:
+        raise ValueError(f"--quirks must be one of {list(QUIRKS)}, not {quirks!r}")
+    return quirks
+
+
+def build(config=None, checkpoint=None, device="cpu", temporal="auto", quirks=None) -> tuple[GUIDE, dict]:
     """The model in eval mode and its ``meta.model`` record (weights: random or checkpoint, the
     file read once; ``temporal``: whether frames of a scene share the instance bank, see
-    resolve_temporal)."""
+    resolve_temporal; ``quirks``: see resolve_quirks)."""
     ck = ckpt.read_checkpoint(checkpoint) if checkpoint is not None else None
     cfg = ck.config if ck is not None and config is None else None
     cfg = cfg or load_config(config or "tiny")
@@ -52,6 +63,8 @@ def build(config=None, checkpoint=None, device="cpu", temporal="auto") -> tuple[
         meta.update(weights="checkpoint", checkpoint=str(Path(checkpoint).resolve()),
                     checkpoint_sha256=ck.sha256)
     meta["temporal"] = resolve_temporal(temporal, checkpoint, ck.meta if ck is not None else None)
+    meta["quirks"] = resolve_quirks(quirks, checkpoint)
+    model.set_quirks(meta["quirks"])
     return model.to(device).eval(), meta
 
 
@@ -67,17 +80,21 @@ def scenes_of(records):
 
 @torch.no_grad()
 def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, device, bar=None,
-                  temporal: bool = True, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD) -> None:
+                  temporal: bool = True, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD,
+                  quirks: str | None = None) -> None:
     """Run one scene into ``sinks`` [(PredictionWriter, voxels_from)] (one forward pass feeds
-    every sink). The bank starts empty; it also resets itself on gaps > 2 s; without
+    every sink). The bank starts empty; on gaps > 2 s it drops the cache (quirks "fixed") or
+    keeps attending to it (quirks "release"; None: the model's setting, see build); without
     ``temporal`` every frame starts empty, so track ids are fresh every frame."""
+    quirks = quirks or model.quirks
+    model.set_quirks(quirks)
     model.reset_temporal()
     for rec in records:
         if not temporal:
             model.reset_temporal(keep_ids=True)
         frame = data.load_frame(rec, model.cfg.image_size)
         out = model(data.to_batch([frame], device))
-        dec = postprocess.decode(out)[0]
+        dec = postprocess.decode(out, quirks=quirks)[0]
         for writer, voxels_from in sinks:
             writer.add(rec.token, **postprocess.to_prediction(dec, protocol, model.cfg.class_names, gaussians,
                                                               voxels_from, occ_threshold))
@@ -88,12 +105,13 @@ def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, devic
 def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval", split="val", infos=None,
             data_root=None, out, device="cpu", samples=None, gaussians=False, shard=(0, 1), threads=None,
             protocol=None, progress=True, scheduler=None, voxels_from="gaussians", temporal="auto",
-            boxes_out=None, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD) -> dict:
+            boxes_out=None, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD, quirks=None) -> dict:
     """``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): the
     scenes run on its workers (each writes its scene's part), merged here in scene order.
     ``boxes_out``: also write the same predictions with voxels from the boxes there (same
     forward pass, so both files hold the same detections). ``occ_threshold``: the score above
-    which an instance gets voxels (the release's post-processing: 0.2)."""
+    which an instance gets voxels (the release's post-processing: 0.2). ``quirks``: release|fixed
+    or None (resolve_quirks), recorded as ``meta.model.quirks``."""
     from tqdm import tqdm
 
     from guide_bench.core.protocol import load_protocol
@@ -111,7 +129,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     # cluster workers run the explicit count or 1 (what Dask gives a worker): record what they use
     n_threads = (threads or 1) if scheduler is not None else _run_threads(threads, parts_dirs[0], protocol)
     use_threads(n_threads)
-    model, meta = build(config, checkpoint, device, temporal)
+    model, meta = build(config, checkpoint, device, temporal, quirks)
     meta["threads"] = n_threads
     meta["gaussians"] = bool(gaussians)
     meta["occ_threshold"] = float(occ_threshold)
@@ -140,7 +158,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
                          for d, m in zip(parts_dirs, metas)]
                 with logging_redirect_tqdm():  # a warning while the bar is up is printed above it
                     predict_scene(model, recs, sinks, protocol, gaussians, device, bar, meta["temporal"],
-                                  meta["occ_threshold"])
+                                  meta["occ_threshold"], meta["quirks"])
                 _write_parts(sinks)
                 done.add(scene)
     except KeyboardInterrupt:
@@ -200,7 +218,8 @@ def _write_parts(sinks) -> None:
         writer_log.setLevel(level)
 
 
-RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal", "occ_threshold")
+RESUME_KEYS = ("config", "checkpoint_sha256", "gaussians", "voxels_from", "temporal", "occ_threshold",
+               "quirks")
 
 
 def _done_parts(parts: Path, meta: dict, protocol) -> set[str]:
@@ -250,7 +269,7 @@ def predict_scene_part(records, parts_dirs, config, checkpoint, device, gaussian
     sinks = [(PredictionWriter(Path(d) / f"{scene}.pkl", protocol, meta={"model": m}), m["voxels_from"])
              for d, m in zip(parts_dirs, metas)]
     predict_scene(model, records, sinks, protocol, gaussians, device, temporal=meta["temporal"],
-                  occ_threshold=meta["occ_threshold"])
+                  occ_threshold=meta["occ_threshold"], quirks=meta["quirks"])
     _write_parts(sinks)
     return len(records)
 
