@@ -355,9 +355,8 @@ def test_quirks_default_follows_the_checkpoint_format():
 
 
 def test_quirks_are_recorded_and_release_emits_cls_scores_in_the_top_k_order(world, tmp_path):
-    args = ["predict", "--random-weights", "--config", "tiny", "--nusc", str(world / "data"), "--split", "val",
-            "--samples", "2",
-            "--no-progress", "--threads", "1"]
+    args = ["predict", "--random-weights", "--config", "tiny", "--nusc", str(world / "data"),
+            "--split", "val", "--samples", "2", "--no-progress", "--threads", "1"]
     assert main(args + ["--out", str(tmp_path / "f.pkl")]) == 0
     assert main(args + ["--out", str(tmp_path / "r.pkl"), "--quirks", "release"]) == 0
     fixed, release = read_predictions(tmp_path / "f.pkl"), read_predictions(tmp_path / "r.pkl")
