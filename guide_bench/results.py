@@ -15,17 +15,14 @@ standard library, numpy and pandas are used: reading results never needs the GT 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-SUMMARY = "metrics_summary.json"
-DETAILS = "metrics_details.json"
-ANALYSIS = "metrics_analysis.json"
-PER_SAMPLE = "per_sample.csv"
+from guide_bench.formats import run_dir
+from guide_bench.formats.run_dir import ANALYSIS, DETAILS, PER_SAMPLE, SUMMARY  # noqa: F401 (the run dir's names)
 
 
 @dataclass(frozen=True)
@@ -35,17 +32,6 @@ class RunFiles:
     summary: dict
     details: dict | None
     analysis: dict | None
-
-
-def _read_json(path: Path, schema: str, strict: bool = True) -> dict:
-    """A JSON object whose 'schema' field is ``schema`` (``strict=False``: or absent)."""
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(data, dict) or data.get("schema", None if strict else schema) != schema:
-        raise ValueError(f"{path}: field 'schema' is not {schema!r}")
-    return data
 
 
 def _run_dir(path) -> Path:
@@ -74,13 +60,9 @@ def load(run_dirs, names=None, mixed_gt: bool = False) -> Results:
     if len(names) != len(dirs):
         raise ValueError(f"{len(names)} names for {len(dirs)} runs")
     runs = []
-    for name, d in zip(names, dirs):
-        details = d / DETAILS
-        analysis = d / ANALYSIS
-        runs.append(RunFiles(
-            str(name), d, _read_json(d / SUMMARY, "guide-bench-metrics-summary"),
-            _read_json(details, "guide-bench-metrics-details", strict=False) if details.exists() else None,
-            _read_json(analysis, "guide-bench-metrics-analysis") if analysis.exists() else None))
+    for name, d in zip(names, dirs):  # schemas and versions checked by the run directory's reader
+        runs.append(RunFiles(str(name), d, run_dir.read(d, SUMMARY), run_dir.read(d, DETAILS, required=False),
+                             run_dir.read(d, ANALYSIS, required=False)))
     return Results(runs, mixed_gt)
 
 
@@ -299,6 +281,29 @@ class Results:
             sub.insert(1, "rank", range(1, len(sub) + 1))
             frames.append(sub[["run", "rank", *[c for c in sub.columns if c not in ("run", "rank")]]])
         return pd.concat(frames, ignore_index=True)
+
+    # ------------------------------------------------------------------ pictures
+
+    def show(self, sample, ax=None, gt=None, predictions=None, threshold=None):
+        """Draw the bird's-eye panel of one sample of a one-run Results into ``ax`` (a new
+        figure when None) and return the axis: voxels by outcome (TP, FP, missed GT) at IoU >
+        ``threshold`` (default the protocol's crowding threshold), GT outlines, labels, rings.
+        ``sample``: a token or a position in the GT store; ``gt`` / ``predictions`` default to
+        the files the run was scored on (docs/api.md; reports/show.py)."""
+        from reports import show as show_mod
+
+        if len(self.runs) != 1:
+            raise ValueError(f"show() draws one run; this Results holds {len(self.runs)} (index it: "
+                             "results.load(run).show(...))")
+        run = self.runs[0]
+        view, _, _ = show_mod.load_view(run.path, run.summary, sample, gt, predictions, threshold)
+        if ax is None:
+            import matplotlib.pyplot as plt
+
+            _, ax = plt.subplots(figsize=(8, 7))
+        show_mod.draw_bev(ax, view, f"{run.name}: sample {view.token} ({view.scene}) at IoU > "
+                                    f"{view.match.threshold:g}")
+        return ax
 
     # ------------------------------------------------------------------ devkit
 

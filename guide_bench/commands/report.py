@@ -26,7 +26,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--paper-rows", action="store_true",
                         help="add the paper's reported figures as reference rows (clearly marked)")
     parser.add_argument("--gt",
-                        help="GT store (gt_store_<split>.npz or its directory) for the bird's-eye view")
+                        help="GT store (gt_store_<split>.npz, or its directory: the store of the first "
+                        "run's split) for the bird's-eye view")
     parser.add_argument("--predictions", help="prediction file of the first run, for the bird's-eye view")
     parser.add_argument("--sample", help="sample token of the bird's-eye view (default: the most crowded)")
     parser.add_argument("--bev-min-score", type=number_in(0, 1), default=0.3,
@@ -36,6 +37,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mixed-gt", action="store_true",
                         help="put runs scored on different GT stores in one report, each row marked with "
                         "its store's hash (default: refused)")
+
+
+def predictions_owner(predictions, run_dirs) -> str:
+    """The name of the run scored on this prediction file (by sha256), else the file's name."""
+    from guide_bench.core.fileio import sha256_file
+    from reports.tables import load_runs
+
+    sha = sha256_file(predictions)
+    for run in load_runs(run_dirs):
+        if ((run.summary.get("inputs") or {}).get("predictions") or {}).get("sha256") == sha:
+            return run.name
+    return Path(predictions).name
 
 
 def run(args) -> int:
@@ -53,10 +66,14 @@ def run(args) -> int:
         from guide_bench.formats.gt_store import read_gt_store
         from guide_bench.formats.predictions import read_predictions
         from reports.analysis import worst_tokens
+        from reports.show import store_of_run
+        from reports.tables import load_summary
 
-        store, preds = read_gt_store(args.gt), read_predictions(args.predictions, protocol)
-        bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score)
-        worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score)
+        store = read_gt_store(store_of_run(args.gt, load_summary(args.runs[0])))
+        preds = read_predictions(args.predictions, protocol)
+        source = predictions_owner(args.predictions, args.runs)
+        bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score, source)
+        worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score, source)
                  for tok in worst_tokens(args.runs[0])]
     path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst, mixed_gt=args.mixed_gt)
     print(f"report: {path}")
