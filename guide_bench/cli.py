@@ -27,6 +27,8 @@ COMMANDS: dict[str, str] = {
     "demo": "demo",
     "predict": "predict",
     "train": "train",
+    "ship": "ship",
+    "evaluate-run": "evaluate_run",
 }
 
 
@@ -63,14 +65,25 @@ def main(argv: list[str] | None = None) -> int:
     interrupt.reset()
     command = None
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
-        command = args.command
-        return _run(parser, args)
+        with interrupt.sigterm_as_interrupt():  # SIGTERM stops as cleanly as Ctrl-C
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            command = args.command
+            code = _run(parser, args)
     except KeyboardInterrupt:
-        # Ctrl-C: one line saying how far the work got, the status shells expect (130).
+        # Ctrl-C: one line saying how far the work got, the status shells expect (130; 143 for SIGTERM).
         print(f"guide-bench{' ' + command if command else ''}: {interrupt.message()}", file=sys.stderr)
-        return interrupt.EXIT_INTERRUPTED
+        code = interrupt.EXIT_INTERRUPTED
+    if code == interrupt.EXIT_INTERRUPTED and interrupt.terminated():
+        return interrupt.EXIT_TERMINATED
+    return code
+
+
+def run(argv: list[str]) -> int:
+    """Run one subcommand in this process exactly as the command line does (its logging,
+    one-line errors and exit codes), e.g. ``run(["predict", "--nusc", "D", "--out", "p.pkl"])``;
+    returns the exit code."""
+    return main(list(argv))
 
 
 def _run(parser: argparse.ArgumentParser, args) -> int:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from guide_bench.core.interrupt import Progress
 from guide_bench.core.protocol import Protocol
+from guide_bench.formats.nuscenes import eval_set
 from metrics.nusc_results import (
     SampleInfo,
     build_results,
@@ -172,7 +173,7 @@ def run_detection_eval(nusc, result_path, split: str, out_dir, protocol: Protoco
     samples = split_samples(nusc, split) if samples is None else samples
     check_results_file(result_path, samples, "detection", p)
     cfg = config_factory(p.detection.eval_config)
-    ev = DetectionEval(nusc, config=cfg, result_path=str(result_path), eval_set=split,
+    ev = DetectionEval(nusc, config=cfg, result_path=str(result_path), eval_set=eval_set(nusc.version, split),
                        output_dir=str(out_dir), verbose=False)
     out = detection_from_eval(ev)
     out.update(eval_config=p.detection.eval_config, n_samples=len(samples),
@@ -191,7 +192,8 @@ def run_tracking_eval(nusc, result_path, split: str, out_dir, protocol: Protocol
     samples = split_samples(nusc, split) if samples is None else samples
     check_results_file(result_path, samples, "tracking", p)
     cfg = config_factory(p.detection.tracking_config)
-    ev = TrackingEval(config=cfg, result_path=str(result_path), eval_set=split, output_dir=str(out_dir),
+    ev = TrackingEval(config=cfg, result_path=str(result_path), eval_set=eval_set(nusc.version, split),
+                      output_dir=str(out_dir),
                       nusc_version=nusc.version, nusc_dataroot=nusc.dataroot, verbose=False)
     out = tracking_from_eval(ev, workers=_cores())
     out.update(eval_config=p.detection.tracking_config, n_samples=len(samples),
@@ -200,14 +202,15 @@ def run_tracking_eval(nusc, result_path, split: str, out_dir, protocol: Protocol
 
 
 def load_nusc(nusc_dir, version: str):
-    """A devkit NuScenes object, quietly, with a clear error for a wrong directory."""
-    from nuscenes import NuScenes
+    """A devkit NuScenes object, quietly, with a clear error for a wrong directory or a broken
+    table (guide_bench.formats.nusc_tables)."""
+    from guide_bench.formats.nusc_tables import load_tables
 
     table_dir = Path(nusc_dir) / version
     if not (table_dir / "sample.json").exists():
         raise FileNotFoundError(f"{table_dir}/sample.json not found: --nusc must be the nuScenes root that "
                                 f"holds the {version}/ tables")
-    return NuScenes(version=version, dataroot=str(nusc_dir), verbose=False)
+    return load_tables(nusc_dir, version)
 
 
 def evaluate_boxes(

@@ -20,6 +20,7 @@ import numpy as np
 
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import Protocol
+from guide_bench.formats import run_dir
 from guide_bench.results import gt_store_labels, gt_store_sha256
 from reports import analysis, plots, tables
 from reports.tables import Run
@@ -130,7 +131,7 @@ def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: 
         if details_path is None:
             log.info("%s: no metrics_details.json, no PR curves", run.name)
             continue
-        details = details_by_run[run.name] = json.loads(details_path.read_text())
+        details = details_by_run[run.name] = run_dir.read(details_path.parent, run_dir.DETAILS)
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in run.name)
         figures.append((f"Precision-recall curves, {run.name}",
                         plots.plot_pr_curves(details, run.name, plot_dir / f"pr_{safe}.png", p)))

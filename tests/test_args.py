@@ -10,7 +10,7 @@ from guide_bench.cli import build_parser
 from guide_bench.commands._args import at_least, int_list, number_in
 
 OTHERS = {"predict", "train"}  # their options are checked in their own tests
-LEAD = {"score"}  # score.py's three options: see test_score_numeric_options_are_checked
+LEAD: set[str] = set()  # every command's options are checked here
 
 
 def _subparsers():
@@ -52,14 +52,15 @@ def test_no_numeric_option_takes_any_number():
     assert bare == []
 
 
-@pytest.mark.xfail(strict=True, reason="score.py: --bootstrap at_least(2, or_zero=True), --seed at_least(0), "
-                                       "--voxel-size number_in(0, lo_open=True) (lead)")
 def test_score_numeric_options_are_checked():
     _, commands = _subparsers()
     assert [a.option_strings[-1] for a in _numeric_options(commands["score"]) if a.type in (int, float)] == []
 
 
 BAD = {  # command: [(option, out-of-range value)]; the positional arguments the parser needs
+    "score": (["p", "--gt", "g", "--out", "o"],
+              [("--bootstrap", "1"), ("--bootstrap", "-2"), ("--seed", "-1"), ("--voxel-size", "0")]),
+    "evaluate-run": (["run", "--nusc", "n", "--gt", "g"], [("--bootstrap", "1"), ("--every", "0")]),
     "compare": (["a", "b"], [("--n", "1"), ("--n", "-5"), ("--seed", "-1")]),
     "report": (["r", "--out", "o"], [("--bev-min-score", "1.5"), ("--bev-min-score", "-0.1")]),
     "build-gt": (["--out", "o"], [("--workers", "0")]),
@@ -92,9 +93,8 @@ def test_every_checked_option_has_a_bad_case():
 
 
 def test_evaluate_run_checks_its_counts(capsys):
-    from guide_bench.commands.evaluate_run import main as evaluate_main
-
+    parser, _ = _subparsers()
     for option, value in (("--every", "0"), ("--bootstrap", "1")):
         with pytest.raises(SystemExit):
-            evaluate_main(["run", "--nusc", "n", "--gt", "g", option, value])
+            parser.parse_args(["evaluate-run", "run", "--nusc", "n", "--gt", "g", option, value])
         assert f"argument {option}: must be" in capsys.readouterr().err

@@ -25,16 +25,10 @@ P = load_protocol()
 
 
 def score_with_stats(d, preds_name, out):
-    """score, then the occupancy_stats.npz score is to write beside the summary (the same call)."""
+    """score (which writes occupancy_stats.npz beside the summary); the statistics it holds."""
     assert main(["score", str(d / preds_name), "--gt", str(d / "gt"), "--out", str(out), "--no-progress",
                  "--no-analysis", "--allow-missing"]) == 0
-    s = json.loads((out / "metrics_summary.json").read_text())
-    store = read_gt_store(d / "gt")
-    stats = accumulate(store, read_predictions(d / preds_name, P), P)
-    write_occupancy_stats(out / FILENAME, stats, store.sample_token,
-                          {"gt_store_sha256": s["inputs"]["gt_store"]["sha256"],
-                           "predictions_sha256": s["inputs"]["predictions"]["sha256"]})
-    return stats
+    return accumulate(read_gt_store(d / "gt"), read_predictions(d / preds_name, P), P)
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +154,6 @@ def test_signed_differences_show_the_sign_of_small_bounds():
     assert not math.isnan(float(signed_pct(1e-12)))
 
 
-@pytest.mark.xfail(strict=True, reason="score is to write occupancy_stats.npz (lead: metrics.stats_file)")
 def test_score_writes_the_occupancy_stats(case, tmp_path):
     d, _, stats = case
     assert main(["score", str(d / "preds.pkl"), "--gt", str(d / "gt"), "--out", str(tmp_path / "r"),

@@ -104,7 +104,6 @@ def test_train_resolves_gt_by_its_split(tmp_path, monkeypatch):
                     ("val", tmp_path / "gt" / "gt_store_val.npz")]
 
 
-@pytest.mark.xfail(strict=True, reason="score.py must call resolve_store_path(args.gt, args.split) (lead)")
 def test_score_resolves_gt_by_its_split(tmp_path):
     from guide_bench.cli import main
     from guide_bench.formats.predictions import PredictionWriter

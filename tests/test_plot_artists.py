@@ -147,7 +147,7 @@ def test_per_class_ap_keeps_small_bars_visible_and_tells_zero_from_missing(figur
 
 def test_loss_curve_says_how_it_is_smoothed_and_labels_its_axes():
     torch = pytest.importorskip("torch")  # noqa: F841
-    from guide_bench.model.train import curve_figure
+    from guide_bench.model.train_log import curve_figure
 
     def rows(n):
         return [{"step": str(i + 1), "lr": "0.1", "grad_norm": "1", "steps_per_s": "2", "depth": "0.5",

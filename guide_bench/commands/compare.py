@@ -81,9 +81,9 @@ def run(args) -> int:
     if not (a_dir and b_dir) and args.gt is None:
         raise ValueError("--gt is needed to score a prediction file (A and B given as run directories "
                          "need none)")
-    sides, it, store = [], iter(runs), {}
+    sides, it = [], iter(runs)
     for path, is_dir, infos in ((args.a, a_dir, args.infos_a), (args.b, b_dir, args.infos_b)):
-        sides.append(next(it) if is_dir else _score_here(path, args, protocol, infos, store))
+        sides.append(next(it) if is_dir else _score_here(path, args, protocol, infos))
     a, b = sides
     if a.name == b.name:
         a.name, b.name = str(a.path), str(b.path)
@@ -99,21 +99,18 @@ def run(args) -> int:
     return 0
 
 
-def _score_here(path, args, protocol, infos, memo: dict):
-    """A prediction file scored on --gt (read once into ``memo``): its statistics, as a side."""
-    from guide_bench.commands.score import load_run
-    from guide_bench.core.fileio import sha256_file
-    from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
-    from metrics import accumulate
+def _score_here(path, args, protocol, infos):
+    """A prediction file scored on --gt: its statistics, as a side."""
+    from guide_bench.evaluation import EvalOptions, evaluate
     from reports.comparison import Side
 
-    if not memo:
-        store_path = resolve_store_path(args.gt, args.split)
-        memo.update(store=read_gt_store(store_path), sha256=sha256_file(store_path))
-    preds, _ = load_run(path, memo["store"], protocol, infos, args.allow_missing, args.splat)
-    stats = accumulate(memo["store"], preds, protocol, progress=not args.no_progress)
-    return Side(Path(path).stem, Path(path), "predictions", stats, protocol, memo["sha256"],
-                sha256_file(path))
+    o = EvalOptions(preds=Path(path), protocol=protocol, gt=Path(args.gt), gt_split=args.split,
+                    infos=infos and Path(infos), allow_missing=args.allow_missing, splat=args.splat,
+                    analysis=False, progress=not args.no_progress)
+    ev = evaluate(o)
+    h = ev.inputs.hashes
+    return Side(Path(path).stem, Path(path), "predictions", ev.stats, protocol, h["gt_store"],
+                h["predictions"])
 
 
 def _write(path: Path, text: str) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import hashlib
 import os
 import tempfile
@@ -20,9 +21,11 @@ _LEVEL_ATTR = "compress_level" if "compress_level" in zipfile.ZipInfo.__slots__ 
 
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb"):
-    """Open a temporary file beside ``path``; rename it onto ``path`` only on success.
+    """Open a temporary file ``.NAME.<rand>.tmp`` beside ``path``; rename it onto ``path`` only
+    on success.
 
-    A killed or failing writer never leaves a half-written ``path`` behind.
+    A killed or failing writer never leaves a half-written ``path`` behind; a SIGKILL leaves the
+    temp, which the next writer of ``path`` that owns it removes (``sweep_temps``).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -36,6 +39,24 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def temp_glob(path: str | os.PathLike) -> str:
+    """The glob of ``atomic_write``'s temps of ``path`` (beside it)."""
+    return f".{glob.escape(Path(path).name)}.*.tmp"
+
+
+def sweep_temps(path: str | os.PathLike) -> list[str]:
+    """Remove the temps ``atomic_write`` left beside ``path`` when its writer was killed; returns
+    their names. Only for a caller that owns ``path`` (holds its lock, guide_bench.core.outdir),
+    so that no live writer's temp is among them."""
+    path = Path(path)
+    removed = []
+    for stale in sorted(path.parent.glob(temp_glob(path))):
+        with contextlib.suppress(FileNotFoundError):
+            stale.unlink()
+            removed.append(stale.name)
+    return removed
 
 
 def _umask() -> int:
@@ -92,21 +113,31 @@ def read_npy_member(zf: zipfile.ZipFile, name: str, chunk: int = 1 << 24) -> np.
     of a file-like object copies it in 256 kB pieces, several times slower). Safe to call from
     several threads; object arrays (pickles) are refused."""
     with zf.open(name) as f:
-        with _NPY_HEADER_LOCK:
-            version = np.lib.format.read_magic(f)
-            if version not in ((1, 0), (2, 0)):
-                raise ValueError(f"member {name}: unsupported .npy version {version}")
-            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                           else np.lib.format.read_array_header_2_0)
-            shape, fortran, dtype = read_header(f)
-        if dtype.hasobject:
-            raise ValueError(f"member {name}: object arrays are not allowed")
-        arr = np.empty(shape, dtype, order="F" if fortran else "C")
-        buf = arr.reshape(-1, order="A").view(np.uint8)
-        pos = 0
-        while pos < buf.size:
-            n = f.readinto(memoryview(buf[pos : pos + chunk]))
-            if not n:
-                raise EOFError(f"member {name}: {pos} of {buf.size} bytes")
-            pos += n
+        return _read_npy(f, f"member {name}", chunk)
+
+
+def read_npy_file(path: str | os.PathLike, chunk: int = 1 << 24) -> np.ndarray:
+    """A .npy file's array, like :func:`read_npy_member`: thread-safe, object arrays refused."""
+    with open(path, "rb") as f:
+        return _read_npy(f, f"file {Path(path).name}", chunk)
+
+
+def _read_npy(f, what: str, chunk: int) -> np.ndarray:
+    with _NPY_HEADER_LOCK:
+        version = np.lib.format.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"{what}: unsupported .npy version {version}")
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read_header(f)
+    if dtype.hasobject:
+        raise ValueError(f"{what}: object arrays are not allowed")
+    arr = np.empty(shape, dtype, order="F" if fortran else "C")
+    buf = arr.reshape(-1, order="A").view(np.uint8)
+    pos = 0
+    while pos < buf.size:
+        n = f.readinto(memoryview(buf[pos : pos + chunk]))
+        if not n:
+            raise EOFError(f"{what}: {pos} of {buf.size} bytes")
+        pos += n
     return arr
