@@ -18,9 +18,11 @@ LAYER_OF = (
     ("guide_bench.splat", "splat"),
     ("guide_bench.synth", "synth"),
     ("guide_bench.baseline", "baseline"),
+    ("guide_bench.baseline_semantic", "baseline"),
     ("gt_builder", "gt_builder"),
     ("metrics", "metrics"),
     ("guide_bench.model", "model"),
+    ("guide_bench.evaluation", "evaluation"),
     ("reports", "reports"),
     ("guide_bench.commands", "cli"),
     ("guide_bench.cli", "cli"),
@@ -35,7 +37,8 @@ ALLOWED = {
     **{e: {"core", "formats", e} for e in ENGINES},
     "model": {"core", "formats", "splat", "gt_builder", "model"},
     "reports": {"core", "formats", "metrics", "reports"},
-    "cli": {"core", "formats", *ENGINES, "model", "reports", "cli"},
+    "evaluation": {"core", "formats", "splat", "metrics", "evaluation"},
+    "cli": {"core", "formats", *ENGINES, "model", "reports", "evaluation", "cli"},
 }
 # Third-party packages only some layers may import.
 RESTRICTED = {"torch": {"model", "cli"}}

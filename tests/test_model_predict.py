@@ -274,12 +274,12 @@ def _interrupt_second_scene(real):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--samples", "0"], "argument --samples: must be a whole number >= 1, got 0"),
-    (["--samples=-3"], "argument --samples: must be a whole number >= 1, got -3"),
-    (["--threads", "0"], "argument --threads: must be a whole number >= 1, got 0"),
-    (["--occ-threshold", "1"], "argument --occ-threshold: must be a number >= 0 and < 1, got '1'"),
-    (["--occ-threshold", "nan"], "argument --occ-threshold: must be a number >= 0 and < 1, got 'nan'"),
-    (["--seed=-1"], "argument --seed: must be a whole number >= 0, got -1"),
+    (["--samples", "0"], "argument --samples: must be an integer >= 1, got 0"),
+    (["--samples=-3"], "argument --samples: must be an integer >= 1, got -3"),
+    (["--threads", "0"], "argument --threads: must be an integer >= 1, got 0"),
+    (["--occ-threshold", "1"], "argument --occ-threshold: must be a number >= 0 and < 1, got 1"),
+    (["--occ-threshold", "nan"], "argument --occ-threshold: must be a number >= 0 and < 1, got nan"),
+    (["--seed=-1"], "argument --seed: must be an integer >= 0, got -1"),
 ])
 def test_numeric_options_out_of_range_are_refused_before_work(world, tmp_path, capsys, argv, message):
     out = tmp_path / "x.pkl"
@@ -287,7 +287,7 @@ def test_numeric_options_out_of_range_are_refused_before_work(world, tmp_path, c
         main(["predict", "--nusc", str(world / "data"), "--out", str(out), *argv])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not out.exists() and not (tmp_path / "x.pkl.parts").exists()
-    with pytest.raises(ValueError, match="--samples must be a whole number >= 1, got 0"):
+    with pytest.raises(ValueError, match="--samples must be an integer >= 1, got 0"):
         runner.predict(out=out, nusc=world / "data", split="val", samples=0, config="tiny")
 
 

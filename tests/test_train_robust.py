@@ -279,11 +279,11 @@ def test_ctrl_c_during_an_intermediate_checkpoint_stops_after_it(cache, tmp_path
 
 
 @pytest.mark.parametrize("field, value, message", [
-    ("steps", 0, "--steps must be a whole number >= 1, got 0"),
-    ("samples", 0, "--samples must be a whole number >= 1, got 0"),
-    ("samples", -3, "--samples must be a whole number >= 1, got -3"),
-    ("threads", -1, "--threads must be a whole number >= 1, got -1"),
-    ("batch_size", 0, "--batch-size must be a whole number >= 1, got 0"),
+    ("steps", 0, "--steps must be an integer >= 1, got 0"),
+    ("samples", 0, "--samples must be an integer >= 1, got 0"),
+    ("samples", -3, "--samples must be an integer >= 1, got -3"),
+    ("threads", -1, "--threads must be an integer >= 1, got -1"),
+    ("batch_size", 0, "--batch-size must be an integer >= 1, got 0"),
     ("lr", float("nan"), "--lr must be a finite number > 0, got nan"),
     ("grad_clip", 0.0, "--grad-clip must be a finite number > 0, got 0.0"),
 ])
@@ -302,12 +302,12 @@ def test_resume_beyond_steps_is_refused(cache, tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--steps", "0"], "argument --steps: must be a whole number >= 1, got 0"),
-    (["--samples", "0"], "argument --samples: must be a whole number >= 1, got 0"),
-    (["--threads", "0"], "argument --threads: must be a whole number >= 1, got 0"),
-    (["--lr=-1e-3"], "argument --lr: must be a number > 0, got '-1e-3'"),
-    (["--ckpt-every", "x"], "argument --ckpt-every: must be a whole number >= 1, got 'x'"),
-    (["--seed=-2"], "argument --seed: must be a whole number >= 0, got -2"),
+    (["--steps", "0"], "argument --steps: must be an integer >= 1, got 0"),
+    (["--samples", "0"], "argument --samples: must be an integer >= 1, got 0"),
+    (["--threads", "0"], "argument --threads: must be an integer >= 1, got 0"),
+    (["--lr=-1e-3"], "argument --lr: must be a number > 0, got -1e-3"),
+    (["--ckpt-every", "x"], "argument --ckpt-every: must be an integer >= 1, got 'x'"),
+    (["--seed=-2"], "argument --seed: must be an integer >= 0, got -2"),
 ])
 def test_train_command_refuses_out_of_range_options(tmp_path, capsys, argv, message):
     from guide_bench.cli import main

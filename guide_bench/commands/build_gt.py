@@ -7,6 +7,7 @@ import logging
 import time
 from pathlib import Path
 
+from guide_bench.commands._args import at_least
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "build instance occupancy GT (GUIDE or SparseOcc convention) and the compact GT store"
@@ -45,7 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="guide convention, pass 2: last box wins (the released behaviour, protocol "
                    "default) or nearest box centre")
     p.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol config name or JSON path")
-    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--workers", type=at_least(1), default=None,
+                   help="parallel processes (default: all cores)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="run the scenes on a Dask cluster: tcp://HOST:PORT, a scheduler file .json, "
                    "or local:N worker processes (docs/cluster.md)")
@@ -57,11 +59,10 @@ def run(args) -> int:
     from gt_builder.runner import run_build
     from guide_bench.core.fileio import sha256_file
     from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.dataset_id import tables_fingerprint
 
     if bool(args.nusc) == bool(args.infos):
         raise ValueError("give exactly one of --nusc DIR or --infos PKL")
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.scheduler is not None:
         from guide_bench.core.cluster import parse_scheduler
 
@@ -79,10 +80,12 @@ def run(args) -> int:
         split = args.split or "val"
         samples = load_devkit(args.nusc, args.version, split, args.occ3d, protocol)
         source, inputs = "devkit", {"version": args.version}
+        dataset = tables_fingerprint(args.nusc, args.version)
     else:
         split = args.split or split_from_infos_name(args.infos)
         samples, _ = load_infos(args.infos, args.occ3d, protocol)
         source, inputs = "infos", {"infos_sha256": sha256_file(args.infos)}
+        dataset = None  # an infos pickle holds one split, not the tables
     if samples and not any(Path(s.labels_path).is_file() for s in samples):
         raise FileNotFoundError(f"--occ3d {args.occ3d}: holds no labels of the {len(samples)} samples of "
                                 f"split {split!r} (expected <scene>/<token>/labels.npz)")
@@ -91,6 +94,7 @@ def run(args) -> int:
         samples, args.out, split=split, source=source, convention=args.convention,
         pass2_rule=None if args.convention == "sparseocc" else args.pass2_rule, protocol=protocol,
         workers=args.workers, progress=not args.no_progress, inputs=inputs, scheduler=args.scheduler,
+        dataset=dataset,
     )
     print(summary.format())
     print(f"build-gt: {time.perf_counter() - t0:.1f} s")

@@ -9,7 +9,7 @@ import logging
 import time
 from pathlib import Path
 
-from guide_bench.commands.ranges import whole
+from guide_bench.commands._args import at_least
 
 HELP = "predict + score every checkpoint of a training run on held-out scenes (model extra)"
 DESCRIPTION = """\
@@ -129,8 +129,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--split", default="val", help="split to evaluate on (default val)")
     parser.add_argument("--watch", action="store_true", help="keep polling until the run's last step")
     parser.add_argument("--boxes", action="store_true", help="also score --voxels-from boxes")
-    parser.add_argument("--bootstrap", type=whole(0), default=100, help="bootstrap resamples (default 100)")
-    parser.add_argument("--every", type=whole(1), default=1,
+    parser.add_argument("--bootstrap", type=at_least(2, or_zero=True), default=100,
+                        help="bootstrap resamples (default 100; 0: none)")
+    parser.add_argument("--every", type=at_least(1), default=1,
                         help="only checkpoints whose step is a multiple of N")
 
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from guide_bench.commands.ranges import real, whole
+import contextlib
+from pathlib import Path
+
+from guide_bench.commands._args import at_least, number_in
 
 HELP = "run the reference GUIDE model (torch) on a nuScenes split and write a prediction file"
 DESCRIPTION = """\
@@ -41,7 +44,7 @@ def add_arguments(parser) -> None:
                              "--config needs a checkpoint or --random-weights")
     parser.add_argument("--random-weights", action="store_true",
                         help="no checkpoint: the untrained model (random weights), as a reference row")
-    parser.add_argument("--seed", type=whole(0), default=0,
+    parser.add_argument("--seed", type=at_least(0), default=0,
                         help="torch seed of the random weights (default 0)")
     parser.add_argument("--voxels-from", choices=("gaussians", "boxes"), default="gaussians",
                         help="instance voxels from the model's Gaussians (guide-cuda splat, default) or "
@@ -49,7 +52,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--boxes-out", metavar="FILE",
                         help="also write the same predictions with voxels from the model's boxes to FILE "
                              "(one forward pass for both files: the same detections, two shapes)")
-    parser.add_argument("--occ-threshold", type=real(0, 1, below=True), default=0.2, metavar="T",
+    parser.add_argument("--occ-threshold", type=number_in(0, 1, hi_open=True), default=0.2, metavar="T",
                         help="instances with a score above T get voxels (default 0.2, the released "
                              "post-processing; a predictor setting, not the metric's)")
     parser.add_argument("--temporal", choices=("auto", "on", "off"), default="auto",
@@ -67,11 +70,12 @@ def add_arguments(parser) -> None:
     src.add_argument("--data-root", metavar="DIR", help="with --infos: root of the image paths")
     parser.add_argument("--out", metavar="FILE", required=True, help="prediction file to write (.pkl)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    parser.add_argument("--samples", type=whole(1), metavar="N", help="only the first N samples (in order)")
+    parser.add_argument("--samples", type=at_least(1), metavar="N",
+                        help="only the first N samples (in order)")
     parser.add_argument("--gaussians", action="store_true", help="also store the raw Gaussians")
     parser.add_argument("--shard", metavar="I/N", help="run only every N-th scene starting at I")
     parser.add_argument("--merge", nargs="+", metavar="FILE", help="merge shard files into --out and exit")
-    parser.add_argument("--threads", type=whole(1), metavar="N",
+    parser.add_argument("--threads", type=at_least(1), metavar="N",
                         help="CPU threads (default: the CPUs this process may use that the load leaves "
                              "free; a resumed run keeps its first count; docs/model.md)")
     parser.add_argument("--protocol", default=None, help="evaluation protocol (default guide-occ-v1)")
@@ -95,18 +99,22 @@ def _parse_shard(text):
 
 def merge(files, out, protocol=None) -> int:
     """Combine prediction files of disjoint samples (same model) into ``out``; returns #samples."""
+    from guide_bench.formats.dataset_id import check_same_dataset
     from guide_bench.formats.predictions import PredictionWriter, read_predictions
 
-    model_meta, writer = None, None
+    model_meta, writer, first = None, None, None
     for f in files:
         preds = read_predictions(f, protocol)
         m = preds.meta.get("model")
         if writer is None:
-            model_meta = m
-            writer = PredictionWriter(out, preds.protocol, meta={"model": m} if m else None)
+            model_meta, first = m, preds.meta
+            keep = {k: preds.meta[k] for k in ("model", "dataset") if preds.meta.get(k)}
+            writer = PredictionWriter(out, preds.protocol, meta=keep or None)
         elif _model_id(m) != _model_id(model_meta):
             raise ValueError(f"{f}: made by another model ({_model_id(m)}) than {files[0]} "
                              f"({_model_id(model_meta)})")
+        else:
+            check_same_dataset(first, preds.meta, files[0], f)
         writer.add_entries(preds.results)
     writer.write()
     return len(writer.results)
@@ -120,9 +128,21 @@ def _model_id(m):
 
 
 def run(args) -> int:
+    from guide_bench.core.outdir import own_out_file, sweep_stale
     from guide_bench.core.protocol import load_protocol
 
     protocol = load_protocol(args.protocol) if args.protocol else load_protocol()
+    with contextlib.ExitStack() as owned:  # one run per output file (and its FILE.parts/)
+        for out in sorted({Path(args.out).absolute(), *([Path(args.boxes_out).absolute()]
+                                                        if args.boxes_out and not args.merge else [])}):
+            owned.enter_context(own_out_file(out, "predict"))
+            parts = out.with_name(out.name + ".parts")
+            if parts.is_dir():
+                sweep_stale(parts)  # half-written parts of a killed run; finished parts are kept
+        return _run(args, protocol)
+
+
+def _run(args, protocol) -> int:
     if args.merge:
         n = merge(args.merge, args.out, protocol)
         print(f"merged {len(args.merge)} files, {n} samples -> {args.out}")

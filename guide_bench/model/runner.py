@@ -97,6 +97,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     from tqdm import tqdm
 
     from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.dataset_id import tables_fingerprint
     from guide_bench.formats.predictions import PredictionWriter, read_predictions
 
     protocol = protocol or load_protocol()
@@ -116,9 +117,10 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     meta["occ_threshold"] = float(occ_threshold)
     metas = [{**meta, "voxels_from": vf} for _, vf in outputs]
     if infos:
-        records = data.records_from_infos(infos, data_root)
+        records, dataset = data.records_from_infos(infos, data_root), {}
     else:
         records = data.records_from_nusc(nusc, version, split)
+        dataset = {"dataset": tables_fingerprint(nusc, version)}  # score checks it against the GT's
     if samples is not None:
         records = records[:samples]
     scenes = scenes_of(records)[shard[0]::shard[1]]
@@ -152,7 +154,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     if interrupted:
         return summary
     for (path, _), parts, m in zip(outputs, parts_dirs, metas):
-        writer = PredictionWriter(path, protocol, meta={"model": m})
+        writer = PredictionWriter(path, protocol, meta={"model": m, **dataset})
         for scene, _ in scenes:
             writer.add_entries(read_predictions(parts / f"{scene}.pkl", protocol).results)
         writer.write()
@@ -164,7 +166,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
 def check_predict_options(samples, threads, occ_threshold) -> None:
     """One line for a numeric option out of range (before any work)."""
     if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int) or samples < 1):
-        raise ValueError(f"--samples must be a whole number >= 1, got {samples!r}")
+        raise ValueError(f"--samples must be an integer >= 1, got {samples!r}")
     check_threads(threads)
     if not 0.0 <= float(occ_threshold) < 1.0:
         raise ValueError(f"--occ-threshold must be in [0, 1), got {occ_threshold}")

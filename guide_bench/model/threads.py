@@ -80,7 +80,7 @@ def check_threads(threads, option: str = "--threads") -> int | None:
     if threads is None:
         return None
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"{option} must be a whole number >= 1, got {threads!r}")
+        raise ValueError(f"{option} must be an integer >= 1, got {threads!r}")
     return threads
 
 
