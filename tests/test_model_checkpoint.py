@@ -238,3 +238,27 @@ def test_one_to_batch_for_predict_and_training_frames():
     assert torch.equal(train_batch["img"], predict_batch["img"])
     assert torch.allclose(train_batch["T_global_inv"][0, :3, 3], torch.tensor([-10.0, 5.0, -1.0]))
     assert train_batch["scene"] == ["s#0.1"] and predict_batch["scene"] == ["s"]
+
+
+def _st(header: bytes, n: int | None = None) -> bytes:
+    """A safetensors-like file: little-endian header length (``n`` or the true one), header."""
+    return (len(header) if n is None else n).to_bytes(8, "little") + header
+
+
+@pytest.mark.parametrize("blob, message", [
+    (b"abc", "not a safetensors file (3 bytes; truncated?)"),
+    (_st(b"{}", 10**9), "truncated safetensors file (the header says 1000000000 bytes, the file has 2 after "
+                        "the length)"),
+    (_st(b"[]"), "not a safetensors file (its header is not a JSON object)"),
+    (_st(b"{x"), "not a safetensors file (its header is not JSON)"),
+    (_st(b'{"a": {"x": 1}}'), "not a safetensors file (a tensor entry without data_offsets)"),
+    (_st(b'{"a": {"dtype": "F32", "shape": [4], "data_offsets": [0, 16]}}'),
+     "truncated safetensors file (70 bytes, its tensors need 86)"),   # 8 + 62 + 16
+])
+def test_hand_built_bad_safetensors_headers(tmp_path, blob, message):
+    path = tmp_path / "m.safetensors"
+    path.write_bytes(blob)
+    for read in (ckpt.read_header, ckpt.read_state_dict, ckpt.config_of_checkpoint):
+        with pytest.raises(ValueError) as e:
+            read(path)
+        assert str(e.value) == f"{path}: {message}"

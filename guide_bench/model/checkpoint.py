@@ -65,6 +65,9 @@ def write_safetensors(path, tensors: dict[str, torch.Tensor], meta: dict[str, st
     size then name (every tensor aligned to its element size)."""
     from guide_bench.core.fileio import atomic_write  # noqa: PLC0415
 
+    bad = [k for k, v in meta.items() if not isinstance(k, str) or not isinstance(v, str)]
+    if bad:
+        raise ValueError(f"{path}: safetensors metadata must map strings to strings ({bad[0]!r})")
     items = sorted(tensors.items(), key=lambda kv: (-kv[1].element_size(), kv[0]))
     header, blobs, offset = {"__metadata__": dict(sorted(meta.items()))}, [], 0
     for name, t in items:
@@ -100,8 +103,12 @@ def _parse_header(path: Path, head: bytes, size: int) -> tuple[dict, dict]:
     if not isinstance(header, dict):
         raise ValueError(f"{path}: not a safetensors file (its header is not a JSON object)")
     meta = header.pop("__metadata__", None) or {}
-    end = max((int(e["data_offsets"][1]) for e in header.values()
-               if isinstance(e, dict) and "data_offsets" in e), default=0)
+    try:
+        end = max((int(e["data_offsets"][1]) for e in header.values()), default=0)
+    except (TypeError, KeyError, IndexError, ValueError):
+        raise ValueError(f"{path}: not a safetensors file (a tensor entry without data_offsets)") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: not a safetensors file (its __metadata__ is not an object)")
     if 8 + n + end > size:
         raise ValueError(f"{path}: truncated safetensors file ({size} bytes, its tensors need {8 + n + end})")
     return dict(meta), header
