@@ -60,13 +60,13 @@ def test_score_numeric_options_are_checked():
 BAD = {  # command: [(option, out-of-range value)]; the positional arguments the parser needs
     "score": (["p", "--gt", "g", "--out", "o"],
               [("--bootstrap", "1"), ("--bootstrap", "-2"), ("--seed", "-1"), ("--voxel-size", "0")]),
+    "evaluate-run": (["run", "--nusc", "n", "--gt", "g"], [("--bootstrap", "1"), ("--every", "0")]),
     "compare": (["a", "b"], [("--n", "1"), ("--n", "-5"), ("--seed", "-1")]),
     "report": (["r", "--out", "o"], [("--bev-min-score", "1.5"), ("--bev-min-score", "-0.1")]),
     "build-gt": (["--out", "o"], [("--workers", "0")]),
     "ceiling": (["--gt", "g", "--out", "o"], [("--voxel-size", "0"), ("--k", "0"), ("--k", "16,x")]),
     "demo": ([], [("--seed", "-1"), ("--workers", "0")]),
     "synth": ([], [("--seed", "-2"), ("--workers", "0"), ("--density", "0")]),
-    "evaluate-run": (["run", "--nusc", "n", "--gt", "g"], [("--every", "0"), ("--bootstrap", "1")]),
 }
 
 
@@ -89,3 +89,11 @@ def test_every_checked_option_has_a_bad_case():
             continue
         options = {a.option_strings[-1] for a in _numeric_options(p)}
         assert options <= {o for o, _ in BAD.get(name, ([], []))[1]}, name
+
+
+def test_evaluate_run_checks_its_counts(capsys):
+    parser, _ = _subparsers()
+    for option, value in (("--every", "0"), ("--bootstrap", "1")):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["evaluate-run", "run", "--nusc", "n", "--gt", "g", option, value])
+        assert f"argument {option}: must be" in capsys.readouterr().err

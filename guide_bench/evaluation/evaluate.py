@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numba
@@ -21,23 +20,9 @@ import numba
 from guide_bench.core.walk import walk
 from guide_bench.evaluation.inputs import Inputs, open_inputs
 from guide_bench.evaluation.options import EvalOptions, check
+from guide_bench.evaluation.results import Evaluation, assemble
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class Evaluation:
-    """What one evaluation computed. ``files``: run-directory file name -> its content (a dict
-    for JSON files, a column dict for per_sample.csv); ``occupancy``/``stats``: the instance
-    metrics' result and statistics (None without a GT store); ``notes``: lines for the user."""
-
-    summary: dict
-    files: dict
-    occupancy: object | None = None
-    stats: object | None = None
-    bootstrap: dict | None = None
-    notes: list[str] = field(default_factory=list)
-    inputs: Inputs | None = None
 
 
 def prepare(o: EvalOptions) -> Inputs:
@@ -70,8 +55,6 @@ def evaluate(o: EvalOptions | Inputs, workdir: str | Path | None = None) -> Eval
         accs = walk(inputs.n_samples, lambda i: inputs.sample(i, want_boxes), factories,
                     threads=_threads(o, inputs), progress=o.progress, desc="score")
     by_name = dict(zip(names + (["boxes"] if want_boxes else []), accs))
-    from guide_bench.evaluation.results import assemble
-
     return assemble(inputs, by_name, Path(workdir), t0)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from guide_bench.core.fileio import sha256_file
@@ -17,9 +18,23 @@ from guide_bench.formats import run_dir
 log = logging.getLogger(__name__)
 
 
-def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float):
+@dataclass
+class Evaluation:
+    """What one evaluation computed. ``files``: run-directory file name -> its content (a dict
+    for JSON files, a column dict for per_sample.csv); ``occupancy``/``stats``: the instance
+    metrics' result and statistics (None without a GT store); ``notes``: lines for the user."""
+
+    summary: dict
+    files: dict
+    occupancy: object | None = None
+    stats: object | None = None
+    bootstrap: dict | None = None
+    notes: list[str] = field(default_factory=list)
+    inputs: Inputs | None = None
+
+
+def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float) -> Evaluation:
     """The Evaluation of a finished walk (``accs``: family name -> merged accumulator)."""
-    from guide_bench.evaluation.evaluate import Evaluation
     from metrics.summary import build_details, build_summary
 
     o, protocol = inputs.options, inputs.protocol

@@ -115,7 +115,8 @@ def recorded_threads(checkpoint_dir: Path | None) -> int | None:
 
 
 def init_for_training(model) -> None:
-    """MODEL.md section 4's init (the network's constructors keep torch defaults): xavier_uniform
+    """The init of docs/model.md, "What a step computes" (the network's constructors keep torch
+    defaults): xavier_uniform
     on every >1-d parameter of the head's non-refine layers (not the sparse conv, whose 5-d
     kernel has its own fan), DFG ``weights_fc`` zero, classifier biases -log(99) (p = 0.01)."""
     head = getattr(getattr(model, "head", None), "det_head", None)
