@@ -316,3 +316,20 @@ def test_train_command_refuses_out_of_range_options(tmp_path, capsys, argv, mess
         main(["train", "--nusc", str(tmp_path), "--out", str(tmp_path / "run"), *argv])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+# ---------------------------------------------------------------- one run per run directory
+
+
+def test_train_refused_while_another_run_owns_the_run_directory(tmp_path, capsys):
+    from guide_bench.cli import main
+    from tests.outdir_helpers import held
+
+    run = tmp_path / "run"
+    (tmp_path / "nusc").mkdir()
+    with held(run, "train") as holder:
+        code = main(["train", "--nusc", str(tmp_path / "nusc"), "--out", str(run), "--no-progress"])
+        err = capsys.readouterr().err.strip()
+    assert code == 1 and "\n" not in err
+    assert f"is in use by `guide-bench train` (pid {holder.pid}" in err
+    assert not (run / "cache").exists()
