@@ -287,7 +287,7 @@ def test_numeric_options_out_of_range_are_refused_before_work(world, tmp_path, c
         main(["predict", "--nusc", str(world / "data"), "--out", str(out), *argv])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not out.exists() and not (tmp_path / "x.pkl.parts").exists()
-    with pytest.raises(ValueError, match="--samples must be a whole number >= 1, got 0"):
+    with pytest.raises(ValueError, match="--samples must be an integer >= 1, got 0"):
         runner.predict(out=out, nusc=world / "data", split="val", samples=0, config="tiny")
 
 

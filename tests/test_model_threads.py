@@ -56,7 +56,7 @@ def test_prepare_sets_passive_waiting_unless_the_user_chose(monkeypatch):
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
 def test_check_threads_refuses_nonsense(bad):
-    with pytest.raises(ValueError, match="--threads must be a whole number >= 1"):
+    with pytest.raises(ValueError, match="--threads must be an integer >= 1"):
         threads.check_threads(bad)
 
 

@@ -130,7 +130,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--watch", action="store_true", help="keep polling until the run's last step")
     parser.add_argument("--boxes", action="store_true", help="also score --voxels-from boxes")
     parser.add_argument("--bootstrap", type=at_least(2, or_zero=True), default=100,
-                        help="bootstrap resamples (default 100)")
+                        help="bootstrap resamples (default 100; 0: none)")
     parser.add_argument("--every", type=at_least(1), default=1,
                         help="only checkpoints whose step is a multiple of N")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import threading
@@ -76,19 +77,27 @@ def run(args) -> int:
         import torch  # noqa: F401, PLC0415
     except ImportError:
         raise ValueError("train needs torch: pip install 'guide-bench[model]'") from None
-    from guide_bench.formats.gt_store import resolve_store_path  # noqa: PLC0415
-    from guide_bench.model import train as T  # noqa: PLC0415
+    from guide_bench.core.outdir import own_out_dir  # noqa: PLC0415
     from guide_bench.model.config import load_config  # noqa: PLC0415
-    from guide_bench.model.distributed import rank_world, wait_for_file  # noqa: PLC0415
-    from guide_bench.model.train_data import ensure_cache  # noqa: PLC0415
+    from guide_bench.model.distributed import rank_world  # noqa: PLC0415
 
     rank, _ = rank_world()
     config = load_config(args.config)
-    out = Path(args.out)
+    if not Path(args.nusc).is_dir():
+        raise FileNotFoundError(f"--nusc {args.nusc}: not a directory")
+    # one training run per run directory (rank 0 writes it; a second run is refused in one line)
+    with own_out_dir(args.out, "train") if rank == 0 else contextlib.nullcontext():
+        return _train(args, config, rank)
+
+
+def _train(args, config, rank: int) -> int:
+    from guide_bench.formats.gt_store import resolve_store_path  # noqa: PLC0415
+    from guide_bench.model import train as T  # noqa: PLC0415
+    from guide_bench.model.distributed import wait_for_file  # noqa: PLC0415
+    from guide_bench.model.train_data import ensure_cache  # noqa: PLC0415
+
+    out, nusc = Path(args.out), Path(args.nusc)
     cache_dir = Path(args.cache) if args.cache else out / "cache"
-    nusc = Path(args.nusc)
-    if not nusc.is_dir():
-        raise FileNotFoundError(f"--nusc {nusc}: not a directory")
     infos = Path(args.infos) if args.infos else nusc / f"nuscenes_infos_{args.split}.pkl"
     gt = resolve_store_path(args.gt, args.split) if args.gt else None
     if rank == 0:

@@ -184,7 +184,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
 def check_predict_options(samples, threads, occ_threshold) -> None:
     """One line for a numeric option out of range (before any work)."""
     if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int) or samples < 1):
-        raise ValueError(f"--samples must be a whole number >= 1, got {samples!r}")
+        raise ValueError(f"--samples must be an integer >= 1, got {samples!r}")
     check_threads(threads)
     if not 0.0 <= float(occ_threshold) < 1.0:
         raise ValueError(f"--occ-threshold must be in [0, 1), got {occ_threshold}")

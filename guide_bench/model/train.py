@@ -89,9 +89,9 @@ def check_options(opts: TrainOptions) -> None:
     for name, lo in at_least.items():
         v = getattr(opts, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise ValueError(f"--{name.replace('_', '-')} must be a whole number >= {lo}, got {v!r}")
+            raise ValueError(f"--{name.replace('_', '-')} must be an integer >= {lo}, got {v!r}")
     if opts.samples is not None and (not isinstance(opts.samples, int) or opts.samples < 1):
-        raise ValueError(f"--samples must be a whole number >= 1, got {opts.samples!r}")
+        raise ValueError(f"--samples must be an integer >= 1, got {opts.samples!r}")
     for name in ("lr", "grad_clip", "weight_decay", "min_lr_ratio"):
         v = float(getattr(opts, name))
         if not math.isfinite(v) or v < 0 or (v == 0 and name in ("lr", "grad_clip")):
