@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from guide_bench.core.protocol import Protocol, protocol_from_dict
-from guide_bench.results import gt_store_sha256
 from metrics.data_classes import OccupancyStats
 from metrics.stats_file import FILENAME, read_occupancy_stats
+from reports.frames import gt_store_sha256
 
 SCHEMA = "guide-bench-comparison"
 SCHEMA_VERSION = 1

@@ -21,8 +21,8 @@ import numpy as np
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import Protocol
 from guide_bench.formats import run_dir
-from guide_bench.results import gt_store_labels, gt_store_sha256
 from reports import analysis, plots, tables
+from reports.frames import gt_store_labels, gt_store_sha256
 from reports.tables import Run
 
 log = logging.getLogger(__name__)

@@ -20,9 +20,9 @@ from pathlib import Path
 import pandas as pd
 
 from guide_bench.core.protocol import Protocol
-from guide_bench.results import summary_frame
 from metrics import schema
 from metrics.schema import READABLE_VERSIONS, SUMMARY_SCHEMA
+from reports.frames import summary_frame
 from reports.paper import PAPER_ROWS, PAPER_SETTING
 
 REPORTED_MARK = "†"

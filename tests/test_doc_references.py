@@ -10,7 +10,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 # Pages the toolkit writes (report, ceiling) that the docs name; every other .md must be tracked.
-WRITTEN_PAGES = {"report.md", "main.md", "ceiling.md"}
+WRITTEN_PAGES = {"report.md", "main.md", "ceiling.md", "comparison.md"}
 # A path of the machine the toolkit was written on (its datasets under /work/data, which the
 # benchmarks read by default, are data, not documents). Split so this file does not match itself.
 MACHINE_PATH = re.compile("/" + r"work/(?!data\b)")
@@ -42,6 +42,8 @@ def test_no_tracked_file_refers_outside_the_repository():
     known_md = {p.name for p in files if p.suffix == ".md"}
     bad = []
     for p in files:
+        if p.resolve() == Path(__file__).resolve():  # its own examples of what it refuses
+            continue
         for ref in outside_references(p.read_text(errors="replace"), known_md):
             bad.append(f"{p.relative_to(ROOT)}: {ref}")
     assert not bad, "\n".join(bad)

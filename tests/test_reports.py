@@ -53,7 +53,7 @@ def details():
     per = {c: {t: {"recall": rec.tolist(), "precision": np.clip(1 - rec * (1 + k), 0, 1).tolist(),
                    "AP": 0.5 / (1 + k), "npos": 40} for k, t in enumerate(THS)} for c in P.detection_classes}
     per["bus"] = {t: {"npos": 0, "AP": None, "recall": None, "precision": None} for t in THS}
-    return {"occupancy": {"per_class": per}}
+    return {"schema": "guide-bench-metrics-details", "schema_version": 1, "occupancy": {"per_class": per}}
 
 
 def test_main_table_values_raw_and_rendered_x100():
