@@ -115,6 +115,10 @@ def _inputs_block(inputs: Inputs) -> dict:
         for key, path in (("detection_json", n.detection_json), ("tracking_json", n.tracking_json)):
             if path is not None:
                 block["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
+    if o.occ3d is not None:
+        block["occ3d"] = {"path": str(Path(o.occ3d).resolve()), "mask": o.mask}
+    if inputs.semantic_preds is not None:
+        block["predictions"]["layout"] = inputs.semantic_preds.layout
     if "ray" in inputs.hashes:
         block["ray"] = inputs.hashes["ray"]
     return block
