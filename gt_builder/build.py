@@ -14,6 +14,7 @@ import numpy as np
 from gt_builder.box_geometry import ego_box_geometry
 from gt_builder.kernels import run_passes
 from gt_builder.loaders import SampleInput, box_classes
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import write_npz
 from guide_bench.core.geometry import voxel_centres
 from guide_bench.core.protocol import Protocol
@@ -52,11 +53,11 @@ def _centres_cached(grid, dtype):
 
 def check_convention(convention: str, pass2_rule: str | None) -> None:
     if convention not in CONVENTIONS:
-        raise ValueError(f"unknown convention {convention!r}; choose one of {list(CONVENTIONS)}")
+        raise UserError(f"unknown convention {convention!r}; choose one of {list(CONVENTIONS)}")
     if pass2_rule not in (None, "last", "nearest"):
-        raise ValueError(f"unknown pass-2 rule {pass2_rule!r}; choose 'last' or 'nearest'")
+        raise UserError(f"unknown pass-2 rule {pass2_rule!r}; choose 'last' or 'nearest'")
     if convention == "sparseocc" and pass2_rule not in (None, "nearest"):
-        raise ValueError("the sparseocc convention always uses the nearest box centre in pass 2")
+        raise UserError("the sparseocc convention always uses the nearest box centre in pass 2")
 
 
 def build_sample(sample: SampleInput, labels: Occ3DLabels, protocol: Protocol,
@@ -95,7 +96,7 @@ def build_sample(sample: SampleInput, labels: Occ3DLabels, protocol: Protocol,
     if convention == "sparseocc":
         inst, next_id = _sparseocc_stuff(sem, inst, protocol, next_id)
         if next_id - 1 > UINT8_MAX_ID:
-            raise ValueError(
+            raise UserError(
                 f"{sample.where}: the sparseocc convention stores instance ids as uint8, but this "
                 f"sample needs {next_id - 1} ids (boxes plus stuff classes) > {UINT8_MAX_ID}; the "
                 "released SparseOcc tool would wrap them silently. Use --convention guide."
@@ -156,13 +157,13 @@ def read_built(path: Path, convention: str, shape: tuple, sample: str) -> dict[s
             files = sorted(z.files)
             arrays = {k: z[k] for k in _KEYS[convention] if k in files}
     except (zipfile.BadZipFile, OSError, EOFError, ValueError, zlib.error) as e:
-        raise ValueError(f"{where}: unreadable ({e})") from None
+        raise UserError(f"{where}: unreadable ({e})") from None
     if files != sorted(_KEYS[convention]):
-        raise ValueError(f"{where}: has fields {files}, expected {sorted(_KEYS[convention])}")
+        raise UserError(f"{where}: has fields {files}, expected {sorted(_KEYS[convention])}")
     for k, a in arrays.items():
         want = _INSTANCE_DTYPE[convention] if k == "instances" else np.uint8
         if a.shape != shape or a.dtype != want:
-            raise ValueError(f"{where}: field {k} is {a.dtype}{a.shape}, expected {np.dtype(want)}{shape}")
+            raise UserError(f"{where}: field {k} is {a.dtype}{a.shape}, expected {np.dtype(want)}{shape}")
     return arrays
 
 

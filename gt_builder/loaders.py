@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.geometry import quat_conj, quat_mul, quat_to_matrix, rows_times
 from guide_bench.core.protocol import Protocol
 from guide_bench.core.safe_pickle import safe_load
@@ -83,7 +84,7 @@ def box_classes(names: np.ndarray, protocol: Protocol, where: str) -> BoxClasses
             occ_class[n] = bg.general_occ3d_class
             code[n] = bg.general_code_base + bg.general_categories.index(name)
         else:
-            raise ValueError(
+            raise UserError(
                 f"{where}: annotation {n} has unknown category name {name!r}; expected one of the "
                 f"detection classes, their nuScenes categories or the general categories "
                 f"{list(bg.general_categories)}"
@@ -100,10 +101,10 @@ def _arr(info: dict, key: str, where: str, dtype, n: int | None = None):
     try:
         a = np.asarray(info[key], dtype=dtype)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: field {key} cannot be read as {np.dtype(dtype).name} ({e})") from None
+        raise UserError(f"{where}: field {key} cannot be read as {np.dtype(dtype).name} ({e})") from None
     if n is not None and a.shape != (n,):
         if not (n == 0 and a.size == 0):
-            raise ValueError(f"{where}: field {key} has shape {a.shape}, expected {(n,)}")
+            raise UserError(f"{where}: field {key} has shape {a.shape}, expected {(n,)}")
         a = a.reshape(n)
     return a
 
@@ -112,22 +113,22 @@ def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None
                      protocol: Protocol) -> SampleInput:
     """Check one infos entry and turn it into a :class:`SampleInput`."""
     if not isinstance(info, dict):
-        raise ValueError(f"{where}: expected a dict per sample, got {type(info).__name__}")
+        raise UserError(f"{where}: expected a dict per sample, got {type(info).__name__}")
     token = info.get("token", "?")
     where = f"{where} (sample {token})"
     missing = [k for k in INFO_KEYS if k not in info]
     if missing:
-        raise ValueError(f"{where}: infos entry lacks {missing}")
+        raise UserError(f"{where}: infos entry lacks {missing}")
     if not info["lidar_token"]:
-        raise ValueError(f"{where}: sample has no LIDAR_TOP (empty lidar_token)")
+        raise UserError(f"{where}: sample has no LIDAR_TOP (empty lidar_token)")
     gt = _arr(info, "gt_boxes", where, np.float64)
     if gt.size == 0:
         gt = gt.reshape(0, 7)
     if gt.ndim != 2 or gt.shape[1] < 7:
-        raise ValueError(f"{where}: field gt_boxes has shape {gt.shape}, expected (N, 7)")
+        raise UserError(f"{where}: field gt_boxes has shape {gt.shape}, expected (N, 7)")
     gt = gt[:, :7]  # infos with velocities carry (N, 9); the builder uses the first 7
     if not np.isfinite(gt).all():
-        raise ValueError(f"{where}: field gt_boxes has non-finite values")
+        raise UserError(f"{where}: field gt_boxes has non-finite values")
     n = len(gt)
     names = _arr(info, "gt_names", where, str, n)
     inst = _arr(info, "instance_inds", where, np.int64, n)
@@ -146,7 +147,7 @@ def sample_from_info(info, occ3d_dir: Path, where: str, token_index: dict | None
     try:
         timestamp = int(info["timestamp"])
     except (TypeError, ValueError):
-        raise ValueError(f"{where}: field timestamp {info['timestamp']!r} is not an integer") from None
+        raise UserError(f"{where}: field timestamp {info['timestamp']!r} is not an integer") from None
     return SampleInput(
         token=str(token),
         lidar_token=str(info["lidar_token"]),
@@ -187,7 +188,7 @@ def load_infos(path: str | os.PathLike, occ3d_dir: str | os.PathLike,
     data = safe_load(path)
     infos = data.get("infos") if isinstance(data, dict) else data
     if not isinstance(infos, list):
-        raise ValueError(f"{path}: expected a dict with an 'infos' list (mmdet3d infos), got "
+        raise UserError(f"{path}: expected a dict with an 'infos' list (mmdet3d infos), got "
                          f"{type(data).__name__}")
     index = None
     if any(isinstance(i, dict) and not i.get("scene_name") for i in infos):
@@ -240,7 +241,7 @@ def _devkit_sample(tables: nuscenes.Tables, k: nuscenes.Keyframe, occ3d_dir: Pat
     gt = global_to_lidar(centre, wlh, q, k.ego2global_translation, k.ego2global_rotation,
                          k.lidar2ego_translation, k.lidar2ego_rotation)
     if not np.isfinite(gt).all():
-        raise ValueError(f"{where}: an annotation or pose has non-finite values")
+        raise UserError(f"{where}: an annotation or pose has non-finite values")
     return SampleInput(
         token=k.token,
         lidar_token=k.lidar_token,

@@ -32,6 +32,7 @@ from gt_builder.build import (
 from gt_builder.loaders import SampleInput
 from gt_builder.store import write_store
 from guide_bench import __version__
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write, sweep_temps
 from guide_bench.core.interrupt import Progress, worker_pool
 from guide_bench.core.outdir import own_out_dir
@@ -131,7 +132,7 @@ def check_manifest(out_dir: Path, convention: str, pass2_rule: str, protocol: Pr
             have = {}
         diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
         if diff:
-            raise ValueError(
+            raise UserError(
                 f"{out_dir} already holds GT built with other settings "
                 + ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
                 + "; choose another --out"
@@ -159,7 +160,7 @@ def run_build(samples: Sequence[SampleInput], out_dir: str | os.PathLike, *, spl
     tokens = [s.token for s in samples]
     if len(set(tokens)) != len(tokens):
         dup = sorted({t for t in tokens if tokens.count(t) > 1})[:5]
-        raise ValueError(f"duplicate sample tokens in the input: {dup}")
+        raise UserError(f"duplicate sample tokens in the input: {dup}")
     with own_out_dir(out_dir, "build-gt"):  # one run per OUT; temps of a killed run are removed
         return _build(samples, out_dir, split=split, source=source, protocol=protocol,
                       convention=convention, pass2_rule=pass2_rule, rule=rule, workers=workers,

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from guide_bench.baseline import BaselineConfig, degraded_gt_predictions
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import write_npz
 from guide_bench.core.protocol import Protocol, load_protocol
 from guide_bench.formats.gt_store import GTStore
@@ -83,7 +84,7 @@ def write_semantic_baseline(store: GTStore, gts_dir, out_dir, seed: int = 0,
         token = str(store.sample_token[s])
         scene = tree.scene_of(token)
         if scene is None:
-            raise ValueError(f"{gts_dir}: no labels.npz for sample {token} of the GT store")
+            raise UserError(f"{gts_dir}: no labels.npz for sample {token} of the GT store")
         background = semantic_background(tree.get(scene, token).semantics, rng, cfg, p)
         e = preds[token]
         sem, inst = paint(background, e["labels"], e["scores"], e["voxels"], p)

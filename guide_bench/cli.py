@@ -14,6 +14,12 @@ import sys
 
 from guide_bench import __version__
 from guide_bench.core.cluster import ClusterError
+from guide_bench.core.errors import (
+    EXIT_INTERNAL_ERROR,
+    EXIT_USAGE,
+    EXIT_USER_ERROR,
+    UserError,
+)
 
 # command name -> module under guide_bench.commands
 COMMANDS: dict[str, str] = {
@@ -86,6 +92,14 @@ def run(argv: list[str]) -> int:
     return main(list(argv))
 
 
+def call(argv: list[str]) -> int:
+    """One subcommand in this process with its own checks and outputs, its exceptions (and
+    Ctrl-C) propagating to the caller: what a command that runs other commands uses (``demo``),
+    so the outer command reports errors and interrupts once."""
+    args = build_parser().parse_args(list(argv))
+    return int(args._run(args) or 0)
+
+
 def _run(parser: argparse.ArgumentParser, args) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
@@ -93,13 +107,18 @@ def _run(parser: argparse.ArgumentParser, args) -> int:
     )
     if args.command is None:
         parser.print_help()
-        return 2
+        return EXIT_USAGE
     try:
         return int(args._run(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError, ClusterError) as e:
-        # User errors (bad files, bad arguments, an unreachable --scheduler) end with one clear
-        # line, not a traceback.
+    except (UserError, OSError, ClusterError) as e:
+        # Bad input, a file system problem, an unreachable --scheduler: one clear line.
         if args.verbose:
             raise
         print(f"guide-bench {args.command}: error: {e}", file=sys.stderr)
-        return 1
+        return EXIT_USER_ERROR
+    except Exception as e:  # anything else is a bug of ours: say so, not as the user's fault
+        if args.verbose:
+            raise
+        print(f"guide-bench {args.command}: internal error: {type(e).__name__}: {e} (a bug in guide-bench; "
+              "rerun with -v for the traceback and please report it)", file=sys.stderr)
+        return EXIT_INTERNAL_ERROR

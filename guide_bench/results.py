@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from guide_bench.core.errors import UserError
 from guide_bench.formats import run_dir
 from guide_bench.formats.run_dir import ANALYSIS, DETAILS, PER_SAMPLE, SUMMARY  # noqa: F401 (the run dir's names)
 from reports.frames import gt_store_labels, gt_store_sha256, summary_frame  # noqa: F401 (public here too)
@@ -59,7 +60,7 @@ def load(run_dirs, names=None, mixed_gt: bool = False) -> Results:
         base = [d.name for d in dirs]
         names = [str(d) if base.count(n) > 1 else n for d, n in zip(dirs, base)]
     if len(names) != len(dirs):
-        raise ValueError(f"{len(names)} names for {len(dirs)} runs")
+        raise UserError(f"{len(names)} names for {len(dirs)} runs")
     runs = []
     for name, d in zip(names, dirs):  # schemas and versions checked by the run directory's reader
         runs.append(RunFiles(str(name), d, run_dir.read(d, SUMMARY), run_dir.read(d, DETAILS, required=False),
@@ -188,7 +189,7 @@ class Results:
         for r in self.runs:
             b = self._need(r, "bins()", "analysis")["breakdowns"]
             if by not in b:
-                raise ValueError(f"bins(by={by!r}): known properties are {sorted(b)}")
+                raise UserError(f"bins(by={by!r}): known properties are {sorted(b)}")
             for lab in b[by]["labels"]:
                 d = b[by]["bins"][lab]
                 if per_class:
@@ -241,7 +242,7 @@ class Results:
         from reports import show as show_mod
 
         if len(self.runs) != 1:
-            raise ValueError(f"show() draws one run; this Results holds {len(self.runs)} (index it: "
+            raise UserError(f"show() draws one run; this Results holds {len(self.runs)} (index it: "
                              "results.load(run).show(...))")
         run = self.runs[0]
         view, _, _ = show_mod.load_view(run.path, run.summary, sample, gt, predictions, threshold)

@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 from tqdm import tqdm
 
+from guide_bench.core.errors import UserError
 from metrics import crowding as crowding_mod
 from metrics.matching import sample_order
 
@@ -243,7 +244,7 @@ class AnalysisAccumulator:
         from metrics.occupancy import SampleScorer  # the scoring pass's checks and GT slices
 
         if protocol is not None and not protocol.occupancy_map.tp_iou_strictly_greater:
-            raise ValueError(f"protocol {protocol.name}: analysis implements the strict IoU > t rule only")
+            raise UserError(f"protocol {protocol.name}: analysis implements the strict IoU > t rule only")
         self.scorer = scorer or SampleScorer(store, protocol)
         self.protocol = protocol
         self._rows: list[tuple] = []
@@ -346,7 +347,7 @@ def accumulate_analysis(store, predictions, protocol, samples: Iterable[int] | N
     acc = AnalysisAccumulator(store, protocol)
     idx = np.arange(store.n_samples) if samples is None else np.asarray(list(samples), dtype=np.int64)
     if len(idx) and (idx.min() < 0 or idx.max() >= store.n_samples or len(np.unique(idx)) != len(idx)):
-        raise ValueError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
+        raise UserError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
     for s in tqdm(idx.tolist(), desc="analysis", unit="sample", disable=not progress):
         token = str(store.sample_token[s])
         acc.update(EvalSample(s, token, str(store.scene_name[s]), predictions.get(token)))

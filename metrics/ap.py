@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
+
 
 def precision_recall(tp_sorted: np.ndarray, npos: int) -> tuple[np.ndarray, np.ndarray]:
     """Cumulative recall and precision of predictions already in score order.
@@ -33,7 +35,7 @@ def calc_ap(prec_interp: np.ndarray, min_recall: float, min_precision: float) ->
     The first ``round((n-1) * min_recall) + 1`` points (recall <= min_recall) are dropped.
     """
     if not 0 <= min_precision < 1 or not 0 <= min_recall <= 1:
-        raise ValueError(f"calc_ap: min_recall {min_recall} / min_precision {min_precision} out of range")
+        raise UserError(f"calc_ap: min_recall {min_recall} / min_precision {min_precision} out of range")
     n = len(prec_interp)
     prec = np.array(prec_interp, dtype=float)[round((n - 1) * min_recall) + 1 :]
     prec -= min_precision

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.interrupt import Progress
 from metrics.data_classes import OccupancyStats
 from metrics.occupancy import compute
@@ -40,7 +41,7 @@ class _Prepared:
 def bootstrap(stats: OccupancyStats, protocol, n: int, seed: int = 0, progress: bool = False) -> dict:
     """95% percentile intervals of the headline numbers over ``n`` scene resamples."""
     if n < 2:
-        raise ValueError(f"--bootstrap needs at least 2 replicates, got {n}")
+        raise UserError(f"--bootstrap needs at least 2 replicates, got {n}")
     prep = _Prepared(stats, protocol)
     rng = np.random.default_rng(seed)
     replicates = Progress(range(n), unit="resamples", desc="bootstrap", disable=not progress)
@@ -64,9 +65,9 @@ def paired_bootstrap_all(stats_a: OccupancyStats, stats_b: OccupancyStats, proto
     """:func:`paired_bootstrap` of every headline number at once (a replicate scores them all):
     key -> {key, a, b, diff, ci95 [lo, hi] of A - B, n, seed, p_a_not_better, n_scenes}."""
     if n < 2:
-        raise ValueError(f"the paired bootstrap needs at least 2 replicates, got {n}")
+        raise UserError(f"the paired bootstrap needs at least 2 replicates, got {n}")
     if not np.array_equal(stats_a.sample_index, stats_b.sample_index):
-        raise ValueError("paired bootstrap needs both runs scored on the same samples")
+        raise UserError("paired bootstrap needs both runs scored on the same samples")
     pa, pb = _Prepared(stats_a, protocol), _Prepared(stats_b, protocol)
     ones = np.ones(stats_a.n_samples, np.int64)
     va, vb = pa.values(ones), pb.values(ones)

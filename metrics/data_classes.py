@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from metrics.schema import crowding_map_name, thr_key
 
 
@@ -52,7 +53,7 @@ class OccupancyStats:
         """The same statistics with sample row s counted ``weight[s]`` times (shares the arrays)."""
         w = np.asarray(weight)
         if w.shape != (self.n_samples,) or w.dtype.kind not in "iu" or (len(w) and w.min() < 0):
-            raise ValueError(f"sample weights must be {self.n_samples} non-negative integers")
+            raise UserError(f"sample weights must be {self.n_samples} non-negative integers")
         out = dataclasses.replace(self, sample_weight=w.astype(np.int64))
         out.cache = self.cache
         return out
@@ -64,12 +65,12 @@ class OccupancyStats:
             if (o.class_names, o.thresholds, o.miou_classes) != (
                 self.class_names, self.thresholds, self.miou_classes
             ):
-                raise ValueError("cannot merge occupancy statistics of different protocols")
+                raise UserError("cannot merge occupancy statistics of different protocols")
         if any(p.sample_weight is not None for p in parts):
-            raise ValueError("cannot merge re-weighted occupancy statistics")
+            raise UserError("cannot merge re-weighted occupancy statistics")
         idx = np.concatenate([p.sample_index for p in parts])
         if len(np.unique(idx)) != len(idx):
-            raise ValueError("cannot merge occupancy statistics: shards share samples")
+            raise UserError("cannot merge occupancy statistics: shards share samples")
         cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in _ARRAY_FIELDS}
         return OccupancyStats(self.class_names, self.thresholds, self.miou_classes, **cat)
 

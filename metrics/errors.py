@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from metrics.analysis import AnalysisStats, class_orders, pooled_ranks
 from metrics.ap import average_precision
 from metrics.occupancy import nanmean
@@ -110,7 +111,7 @@ class _ClassLists:
             added = self.reclassified(c, t)
             flags = np.insert(tp[keep], self.insert_positions(o[keep], added), True)
             return _ap(flags, npos, occ)
-        raise ValueError(f"unknown oracle {oracle!r}")
+        raise UserError(f"unknown oracle {oracle!r}")
 
     def insert_positions(self, kept: np.ndarray, added: np.ndarray) -> np.ndarray:
         """Where each of ``added`` (rows in pooled order) goes in ``kept`` (rows in pooled order):

@@ -19,6 +19,7 @@ import os
 import types
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.interrupt import Progress
 from guide_bench.core.protocol import Protocol
 from guide_bench.formats.nuscenes import eval_set
@@ -278,7 +279,7 @@ def evaluate_prediction_file(preds, nusc_dir, version: str, split: str, out_dir,
         if found:
             detections = found
     if detections is None and detection_json is None and tracking_json is None:
-        raise ValueError("--nusc given but the prediction file has no 'detections' (boxes) in any sample "
+        raise UserError("--nusc given but the prediction file has no 'detections' (boxes) in any sample "
                          "and no results JSON was passed: nothing to evaluate with the nuScenes devkit")
     return evaluate_boxes(detections, nusc_dir, version, split, out_dir, protocol, detection_json,
                           tracking_json)

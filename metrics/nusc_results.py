@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.geometry import quat_mul, quat_to_matrix
 from guide_bench.core.protocol import Protocol
@@ -85,12 +86,12 @@ def check_timestamps(samples: list[SampleInfo], where: str) -> None:
     if gaps.size == 0:
         return
     if np.any(gaps <= 0):
-        raise ValueError(f"{where}: two keyframes of one scene share a timestamp; timestamps must be "
+        raise UserError(f"{where}: two keyframes of one scene share a timestamp; timestamps must be "
                          "strictly increasing microseconds")
     median = float(np.median(gaps))
     lo, hi = _KEYFRAME_SPACING_US
     if not lo <= median <= hi:
-        raise ValueError(
+        raise UserError(
             f"{where}: keyframes are a median {median:g} timestamp units apart; nuScenes timestamps are "
             f"microseconds (~500000 between keyframes). The devkit would compute wrong GT velocities."
         )
@@ -102,15 +103,15 @@ def check_timestamps(samples: list[SampleInfo], where: str) -> None:
 def _check_detections(det: dict, token: str, n_classes: int, want_tracks: bool) -> dict:
     where = f"sample {token}: detections"
     if not isinstance(det, dict):
-        raise TypeError(f"{where} must be a dict, got {type(det).__name__}")
+        raise UserError(f"{where} must be a dict, got {type(det).__name__}")
     for key in ("boxes", "labels", "scores"):
         if key not in det:
-            raise ValueError(f"{where} lack field {key!r}")
+            raise UserError(f"{where} lack field {key!r}")
     boxes = np.asarray(det["boxes"], dtype=np.float64)
     if boxes.size == 0:
         boxes = boxes.reshape(0, _BOX_COLUMNS)
     if boxes.ndim != 2 or boxes.shape[1] != _BOX_COLUMNS:
-        raise ValueError(f"{where}: field 'boxes' has shape {boxes.shape}, expected (D, 9) "
+        raise UserError(f"{where}: field 'boxes' has shape {boxes.shape}, expected (D, 9) "
                          "[x, y, z, l, w, h, yaw, vx, vy]")
     D = len(boxes)
     out = {"boxes": boxes}
@@ -119,21 +120,21 @@ def _check_detections(det: dict, token: str, n_classes: int, want_tracks: bool) 
             continue
         arr = np.asarray(det[key]).reshape(-1)
         if arr.shape != (D,):
-            raise ValueError(f"{where}: field {key!r} has {arr.size} values for {D} boxes")
+            raise UserError(f"{where}: field {key!r} has {arr.size} values for {D} boxes")
         if kind == "i" and arr.size and arr.dtype.kind not in "iu":
-            raise TypeError(f"{where}: field {key!r} must be integers, got dtype {arr.dtype}")
+            raise UserError(f"{where}: field {key!r} must be integers, got dtype {arr.dtype}")
         out[key] = arr.astype(np.int64 if kind == "i" else np.float64)
     if not np.all(np.isfinite(boxes)):
-        raise ValueError(f"{where}: field 'boxes' has non-finite values")
+        raise UserError(f"{where}: field 'boxes' has non-finite values")
     if D and np.any(boxes[:, 3:6] <= 0):
-        raise ValueError(f"{where}: field 'boxes' has sizes <= 0")
+        raise UserError(f"{where}: field 'boxes' has sizes <= 0")
     for key in ("scores", "cls_scores"):
         if key in out and not np.all(np.isfinite(out[key])):
-            raise ValueError(f"{where}: field {key!r} has non-finite values")
+            raise UserError(f"{where}: field {key!r} has non-finite values")
     if D and (out["labels"].min() < 0 or out["labels"].max() >= n_classes):
-        raise ValueError(f"{where}: field 'labels' outside 0..{n_classes - 1} (detection classes)")
+        raise UserError(f"{where}: field 'labels' outside 0..{n_classes - 1} (detection classes)")
     if want_tracks and "track_ids" not in out:
-        raise ValueError(f"{where} lack field 'track_ids' (needed for tracking)")
+        raise UserError(f"{where} lack field 'track_ids' (needed for tracking)")
     return out
 
 
@@ -163,14 +164,14 @@ def build_results(
     protocol's threshold.
     """
     if task not in ("detection", "tracking"):
-        raise ValueError(f"task must be 'detection' or 'tracking', got {task!r}")
+        raise UserError(f"task must be 'detection' or 'tracking', got {task!r}")
     p = protocol
     cfg = p.detection
     classes = p.detection_classes
     tokens = {s.token for s in samples}
     foreign = [t for t in detections if t not in tokens]
     if foreign:
-        raise ValueError(
+        raise UserError(
             f"detections for {len(foreign)} samples not in the evaluated split, e.g. {foreign[:3]}"
         )
     tracking = task == "tracking"
@@ -191,7 +192,7 @@ def build_results(
         g = ego_boxes_to_global(det["boxes"][idx], s.translation, s.rotation)
         attrs = None if attributes is None else attributes.get(s.token)
         if attrs is not None and len(attrs) != len(det["boxes"]):
-            raise ValueError(f"sample {s.token}: {len(attrs)} attributes for {len(det['boxes'])} boxes")
+            raise UserError(f"sample {s.token}: {len(attrs)} attributes for {len(det['boxes'])} boxes")
         recs = []
         for j, i in enumerate(idx):
             name = classes[det["labels"][i]]
@@ -229,30 +230,30 @@ def check_results_file(path: str | os.PathLike, samples: list[SampleInfo], task:
         with open(path) as f:
             data = json.load(f)
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+        raise UserError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(data, dict) or not isinstance(data.get("results"), dict) or "meta" not in data:
-        raise ValueError(f"{path}: a nuScenes results file is an object with 'meta' and 'results' (a dict)")
+        raise UserError(f"{path}: a nuScenes results file is an object with 'meta' and 'results' (a dict)")
     res = data["results"]
     tokens = [s.token for s in samples]
     missing = [t for t in tokens if t not in res]
     if missing:
-        raise ValueError(f"{path}: {len(missing)} of {len(tokens)} samples of the split are missing from "
+        raise UserError(f"{path}: {len(missing)} of {len(tokens)} samples of the split are missing from "
                          f"'results' (give an empty list for a sample without boxes), e.g. {missing[:3]}")
     extra = sorted(set(res) - set(tokens))
     if extra:
-        raise ValueError(f"{path}: 'results' has {len(extra)} samples not in the split, e.g. {extra[:3]}")
+        raise UserError(f"{path}: 'results' has {len(extra)} samples not in the split, e.g. {extra[:3]}")
     name_key = "detection_name" if task == "detection" else "tracking_name"
     allowed = set(p.detection_classes if task == "detection" else p.detection.tracking_classes)
     limit = p.detection.max_boxes_per_sample
     for t, boxes in res.items():
         if not isinstance(boxes, list):
-            raise ValueError(f"{path}: results[{t!r}] must be a list of boxes")
+            raise UserError(f"{path}: results[{t!r}] must be a list of boxes")
         if len(boxes) > limit:
-            raise ValueError(f"{path}: sample {t} has {len(boxes)} boxes, at most {limit} allowed")
+            raise UserError(f"{path}: sample {t} has {len(boxes)} boxes, at most {limit} allowed")
         for b in boxes:
             if not isinstance(b, dict) or b.get(name_key) not in allowed:
                 got = b.get(name_key) if isinstance(b, dict) else b
-                raise ValueError(f"{path}: sample {t}: a box has {name_key} {got!r}, expected one of "
+                raise UserError(f"{path}: sample {t}: a box has {name_key} {got!r}, expected one of "
                                  f"{sorted(allowed)}")
 
 
@@ -263,6 +264,6 @@ def has_tracks(detections: dict) -> bool:
                   if d is not None and len(np.asarray(d.get("scores", []))) > 0}
     lacking = [t for t, d in with_boxes.items() if d.get("track_ids") is None]
     if lacking and len(lacking) < len(with_boxes):
-        raise ValueError(f"detections of {len(lacking)} of {len(with_boxes)} samples with boxes lack "
+        raise UserError(f"detections of {len(lacking)} of {len(with_boxes)} samples with boxes lack "
                          f"'track_ids' (e.g. sample {lacking[0]}); give track ids everywhere or nowhere")
     return bool(with_boxes) and not lacking

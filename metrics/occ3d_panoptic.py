@@ -22,17 +22,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from metrics.occ3d_semantic import SemanticConfig, _nanmean, _voxel_geometry, check_labels, check_mask
 
 
 def _check_instances(a, cfg: SemanticConfig, what: str) -> np.ndarray:
     a = np.asarray(a)
     if tuple(a.shape) != tuple(cfg.shape):
-        raise ValueError(f"{what}: shape {a.shape}, expected {tuple(cfg.shape)}")
+        raise UserError(f"{what}: shape {a.shape}, expected {tuple(cfg.shape)}")
     if a.dtype.kind not in "ui":
-        raise ValueError(f"{what}: dtype {a.dtype}, expected integer instance ids")
+        raise UserError(f"{what}: dtype {a.dtype}, expected integer instance ids")
     if a.dtype.kind == "u" and a.dtype.itemsize == 8 and a.size and a.max() > np.iinfo(np.int64).max:
-        raise ValueError(f"{what}: instance id {int(a.max())} does not fit in int64")
+        raise UserError(f"{what}: instance id {int(a.max())} does not fit in int64")
     return a.astype(np.int64, copy=False)
 
 
@@ -79,10 +80,10 @@ class PanopticStats:
 
     def merge(self, other: PanopticStats) -> PanopticStats:
         if other.cfg != self.cfg:
-            raise ValueError("panoptic statistics of different configurations cannot be merged")
+            raise UserError("panoptic statistics of different configurations cannot be merged")
         both = (set(self.tokens) & set(other.tokens)) - {""}
         if both:
-            raise ValueError(f"panoptic statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
+            raise UserError(f"panoptic statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
         return PanopticStats(self.cfg, self.tp + other.tp, self.fp + other.fp, self.fn + other.fn,
                              self.iou_sum + other.iou_sum, self.tokens + other.tokens)
 

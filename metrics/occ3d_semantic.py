@@ -29,6 +29,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import MASK_MODES, Protocol
 
 DISTANCE_AT = ("centre", "lower_corner")  # where a voxel's BEV distance is measured (see SemanticConfig)
@@ -64,17 +65,17 @@ class SemanticConfig:
 
     def __post_init__(self):
         if self.mask not in MASK_MODES:
-            raise ValueError(f"mask {self.mask!r}: expected one of {list(MASK_MODES)}")
+            raise UserError(f"mask {self.mask!r}: expected one of {list(MASK_MODES)}")
         if self.distance_at not in DISTANCE_AT:
-            raise ValueError(f"distance_at {self.distance_at!r}: expected one of {list(DISTANCE_AT)}")
+            raise UserError(f"distance_at {self.distance_at!r}: expected one of {list(DISTANCE_AT)}")
         if not 0 <= self.free < self.ignore <= 255:
-            raise ValueError(f"ignore label {self.ignore} must be above the free id {self.free} and <= 255")
+            raise UserError(f"ignore label {self.ignore} must be above the free id {self.free} and <= 255")
         lo, hi = self.min_distance_m, self.max_distance_m
         if lo is not None and hi is not None and hi < lo:
-            raise ValueError(f"distance filter: max {hi} m is below min {lo} m")
+            raise UserError(f"distance filter: max {hi} m is below min {lo} m")
         bad = sorted(set(self.panoptic_things) - set(self.class_names))
         if bad:
-            raise ValueError(f"panoptic thing classes {bad} are not Occ3D classes")
+            raise UserError(f"panoptic thing classes {bad} are not Occ3D classes")
 
     @property
     def n_classes(self) -> int:
@@ -118,7 +119,7 @@ def combine_masks(mask_camera: np.ndarray, mask_lidar: np.ndarray, mode: str) ->
     (every voxel). The released code offers camera or lidar (camera first when both are set)."""
     cam, lid = np.asarray(mask_camera), np.asarray(mask_lidar)
     if cam.shape != lid.shape:
-        raise ValueError(f"mask_camera {cam.shape} and mask_lidar {lid.shape} differ in shape")
+        raise UserError(f"mask_camera {cam.shape} and mask_lidar {lid.shape} differ in shape")
     if mode == "camera":
         return cam.astype(bool)
     if mode == "lidar":
@@ -127,7 +128,7 @@ def combine_masks(mask_camera: np.ndarray, mask_lidar: np.ndarray, mode: str) ->
         return cam.astype(bool) & lid.astype(bool)
     if mode == "none":
         return np.ones(cam.shape, bool)
-    raise ValueError(f"mask {mode!r}: expected one of {list(MASK_MODES)}")
+    raise UserError(f"mask {mode!r}: expected one of {list(MASK_MODES)}")
 
 
 # ----------------------------------------------------------------------------- per-voxel geometry
@@ -166,22 +167,22 @@ def check_labels(a: np.ndarray, cfg: SemanticConfig, what: str) -> np.ndarray:
     """A label grid of the config's shape with labels in 0..free or the ignore label, as uint8."""
     a = np.asarray(a)
     if tuple(a.shape) != tuple(cfg.shape):
-        raise ValueError(f"{what}: shape {a.shape}, expected {tuple(cfg.shape)}")
+        raise UserError(f"{what}: shape {a.shape}, expected {tuple(cfg.shape)}")
     if a.dtype.kind not in "ui":
-        raise ValueError(f"{what}: dtype {a.dtype}, expected integer labels")
+        raise UserError(f"{what}: dtype {a.dtype}, expected integer labels")
     if a.size and (a.max() > cfg.free or a.min() < 0):
         bad = (a < 0) | ((a > cfg.free) & (a != cfg.ignore))
         if bad.any():
-            raise ValueError(f"{what}: label {int(a[bad].flat[0])} is not in 0..{cfg.free} or {cfg.ignore}")
+            raise UserError(f"{what}: label {int(a[bad].flat[0])} is not in 0..{cfg.free} or {cfg.ignore}")
     return a.astype(np.uint8, copy=False)
 
 
 def check_mask(mask: np.ndarray, cfg: SemanticConfig, what: str = "mask") -> np.ndarray:
     m = np.asarray(mask)
     if tuple(m.shape) != tuple(cfg.shape):
-        raise ValueError(f"{what}: shape {m.shape}, expected {tuple(cfg.shape)}")
+        raise UserError(f"{what}: shape {m.shape}, expected {tuple(cfg.shape)}")
     if m.dtype != bool:
-        raise ValueError(f"{what}: dtype {m.dtype}, expected bool (combine_masks gives it)")
+        raise UserError(f"{what}: dtype {m.dtype}, expected bool (combine_masks gives it)")
     return m
 
 
@@ -247,10 +248,10 @@ class SemanticStats:
         """The statistics of both shards (each sample in one only); samples keep self's then
         other's order."""
         if other.cfg != self.cfg:
-            raise ValueError("semantic statistics of different configurations cannot be merged")
+            raise UserError("semantic statistics of different configurations cannot be merged")
         both = (set(self.tokens) & set(other.tokens)) - {""}
         if both:
-            raise ValueError(f"semantic statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
+            raise UserError(f"semantic statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
         return SemanticStats(
             self.cfg, self.confusion + other.confusion, self.confusion_bins + other.confusion_bins,
             *(getattr(self, k) + getattr(other, k) for k in _PER_SAMPLE))

@@ -12,6 +12,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.interrupt import Progress
 from guide_bench.formats.predictions import SamplePrediction
 from metrics import crowding as crowding_mod
@@ -38,11 +39,11 @@ def checked_prediction(pred: SamplePrediction | None, token: str, n_classes: int
         return SamplePrediction.empty()
     n = len(pred.labels)
     if len(pred.scores) != n or len(pred.vox_offsets) != n + 1 or pred.vox_offsets[-1] != len(pred.vox_index):
-        raise ValueError(f"sample {token}: prediction arrays have inconsistent lengths")
+        raise UserError(f"sample {token}: prediction arrays have inconsistent lengths")
     if n and (pred.labels.min() < 0 or pred.labels.max() >= n_classes):
-        raise ValueError(f"sample {token}: prediction label outside the {n_classes} detection classes")
+        raise UserError(f"sample {token}: prediction label outside the {n_classes} detection classes")
     if len(pred.vox_index) and (pred.vox_index.min() < 0 or pred.vox_index.max() >= n_voxels):
-        raise ValueError(f"sample {token}: predicted voxel index outside the grid")
+        raise UserError(f"sample {token}: predicted voxel index outside the grid")
     return pred
 
 
@@ -52,11 +53,11 @@ class SampleScorer:
     def __init__(self, store, protocol):
         occ = protocol.occupancy_map  # (mask_predictions_with_camera: the loader admits true only)
         if tuple(store.grid_shape) != tuple(protocol.grid.shape):
-            raise ValueError(f"GT store grid {tuple(store.grid_shape)} is not the protocol grid "
+            raise UserError(f"GT store grid {tuple(store.grid_shape)} is not the protocol grid "
                              f"{tuple(protocol.grid.shape)}")
         C = len(protocol.detection_classes)
         if len(store.inst_label) and (store.inst_label.min() < 0 or store.inst_label.max() >= C):
-            raise ValueError(f"GT store: instance labels outside the protocol's {C} detection classes")
+            raise UserError(f"GT store: instance labels outside the protocol's {C} detection classes")
         self.store = store
         self.classes = tuple(protocol.detection_classes)
         self.thresholds = np.asarray(occ.iou_thresholds, dtype=np.float64)
@@ -65,7 +66,7 @@ class SampleScorer:
         self.miou_classes = tuple(protocol.miou.classes)
         K = self.K = len(self.miou_classes)
         if K >= 127:
-            raise ValueError(f"protocol {protocol.name}: too many mIoU classes ({K})")
+            raise UserError(f"protocol {protocol.name}: too many mIoU classes ({K})")
         # class index lookups: detection label -> mIoU class, Occ3D semantics -> mIoU class (K: none)
         self.label_to_k = np.array([self.miou_classes.index(c) if c in self.miou_classes else K
                                     for c in self.classes], np.int64)
@@ -108,10 +109,10 @@ def _sample_positions(store, samples) -> np.ndarray:
         pos = {str(t): i for i, t in enumerate(store.sample_token)}
         unknown = [s for s in samples if s not in pos]
         if unknown:
-            raise ValueError(f"samples: {len(unknown)} token(s) not in the GT store, e.g. {unknown[0]!r}")
+            raise UserError(f"samples: {len(unknown)} token(s) not in the GT store, e.g. {unknown[0]!r}")
         return np.array([pos[s] for s in samples], dtype=np.int64)
     if not all(isinstance(s, (int, np.integer)) for s in samples):
-        raise ValueError("samples must be store positions (ints) or sample tokens (strings), not a mix")
+        raise UserError("samples must be store positions (ints) or sample tokens (strings), not a mix")
     return np.asarray(samples, dtype=np.int64)
 
 
@@ -160,7 +161,7 @@ class OccupancyAccumulator:
         C, K, T = len(sc.classes), sc.K, len(sc.thresholds)
         idx = np.array([r[0] for r in rows], np.int64)
         if len(np.unique(idx)) != len(idx):
-            raise ValueError("occupancy statistics: a sample was scored twice")
+            raise UserError("occupancy statistics: a sample was scored twice")
         n_gt = np.array([r[1] for r in rows], np.int64).reshape(-1, C)
         m_tp, m_pred, m_gt = (np.array([r[2][i] for r in rows], np.int64).reshape(-1, K) for i in range(3))
         n = [len(r[3]) for r in rows]
@@ -195,7 +196,7 @@ def accumulate(store, predictions, protocol, samples: Iterable[int] | None = Non
     acc = OccupancyAccumulator(store, protocol)
     idx = np.arange(store.n_samples) if samples is None else _sample_positions(store, samples)
     if len(idx) and (idx.min() < 0 or idx.max() >= store.n_samples or len(np.unique(idx)) != len(idx)):
-        raise ValueError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
+        raise UserError(f"samples must be distinct store positions in 0..{store.n_samples - 1}")
     for s in Progress(idx.tolist(), desc="score", disable=not progress):
         token = str(store.sample_token[s])
         acc.update(EvalSample(s, token, str(store.scene_name[s]), predictions.get(token)))
@@ -233,7 +234,7 @@ def pred_rows(stats: OccupancyStats) -> np.ndarray:
     pos_to_row[stats.sample_index] = np.arange(stats.n_samples)
     rows = pos_to_row[stats.pred_sample]
     if np.any(rows < 0):
-        raise ValueError("occupancy statistics hold predictions of samples they do not list")
+        raise UserError("occupancy statistics hold predictions of samples they do not list")
     stats.cache["pred_rows"] = rows
     return rows
 
@@ -309,7 +310,7 @@ def crowding_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] |
     cr = protocol.crowding
     occ = protocol.occupancy_map
     if cr.iou_threshold not in stats.thresholds:
-        raise ValueError(f"protocol {protocol.name}: crowding threshold {cr.iou_threshold} "
+        raise UserError(f"protocol {protocol.name}: crowding threshold {cr.iou_threshold} "
                          "is not one of the IoU thresholds")
     t = stats.thresholds.index(cr.iou_threshold)
     orders = orders or pooled_orders(stats, occ.tie_order == "later_first")
@@ -346,7 +347,7 @@ def compute(stats: OccupancyStats, protocol) -> OccupancyResult:
     """Every occupancy number from sufficient statistics (re-weighted ones too: the bootstrap)."""
     if tuple(protocol.detection_classes) != stats.class_names or \
             tuple(protocol.occupancy_map.iou_thresholds) != stats.thresholds:
-        raise ValueError("occupancy statistics were accumulated under another protocol")
+        raise UserError("occupancy statistics were accumulated under another protocol")
     orders = pooled_orders(stats, protocol.occupancy_map.tie_order == "later_first")
     w = stats.sample_weight
     per_class = class_results(stats, protocol, orders, w)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from metrics import crowding as crowding_mod
 from metrics.data_classes import OccupancyStats
 from metrics.miou import iou_per_class
@@ -68,7 +69,7 @@ def _error_columns(stats: OccupancyStats, a, protocol) -> dict[str, np.ndarray]:
     from metrics.errors import FP_TYPES, fp_types
 
     if not np.array_equal(a.sample_index, stats.sample_index):
-        raise ValueError("analysis and occupancy statistics cover different samples")
+        raise UserError("analysis and occupancy statistics cover different samples")
     S, T = stats.n_samples, len(stats.thresholds)
     row_of = np.full(int(stats.sample_index.max()) + 1 if S else 0, -1, np.int64)
     row_of[stats.sample_index] = np.arange(S)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from metrics import _ray_counts
 from metrics.ray_cast import check_rays, lidar_end_points, lidar_rays, occupancy_bits, to_voxel_units, walk
 
@@ -73,14 +74,14 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
     for name, g in (("GT semantics", gt_sem), ("predicted semantics", pred_sem), ("GT instances", gt_inst),
                     ("predicted instances", pred_inst)):
         if g is not None and tuple(np.shape(g)) != shape:
-            raise ValueError(f"{name} have shape {tuple(np.shape(g))}, expected {shape}")
+            raise UserError(f"{name} have shape {tuple(np.shape(g))}, expected {shape}")
     ov = to_voxel_units(origins_m, cfg.range_min, cfg.voxel_size)
     ev = lidar_end_points(origins_m, rays, cfg.range_min, cfg.voxel_size)
     if not lidar:
         check_rays(ov, ev)
     elif not (np.isfinite(origins_m).all() and (np.abs(origins_m) <= MAX_ORIGIN_M).all()):
         # within this, an origin plus a unit direction differs from the origin in float32
-        raise ValueError(f"ray origins must be finite and within {MAX_ORIGIN_M:g} m of the ego")
+        raise UserError(f"ray origins must be finite and within {MAX_ORIGIN_M:g} m of the ego")
     gt_flat, pred_flat = np.asarray(gt_sem).reshape(-1), np.asarray(pred_sem).reshape(-1)
     n = ev.shape[0] * ev.shape[1]
     dist, vox = np.empty((2, n), np.float32), np.empty((2, n), np.int64)
@@ -182,10 +183,10 @@ class RayStats:
     def merge(self, other: RayStats) -> RayStats:
         """The statistics of both shards (each sample must be in only one)."""
         if other.cfg != self.cfg:
-            raise ValueError("ray statistics of different configurations cannot be merged")
+            raise UserError("ray statistics of different configurations cannot be merged")
         both = set(self.sample_tokens) & set(other.sample_tokens) - {""}
         if both:
-            raise ValueError(f"ray statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
+            raise UserError(f"ray statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
         out = RayStats(self.cfg)
         for k in ("n_samples", "n_rays", "n_cast", "n_origins", "pq_samples", "gt_cnt", "pred_cnt", "tp",
                   "pq_tp", "pq_fp", "pq_fn"):
@@ -215,7 +216,7 @@ def relabel_gt_segments(cfg: RayConfig, gt_label: np.ndarray, gt_inst: np.ndarra
 def _instance_ids(gt_inst) -> np.ndarray:
     ids = np.asarray(gt_inst, np.int64)
     if len(ids) and ids.min() < 0:
-        raise ValueError("GT instance ids must be >= 0 (0: none)")
+        raise UserError("GT instance ids must be >= 0 (0: none)")
     return ids
 
 
@@ -264,7 +265,7 @@ def compute(stats: RayStats) -> dict:
     }
     if stats.pq_samples:
         if stats.pq_samples != stats.n_samples:
-            raise ValueError(f"RayPQ needs instance grids for every sample: {stats.pq_samples} of "
+            raise UserError(f"RayPQ needs instance grids for every sample: {stats.pq_samples} of "
                              f"{stats.n_samples} have them")
         tp, fp, fn = (a[:, :F].astype(np.float64) for a in (stats.pq_tp, stats.pq_fp, stats.pq_fn))
         sq = stats.pq_iou[:, :F] / np.maximum(tp, PQ_EPS)

@@ -20,6 +20,7 @@ from functools import cache
 import numpy as np
 from numba import njit, prange
 
+from guide_bench.core.errors import UserError
 from metrics._ray_walk import MAX_FACES, walk_range
 
 N_AZIMUTH = 360
@@ -117,7 +118,7 @@ def check_rays(origins_vox: np.ndarray, ends_vox: np.ndarray) -> None:
     """ValueError unless every origin and end point is finite and no ray has zero length."""
     bad = _bad_ray(origins_vox, ends_vox)
     if bad:
-        raise ValueError("ray origins or end points are not finite" if bad == 1
+        raise UserError("ray origins or end points are not finite" if bad == 1
                          else "a ray has zero length (end point equals its origin)")
 
 
@@ -132,19 +133,19 @@ def cast_rays(grids, shape, origins_vox: np.ndarray, ends_vox: np.ndarray,
     """
     nx, ny, nz = (int(s) for s in shape)
     if not all(0 < s <= MAX_FACES for s in (nx, ny, nz)):
-        raise ValueError(f"grid {tuple(shape)}: each dimension must be 1 to {MAX_FACES}")
+        raise UserError(f"grid {tuple(shape)}: each dimension must be 1 to {MAX_FACES}")
     grids = [np.asarray(g).reshape(-1) for g in grids]
     if not 1 <= len(grids) <= 8:
-        raise ValueError(f"cast_rays takes 1 to 8 occupancy grids, got {len(grids)}")
+        raise UserError(f"cast_rays takes 1 to 8 occupancy grids, got {len(grids)}")
     n_vox = nx * ny * nz
     for k, g in enumerate(grids):
         if g.size != n_vox:
-            raise ValueError(f"occupancy grid {k} has {g.size} voxels, grid {tuple(shape)} needs {n_vox}")
+            raise UserError(f"occupancy grid {k} has {g.size} voxels, grid {tuple(shape)} needs {n_vox}")
     origins_vox = np.ascontiguousarray(origins_vox, dtype=F32)
     ends_vox = np.ascontiguousarray(ends_vox, dtype=F32)
     T = len(origins_vox)
     if origins_vox.shape != (T, 3) or ends_vox.ndim != 3 or ends_vox.shape[0] != T or ends_vox.shape[2] != 3:
-        raise ValueError(f"origins {origins_vox.shape} and end points {ends_vox.shape}: "
+        raise UserError(f"origins {origins_vox.shape} and end points {ends_vox.shape}: "
                          "expected (T, 3) and (T, R, 3)")
     check_rays(origins_vox, ends_vox)
     n = T * ends_vox.shape[1]
@@ -166,7 +167,7 @@ def walk(bits: np.ndarray, n_grids: int, shape, origins_vox: np.ndarray, ends_vo
     if not (bits.dtype == np.uint8 and bits.shape == (nx * ny * nz,) and n_grids in (1, 2)
             and all(0 < s <= MAX_FACES for s in (nx, ny, nz))
             and dist.shape == voxel.shape == (n_grids, n) and dist.dtype == F32 and voxel.dtype == np.int64):
-        raise ValueError("walk: bits must be a flat uint8 grid, dist and voxel (n_grids, T * R) "
+        raise UserError("walk: bits must be a flat uint8 grid, dist and voxel (n_grids, T * R) "
                          "float32 and int64")
     if n:
         args = (bits, (1 << n_grids) - 1, nx, ny, nz, origins_vox, ends_vox, F32(voxel_size), dist, voxel)

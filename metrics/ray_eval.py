@@ -19,6 +19,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import read_npy_member
 from guide_bench.core.protocol import Protocol
 from guide_bench.formats.ray_origins import ScenePoses
@@ -33,7 +34,7 @@ def ray_config(protocol: Protocol):
 
     g = protocol.grid
     if protocol.occ3d_classes[-1] != "free":
-        raise ValueError(f"protocol {protocol.name}: the last Occ3D class must be 'free' for the ray metrics")
+        raise UserError(f"protocol {protocol.name}: the last Occ3D class must be 'free' for the ray metrics")
     return RayConfig(class_names=tuple(protocol.occ3d_classes), shape=tuple(g.shape),
                      range_min=tuple(g.range_min), voxel_size=float(g.voxel_size))
 
@@ -48,13 +49,13 @@ def _load_npz(path: Path, where: str, keys: tuple[str, ...]) -> dict[str, np.nda
             wanted = [n for n in z.namelist() if n.endswith(".npy") and n[:-4] in keys]
             return {n[:-4]: read_npy_member(z, n) for n in wanted}
     except (zipfile.BadZipFile, OSError, EOFError, ValueError, zlib.error) as e:
-        raise ValueError(f"{where}: {path} is unreadable ({e})") from None
+        raise UserError(f"{where}: {path} is unreadable ({e})") from None
 
 
 def _grid(arrays: dict, key: str, shape, path: Path, sample: str, kinds="ui") -> np.ndarray:
     a = arrays[key]
     if a.size != int(np.prod(shape)) or a.dtype.kind not in kinds:
-        raise ValueError(f"{path} (sample {sample}): field {key} is {a.dtype}{a.shape}, expected an "
+        raise UserError(f"{path} (sample {sample}): field {key} is {a.dtype}{a.shape}, expected an "
                          f"integer grid of {tuple(shape)}")
     return a.reshape(shape)
 
@@ -72,9 +73,9 @@ class GTSource:
             try:
                 convention = json.loads(manifest.read_text()).get("convention")
             except json.JSONDecodeError:
-                raise ValueError(f"{manifest}: not valid JSON") from None
+                raise UserError(f"{manifest}: not valid JSON") from None
         if convention == "guide":
-            raise ValueError(f"{self.root} was built in the guide convention (relabelled semantics, files "
+            raise UserError(f"{self.root} was built in the guide convention (relabelled semantics, files "
                              "under the lidar token); the ray metrics need the Occ3D gts or a "
                              "`build-gt --convention sparseocc` output")
         self.with_instances = convention == "sparseocc"
@@ -83,14 +84,14 @@ class GTSource:
         path = self.root / scene / token / "labels.npz"
         arrays = _load_npz(path, f"ray GT of sample {token}", ("semantics", "instances"))
         if "semantics" not in arrays:
-            raise ValueError(f"{path} (sample {token}): no field semantics")
+            raise UserError(f"{path} (sample {token}): no field semantics")
         sem = _grid(arrays, "semantics", self.cfg.shape, path, token)
         if sem.max() > self.cfg.free:
-            raise ValueError(f"{path} (sample {token}): semantics above {self.cfg.free} (free)")
+            raise UserError(f"{path} (sample {token}): semantics above {self.cfg.free} (free)")
         inst = None
         if self.with_instances:
             if "instances" not in arrays:
-                raise ValueError(f"{path} (sample {token}): no field instances (sparseocc GT)")
+                raise UserError(f"{path} (sample {token}): no field instances (sparseocc GT)")
             inst = _grid(arrays, "instances", self.cfg.shape, path, token, "u")
         return sem, inst
 
@@ -110,7 +111,7 @@ class SparseOccPredictions:
                            ("pred", "pano_sem", *INSTANCE_KEYS))
         key = "pred" if "pred" in arrays else "pano_sem" if "pano_sem" in arrays else None
         if key is None:
-            raise ValueError(f"{path} (sample {token}): no field pred (uint8 semantics {self.cfg.shape})")
+            raise UserError(f"{path} (sample {token}): no field pred (uint8 semantics {self.cfg.shape})")
         sem = _grid(arrays, key, self.cfg.shape, path, token)
         inst_key = next((k for k in INSTANCE_KEYS if k in arrays), None)
         inst = None if inst_key is None else _grid(arrays, inst_key, self.cfg.shape, path, token)
@@ -185,7 +186,7 @@ class RayAccumulator:
             self.panoptic = g_inst is not None and p_inst is not None
         if self.panoptic and (g_inst is None or p_inst is None):
             which = "GT" if g_inst is None else "prediction"
-            raise ValueError(f"sample {token}: the {which} has no instance grid but earlier samples had one")
+            raise UserError(f"sample {token}: the {which} has no instance grid but earlier samples had one")
         rays = cast_sample(self.cfg, origins, g_sem, p_sem, g_inst if self.panoptic else None,
                            p_inst if self.panoptic else None, parallel=self.parallel)
         self.stats.add_counts(sample_counts(self.cfg, rays), len(origins), token)
@@ -193,7 +194,7 @@ class RayAccumulator:
 
     def merge(self, other: RayAccumulator) -> RayAccumulator:
         if None not in (self.panoptic, other.panoptic) and self.panoptic != other.panoptic:
-            raise ValueError("ray statistics: some samples carry instance grids and others do not")
+            raise UserError("ray statistics: some samples carry instance grids and others do not")
         out = RayAccumulator(self.cfg, self.poses, self.parallel)
         out.stats = self.stats.merge(other.stats)
         out.panoptic = self.panoptic if self.panoptic is not None else other.panoptic

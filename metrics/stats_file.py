@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write, read_npy_member, zip_add_array, zip_add_bytes
 from metrics.data_classes import _ARRAY_FIELDS, OccupancyStats
 
@@ -41,7 +42,7 @@ def write_occupancy_stats(path: str | os.PathLike, stats: OccupancyStats, sample
     position (``store.sample_token``); ``inputs``: hashes to record, e.g.
     ``{"gt_store_sha256": ..., "predictions_sha256": ...}``."""
     if stats.sample_weight is not None:
-        raise ValueError("occupancy_stats: re-weighted statistics are not a run's")
+        raise UserError("occupancy_stats: re-weighted statistics are not a run's")
     tokens = np.asarray(sample_tokens)
     meta = {"format": FORMAT, "version": VERSION, "class_names": list(stats.class_names),
             "thresholds": [float(t) for t in stats.thresholds], "miou_classes": list(stats.miou_classes),
@@ -62,22 +63,22 @@ def read_occupancy_stats(path: str | os.PathLike) -> tuple[OccupancyStats, dict]
         with zipfile.ZipFile(path) as zf:
             meta = json.loads(zf.read("meta.json"))
             if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-                raise ValueError(f"{path}: not a guide-bench occupancy statistics file")
+                raise UserError(f"{path}: not a guide-bench occupancy statistics file")
             if meta.get("version") != VERSION:
-                raise ValueError(f"{path}: occupancy statistics version {meta.get('version')!r}, this "
+                raise UserError(f"{path}: occupancy statistics version {meta.get('version')!r}, this "
                                  f"guide-bench reads version {VERSION}; score the run again")
             names = set(zf.namelist())
             missing = [f"{n}.npy" for n in _ARRAY_FIELDS if f"{n}.npy" not in names]
             if missing:
-                raise ValueError(f"{path}: lacks {missing}")
+                raise UserError(f"{path}: lacks {missing}")
             arrays = {n: read_npy_member(zf, f"{n}.npy") for n in _ARRAY_FIELDS}
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, EOFError, zlib.error) as e:
-        raise ValueError(f"{path}: corrupt occupancy statistics ({e})") from None
+        raise UserError(f"{path}: corrupt occupancy statistics ({e})") from None
     try:
         axes = {"C": len(meta["class_names"]), "T": len(meta["thresholds"]), "K": len(meta["miou_classes"]),
                 "S": len(meta["sample_tokens"]), "P": len(arrays["pred_sample"])}
     except (KeyError, TypeError):
-        raise ValueError(f"{path}: meta.json lacks class_names, thresholds, miou_classes or "
+        raise UserError(f"{path}: meta.json lacks class_names, thresholds, miou_classes or "
                          "sample_tokens") from None
     _check(path, arrays, axes)
     stats = OccupancyStats(tuple(meta["class_names"]), tuple(float(t) for t in meta["thresholds"]),
@@ -89,12 +90,12 @@ def _check(path: Path, arrays: dict, axes: dict) -> None:
     for name, (kinds, dims) in _LAYOUT.items():
         a, want = arrays[name], tuple(axes[d] for d in dims)
         if a.dtype.kind not in kinds or a.shape != want:
-            raise ValueError(f"{path}: field {name} is {a.dtype}{a.shape}, expected kind {kinds!r} of "
+            raise UserError(f"{path}: field {name} is {a.dtype}{a.shape}, expected kind {kinds!r} of "
                              f"shape {want}")
     if not np.isin(arrays["pred_sample"], arrays["sample_index"]).all():
-        raise ValueError(f"{path}: field pred_sample names samples that are not in sample_index")
+        raise UserError(f"{path}: field pred_sample names samples that are not in sample_index")
     if len(np.unique(arrays["sample_index"])) != axes["S"]:
-        raise ValueError(f"{path}: field sample_index has duplicates")
+        raise UserError(f"{path}: field sample_index has duplicates")
     labels = arrays["pred_label"]
     if labels.size and (labels.min() < 0 or labels.max() >= axes["C"]):
-        raise ValueError(f"{path}: field pred_label outside 0..{axes['C'] - 1}")
+        raise UserError(f"{path}: field pred_label outside 0..{axes['C'] - 1}")

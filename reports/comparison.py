@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import Protocol, protocol_from_dict
 from metrics.data_classes import OccupancyStats
 from metrics.stats_file import FILENAME, read_occupancy_stats
@@ -53,7 +54,7 @@ def load_scored_run(run_dir, name: str | None = None) -> Side:
     held = meta.get("inputs") or {}
     for field, want in (("gt_store_sha256", gt), ("predictions_sha256", preds)):
         if held.get(field) is not None and want is not None and held[field] != want:
-            raise ValueError(f"{path}: field inputs.{field} is {held[field][:12]}, but metrics_summary.json "
+            raise UserError(f"{path}: field inputs.{field} is {held[field][:12]}, but metrics_summary.json "
                              f"records {want[:12]}: the files are of two scorings; score the run again")
     protocol = protocol_from_dict(summary["protocol"], f"{d / 'metrics_summary.json'}: protocol")
     return Side(name or d.name, d, "run", stats, protocol, gt, preds)
@@ -62,14 +63,14 @@ def load_scored_run(run_dir, name: str | None = None) -> Side:
 def check_comparable(a: Side, b: Side) -> None:
     """Same GT store (by hash), same protocol, same samples: else ValueError saying which differs."""
     if a.gt_sha256 is None or b.gt_sha256 is None or a.gt_sha256 != b.gt_sha256:
-        raise ValueError(f"A ({a.name}) and B ({b.name}) were scored on different GT stores "
+        raise UserError(f"A ({a.name}) and B ({b.name}) were scored on different GT stores "
                          f"({(a.gt_sha256 or 'unknown')[:8]} and {(b.gt_sha256 or 'unknown')[:8]}); "
                          "a paired comparison needs the same samples and GT")
     if a.protocol.to_dict() != b.protocol.to_dict():
-        raise ValueError(f"A ({a.name}) was scored with protocol {a.protocol.name} and B ({b.name}) with "
+        raise UserError(f"A ({a.name}) was scored with protocol {a.protocol.name} and B ({b.name}) with "
                          f"{b.protocol.name} (or another version of it); compare runs of one protocol")
     if a.stats.sample_index.tolist() != b.stats.sample_index.tolist():
-        raise ValueError(f"A ({a.name}) and B ({b.name}) hold different samples of the GT store")
+        raise UserError(f"A ({a.name}) and B ({b.name}) hold different samples of the GT store")
 
 
 def verdict(r: dict) -> str:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import pandas as pd
 
+from guide_bench.core.errors import UserError
+
 
 def gt_store_sha256(summary: dict) -> str | None:
     """The sha256 of the GT store a run was scored on (None in summaries that lack it)."""
@@ -25,7 +27,7 @@ def gt_store_labels(named_summaries, mixed_gt: bool = False,
     if not mixed_gt:
         which = ", ".join(f"{n} (GT store {(gt_store_sha256(s) or 'unknown')[:8]}, "
                           f"{s.get('n_samples')} samples)" for n, s in named)
-        raise ValueError(f"the runs were scored on different GT stores: {which}; {advice}")
+        raise UserError(f"the runs were scored on different GT stores: {which}; {advice}")
     marks = [f" [GT {(gt_store_sha256(s) or 'unknown')[:8]}]" for _, s in named]
     return [n if n.endswith(m) else n + m for (n, _), m in zip(named, marks)]
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import Protocol
 from guide_bench.formats import run_dir
@@ -54,7 +55,7 @@ def bev_sample_from(store, predictions, protocol: Protocol, token: str | None = 
     else:
         hits = np.flatnonzero(store.sample_token == token)
         if not len(hits):
-            raise ValueError(f"sample {token!r} is not in the GT store")
+            raise UserError(f"sample {token!r} is not in the GT store")
         s = int(hits[0])
     token = str(store.sample_token[s])
     sl = store.instances(s)

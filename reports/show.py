@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import Protocol
 from metrics.matching import sample_order
 from reports import plots
@@ -212,9 +213,9 @@ def resolve_sample(store, spec: str) -> int:
     if spec.lstrip("-").isdigit():
         i = int(spec)
         if not 0 <= i < store.n_samples:
-            raise ValueError(f"--sample {spec}: the GT store has samples 0..{store.n_samples - 1}")
+            raise UserError(f"--sample {spec}: the GT store has samples 0..{store.n_samples - 1}")
         return i
-    raise ValueError(f"--sample {spec!r}: not a sample token of the GT store, nor a position")
+    raise UserError(f"--sample {spec!r}: not a sample token of the GT store, nor a position")
 
 
 def store_of_run(gt, summary: dict) -> Path:
@@ -248,7 +249,7 @@ def check_against_run(n: dict, per_sample_rows, where: str) -> None:
         got = (n["tp"], n["fp"], n["fn"])
         want = (int(row["tp"]), int(row["fp"]), int(row["fn"]))
         if got != want:
-            raise ValueError(f"{where}: drawn TP/FP/missed {got} but the run scored {want}: the GT store or "
+            raise UserError(f"{where}: drawn TP/FP/missed {got} but the run scored {want}: the GT store or "
                              "the predictions changed since the run was scored; pass the files it scored")
 
 
@@ -271,7 +272,7 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
     store = read_gt_store(store_of_run(gt, summary))
     preds = read_predictions(predictions, protocol)
     if preds.carries_gaussians:
-        raise ValueError(f"{predictions}: Gaussian predictions; show draws voxel predictions (score writes "
+        raise UserError(f"{predictions}: Gaussian predictions; show draws voxel predictions (score writes "
                          "them with --write-preds / predict --boxes-out)")
     t = protocol.crowding.iou_threshold if threshold is None else float(threshold)
     view = sample_view(store, preds, protocol, resolve_sample(store, str(sample)), t)

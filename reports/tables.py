@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import Protocol
 from metrics import schema
 from metrics.schema import READABLE_VERSIONS, SUMMARY_SCHEMA
@@ -81,15 +82,15 @@ def load_summary(path: str | os.PathLike) -> dict:
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+        raise UserError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(data, dict) or data.get("schema") != SUMMARY_SCHEMA:
-        raise ValueError(f"{path}: not a guide-bench metrics summary (schema {data.get('schema')!r})"
+        raise UserError(f"{path}: not a guide-bench metrics summary (schema {data.get('schema')!r})"
                          if isinstance(data, dict) else f"{path}: not a guide-bench metrics summary")
     if data.get("schema_version") not in READABLE_VERSIONS:
-        raise ValueError(f"{path}: metrics summary schema_version {data.get('schema_version')!r}; "
+        raise UserError(f"{path}: metrics summary schema_version {data.get('schema_version')!r}; "
                          f"this guide-bench reads {list(READABLE_VERSIONS)}")
     if not isinstance(data.get("occupancy"), dict):
-        raise ValueError(f"{path}: field 'occupancy' missing or not an object")
+        raise UserError(f"{path}: field 'occupancy' missing or not an object")
     return data
 
 

@@ -5,6 +5,7 @@ import stat
 
 import pytest
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 
 
@@ -48,6 +49,6 @@ def test_write_npz_reads_back_and_is_byte_reproducible(tmp_path):
         assert sorted(z.files) == sorted(arrays)
         for k, v in arrays.items():
             assert z[k].dtype == v.dtype and np.array_equal(z[k], v)
-    with pytest.raises(TypeError, match="object arrays"):
+    with pytest.raises(UserError, match="object arrays"):
         write_npz(tmp_path / "c.npz", {"o": np.array([{}], dtype=object)})
     assert not (tmp_path / "c.npz").exists()

@@ -5,6 +5,7 @@ from importlib import resources
 
 import pytest
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import load_protocol, protocol_from_dict
 
 
@@ -42,7 +43,7 @@ def test_missing_key_and_bad_type_rejected():
         protocol_from_dict(raw)
     raw = _raw()
     raw["grid"]["voxel_size"] = "0.4"
-    with pytest.raises(TypeError, match=r"grid.voxel_size: expected a number"):
+    with pytest.raises(UserError, match=r"grid.voxel_size: expected a number"):
         protocol_from_dict(raw)
 
 

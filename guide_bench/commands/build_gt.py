@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from guide_bench.commands._args import at_least
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "build instance occupancy GT (GUIDE or SparseOcc convention) and the compact GT store"
@@ -62,15 +63,15 @@ def run(args) -> int:
     from guide_bench.formats.dataset_id import tables_fingerprint
 
     if bool(args.nusc) == bool(args.infos):
-        raise ValueError("give exactly one of --nusc DIR or --infos PKL")
+        raise UserError("give exactly one of --nusc DIR or --infos PKL")
     if args.scheduler is not None:
         from guide_bench.core.cluster import parse_scheduler
 
         parse_scheduler(args.scheduler)  # fail before reading the inputs
         if args.workers is not None:
-            raise ValueError("--workers is for local processes; with --scheduler the cluster's workers run")
+            raise UserError("--workers is for local processes; with --scheduler the cluster's workers run")
     if args.convention == "sparseocc" and args.pass2_rule == "last":
-        raise ValueError("--pass2-rule last applies to the guide convention; "
+        raise UserError("--pass2-rule last applies to the guide convention; "
                          "sparseocc uses the nearest centre")
     protocol = load_protocol(args.protocol)
     if not Path(args.occ3d).is_dir():  # checked before anything is read or written

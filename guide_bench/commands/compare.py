@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
 
 HELP = "paired bootstrap over scenes: does run A beat run B on mAP_occ?"
@@ -72,14 +73,14 @@ def run(args) -> int:
     runs = [comparison.load_scored_run(p) for p, is_dir in ((args.a, a_dir), (args.b, b_dir)) if is_dir]
     protocol = runs[0].protocol if runs else load_protocol(args.protocol or DEFAULT_PROTOCOL)
     if args.protocol is not None and protocol.to_dict() != load_protocol(args.protocol).to_dict():
-        raise ValueError(f"--protocol {args.protocol}: the runs were scored with protocol {protocol.name}")
+        raise UserError(f"--protocol {args.protocol}: the runs were scored with protocol {protocol.name}")
     protocol.class_set(args.classes)
     keys = metric_keys(protocol)
     if args.metric is not None and args.metric not in keys:  # before anything is scored
-        raise ValueError(f"--metric {args.metric!r} is not a key the paired bootstrap compares; "
+        raise UserError(f"--metric {args.metric!r} is not a key the paired bootstrap compares; "
                          f"valid: {', '.join(keys)}")
     if not (a_dir and b_dir) and args.gt is None:
-        raise ValueError("--gt is needed to score a prediction file (A and B given as run directories "
+        raise UserError("--gt is needed to score a prediction file (A and B given as run directories "
                          "need none)")
     sides, it = [], iter(runs)
     for path, is_dir, infos in ((args.a, a_dir, args.infos_a), (args.b, b_dir, args.infos_b)):

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from guide_bench.baseline import NAME as RUN_NAME
 from guide_bench.commands._args import at_least
+from guide_bench.core.errors import UserError
 
 HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baseline, score, report"
 DESCRIPTION = """\
@@ -150,7 +151,7 @@ def run(args) -> int:
         a = parser.parse_args(argv)
         code = a._run(a)
         if code:
-            raise ValueError(f"`guide-bench {' '.join(argv)}` failed with exit code {code}")
+            raise UserError(f"`guide-bench {' '.join(argv)}` failed with exit code {code}")
 
     def dataset():
         from guide_bench.synth import generate

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from guide_bench.commands._args import at_least
+from guide_bench.core.errors import UserError
 
 HELP = "predict + score every checkpoint of a training run on held-out scenes (model extra)"
 DESCRIPTION = """\
@@ -37,7 +38,7 @@ def _cli(argv: list[str]) -> None:
     if code == 130:
         raise KeyboardInterrupt
     if code:
-        raise ValueError(f"guide-bench {argv[0]} failed with exit code {code} (its error is above)")
+        raise UserError(f"guide-bench {argv[0]} failed with exit code {code} (its error is above)")
 
 
 def metrics_row(summary: dict) -> dict:

@@ -6,6 +6,7 @@ import contextlib
 from pathlib import Path
 
 from guide_bench.commands._args import at_least, number_in
+from guide_bench.core.errors import UserError
 
 HELP = "run the reference GUIDE model (torch) on a nuScenes split and write a prediction file"
 DESCRIPTION = """\
@@ -97,9 +98,9 @@ def _parse_shard(text):
     try:
         i, n = (int(x) for x in text.split("/"))
     except ValueError:
-        raise ValueError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
+        raise UserError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
     if not (n >= 1 and 0 <= i < n):
-        raise ValueError(f"--shard {text!r}: need 0 <= I < N")
+        raise UserError(f"--shard {text!r}: need 0 <= I < N")
     return i, n
 
 
@@ -117,7 +118,7 @@ def merge(files, out, protocol=None) -> int:
             keep = {k: preds.meta[k] for k in ("model", "dataset") if preds.meta.get(k)}
             writer = PredictionWriter(out, preds.protocol, meta=keep or None)
         elif _model_id(m) != _model_id(model_meta):
-            raise ValueError(f"{f}: made by another model ({_model_id(m)}) than {files[0]} "
+            raise UserError(f"{f}: made by another model ({_model_id(m)}) than {files[0]} "
                              f"({_model_id(model_meta)})")
         else:
             check_same_dataset(first, preds.meta, files[0], f)
@@ -154,9 +155,9 @@ def _run(args, protocol) -> int:
         print(f"merged {len(args.merge)} files, {n} samples -> {args.out}")
         return 0
     if bool(args.nusc) == bool(args.infos):
-        raise ValueError("give exactly one of --nusc DIR or --infos PKL (with --data-root DIR)")
+        raise UserError("give exactly one of --nusc DIR or --infos PKL (with --data-root DIR)")
     if args.infos and not args.data_root:
-        raise ValueError("--infos needs --data-root DIR (where the image paths start)")
+        raise UserError("--infos needs --data-root DIR (where the image paths start)")
     shard = _parse_shard(args.shard)
     if args.scheduler is not None:
         from guide_bench.core.cluster import parse_scheduler
@@ -168,7 +169,7 @@ def _run(args, protocol) -> int:
     try:
         import torch
     except ImportError:
-        raise ValueError("predict needs torch: pip install 'guide-bench[model]'") from None
+        raise UserError("predict needs torch: pip install 'guide-bench[model]'") from None
     from guide_bench.model import runner
     from guide_bench.model.config import load_config
     from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint
@@ -176,19 +177,19 @@ def _run(args, protocol) -> int:
     torch.manual_seed(args.seed)  # the random weights (--random-weights) are reproducible
 
     if args.random_weights and args.checkpoint:
-        raise ValueError("give --checkpoint FILE or --random-weights, not both")
+        raise UserError("give --checkpoint FILE or --random-weights, not both")
     if args.config is not None:
         load_config(args.config)  # a typo fails here, before anything is said about weights
     checkpoint = args.checkpoint
     if checkpoint is None and not args.random_weights:
         if args.config not in (None, SHIPPED_CONFIG):
             # the shipped weights are tiny-synth's: another config without a checkpoint is untrained
-            raise ValueError(f"no weights for config {args.config} (the shipped checkpoint is "
+            raise UserError(f"no weights for config {args.config} (the shipped checkpoint is "
                              f"{SHIPPED_CONFIG}'s): give --checkpoint FILE, or --random-weights to run "
                              "it untrained")
         checkpoint = default_checkpoint()
         if checkpoint is None:
-            raise ValueError("the shipped checkpoint is not installed: give --checkpoint FILE, or "
+            raise UserError("the shipped checkpoint is not installed: give --checkpoint FILE, or "
                              "--random-weights to run the model untrained")
 
     summary = runner.predict(

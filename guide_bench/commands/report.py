@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from guide_bench.commands._args import number_in
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
@@ -61,7 +62,7 @@ def run(args) -> int:
             raise FileNotFoundError(f"run directory {d} does not exist")
     bev, worst = None, []
     if bool(args.gt) != bool(args.predictions):
-        raise ValueError("--gt and --predictions go together (both are needed for the bird's-eye view)")
+        raise UserError("--gt and --predictions go together (both are needed for the bird's-eye view)")
     if args.gt:
         from guide_bench.formats.gt_store import read_gt_store
         from guide_bench.formats.predictions import read_predictions

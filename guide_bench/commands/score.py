@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from guide_bench.commands._args import at_least, number_in
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
 
 log = logging.getLogger(__name__)
@@ -99,12 +100,12 @@ def options(args):
         nusc = NuscOptions(Path(args.nusc), args.version, args.split, _path(args.detection_json),
                            _path(args.tracking_json))
     elif args.detection_json or args.tracking_json:
-        raise ValueError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
+        raise UserError("--detection-json / --tracking-json need --nusc DIR (the devkit reads the GT there)")
     if args.ray:
         ray = RayOptions(_path(args.ray_gt), _path(args.ray_preds), _path(args.ray_background),
                          _path(args.ray_origins))
     elif args.ray_gt or args.ray_preds or args.ray_background or args.ray_origins:
-        raise ValueError("--ray-gt / --ray-preds / --ray-background / --ray-origins need --ray")
+        raise UserError("--ray-gt / --ray-preds / --ray-background / --ray-origins need --ray")
     return EvalOptions(
         preds=Path(args.preds), protocol=load_protocol(args.protocol), gt=_path(args.gt),
         gt_split=args.split, occ3d=_path(args.occ3d),

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
+
 HELP = "write a training checkpoint as float16 weights with its config and provenance (model extra)"
 DESCRIPTION = """\
 Write RUN/checkpoints/step_N/model.safetensors as float16 safetensors (half the bytes; predict
@@ -28,11 +30,11 @@ def run(args) -> int:
     try:
         note = json.loads(args.note) if args.note else None
     except ValueError as e:
-        raise ValueError(f"--note: not JSON ({e})") from None
+        raise UserError(f"--note: not JSON ({e})") from None
     try:
         import torch  # noqa: F401, PLC0415
     except ImportError:
-        raise ValueError("ship needs torch: pip install 'guide-bench[model]'") from None
+        raise UserError("ship needs torch: pip install 'guide-bench[model]'") from None
     from guide_bench.model.ship import ship  # noqa: PLC0415
 
     size = ship(args.src, args.dst, note)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from guide_bench.commands._args import number_in
+from guide_bench.core.errors import UserError
 
 HELP = "draw one sample of a scored run: voxels by outcome (TP, FP, missed GT), bird's-eye view"
 DESCRIPTION = """\
@@ -42,7 +43,7 @@ def run(args) -> int:
     if args.sample.startswith("worst:"):
         k = args.sample[len("worst:"):]
         if not k.isdigit() or int(k) < 1:
-            raise ValueError(f"--sample {args.sample}: worst:K needs a count K >= 1")
+            raise UserError(f"--sample {args.sample}: worst:K needs a count K >= 1")
         tokens = res.worst_samples()["sample"].tolist()[: int(k)]
         outs = [Path(args.out) / f"worst_{i}_{t}.png" for i, t in enumerate(tokens, 1)]
     else:

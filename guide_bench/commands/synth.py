@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from guide_bench.commands._args import at_least, number_in
+from guide_bench.core.errors import UserError
 
 HELP = "write a synthetic nuScenes + Occ3D dataset (or --check one)"
 DESCRIPTION = """\
@@ -68,14 +69,14 @@ def run(args) -> int:
 
     if args.preview:
         if not args.out:
-            raise ValueError("--preview DIR needs --out FILE.png")
+            raise UserError("--preview DIR needs --out FILE.png")
         from guide_bench.synth.preview import preview
 
         sheet, bev = preview(args.preview, args.sample, args.out)
         print(f"wrote {sheet} and {bev}")
         return 0
     if bool(args.out) == bool(args.check):
-        raise ValueError("give exactly one of --out DIR (generate) or --check DIR (validate)")
+        raise UserError("give exactly one of --out DIR (generate) or --check DIR (validate)")
     if args.out:
         summary = synth.generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
                                  density=args.density, progress=not args.no_progress,

@@ -9,6 +9,7 @@ import threading
 from pathlib import Path
 
 from guide_bench.commands._args import at_least, number_in
+from guide_bench.core.errors import UserError
 
 HELP = "train the reference GUIDE model on a nuScenes(-like) dataset (needs the model extra: torch)"
 DESCRIPTION = """\
@@ -76,7 +77,7 @@ def run(args) -> int:
     try:
         import torch  # noqa: F401, PLC0415
     except ImportError:
-        raise ValueError("train needs torch: pip install 'guide-bench[model]'") from None
+        raise UserError("train needs torch: pip install 'guide-bench[model]'") from None
     from guide_bench.core.outdir import own_out_dir  # noqa: PLC0415
     from guide_bench.model.config import load_config  # noqa: PLC0415
     from guide_bench.model.distributed import rank_world  # noqa: PLC0415

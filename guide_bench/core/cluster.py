@@ -28,6 +28,8 @@ from collections.abc import Callable, Hashable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+from guide_bench.core.errors import UserError
+
 log = logging.getLogger(__name__)
 
 _LOCAL = re.compile(r"local:(\d+)")
@@ -54,13 +56,13 @@ def parse_scheduler(address: str) -> tuple[str, int | str]:
     if m:
         n = int(m.group(1))
         if n < 1:
-            raise ValueError(f"--scheduler {address}: local:N needs N >= 1 worker processes")
+            raise UserError(f"--scheduler {address}: local:N needs N >= 1 worker processes")
         return "local", n
     if _REMOTE.fullmatch(address):
         return "remote", address
     if address.endswith(".json"):
         return "file", address
-    raise ValueError(f"--scheduler {address!r}: expected tcp://HOST:PORT (a running dask scheduler), "
+    raise UserError(f"--scheduler {address!r}: expected tcp://HOST:PORT (a running dask scheduler), "
                      "its --scheduler-file FILE.json, or local:N (N worker processes on this machine)")
 
 
@@ -76,7 +78,7 @@ def _distributed():
     try:
         import distributed  # noqa: PLC0415 (lazy: only with --scheduler)
     except ImportError:
-        raise ValueError("--scheduler needs Dask distributed: pip install -e '.[cluster]' in the guide-bench "
+        raise UserError("--scheduler needs Dask distributed: pip install -e '.[cluster]' in the guide-bench "
                          "clone") from None
     return distributed
 

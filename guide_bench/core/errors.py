@@ -13,6 +13,7 @@ EXIT_USER_ERROR = 1  # bad input or arguments: the message says what to fix
 EXIT_USAGE = 2  # argparse's own status for a malformed command line
 EXIT_INTERNAL_ERROR = 3  # a bug in guide-bench (please report it, with the -v traceback)
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for a command stopped by Ctrl-C
+EXIT_TERMINATED = 143  # 128 + SIGTERM, stopped as cleanly as by Ctrl-C
 
 
 class UserError(ValueError):

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
+
 # Zip member date used by every writer: equal data gives equal bytes, whenever it is written.
 FIXED_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 # ZipFile.open(info, "w") compresses at the info's level (python 3.13 renamed the slot).
@@ -84,7 +86,7 @@ def zip_add_array(zf: zipfile.ZipFile, name: str, arr: np.ndarray, compresslevel
     """Stream ``arr`` as the ``.npy`` member ``name`` (no copy of a large grid), fixed date."""
     arr = np.ascontiguousarray(arr)
     if arr.dtype.hasobject:
-        raise TypeError(f"zip member {name}: object arrays are not written (they would need pickle)")
+        raise UserError(f"zip member {name}: object arrays are not written (they would need pickle)")
     info = zipfile.ZipInfo(name, date_time=FIXED_ZIP_TIME)
     info.compress_type = zipfile.ZIP_DEFLATED
     setattr(info, _LEVEL_ATTR, compresslevel)
@@ -126,12 +128,12 @@ def _read_npy(f, what: str, chunk: int) -> np.ndarray:
     with _NPY_HEADER_LOCK:
         version = np.lib.format.read_magic(f)
         if version not in ((1, 0), (2, 0)):
-            raise ValueError(f"{what}: unsupported .npy version {version}")
+            raise UserError(f"{what}: unsupported .npy version {version}")
         read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                        else np.lib.format.read_array_header_2_0)
         shape, fortran, dtype = read_header(f)
     if dtype.hasobject:
-        raise ValueError(f"{what}: object arrays are not allowed")
+        raise UserError(f"{what}: object arrays are not allowed")
     arr = np.empty(shape, dtype, order="F" if fortran else "C")
     buf = arr.reshape(-1, order="A").view(np.uint8)
     pos = 0

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
+
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of (..., 4) quaternions."""
@@ -85,7 +87,7 @@ def voxel_centres(grid, centres_dtype: str = "float32") -> tuple[np.ndarray, ...
     """Voxel centres per axis as the released GT tool computes them: ``(i + 0.5) / n * size + lo``
     with every term float32 (torch.linspace then float32 arithmetic)."""
     if centres_dtype != "float32":
-        raise ValueError(f"build_gt.centres_dtype {centres_dtype!r}: only float32 centres are implemented")
+        raise UserError(f"build_gt.centres_dtype {centres_dtype!r}: only float32 centres are implemented")
     f = np.float32
     out = []
     for lo, hi, n in zip(grid.range_min, grid.range_max, grid.shape):
@@ -143,7 +145,7 @@ def box_voxels(boxes: np.ndarray, grid, centres: tuple | None = None, *,
       ``|dz| <= h/2`` in the box frame (:func:`box_voxel_mask`).
     """
     if boundary not in BOUNDARIES:
-        raise ValueError(f"unknown box boundary convention {boundary!r}; choose one of {list(BOUNDARIES)}")
+        raise UserError(f"unknown box boundary convention {boundary!r}; choose one of {list(BOUNDARIES)}")
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     if boundary == "centred":
         return [_window_indices(*box_voxel_mask(b, grid), grid.shape) for b in boxes]

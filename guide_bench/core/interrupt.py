@@ -27,8 +27,8 @@ import signal
 import sys
 import threading
 
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for a command stopped by Ctrl-C
-EXIT_TERMINATED = 143  # 128 + SIGTERM
+from guide_bench.core.errors import EXIT_INTERRUPTED, EXIT_TERMINATED  # noqa: F401 (named here too)
+
 STOP_TIMEOUT_S = 5.0
 
 _ACTIVE: list[Counter] = []  # unfinished counters, innermost last

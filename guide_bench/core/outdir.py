@@ -49,6 +49,8 @@ import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
+
 try:
     import fcntl
 except ImportError:  # pragma: no cover - not POSIX: O_EXCL creation and a pid check instead
@@ -64,7 +66,7 @@ STAGING_PREFIX = ".staging-"
 _HELD: dict[Path, OutDirLock] = {}  # locks this process holds, by resolved OUT (re-entrant)
 
 
-class OutDirInUse(ValueError):
+class OutDirInUse(UserError):
     """OUT is held by another live run (a user error: one line, exit 1)."""
 
 
@@ -329,7 +331,7 @@ def _finish_commit(out: Path) -> None:
         path.unlink()
         return
     if not staging.name.startswith(STAGING_PREFIX) or any(".." in Path(n).parts for n in new + remove):
-        raise ValueError(f"{path}: not a commit record written by guide-bench; remove it")
+        raise UserError(f"{path}: not a commit record written by guide-bench; remove it")
     resumed = 0
     for name in new:
         src = staging / name

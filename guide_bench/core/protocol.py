@@ -16,6 +16,8 @@ from functools import cache
 from importlib import resources
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
+
 DEFAULT_PROTOCOL = "guide-occ-v1"
 
 
@@ -174,7 +176,7 @@ class Protocol:
 
     def class_set(self, key: str) -> tuple[str, ...]:
         if key not in self.occupancy_map.class_sets:
-            raise ValueError(
+            raise UserError(
                 f"unknown class set {key!r}; protocol {self.name} has "
                 f"{sorted(self.occupancy_map.class_sets)}"
             )
@@ -209,11 +211,11 @@ def _check_protocol(p: Protocol) -> None:
     for (section, key), only in IMPLEMENTED_ONLY.items():
         got = getattr(getattr(p, section), key)
         if got != only or type(got) is not type(only):
-            raise ValueError(f"protocol {p.name}: {section}.{key} {got!r} is not implemented "
+            raise UserError(f"protocol {p.name}: {section}.{key} {got!r} is not implemented "
                              f"(guide-bench implements {only!r} only)")
     known = set(p.detection_classes)
     if not known <= set(p.occ3d_classes):
-        raise ValueError(f"protocol {p.name}: detection classes must be Occ3D class names")
+        raise UserError(f"protocol {p.name}: detection classes must be Occ3D class names")
     for where, names in [
         ("category_to_detection", p.category_to_detection.values()),
         ("miou.classes", p.miou.classes),
@@ -224,73 +226,73 @@ def _check_protocol(p: Protocol) -> None:
     ]:
         bad = sorted(set(names) - known)
         if bad:
-            raise ValueError(f"protocol {p.name}: {where} names unknown classes {bad}")
+            raise UserError(f"protocol {p.name}: {where} names unknown classes {bad}")
     if p.crowding.class_set not in p.occupancy_map.class_sets:
-        raise ValueError(f"protocol {p.name}: crowding.class_set {p.crowding.class_set!r} unknown")
+        raise UserError(f"protocol {p.name}: crowding.class_set {p.crowding.class_set!r} unknown")
     if p.build_gt.pass2_rule not in ("last", "nearest"):
-        raise ValueError(f"protocol {p.name}: build_gt.pass2_rule must be 'last' or 'nearest'")
+        raise UserError(f"protocol {p.name}: build_gt.pass2_rule must be 'last' or 'nearest'")
     if p.occupancy_map.tie_order not in ("later_first", "earlier_first"):
-        raise ValueError(f"protocol {p.name}: occupancy_map.tie_order invalid")
+        raise UserError(f"protocol {p.name}: occupancy_map.tie_order invalid")
     for key in ("distance_bins_m", "size_bins_voxels", "visibility_bins"):
         edges = getattr(p.analysis, key)
         if not edges or any(b <= a for a, b in zip(edges, edges[1:])):
-            raise ValueError(f"protocol {p.name}: analysis.{key} must be increasing bin edges")
+            raise UserError(f"protocol {p.name}: analysis.{key} must be increasing bin edges")
     _check_semantic(p)
 
 
 def _check_semantic(p: Protocol) -> None:
     s = p.semantic
     if p.occ3d_classes[-1] != "free":
-        raise ValueError(f"protocol {p.name}: the last Occ3D class must be 'free' (the semantic free id)")
+        raise UserError(f"protocol {p.name}: the last Occ3D class must be 'free' (the semantic free id)")
     if not len(p.occ3d_classes) <= s.ignore_label <= 255:
-        raise ValueError(f"protocol {p.name}: semantic.ignore_label must be in {len(p.occ3d_classes)}..255")
+        raise UserError(f"protocol {p.name}: semantic.ignore_label must be in {len(p.occ3d_classes)}..255")
     if s.default_mask not in MASK_MODES:
-        raise ValueError(f"protocol {p.name}: semantic.default_mask must be one of {list(MASK_MODES)}")
+        raise UserError(f"protocol {p.name}: semantic.default_mask must be one of {list(MASK_MODES)}")
     edges = s.distance_bins_m
     if not edges or edges[0] < 0 or any(b <= a for a, b in zip(edges, edges[1:])):
-        raise ValueError(f"protocol {p.name}: semantic.distance_bins_m must be increasing edges >= 0")
+        raise UserError(f"protocol {p.name}: semantic.distance_bins_m must be increasing edges >= 0")
     positive = ("fscore_threshold_acc_m", "fscore_threshold_complete_m", "fscore_eps", "panoptic_eps")
     if any(getattr(s, k) <= 0 for k in positive) or s.panoptic_min_segment_voxels < 0:
-        raise ValueError(f"protocol {p.name}: semantic thresholds and eps must be > 0")
+        raise UserError(f"protocol {p.name}: semantic thresholds and eps must be > 0")
     if not 0 <= s.panoptic_iou_above < 1:
-        raise ValueError(f"protocol {p.name}: semantic.panoptic_iou_above must be in [0, 1)")
+        raise UserError(f"protocol {p.name}: semantic.panoptic_iou_above must be in [0, 1)")
 
 
 def _build(cls, value, where: str):
     """Turn parsed JSON into the typed, frozen dataclass ``cls``; reject unknown keys."""
     if dataclasses.is_dataclass(cls):
         if not isinstance(value, dict):
-            raise TypeError(f"{where}: expected an object, got {type(value).__name__}")
+            raise UserError(f"{where}: expected an object, got {type(value).__name__}")
         hints = typing.get_type_hints(cls)
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(value) - set(names))
         missing = sorted(set(names) - set(value))
         if unknown:
-            raise ValueError(f"{where}: unknown keys {unknown}")
+            raise UserError(f"{where}: unknown keys {unknown}")
         if missing:
-            raise ValueError(f"{where}: missing keys {missing}")
+            raise UserError(f"{where}: missing keys {missing}")
         return cls(**{n: _build(hints[n], value[n], f"{where}.{n}") for n in names})
     origin = typing.get_origin(cls)
     args = typing.get_args(cls)
     if origin is tuple:
         if not isinstance(value, list):
-            raise TypeError(f"{where}: expected a list, got {type(value).__name__}")
+            raise UserError(f"{where}: expected a list, got {type(value).__name__}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_build(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
         if len(args) != len(value):
-            raise ValueError(f"{where}: expected {len(args)} values, got {len(value)}")
+            raise UserError(f"{where}: expected {len(args)} values, got {len(value)}")
         return tuple(_build(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
     if origin is dict:
         if not isinstance(value, dict):
-            raise TypeError(f"{where}: expected an object, got {type(value).__name__}")
+            raise UserError(f"{where}: expected an object, got {type(value).__name__}")
         built = {str(k): _build(args[1], v, f"{where}[{k}]") for k, v in value.items()}
         return types.MappingProxyType(built)  # read-only: the config is shared and frozen
     if cls is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise TypeError(f"{where}: expected a number, got {value!r}")
+            raise UserError(f"{where}: expected a number, got {value!r}")
         return float(value)
     if not isinstance(value, cls) or (cls is int and isinstance(value, bool)):
-        raise TypeError(f"{where}: expected {cls.__name__}, got {value!r}")
+        raise UserError(f"{where}: expected {cls.__name__}, got {value!r}")
     return value
 
 
@@ -311,10 +313,10 @@ def load_protocol(name_or_path: str = DEFAULT_PROTOCOL) -> Protocol:
                 p.name[:-5] for p in resources.files("guide_bench.core.protocols").iterdir()
                 if p.name.endswith(".json")
             )
-            raise ValueError(f"unknown protocol {name_or_path!r}; shipped: {shipped}")
+            raise UserError(f"unknown protocol {name_or_path!r}; shipped: {shipped}")
         text, where = res.read_text(), f"protocol {name_or_path}"
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
-        raise ValueError(f"{where}: not valid JSON ({e})") from None
+        raise UserError(f"{where}: not valid JSON ({e})") from None
     return protocol_from_dict(data, where)

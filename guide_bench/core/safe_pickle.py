@@ -13,6 +13,8 @@ import pickle
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
+
 # (module, name) pairs a numpy-array pickle needs, and harmless builtins.
 _ALLOWED = {
     ("numpy.core.multiarray", "_reconstruct"),
@@ -38,7 +40,7 @@ _ALLOWED = {
 _PY2_MODULES = {"__builtin__": "builtins", "copy_reg": "copyreg"}
 
 
-class UnsafePickleError(ValueError):
+class UnsafePickleError(UserError):
     """The file asked to load a global this loader does not admit."""
 
 
@@ -67,9 +69,9 @@ def _load(file, where: str, extra: dict | None):
         raise
     except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError,
             KeyError) as e:
-        raise ValueError(f"{where}: not a readable pickle ({type(e).__name__}: {e})") from None
+        raise UserError(f"{where}: not a readable pickle ({type(e).__name__}: {e})") from None
     except UnicodeDecodeError as e:  # a Python 2 str is read as ASCII text
-        raise ValueError(f"{where}: not a readable pickle (a Python 2 string holds non-ASCII bytes: {e}); "
+        raise UserError(f"{where}: not a readable pickle (a Python 2 string holds non-ASCII bytes: {e}); "
                          "save the file again with Python 3") from None
 
 
@@ -128,12 +130,12 @@ class _TensorType:
 def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None,
                        metadata=None):
     if not isinstance(storage, _Storage) or storage.array is None:
-        raise ValueError("torch tensor without readable storage")
+        raise UserError("torch tensor without readable storage")
     itemsize = storage.dtype.itemsize
     size, stride = tuple(int(s) for s in size), tuple(int(s) for s in stride)
     last = storage_offset + sum((n - 1) * s for n, s in zip(size, stride)) if all(size) else storage_offset
     if storage_offset < 0 or (all(size) and last >= storage.numel):
-        raise ValueError("torch tensor reaches outside its storage")
+        raise UserError("torch tensor reaches outside its storage")
     base = storage.array[storage_offset:]
     if not all(size):
         return np.zeros(size, storage.dtype)
@@ -143,7 +145,7 @@ def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=Fals
 
 def _rebuild_from_type_v2(func, new_type, args, state):
     if func is not _rebuild_tensor_v2:
-        raise ValueError("unsupported torch tensor reconstruction")
+        raise UserError("unsupported torch tensor reconstruction")
     return func(*args)
 
 
@@ -174,7 +176,7 @@ class _LegacyUnpickler(_RestrictedUnpickler):
             raise UnsafePickleError(f"{self._where}: unsupported torch persistent id {pid!r:.80}")
         _, stype, key, location, numel, view = pid
         if view is not None:
-            raise ValueError(f"{self._where}: torch storage views are not supported")
+            raise UserError(f"{self._where}: torch storage views are not supported")
         if key not in self._storages:
             self._storages[key] = _Storage(stype.dtype, int(numel))
         return self._storages[key]
@@ -183,28 +185,28 @@ class _LegacyUnpickler(_RestrictedUnpickler):
 def _read_legacy_torch_save(data: bytes, where: str):
     f = io.BytesIO(data)
     if _load(f, where, None) != _LEGACY_MAGIC or _load(f, where, None) != _LEGACY_PROTOCOL:
-        raise ValueError(f"{where}: torch storage is not a legacy torch.save stream")
+        raise UserError(f"{where}: torch storage is not a legacy torch.save stream")
     info = _load(f, where, None)
     if not isinstance(info, dict) or not info.get("little_endian", False):
-        raise ValueError(f"{where}: torch storage saved on a big-endian machine is not supported")
+        raise UserError(f"{where}: torch storage saved on a big-endian machine is not supported")
     storages: dict = {}
     try:
         obj = _LegacyUnpickler(f, where, storages).load()
     except UnsafePickleError:
         raise
     except (pickle.UnpicklingError, EOFError, AttributeError, IndexError, TypeError, KeyError) as e:
-        raise ValueError(f"{where}: unreadable torch storage ({type(e).__name__}: {e})") from None
+        raise UserError(f"{where}: unreadable torch storage ({type(e).__name__}: {e})") from None
     keys = _load(f, where, None)
     if not isinstance(keys, list) or sorted(keys) != sorted(storages):
-        raise ValueError(f"{where}: torch storage keys do not match the stored objects")
+        raise UserError(f"{where}: torch storage keys do not match the stored objects")
     for key in keys:
         st = storages[key]
         head = f.read(8)
         if len(head) != 8:
-            raise ValueError(f"{where}: truncated torch storage")
+            raise UserError(f"{where}: truncated torch storage")
         numel = int(np.frombuffer(head, "<i8")[0])
         raw = f.read(numel * st.dtype.itemsize)
         if numel != st.numel or len(raw) != numel * st.dtype.itemsize:
-            raise ValueError(f"{where}: truncated or inconsistent torch storage")
+            raise UserError(f"{where}: truncated or inconsistent torch storage")
         st.array = np.frombuffer(raw, st.dtype).copy()
     return obj

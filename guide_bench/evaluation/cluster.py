@@ -17,6 +17,7 @@ import sys
 from tqdm import tqdm
 
 from guide_bench.core.cluster import Shard, map_scenes, scene_shards
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import sha256_file
 from guide_bench.core.protocol import protocol_from_dict
 from guide_bench.formats.gt_store import read_gt_store
@@ -41,7 +42,7 @@ def walk_by_scene(inputs, names: list[str], scheduler: str, progress: bool = Tru
     """The merged accumulators ``names`` of the local walk, computed one scene per task."""
     unknown = [n for n in names if n not in FAMILIES]
     if unknown:
-        raise ValueError(f"--scheduler runs {', '.join(FAMILIES)}; not {', '.join(unknown)}")
+        raise UserError(f"--scheduler runs {', '.join(FAMILIES)}; not {', '.join(unknown)}")
     o, store, preds = inputs.options, inputs.store, inputs.preds
     accs = [_accumulator(n, store, inputs.protocol) for n in names]
     shards = scene_shards(((s, t) for s, t in enumerate(inputs.tokens)), lambda item: inputs.scenes[item[0]])
@@ -85,7 +86,7 @@ def _worker_store(store_path: str, store_sha: str, voxel_size, protocol_json: st
     """(GT store, its protocol, the scoring protocol), read once per worker process and run;
     refused if the file is not the client's."""
     if sha256_file(store_path) != store_sha:
-        raise ValueError(f"{store_path}: the GT store this worker reads differs from the client's "
+        raise UserError(f"{store_path}: the GT store this worker reads differs from the client's "
                          "(sha256); the workers must see the same file (docs/cluster.md)")
     store = read_gt_store(store_path)
     protocol = protocol_from_dict(json.loads(protocol_json))

@@ -21,6 +21,8 @@ import json
 import os
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
+
 
 def tables_fingerprint(dataroot: str | os.PathLike, version: str) -> dict:
     """The fingerprint of the nuScenes tables ``dataroot/version`` (reads sample.json only)."""
@@ -31,7 +33,7 @@ def tables_fingerprint(dataroot: str | os.PathLike, version: str) -> dict:
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: nuScenes table missing") from None
     except (ValueError, TypeError, KeyError) as e:  # ValueError covers JSONDecodeError
-        raise ValueError(f"{path}: cannot read the samples' token, timestamp and scene_token "
+        raise UserError(f"{path}: cannot read the samples' token, timestamp and scene_token "
                          f"({e!r})") from None
     digest = hashlib.sha256("\n".join(lines).encode()).hexdigest()
     return {"version": str(version), "n_samples": len(lines), "sha256": digest}
@@ -49,6 +51,6 @@ def check_same_dataset(gt_meta: dict, pred_meta: dict, gt_where: str, pred_where
     if not (isinstance(gt_fp, dict) and isinstance(pred_fp, dict)):
         return False
     if gt_fp.get("sha256") != pred_fp.get("sha256"):
-        raise ValueError(f"{pred_where}: made from another dataset ({describe(pred_fp)}) than the GT store "
+        raise UserError(f"{pred_where}: made from another dataset ({describe(pred_fp)}) than the GT store "
                          f"{gt_where} ({describe(gt_fp)}); score predictions against the GT of their dataset")
     return True

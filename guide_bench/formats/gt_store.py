@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write, read_npy_member, zip_add_array, zip_add_bytes
 
 FORMAT = "guide-bench-gt-store"
@@ -131,18 +132,18 @@ def read_gt_store(path: str | os.PathLike) -> GTStore:
         with zipfile.ZipFile(path) as zf:
             meta = _read_meta(zf, path)
             if meta.get("format") != FORMAT:
-                raise ValueError(f"{path}: not a guide-bench GT store (format {meta.get('format')!r})")
+                raise UserError(f"{path}: not a guide-bench GT store (format {meta.get('format')!r})")
             if meta.get("version") != VERSION:
-                raise ValueError(
+                raise UserError(
                     f"{path}: GT store version {meta.get('version')!r}, this guide-bench reads "
                     f"version {VERSION}; rebuild it with `guide-bench build-gt`"
                 )
             missing = sorted(f"{k}.npy" for k in _ARRAYS if f"{k}.npy" not in zf.namelist())
             if missing:
-                raise ValueError(f"{path}: GT store lacks {missing}")
+                raise UserError(f"{path}: GT store lacks {missing}")
             arrays = _read_members(zf, list(_ARRAYS))
     except (zipfile.BadZipFile, KeyError, EOFError, OSError, zlib.error) as e:  # zlib: a broken deflate
-        raise ValueError(f"{path}: corrupt GT store ({e})") from None
+        raise UserError(f"{path}: corrupt GT store ({e})") from None
     store = GTStore(meta=meta, **arrays)
     _validate(store, str(path))
     return store
@@ -152,9 +153,9 @@ def _read_meta(zf: zipfile.ZipFile, path) -> dict:
     try:
         meta = json.loads(zf.read("meta.json"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: corrupt GT store (meta.json: {e})") from None
+        raise UserError(f"{path}: corrupt GT store (meta.json: {e})") from None
     if not isinstance(meta, dict):
-        raise ValueError(f"{path}: GT store member meta.json holds a {type(meta).__name__}, "
+        raise UserError(f"{path}: GT store member meta.json holds a {type(meta).__name__}, "
                          "expected an object")
     return meta
 
@@ -172,10 +173,10 @@ def resolve_store_path(path: str | os.PathLike, split: str | None = None) -> Pat
         if len(found) == 1:
             return found[0]
         if not found:
-            raise ValueError(f"{path}: no gt_store*.npz in the directory (`guide-bench build-gt` writes one)")
+            raise UserError(f"{path}: no gt_store*.npz in the directory (`guide-bench build-gt` writes one)")
         names = ", ".join(f.name for f in found)
         which = f"none is gt_store_{split}.npz" if split is not None else "name the file, or give the split"
-        raise ValueError(f"{path}: {len(found)} GT stores in the directory ({names}); {which}")
+        raise UserError(f"{path}: {len(found)} GT stores in the directory ({names}); {which}")
     if not path.exists():
         raise FileNotFoundError(f"GT store {path} does not exist")
     return path
@@ -185,13 +186,13 @@ def _validate(st: GTStore, where: str) -> None:
     for name, (kind, ndim) in _ARRAYS.items():
         arr = getattr(st, name)
         if not isinstance(arr, np.ndarray) or arr.ndim != ndim:
-            raise ValueError(f"{where}: field {name} must be a {ndim}-d array")
+            raise UserError(f"{where}: field {name} must be a {ndim}-d array")
         ok = {"U": arr.dtype.kind == "U", "i": arr.dtype.kind == "i",
               "f": arr.dtype.kind == "f", "u": arr.dtype == np.uint8}[kind]
         if not ok:
-            raise ValueError(f"{where}: field {name} has dtype {arr.dtype}, expected kind {kind}")
+            raise UserError(f"{where}: field {name} has dtype {arr.dtype}, expected kind {kind}")
     if "grid_shape" not in st.meta:
-        raise ValueError(f"{where}: meta lacks grid_shape")
+        raise UserError(f"{where}: meta lacks grid_shape")
     S, V = st.n_samples, int(np.prod(st.meta["grid_shape"]))
     for name in ("scene_name", "scene_token", "lidar_token", "timestamp"):
         _expect_len(where, name, getattr(st, name), S)
@@ -208,19 +209,19 @@ def _validate(st: GTStore, where: str) -> None:
     for name in ("vox_index", "fg_index"):
         arr = getattr(st, name)
         if arr.size and (arr.min() < 0 or arr.max() >= V):
-            raise ValueError(f"{where}: field {name} has voxel indices outside the grid")
+            raise UserError(f"{where}: field {name} has voxel indices outside the grid")
     if len(set(st.sample_token.tolist())) != S:
-        raise ValueError(f"{where}: duplicate sample tokens")
+        raise UserError(f"{where}: duplicate sample tokens")
 
 
 def _expect_len(where, name, arr, n, tail=()):
     if arr.shape != (n, *tail):
-        raise ValueError(f"{where}: field {name} has shape {arr.shape}, expected {(n, *tail)}")
+        raise UserError(f"{where}: field {name} has shape {arr.shape}, expected {(n, *tail)}")
 
 
 def _check_offsets(where, name, off, n) -> int:
     if off.shape != (n + 1,) or off[0] != 0 or np.any(np.diff(off) < 0):
-        raise ValueError(f"{where}: field {name} must be {n + 1} non-decreasing offsets from 0")
+        raise UserError(f"{where}: field {name} must be {n + 1} non-decreasing offsets from 0")
     return int(off[-1])
 
 
@@ -235,5 +236,5 @@ def _read_members(zf: zipfile.ZipFile, names: list[str]) -> dict[str, np.ndarray
             done = dict(zip(largest_first, pool.map(lambda n: read_npy_member(zf, f"{n}.npy"),
                                                     largest_first)))
     except ValueError as e:  # a bad .npy header (read_npy_member names the member)
-        raise ValueError(f"{zf.filename}: corrupt GT store ({e})") from None
+        raise UserError(f"{zf.filename}: corrupt GT store ({e})") from None
     return {n: done[n] for n in names}

@@ -14,6 +14,8 @@ import math
 import os
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
+
 # sample_annotation fields the builder and the devkit's detection / tracking evals read
 _ANN_VECTORS = {"translation": 3, "size": 3, "rotation": 4}
 _ANN_FIELDS = ("token", "sample_token", "instance_token", "attribute_tokens", "num_lidar_pts",
@@ -32,11 +34,11 @@ def load_tables(dataroot: str | os.PathLike, version: str):
     try:
         nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
     except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ValueError(_bad_json(table_dir)) from None
+        raise UserError(_bad_json(table_dir)) from None
     except KeyError as e:  # the devkit's reverse index met a missing field or a dangling token
-        raise ValueError(_explain_key_error(table_dir, e.args[0] if e.args else "")) from None
+        raise UserError(_explain_key_error(table_dir, e.args[0] if e.args else "")) from None
     except (AssertionError, TypeError, OSError, IndexError) as e:  # e.g. a table file missing or empty
-        raise ValueError(f"{table_dir}: cannot load the nuScenes tables ({e!r})") from None
+        raise UserError(f"{table_dir}: cannot load the nuScenes tables ({e!r})") from None
     check_tables(nusc, table_dir)
     return nusc
 
@@ -53,11 +55,11 @@ def check_tables(nusc, table_dir: Path) -> None:
                     dup = r["token"]
                     break
                 seen.add(r["token"])
-            raise ValueError(f"{table_dir / name}.json: token {dup!r} is used by more than one record")
+            raise UserError(f"{table_dir / name}.json: token {dup!r} is used by more than one record")
     for i, ann in enumerate(nusc.sample_annotation):
         problem = _annotation_problem(ann, nusc)
         if problem:
-            raise ValueError(f"{table_dir}/sample_annotation.json: record {i} (token {ann.get('token')!r}, "
+            raise UserError(f"{table_dir}/sample_annotation.json: record {i} (token {ann.get('token')!r}, "
                              f"sample {ann.get('sample_token')!r}): {problem}")
 
 

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
+
 ALL = "all"
 LIDAR = "LIDAR_TOP"
 # The dataset version (its suffix) each devkit split needs, as nuscenes.utils.splits checks it.
@@ -81,9 +83,9 @@ class Tables:
         try:
             records = json.loads(path.read_text())
         except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from None
+            raise UserError(f"{path}: not valid JSON ({e})") from None
         if not isinstance(records, list):
-            raise ValueError(f"{path}: a nuScenes table is a list of records, got {type(records).__name__}")
+            raise UserError(f"{path}: a nuScenes table is a list of records, got {type(records).__name__}")
         return records
 
     def index(self, name: str, token: str) -> int:
@@ -92,12 +94,12 @@ class Tables:
             try:
                 return self._devkit.getind(name, token)
             except KeyError:
-                raise ValueError(f"{self.where}: table {name} has no record {token!r}") from None
+                raise UserError(f"{self.where}: table {name} has no record {token!r}") from None
         if name not in self._by_token:
             self._by_token[name] = {r["token"]: i for i, r in enumerate(self.table(name))}
         i = self._by_token[name].get(token)
         if i is None:
-            raise ValueError(f"{self.where}: table {name} has no record {token!r}")
+            raise UserError(f"{self.where}: table {name} has no record {token!r}")
         return i
 
     def get(self, name: str, token: str) -> dict:
@@ -160,7 +162,7 @@ def eval_set(version: str, split: str) -> str:
     """The devkit ``eval_set`` that evaluates ``split`` of a ``version`` dataset (DetectionEval and
     TrackingEval take a named split: ``all`` is refused)."""
     if split == ALL:
-        raise ValueError("split 'all' cannot be evaluated by the nuScenes devkit (DetectionEval and "
+        raise UserError("split 'all' cannot be evaluated by the nuScenes devkit (DetectionEval and "
                          "TrackingEval take a named split: val, mini_val or a splits.json split)")
     return devkit_split_name(version, split)
 
@@ -172,10 +174,10 @@ def _custom_splits(root: Path, version: str) -> tuple[Path, dict | None]:
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+        raise UserError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(data, dict) or not all(
             isinstance(v, list) and all(isinstance(n, str) for n in v) for v in data.values()):
-        raise ValueError(f"{path}: splits.json maps split names to lists of scene names")
+        raise UserError(f"{path}: splits.json maps split names to lists of scene names")
     return path, data
 
 
@@ -190,23 +192,23 @@ def split_scene_names(tables: Tables, split: str) -> set[str]:
     if name in devkit_splits():
         need = _VERSION_OF_SPLIT[name]
         if not tables.version.endswith(need):
-            raise ValueError(f"{tables.where}: split {name!r} needs a v1.0-{need} dataset, got version "
+            raise UserError(f"{tables.where}: split {name!r} needs a v1.0-{need} dataset, got version "
                              f"{tables.version!r}")
         names = set(devkit_splits()[name])
         if custom is not None and split in custom and set(custom[split]) & present != names & present:
-            raise ValueError(f"{path}: lists other scenes under the devkit split name {split!r} than the "
+            raise UserError(f"{path}: lists other scenes under the devkit split name {split!r} than the "
                              f"devkit does; the devkit evaluation uses its own list, so give the custom "
                              f"split another name")
     elif custom is None:
-        raise ValueError(f"{tables.where}: {split!r} is not a devkit split ({', '.join(devkit_splits())}, "
+        raise UserError(f"{tables.where}: {split!r} is not a devkit split ({', '.join(devkit_splits())}, "
                          f"all) and {path} does not exist")
     elif split not in custom:
-        raise ValueError(f"{tables.where}: split {split!r} is neither a devkit split nor in {path} "
+        raise UserError(f"{tables.where}: split {split!r} is neither a devkit split nor in {path} "
                          f"(its splits: {', '.join(custom) or 'none'})")
     else:
         names = set(custom[split])
     if not names & present:
-        raise ValueError(f"{tables.where}: no scene of split {name!r} is in the tables (scenes are matched "
+        raise UserError(f"{tables.where}: no scene of split {name!r} is in the tables (scenes are matched "
                          f"by name; this dataset has e.g. {sorted(present)[:5]})")
     return names
 
@@ -257,7 +259,7 @@ def sensor_records(tables: Tables, sample: dict, channels) -> dict[str, SensorRe
     data = tables.keyframe_data(sample["token"])
     missing = [c for c in channels if not data.get(c)]
     if missing:
-        raise ValueError(f"{tables.where} (sample {sample['token']}): no keyframe sample_data for {missing}")
+        raise UserError(f"{tables.where} (sample {sample['token']}): no keyframe sample_data for {missing}")
     f = np.float64
     out = {}
     for c in channels:
@@ -287,11 +289,11 @@ def scene_samples(tables: Tables, scene: dict) -> list[dict]:
     token = scene["first_sample_token"]
     while token:
         if token in seen:
-            raise ValueError(f"{tables.where}: the sample chain of scene {scene['name']} loops at {token}")
+            raise UserError(f"{tables.where}: the sample chain of scene {scene['name']} loops at {token}")
         seen.add(token)
         sample = tables.get("sample", token)
         if sample["scene_token"] != scene["token"]:
-            raise ValueError(f"{tables.where} (sample {token}): in the chain of scene {scene['name']} but "
+            raise UserError(f"{tables.where} (sample {token}): in the chain of scene {scene['name']} but "
                              f"its scene_token is {sample['scene_token']}")
         out.append(sample)
         token = sample["next"]
@@ -305,6 +307,6 @@ def keyframes(tables: Tables, split: str) -> list[Keyframe]:
         try:
             out += [keyframe(tables, sample, scene) for sample in scene_samples(tables, scene)]
         except KeyError as e:
-            raise ValueError(f"{tables.where} (scene {scene.get('name')}): a table record lacks "
+            raise UserError(f"{tables.where} (scene {scene.get('name')}): a table record lacks "
                              f"field {e}") from None
     return out

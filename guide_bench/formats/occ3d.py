@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import read_npy_member
 from guide_bench.core.protocol import load_protocol
 
@@ -34,21 +35,21 @@ def read_occ3d_labels(path: str | os.PathLike, sample: str | None = None, shape=
     arrays, names = read_npz_fields(path, where, KEYS, "corrupt labels.npz")
     missing = [k for k in KEYS if k not in arrays]
     if missing:
-        raise ValueError(f"{where}: missing field(s) {missing} (has {names})")
+        raise UserError(f"{where}: missing field(s) {missing} (has {names})")
     for k in KEYS:
         a = arrays[k]
         if a.shape != shape:
-            raise ValueError(f"{where}: field {k} has shape {a.shape}, expected {shape}")
+            raise UserError(f"{where}: field {k} has shape {a.shape}, expected {shape}")
         if a.dtype != np.uint8:
-            raise ValueError(f"{where}: field {k} has dtype {a.dtype}, expected uint8")
+            raise UserError(f"{where}: field {k} has dtype {a.dtype}, expected uint8")
     if arrays["semantics"].max() >= n_classes:
-        raise ValueError(
+        raise UserError(
             f"{where}: field semantics has class {int(arrays['semantics'].max())}, "
             f"Occ3D has {n_classes} classes"
         )
     for k in ("mask_lidar", "mask_camera"):
         if arrays[k].max() > 1:
-            raise ValueError(f"{where}: field {k} must be 0/1, has {int(arrays[k].max())}")
+            raise UserError(f"{where}: field {k} must be 0/1, has {int(arrays[k].max())}")
     return Occ3DLabels(**{k: arrays[k] for k in KEYS})
 
 
@@ -65,10 +66,10 @@ def read_npz_fields(path, where: str, wanted, corrupt: str = "corrupt .npz"):
                     try:
                         arrays[k] = read_npy_member(z, n)
                     except ValueError as e:
-                        raise ValueError(f"{where}: field {k}: {e}") from None
+                        raise UserError(f"{where}: field {k}: {e}") from None
             return arrays, sorted(members)
     except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
-        raise ValueError(f"{where}: {corrupt} ({e})") from None
+        raise UserError(f"{where}: {corrupt} ({e})") from None
 
 
 class Occ3DTree:
@@ -93,7 +94,7 @@ class Occ3DTree:
         for scene, token in self.samples:
             if token in self._scene_of:
                 first = self._scene_of[token]
-                raise ValueError(f"{self.root}: sample {token} is in scenes {first} and {scene}")
+                raise UserError(f"{self.root}: sample {token} is in scenes {first} and {scene}")
             self._scene_of[token] = scene
 
     def __len__(self) -> int:

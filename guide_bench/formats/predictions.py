@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, Grid, Protocol, load_protocol
 from guide_bench.core.safe_pickle import safe_load
@@ -123,11 +124,11 @@ class PredictionFile:
         wanted = set(map(str, sample_tokens))
         unknown = [t for t in self.results if t not in wanted]
         if unknown:
-            raise ValueError(f"{self.where}: {len(unknown)} sample token(s) not in the GT split, "
+            raise UserError(f"{self.where}: {len(unknown)} sample token(s) not in the GT split, "
                              f"e.g. {unknown[0]!r}")
         missing = [t for t in map(str, sample_tokens) if t not in self.results]
         if missing and not allow_missing:
-            raise ValueError(f"{self.where}: {len(missing)} sample(s) of the split have no predictions, "
+            raise UserError(f"{self.where}: {len(missing)} sample(s) of the split have no predictions, "
                              f"e.g. {missing[0]!r} (pass --allow-missing to score them as empty)")
         return len(missing)
 
@@ -155,56 +156,56 @@ def read_predictions(path: str | os.PathLike, protocol: Protocol | None = None,
     protocol = protocol or load_protocol()
     path = Path(path)
     if path.suffix not in (".pkl", ".pickle"):
-        raise ValueError(f"{path}: prediction files are .pkl (guide-bench format or GUIDE dump)")
+        raise UserError(f"{path}: prediction files are .pkl (guide-bench format or GUIDE dump)")
     data = safe_load(path, torch_tensors=True)
     if isinstance(data, list):
         if infos is None:
-            raise ValueError(f"{path}: a list of per-sample results (the released GUIDE dump); "
+            raise UserError(f"{path}: a list of per-sample results (the released GUIDE dump); "
                              "pass --infos with the infos .pkl it was made from")
         return from_guide_dump(data, read_infos_tokens(infos), protocol, str(path))
     if not isinstance(data, dict) or "meta" not in data or "results" not in data:
-        raise ValueError(f"{path}: not a guide-bench prediction file (expected a dict with 'meta' and "
+        raise UserError(f"{path}: not a guide-bench prediction file (expected a dict with 'meta' and "
                          "'results')")
     extra = sorted(map(str, set(data) - {"meta", "results"}))
     if extra:
-        raise ValueError(f"{path}: unknown top-level key(s) {extra}; a guide-bench prediction file holds "
+        raise UserError(f"{path}: unknown top-level key(s) {extra}; a guide-bench prediction file holds "
                          "only 'meta' and 'results'")
     if infos is not None:  # accepted silently before, and recorded in the summary as an input
-        raise ValueError(f"{path}: a guide-bench prediction file (keyed by sample token) takes no infos; "
+        raise UserError(f"{path}: a guide-bench prediction file (keyed by sample token) takes no infos; "
                          "--infos is for the released GUIDE dump only")
     check_meta(data["meta"], protocol, str(path))
     results = data["results"]
     if not isinstance(results, dict):
-        raise ValueError(f"{path}: field results must be a dict keyed by sample token")
+        raise UserError(f"{path}: field results must be a dict keyed by sample token")
     bad = [k for k in results if not isinstance(k, str)]
     if bad:
-        raise ValueError(f"{path}: results keys must be sample token strings, got {bad[0]!r}")
+        raise UserError(f"{path}: results keys must be sample token strings, got {bad[0]!r}")
     return PredictionFile(results, protocol, str(path), data["meta"])
 
 
 def check_meta(meta, protocol: Protocol, where: str) -> None:
     if not isinstance(meta, dict):
-        raise ValueError(f"{where}: field meta must be a dict")
+        raise UserError(f"{where}: field meta must be a dict")
     if meta.get("format") != FORMAT:
-        raise ValueError(f"{where}: meta.format is {meta.get('format')!r}, expected {FORMAT!r}")
+        raise UserError(f"{where}: meta.format is {meta.get('format')!r}, expected {FORMAT!r}")
     if meta.get("version") != VERSION:
-        raise ValueError(f"{where}: meta.version is {meta.get('version')!r}; this guide-bench reads "
+        raise UserError(f"{where}: meta.version is {meta.get('version')!r}; this guide-bench reads "
                          f"version {VERSION}")
     names = meta.get("class_names")
     if names is None or list(names) != list(protocol.detection_classes):
-        raise ValueError(f"{where}: meta.class_names {names!r} differ from protocol {protocol.name}'s "
+        raise UserError(f"{where}: meta.class_names {names!r} differ from protocol {protocol.name}'s "
                          f"detection classes {list(protocol.detection_classes)}")
     grid = meta.get("grid")
     g = protocol.grid
     want = {"range_min": list(g.range_min), "range_max": list(g.range_max), "voxel_size": g.voxel_size,
             "shape": list(g.shape)}
     if not isinstance(grid, dict):
-        raise ValueError(f"{where}: meta.grid must be a dict with {sorted(want)}")
+        raise UserError(f"{where}: meta.grid must be a dict with {sorted(want)}")
     for k, v in want.items():
         got = grid.get(k)
         ok = got is not None and np.allclose(np.asarray(got, float), np.asarray(v, float), atol=1e-6)
         if not ok or (k == "shape" and list(map(int, got)) != v):
-            raise ValueError(f"{where}: meta.grid.{k} is {got!r}, protocol {protocol.name} has {v!r}")
+            raise UserError(f"{where}: meta.grid.{k} is {got!r}, protocol {protocol.name} has {v!r}")
 
 
 def read_infos_tokens(path: str | os.PathLike) -> list[str]:
@@ -212,10 +213,10 @@ def read_infos_tokens(path: str | os.PathLike) -> list[str]:
     data = safe_load(path)
     infos = data.get("infos") if isinstance(data, dict) else data
     if not isinstance(infos, list) or not all(isinstance(i, dict) for i in infos):
-        raise ValueError(f"{path}: not an infos file (expected a dict with a list 'infos')")
+        raise UserError(f"{path}: not an infos file (expected a dict with a list 'infos')")
     for i, info in enumerate(infos):
         if "token" not in info or "timestamp" not in info:
-            raise ValueError(f"{path}: infos[{i}] lacks 'token' or 'timestamp'")
+            raise UserError(f"{path}: infos[{i}] lacks 'token' or 'timestamp'")
     return [str(i["token"]) for i in sorted(infos, key=lambda e: e["timestamp"])]
 
 
@@ -228,16 +229,16 @@ def from_guide_dump(dump: list, tokens: list[str], protocol: Protocol, where: st
     yaw, vx, vy, ...] ego frame), ``scores_3d``, ``labels_3d``, ``cls_scores``, ``instance_ids``.
     """
     if len(dump) != len(tokens):
-        raise ValueError(f"{where}: {len(dump)} results but the infos list {len(tokens)} samples")
+        raise UserError(f"{where}: {len(dump)} results but the infos list {len(tokens)} samples")
     results = {}
     for i, (item, token) in enumerate(zip(dump, tokens)):
         at = f"{where}: results[{i}] (sample {token})"
         if not isinstance(item, dict):
-            raise ValueError(f"{at}: expected a dict")
+            raise UserError(f"{at}: expected a dict")
         r = item.get("img_bbox", item.get("pts_bbox", item))
         missing = [k for k in ("occ_pred_occ", "occ_pred_scores", "occ_pred_category") if k not in r]
         if missing:
-            raise ValueError(f"{at}: lacks {missing} (was it made with eval_occ=True?)")
+            raise UserError(f"{at}: lacks {missing} (was it made with eval_occ=True?)")
         entry = {"labels": np.asarray(r["occ_pred_category"]), "scores": np.asarray(r["occ_pred_scores"]),
                  "voxels": list(r["occ_pred_occ"])}
         if "boxes_3d" in r and "labels_3d" in r and "scores_3d" in r:
@@ -262,7 +263,7 @@ def _int_array(x, at: str, field: str, ndim: int = 1) -> np.ndarray:
     if a.size == 0:
         return np.zeros((0,) * ndim if ndim == 1 else (0, 3), np.int64)
     if a.dtype.kind not in "iu" or a.ndim != ndim:
-        raise ValueError(f"{at}: field {field} must be a {ndim}-d integer array, got dtype {a.dtype} "
+        raise UserError(f"{at}: field {field} must be a {ndim}-d integer array, got dtype {a.dtype} "
                          f"shape {a.shape}")
     return a.astype(np.int64, copy=False)
 
@@ -273,16 +274,16 @@ def _labels_scores(entry, n_classes: int, at: str) -> tuple[np.ndarray, np.ndarr
     if scores.size == 0:
         scores = np.zeros(0)
     if scores.ndim != 1 or scores.dtype.kind not in "fiu":
-        raise ValueError(f"{at}: field scores must be a 1-d float array, got dtype {scores.dtype} "
+        raise UserError(f"{at}: field scores must be a 1-d float array, got dtype {scores.dtype} "
                          f"shape {scores.shape}")
     scores = scores.astype(np.float64, copy=False)
     if len(labels) != len(scores):
-        raise ValueError(f"{at}: fields labels ({len(labels)}) and scores ({len(scores)}) differ in length")
+        raise UserError(f"{at}: fields labels ({len(labels)}) and scores ({len(scores)}) differ in length")
     if len(labels) and (labels.min() < 0 or labels.max() >= n_classes):
         bad = labels[(labels < 0) | (labels >= n_classes)][0]
-        raise ValueError(f"{at}: field labels has {bad}, outside the {n_classes} detection classes")
+        raise UserError(f"{at}: field labels has {bad}, outside the {n_classes} detection classes")
     if not np.all(np.isfinite(scores)):
-        raise ValueError(f"{at}: field scores has NaN or infinite values")
+        raise UserError(f"{at}: field scores has NaN or infinite values")
     return labels, scores
 
 
@@ -292,30 +293,30 @@ def sample_from_entry(entry, protocol: Protocol, at: str, voxelizer: Callable | 
 
     Voxel indices are into ``grid`` (default the protocol's; a finer one for splatted Gaussians)."""
     if not isinstance(entry, dict):
-        raise ValueError(f"{at}: expected a dict with labels, scores and voxels")
+        raise UserError(f"{at}: expected a dict with labels, scores and voxels")
     unknown = sorted(set(entry) - _SAMPLE_KEYS)
     if unknown:
-        raise ValueError(f"{at}: unknown field(s) {unknown}; allowed {sorted(_SAMPLE_KEYS)}")
+        raise UserError(f"{at}: unknown field(s) {unknown}; allowed {sorted(_SAMPLE_KEYS)}")
     for k in ("labels", "scores"):
         if k not in entry:
-            raise ValueError(f"{at}: missing field {k}")
+            raise UserError(f"{at}: missing field {k}")
     given = [k for k in _VOXEL_KEYS if entry.get(k) is not None]
     if len(given) == 2 and "gaussians" in given:
         # voxels and the raw Gaussians they came from (predict --gaussians): --splat picks these
         given = ["gaussians"] if voxelizer is not None else [k for k in given if k != "gaussians"]
     if len(given) != 1:
-        raise ValueError(f"{at}: give exactly one of {list(_VOXEL_KEYS)} (got {given})")
+        raise UserError(f"{at}: give exactly one of {list(_VOXEL_KEYS)} (got {given})")
     if "voxel_offsets" in entry and given[0] not in ("voxel_index", "gaussians"):
-        raise ValueError(f"{at}: field voxel_offsets goes with voxel_index only")
+        raise UserError(f"{at}: field voxel_offsets goes with voxel_index only")
     labels, scores = _labels_scores(entry, len(protocol.detection_classes), at)
     shape = (grid or protocol.grid).shape
     if given[0] == "gaussians":
         if voxelizer is None:
-            raise ValueError(f"{at}: this prediction carries Gaussians; pass --splat")
+            raise UserError(f"{at}: this prediction carries Gaussians; pass --splat")
         try:
             voxels = voxelizer(entry["gaussians"], labels)
         except ValueError as e:  # the splat's own message names the instance and Gaussian, not the file
-            raise ValueError(f"{at}: {e}") from None
+            raise UserError(f"{at}: {e}") from None
         off, vox = _from_voxel_list(voxels, len(labels), shape, at, "gaussians (splatted)")
     elif given[0] == "voxels":
         off, vox = _from_voxel_list(entry["voxels"], len(labels), shape, at, "voxels")
@@ -328,14 +329,14 @@ def sample_from_entry(entry, protocol: Protocol, at: str, voxelizer: Callable | 
 
 def _from_voxel_list(voxels, n: int, shape, at: str, field: str) -> tuple[np.ndarray, np.ndarray]:
     if not isinstance(voxels, (list, tuple)):
-        raise ValueError(f"{at}: field {field} must be a list of {n} index arrays, "
+        raise UserError(f"{at}: field {field} must be a list of {n} index arrays, "
                          f"got {type(voxels).__name__}")
     if len(voxels) != n:
-        raise ValueError(f"{at}: field {field} has {len(voxels)} entries but labels has {n}")
+        raise UserError(f"{at}: field {field} has {len(voxels)} entries but labels has {n}")
     arrs = [np.asarray(a) for a in voxels]
     lens = np.fromiter((a.shape[0] if a.ndim else -1 for a in arrs), np.int64, count=n)
     if np.any(lens < 0):
-        raise ValueError(f"{at}: field {field}[{int(np.argmax(lens < 0))}] is a scalar, not an index array")
+        raise UserError(f"{at}: field {field}[{int(np.argmax(lens < 0))}] is a scalar, not an index array")
     off = np.zeros(n + 1, np.int64)
     np.cumsum(lens, out=off[1:])
     full = [a for a in arrs if a.size]
@@ -343,27 +344,27 @@ def _from_voxel_list(voxels, n: int, shape, at: str, field: str) -> tuple[np.nda
         return off, np.zeros(0, np.int64)
     ndims = {a.ndim for a in full}
     if len(ndims) != 1:
-        raise ValueError(f"{at}: field {field} mixes linear indices and (M, 3) index arrays")
+        raise UserError(f"{at}: field {field} mixes linear indices and (M, 3) index arrays")
     try:
         flat = np.concatenate(full)
     except ValueError:
-        raise ValueError(f"{at}: field {field} arrays must be (M,) linear or (M, 3) indices") from None
+        raise UserError(f"{at}: field {field} arrays must be (M,) linear or (M, 3) indices") from None
     if flat.dtype.kind not in "iu":
-        raise ValueError(f"{at}: field {field} must hold integer voxel indices, got dtype {flat.dtype}")
+        raise UserError(f"{at}: field {field} must hold integer voxel indices, got dtype {flat.dtype}")
     V = int(np.prod(shape))
     if flat.ndim == 2:
         if flat.shape[1] != 3:
-            raise ValueError(f"{at}: field {field} index arrays must be (M, 3), got (M, {flat.shape[1]})")
+            raise UserError(f"{at}: field {field} index arrays must be (M, 3), got (M, {flat.shape[1]})")
         lim = np.asarray(shape)
         if flat.min() < 0 or np.any(flat.max(axis=0) >= lim):
             inst = _instance_of_bad(off, np.any((flat < 0) | (flat >= lim), axis=1))
-            raise ValueError(f"{at}: field {field}[{inst}] has voxel indices outside the grid {tuple(shape)}")
+            raise UserError(f"{at}: field {field}[{inst}] has voxel indices outside the grid {tuple(shape)}")
         flat = (flat[:, 0].astype(np.int64) * shape[1] + flat[:, 1]) * shape[2] + flat[:, 2]
     else:
         flat = flat.astype(np.int64, copy=False)
         if flat.min() < 0 or flat.max() >= V:
             inst = _instance_of_bad(off, (flat < 0) | (flat >= V))
-            raise ValueError(f"{at}: field {field}[{inst}] has voxel indices outside 0..{V - 1}")
+            raise UserError(f"{at}: field {field}[{inst}] has voxel indices outside 0..{V - 1}")
     if not _segments_strictly_increasing(off, flat):
         off, flat = _sort_unique_segments(off, flat)
     return off, flat
@@ -372,16 +373,16 @@ def _from_voxel_list(voxels, n: int, shape, at: str, field: str) -> tuple[np.nda
 def _from_packed(index, offsets, n: int, shape, at: str) -> tuple[np.ndarray, np.ndarray]:
     """The writer's compact form: instance i owns ``voxel_index[voxel_offsets[i]:voxel_offsets[i+1]]``."""
     if offsets is None:
-        raise ValueError(f"{at}: field voxel_index needs voxel_offsets")
+        raise UserError(f"{at}: field voxel_index needs voxel_offsets")
     off = _int_array(offsets, at, "voxel_offsets")
     vox = _int_array(index, at, "voxel_index")
     if off.shape != (n + 1,) or off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] != len(vox):
-        raise ValueError(f"{at}: field voxel_offsets must be {n + 1} non-decreasing offsets from 0 to "
+        raise UserError(f"{at}: field voxel_offsets must be {n + 1} non-decreasing offsets from 0 to "
                          f"len(voxel_index) = {len(vox)}")
     V = int(np.prod(shape))
     if len(vox) and (vox.min() < 0 or vox.max() >= V):
         inst = _instance_of_bad(off, (vox < 0) | (vox >= V))
-        raise ValueError(f"{at}: field voxel_index (instance {inst}) has voxel indices outside 0..{V - 1}")
+        raise UserError(f"{at}: field voxel_index (instance {inst}) has voxel indices outside 0..{V - 1}")
     if not _segments_strictly_increasing(off, vox):
         off, vox = _sort_unique_segments(off, vox)
     return off, vox
@@ -418,13 +419,13 @@ def _sort_unique_segments(off, vox):
 def _from_instance_grid(grid, n: int, shape, at: str) -> tuple[np.ndarray, np.ndarray]:
     g = np.asarray(grid)
     if g.shape != tuple(shape) or g.dtype.kind not in "iu":
-        raise ValueError(f"{at}: field instance_grid must be an integer array of shape {tuple(shape)}, "
+        raise UserError(f"{at}: field instance_grid must be an integer array of shape {tuple(shape)}, "
                          f"got dtype {g.dtype} shape {g.shape}")
     flat = g.reshape(-1)
     vox = np.flatnonzero(flat >= 0)
     inst = flat[vox].astype(np.int64)
     if len(inst) and inst.max() >= n:
-        raise ValueError(f"{at}: field instance_grid has instance index {int(inst.max())} "
+        raise UserError(f"{at}: field instance_grid has instance index {int(inst.max())} "
                          f"but only {n} labels")
     order = np.argsort(inst, kind="stable")
     off = np.zeros(n + 1, np.int64)
@@ -435,31 +436,31 @@ def _from_instance_grid(grid, n: int, shape, at: str) -> tuple[np.ndarray, np.nd
 def validate_detections(det, protocol: Protocol, at: str) -> dict:
     """Check an optional ``detections`` entry; return it as numpy arrays (boxes float64 (D, 9))."""
     if not isinstance(det, dict):
-        raise ValueError(f"{at}: field detections must be a dict")
+        raise UserError(f"{at}: field detections must be a dict")
     unknown = sorted(set(det) - _DET_KEYS)
     missing = sorted({"boxes", "labels", "scores"} - set(det))
     if unknown or missing:
-        raise ValueError(f"{at}: field detections has unknown keys {unknown} / lacks {missing}")
+        raise UserError(f"{at}: field detections has unknown keys {unknown} / lacks {missing}")
     boxes = np.asarray(det["boxes"], dtype=np.float64)
     if boxes.size == 0:
         boxes = boxes.reshape(0, 9)
     if boxes.ndim != 2 or boxes.shape[1] != 9:
-        raise ValueError(f"{at}: field detections.boxes must be (D, 9) [x,y,z,l,w,h,yaw,vx,vy], "
+        raise UserError(f"{at}: field detections.boxes must be (D, 9) [x,y,z,l,w,h,yaw,vx,vy], "
                          f"got {boxes.shape}")
     if not np.all(np.isfinite(boxes)):
-        raise ValueError(f"{at}: field detections.boxes has NaN or infinite values")
+        raise UserError(f"{at}: field detections.boxes has NaN or infinite values")
     labels, scores = _labels_scores(det, len(protocol.detection_classes), f"{at} detections")
     out = {"boxes": boxes, "labels": labels, "scores": scores}
     for k in ("cls_scores", "track_ids"):
         if k in det:
             a = np.asarray(det[k])
             if a.shape != (len(boxes),):
-                raise ValueError(f"{at}: field detections.{k} has shape {a.shape}, expected ({len(boxes)},)")
+                raise UserError(f"{at}: field detections.{k} has shape {a.shape}, expected ({len(boxes)},)")
             if k == "cls_scores" and (a.dtype.kind not in "fiu" or not np.all(np.isfinite(a))):
-                raise ValueError(f"{at}: field detections.cls_scores must be finite numbers")
+                raise UserError(f"{at}: field detections.cls_scores must be finite numbers")
             out[k] = a
     if len(labels) != len(boxes):
-        raise ValueError(f"{at}: detections.boxes ({len(boxes)}) and labels ({len(labels)}) differ in length")
+        raise UserError(f"{at}: detections.boxes ({len(boxes)}) and labels ({len(labels)}) differ in length")
     return out
 
 
@@ -502,7 +503,7 @@ class PredictionWriter:
         """Entries already in the written form (read back from another file of this format)."""
         dup = [t for t in entries if t in self.results]
         if dup:
-            raise ValueError(f"{self.path}: sample {dup[0]} added twice")
+            raise UserError(f"{self.path}: sample {dup[0]} added twice")
         self.results.update(entries)
 
     def add(self, sample_token: str, labels, scores, voxels, detections: dict | None = None,
@@ -510,7 +511,7 @@ class PredictionWriter:
         token = str(sample_token)
         at = f"{self.path}: sample {token}"
         if token in self.results:
-            raise ValueError(f"{at}: added twice")
+            raise UserError(f"{at}: added twice")
         raw = {"labels": labels, "scores": scores, "voxels": list(voxels)}
         pred = sample_from_entry(raw, self.protocol, at)
         # packed (one index array per sample): a million small arrays would cost 3x in memory
@@ -523,7 +524,7 @@ class PredictionWriter:
             entry["gaussians"] = {k: np.asarray(v) for k, v in gaussians.items()}
             n = len(entry["labels"])
             if any(len(v) != n for v in entry["gaussians"].values()):
-                raise ValueError(f"{at}: field gaussians must have {n} instances like labels")
+                raise UserError(f"{at}: field gaussians must have {n} instances like labels")
         self.results[token] = entry
 
     def write(self) -> None:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.safe_pickle import safe_load
 from guide_bench.formats import nuscenes
 
@@ -49,7 +50,7 @@ class ScenePoses:
     def origins(self, token: str) -> np.ndarray:
         """(T, 3) float64 ego-frame origins of sample ``token``, T <= 8."""
         if token not in self.index:
-            raise ValueError(f"{self.where}: no keyframe pose for sample {token}")
+            raise UserError(f"{self.where}: no keyframe pose for sample {token}")
         scene, ref = self.index[token]
         frames = self.scenes[scene]
         ref_lidar_from_global = np.linalg.inv(self._pose(frames[ref]))
@@ -93,9 +94,9 @@ def _vec(info, key, n, where):
     try:
         a = np.asarray(info[key], np.float64).reshape(-1)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: field {key} is not numeric ({e})") from None
+        raise UserError(f"{where}: field {key} is not numeric ({e})") from None
     if a.shape != (n,) or not np.isfinite(a).all():
-        raise ValueError(f"{where}: field {key} must be {n} finite numbers")
+        raise UserError(f"{where}: field {key} must be {n} finite numbers")
     return a
 
 
@@ -105,16 +106,16 @@ def poses_from_infos(path: str | os.PathLike) -> ScenePoses:
     data = safe_load(path)
     infos = data.get("infos") if isinstance(data, dict) else data
     if not isinstance(infos, list):
-        raise ValueError(f"{path}: expected a dict with an 'infos' list (mmdet3d infos)")
+        raise UserError(f"{path}: expected a dict with an 'infos' list (mmdet3d infos)")
     frames: dict[str, list[Keyframe]] = {}
     for n, info in enumerate(infos):
         where = f"{path}: infos[{n}]"
         if not isinstance(info, dict) or any(k not in info for k in _KEYS):
-            raise ValueError(f"{where}: entry lacks one of {list(_KEYS)}")
+            raise UserError(f"{where}: entry lacks one of {list(_KEYS)}")
         try:
             ts = int(info["timestamp"])
         except (TypeError, ValueError):
-            raise ValueError(f"{where}: field timestamp is not an integer") from None
+            raise UserError(f"{where}: field timestamp is not an integer") from None
         frames.setdefault(str(info["scene_token"]), []).append(Keyframe(
             str(info["token"]), ts, _vec(info, "lidar2ego_translation", 3, where),
             _vec(info, "lidar2ego_rotation", 4, where), _vec(info, "ego2global_translation", 3, where),

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import read_npy_file
 from guide_bench.formats.occ3d import read_npz_fields
 
@@ -71,21 +72,21 @@ class SemanticPredictions:
     def _semantic_key(self, arrays, names, where) -> str:
         if self.pred_key:
             if self.pred_key not in arrays:
-                raise ValueError(f"{where}: no field {self.pred_key!r} (has {names})")
+                raise UserError(f"{where}: no field {self.pred_key!r} (has {names})")
             return self.pred_key
         found = [k for k in SEMANTIC_KEYS if k in arrays]
         if len(found) > 1:
-            raise ValueError(f"{where}: fields {found} could each be the prediction; choose one (--pred-key)")
+            raise UserError(f"{where}: fields {found} could each be the prediction; choose one (--pred-key)")
         if found:
             return found[0]
         if FALLBACK_KEY in arrays:
             return FALLBACK_KEY
-        raise ValueError(f"{where}: no semantic field {list(SEMANTIC_KEYS)} (has {names})")
+        raise UserError(f"{where}: no semantic field {list(SEMANTIC_KEYS)} (has {names})")
 
     def _grid(self, a: np.ndarray, key: str, where: str) -> np.ndarray:
         n = int(np.prod(self.shape))
         if a.dtype.kind not in "ui" or not (tuple(a.shape) == self.shape or a.shape == (n,)):
-            raise ValueError(f"{where}: field {key} is {a.dtype}{tuple(a.shape)}, expected an integer grid "
+            raise UserError(f"{where}: field {key} is {a.dtype}{tuple(a.shape)}, expected an integer grid "
                              f"{self.shape} (or {n} voxels flat)")
         return a.reshape(self.shape)
 
@@ -93,7 +94,7 @@ class SemanticPredictions:
         if a.size and (a.min() < 0 or a.max() > self.free):
             bad = (a < 0) | ((a > self.free) & (a != self.ignore))
             if bad.any():
-                raise ValueError(f"{where}: {what} has label {int(a[bad].flat[0])}, expected 0..{self.free} "
+                raise UserError(f"{where}: {what} has label {int(a[bad].flat[0])}, expected 0..{self.free} "
                                  f"or {self.ignore}")
         return a.astype(np.uint8)
 
@@ -101,24 +102,24 @@ class SemanticPredictions:
         try:
             a = read_npy_file(path)
         except (OSError, EOFError, ValueError) as e:
-            raise ValueError(f"{where}: not a readable .npy ({e})") from None
+            raise UserError(f"{where}: not a readable .npy ({e})") from None
         if a.ndim != 2 or a.shape[1] != 4 or a.dtype.kind not in "uif":
-            raise ValueError(f"{where}: sparse prediction is {a.dtype}{a.shape}, expected [N, 4] rows "
+            raise UserError(f"{where}: sparse prediction is {a.dtype}{a.shape}, expected [N, 4] rows "
                              "(x, y, z, label)")
         rows = a.astype(np.int64)
         if a.dtype.kind == "f" and not (np.isfinite(a).all() and (rows == a).all()):
-            raise ValueError(f"{where}: sparse prediction has non-integer values")
+            raise UserError(f"{where}: sparse prediction has non-integer values")
         ijk, lab = rows[:, :3], rows[:, 3]
         outside = ((ijk < 0) | (ijk >= self.shape)).any(axis=1)
         if outside.any():
-            raise ValueError(f"{where}: sparse row {int(np.flatnonzero(outside)[0])} index "
+            raise UserError(f"{where}: sparse row {int(np.flatnonzero(outside)[0])} index "
                              f"{ijk[outside][0].tolist()} is outside the grid {self.shape}")
         lab = self._labels(lab, "the label column", where)
         flat = np.ravel_multi_index(tuple(ijk.T), self.shape)
         uniq, first, count = np.unique(flat, return_index=True, return_counts=True)
         if len(uniq) != len(flat):
             row = int(first[np.argmax(count > 1)])
-            raise ValueError(f"{where}: sparse prediction lists voxel {ijk[row].tolist()} twice")
+            raise UserError(f"{where}: sparse prediction lists voxel {ijk[row].tolist()} twice")
         grid = np.full(int(np.prod(self.shape)), self.free, np.uint8)
         grid[flat] = lab
         return grid.reshape(self.shape)
@@ -130,11 +131,11 @@ class SemanticPredictions:
         gt = set(gt_tokens)
         extra = [t for t in self.tokens if t not in gt]
         if extra:
-            raise ValueError(f"{self.files[extra[0]]}: sample {extra[0]} is not in the GT "
+            raise UserError(f"{self.files[extra[0]]}: sample {extra[0]} is not in the GT "
                              f"({len(extra)} prediction files are not)")
         missing = sorted(gt - set(self.files))
         if missing and not allow_missing:
-            raise ValueError(f"{self.root}: no prediction for {len(missing)} GT samples, e.g. {missing[0]} "
+            raise UserError(f"{self.root}: no prediction for {len(missing)} GT samples, e.g. {missing[0]} "
                              "(--allow-missing scores them as all free)")
         return missing
 
@@ -146,19 +147,19 @@ def open_semantic_predictions(path, shape, pred_key: str | None = None, n_classe
     if not root.exists():
         raise FileNotFoundError(f"semantic prediction directory {root} does not exist")
     if not root.is_dir():
-        raise ValueError(f"{root}: expected a directory of per-sample prediction files")
+        raise UserError(f"{root}: expected a directory of per-sample prediction files")
     found = _scan(root)
     layouts = [k for k, v in found.items() if v]
     if not layouts:
-        raise ValueError(f"{root}: no prediction files (<token>.npz, <scene>_<token>.npz, "
+        raise UserError(f"{root}: no prediction files (<token>.npz, <scene>_<token>.npz, "
                          "<scene>/<token>/labels.npz or <token>.npy)")
     if len(layouts) > 1:
-        raise ValueError(f"{root}: mixes prediction layouts {layouts}; keep one per directory")
+        raise UserError(f"{root}: mixes prediction layouts {layouts}; keep one per directory")
     layout = layouts[0]
     files = {}
     for token, p in found[layout]:
         if token in files:
-            raise ValueError(f"{root}: sample {token} has two files, {files[token]} and {p}")
+            raise UserError(f"{root}: sample {token} has two files, {files[token]} and {p}")
         files[token] = p
     return SemanticPredictions(root, layout, files, shape, pred_key, n_classes, ignore)
 

@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from guide_bench.core.errors import UserError
+
 
 def _conv_bn(cin, cout, k, stride=1):
     return nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout)
@@ -73,7 +75,7 @@ class ResNet(nn.Module):
     def __init__(self, depth=50, width=64, out_indices=(0, 1, 2, 3)):
         super().__init__()
         if depth not in LAYOUTS:
-            raise ValueError(f"ResNet depth {depth}: use one of {sorted(LAYOUTS)}")
+            raise UserError(f"ResNet depth {depth}: use one of {sorted(LAYOUTS)}")
         block, counts = LAYOUTS[depth]
         self.out_indices = tuple(out_indices)
         self.conv1 = nn.Conv2d(3, width, 7, 2, 3, bias=False)

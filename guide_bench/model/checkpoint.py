@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from guide_bench.core.errors import UserError
 from guide_bench.model.config import ModelConfig, load_config
 
 FORMAT = "guide-bench-model"
@@ -67,12 +68,12 @@ def write_safetensors(path, tensors: dict[str, torch.Tensor], meta: dict[str, st
 
     bad = [k for k, v in meta.items() if not isinstance(k, str) or not isinstance(v, str)]
     if bad:
-        raise ValueError(f"{path}: safetensors metadata must map strings to strings ({bad[0]!r})")
+        raise UserError(f"{path}: safetensors metadata must map strings to strings ({bad[0]!r})")
     items = sorted(tensors.items(), key=lambda kv: (-kv[1].element_size(), kv[0]))
     header, blobs, offset = {"__metadata__": dict(sorted(meta.items()))}, [], 0
     for name, t in items:
         if t.dtype not in _DTYPES:
-            raise ValueError(f"{path}: tensor {name} has dtype {t.dtype}, which safetensors cannot hold")
+            raise UserError(f"{path}: tensor {name} has dtype {t.dtype}, which safetensors cannot hold")
         blob = t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
         header[name] = {"dtype": _DTYPES[t.dtype], "shape": list(t.shape),
                         "data_offsets": [offset, offset + len(blob)]}
@@ -91,26 +92,26 @@ def _parse_header(path: Path, head: bytes, size: int) -> tuple[dict, dict]:
     """(metadata, tensor entries) of a safetensors file from its first bytes; checks that the
     header and every tensor's bytes fit in the ``size`` bytes of the file."""
     if size < 8:
-        raise ValueError(f"{path}: not a safetensors file ({size} bytes; truncated?)")
+        raise UserError(f"{path}: not a safetensors file ({size} bytes; truncated?)")
     (n,) = struct.unpack("<Q", head[:8])
     if n > size - 8:
-        raise ValueError(f"{path}: truncated safetensors file (the header says {n} bytes, the file has "
+        raise UserError(f"{path}: truncated safetensors file (the header says {n} bytes, the file has "
                          f"{size - 8} after the length)")
     try:
         header = json.loads(head[8:8 + n])
     except ValueError:
-        raise ValueError(f"{path}: not a safetensors file (its header is not JSON)") from None
+        raise UserError(f"{path}: not a safetensors file (its header is not JSON)") from None
     if not isinstance(header, dict):
-        raise ValueError(f"{path}: not a safetensors file (its header is not a JSON object)")
+        raise UserError(f"{path}: not a safetensors file (its header is not a JSON object)")
     meta = header.pop("__metadata__", None) or {}
     try:
         end = max((int(e["data_offsets"][1]) for e in header.values()), default=0)
     except (TypeError, KeyError, IndexError, ValueError):
-        raise ValueError(f"{path}: not a safetensors file (a tensor entry without data_offsets)") from None
+        raise UserError(f"{path}: not a safetensors file (a tensor entry without data_offsets)") from None
     if not isinstance(meta, dict):
-        raise ValueError(f"{path}: not a safetensors file (its __metadata__ is not an object)")
+        raise UserError(f"{path}: not a safetensors file (its __metadata__ is not an object)")
     if 8 + n + end > size:
-        raise ValueError(f"{path}: truncated safetensors file ({size} bytes, its tensors need {8 + n + end})")
+        raise UserError(f"{path}: truncated safetensors file ({size} bytes, its tensors need {8 + n + end})")
     return dict(meta), header
 
 
@@ -167,7 +168,7 @@ def read_checkpoint(path) -> Checkpoint:
         try:
             sd = load(data)
         except Exception as e:  # safetensors raises its own error types
-            raise ValueError(f"{path}: not a readable safetensors file ({e})") from None
+            raise UserError(f"{path}: not a readable safetensors file ({e})") from None
         return Checkpoint(path, sd, meta, sha)
     obj = torch_load(path, data)
     meta = {}
@@ -175,7 +176,7 @@ def read_checkpoint(path) -> Checkpoint:
         meta = obj.get("meta") if isinstance(obj.get("meta"), dict) else {}
         obj = obj["state_dict"]
     if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
-        raise ValueError(f"{path}: expected a dict of tensors (or an mmcv checkpoint with 'state_dict')")
+        raise UserError(f"{path}: expected a dict of tensors (or an mmcv checkpoint with 'state_dict')")
     sd = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in obj.items()}
     return Checkpoint(path, sd, meta, sha)
 
@@ -203,9 +204,9 @@ def torch_load(path, data: bytes | None = None, what: str = "torch checkpoint"):
         data = _existing(path).read_bytes()
     if data[:4] == b"PK\x03\x04":
         if not zipfile.is_zipfile(io.BytesIO(data)):
-            raise ValueError(f"{path}: truncated or corrupt {what} (a zip archive without its directory)")
+            raise UserError(f"{path}: truncated or corrupt {what} (a zip archive without its directory)")
     elif data[:1] != b"\x80":  # neither torch's zip format nor a (legacy torch) pickle
-        raise ValueError(f"{path}: not a {what} (neither a torch zip archive nor a pickle; "
+        raise UserError(f"{path}: not a {what} (neither a torch zip archive nor a pickle; "
                          f"{len(data)} bytes starting {data[:8]!r})")
     try:
         with torch.serialization.safe_globals(_numpy_globals()):
@@ -213,10 +214,10 @@ def torch_load(path, data: bytes | None = None, what: str = "torch checkpoint"):
     except pickle.UnpicklingError as e:
         found = re.search(r"GLOBAL ([\w.]+)", str(e))
         needs = f"needs {found.group(1)}" if found else "holds objects other than tensors and plain data"
-        raise ValueError(f"{path}: refused: the {what}'s pickle {needs}; only tensors and plain data "
+        raise UserError(f"{path}: refused: the {what}'s pickle {needs}; only tensors and plain data "
                          "are loaded, no code from a file is run") from None
     except (RuntimeError, EOFError, OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{path}: truncated or corrupt {what} ({_first_sentence(e)})") from None
+        raise UserError(f"{path}: truncated or corrupt {what} ({_first_sentence(e)})") from None
 
 
 def _first_sentence(e: Exception) -> str:
@@ -240,7 +241,7 @@ def check_state_dict(model: torch.nn.Module, sd: dict, where: str) -> None:
     if shapes:
         problems.append(f"{len(shapes)} shape mismatch(es): {_short(shapes)}")
     if problems:
-        raise ValueError(f"{where}: does not fit config {getattr(model, 'cfg', None) and model.cfg.name}: "
+        raise UserError(f"{where}: does not fit config {getattr(model, 'cfg', None) and model.cfg.name}: "
                          + "; ".join(problems))
 
 
@@ -268,7 +269,7 @@ def _config_of(meta: dict, where) -> ModelConfig | None:
     try:
         return load_config(json.loads(meta["config"]))
     except ValueError as e:
-        raise ValueError(f"{where}: the embedded model config is not usable ({e})") from None
+        raise UserError(f"{where}: the embedded model config is not usable ({e})") from None
 
 
 def config_of_checkpoint(path) -> ModelConfig | None:
@@ -407,14 +408,14 @@ def latest_checkpoint(run: Path) -> Path | None:
     try:
         d = json.loads(p.read_text())
     except (ValueError, UnicodeDecodeError) as e:
-        raise ValueError(f"{p}: not JSON ({e}); it should read "
+        raise UserError(f"{p}: not JSON ({e}); it should read "
                          '{"step": N, "dir": "step_NNNNNN"}') from None
     name = d.get("dir") if isinstance(d, dict) else None
     if not isinstance(name, str) or not _STEP_DIR.fullmatch(name):
-        raise ValueError(f"{p}: field dir must name a checkpoint directory step_NNNNNN, got {name!r}")
+        raise UserError(f"{p}: field dir must name a checkpoint directory step_NNNNNN, got {name!r}")
     ck = p.parent / name
     if not (ck / WEIGHTS).is_file():
-        raise ValueError(f"{p}: points to {ck}, which holds no {WEIGHTS}")
+        raise UserError(f"{p}: points to {ck}, which holds no {WEIGHTS}")
     return ck
 
 
@@ -425,7 +426,7 @@ def read_training_state(ck: Path) -> dict:
     state = torch_load(_existing(path), what="training state")
     missing = [k for k in STATE_KEYS if not isinstance(state, dict) or k not in state]
     if missing:
-        raise ValueError(f"{path}: not a training state (missing {', '.join(missing)})")
+        raise UserError(f"{path}: not a training state (missing {', '.join(missing)})")
     if not isinstance(state["step"], int) or not isinstance(state["torch_rng"], torch.Tensor):
-        raise ValueError(f"{path}: field step must be an int and torch_rng a tensor")
+        raise UserError(f"{path}: field step must be an int and torch_rng a tensor")
     return state

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
+
 CONFIG_NAMES = ("official", "tiny", "tiny-synth")
 
 
@@ -76,15 +78,15 @@ def _from_dict(d: dict, where: str) -> ModelConfig:
     required = [n for n, f in fields.items()
                 if f.default is dataclasses.MISSING and n not in d]
     if unknown or required:
-        raise ValueError(f"{where}: model config has unknown fields {unknown} / lacks {required}")
+        raise UserError(f"{where}: model config has unknown fields {unknown} / lacks {required}")
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
     cfg = ModelConfig(**kw)
     if cfg.embed_dims % cfg.num_groups or (2 * cfg.embed_dims) % cfg.num_heads:
-        raise ValueError(f"{where}: embed_dims {cfg.embed_dims} must divide by num_groups and num_heads")
+        raise UserError(f"{where}: embed_dims {cfg.embed_dims} must divide by num_groups and num_heads")
     if cfg.num_cached >= cfg.num_queries:
-        raise ValueError(f"{where}: num_cached ({cfg.num_cached}) must be below num_queries")
+        raise UserError(f"{where}: num_cached ({cfg.num_cached}) must be below num_queries")
     if sum(cfg.anchor_encoder_dims) != cfg.embed_dims or sum(cfg.gs_encoder_dims) != cfg.embed_dims:
-        raise ValueError(f"{where}: encoder widths must sum to embed_dims {cfg.embed_dims}")
+        raise UserError(f"{where}: encoder widths must sum to embed_dims {cfg.embed_dims}")
     return cfg
 
 
@@ -104,5 +106,5 @@ def load_config(name_or_path: str | Path | dict | ModelConfig = "tiny") -> Model
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+        raise UserError(f"{path}: not valid JSON ({e})") from None
     return _from_dict(data, str(path))

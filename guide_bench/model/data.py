@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.geometry import quat_to_matrix
 from guide_bench.formats import nuscenes
 
@@ -64,7 +65,7 @@ def records_from_nusc(root, version: str = "v1.0-trainval", split: str = "val") 
                            rigid(k.ego2global_rotation, k.ego2global_translation))
         for cam, c in nuscenes.sensor_records(tables, k.sample, CAMERAS).items():
             if c.intrinsic.shape != (3, 3):
-                raise ValueError(f"{tables.where}: sample {k.token}: field camera_intrinsic of {cam} is "
+                raise UserError(f"{tables.where}: sample {k.token}: field camera_intrinsic of {cam} is "
                                  f"{c.intrinsic.tolist()}, expected a 3x3 matrix")
             rec.cams.append(CameraRecord(root / c.filename, c.intrinsic,
                                          rigid(c.sensor2ego_rotation, c.sensor2ego_translation),
@@ -81,7 +82,7 @@ def records_from_infos(infos_path, data_root) -> list[SampleRecord]:
     data = safe_load(infos_path)
     infos = data.get("infos") if isinstance(data, dict) else data
     if not isinstance(infos, list):
-        raise ValueError(f"{infos_path}: not an infos file (expected a dict with a list 'infos')")
+        raise UserError(f"{infos_path}: not an infos file (expected a dict with a list 'infos')")
     out = []
     for i, info in enumerate(infos):
         where = f"{infos_path}: infos[{i}]"
@@ -96,7 +97,7 @@ def records_from_infos(infos_path, data_root) -> list[SampleRecord]:
                                              rigid(c["sensor2ego_rotation"], c["sensor2ego_translation"]),
                                              rigid(c["ego2global_rotation"], c["ego2global_translation"])))
         except KeyError as e:
-            raise ValueError(f"{where}: missing field {e}") from None
+            raise UserError(f"{where}: missing field {e}") from None
         out.append(rec)
     return order_records(out)
 
@@ -118,7 +119,7 @@ def augmentation(src_wh, out_wh) -> tuple[float, int, tuple[int, int]]:
     new = (int(src_wh[0] * s), int(src_wh[1] * s))
     top = new[1] - out_wh[1]
     if top < 0:
-        raise ValueError(f"image {src_wh} resized by {s:.3f} is {new}, lower than the network input "
+        raise UserError(f"image {src_wh} resized by {s:.3f} is {new}, lower than the network input "
                          f"{out_wh}")
     return s, top, new
 
@@ -145,7 +146,7 @@ def load_frame(rec: SampleRecord, image_size) -> dict:
         try:
             with Image.open(cam.path) as im:
                 if cam.size is not None and im.size != cam.size:  # the intrinsic would not match the pixels
-                    raise ValueError(f"{cam.path}: camera image of sample {rec.token} ({name}) is "
+                    raise UserError(f"{cam.path}: camera image of sample {rec.token} ({name}) is "
                                      f"{im.size[0]}x{im.size[1]} pixels, its sample_data (and intrinsic) "
                                      f"{cam.size[0]}x{cam.size[1]}")
                 im = im.convert("RGB")
@@ -153,7 +154,7 @@ def load_frame(rec: SampleRecord, image_size) -> dict:
                 im = im.resize(new, Image.BICUBIC).crop((0, top, W, top + H))  # PIL default, as released
                 imgs.append(np.asarray(im, np.uint8))
         except OSError as e:
-            raise ValueError(f"{cam.path}: cannot decode the image of sample {rec.token} ({name}): "
+            raise UserError(f"{cam.path}: cannot decode the image of sample {rec.token} ({name}): "
                              f"{e}") from None
         projs.append(projection_matrix(rec, cam, s, top))
     return {"img": np.stack(imgs), "projection_mat": np.stack(projs).astype(np.float32),

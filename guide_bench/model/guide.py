@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from guide_bench.core.errors import UserError
 from guide_bench.model.backbone import build_backbone, build_depth_branch, build_neck, focal_from_projection
 from guide_bench.model.config import ModelConfig
 from guide_bench.model.deformable import FeatureTables
@@ -33,7 +34,7 @@ class GUIDE(nn.Module):
     def set_quirks(self, quirks: str) -> None:
         """``release`` or ``fixed`` (QUIRKS): which behaviour of the instance bank runs."""
         if quirks not in QUIRKS:
-            raise ValueError(f"quirks must be one of {list(QUIRKS)}, not {quirks!r}")
+            raise UserError(f"quirks must be one of {list(QUIRKS)}, not {quirks!r}")
         self.quirks = quirks
         self.head.det_head.instance_bank.quirks = quirks
 
@@ -50,11 +51,11 @@ class GUIDE(nn.Module):
     def forward(self, batch: dict) -> dict:
         missing = [k for k in BATCH_KEYS if k not in batch]
         if missing:
-            raise ValueError(f"GUIDE.forward: batch lacks {missing}")
+            raise UserError(f"GUIDE.forward: batch lacks {missing}")
         img = batch["img"]
         B, N = img.shape[:2]
         if N != self.cfg.num_cameras:
-            raise ValueError(f"GUIDE.forward: img has {N} cameras, config {self.cfg.name} wants "
+            raise UserError(f"GUIDE.forward: img has {N} cameras, config {self.cfg.name} wants "
                              f"{self.cfg.num_cameras}")
         feats = self.extract_features(img)
         tables = FeatureTables(feats, B, N, self.cfg.num_groups)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from guide_bench.core.errors import UserError
 from guide_bench.model.attention import AsymmetricFFN, DecoupledAttention
 from guide_bench.model.deformable import BoxKeyPoints, DeformableAggregation, GaussianKeyPoints
 from guide_bench.model.encoders import build_encoders
@@ -51,7 +52,7 @@ def build_layer(op: str, cfg) -> nn.Module:
         return DecoupledAttention(2 * C, cfg.num_heads, cfg.dropout)
     if op == "sparse_conv":
         return SparseConv3D(C, cfg.pc_range, cfg.sparse_voxel, cfg.sparse_kernel)
-    raise ValueError(f"unknown operation {op!r}")
+    raise UserError(f"unknown operation {op!r}")
 
 
 class DetHead(nn.Module):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from guide_bench.core.errors import UserError
 from guide_bench.model import state as S
 
 TOP_K = 300
@@ -37,7 +38,7 @@ def decode(out: dict, top_k: int = TOP_K, layer: int = -1, quirks: str = "fixed"
     for a Gaussian layer, gs_means / gs_scales / gs_quats (n, K, .). ``quirks``: "release"
     emits cls_scores in the top-k order (the released decoder), "fixed" aligned with the boxes."""
     if quirks not in ("release", "fixed"):
-        raise ValueError(f"quirks must be 'release' or 'fixed', not {quirks!r}")
+        raise UserError(f"quirks must be 'release' or 'fixed', not {quirks!r}")
     last = out["layers"][layer]
     prob = _wide(last["cls"]).sigmoid()
     cls_scores, labels = prob.max(dim=-1)
@@ -82,7 +83,7 @@ def label_map(class_names, protocol) -> np.ndarray:
     det = list(protocol.detection_classes)
     missing = [c for c in class_names if c not in det]
     if missing:
-        raise ValueError(f"model classes {missing} are not detection classes of protocol {protocol.name}")
+        raise UserError(f"model classes {missing} are not detection classes of protocol {protocol.name}")
     return np.array([det.index(c) for c in class_names], np.int64)
 
 
@@ -98,7 +99,7 @@ def to_prediction(dec: dict, protocol, class_names, with_gaussians: bool = False
     from guide_bench.splat import splat_instances
 
     if voxels_from not in VOXELS_FROM:
-        raise ValueError(f"voxels_from must be one of {list(VOXELS_FROM)}, got {voxels_from!r}")
+        raise UserError(f"voxels_from must be one of {list(VOXELS_FROM)}, got {voxels_from!r}")
 
     lab = label_map(class_names, protocol)
     labels = lab[dec["labels"]]

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from guide_bench.core.errors import UserError
 from guide_bench.model import build_model, data, postprocess
 from guide_bench.model import checkpoint as ckpt
 from guide_bench.model.config import load_config
@@ -28,7 +29,7 @@ def resolve_temporal(temporal: str, checkpoint, checkpoint_meta: dict | None = N
     single-frame checkpoint never saw cached instances: docs/model.md); random weights and
     released checkpoints use it. ``checkpoint_meta``: the file's metadata if already read."""
     if temporal not in TEMPORAL_CHOICES:
-        raise ValueError(f"temporal must be one of {TEMPORAL_CHOICES}, not {temporal!r}")
+        raise UserError(f"temporal must be one of {TEMPORAL_CHOICES}, not {temporal!r}")
     if temporal != "auto":
         return temporal == "on"
     trained = ckpt.temporal_of_checkpoint(checkpoint, checkpoint_meta) if checkpoint is not None else None
@@ -42,7 +43,7 @@ def resolve_quirks(quirks: str | None, checkpoint) -> str:
         released = checkpoint is not None and Path(checkpoint).suffix != ".safetensors"
         return "release" if released else "fixed"
     if quirks not in QUIRKS:
-        raise ValueError(f"--quirks must be one of {list(QUIRKS)}, not {quirks!r}")
+        raise UserError(f"--quirks must be one of {list(QUIRKS)}, not {quirks!r}")
     return quirks
 
 
@@ -123,7 +124,7 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     outputs = [(Path(out), voxels_from)]
     if boxes_out is not None:
         if voxels_from == "boxes" or Path(boxes_out).resolve() == Path(out).resolve():
-            raise ValueError("--boxes-out needs --voxels-from gaussians and another file than --out")
+            raise UserError("--boxes-out needs --voxels-from gaussians and another file than --out")
         outputs.append((Path(boxes_out), "boxes"))
     parts_dirs = [o.with_name(o.name + ".parts") for o, _ in outputs]
     # cluster workers run the explicit count or 1 (what Dask gives a worker): record what they use
@@ -184,10 +185,10 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
 def check_predict_options(samples, threads, occ_threshold) -> None:
     """One line for a numeric option out of range (before any work)."""
     if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int) or samples < 1):
-        raise ValueError(f"--samples must be an integer >= 1, got {samples!r}")
+        raise UserError(f"--samples must be an integer >= 1, got {samples!r}")
     check_threads(threads)
     if not 0.0 <= float(occ_threshold) < 1.0:
-        raise ValueError(f"--occ-threshold must be in [0, 1), got {occ_threshold}")
+        raise UserError(f"--occ-threshold must be in [0, 1), got {occ_threshold}")
 
 
 def _run_threads(threads, parts: Path, protocol) -> int:
@@ -231,7 +232,7 @@ def _done_parts(parts: Path, meta: dict, protocol) -> set[str]:
     for token in done:
         m = read_predictions(parts / f"{token}.pkl", protocol).meta.get("model") or {}
         if tuple(m.get(k) for k in RESUME_KEYS) != tuple(meta[k] for k in RESUME_KEYS):
-            raise ValueError(f"{parts / (token + '.pkl')}: left by a run with another model or options; "
+            raise UserError(f"{parts / (token + '.pkl')}: left by a run with another model or options; "
                              f"delete {parts} to start over")
     return done
 
@@ -262,7 +263,7 @@ def predict_scene_part(records, parts_dirs, config, checkpoint, device, gaussian
     model, own = _worker_model(config, checkpoint, device)
     meta = metas[0]
     if own["checkpoint_sha256"] != meta["checkpoint_sha256"] or own["config"] != meta["config"]:
-        raise ValueError(f"{checkpoint}: the checkpoint or config this worker reads differs from the "
+        raise UserError(f"{checkpoint}: the checkpoint or config this worker reads differs from the "
                          "client's; the workers must see the same files (docs/cluster.md)")
     protocol = protocol_from_dict(protocol_dict)
     scene = records[0].scene_token

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
 from guide_bench.model import checkpoint as ckpt
 
 
@@ -15,9 +16,9 @@ def ship(src: Path, dst: Path, note: dict | None = None) -> int:
     the metadata. Returns the size of ``dst`` in bytes."""
     ck = ckpt.read_checkpoint(src)
     if ck.config is None:
-        raise ValueError(f"{src}: not a guide-bench model checkpoint (no embedded config)")
+        raise UserError(f"{src}: not a guide-bench model checkpoint (no embedded config)")
     if note is not None and not isinstance(note, dict):
-        raise ValueError(f"--note must be a JSON object, got {type(note).__name__}")
+        raise UserError(f"--note must be a JSON object, got {type(note).__name__}")
     half = {k: v.half() if v.is_floating_point() else v for k, v in ck.state_dict.items()}
     extra = {k: json.dumps(v) for k, v in (note or {}).items()}
     ckpt.write_safetensors(dst, half, {**ck.meta, "dtype": "float16", "source": Path(src).name, **extra})

@@ -33,6 +33,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from guide_bench.core.errors import UserError
+
 _MAX_LOOKUP = 1 << 25  # key spaces up to this (128 MB of int32) use a lookup table
 
 
@@ -49,12 +51,12 @@ def spatial_shape(idx: torch.Tensor) -> torch.Tensor:
 
 def _check(idx, kernel, shape):
     if idx.dim() != 3 or idx.shape[-1] != 3 or idx.dtype not in (torch.int32, torch.int64):
-        raise ValueError(f"SubM: voxel indices must be an integer [B, M, 3] tensor, got {tuple(idx.shape)} "
+        raise UserError(f"SubM: voxel indices must be an integer [B, M, 3] tensor, got {tuple(idx.shape)} "
                          f"{idx.dtype}")
     if kernel % 2 != 1:
-        raise ValueError(f"SubM: the kernel size must be odd, got {kernel}")
+        raise UserError(f"SubM: the kernel size must be odd, got {kernel}")
     if idx.numel() and int(idx.min()) < 0:
-        raise ValueError("SubM: voxel indices must be >= 0 (voxelise relative to the minimum)")
+        raise UserError("SubM: voxel indices must be >= 0 (voxelise relative to the minimum)")
     shape = spatial_shape(idx) if shape is None else torch.as_tensor(shape, device=idx.device)
     return idx.long(), shape.long().expand(idx.shape[0], 3)
 

@@ -24,6 +24,7 @@ import math
 import numpy as np
 import torch
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import Grid, Protocol, load_protocol
 
 
@@ -99,11 +100,11 @@ def splat_probs(means, scales, rotations, grid: Grid, origin, size, convention: 
         fill = np.zeros_like(in_grid)
     elif convention == "guide-cuda":
         if labels is None or boxes is None:
-            raise ValueError("splat_probs: convention 'guide-cuda' needs labels and boxes")
+            raise UserError("splat_probs: convention 'guide-cuda' needs labels and boxes")
         q, use, inside, fill = _guide_cuda_terms(safe_means, safe_scales, rot, valid, grid, idx, in_grid,
                                                  labels, boxes, protocol)
     else:
-        raise ValueError(f"splat_probs: unknown convention {convention!r}")
+        raise UserError(f"splat_probs: unknown convention {convention!r}")
     pk = torch.where(use, torch.exp(-0.5 * q), torch.zeros((), dtype=dt, device=dev))
     p = 1.0 - torch.prod(1.0 - pk, dim=1)  # (N, V)
     inside_t = torch.as_tensor(inside, device=dev)

@@ -28,6 +28,8 @@ import os
 import sys
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
+
 WAIT_POLICY = "PASSIVE"
 
 
@@ -80,7 +82,7 @@ def check_threads(threads, option: str = "--threads") -> int | None:
     if threads is None:
         return None
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"{option} must be an integer >= 1, got {threads!r}")
+        raise UserError(f"{option} must be an integer >= 1, got {threads!r}")
     return threads
 
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import load_protocol
 from guide_bench.model import build_model
@@ -89,13 +90,13 @@ def check_options(opts: TrainOptions) -> None:
     for name, lo in at_least.items():
         v = getattr(opts, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise ValueError(f"--{name.replace('_', '-')} must be an integer >= {lo}, got {v!r}")
+            raise UserError(f"--{name.replace('_', '-')} must be an integer >= {lo}, got {v!r}")
     if opts.samples is not None and (not isinstance(opts.samples, int) or opts.samples < 1):
-        raise ValueError(f"--samples must be an integer >= 1, got {opts.samples!r}")
+        raise UserError(f"--samples must be an integer >= 1, got {opts.samples!r}")
     for name in ("lr", "grad_clip", "weight_decay", "min_lr_ratio"):
         v = float(getattr(opts, name))
         if not math.isfinite(v) or v < 0 or (v == 0 and name in ("lr", "grad_clip")):
-            raise ValueError(f"--{name.replace('_', '-')} must be a finite number "
+            raise UserError(f"--{name.replace('_', '-')} must be a finite number "
                              f"{'>= 0' if name in ('weight_decay', 'min_lr_ratio') else '> 0'}, got {v!r}")
     check_threads(opts.threads or None)
 
@@ -178,7 +179,7 @@ class ClipOrder:
 
     def __init__(self, all_clips: list[list[int]], batch_size: int, seed: int):
         if not all_clips:
-            raise ValueError("no training clips (is the cache empty?)")
+            raise UserError("no training clips (is the cache empty?)")
         self.clips, self.bs, self.seed = all_clips, batch_size, seed
         self._perm: dict[int, np.ndarray] = {}
 
@@ -325,14 +326,14 @@ def _resume(ck: Path, model, opt, sched, steps: int) -> int:
     state = read_training_state(ck)
     start = state["step"]
     if start > steps:
-        raise ValueError(f"{ck}: the run is at step {start}, beyond --steps {steps}")
+        raise UserError(f"{ck}: the run is at step {start}, beyond --steps {steps}")
     load_weights(model, ck / "model.safetensors")
     try:
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
     except (ValueError, KeyError, TypeError, RuntimeError) as e:
-        raise ValueError(f"{ck / 'state.pt'}: does not fit this model and optimizer ({e})") from None
+        raise UserError(f"{ck / 'state.pt'}: does not fit this model and optimizer ({e})") from None
     return start
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write, write_npz
 from guide_bench.core.protocol import Protocol, load_protocol
 
@@ -130,7 +131,7 @@ def read_lidar_points(path: str | os.PathLike) -> np.ndarray:
     """(P, 3) points of a nuScenes ``.pcd.bin`` (float32 x, y, z, intensity, ring)."""
     raw = np.fromfile(path, dtype=np.float32)
     if raw.size % 5:
-        raise ValueError(f"{path}: not a nuScenes .pcd.bin (size {raw.size} floats is not a multiple of 5)")
+        raise UserError(f"{path}: not a nuScenes .pcd.bin (size {raw.size} floats is not a multiple of 5)")
     return raw.reshape(-1, 5)[:, :3].astype(np.float64)
 
 
@@ -169,7 +170,7 @@ class TrainCache:
             raise FileNotFoundError(f"{self.path}: no training cache here (manifest.json missing)")
         self.manifest = json.loads(man_path.read_text())
         if self.manifest.get("format") != CACHE_FORMAT or self.manifest.get("version") != CACHE_VERSION:
-            raise ValueError(f"{man_path}: not a {CACHE_FORMAT} v{CACHE_VERSION}")
+            raise UserError(f"{man_path}: not a {CACHE_FORMAT} v{CACHE_VERSION}")
         s, (w, h) = self.manifest["n_samples"], self.manifest["image_size"]
         self.images = np.memmap(self.path / "images.u8", dtype=np.uint8, mode="r", shape=(s, 6, h, w, 3))
         hs, ws = self.manifest["depth_shape"]
@@ -232,7 +233,7 @@ def build_cache(frames, infos_by_token: dict, store, out_dir, image_size, dataro
     for i, fr in enumerate(bar):
         img = np.asarray(fr["img"])
         if img.shape != (6, h, w, 3) or img.dtype != np.uint8:
-            raise ValueError(f"sample {fr['sample_token']}: img must be uint8 (6, {h}, {w}, 3), got "
+            raise UserError(f"sample {fr['sample_token']}: img must be uint8 (6, {h}, {w}, 3), got "
                              f"{img.dtype} {img.shape}")
         images[i] = img
         for k in keys:
@@ -240,7 +241,7 @@ def build_cache(frames, infos_by_token: dict, store, out_dir, image_size, dataro
         tok = str(fr["sample_token"])
         info = infos_by_token.get(tok)
         if info is None:
-            raise ValueError(f"sample {tok}: not in the infos")
+            raise UserError(f"sample {tok}: not in the infos")
         pts = read_lidar_points(_resolve(dataroot, info["lidar_path"]))
         pts_ego = _lidar_to_ego(pts, info)
         depth[i] = depth_targets(pts_ego, np.asarray(fr["projection_mat"], np.float64),
@@ -316,7 +317,7 @@ def kmeans_anchors(centres: np.ndarray, k: int, seed: int = 0, iters: int = 25) 
     x = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     rng = np.random.default_rng(seed)
     if len(x) == 0:
-        raise ValueError("kmeans_anchors: no GT centres (is the split empty?)")
+        raise UserError("kmeans_anchors: no GT centres (is the split empty?)")
     if len(x) < k:
         x = np.concatenate([x, x[rng.integers(0, len(x), k - len(x))] + rng.normal(0, 0.5, (k - len(x), 3))])
     c = [x[rng.integers(len(x))]]
@@ -360,7 +361,7 @@ def ensure_cache(cache_dir, nusc, infos_path, split: str, gt, config, progress: 
     data = safe_load(infos_path)
     infos = data.get("infos") if isinstance(data, dict) else data
     if not isinstance(infos, list) or not infos:
-        raise ValueError(f"{infos_path}: no infos (expected a dict with a non-empty list 'infos')")
+        raise UserError(f"{infos_path}: no infos (expected a dict with a non-empty list 'infos')")
     check_infos(infos, infos_path)
     by_token = {str(i["token"]): i for i in infos}
     store = None
@@ -390,16 +391,16 @@ def check_infos(infos: list, where) -> None:
     """One line naming the file, the sample and the field an info lacks (before any work)."""
     for i, info in enumerate(infos):
         if not isinstance(info, dict):
-            raise ValueError(f"{where}: infos[{i}] is a {type(info).__name__}, not a dict")
+            raise UserError(f"{where}: infos[{i}] is a {type(info).__name__}, not a dict")
         missing = [k for k in INFO_FIELDS if k not in info]
         if missing:
             sample = info.get("token", f"infos[{i}]")
-            raise ValueError(f"{where}: sample {sample}: field {missing[0]} missing (training needs "
+            raise UserError(f"{where}: sample {sample}: field {missing[0]} missing (training needs "
                              f"{', '.join(INFO_FIELDS)})")
         n = len(np.asarray(info["gt_names"]).reshape(-1))
         shape = np.shape(info["gt_boxes"])
         if shape != (n, 7) and not (n == 0 and np.size(info["gt_boxes"]) == 0):
-            raise ValueError(f"{where}: sample {info['token']}: field gt_boxes has shape {shape}, expected "
+            raise UserError(f"{where}: sample {info['token']}: field gt_boxes has shape {shape}, expected "
                              f"({n}, 7) for its {n} gt_names")
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 
 
@@ -49,18 +50,18 @@ def read_rows(path: Path) -> list[dict]:
         rows = list(reader)
         fields = reader.fieldnames or []
     if rows and "step" not in fields:
-        raise ValueError(f"{path}: no step column (header {fields[:4]}...)")
+        raise UserError(f"{path}: no step column (header {fields[:4]}...)")
     for i, r in enumerate(rows, start=2):  # line 1 is the header
         where = f"{path}: line {i}"
         if None in r or any(v is None for v in r.values()):
             n = len([v for v in r.values() if v is not None]) + len(r.get(None) or [])
-            raise ValueError(f"{where} has {n} fields, the header {len(fields)} (a torn write?); "
+            raise UserError(f"{where} has {n} fields, the header {len(fields)} (a torn write?); "
                              "delete that line and the ones after it to resume")
         try:
             int(r["step"])
             [float(v) for v in r.values()]
         except ValueError:
-            raise ValueError(f"{where}: a value is not a number (step {r['step']!r})") from None
+            raise UserError(f"{where}: a value is not a number (step {r['step']!r})") from None
     return rows
 
 

@@ -17,6 +17,7 @@ import dataclasses
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import Protocol
 from guide_bench.formats.gt_store import GTStore
 
@@ -29,7 +30,7 @@ def protocol_at(protocol: Protocol, voxel_size: float) -> Protocol:
 def split_factor(coarse: float, fine: float) -> int:
     f = coarse / fine
     if fine <= 0 or abs(f - round(f)) > 1e-9 or round(f) < 1:
-        raise ValueError(f"voxel size {fine} m must divide the GT's {coarse} m (e.g. 0.2, 0.1)")
+        raise UserError(f"voxel size {fine} m must divide the GT's {coarse} m (e.g. 0.2, 0.1)")
     return int(round(f))
 
 
@@ -69,7 +70,7 @@ class _SplitIndex:
 
     def __getitem__(self, sl):
         if not isinstance(sl, slice) or sl.step not in (None, 1):
-            raise TypeError("the fine GT index supports contiguous slices only")
+            raise UserError("the fine GT index supports contiguous slices only")
         a, b, _ = sl.indices(len(self))
         ca, cb = a // self.f3, -(-b // self.f3)
         fine = sub_voxels(self.coarse[ca:cb], self.shape, self.f)[a - ca * self.f3 : b - ca * self.f3]
@@ -146,7 +147,7 @@ def at_voxel_size(preds, store: GTStore, protocol: Protocol, voxel_size: float):
     """(protocol, store) for scoring Gaussian ``preds`` (a PredictionFile materialized on the grid
     at ``voxel_size``) at ``voxel_size``: the GT is split (score --voxel-size)."""
     if not preds.has_gaussians:
-        raise ValueError(f"--voxel-size {voxel_size}: only Gaussian predictions can be scored at a "
+        raise UserError(f"--voxel-size {voxel_size}: only Gaussian predictions can be scored at a "
                          f"voxel size other than the GT's {protocol.grid.voxel_size} m (voxel sets are "
                          "on its grid)")
     fine = protocol_at(protocol, voxel_size)

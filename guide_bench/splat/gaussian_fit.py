@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
+
 N_KMEANS = 10
 N_EM = 5
 
@@ -29,11 +31,11 @@ def fit_gaussians(points, k: int, voxel_size: float, n_kmeans: int = N_KMEANS, n
     """Means (k, 3), scales (k, 3), rotations (k, 4) for the voxel centres ``points`` (M, 3)."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"fit_gaussians: points must have shape (M, 3), got {pts.shape}")
+        raise UserError(f"fit_gaussians: points must have shape (M, 3), got {pts.shape}")
     if not isinstance(k, (int, np.integer)) or k < 1:
-        raise ValueError(f"fit_gaussians: k must be a positive integer, got {k!r}")
+        raise UserError(f"fit_gaussians: k must be a positive integer, got {k!r}")
     if not voxel_size > 0:
-        raise ValueError(f"fit_gaussians: voxel_size must be > 0, got {voxel_size}")
+        raise UserError(f"fit_gaussians: voxel_size must be > 0, got {voxel_size}")
     means = np.full((k, 3), np.nan)
     scales = np.full((k, 3), np.nan)
     rots = np.full((k, 4), np.nan)

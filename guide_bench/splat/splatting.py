@@ -26,6 +26,7 @@ import threading
 import numba
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import Grid, Protocol, load_protocol
 from guide_bench.splat import _kernels as _k
 
@@ -72,9 +73,9 @@ def splat_instances(
     """
     protocol = protocol or load_protocol()
     if not isinstance(grid, Grid):
-        raise TypeError(f"splat: grid must be a guide_bench.core.protocol.Grid, got {type(grid).__name__}")
+        raise UserError(f"splat: grid must be a guide_bench.core.protocol.Grid, got {type(grid).__name__}")
     if convention not in CONVENTIONS:
-        raise ValueError(f"splat: unknown convention {convention!r}; use one of {list(CONVENTIONS)}")
+        raise UserError(f"splat: unknown convention {convention!r}; use one of {list(CONVENTIONS)}")
     means, scales, rotations, ok = _check_gaussians(means, scales, rotations, valid)
     n = means.shape[0]
     if convention == "exact":
@@ -84,7 +85,7 @@ def splat_instances(
         tol = _check_tolerance(protocol.splat.exact_tolerance if tolerance is None else tolerance)
         return _splat_exact(means, scales, rotations, ok, grid, thr, tol, return_probs, parallel)
     if tolerance is not None:
-        raise ValueError("splat: tolerance applies to convention 'exact' only")
+        raise UserError("splat: tolerance applies to convention 'exact' only")
     labels, boxes = _check_labels_boxes(labels, boxes, n, protocol)
     if threshold is None:
         per_class = protocol.splat.guide_cuda_class_thresholds
@@ -103,9 +104,9 @@ def _as_float(name, value, shape_tail):
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise TypeError(f"splat: {name} must be a numeric array") from None
+        raise UserError(f"splat: {name} must be a numeric array") from None
     if arr.ndim != 2 + len(shape_tail) or arr.shape[2:] != shape_tail:
-        raise ValueError(f"splat: {name} must have shape (N, K, {', '.join(map(str, shape_tail))}), "
+        raise UserError(f"splat: {name} must have shape (N, K, {', '.join(map(str, shape_tail))}), "
                          f"got {arr.shape}")
     return arr
 
@@ -115,7 +116,7 @@ def _check_gaussians(means, scales, rotations, valid):
     scales = _as_float("scales", scales, (3,))
     rotations = _as_float("rotations", rotations, (4,))
     if not (means.shape[:2] == scales.shape[:2] == rotations.shape[:2]):
-        raise ValueError(f"splat: means {means.shape}, scales {scales.shape} and rotations "
+        raise UserError(f"splat: means {means.shape}, scales {scales.shape} and rotations "
                          f"{rotations.shape} disagree on (N, K)")
     means, scales, rotations = (np.ascontiguousarray(x) for x in (means, scales, rotations))
     if valid is None:
@@ -123,7 +124,7 @@ def _check_gaussians(means, scales, rotations, valid):
     else:
         ok = np.asarray(valid)
         if ok.dtype != bool or ok.shape != means.shape[:2]:
-            raise ValueError(f"splat: valid must be a bool array of shape {means.shape[:2]}")
+            raise UserError(f"splat: valid must be a bool array of shape {means.shape[:2]}")
         ok = np.ascontiguousarray(ok)
     # One compiled pass (numpy's dozen passes cost as much as a small splat): the first
     # offending Gaussian of each kind, reported in this order.
@@ -135,14 +136,14 @@ def _check_gaussians(means, scales, rotations, valid):
             i, k = divmod(int(first[code]), means.shape[1])
             vals = np.concatenate([means[i, k], scales[i, k], rotations[i, k]]).tolist()
             if code == 0:
-                raise ValueError(f"splat: instance {i}, Gaussian {k} is partly NaN (padding must be "
+                raise UserError(f"splat: instance {i}, Gaussian {k} is partly NaN (padding must be "
                                  f"all NaN): {vals}")
             if code == 1:
-                raise ValueError(f"splat: instance {i}, Gaussian {k} has non-finite values {vals}")
+                raise UserError(f"splat: instance {i}, Gaussian {k} has non-finite values {vals}")
             if code == 2:
-                raise ValueError(f"splat: instance {i}, Gaussian {k}: scales must be > 0, "
+                raise UserError(f"splat: instance {i}, Gaussian {k}: scales must be > 0, "
                                  f"got {scales[i, k].tolist()}")
-            raise ValueError(f"splat: instance {i}, Gaussian {k}: {what[code]}")
+            raise UserError(f"splat: instance {i}, Gaussian {k}: {what[code]}")
     return means, scales, rotations, ok
 
 
@@ -153,37 +154,37 @@ def _check_threshold(threshold, n, default):
     if thr.ndim == 0:
         thr = np.full(n, float(thr))
     if thr.shape != (n,):
-        raise ValueError(f"splat: threshold must be a number or shape ({n},), got shape {thr.shape}")
+        raise UserError(f"splat: threshold must be a number or shape ({n},), got shape {thr.shape}")
     if n and not ((thr > 0) & (thr <= 1)).all():
-        raise ValueError(f"splat: thresholds must be in (0, 1], got {thr[~((thr > 0) & (thr <= 1))][:3]}")
+        raise UserError(f"splat: thresholds must be in (0, 1], got {thr[~((thr > 0) & (thr <= 1))][:3]}")
     return thr
 
 
 def _check_tolerance(tol):
     tol = float(tol)
     if not 1e-9 <= tol < 1:  # the kernels' exp is accurate for q_cut = 2 ln(K / tol) < 80
-        raise ValueError(f"splat: tolerance must be in [1e-9, 1), got {tol}")
+        raise UserError(f"splat: tolerance must be in [1e-9, 1), got {tol}")
     return tol
 
 
 def _check_labels_boxes(labels, boxes, n, protocol):
     if labels is None or boxes is None:
-        raise ValueError("splat: convention 'guide-cuda' needs labels (N,) and boxes (N, 7)")
+        raise UserError("splat: convention 'guide-cuda' needs labels (N,) and boxes (N, 7)")
     labels = np.asarray(labels)
     if labels.shape != (n,) or (n and labels.dtype.kind not in "iu"):
-        raise ValueError(f"splat: labels must be ({n},) integers, got shape {labels.shape} "
+        raise UserError(f"splat: labels must be ({n},) integers, got shape {labels.shape} "
                          f"dtype {labels.dtype}")
     n_cls = len(protocol.detection_classes)
     if n and (labels.min() < 0 or labels.max() >= n_cls):
-        raise ValueError(f"splat: labels must index the {n_cls} detection classes, "
+        raise UserError(f"splat: labels must index the {n_cls} detection classes, "
                          f"got {labels.min()}..{labels.max()}")
     boxes = np.asarray(boxes, dtype=np.float64)
     if boxes.shape != (n, 7):
-        raise ValueError(f"splat: boxes must have shape ({n}, 7) [x, y, z, l, w, h, yaw], got {boxes.shape}")
+        raise UserError(f"splat: boxes must have shape ({n}, 7) [x, y, z, l, w, h, yaw], got {boxes.shape}")
     if not np.isfinite(boxes).all():
-        raise ValueError("splat: boxes must be finite")
+        raise UserError("splat: boxes must be finite")
     if n and not (boxes[:, 3:6] > 0).all():
-        raise ValueError("splat: box sizes l, w, h must be > 0")
+        raise UserError("splat: box sizes l, w, h must be > 0")
     return labels.astype(np.int64), boxes
 
 
@@ -472,22 +473,22 @@ def voxelizer(convention: str, protocol: Protocol, grid: Grid | None = None):
     guide-cuda, ``"boxes"`` (N, 7) ego ``[x, y, z, l, w, h, yaw]``; optional ``"valid"`` (N, K)
     bool. Thresholds are the protocol's (default, or per class for guide-cuda)."""
     if convention not in CONVENTIONS:
-        raise ValueError(f"--splat {convention!r}: no such splat convention (known: {sorted(CONVENTIONS)})")
+        raise UserError(f"--splat {convention!r}: no such splat convention (known: {sorted(CONVENTIONS)})")
     grid = grid or protocol.grid
 
     def voxelize(gaussians, labels):
         if not isinstance(gaussians, dict):
-            raise ValueError(f"field gaussians must be a dict, got {type(gaussians).__name__}")
+            raise UserError(f"field gaussians must be a dict, got {type(gaussians).__name__}")
         allowed = {"means", "scales", "rotations", "boxes", "valid"}
         unknown = sorted(set(gaussians) - allowed)
         missing = sorted({"means", "scales", "rotations"} - set(gaussians))
         if unknown or missing:
-            raise ValueError(f"field gaussians: unknown keys {unknown}, missing keys {missing} "
+            raise UserError(f"field gaussians: unknown keys {unknown}, missing keys {missing} "
                              f"(allowed {sorted(allowed)})")
         n = len(labels)
         means = np.asarray(gaussians["means"], dtype=np.float64)
         if means.ndim != 3 or len(means) != n:
-            raise ValueError(f"field gaussians.means must be (N={n}, K, 3), got shape {means.shape}")
+            raise UserError(f"field gaussians.means must be (N={n}, K, 3), got shape {means.shape}")
         valid = gaussians.get("valid")
         return splat_instances(means, gaussians["scales"], gaussians["rotations"], grid,
                                convention=convention, labels=labels if convention != "exact" else None,

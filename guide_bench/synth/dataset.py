@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.outdir import own_out_dir
 from guide_bench.synth import catalog, sensors
@@ -73,7 +74,7 @@ def scene_names(preset: Preset, version: str = VERSION) -> list[tuple[str, str]]
     train, val = (devkit_split_name(version, s) for s in ("train", "val"))
     for split, n in ((train, preset.n_train), (val, preset.n_val)):
         if n > len(splits[split]):
-            raise ValueError(f"synth preset {preset.name!r} has {n} {split.split('_')[-1]} scenes; {version} "
+            raise UserError(f"synth preset {preset.name!r} has {n} {split.split('_')[-1]} scenes; {version} "
                              f"has {len(splits[split])} ({split}): choose a smaller preset (tiny) or "
                              f"{VERSION}")
     return [(n, "train") for n in splits[train][: preset.n_train]] + [
@@ -379,15 +380,15 @@ def generate(out_dir, preset: str | Preset = "tiny", seed: int = 0, workers: int
     splits.json, as the release has none).
     """
     if isinstance(preset, str) and preset not in PRESETS:
-        raise ValueError(f"unknown synth preset {preset!r}; choose from {sorted(PRESETS)}")
+        raise UserError(f"unknown synth preset {preset!r}; choose from {sorted(PRESETS)}")
     if version not in VERSIONS:
-        raise ValueError(f"unknown synth version {version!r}; choose from {list(VERSIONS)}")
+        raise UserError(f"unknown synth version {version!r}; choose from {list(VERSIONS)}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        raise UserError(f"seed must be a non-negative integer, got {seed!r}")
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise UserError(f"workers must be >= 1, got {workers}")
     if not density > 0:
-        raise ValueError(f"density must be > 0, got {density}")
+        raise UserError(f"density must be > 0, got {density}")
     p = PRESETS[preset] if isinstance(preset, str) else preset
     size = _camera_size(p, camera_size, sensor_files)
     jobs = scene_jobs(Path(out_dir), p, seed, density, size, version)  # refuses before writing anything

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 
 SHEET = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
@@ -19,12 +20,12 @@ def _sample_token(nusc, sample: str) -> str:
         ordered = sorted(nusc.sample, key=lambda s: s["timestamp"])
         i = int(sample)
         if i >= len(ordered):
-            raise ValueError(f"--sample {i}: the dataset has {len(ordered)} samples")
+            raise UserError(f"--sample {i}: the dataset has {len(ordered)} samples")
         return ordered[i]["token"]
     try:
         nusc.get("sample", sample)
     except KeyError:
-        raise ValueError(f"--sample {sample!r}: no such sample token (or give an index)") from None
+        raise UserError(f"--sample {sample!r}: no such sample token (or give an index)") from None
     return sample
 
 

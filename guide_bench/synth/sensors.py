@@ -12,6 +12,8 @@ from functools import cache
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
+
 IMAGE_SIZE = (1600, 900)
 
 # channel -> (translation in the ego frame, yaw of the optical axis in degrees, focal, cx, cy)
@@ -96,9 +98,9 @@ def parse_camera_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in str(text).lower().split("x"))
     except ValueError:
-        raise ValueError(f"camera size must look like 1600x900 (WIDTHxHEIGHT), got {text!r}") from None
+        raise UserError(f"camera size must look like 1600x900 (WIDTHxHEIGHT), got {text!r}") from None
     if not (16 <= w <= 8192 and 16 <= h <= 8192):
-        raise ValueError(f"camera size {w}x{h} is outside 16..8192 pixels per side")
+        raise UserError(f"camera size {w}x{h} is outside 16..8192 pixels per side")
     return w, h
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.geometry import box_voxel_mask, quat_to_matrix, yaw_of_quat
 from guide_bench.core.protocol import load_protocol
 from guide_bench.core.safe_pickle import safe_load
@@ -68,7 +69,7 @@ def dataset_statistics(root, progress: bool = False) -> dict:
         if path.exists():
             infos += safe_load(path)["infos"]
     if not infos:
-        raise ValueError(f"{root}: no nuscenes_infos_train.pkl / nuscenes_infos_val.pkl with samples")
+        raise UserError(f"{root}: no nuscenes_infos_train.pkl / nuscenes_infos_val.pkl with samples")
     det = set(p.detection_classes)
     per_sample, levels, per_class, per_class_eval = [], Counter(), Counter(), Counter()
     frac_keys = None
@@ -240,18 +241,18 @@ def sensor_file_report(root, progress: bool = False) -> dict:
             if r["fileformat"] == "jpg":
                 with Image.open(path) as im:
                     if im.format != "JPEG":
-                        raise ValueError(f"format {im.format}, not JPEG")
+                        raise UserError(f"format {im.format}, not JPEG")
                     if im.size != (r["width"], r["height"]):
-                        raise ValueError(f"size {im.size[0]}x{im.size[1]}, sample_data says "
+                        raise UserError(f"size {im.size[0]}x{im.size[1]}, sample_data says "
                                          f"{r['width']}x{r['height']}")
                     im.load()
                 out["images"] += 1
             else:
                 if path.stat().st_size % 20:
-                    raise ValueError("size is not a multiple of 5 float32 columns")
+                    raise UserError("size is not a multiple of 5 float32 columns")
                 pc = LidarPointCloud.from_file(str(path))
                 if pc.points.shape[1] == 0 or not np.isfinite(pc.points).all():
-                    raise ValueError("empty or non-finite point cloud")
+                    raise UserError("empty or non-finite point cloud")
                 points += pc.points.shape[1]
                 out["sweeps"] += 1
         except Exception as e:  # any unreadable file is a finding, named with its path

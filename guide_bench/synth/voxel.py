@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from guide_bench.core.errors import UserError
+
 
 @njit(cache=True)
 def _fill_boxes(sem, owner, boxes, classes, owners, lo, vs, pad):
@@ -240,12 +242,12 @@ def cast_rays(occupied, origin, dirs, grid, mask=None):
     if mask is None:
         mask = np.zeros(occupied.shape, np.uint8)
     elif mask.shape != occupied.shape or mask.dtype != np.uint8 or not mask.flags.c_contiguous:
-        raise ValueError("mask must be a C-contiguous uint8 array of the grid's shape")
+        raise UserError("mask must be a C-contiguous uint8 array of the grid's shape")
     origin = np.asarray(origin, np.float64)
     lo = np.asarray(grid.range_min, np.float64)
     inside = np.all((origin >= lo) & (origin < np.asarray(grid.range_max)))
     if not inside:
-        raise ValueError(f"ray origin {origin.tolist()} is outside the grid")
+        raise UserError(f"ray origin {origin.tolist()} is outside the grid")
     hits = np.full(len(dirs), -1, np.int64)
     _cast_rays(occupied, origin, np.ascontiguousarray(dirs, np.float64), lo, float(grid.voxel_size),
                mask, hits)
