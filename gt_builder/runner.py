@@ -72,7 +72,7 @@ class BuildSummary:
 def process_sample(sample: SampleInput, out_dir: Path, protocol: Protocol, convention: str,
                    pass2_rule: str | None) -> tuple[str, StorePart]:
     """Build one sample; returns ("built" | "skipped", its store part)."""
-    labels = read_occ3d_labels(sample.labels_path, sample=sample.token, shape=protocol.grid.shape)
+    labels = read_occ3d_labels(sample.labels_path, protocol, sample=sample.token)
     built = build_sample(sample, labels, protocol, convention, pass2_rule)
     path = output_path(out_dir, sample, convention)
     status = "built"

@@ -25,7 +25,7 @@ import numpy as np
 
 from guide_bench.core import geometry
 from guide_bench.core.geometry import quat_to_matrix, rows_times
-from guide_bench.core.protocol import Protocol, load_protocol
+from guide_bench.core.protocol import Protocol
 from guide_bench.formats.gt_store import GTStore
 
 log = logging.getLogger(__name__)
@@ -122,13 +122,13 @@ def _class_sizes(store: GTStore, n_classes: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- the predictor
 
 
-def degraded_gt_predictions(store: GTStore, seed: int = 0, config: BaselineConfig | None = None,
-                            protocol: Protocol | None = None) -> dict:
+def degraded_gt_predictions(store: GTStore, protocol: Protocol, seed: int = 0,
+                            config: BaselineConfig | None = None) -> dict:
     """Per sample token: ``labels``, ``scores``, ``voxels`` (list of linear index arrays) and
     ``detections`` (boxes (D,9) ego, labels, scores, cls_scores, track_ids) — the layout of
     the guide-bench prediction file. Same store and seed, same predictions."""
     cfg = config or BaselineConfig()
-    p = protocol or load_protocol()
+    p = protocol
     rng = np.random.default_rng(seed)
     n_cls = len(p.detection_classes)
     sizes = _class_sizes(store, n_cls)
@@ -198,11 +198,11 @@ def _sample(store, s, vel, sizes, track_id, new_id, cfg, rng, p) -> dict:
     return {"labels": labels.copy(), "scores": scores.copy(), "voxels": voxels, "detections": det}
 
 
-def write_baseline(store: GTStore, path, seed: int = 0, config: BaselineConfig | None = None,
-                   protocol: Protocol | None = None) -> dict:
+def write_baseline(store: GTStore, path, protocol: Protocol, seed: int = 0,
+                   config: BaselineConfig | None = None) -> dict:
     """Write the baseline's predictions as a guide-bench prediction file; returns them too."""
-    p = protocol or load_protocol()
-    preds = degraded_gt_predictions(store, seed, config, p)
+    p = protocol
+    preds = degraded_gt_predictions(store, p, seed, config)
     from guide_bench.formats.predictions import PredictionWriter
 
     dataset = store.meta.get("dataset")  # the GT's dataset is the baseline's (formats.dataset_id)

@@ -26,7 +26,7 @@ import numpy as np
 from guide_bench.baseline import BaselineConfig, degraded_gt_predictions
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import write_npz
-from guide_bench.core.protocol import Protocol, load_protocol
+from guide_bench.core.protocol import Protocol
 from guide_bench.formats.gt_store import GTStore
 from guide_bench.formats.occ3d import Occ3DTree
 
@@ -67,15 +67,14 @@ def semantic_background(semantics: np.ndarray, rng, cfg: BaselineConfig, protoco
     return sem
 
 
-def write_semantic_baseline(store: GTStore, gts_dir, out_dir, seed: int = 0,
-                            config: BaselineConfig | None = None,
-                            protocol: Protocol | None = None) -> list[str]:
+def write_semantic_baseline(store: GTStore, gts_dir, out_dir, protocol: Protocol, seed: int = 0,
+                            config: BaselineConfig | None = None) -> list[str]:
     """Write the baseline's ``<token>.npz`` per sample of ``store`` into ``out_dir``, from the
     Occ3D gts tree ``gts_dir``; returns the tokens written."""
     cfg = config or BaselineConfig()
-    p = protocol or load_protocol()
-    tree = Occ3DTree(gts_dir, shape=p.grid.shape)
-    preds = degraded_gt_predictions(store, seed, cfg, p)
+    p = protocol
+    tree = Occ3DTree(gts_dir, p)
+    preds = degraded_gt_predictions(store, p, seed, cfg)
     rng = np.random.default_rng([seed, 1])  # its own stream: the instances stay the degraded-gt ones
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

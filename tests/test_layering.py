@@ -137,25 +137,51 @@ def test_shipped_packages_never_import_tests_or_benchmarks():
     assert not bad
 
 
+# Where the default protocol may be chosen: the CLI (from --protocol or the default) and the loader.
+PROTOCOL_CHOOSERS = ("guide_bench.commands", "guide_bench.cli", "guide_bench.__main__", "guide_bench.core.protocol")
+
+
+def protocol_defaults(source: str, module: str) -> list[str]:
+    """Where a source picks a protocol itself: a ``protocol`` parameter with a default, or a
+    call of load_protocol."""
+    bad = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            a = node.args
+            pos = a.posonlyargs + a.args
+            defaults = dict(zip([x.arg for x in pos][len(pos) - len(a.defaults):], a.defaults))
+            defaults.update({x.arg: d for x, d in zip(a.kwonlyargs, a.kw_defaults) if d is not None})
+            if "protocol" in defaults:
+                bad.append(f"{module}.{node.name} (line {node.lineno}): protocol has a default")
+        if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) \
+                == "load_protocol":
+            bad.append(f"{module} (line {node.lineno}): calls load_protocol")
+    return bad
+
+
 def test_library_functions_take_the_protocol_explicitly():
-    """metrics/, reports/ and gt_builder/ never choose a protocol: a ``protocol`` parameter has
-    no default and nothing calls load_protocol (only the CLI picks the default)."""
+    """Below the CLI no code chooses a protocol: a ``protocol`` parameter has no default and
+    nothing calls load_protocol (the commands load it from --protocol or the default and pass it
+    down; a custom protocol is then honoured everywhere)."""
     bad = []
     for p in project_modules():
-        if module_name(p).split(".")[0] not in ("metrics", "reports", "gt_builder"):
-            continue
-        for node in ast.walk(ast.parse(p.read_text())):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                a = node.args
-                pos = a.posonlyargs + a.args
-                defaults = dict(zip([x.arg for x in pos][len(pos) - len(a.defaults):], a.defaults))
-                defaults.update({x.arg: d for x, d in zip(a.kwonlyargs, a.kw_defaults) if d is not None})
-                if "protocol" in defaults:
-                    bad.append(f"{module_name(p)}.{node.name}: protocol has a default")
-            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) \
-                    == "load_protocol":
-                bad.append(f"{module_name(p)}: calls load_protocol")
+        mod = module_name(p)
+        if not any(mod == c or mod.startswith(c + ".") for c in PROTOCOL_CHOOSERS):
+            bad += protocol_defaults(p.read_text(), mod)
     assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("source, n_bad", [
+    ("def f(x, protocol=None):\n    pass", 1),
+    ("def f(x, *, protocol=None, y=1):\n    pass", 1),
+    ("def f(x, protocol, y=1):\n    pass", 0),
+    ("def f(x, *, protocol, y=1):\n    pass", 0),
+    ("from guide_bench.core.protocol import load_protocol\np = load_protocol()", 1),
+    ("import guide_bench.core.protocol as P\ndef f():\n    return P.load_protocol('x')", 1),
+    ("def f(protocol):\n    return protocol.grid", 0),
+])
+def test_the_protocol_checker_sees_defaults(source, n_bad):
+    assert len(protocol_defaults(source, "m")) == n_bad
 
 
 def import_graph() -> dict[str, set[str]]:

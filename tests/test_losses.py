@@ -138,7 +138,8 @@ def test_voxel_loss_prefers_the_gaussians_that_fill_the_gt():
         layer = {"box": box, "gs_mean": box[:, :, None, :3].clone(),
                  "gs_scale": torch.tensor([[[[scale * 0.8, scale * 0.5, scale * 0.5]]]]),
                  "gs_quat": torch.tensor([[[[1.0, 0, 0, 0]]]])}
-        return L.voxel_loss(layer, [gt], [(np.array([0]), np.array([0]))], GRID, L.LossWeights()).item()
+        return L.voxel_loss(layer, [gt], [(np.array([0]), np.array([0]))], load_protocol(),
+                            L.LossWeights()).item()
 
     good = loss_of(1.0, 0.0)
     assert loss_of(1.0, 3.0) == pytest.approx(good, rel=1e-6)  # re-based on the GT centre

@@ -80,12 +80,12 @@ def voxel_centres_of(index: np.ndarray, grid: Grid) -> np.ndarray:
     return np.asarray(grid.range_min) + (xyz + 0.5) * grid.voxel_size
 
 
-def gaussian_voxels(gt_voxels: list[np.ndarray], k: int, grid: Grid, cam: np.ndarray,
-                    calibrate: bool):
+def gaussian_voxels(gt_voxels: list[np.ndarray], k: int, protocol, cam: np.ndarray, calibrate: bool):
     """Fit K Gaussians to each GT voxel set and splat them back (exact, default threshold).
     With ``calibrate``, all scales of an instance are multiplied by the factor of
     CALIBRATION_FACTORS whose splat has the highest IoU with the GT (first best wins).
     Returns the voxel sets and the Gaussians (means, scales, rotations: (N, K, ...), NaN padded)."""
+    grid = protocol.grid
     if not gt_voxels:
         return [], (np.zeros((0, k, 3)), np.zeros((0, k, 3)), np.zeros((0, k, 4)))
     fits = [fit_gaussians(voxel_centres_of(v, grid), k, grid.voxel_size) for v in gt_voxels]
@@ -93,11 +93,11 @@ def gaussian_voxels(gt_voxels: list[np.ndarray], k: int, grid: Grid, cam: np.nda
     scales = np.stack([f[1] for f in fits])
     rots = np.stack([f[2] for f in fits])
     if not calibrate:
-        return splat_instances(means, scales, rots, grid), (means, scales, rots)
+        return splat_instances(means, scales, rots, grid, protocol=protocol), (means, scales, rots)
     nf = len(CALIBRATION_FACTORS)
     fac = np.repeat(np.asarray(CALIBRATION_FACTORS)[None, :], len(fits), 0).reshape(-1)
     cand = splat_instances(np.repeat(means, nf, 0), np.repeat(scales, nf, 0) * fac[:, None, None],
-                           np.repeat(rots, nf, 0), grid)
+                           np.repeat(rots, nf, 0), grid, protocol=protocol)
     out = []
     for n, gt in enumerate(gt_voxels):
         best = int(np.argmax([iou(cand[n * nf + j], gt, cam) for j in range(nf)]))
@@ -140,7 +140,7 @@ def ceiling_predictions(store, protocol, representation: str, k: int | None, cal
             vox = box_voxels(store.inst_box[ids], grid, centres) if ids else []
             entry = {"voxels": vox}
         else:
-            vox, (m, sc, r) = gaussian_voxels(gts, k, grid, cam, calibrate)
+            vox, (m, sc, r) = gaussian_voxels(gts, k, protocol, cam, calibrate)
             entry = {"gaussians": {"means": m, "scales": sc, "rotations": r}}
         if raw is not None:
             raw[token] = {"labels": labels, "scores": np.ones(len(ids)), **entry}

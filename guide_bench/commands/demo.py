@@ -10,6 +10,7 @@ from pathlib import Path
 from guide_bench.baseline import NAME as RUN_NAME
 from guide_bench.commands._args import at_least
 from guide_bench.core.errors import UserError
+from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
 
 HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baseline, score, report"
 DESCRIPTION = """\
@@ -160,14 +161,14 @@ def run(args) -> int:
         # without them the chain scores occupancy labels only (no images or sweeps: short)
         sensors = {"camera_size": CAMERA_SIZE} if model else {"sensor_files": False}
         n_workers = args.workers or min(2, os.cpu_count() or 1)
-        generate(data, args.preset, seed=args.seed, workers=n_workers, progress=not args.no_progress,
-                 **sensors)
+        generate(data, load_protocol(DEFAULT_PROTOCOL), args.preset, seed=args.seed, workers=n_workers,
+                 progress=not args.no_progress, **sensors)
 
     def baseline():
         from guide_bench.baseline import write_baseline
         from guide_bench.formats.gt_store import read_gt_store
 
-        write_baseline(read_gt_store(store_path), preds, seed=args.seed)
+        write_baseline(read_gt_store(store_path), preds, load_protocol(DEFAULT_PROTOCOL), seed=args.seed)
 
     def report():
         from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol

@@ -104,7 +104,7 @@ def _parse_shard(text):
     return i, n
 
 
-def merge(files, out, protocol=None) -> int:
+def merge(files, out, protocol) -> int:
     """Combine prediction files of disjoint samples (same model) into ``out``; returns #samples."""
     from guide_bench.formats.dataset_id import check_same_dataset
     from guide_bench.formats.predictions import PredictionWriter, read_predictions

@@ -77,8 +77,11 @@ def run(args) -> int:
         return 0
     if bool(args.out) == bool(args.check):
         raise UserError("give exactly one of --out DIR (generate) or --check DIR (validate)")
+    from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
+
+    protocol = load_protocol(DEFAULT_PROTOCOL)  # the world is labelled in the default protocol's classes
     if args.out:
-        summary = synth.generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
+        summary = synth.generate(args.out, protocol, preset=args.preset, seed=args.seed, workers=args.workers,
                                  density=args.density, progress=not args.no_progress,
                                  camera_size=args.camera_size,
                                  sensor_files=False if args.no_sensor_files else None,
@@ -87,7 +90,7 @@ def run(args) -> int:
               f"{summary['samples']} samples, {summary['annotations']} annotations, "
               f"{summary['instances']} instances ({summary['seconds']} s)")
         return 0
-    report = synth.check(args.check, devkit=not args.no_devkit, progress=not args.no_progress)
+    report = synth.check(args.check, protocol, devkit=not args.no_devkit, progress=not args.no_progress)
     from guide_bench.synth.validate import format_report
 
     print(format_report(report))

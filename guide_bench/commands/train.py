@@ -92,17 +92,19 @@ def run(args) -> int:
 
 
 def _train(args, config, rank: int) -> int:
+    from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol  # noqa: PLC0415
     from guide_bench.formats.gt_store import resolve_store_path  # noqa: PLC0415
     from guide_bench.model import train as T  # noqa: PLC0415
     from guide_bench.model.distributed import wait_for_file  # noqa: PLC0415
     from guide_bench.model.train_data import ensure_cache  # noqa: PLC0415
 
+    protocol = load_protocol(DEFAULT_PROTOCOL)  # the model's classes and grid
     out, nusc = Path(args.out), Path(args.nusc)
     cache_dir = Path(args.cache) if args.cache else out / "cache"
     infos = Path(args.infos) if args.infos else nusc / f"nuscenes_infos_{args.split}.pkl"
     gt = resolve_store_path(args.gt, args.split) if args.gt else None
     if rank == 0:
-        ensure_cache(cache_dir, nusc, infos, args.split, gt, config, progress=not args.no_progress)
+        ensure_cache(cache_dir, nusc, infos, args.split, gt, config, protocol, progress=not args.no_progress)
     wait_for_file(cache_dir / "manifest.json")
     if args.cache_only:
         print(f"training cache: {cache_dir}")
@@ -118,7 +120,7 @@ def _train(args, config, rank: int) -> int:
         threads=args.threads, progress=not args.no_progress, init_from=args.init_from,
         samples=args.samples, extra={"resume": args.resume})
     try:
-        summary = T.train(opts, config=config)
+        summary = T.train(opts, protocol, config=config)
     except T.TrainingDiverged as e:
         print(f"guide-bench train: stopped: {e}")
         return 3

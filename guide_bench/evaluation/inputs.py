@@ -178,7 +178,7 @@ def _semantic_inputs(o: EvalOptions, store, store_path) -> Inputs:
 def _occ3d_tree(o: EvalOptions):
     from guide_bench.formats.occ3d import Occ3DTree
 
-    return Occ3DTree(o.occ3d, o.protocol.grid.shape)
+    return Occ3DTree(o.occ3d, o.protocol)
 
 
 def _open_occ3d(inputs: Inputs) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import read_npy_member
-from guide_bench.core.protocol import load_protocol
+from guide_bench.core.protocol import Protocol
 
 KEYS = ("semantics", "mask_lidar", "mask_camera")
 
@@ -24,11 +24,12 @@ class Occ3DLabels:
     mask_camera: np.ndarray  # uint8 0/1
 
 
-def read_occ3d_labels(path: str | os.PathLike, sample: str | None = None, shape=None) -> Occ3DLabels:
-    """Read and check one Occ3D labels file; errors name the file, the sample and the field.
-    Safe to call from several threads (members are read with core.fileio.read_npy_member)."""
-    shape = tuple(shape or load_protocol().grid.shape)
-    n_classes = len(load_protocol().occ3d_classes)
+def read_occ3d_labels(path: str | os.PathLike, protocol: Protocol, sample: str | None = None) -> Occ3DLabels:
+    """Read and check one Occ3D labels file against ``protocol`` (its grid shape and Occ3D class
+    count); errors name the file, the sample and the field. Safe to call from several threads
+    (members are read with core.fileio.read_npy_member)."""
+    shape = tuple(protocol.grid.shape)
+    n_classes = len(protocol.occ3d_classes)
     where = f"{path}" + (f" (sample {sample})" if sample else "")
     if not os.path.exists(path):
         raise FileNotFoundError(f"Occ3D labels file {where} does not exist")
@@ -76,12 +77,13 @@ class Occ3DTree:
     """An Occ3D ``gts`` tree: ``<root>/<scene_name>/<sample_token>/labels.npz``.
 
     ``samples``: the (scene, token) pairs that have a labels.npz, sorted; ``get(scene, token)``
-    reads and checks one (:func:`read_occ3d_labels`); ``scene_of(token)`` finds a token's scene.
+    reads and checks one against ``protocol`` (:func:`read_occ3d_labels`); ``scene_of(token)``
+    finds a token's scene.
     """
 
-    def __init__(self, root: str | os.PathLike, shape=None):
+    def __init__(self, root: str | os.PathLike, protocol: Protocol):
         self.root = Path(root)
-        self.shape = tuple(shape or load_protocol().grid.shape)
+        self.protocol = protocol
         if not self.root.is_dir():
             raise FileNotFoundError(f"Occ3D gts directory {self.root} does not exist")
         samples = []
@@ -111,4 +113,4 @@ class Occ3DTree:
         return self.root / scene / token / "labels.npz"
 
     def get(self, scene: str, token: str) -> Occ3DLabels:
-        return read_occ3d_labels(self.path(scene, token), sample=token, shape=self.shape)
+        return read_occ3d_labels(self.path(scene, token), self.protocol, sample=token)

@@ -34,7 +34,7 @@ from numba import njit
 
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
-from guide_bench.core.protocol import DEFAULT_PROTOCOL, Grid, Protocol, load_protocol
+from guide_bench.core.protocol import Grid, Protocol
 from guide_bench.core.safe_pickle import safe_load
 
 log = logging.getLogger(__name__)
@@ -150,10 +150,10 @@ class PredictionFile:
 # --------------------------------------------------------------------------------------------- reading
 
 
-def read_predictions(path: str | os.PathLike, protocol: Protocol | None = None,
+def read_predictions(path: str | os.PathLike, protocol: Protocol,
                      infos: str | os.PathLike | None = None) -> PredictionFile:
-    """Read a guide-bench prediction file, or a released GUIDE ``results.pkl`` given its infos."""
-    protocol = protocol or load_protocol()
+    """Read a guide-bench prediction file, or a released GUIDE ``results.pkl`` given its infos,
+    checked against ``protocol`` (its grid and detection classes)."""
     path = Path(path)
     if path.suffix not in (".pkl", ".pickle"):
         raise UserError(f"{path}: prediction files are .pkl (guide-bench format or GUIDE dump)")
@@ -478,7 +478,7 @@ def file_meta(protocol: Protocol) -> dict:
 class PredictionWriter:
     """Collect a run's predictions and write them atomically on a clean exit::
 
-        with PredictionWriter("preds.pkl") as w:
+        with PredictionWriter("preds.pkl", load_protocol()) as w:
             for token, labels, scores, voxels in my_model_outputs():
                 w.add(token, labels, scores, voxels)
 
@@ -490,11 +490,11 @@ class PredictionWriter:
     An exception inside the block writes nothing.
     """
 
-    def __init__(self, path: str | os.PathLike, protocol: Protocol | str | None = None,
-                 meta: dict | None = None):
+    def __init__(self, path: str | os.PathLike, protocol: Protocol, meta: dict | None = None):
         self.path = Path(path)
-        self.protocol = protocol if isinstance(protocol, Protocol) else \
-            load_protocol(protocol or DEFAULT_PROTOCOL)
+        if not isinstance(protocol, Protocol):  # a name: the caller loads it (core.protocol.load_protocol)
+            raise TypeError(f"PredictionWriter: protocol must be a Protocol, got {type(protocol).__name__}")
+        self.protocol = protocol
         self.results: dict = {}
         # extra meta fields (e.g. "model": {"config", "weights", "checkpoint"}); readers ignore unknown ones
         self.extra_meta = dict(meta or {})

@@ -111,8 +111,10 @@ def layer_losses(layer, gts, matches, w: LossWeights, num_classes: int):
     return out, pos
 
 
-def voxel_loss(layer, gts, pos, grid, w: LossWeights):
-    """Voxel focal loss of the Gaussian layer ``layer`` on its regression positives."""
+def voxel_loss(layer, gts, pos, protocol, w: LossWeights):
+    """Voxel focal loss of the Gaussian layer ``layer`` on its regression positives, splatted on
+    the protocol's grid with its splat rules."""
+    grid = protocol.grid
     terms, norm = [], 0.0
     for b, (q, g) in enumerate(pos):
         if not len(q):
@@ -123,7 +125,8 @@ def voxel_loss(layer, gts, pos, grid, w: LossWeights):
         means = layer["gs_mean"][b, qi] - centre + gt["targets"][gi, None, :3]  # re-based on the GT
         origin = gt["vox_origin"][gi].numpy()
         size = tuple(gt["vox_target"].shape[1:])
-        p, inside = splat_probs(means, layer["gs_scale"][b, qi], layer["gs_quat"][b, qi], grid, origin, size)
+        p, inside = splat_probs(means, layer["gs_scale"][b, qi], layer["gs_quat"][b, qi], grid, origin, size,
+                                protocol=protocol)
         p = p.clamp(0.0, 0.999)
         t = gt["vox_target"][gi].to(p.dtype)
         m = (inside & gt["vox_mask"][gi]).to(p.dtype)
@@ -158,11 +161,12 @@ def depth_loss(depths, depth_target, w: LossWeights):
     return w.depth * sum(terms) / len(terms)
 
 
-def guide_loss(out, gts, grid, num_classes, depth_target=None, w: LossWeights | None = None,
+def guide_loss(out, gts, protocol, depth_target=None, w: LossWeights | None = None,
                use_voxel: bool = True):
     """All terms of one forward: dict name -> scalar tensor (layer l terms are ``cls_l`` ...),
-    plus ``total``."""
+    plus ``total``. The classes are the protocol's detection classes, the voxel loss is on its grid."""
     w = w or LossWeights()
+    num_classes = len(protocol.detection_classes)
     terms = {}
     gs_layers = [i for i, layer in enumerate(out["layers"]) if layer.get("gs_mean") is not None]
     last_pos = None
@@ -175,7 +179,7 @@ def guide_loss(out, gts, grid, num_classes, depth_target=None, w: LossWeights | 
         if gs_layers and i == gs_layers[-1]:
             last_pos = pos
     if use_voxel and last_pos is not None:
-        terms["vox"] = voxel_loss(out["layers"][gs_layers[-1]], gts, last_pos, grid, w)
+        terms["vox"] = voxel_loss(out["layers"][gs_layers[-1]], gts, last_pos, protocol, w)
     if depth_target is not None and out.get("depth"):
         terms["depth"] = depth_loss(out["depth"], depth_target, w)
     terms["total"] = sum(terms.values())

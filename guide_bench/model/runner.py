@@ -105,7 +105,7 @@ def predict_scene(model: GUIDE, records, sinks, protocol, gaussians: bool, devic
 
 def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval", split="val", infos=None,
             data_root=None, out, device="cpu", samples=None, gaussians=False, shard=(0, 1), threads=None,
-            protocol=None, progress=True, scheduler=None, voxels_from="gaussians", temporal="auto",
+            protocol, progress=True, scheduler=None, voxels_from="gaussians", temporal="auto",
             boxes_out=None, occ_threshold: float = postprocess.OCC_SCORE_THRESHOLD, quirks=None) -> dict:
     """``scheduler``: a Dask scheduler address or ``local:N`` (guide_bench.core.cluster): the
     scenes run on its workers (each writes its scene's part), merged here in scene order.
@@ -115,11 +115,9 @@ def predict(*, checkpoint=None, config=None, nusc=None, version="v1.0-trainval",
     or None (resolve_quirks), recorded as ``meta.model.quirks``."""
     from tqdm import tqdm
 
-    from guide_bench.core.protocol import load_protocol
     from guide_bench.formats.dataset_id import tables_fingerprint
     from guide_bench.formats.predictions import PredictionWriter, read_predictions
 
-    protocol = protocol or load_protocol()
     check_predict_options(samples, threads, occ_threshold)
     outputs = [(Path(out), voxels_from)]
     if boxes_out is not None:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from guide_bench.core.errors import UserError
-from guide_bench.core.protocol import Grid, Protocol, load_protocol
+from guide_bench.core.protocol import Grid, Protocol
 
 
 def quat_to_rot(q: torch.Tensor) -> torch.Tensor:
@@ -57,8 +57,8 @@ def _crop_index(origin: np.ndarray, size) -> np.ndarray:
 
 
 def splat_probs(means, scales, rotations, grid: Grid, origin, size, convention: str = "exact",
-                valid=None, tolerance: float | None = None, labels=None, boxes=None,
-                protocol: Protocol | None = None):
+                valid=None, tolerance: float | None = None, labels=None, boxes=None, *,
+                protocol: Protocol):
     """Instance probabilities on crops.
 
     means, scales (N, K, 3), rotations (N, K, 4) torch tensors (any float dtype; gradients
@@ -69,7 +69,6 @@ def splat_probs(means, scales, rotations, grid: Grid, origin, size, convention: 
     where the numba splat defines p (inside the grid; for guide-cuda also inside the box
     footprint). Outside ``inside`` probs are 0.
     """
-    protocol = protocol or load_protocol()
     n, k = means.shape[:2]
     size = tuple(int(s) for s in size)
     dev, dt = means.device, means.dtype

@@ -31,7 +31,7 @@ import torch
 
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
-from guide_bench.core.protocol import load_protocol
+from guide_bench.core.protocol import Protocol
 from guide_bench.model import build_model
 from guide_bench.model.checkpoint import (
     latest_checkpoint,
@@ -199,7 +199,7 @@ class ClipOrder:
 # ---------------------------------------------------------------- the loop
 
 
-def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> dict:
+def train(opts: TrainOptions, protocol: Protocol, model_factory=None, on_step=None, config=None) -> dict:
     """Run (or resume, when ``opts.extra['resume']``) a training run; returns a summary."""
     from tqdm import tqdm  # noqa: PLC0415
 
@@ -221,7 +221,6 @@ def train(opts: TrainOptions, model_factory=None, on_step=None, config=None) -> 
 
         config = load_config(opts.config)
     cache = TrainCache(opts.cache)
-    protocol = load_protocol()
     all_clips = clips(cache.scene, cache.meta["timestamp"], opts.clip_len)
     if opts.samples:
         first = set(np.lexsort((cache.meta["timestamp"], cache.scene))[:opts.samples].tolist())
@@ -400,8 +399,7 @@ def clip_loss(model, cache: TrainCache, micro_batch: list[list[int]], protocol, 
         out = model(batch)
         gts = [gt_tensors(f) for f in frames]
         depth_target = torch.from_numpy(np.stack([f["depth"] for f in frames])) if use_depth else None
-        terms = guide_loss(out, gts, protocol.grid, len(protocol.detection_classes), depth_target, w,
-                           use_voxel=use_voxel)
+        terms = guide_loss(out, gts, protocol, depth_target, w, use_voxel=use_voxel)
         for k, v in terms.items():
             total[k] = total.get(k, 0.0) + v / n_frames
     return total

@@ -30,7 +30,7 @@ import numpy as np
 
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write, write_npz
-from guide_bench.core.protocol import Protocol, load_protocol
+from guide_bench.core.protocol import Protocol
 
 log = logging.getLogger(__name__)
 
@@ -207,15 +207,15 @@ class TrainCache:
 
 
 def build_cache(frames, infos_by_token: dict, store, out_dir, image_size, dataroot,
-                protocol: Protocol | None = None, progress: bool = True, crop=VOX_CROP) -> TrainCache:
+                protocol: Protocol, progress: bool = True, crop=VOX_CROP) -> TrainCache:
     """Write the cache from an iterable of model frames (``guide_bench.model.data`` dicts: uint8
     ``img [6, H, W, 3]``, ``projection_mat``, ``image_wh``, ``T_global``, ``timestamp``,
     ``scene_token``, ``sample_token``), their infos (for GT boxes and the lidar path) and the
-    split's GT store (None: no voxel targets). Written to ``out_dir`` atomically (manifest last).
+    split's GT store (None: no voxel targets), with the classes and grid of ``protocol``. Written
+    to ``out_dir`` atomically (manifest last).
     """
     from tqdm import tqdm  # noqa: PLC0415
 
-    protocol = protocol or load_protocol()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "manifest.json").unlink(missing_ok=True)
@@ -339,10 +339,12 @@ def kmeans_anchors(centres: np.ndarray, k: int, seed: int = 0, iters: int = 25) 
 
 
 
-def ensure_cache(cache_dir, nusc, infos_path, split: str, gt, config, progress: bool = True) -> TrainCache:
-    """The cache of a split at the config's image size: reused when it exists for the same
-    inputs, else built from the infos (GT boxes, lidar paths), the images (decoded and resized by
-    ``guide_bench.model.data``, the same code predict uses) and the GT store (voxel targets)."""
+def ensure_cache(cache_dir, nusc, infos_path, split: str, gt, config, protocol: Protocol,
+                 progress: bool = True) -> TrainCache:
+    """The cache of a split at the config's image size and the protocol's classes and grid: reused
+    when it exists for the same inputs, else built from the infos (GT boxes, lidar paths), the
+    images (decoded and resized by ``guide_bench.model.data``, the same code predict uses) and
+    the GT store (voxel targets)."""
     from guide_bench.core.safe_pickle import safe_load  # noqa: PLC0415
     from guide_bench.formats.gt_store import read_gt_store  # noqa: PLC0415
     from guide_bench.model.data import records_from_infos  # noqa: PLC0415
@@ -354,7 +356,8 @@ def ensure_cache(cache_dir, nusc, infos_path, split: str, gt, config, progress: 
     man = cache_dir / "manifest.json"
     if man.exists():
         got = json.loads(man.read_text())
-        if got.get("source") == want and got.get("version") == CACHE_VERSION:
+        if got.get("source") == want and got.get("version") == CACHE_VERSION \
+                and got.get("protocol") == protocol.name:
             log.info("training cache %s reused", cache_dir)
             return TrainCache(cache_dir)
         log.info("training cache %s is for other inputs: rebuilding", cache_dir)
@@ -370,7 +373,7 @@ def ensure_cache(cache_dir, nusc, infos_path, split: str, gt, config, progress: 
     records = records_from_infos(infos_path, nusc)
     frames = _LazyFrames(records, image_size)
     try:
-        cache = build_cache(frames, by_token, store, cache_dir, image_size, nusc, progress=progress)
+        cache = build_cache(frames, by_token, store, cache_dir, image_size, nusc, protocol, progress=progress)
     except BaseException:
         _remove_partial(cache_dir)  # a cache without its manifest is of no use to anyone
         raise

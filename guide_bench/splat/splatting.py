@@ -27,7 +27,7 @@ import numba
 import numpy as np
 
 from guide_bench.core.errors import UserError
-from guide_bench.core.protocol import Grid, Protocol, load_protocol
+from guide_bench.core.protocol import Grid, Protocol
 from guide_bench.splat import _kernels as _k
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,7 @@ def splat_instances(
     tolerance: float | None = None,
     *,
     valid=None,
-    protocol: Protocol | None = None,
+    protocol: Protocol,
     parallel: bool = True,
 ):
     """Voxel sets of N instances of K Gaussians each.
@@ -62,6 +62,7 @@ def splat_instances(
     means, scales: (N, K, 3); rotations: (N, K, 4) quaternions w, x, y, z (normalised here).
     K may vary per instance: pad with Gaussians whose 10 numbers are all NaN, or pass
     ``valid`` (N, K) bool (False entries are ignored whatever they hold).
+    protocol (keyword, required): the evaluation protocol, source of the defaults below.
     threshold: float or (N,); None means the protocol's ``splat.default_threshold`` for
     ``exact`` and the per-class ``splat.guide_cuda_class_thresholds`` for ``guide-cuda``.
     labels: (N,) indices into the protocol's detection classes; boxes: (N, 7) ego-frame
@@ -71,7 +72,6 @@ def splat_instances(
     Returns a list of N sorted int64 arrays, and a list of N float64 arrays of p at those
     voxels when ``return_probs`` (1.0 for guide-cuda fill-box voxels).
     """
-    protocol = protocol or load_protocol()
     if not isinstance(grid, Grid):
         raise UserError(f"splat: grid must be a guide_bench.core.protocol.Grid, got {type(grid).__name__}")
     if convention not in CONVENTIONS:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from guide_bench.core.protocol import load_protocol
+from guide_bench.core.protocol import Protocol
 from guide_bench.synth import sensors
 from guide_bench.synth.voxel import fill_boxes, ray_box
 from guide_bench.synth.world import GROUND_Z, LANE_W, Scene
@@ -152,7 +152,7 @@ def _instance_look(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _static_look(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Colours and materials of all of the scene's static boxes."""
-    p = load_protocol()
+    p = scene.protocol
     rng = np.random.default_rng([zlib.crc32(scene.name.encode()), 11])
     sb = scene.static_boxes
     n = len(sb)
@@ -234,8 +234,7 @@ class _Inputs:
     seed: int
 
 
-def _ground_codes() -> np.ndarray:
-    p = load_protocol()
+def _ground_codes(p: Protocol) -> np.ndarray:
     return np.array([p.occ3d_index(c) for c in ("terrain", "free", "sidewalk", "driveable_surface",
                                                 "other_flat")], np.int64)
 
@@ -264,7 +263,7 @@ def sample_inputs(scene: Scene, layout, look: SceneLook, k: int) -> _Inputs:
     return _Inputs(np.ascontiguousarray(boxes, np.float64),
                    np.ascontiguousarray(np.concatenate(color), np.float64),
                    np.concatenate(material).astype(np.int64), np.concatenate(owner), road, strips,
-                   _ground_codes(), sun, _shadow_map(boxes, sun), look.noise,
+                   _ground_codes(scene.protocol), sun, _shadow_map(boxes, sun), look.noise,
                    int((look.seed * 1_000_003 + k * 7919) % (1 << 31)))
 
 

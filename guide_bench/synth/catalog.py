@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from guide_bench.core.protocol import load_protocol
+from guide_bench.core.protocol import Protocol
 
 # category name -> (description, nuScenes trainval annotation count in thousands)
 CATEGORIES: dict[str, tuple[str, float]] = {
@@ -106,14 +106,14 @@ SIZES: dict[str, tuple[tuple[float, float, float], float]] = {
 }
 
 
-def detection_name(category: str) -> str | None:
+def detection_name(category: str, protocol: Protocol) -> str | None:
     """The devkit's detection name of a category (protocol mapping), None for general objects."""
-    return load_protocol().category_to_detection.get(category)
+    return protocol.category_to_detection.get(category)
 
 
-def occ3d_class(category: str) -> int:
-    """Occ3D semantic index of the voxels of an object of this category (general objects: 0)."""
-    protocol = load_protocol()
+def occ3d_class(category: str, protocol: Protocol) -> int:
+    """Occ3D semantic index of the voxels of an object of this category (general objects:
+    the protocol's ``build_gt.general_occ3d_class``)."""
     name = protocol.category_to_detection.get(category)
     if name is None:
         return protocol.build_gt.general_occ3d_class

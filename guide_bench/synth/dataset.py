@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import pickle
 import shutil
@@ -15,6 +16,7 @@ import numpy as np
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.outdir import own_out_dir
+from guide_bench.core.protocol import Protocol
 from guide_bench.synth import catalog, sensors
 from guide_bench.synth.camera import render_cameras, scene_look
 from guide_bench.synth.files import write_json, write_npz, write_png_gray
@@ -110,7 +112,7 @@ PARTS_DIR = ".synth_parts"  # finished scenes of an interrupted run; removed whe
 
 def _part_path(job) -> Path:
     out_dir, _, index, name = job[:4]
-    key = token(*job[1:], SCHEMA)
+    key = token(*job[1:-1], json.dumps(job[-1].to_dict(), sort_keys=True), SCHEMA)  # the protocol's values
     return Path(out_dir) / PARTS_DIR / f"{index:04d}-{name}-{key[:12]}.pkl"
 
 
@@ -138,7 +140,7 @@ def scene_of_job(job):
     """The annotated scene of a job (and its random stream, positioned after the layout)."""
     _, seed, index, name, split, density, n_samples, showcase = job[:8]
     rng = np.random.default_rng(scene_stream(seed, index, split))
-    scene = build_scene(name, n_samples, rng, density, showcase)
+    scene = build_scene(name, n_samples, rng, density, job[10], showcase)
     counts = {}
     for k in range(n_samples):  # which candidates the lidar sees, with all candidates present
         cand = [i for i, inst in enumerate(scene.instances) if k in inst.samples]
@@ -162,7 +164,7 @@ def scene_stream(seed: int, index: int, split: str) -> np.random.SeedSequence:
 
 def _scene_job(job):
     """Generate one scene: write its labels, return its table records and infos (plain data)."""
-    out_dir, seed, index, name, split, density, n_samples, showcase, camera_size, preset = job
+    out_dir, seed, index, name, split, density, n_samples, showcase, camera_size, preset, protocol = job
     key = token_key(preset, seed)
     scene, rng = scene_of_job(job)
     st = token(key, name, "scene")
@@ -218,7 +220,7 @@ def _scene_job(job):
                                  "nbr_annotations": len(inst.samples),
                                  "first_annotation_token": ann_tok[(i, inst.samples[0])],
                                  "last_annotation_token": ann_tok[(i, inst.samples[-1])]})
-    infos = [_info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, local)
+    infos = [_info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, local, protocol)
              for item in items]
     scene_rec = {"token": st, "log_token": log_token, "nbr_samples": n_samples,
                  "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
@@ -309,7 +311,7 @@ def _velocity(ann_records, timestamps, i, k):
     return (np.array(b["translation"]) - np.array(a["translation"])) / dt
 
 
-def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, local):
+def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, local, protocol):
     """One mmdet3d-style info dict (boxes, velocities in the LIDAR_TOP frame)."""
     k, frame, pose = item["k"], item["frame"], item["pose"]
     r_e = sensors.rot_z(frame.ego[2])
@@ -323,7 +325,7 @@ def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, l
         ly = yaw - frame.ego[2] - sensors.LIDAR_YAW
         ly = (ly + np.pi) % (2 * np.pi) - np.pi
         boxes.append([c[0], c[1], c[2], ln, w, h, ly])
-        names.append(catalog.detection_name(cat) or cat)
+        names.append(catalog.detection_name(cat, protocol) or cat)
         v = _velocity(ann_records, timestamps, i, k)
         v = np.nan_to_num(v, nan=0.0)
         vels.append((r_l.T @ r_e.T @ v)[:2])
@@ -367,11 +369,11 @@ def _info(name, st, split, item, ann_records, timestamps, sample_tokens, cams, l
     }
 
 
-def generate(out_dir, preset: str | Preset = "tiny", seed: int = 0, workers: int = 1, density: float = 1.0,
-             progress: bool = False, camera_size=None, sensor_files: bool | None = None,
+def generate(out_dir, protocol: Protocol, preset: str | Preset = "tiny", seed: int = 0, workers: int = 1,
+             density: float = 1.0, progress: bool = False, camera_size=None, sensor_files: bool | None = None,
              version: str = VERSION) -> dict:
     """Write the synthetic dataset of ``preset`` (a name of PRESETS or a :class:`Preset`) into
-    ``out_dir``; returns a summary dict.
+    ``out_dir``, labelled in the Occ3D classes and grid of ``protocol``; returns a summary dict.
 
     ``camera_size`` (W, H) overrides the preset's image size; ``sensor_files`` False writes no
     images and sweeps (True with a preset that has none: 1600 x 900 unless ``camera_size``).
@@ -391,7 +393,7 @@ def generate(out_dir, preset: str | Preset = "tiny", seed: int = 0, workers: int
         raise UserError(f"density must be > 0, got {density}")
     p = PRESETS[preset] if isinstance(preset, str) else preset
     size = _camera_size(p, camera_size, sensor_files)
-    jobs = scene_jobs(Path(out_dir), p, seed, density, size, version)  # refuses before writing anything
+    jobs = scene_jobs(Path(out_dir), p, seed, density, protocol, size, version)  # refuses before any write
     out = Path(out_dir)
     start = time.time()
     with own_out_dir(out, "synth"):  # one run per OUT; temps of a killed run are removed
@@ -443,15 +445,15 @@ def _remove_stale_sensor_files(out: Path, results: list[dict]) -> None:
                 path.unlink()
 
 
-def scene_jobs(out: Path, p: Preset, seed: int, density: float, camera_size=None,
+def scene_jobs(out: Path, p: Preset, seed: int, density: float, protocol: Protocol, camera_size=None,
                version: str = VERSION) -> list[tuple]:
     """One job per scene: (out_dir, seed, index, name, split, density, samples, showcase, camera_size,
-    preset name)."""
+    preset name, protocol)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 10**6]))
     names = scene_names(p, version)
     jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
     return [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
-             p.samples_per_scene, p.showcase_first and i == 0, camera_size, p.name)
+             p.samples_per_scene, p.showcase_first and i == 0, camera_size, p.name, protocol)
             for i, (n, s) in enumerate(names)]
 
 

@@ -6,7 +6,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from guide_bench.core.protocol import load_protocol
 from guide_bench.synth import sensors, voxel
 from guide_bench.synth.world import GROUND_Z, RENDER_RANGE, Scene
 
@@ -39,7 +38,7 @@ def _ego_transform(ego):
 
 def ground_classes(scene: Scene, u, v) -> np.ndarray:
     """Occ3D ground class at road-frame points (u, v)."""
-    p = load_protocol()
+    p = scene.protocol
     out = np.full(np.shape(u), p.occ3d_index("terrain"), np.uint8)
     unseen = np.zeros(np.shape(u), bool)
     for side in (1, -1):
@@ -129,7 +128,7 @@ def _layout(scene: Scene, k: int, ann: list[int]) -> _Layout:
         ex_, ey_ = to_ego(px, py)
         parts.append(np.stack([ex_, ey_, GROUND_Z + inst.z0 + pr[:, 2], pr[:, 3], pr[:, 4], pr[:, 5],
                                pr[:, 6] + oyaw - ego[2]], 1))
-        part_cls += [occ3d_class(inst.category)] * len(pr)
+        part_cls += [occ3d_class(inst.category, scene.protocol)] * len(pr)
         part_owner += [j] * len(pr)
     return _Layout(ego, static, scene.static_classes[near], np.concatenate(parts),
                    np.array(part_cls, np.uint8), np.array(part_owner, np.int32), ann, ann_boxes,
@@ -152,8 +151,9 @@ def sweep_counts(scene: Scene, k: int, candidates: list[int]) -> np.ndarray:
 
 
 def render(scene: Scene, k: int) -> Frame:
-    """Sample k: the annotated instances (``k in inst.samples``), ground and static world."""
-    p = load_protocol()
+    """Sample k: the annotated instances (``k in inst.samples``), ground and static world, on the
+    grid of the scene's protocol."""
+    p = scene.protocol
     grid = p.grid
     free = p.occ3d_index("free")
     lay = _layout(scene, k, [i for i, inst in enumerate(scene.instances) if k in inst.samples])

@@ -19,7 +19,7 @@ import numpy as np
 
 from guide_bench.core.errors import UserError
 from guide_bench.core.geometry import box_voxel_mask, quat_to_matrix, yaw_of_quat
-from guide_bench.core.protocol import load_protocol
+from guide_bench.core.protocol import Protocol
 from guide_bench.core.safe_pickle import safe_load
 from guide_bench.formats.occ3d import read_occ3d_labels
 
@@ -39,8 +39,7 @@ def infos_boxes_in_ego(info: dict) -> np.ndarray:
     return out
 
 
-def _voxel_fractions(sem, mask_lidar, mask_camera) -> dict:
-    p = load_protocol()
+def _voxel_fractions(sem, mask_lidar, mask_camera, p: Protocol) -> dict:
     n = sem.size
     ground_classes = ("driveable_surface", "other_flat", "sidewalk", "terrain")
     ground = np.isin(sem, [p.occ3d_index(c) for c in ground_classes])
@@ -56,11 +55,12 @@ def _voxel_fractions(sem, mask_lidar, mask_camera) -> dict:
     return {k: float(v) for k, v in out.items()}
 
 
-def dataset_statistics(root, progress: bool = False) -> dict:
-    """Statistics of a dataset from its infos pickles and labels (all splits)."""
+def dataset_statistics(root, protocol: Protocol, progress: bool = False) -> dict:
+    """Statistics of a dataset from its infos pickles and labels (all splits), in the classes
+    and grid of ``protocol``."""
     from tqdm import tqdm
 
-    p = load_protocol()
+    p = protocol
     grid = p.grid
     root = Path(root)
     infos = []
@@ -78,10 +78,10 @@ def dataset_statistics(root, progress: bool = False) -> dict:
     hidden = partly = n_eval_total = 0
     zero_pts = n_ann = 0
     for info in tqdm(infos, desc="check samples", unit="sample", disable=not progress):
-        labels = read_occ3d_labels(root / "gts" / info["scene_name"] / info["token"] / "labels.npz",
+        labels = read_occ3d_labels(root / "gts" / info["scene_name"] / info["token"] / "labels.npz", p,
                                    sample=info["token"])
         sem, mc = labels.semantics, labels.mask_camera.astype(bool)
-        fr = _voxel_fractions(sem, labels.mask_lidar, labels.mask_camera)
+        fr = _voxel_fractions(sem, labels.mask_lidar, labels.mask_camera, p)
         frac_keys = list(fr)
         for k, v in fr.items():
             frac_sum[k] = frac_sum.get(k, 0.0) + v
@@ -127,8 +127,8 @@ def dataset_statistics(root, progress: bool = False) -> dict:
         "voxel_fractions": {k: frac_sum[k] / n for k in frac_keys},
     }
     if REAL_FRAME.exists():
-        real = read_occ3d_labels(REAL_FRAME)
-        stats["real_occ3d_frame"] = _voxel_fractions(real.semantics, real.mask_lidar, real.mask_camera)
+        real = read_occ3d_labels(REAL_FRAME, p)
+        stats["real_occ3d_frame"] = _voxel_fractions(real.semantics, real.mask_lidar, real.mask_camera, p)
     return stats
 
 
@@ -166,8 +166,9 @@ def _gt_copy_results(nusc, split_scenes: list[str], tracking: bool) -> dict:
     return {"meta": meta, "results": results}
 
 
-def devkit_gt_copy_scores(root, eval_set: str = "val", verbose: bool = False) -> dict:
-    """Load ``root`` with the devkit and score GT-copy results with DetectionEval and TrackingEval."""
+def devkit_gt_copy_scores(root, protocol: Protocol, eval_set: str = "val", verbose: bool = False) -> dict:
+    """Load ``root`` with the devkit and score GT-copy results with DetectionEval and TrackingEval
+    (the devkit configs the protocol names)."""
     from nuscenes import NuScenes
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.detection.evaluate import DetectionEval
@@ -177,7 +178,7 @@ def devkit_gt_copy_scores(root, eval_set: str = "val", verbose: bool = False) ->
     from guide_bench.formats import nuscenes
     from guide_bench.synth.dataset import dataset_version
 
-    p = load_protocol()
+    p = protocol
     version = dataset_version(root)
     scenes = sorted(nuscenes.split_scene_names(nuscenes.Tables(root, version), eval_set))
     eval_set = nuscenes.eval_set(version, eval_set)
@@ -265,17 +266,17 @@ def _sensor_ok(rep: dict) -> bool:
     return rep["none_written"] or (not rep["missing"] and not rep["bad"])
 
 
-def check(out_dir, devkit: bool = True, progress: bool = False) -> dict:
+def check(out_dir, protocol: Protocol, devkit: bool = True, progress: bool = False) -> dict:
     """Validate a synthetic dataset; ``report['ok']`` is True when GT-copy scores are all 1.0."""
     from guide_bench.synth.dataset import dataset_version
 
     root = Path(out_dir)
     report = {"dir": str(root), "version": dataset_version(root),
-              "statistics": dataset_statistics(root, progress)}
+              "statistics": dataset_statistics(root, protocol, progress)}
     report["sensor_files"] = sensor_file_report(root, progress)
     report["ok"] = _sensor_ok(report["sensor_files"])
     if devkit:
-        scores = devkit_gt_copy_scores(root)
+        scores = devkit_gt_copy_scores(root, protocol)
         report["devkit_gt_copy"] = scores
         perfect = all(abs(scores[k] - 1.0) < 1e-9 for k in ("mAP", "NDS", "AMOTA"))
         report["ok"] = report["ok"] and bool(perfect)

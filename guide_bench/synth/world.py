@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from guide_bench.core.protocol import load_protocol
+from guide_bench.core.protocol import Protocol
 from guide_bench.synth import catalog
 
 # Height of the ground surface in the global and ego frames. Occ3D's nuScenes labels put the
@@ -58,6 +58,7 @@ class Scene:
     static_boxes: np.ndarray  # (M, 7) road frame: u, v, z centre, l, w, h, yaw
     static_classes: np.ndarray  # (M,) uint8 Occ3D class
     instances: list[Instance]
+    protocol: Protocol  # the Occ3D classes and the grid the scene is labelled in
 
     def time(self, k: int) -> float:
         return 0.5 * k
@@ -75,14 +76,11 @@ class Scene:
 # --------------------------------------------------------------------------- layout
 
 
-def _cls(name: str) -> int:
-    return load_protocol().occ3d_index(name)
-
-
 class _Builder:
-    def __init__(self, rng: np.random.Generator, density: float):
+    def __init__(self, rng: np.random.Generator, density: float, protocol: Protocol):
         self.rng = rng
         self.density = density
+        self.protocol = protocol
         self.instances: list[Instance] = []
         self.static: list[tuple] = []
         self.static_cls: list[int] = []
@@ -90,6 +88,10 @@ class _Builder:
     def add_static(self, u, v, z0, ln, w, h, cls, yaw=0.0):
         self.static.append((u, v, GROUND_Z + z0 + 0.5 * h, ln, w, h, yaw))
         self.static_cls.append(cls)
+
+    def cls(self, name: str) -> int:
+        """The Occ3D semantic index of a class name."""
+        return self.protocol.occ3d_index(name)
 
     def add(self, category, p0, yaw, vel=(0.0, 0.0), attribute=None, size=None, z0=0.0) -> Instance:
         rng = self.rng
@@ -128,9 +130,10 @@ SHOWCASE = ("vehicle.motorcycle", "vehicle.bicycle", "vehicle.construction", "ve
             "vehicle.truck", "vehicle.trailer", "vehicle.bus.rigid")
 
 
-def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: float,
+def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: float, protocol: Protocol,
                 showcase: bool = False) -> Scene:
-    """Lay out one scene: street geometry, static world and all object instances.
+    """Lay out one scene: street geometry, static world and all object instances, labelled with
+    the Occ3D classes of ``protocol``.
 
     ``showcase``: park one of each rarer vehicle class near the start and open a construction zone
     (the tiny preset uses it so that every detection class has ground truth).
@@ -146,7 +149,7 @@ def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: fl
     cross = None
     if rng.random() < 0.4:
         cross = (float(rng.uniform(-10, length + 25)), float(rng.uniform(5.0, 8.0)))
-    b = _Builder(rng, density)
+    b = _Builder(rng, density, protocol)
     strips = {s: _roadside(b, s, half[s], sidewalk, u_lo, u_hi, cross) for s in (1, -1)}
     ego_v = -0.5 * LANE_W
     _parked_rows(b, park, half, u_lo, u_hi, cross, list(SHOWCASE) if showcase else [])
@@ -168,7 +171,8 @@ def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: fl
         left_half=half[1], right_half=half[-1], sidewalk=sidewalk,
         median=bool(lanes == 2 and rng.random() < 0.3), cross=cross, strips=strips,
         static_boxes=np.array(b.static, float).reshape(-1, 7),
-        static_classes=np.array(b.static_cls, np.uint8), instances=[b.instances[i] for i in order])
+        static_classes=np.array(b.static_cls, np.uint8), instances=[b.instances[i] for i in order],
+        protocol=protocol)
     _assign_samples(scene)
     return scene
 
@@ -176,7 +180,7 @@ def build_scene(name: str, n_samples: int, rng: np.random.Generator, density: fl
 def _roadside(b: _Builder, side: int, half: float, sidewalk: float, u_lo, u_hi, cross):
     """Buildings, vegetation, poles and ground strips beyond one sidewalk; returns the strips."""
     rng = b.rng
-    manmade, vegetation = _cls("manmade"), _cls("vegetation")
+    manmade, vegetation = b.cls("manmade"), b.cls("vegetation")
     edge = half + sidewalk
     strips = []
     u = u_lo
@@ -186,7 +190,7 @@ def _roadside(b: _Builder, side: int, half: float, sidewalk: float, u_lo, u_hi, 
         u1 = min(u + seg, u_hi)
         in_cross = cross is not None and (
             u1 > cross[0] - cross[1] - sidewalk and u < cross[0] + cross[1] + sidewalk)
-        strips.append((u, u1, _cls("other_flat") if kind == "plaza" else _cls("terrain")))
+        strips.append((u, u1, b.cls("other_flat") if kind == "plaza" else b.cls("terrain")))
         if not in_cross:
             if kind == "building":
                 setback = rng.uniform(0, 3)
@@ -230,7 +234,7 @@ def _facade(b: _Builder, u0, u1, side, v_front, height):
     """A building as Occ3D sees it: the lidar-facing shell only (front and side walls, a roof if low)."""
     if u1 - u0 < 2:
         return
-    manmade = _cls("manmade")
+    manmade = b.cls("manmade")
     t, depth = 0.8, 6.0
     b.add_static(0.5 * (u0 + u1), side * (v_front + 0.5 * t), -0.4, u1 - u0, t, height + 0.4, manmade)
     for x in (u0 + 0.5 * t, u1 - 0.5 * t):
@@ -242,7 +246,7 @@ def _facade(b: _Builder, u0, u1, side, v_front, height):
 
 def _tree(b: _Builder, u, v):
     rng = b.rng
-    veg = _cls("vegetation")
+    veg = b.cls("vegetation")
     trunk = rng.uniform(2.6, 4.0)  # crowns above the lidar (2.4 m): street trees are pruned high
     crown = rng.uniform(2.5, 5.5)
     b.add_static(u, v, 0, 0.5, 0.5, trunk + 0.2, veg)
