@@ -40,7 +40,7 @@ def dataset(quick: bool) -> tuple[str, Path]:
     if not (root / "nuscenes_infos_val.pkl").exists():
         from guide_bench.synth import generate
 
-        generate(root, preset, seed=0)
+        generate(root, load_protocol(), preset, seed=0)
     return preset, root
 
 
@@ -51,7 +51,7 @@ def run(quick: bool = False):
     name, root = dataset(quick)
     samples, _ = load_infos(root / "nuscenes_infos_val.pkl", root / "gts", protocol)
     picked = samples[:: max(1, len(samples) // (4 if quick else 20))][: 4 if quick else 20]
-    labels = [read_occ3d_labels(s.labels_path, sample=s.token) for s in picked]
+    labels = [read_occ3d_labels(s.labels_path, load_protocol(), sample=s.token) for s in picked]
     n_boxes = int(np.mean([len(s.names) for s in picked]))
 
     for s, lab in zip(picked, labels):  # identical output first

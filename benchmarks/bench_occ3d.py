@@ -39,7 +39,7 @@ def _kd_nearest():
 
 
 def _inputs(cfg):
-    lab = read_occ3d_labels(REAL)
+    lab = read_occ3d_labels(REAL, load_protocol())
     gt = lab.semantics
     rng = np.random.default_rng(0)
     pred = np.roll(gt, 1, axis=0)

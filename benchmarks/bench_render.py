@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.harness import Comparison, Timing, compare, time_call
+from guide_bench.core.protocol import load_protocol
 
 
 def _scene():
@@ -29,7 +30,7 @@ def _scene():
     from guide_bench.synth.render import render
 
     tiny = dataset.PRESETS["tiny"]
-    job = dataset.scene_jobs(Path(tempfile.gettempdir()), tiny, 0, 1.0, tiny.camera_size)[0]
+    job = dataset.scene_jobs(Path(tempfile.gettempdir()), tiny, 0, 1.0, load_protocol(), tiny.camera_size)[0]
     scene, _ = dataset.scene_of_job(job)
     k = 2
     frame = render(scene, k)
@@ -98,7 +99,7 @@ def _mini_generation() -> Comparison:
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        summary = generate(tmp, "mini", seed=0, workers=2)
+        summary = generate(tmp, load_protocol(), "mini", seed=0, workers=2)
         dt = time.perf_counter() - t0
         samples = sum(p.stat().st_size for p in (Path(tmp) / "samples").rglob("*") if p.is_file())
         total = sum(p.stat().st_size for p in Path(tmp).rglob("*") if p.is_file())

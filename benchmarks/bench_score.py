@@ -123,7 +123,7 @@ def write_synthetic_predictions(store: GTStore, path: Path, seed: int = 1) -> in
     """Perturbed GT sets (TP candidates, some duplicated or mislabelled) plus small false positives."""
     rng = np.random.default_rng(seed)
     n_total = 0
-    with PredictionWriter(path) as w:
+    with PredictionWriter(path, load_protocol()) as w:
         for s in range(store.n_samples):
             a, b = int(store.inst_offsets[s]), int(store.inst_offsets[s + 1])
             n_pred = int(rng.integers(100, 301))

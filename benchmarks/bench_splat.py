@@ -17,6 +17,8 @@ from guide_bench.core.protocol import load_protocol
 from guide_bench.splat import _kernels as _k
 from guide_bench.splat import splatting as sp
 
+P = load_protocol()
+
 # nuScenes val class mix (fractions) and mean box sizes (l, w, h), GUIDE class order.
 CLASS_MIX = {
     "car": 0.42, "truck": 0.07, "construction_vehicle": 0.012, "bus": 0.015, "trailer": 0.02,
@@ -155,7 +157,7 @@ def guide_cuda_float32_effect(n=200, k=32, seed=1):
     grid = proto.grid
     means, scales, rotations, labels, boxes = nuscenes_like_frame(n, k, seed)
     ours = sp.splat_instances(means, scales, rotations, grid, convention="guide-cuda",
-                              labels=labels, boxes=boxes)
+                              labels=labels, boxes=boxes, protocol=P)
     f32 = [guide_cuda_restated(means[i], scales[i], rotations[i], labels[i], boxes[i], grid, proto,
                                float32=True) for i in range(n)]
     flips32 = sum(len(np.setxor1d(a, b)) for a, b in zip(ours, f32))
@@ -168,7 +170,7 @@ def guide_cuda_float32_effect(n=200, k=32, seed=1):
     sp.guide_cuda_geometry = identity_lut
     try:
         no_lut = sp.splat_instances(means, scales, rotations, grid, convention="guide-cuda",
-                                    labels=labels, boxes=boxes)
+                                    labels=labels, boxes=boxes, protocol=P)
     finally:
         sp.guide_cuda_geometry = real_geometry
     flips_lut = sum(len(np.setxor1d(a, b)) for a, b in zip(ours, no_lut))
@@ -190,15 +192,16 @@ def run(quick: bool = False):
     n_big = 90 if quick else 900
     out = []
     m, s, r, labels, boxes = nuscenes_like_frame(n_big, 48)
-    sp.splat_instances(m[:2], s[:2], r[:2], grid04)  # JIT warm-up outside the timings
-    sp.splat_instances(m[:2], s[:2], r[:2], grid04, parallel=False)
+    sp.splat_instances(m[:2], s[:2], r[:2], grid04, protocol=P)  # JIT warm-up outside the timings
+    sp.splat_instances(m[:2], s[:2], r[:2], grid04, parallel=False, protocol=P)
     pairs = count_pairs(m, s, r, grid04)
-    fast = lambda: sp.splat_instances(m, s, r, grid04)  # noqa: E731
+    fast = lambda: sp.splat_instances(m, s, r, grid04, protocol=P)  # noqa: E731
     out.append(_with_rate(compare(f"exact 0.4 m, {n_big} x 48: numba (2 threads) vs vectorised numpy",
                                   fast, lambda: numpy_exact(m, s, r, grid04), same_sets,
                                   repeat=21, reference_repeat=1), pairs))
     out.append(_with_rate(compare(f"exact 0.4 m, {n_big} x 48: numba 2 threads vs 1 thread", fast,
-                                  lambda: sp.splat_instances(m, s, r, grid04, parallel=False), same_sets,
+                                  lambda: sp.splat_instances(m, s, r, grid04, parallel=False, protocol=P),
+                                  same_sets,
                                   repeat=21), pairs))
     ok = np.ones(m.shape[:2], dtype=bool)
     out.append(compare(f"precision matrices for {n_big} x 48 (precompute) vs the whole exact splat",
@@ -206,22 +209,23 @@ def run(quick: bool = False):
     m6, s6, r6, _, _ = nuscenes_like_frame(60, 32, seed=2)
     pairs6 = count_pairs(m6, s6, r6, grid04)
     out.append(_with_rate(compare("exact 0.4 m, realistic frame 60 x 32: numba vs vectorised numpy",
-                                  lambda: sp.splat_instances(m6, s6, r6, grid04),
+                                  lambda: sp.splat_instances(m6, s6, r6, grid04, protocol=P),
                                   lambda: numpy_exact(m6, s6, r6, grid04), same_sets, repeat=41,
                                   reference_repeat=2), pairs6))
     out.append(_with_rate(compare("exact 0.4 m, realistic frame 60 x 32: numba 2 threads vs 1 thread",
-                                  lambda: sp.splat_instances(m6, s6, r6, grid04),
-                                  lambda: sp.splat_instances(m6, s6, r6, grid04, parallel=False), same_sets,
+                                  lambda: sp.splat_instances(m6, s6, r6, grid04, protocol=P),
+                                  lambda: sp.splat_instances(m6, s6, r6, grid04, parallel=False, protocol=P),
+                                  same_sets,
                                   repeat=41), pairs6))
     out.append(compare(f"guide-cuda 0.4 m, {n_big} x 48 (no reference: the rules are checked in tests)",
                        lambda: sp.splat_instances(m, s, r, grid04, convention="guide-cuda", labels=labels,
-                                                  boxes=boxes), repeat=5))
+                                                  boxes=boxes, protocol=P), repeat=5))
     m1, s1, r1 = (m[: n_big // 10], s[: n_big // 10], r[: n_big // 10]) if quick else (m, s, r)
-    sp.splat_instances(m1[:2], s1[:2], r1[:2], grid01)
+    sp.splat_instances(m1[:2], s1[:2], r1[:2], grid01, protocol=P)
     pairs1 = count_pairs(m1, s1, r1, grid01)
     out.append(_with_rate(compare(f"exact 0.1 m (800 x 800 x 64, sparse), {len(m1)} x 48: 2 threads vs 1",
-                                  lambda: sp.splat_instances(m1, s1, r1, grid01),
-                                  lambda: sp.splat_instances(m1, s1, r1, grid01, parallel=False),
+                                  lambda: sp.splat_instances(m1, s1, r1, grid01, protocol=P),
+                                  lambda: sp.splat_instances(m1, s1, r1, grid01, parallel=False, protocol=P),
                                   repeat=3), pairs1))
     total, f32, lut, inst = guide_cuda_float32_effect(n=40 if quick else 200)
     print(f"== guide-cuda rounding, {40 if quick else 200} instances x 32 at 0.4 m: {total} voxels; "

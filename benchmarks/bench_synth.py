@@ -18,7 +18,7 @@ def run(quick: bool = False):
     from benchmarks.reference.synth import cast_rays_reference, fill_reference  # bench-only import
 
     grid = load_protocol().grid
-    scene = build_scene("bench", 4, np.random.default_rng(0), 1.5)
+    scene = build_scene("bench", 4, np.random.default_rng(0), 1.5, load_protocol())
     frame = render(scene, 1)
     occupied = frame.semantics != load_protocol().occ3d_index("free")
     origin = np.array(sensors.LIDAR_TRANSLATION)

@@ -133,9 +133,10 @@ def block(x0, x1, y0, y1, z0, z1):
 
 def write_preds(path, preds) -> None:
     """A guide-bench prediction file of ``preds`` ({token: [(label, score, voxels)]})."""
+    from guide_bench.core.protocol import load_protocol
     from guide_bench.formats.predictions import PredictionWriter
 
-    with PredictionWriter(path) as w:
+    with PredictionWriter(path, load_protocol()) as w:
         for token, plist in preds.items():
             w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
 

@@ -50,15 +50,15 @@ def tiny(tmp_path_factory):
 
 def test_written_directory_reads_back_and_scores_between_0_and_1(tiny):
     d, store = tiny
-    tokens = write_semantic_baseline(store, d / "data" / "gts", d / "sem", seed=0)
+    tokens = write_semantic_baseline(store, d / "data" / "gts", d / "sem", P, seed=0)
     assert tokens == [str(t) for t in store.sample_token]
-    again = write_semantic_baseline(store, d / "data" / "gts", d / "sem2", seed=0)
+    again = write_semantic_baseline(store, d / "data" / "gts", d / "sem2", P, seed=0)
     for t in tokens:  # same seed, same bytes
         assert (d / "sem" / f"{t}.npz").read_bytes() == (d / "sem2" / f"{t}.npz").read_bytes()
     assert again == tokens
     preds = open_semantic_predictions(d / "sem", P.grid.shape)
     assert preds.layout == "token_npz" and preds.match_tokens(tokens) == []
-    tree = Occ3DTree(d / "data" / "gts")
+    tree = Occ3DTree(d / "data" / "gts", P)
     cfg = semantic_config(P)
     st, pq = SemanticStats(cfg), PanopticStats(cfg)
     for t in tokens:

@@ -8,6 +8,7 @@ import pytest
 from benchmarks.reference.released_gt import reference_guide, reference_sparseocc
 from gt_builder.loaders import load_devkit, load_infos
 from gt_builder.runner import run_build
+from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.gt_store import read_gt_store
 from guide_bench.formats.occ3d import read_occ3d_labels
 from tests.build_gt_helpers import P, tree_bytes
@@ -18,7 +19,7 @@ synth = pytest.importorskip("guide_bench.synth")
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny")
-    synth.generate(root, "tiny", seed=0)
+    synth.generate(root, load_protocol(), "tiny", seed=0)
     return root
 
 
@@ -83,7 +84,7 @@ def test_store_agrees_with_the_written_files(built):
         for n, i in zip(want, range(sl.start, sl.stop)):
             assert np.array_equal(st.voxels(i), np.flatnonzero((inst == s.instance_inds[n]) & (cam > 0)))
         assert np.array_equal(st.camera_mask(k), cam > 0)
-        occ = read_occ3d_labels(s.labels_path).semantics.reshape(-1)
+        occ = read_occ3d_labels(s.labels_path, load_protocol()).semantics.reshape(-1)
         fg_idx, fg_cls = st.foreground(k)
         assert np.array_equal(fg_idx, np.flatnonzero((cam > 0) & (occ >= 1) & (occ <= 10)))
         assert np.array_equal(fg_cls, occ[fg_idx])
@@ -95,7 +96,7 @@ def test_builder_equals_released_restatement_on_synthetic_samples(built, k):
 
     samples, _ = built["infos"]
     s = samples[k]
-    labels = read_occ3d_labels(s.labels_path)
+    labels = read_occ3d_labels(s.labels_path, load_protocol())
     ref_sem, ref_inst = reference_guide(s, labels.semantics, P)
     b = build_sample(s, labels, P)
     assert np.array_equal(b.instances, ref_inst) and np.array_equal(b.semantics, ref_sem)

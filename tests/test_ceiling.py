@@ -68,7 +68,7 @@ def test_one_gaussian_per_isolated_voxel_splats_back_exactly():
     vox = np.sort(lin([100, 100, 120], [100, 103, 80], [4, 4, 9]))
     m, s, q = fit_gaussians(voxel_centres_of(vox, GRID), 3, 0.4)
     np.testing.assert_allclose(s, 0.4 / math.sqrt(12))
-    out = splat_instances(m[None], s[None], q[None], GRID)[0]
+    out = splat_instances(m[None], s[None], q[None], GRID, protocol=PROTO)[0]
     np.testing.assert_array_equal(out, vox)
 
 

@@ -122,7 +122,7 @@ def cluster():
 def tiny(tmp_path_factory):
     synth = pytest.importorskip("guide_bench.synth")
     root = tmp_path_factory.mktemp("tiny")
-    synth.generate(root, "tiny", seed=0)
+    synth.generate(root, P, "tiny", seed=0)
     return root
 
 
@@ -153,7 +153,7 @@ def preds(serial_gt, tmp_path_factory):
     from guide_bench.formats.gt_store import read_gt_store
 
     path = tmp_path_factory.mktemp("preds") / "preds.pkl"
-    write_baseline(read_gt_store(serial_gt), path, seed=0)
+    write_baseline(read_gt_store(serial_gt), path, P, seed=0)
     return path
 
 

@@ -11,8 +11,11 @@ import pytest
 
 from guide_bench.cli import main
 from guide_bench.commands.demo import _has_model
+from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.gt_store import read_gt_store
 from metrics.schema import SUMMARY_SCHEMA
+
+P = load_protocol()
 
 # Golden numbers of `guide-bench demo --preset tiny` (seed 0), as raw fractions. A change of
 # any of them means the synthetic data, the GT, the baseline or a metric changed: if on
@@ -104,13 +107,13 @@ def test_demo_baseline_is_deterministic_and_boxes_match_the_gt(demo):
     from guide_bench.baseline import degraded_gt_predictions
 
     store = read_gt_store(demo / "gt")
-    a, b = degraded_gt_predictions(store, seed=0), degraded_gt_predictions(store, seed=0)
+    a, b = degraded_gt_predictions(store, P, seed=0), degraded_gt_predictions(store, P, seed=0)
     assert all(np.array_equal(a[t]["detections"]["boxes"], b[t]["detections"]["boxes"]) for t in a)
     with open(demo / "runs" / "degraded-gt" / "predictions.pkl", "rb") as f:  # our own file
         written = pickle.load(f)["results"]
     t = next(iter(a))
     np.testing.assert_allclose(written[t]["detections"]["boxes"], a[t]["detections"]["boxes"])
-    other = degraded_gt_predictions(store, seed=1)
+    other = degraded_gt_predictions(store, P, seed=1)
     assert any(not np.array_equal(a[t]["scores"], other[t]["scores"]) for t in a)
 
 

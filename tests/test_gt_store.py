@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.gt_store import GTStore, read_gt_store, resolve_store_path, write_gt_store
 
 
@@ -110,7 +111,7 @@ def test_score_resolves_gt_by_its_split(tmp_path):
 
     write_gt_store(tmp_path / "gt" / "gt_store_val.npz", tiny_store())
     write_gt_store(tmp_path / "gt" / "gt_store_train.npz", tiny_store(sample_token=np.array(["x", "y"])))
-    with PredictionWriter(tmp_path / "p.pkl") as w:
+    with PredictionWriter(tmp_path / "p.pkl", load_protocol()) as w:
         for token in tiny_store().sample_token:
             w.add(str(token), [], [], [])
     assert main(["score", str(tmp_path / "p.pkl"), "--gt", str(tmp_path / "gt"), "--out", str(tmp_path / "r"),

@@ -16,6 +16,7 @@ import pytest
 
 from guide_bench.cli import main
 from guide_bench.core import interrupt
+from guide_bench.core.protocol import load_protocol
 from tests.build_gt_helpers import tree_bytes
 
 synth = pytest.importorskip("guide_bench.synth")
@@ -41,7 +42,7 @@ CHILD = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny")
-    synth.generate(root, "tiny", seed=0)
+    synth.generate(root, load_protocol(), "tiny", seed=0)
     return root
 
 
@@ -134,7 +135,7 @@ def test_score_interrupt_message(tiny, tmp_path, monkeypatch, capsys):
 
     gt = tmp_path / "gt"
     assert main(build_args(tiny, gt, 1)) == 0
-    write_baseline(read_gt_store(gt), tmp_path / "p.pkl", seed=0)
+    write_baseline(read_gt_store(gt), tmp_path / "p.pkl", load_protocol(), seed=0)
     capsys.readouterr()
     monkeypatch.setattr(occ, "checked_prediction", _sigint_on_call(5, occ.checked_prediction))
     assert main(["score", str(tmp_path / "p.pkl"), "--gt", str(gt), "--out", str(tmp_path / "run"),

@@ -138,7 +138,8 @@ def test_shipped_packages_never_import_tests_or_benchmarks():
 
 
 # Where the default protocol may be chosen: the CLI (from --protocol or the default) and the loader.
-PROTOCOL_CHOOSERS = ("guide_bench.commands", "guide_bench.cli", "guide_bench.__main__", "guide_bench.core.protocol")
+PROTOCOL_CHOOSERS = ("guide_bench.commands", "guide_bench.cli", "guide_bench.__main__",
+                     "guide_bench.core.protocol")
 
 
 def protocol_defaults(source: str, module: str) -> list[str]:

@@ -42,7 +42,7 @@ def _gt_as_predictions(store):
 def test_gt_as_predictions_gives_the_visible_fraction(built, capsys):
     d, store = built
     preds = _gt_as_predictions(store)
-    with PredictionWriter(d / "gt_preds.pkl") as w:
+    with PredictionWriter(d / "gt_preds.pkl", P) as w:
         for token, (labels, scores, voxels) in preds.items():
             w.add(token, labels, scores, voxels)
     assert main(["score", str(d / "gt_preds.pkl"), "--gt", str(d / "gt"), "--out", str(d / "out"),

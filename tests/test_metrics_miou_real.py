@@ -34,7 +34,7 @@ def _confusion_miou(sem, cam, preds):
 
 
 def test_miou_on_real_occ3d_frame_equals_confusion_matrix():
-    lab = read_occ3d_labels(FRAME)
+    lab = read_occ3d_labels(FRAME, P)
     sem, cam = lab.semantics, lab.mask_camera.astype(bool)
     flat = sem.reshape(-1)
     car, bus, barrier = (np.flatnonzero(flat == P.occ3d_index(c)) for c in ("car", "bus", "barrier"))

@@ -14,11 +14,14 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from guide_bench.cli import main  # noqa: E402
+from guide_bench.core.protocol import load_protocol  # noqa: E402
 from guide_bench.formats.predictions import read_predictions  # noqa: E402
 from guide_bench.model import data, runner  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from model_helpers import write_camera_images  # noqa: E402
+
+P = load_protocol()
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,7 +63,7 @@ def test_predict_writes_a_file_score_reads_without_torch(world, capsys):
                  "val", "--out", str(out), "--samples", "2", "--gaussians", "--no-progress", "--threads",
                  "1"]) == 0
     assert "random weights" in capsys.readouterr().out
-    preds = read_predictions(out)
+    preds = read_predictions(out, P)
     assert len(preds) == 2 and preds.model_label == "random weights"
     tok = preds.tokens[0]
     det = preds.detections(tok)
@@ -102,20 +105,20 @@ def test_resume_shards_and_merge(world, monkeypatch, tmp_path):
 
     fail = {"on": True}
     monkeypatch.setattr(runner, "predict_scene", fake)
-    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny")
+    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", protocol=P)
     out = tmp_path / "p.pkl"
     s = runner.predict(out=out, **kw)
     assert s["interrupted"] and s["scenes_done"] == 1 and not out.exists()
     fail["on"] = False
     s = runner.predict(out=out, **kw)                  # resumes: only the second scene runs again
-    assert not s["interrupted"] and calls[2:] == [calls[1]] and len(read_predictions(out)) == 12
+    assert not s["interrupted"] and calls[2:] == [calls[1]] and len(read_predictions(out, P)) == 12
     a, b = tmp_path / "a.pkl", tmp_path / "b.pkl"
     runner.predict(out=a, shard=(0, 2), **kw)
     runner.predict(out=b, shard=(1, 2), **kw)
-    assert len(read_predictions(a)) == 6 and len(read_predictions(b)) == 6
+    assert len(read_predictions(a, P)) == 6 and len(read_predictions(b, P)) == 6
     merged = tmp_path / "m.pkl"
     assert main(["predict", "--merge", str(a), str(b), "--out", str(merged)]) == 0
-    assert sorted(read_predictions(merged).tokens) == sorted(read_predictions(out).tokens)
+    assert sorted(read_predictions(merged, P).tokens) == sorted(read_predictions(out, P).tokens)
     with open(merged, "rb") as f:
         assert pickle.load(f)["meta"]["model"]["weights"] == "random weights"
 
@@ -145,13 +148,13 @@ def test_temporal_auto_follows_the_training_clip_length(tmp_path):
 
 
 def test_temporal_off_runs_every_frame_alone(world, tmp_path):
-    from guide_bench.core.protocol import load_protocol
     from guide_bench.formats.predictions import PredictionWriter
 
-    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=3)
+    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=3,
+              protocol=P)
     runner.predict(out=tmp_path / "on.pkl", temporal="on", **kw)
     runner.predict(out=tmp_path / "off.pkl", temporal="off", **kw)
-    on, off = read_predictions(tmp_path / "on.pkl"), read_predictions(tmp_path / "off.pkl")
+    on, off = read_predictions(tmp_path / "on.pkl", P), read_predictions(tmp_path / "off.pkl", P)
     assert on.meta["model"]["temporal"] is True and off.meta["model"]["temporal"] is False
     recs = data.records_from_nusc(world / "data", "v1.0-trainval", "val")[:3]
     assert len({r.scene_token for r in recs}) == 1
@@ -161,7 +164,7 @@ def test_temporal_off_runs_every_frame_alone(world, tmp_path):
     runner.predict_scene(model, recs[2:], [(alone, "gaussians")], protocol, False, "cpu")  # a scene of one
     alone.write()
     third = recs[2].token
-    want = read_predictions(tmp_path / "alone.pkl").detections(third)
+    want = read_predictions(tmp_path / "alone.pkl", P).detections(third)
     assert np.array_equal(off.detections(third)["boxes"], want["boxes"])
     assert np.array_equal(on.detections(recs[0].token)["boxes"], off.detections(recs[0].token)["boxes"])
     assert not np.array_equal(on.detections(third)["boxes"], want["boxes"])   # the bank changes it
@@ -170,12 +173,13 @@ def test_temporal_off_runs_every_frame_alone(world, tmp_path):
 
 
 def test_boxes_out_equals_a_separate_boxes_run(world, tmp_path):
-    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=3)
+    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=3,
+              protocol=P)
     runner.predict(out=tmp_path / "gs.pkl", boxes_out=tmp_path / "both.pkl", **kw)
     runner.predict(out=tmp_path / "boxes.pkl", voxels_from="boxes", **kw)
     runner.predict(out=tmp_path / "gs2.pkl", **kw)
-    both, boxes = read_predictions(tmp_path / "both.pkl"), read_predictions(tmp_path / "boxes.pkl")
-    gs, gs2 = read_predictions(tmp_path / "gs.pkl"), read_predictions(tmp_path / "gs2.pkl")
+    both, boxes = read_predictions(tmp_path / "both.pkl", P), read_predictions(tmp_path / "boxes.pkl", P)
+    gs, gs2 = read_predictions(tmp_path / "gs.pkl", P), read_predictions(tmp_path / "gs2.pkl", P)
     assert both.meta["model"]["voxels_from"] == "boxes" and gs.meta["model"]["voxels_from"] == "gaussians"
     n_inst = 0
     for tok in boxes.tokens:
@@ -194,11 +198,12 @@ def test_boxes_out_equals_a_separate_boxes_run(world, tmp_path):
 def test_occ_threshold_picks_the_instances_that_get_voxels(world, tmp_path):
     from guide_bench.model.postprocess import OCC_RANGE
 
-    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=2)
+    kw = dict(nusc=world / "data", split="val", progress=False, config="tiny", threads=1, samples=2,
+              protocol=P)
     counts, thresholds = {}, [0.2]
     for thr in thresholds:
         runner.predict(out=tmp_path / f"{thr}.pkl", occ_threshold=thr, **kw)
-        p = read_predictions(tmp_path / f"{thr}.pkl")
+        p = read_predictions(tmp_path / f"{thr}.pkl", P)
         if len(thresholds) == 1:  # then the median detection score: about half the instances
             thresholds.append(float(np.median(np.concatenate([p.detections(t)["scores"] for t in p.tokens]))))
         assert p.meta["model"]["occ_threshold"] == thr
@@ -244,7 +249,7 @@ def test_predict_threads_default_passive_and_kept_on_resume(world, monkeypatch, 
     try:
         assert main(args) == 0
         assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE" and torch.get_num_threads() == 1
-        assert read_predictions(out).meta["model"]["threads"] == 1
+        assert read_predictions(out, P).meta["model"]["threads"] == 1
         # interrupted after one scene at that load, resumed when the machine is idle: still 1 thread
         resumed = [*args[:-5], "--out", str(tmp_path / "r.pkl"), "--samples", "7", "--no-progress"]
         monkeypatch.setattr(runner, "predict_scene", _interrupt_second_scene(runner.predict_scene))
@@ -253,9 +258,9 @@ def test_predict_threads_default_passive_and_kept_on_resume(world, monkeypatch, 
         monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
         assert main(resumed) == 0
         assert torch.get_num_threads() == 1
-        assert read_predictions(tmp_path / "r.pkl").meta["model"]["threads"] == 1
+        assert read_predictions(tmp_path / "r.pkl", P).meta["model"]["threads"] == 1
         assert main(args) == 0                                          # a new run when idle: 2
-        assert read_predictions(out).meta["model"]["threads"] == 2
+        assert read_predictions(out, P).meta["model"]["threads"] == 2
     finally:
         torch.set_num_threads(before)
 
@@ -288,7 +293,7 @@ def test_numeric_options_out_of_range_are_refused_before_work(world, tmp_path, c
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not out.exists() and not (tmp_path / "x.pkl.parts").exists()
     with pytest.raises(ValueError, match="--samples must be an integer >= 1, got 0"):
-        runner.predict(out=out, nusc=world / "data", split="val", samples=0, config="tiny")
+        runner.predict(out=out, nusc=world / "data", split="val", samples=0, config="tiny", protocol=P)
 
 
 def test_a_text_file_as_checkpoint_says_what_it_is(world, tmp_path, capsys):
@@ -359,7 +364,7 @@ def test_quirks_are_recorded_and_release_emits_cls_scores_in_the_top_k_order(wor
             "--split", "val", "--samples", "2", "--no-progress", "--threads", "1"]
     assert main(args + ["--out", str(tmp_path / "f.pkl")]) == 0
     assert main(args + ["--out", str(tmp_path / "r.pkl"), "--quirks", "release"]) == 0
-    fixed, release = read_predictions(tmp_path / "f.pkl"), read_predictions(tmp_path / "r.pkl")
+    fixed, release = read_predictions(tmp_path / "f.pkl", P), read_predictions(tmp_path / "r.pkl", P)
     assert fixed.meta["model"]["quirks"] == "fixed" and release.meta["model"]["quirks"] == "release"
     for tok in fixed.tokens:
         f, r = fixed.detections(tok), release.detections(tok)

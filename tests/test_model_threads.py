@@ -9,7 +9,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from guide_bench.core.protocol import load_protocol  # noqa: E402
 from guide_bench.model import threads  # noqa: E402
+
+P = load_protocol()
 
 
 @pytest.mark.parametrize("load, cpus, online, processes, want", [
@@ -83,13 +86,13 @@ def test_train_resume_keeps_the_runs_thread_count(tmp_path, monkeypatch):
     base = dict(cache=str(cache.path), out=str(tmp_path / "run"), config="fake", steps=2, warmup=1,
                 ckpt_every=1, progress=False, seed=0)
     monkeypatch.setattr(T, "default_threads", lambda processes=1: 3)     # the machine's free CPUs now
-    T.train(T.TrainOptions(**{**base, "steps": 1}), model_factory=FakeGUIDE, config=FakeConfig())
+    T.train(T.TrainOptions(**{**base, "steps": 1}), P, model_factory=FakeGUIDE, config=FakeConfig())
     monkeypatch.setattr(T, "default_threads", lambda processes=1: 1)     # later, under load
-    T.train(T.TrainOptions(**base, extra={"resume": True}), model_factory=FakeGUIDE, config=FakeConfig())
+    T.train(T.TrainOptions(**base, extra={"resume": True}), P, model_factory=FakeGUIDE, config=FakeConfig())
     assert used == [3, 3]
     meta = json.loads((tmp_path / "run" / "checkpoints" / "step_000002" / "meta.json").read_text())
     assert meta["options"]["threads"] == 3
-    T.train(T.TrainOptions(**base, threads=2, extra={"resume": True}), model_factory=FakeGUIDE,
+    T.train(T.TrainOptions(**base, threads=2, extra={"resume": True}), P, model_factory=FakeGUIDE,
             config=FakeConfig())                                         # an explicit count wins
     assert used[-1] == 2
 

@@ -142,7 +142,7 @@ def mini(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("v1-mini")
     preset = Preset("mini-layout-test", 1, 2, 3, (1.0,), 0.0)  # 1 train + 2 val scenes, no sensor files
-    synth.generate(root, preset, seed=0, version="v1.0-mini")
+    synth.generate(root, P, preset, seed=0, version="v1.0-mini")
     return root
 
 
@@ -153,7 +153,7 @@ def test_synth_writes_the_mini_layout(mini):
     with pytest.raises(ValueError, match="has 8 val scenes; v1.0-mini has 2 \\(mini_val\\)"):
         from guide_bench import synth
 
-        synth.generate(mini / "refused", "mini", version="v1.0-mini")
+        synth.generate(mini / "refused", P, "mini", version="v1.0-mini")
     assert not (mini / "refused").exists()
 
 

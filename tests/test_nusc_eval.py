@@ -231,7 +231,7 @@ def test_nan_to_null():
 def synth_nusc(tmp_path_factory):
     synth = pytest.importorskip("guide_bench.synth")
     root = tmp_path_factory.mktemp("synth")
-    synth.generate(root, "tiny", seed=0)
+    synth.generate(root, P, "tiny", seed=0)
     return ne.load_nusc(root, "v1.0-trainval")
 
 

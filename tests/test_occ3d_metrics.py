@@ -271,7 +271,7 @@ def test_merge_equals_one_pass():
 
 
 def test_real_occ3d_frame_equals_the_kit():
-    lab = read_occ3d_labels(FRAME)
+    lab = read_occ3d_labels(FRAME, P)
     gt = lab.semantics
     rng = np.random.default_rng(0)
     pred = np.roll(gt, 1, axis=0)  # everything one voxel off in x

@@ -31,16 +31,16 @@ def _entry(**kw):
 
 def test_writer_round_trip_and_atomic(tmp_path):
     path = tmp_path / "out" / "preds.pkl"
-    with PredictionWriter(path) as w:
+    with PredictionWriter(path, P) as w:
         w.add("s0", [0, 5], [0.9, 0.4], [[3, 1, 2, 2], []])
         w.add("s1", [], [], [])
-    preds = read_predictions(path)
+    preds = read_predictions(path, P)
     assert preds.tokens == ["s0", "s1"]
     s0 = preds.get("s0")
     assert s0.labels.tolist() == [0, 5] and s0.vox_offsets.tolist() == [0, 3, 3]
     assert s0.vox_index.tolist() == [1, 2, 3]  # sorted, duplicates removed (a set)
     assert len(preds.get("s1")) == 0 and preds.get("nope") is None
-    with pytest.raises(RuntimeError), PredictionWriter(tmp_path / "never.pkl") as w:
+    with pytest.raises(RuntimeError), PredictionWriter(tmp_path / "never.pkl", P) as w:
         w.add("s0", [0], [0.5], [[1]])
         raise RuntimeError("model crashed")
     assert not (tmp_path / "never.pkl").exists()
@@ -59,7 +59,7 @@ def test_index_triplets_and_instance_grid_equal_linear(tmp_path):
         "d": {"labels": [0, 1], "scores": [0.5, 0.5], "voxel_index": lin[[1, 0, 2]],
               "voxel_offsets": [0, 2, 3]},
     })
-    preds = read_predictions(path)
+    preds = read_predictions(path, P)
     for t in "abcd":
         assert preds.get(t).vox_index.tolist() == lin.tolist(), t
         assert preds.get(t).vox_offsets.tolist() == [0, 2, 3], t
@@ -95,7 +95,7 @@ def test_index_triplets_and_instance_grid_equal_linear(tmp_path):
      r"sample s0: field instance_grid must be an integer array of shape \(200, 200, 16\)"),
 ])
 def test_validation_errors_name_sample_and_field(tmp_path, entry, message):
-    preds = read_predictions(_write(tmp_path, {"s0": entry}))
+    preds = read_predictions(_write(tmp_path, {"s0": entry}), P)
     with pytest.raises(ValueError, match=message):
         preds.get("s0")
 
@@ -104,7 +104,7 @@ def test_instance_grid_index_beyond_labels(tmp_path):
     grid = np.full((200, 200, 16), -1)
     grid[0, 0, 0] = 2
     entry = {"labels": [0, 1], "scores": [1.0, 1.0], "instance_grid": grid}
-    preds = read_predictions(_write(tmp_path, {"s0": entry}))
+    preds = read_predictions(_write(tmp_path, {"s0": entry}), P)
     with pytest.raises(ValueError, match="instance_grid has instance index 2 but only 2 labels"):
         preds.get("s0")
 
@@ -117,14 +117,14 @@ def test_instance_grid_index_beyond_labels(tmp_path):
 ])
 def test_wrong_meta(tmp_path, change, message):
     with pytest.raises(ValueError, match=message):
-        read_predictions(_write(tmp_path, {}, meta={**file_meta(P), **change}))
+        read_predictions(_write(tmp_path, {}, meta={**file_meta(P), **change}), P)
 
 
 def test_coverage_unknown_and_missing(tmp_path):
-    preds = read_predictions(_write(tmp_path, {"s0": _entry(), "zz": _entry()}))
+    preds = read_predictions(_write(tmp_path, {"s0": _entry(), "zz": _entry()}), P)
     with pytest.raises(ValueError, match="1 sample token.* not in the GT split, e.g. 'zz'"):
         preds.check_coverage(["s0", "s1"])
-    preds = read_predictions(_write(tmp_path, {"s0": _entry()}))
+    preds = read_predictions(_write(tmp_path, {"s0": _entry()}), P)
     with pytest.raises(ValueError, match="1 sample.* have no predictions, e.g. 's1'.*--allow-missing"):
         preds.check_coverage(["s0", "s1"])
     assert preds.check_coverage(["s0", "s1"], allow_missing=True) == 1
@@ -133,7 +133,7 @@ def test_coverage_unknown_and_missing(tmp_path):
 def test_gaussians_materialized_by_a_pluggable_voxelizer(tmp_path):
     g = {"means": np.zeros((1, 2, 3)), "scales": np.ones((1, 2, 3)),
          "rotations": np.tile([1.0, 0, 0, 0], (1, 2, 1))}
-    preds = read_predictions(_write(tmp_path, {"s0": {"labels": [3], "scores": [0.7], "gaussians": g}}))
+    preds = read_predictions(_write(tmp_path, {"s0": {"labels": [3], "scores": [0.7], "gaussians": g}}), P)
     assert preds.has_gaussians
 
     def voxelizer(gaussians, labels):
@@ -146,8 +146,9 @@ def test_gaussians_materialized_by_a_pluggable_voxelizer(tmp_path):
 def test_detections_validated_and_passed_through(tmp_path):
     det = {"boxes": np.zeros((2, 9)), "labels": np.array([0, 1]), "scores": np.array([0.5, 0.2]),
            "track_ids": np.array([3, 4])}
-    preds = read_predictions(_write(tmp_path, {"s0": _entry(detections=det),
-                                               "s1": _entry(detections={**det, "boxes": np.zeros((2, 7))})}))
+    path = _write(tmp_path, {"s0": _entry(detections=det),
+                             "s1": _entry(detections={**det, "boxes": np.zeros((2, 7))})})
+    preds = read_predictions(path, P)
     assert preds.detections("s0")["track_ids"].tolist() == [3, 4]
     with pytest.raises(ValueError, match=r"sample s1: field detections.boxes must be \(D, 9\)"):
         preds.detections("s1")
@@ -157,10 +158,10 @@ def test_not_a_prediction_file(tmp_path):
     p = tmp_path / "x.pkl"
     p.write_bytes(pickle.dumps({"a": 1}))
     with pytest.raises(ValueError, match="not a guide-bench prediction file"):
-        read_predictions(p)
+        read_predictions(p, P)
     p.write_bytes(pickle.dumps([{"img_bbox": {}}]))
     with pytest.raises(ValueError, match="pass --infos"):
-        read_predictions(p)
+        read_predictions(p, P)
 
 
 def test_released_guide_dump_with_torch_tensors_and_infos(tmp_path):
@@ -186,8 +187,8 @@ def test_released_guide_dump_with_torch_tensors_and_infos(tmp_path):
                                               {"token": "early", "timestamp": 1}],
                                     "metadata": {"version": "v1.0-trainval"}}))
     with pytest.raises(ValueError, match="pass --infos"):
-        read_predictions(dump)
-    preds = read_predictions(dump, infos=infos)
+        read_predictions(dump, P)
+    preds = read_predictions(dump, P, infos=infos)
     assert preds.tokens == ["early", "late"]  # the dump follows the infos' timestamp order
     s = preds.get("early")
     assert s.vox_index.tolist() == [1, 2] and s.vox_offsets.tolist() == [0, 2, 2]
@@ -197,4 +198,4 @@ def test_released_guide_dump_with_torch_tensors_and_infos(tmp_path):
     short = tmp_path / "short.pkl"
     short.write_bytes(pickle.dumps({"infos": [{"token": "a", "timestamp": 1}]}))
     with pytest.raises(ValueError, match="2 results but the infos list 1 samples"):
-        read_predictions(dump, infos=short)
+        read_predictions(dump, P, infos=short)

@@ -26,7 +26,7 @@ def tiny(tmp_path_factory):
                  str(d / "data" / "gts"), "--out", str(d / "gt"), "--convention", "sparseocc",
                  "--workers", "1", "--no-progress"]) == 0
     store = read_gt_store(d / "gt" / "gt_store_val.npz")
-    with PredictionWriter(d / "preds.pkl") as w:  # every visible GT instance predicted as itself
+    with PredictionWriter(d / "preds.pkl", P) as w:  # every visible GT instance predicted as itself
         for s in range(store.n_samples):
             sl = store.instances(s)
             keep = [i for i in range(sl.start, sl.stop) if len(store.voxels(i))]

@@ -57,7 +57,7 @@ def test_synth_refused_while_another_run_owns_out(tmp_path):
     from guide_bench import synth
 
     with held(tmp_path / "data", "synth"), pytest.raises(OutDirInUse, match="`guide-bench synth`"):
-        synth.generate(tmp_path / "data", "tiny")
+        synth.generate(tmp_path / "data", P, "tiny")
 
 
 def test_predict_refused_while_another_run_writes_the_same_file(tmp_path, capsys):
@@ -92,7 +92,7 @@ def test_synth_rerun_removes_the_temps_of_a_killed_run(tmp_path):
     (out / "v1.0-trainval").mkdir(parents=True)
     (out / "v1.0-trainval" / ".sample.json.a1b2c3.tmp").write_text("[")
     (out / ".nuscenes_infos_val.pkl.a1b2c3.tmp").write_bytes(b"half")
-    synth.generate(out, "tiny", sensor_files=False)
+    synth.generate(out, P, "tiny", sensor_files=False)
     assert not [p for p in out.rglob("*.tmp")]
 
 
@@ -266,7 +266,7 @@ def tiny_tables(tmp_path_factory):
     from guide_bench import synth
 
     root = tmp_path_factory.mktemp("tiny_tables")
-    synth.generate(root, "tiny", sensor_files=False)
+    synth.generate(root, P, "tiny", sensor_files=False)
     return root
 
 
@@ -345,7 +345,7 @@ def test_camera_image_of_the_wrong_size_refused(tmp_path):
     from guide_bench import synth
     from guide_bench.model import data
 
-    synth.generate(tmp_path, "tiny")  # 320 x 180 images
+    synth.generate(tmp_path, P, "tiny")  # 320 x 180 images
     recs = data.records_from_nusc(tmp_path, "v1.0-trainval", "val")
     cam = recs[2].cams[4]
     assert cam.size == (320, 180)
@@ -365,7 +365,7 @@ def test_synthetic_tokens_differ_between_presets_and_seeds(tmp_path, monkeypatch
     monkeypatch.setitem(dataset.PRESETS, "tiny2", dataclasses.replace(dataset.PRESETS["tiny"], name="tiny2"))
 
     def tokens(out, preset, seed):
-        synth.generate(out, preset, seed=seed, sensor_files=False)
+        synth.generate(out, P, preset, seed=seed, sensor_files=False)
         tables = out / "v1.0-trainval"
         return {r["token"] for t in ("sample", "scene", "sample_annotation", "instance")
                 for r in json.loads((tables / f"{t}.json").read_text())}
@@ -387,8 +387,8 @@ def test_dataset_fingerprint_written_by_build_gt_and_baseline_and_checked(tiny_t
     store = read_gt_store(tmp_path / "gt")
     fp = tables_fingerprint(tiny_tables, "v1.0-trainval")
     assert store.meta["dataset"] == fp and fp["n_samples"] == 12
-    write_baseline(store, tmp_path / "base.pkl")
-    preds = read_predictions(tmp_path / "base.pkl")
+    write_baseline(store, tmp_path / "base.pkl", P)
+    preds = read_predictions(tmp_path / "base.pkl", P)
     assert preds.meta["dataset"] == fp
     assert check_same_dataset(store.meta, preds.meta, "gt", "preds") is True
     other = {**preds.meta, "dataset": {**fp, "n_samples": 200, "sha256": "0" * 64}}
@@ -429,19 +429,19 @@ def test_predict_writes_the_fingerprint_and_merge_keeps_or_refuses_it(tmp_path, 
             for writer, _ in sinks:
                 writer.add(rec.token, [], [], [])
 
-    synth.generate(tmp_path / "data", "tiny")
+    synth.generate(tmp_path / "data", P, "tiny")
     monkeypatch.setattr(runner, "predict_scene", fake_scene)
-    kw = dict(nusc=tmp_path / "data", split="val", progress=False, config="tiny")
+    kw = dict(nusc=tmp_path / "data", split="val", progress=False, config="tiny", protocol=P)
     runner.predict(out=tmp_path / "a.pkl", shard=(0, 2), **kw)
     runner.predict(out=tmp_path / "b.pkl", shard=(1, 2), **kw)
     fp = tables_fingerprint(tmp_path / "data", "v1.0-trainval")
-    assert read_predictions(tmp_path / "a.pkl").meta["dataset"] == fp
+    assert read_predictions(tmp_path / "a.pkl", P).meta["dataset"] == fp
     assert main(["predict", "--merge", str(tmp_path / "a.pkl"), str(tmp_path / "b.pkl"),
                  "--out", str(tmp_path / "m.pkl")]) == 0
-    assert read_predictions(tmp_path / "m.pkl").meta["dataset"] == fp
-    b = read_predictions(tmp_path / "b.pkl")
+    assert read_predictions(tmp_path / "m.pkl", P).meta["dataset"] == fp
+    b = read_predictions(tmp_path / "b.pkl", P)
     other = {**fp, "sha256": "1"}
-    w = PredictionWriter(tmp_path / "c.pkl", meta={"model": b.meta["model"], "dataset": other})
+    w = PredictionWriter(tmp_path / "c.pkl", P, meta={"model": b.meta["model"], "dataset": other})
     w.add_entries(b.results)
     w.write()
     capsys.readouterr()

@@ -37,7 +37,7 @@ def _boxes_from_voxels(store):
 
 
 def _write_preds(path, preds):
-    with PredictionWriter(path) as w:
+    with PredictionWriter(path, P) as w:
         for token, plist in preds.items():
             w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
 

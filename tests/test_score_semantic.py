@@ -31,7 +31,7 @@ def tiny(tmp_path_factory):
 
 def _kit_miou(d, mask_key="mask_camera"):
     """The released Metric_mIoU restated, over every sample of the gts tree and the predictions."""
-    kit, tree = KitMIoU(), Occ3DTree(d / "data" / "gts")
+    kit, tree = KitMIoU(), Occ3DTree(d / "data" / "gts", P)
     for scene, token in tree.samples:
         gt = tree.get(scene, token)
         pred = np.load(d / "sem" / f"{token}.npz")["pred"]
@@ -69,7 +69,7 @@ def test_instances_with_a_gt_store_and_the_occ3d_tree_score_both_families(tiny):
     d, store = tiny
     from guide_bench.formats.predictions import PredictionWriter
 
-    with PredictionWriter(d / "inst.pkl") as w:  # every visible GT instance predicted as itself
+    with PredictionWriter(d / "inst.pkl", P) as w:  # every visible GT instance predicted as itself
         for s in range(store.n_samples):
             sl = store.instances(s)
             keep = [i for i in range(sl.start, sl.stop) if len(store.voxels(i))]

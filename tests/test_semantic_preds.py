@@ -7,6 +7,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
+from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.occ3d import Occ3DTree
 from guide_bench.formats.semantic_preds import open_semantic_predictions
 
@@ -179,7 +180,7 @@ def test_occ3d_tree_reader(tmp_path):
         (tmp_path / scene / tok).mkdir(parents=True)
         np.savez(tmp_path / scene / tok / "labels.npz", semantics=z + 17, mask_lidar=z, mask_camera=z + 1)
     (tmp_path / "scene-0001" / "no_labels_here").mkdir()
-    tree = Occ3DTree(tmp_path)
+    tree = Occ3DTree(tmp_path, load_protocol())
     assert tree.samples == [("scene-0001", TOK[0]), ("scene-0002", TOK[1]), ("scene-0002", TOK[2])]
     assert tree.scene_of(TOK[2]) == "scene-0002" and tree.scene_of("x") is None and len(tree) == 3
     lab = tree.get("scene-0002", TOK[1])
@@ -187,6 +188,6 @@ def test_occ3d_tree_reader(tmp_path):
     (tmp_path / "scene-0003" / TOK[0]).mkdir(parents=True)
     np.savez(tmp_path / "scene-0003" / TOK[0] / "labels.npz", semantics=z)
     with pytest.raises(ValueError, match=f"sample {TOK[0]} is in scenes scene-0001 and scene-0003"):
-        Occ3DTree(tmp_path)
+        Occ3DTree(tmp_path, load_protocol())
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        Occ3DTree(tmp_path / "nope")
+        Occ3DTree(tmp_path / "nope", load_protocol())

@@ -48,7 +48,8 @@ def test_exact_probabilities_within_tolerance_everywhere(voxel):
     rng = np.random.default_rng(int(voxel * 10))
     means, scales, rots = random_instances(rng, 3, 6, centre_box=2.5, scale=(0.1, 0.6))
     # A threshold below every p > 0 returns every voxel of the support with its p.
-    idx, probs = splat_instances(means, scales, rots, grid, threshold=1e-300, return_probs=True)
+    idx, probs = splat_instances(means, scales, rots, grid, threshold=1e-300, return_probs=True,
+                                 protocol=PROTO)
     for i in range(3):
         ref = exact_dense(means[i], scales[i], rots[i], grid)
         got = dense_from_sparse(idx[i], probs[i], grid.n_voxels)
@@ -61,7 +62,7 @@ def test_exact_voxel_set_differs_only_within_tolerance_of_threshold():
     rng = np.random.default_rng(1)
     means, scales, rots = random_instances(rng, 4, 12)
     thr = np.array([0.1, 0.3, 0.5, 0.05])
-    out = splat_instances(means, scales, rots, SMALL, threshold=thr)
+    out = splat_instances(means, scales, rots, SMALL, threshold=thr, protocol=PROTO)
     for i in range(4):
         ref = exact_dense(means[i], scales[i], rots[i], SMALL)
         got = np.zeros(SMALL.n_voxels, dtype=bool)
@@ -77,7 +78,7 @@ def test_exact_on_the_protocol_01m_grid_sparse():
     rng = np.random.default_rng(2)
     means, scales, rots = random_instances(rng, 2, 4, centre_box=1.0, scale=(0.1, 0.4))
     means[1] += [30.0, -20.0, 0.0]
-    idx, probs = splat_instances(means, scales, rots, grid, threshold=0.2, return_probs=True)
+    idx, probs = splat_instances(means, scales, rots, grid, threshold=0.2, return_probs=True, protocol=PROTO)
     for i in range(2):
         xyz = np.stack(np.unravel_index(idx[i], grid.shape), -1)
         pts = np.asarray(grid.range_min) + (xyz + 0.5) * 0.1
@@ -165,7 +166,8 @@ def test_thin_tilted_gaussian_uses_direct_exp_and_stays_within_tolerance():
     assert q_corner > _k._Q_RECURRENCE_MAX
     for voxel in (0.4, 0.1):
         grid = SMALL.scaled(voxel)
-        idx, probs = splat_instances(means, scales, rots, grid, threshold=1e-300, return_probs=True)
+        idx, probs = splat_instances(means, scales, rots, grid, threshold=1e-300, return_probs=True,
+                                     protocol=PROTO)
         diff = exact_dense(means[0], scales[0], rots[0], grid) - dense_from_sparse(idx[0], probs[0],
                                                                                      grid.n_voxels)
         assert diff.max() <= TOL and diff.min() >= -1e-9 and len(idx[0]) > 10
@@ -175,7 +177,7 @@ def test_hand_values_single_isotropic_gaussian():
     s = 0.5
     centre = [0.2, 0.2, 0.4]  # the centre of voxel (100, 100, 3)
     idx, probs = splat_instances([[centre]], [[[s, s, s]]], [[[1, 0, 0, 0]]], GRID, threshold=0.5,
-                                 return_probs=True)
+                                 return_probs=True, protocol=PROTO)
     p = dict(zip(idx[0].tolist(), probs[0].tolist()))
     at = lambda x, y, z: p.get((x * 200 + y) * 16 + z)  # noqa: E731
     assert at(100, 100, 3) == pytest.approx(1.0)
@@ -201,7 +203,7 @@ def extent(idx, grid):
 
 def test_quaternion_rotation_90_about_z_turns_x_elongation_into_y():
     for q in (quat_z(0), quat_z(90)):
-        idx = splat_instances([[[0.2, 0.2, 1.0]]], [[[1.5, 0.2, 0.2]]], [[q]], GRID)[0]
+        idx = splat_instances([[[0.2, 0.2, 1.0]]], [[[1.5, 0.2, 0.2]]], [[q]], GRID, protocol=PROTO)[0]
         ext, _ = extent(idx, GRID)
         if q[3] == 0:
             assert ext[0] > 3 * ext[1]
@@ -212,8 +214,9 @@ def test_quaternion_rotation_90_about_z_turns_x_elongation_into_y():
 def test_exact_and_conjugate_rotations_differ_at_45_degrees():
     means, scales, rots = [[[0.2, 0.2, 1.0]]], [[[1.5, 0.2, 0.2]]], [[quat_z(45)]]
     box = [[0.2, 0.2, 1.0, 10.0, 10.0, 3.0, 0.0]]  # a large box: the gating cuts nothing
-    exact = splat_instances(means, scales, rots, GRID)[0]
-    cuda = splat_instances(means, scales, rots, GRID, convention="guide-cuda", labels=[0], boxes=box)[0]
+    exact = splat_instances(means, scales, rots, GRID, protocol=PROTO)[0]
+    cuda = splat_instances(means, scales, rots, GRID, convention="guide-cuda", labels=[0], boxes=box,
+                           protocol=PROTO)[0]
 
     def diagonal(idx):  # +1: along x = y, -1: along x = -y
         _, xyz = extent(idx, GRID)
@@ -227,7 +230,7 @@ def test_exact_and_conjugate_rotations_differ_at_45_degrees():
 def test_rotation_about_x_turns_y_elongation_into_z():
     a = math.radians(90) / 2
     q = [math.cos(a), math.sin(a), 0, 0]
-    idx = splat_instances([[[0.2, 0.2, 2.2]]], [[[0.2, 1.0, 0.2]]], [[q]], GRID)[0]
+    idx = splat_instances([[[0.2, 0.2, 2.2]]], [[[0.2, 1.0, 0.2]]], [[q]], GRID, protocol=PROTO)[0]
     ext, _ = extent(idx, GRID)
     assert ext[2] > 2 * ext[1]
 
@@ -241,7 +244,7 @@ def test_empty_outside_huge_and_k1():
     scales = np.array([[nan, nan], [[1.0] * 3, nan], [[1000.0] * 3, nan], [[0.3] * 3, nan]])
     rots = np.array([[[np.nan] * 4] * 2, [[1.0, 0, 0, 0], [np.nan] * 4], [[1.0, 0, 0, 0], [np.nan] * 4],
                      [[1.0, 0, 0, 0], [np.nan] * 4]])
-    out = splat_instances(means, scales, rots, GRID)
+    out = splat_instances(means, scales, rots, GRID, protocol=PROTO)
     assert len(out[0]) == 0 and out[0].dtype == np.int64  # empty instance
     assert len(out[1]) == 0  # Gaussian far outside the grid
     assert len(out[2]) == GRID.n_voxels  # huge: p ~ 1 everywhere
@@ -249,32 +252,33 @@ def test_empty_outside_huge_and_k1():
     d = voxel_centres(GRID) - [0.0, 0, 1.0]
     want = np.flatnonzero(np.exp(-0.5 * (d**2).sum(1) / 0.09) >= 0.1)
     np.testing.assert_array_equal(out[3], want)
-    assert splat_instances(np.zeros((0, 3, 3)), np.ones((0, 3, 3)), np.ones((0, 3, 4)), GRID) == []
+    assert splat_instances(np.zeros((0, 3, 3)), np.ones((0, 3, 3)), np.ones((0, 3, 4)), GRID,
+                           protocol=PROTO) == []
 
 
 def test_padding_and_valid_mask_equal_the_unpadded_instance():
     rng = np.random.default_rng(3)
     means, scales, rots = random_instances(rng, 1, 5)
-    base = splat_instances(means, scales, rots, SMALL)[0]
+    base = splat_instances(means, scales, rots, SMALL, protocol=PROTO)[0]
     pm = np.concatenate([means, np.full((1, 3, 3), np.nan)], 1)
     ps = np.concatenate([scales, np.full((1, 3, 3), np.nan)], 1)
     pr = np.concatenate([rots, np.full((1, 3, 4), np.nan)], 1)
-    np.testing.assert_array_equal(splat_instances(pm, ps, pr, SMALL)[0], base)
+    np.testing.assert_array_equal(splat_instances(pm, ps, pr, SMALL, protocol=PROTO)[0], base)
     valid = np.array([[True] * 5 + [False] * 3])
     junk = np.nan_to_num(pm, nan=7.0), np.nan_to_num(ps, nan=-1.0), np.nan_to_num(pr, nan=0.0)
-    np.testing.assert_array_equal(splat_instances(*junk, SMALL, valid=valid)[0], base)
+    np.testing.assert_array_equal(splat_instances(*junk, SMALL, valid=valid, protocol=PROTO)[0], base)
 
 
 def test_parallel_equals_serial(monkeypatch):
     monkeypatch.setattr("guide_bench.splat.splatting._PARALLEL_MIN_VOXELS", 0)  # small input, threads anyway
     rng = np.random.default_rng(4)
     means, scales, rots = random_instances(rng, 20, 8, centre_box=30.0)
-    a = splat_instances(means, scales, rots, GRID, parallel=True)
-    b = splat_instances(means, scales, rots, GRID, parallel=False)
+    a = splat_instances(means, scales, rots, GRID, parallel=True, protocol=PROTO)
+    b = splat_instances(means, scales, rots, GRID, parallel=False, protocol=PROTO)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
     means, scales, rots, labels, boxes = cuda_cases(rng, 20, 6)
-    kw = dict(convention="guide-cuda", labels=labels, boxes=boxes)
+    kw = dict(convention="guide-cuda", labels=labels, boxes=boxes, protocol=PROTO)
     a = splat_instances(means, scales, rots, GRID, parallel=True, **kw)
     b = splat_instances(means, scales, rots, GRID, parallel=False, **kw)
     assert sum(len(x) for x in a) > 0
@@ -324,12 +328,12 @@ def test_batches_and_kept_buffers_give_the_same_sets(monkeypatch):
     when over _KEEP_VOXELS) equal one batch; a stale kept buffer must not leak members."""
     rng = np.random.default_rng(7)
     means, scales, rots = random_instances(rng, 20, 8, centre_box=30.0)
-    one, p_one = splat_instances(means, scales, rots, GRID, return_probs=True)
+    one, p_one = splat_instances(means, scales, rots, GRID, return_probs=True, protocol=PROTO)
     monkeypatch.setattr("guide_bench.splat.splatting._BATCH_VOXELS", 1)  # one instance per batch
     for keep in (10**9, 0):
         monkeypatch.setattr("guide_bench.splat.splatting._KEEP_VOXELS", keep)
         for _ in range(2):
-            many, p_many = splat_instances(means, scales, rots, GRID, return_probs=True)
+            many, p_many = splat_instances(means, scales, rots, GRID, return_probs=True, protocol=PROTO)
             assert sum(len(x) for x in many) > 0
             for x, y, px, py in zip(one, many, p_one, p_many):
                 np.testing.assert_array_equal(x, y)
@@ -351,7 +355,8 @@ def test_batches_and_kept_buffers_give_the_same_sets(monkeypatch):
     (dict(grid="0.4"), "Grid"),
 ])
 def test_validation_errors(kwargs, match):
-    args = dict(means=np.zeros((1, 2, 3)), scales=np.ones((1, 2, 3)), rotations=np.ones((1, 2, 4)), grid=GRID)
+    args = dict(means=np.zeros((1, 2, 3)), scales=np.ones((1, 2, 3)), rotations=np.ones((1, 2, 4)), grid=GRID,
+                protocol=PROTO)
     args.update(kwargs)
     with pytest.raises((ValueError, TypeError), match=match):
         splat_instances(**args)
@@ -402,7 +407,8 @@ def test_guide_cuda_equals_restated_released_rules():
     means[3, 2:] = np.nan  # padding
     scales[3, 2:] = np.nan
     rots[3, 2:] = np.nan
-    out = splat_instances(means, scales, rots, GRID, convention="guide-cuda", labels=labels, boxes=boxes)
+    out = splat_instances(means, scales, rots, GRID, convention="guide-cuda", labels=labels, boxes=boxes,
+                          protocol=PROTO)
     n_nonempty = 0
     for i in range(40):
         want = guide_cuda_restated(means[i], scales[i], rots[i], labels[i], boxes[i], GRID, PROTO)
@@ -418,7 +424,7 @@ def test_guide_cuda_at_02m_equals_restated_rules_and_threshold_override():
     boxes[:, :2] = rng.uniform(-20, 20, (6, 2))
     means = boxes[:, None, :3] + rng.uniform(-0.5, 0.5, (6, 4, 3)) * boxes[:, None, 3:6]
     out = splat_instances(means, scales, rots, grid, threshold=0.2, convention="guide-cuda",
-                          labels=labels, boxes=boxes)
+                          labels=labels, boxes=boxes, protocol=PROTO)
     for i in range(6):
         want = guide_cuda_restated(means[i], scales[i], rots[i], labels[i], boxes[i], grid, PROTO,
                                    threshold=0.2)
@@ -433,7 +439,7 @@ def test_guide_cuda_fill_box_for_large_vehicles():
     tiny = np.full((2, 1, 3), 0.01)
     means = box[:, None, :3] + 0.13
     out = splat_instances(means, tiny, np.tile([1.0, 0, 0, 0], (2, 1, 1)), GRID, convention="guide-cuda",
-                          labels=labels, boxes=box)
+                          labels=labels, boxes=box, protocol=PROTO)
     # 0.8 box: x in [-3.8, 4.2] -> voxels floor(36.2/.4)=90 .. ceil(44.2/.4)=111 (excl.): 21,
     # y in [-0.92, 1.32] -> 97 .. 104: 7, z in [-0.28, 2.28] -> 1 .. 9: 8.
     assert len(out[0]) == 21 * 7 * 8

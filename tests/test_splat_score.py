@@ -99,7 +99,7 @@ def test_voxelizers_of_the_splat_module_checked():
     box = np.array([[*g["means"][0, 0], 2.0, 2.0, 2.0, 0.0]])
     got = voxelizer("guide-cuda", PROTO)({**g, "boxes": box}, np.array([0]))[0]
     want = splat_instances(g["means"], g["scales"], g["rotations"], GRID, convention="guide-cuda",
-                           labels=[0], boxes=box)[0]
+                           labels=[0], boxes=box, protocol=PROTO)[0]
     np.testing.assert_array_equal(got, want)
     with pytest.raises(ValueError, match="unknown keys"):
         voxelizer("exact", PROTO)({**g, "opacity": 1}, np.array([0]))

@@ -50,9 +50,10 @@ def test_exact_equals_numba_on_whole_small_grid(voxel):
     valid[1, 4:] = False  # K varies per instance: the support cut uses the valid count
     means[1, 4:] = np.nan
     idx, probs = splat_instances(means, scales, rots, grid, threshold=1e-300, return_probs=True,
-                                 valid=valid)
+                                 valid=valid, protocol=PROTO)
     t = [torch.tensor(x, dtype=torch.float64) for x in (means, scales, rots)]
-    p, inside = splat_probs(*t, grid, np.zeros((4, 3), dtype=np.int64), grid.shape, valid=valid)
+    p, inside = splat_probs(*t, grid, np.zeros((4, 3), dtype=np.int64), grid.shape, valid=valid,
+                            protocol=PROTO)
     assert inside.all()
     for i in range(4):
         ref = numba_dense(idx[i], probs[i], grid)
@@ -64,11 +65,12 @@ def test_exact_equals_numba_on_crops_sticking_out_of_the_grid():
     rng = np.random.default_rng(5)
     centres = np.array([[0.0, 0.0, 1.5], [39.0, -39.5, 0.5], [-20.0, 10.0, 4.8]])
     means, scales, rots = random_gaussians(rng, 3, 8, centres, spread=1.5)
-    idx, probs = splat_instances(means, scales, rots, GRID, threshold=1e-300, return_probs=True)
+    idx, probs = splat_instances(means, scales, rots, GRID, threshold=1e-300, return_probs=True,
+                                 protocol=PROTO)
     size = (24, 24, 12)
     origin = crop_around(centres, GRID, size)
     t = [torch.tensor(x, dtype=torch.float64) for x in (means, scales, rots)]
-    p, inside = splat_probs(*t, GRID, origin, size)
+    p, inside = splat_probs(*t, GRID, origin, size, protocol=PROTO)
     assert not inside[1].all() and not inside[2].all() and inside[0].all()
     for i in range(3):
         ref = crop_of(numba_dense(idx[i], probs[i], GRID), origin[i], size)
@@ -84,11 +86,12 @@ def test_guide_cuda_equals_numba_inside_the_footprint():
     labels = np.array([0, 3, 8])
     means, scales, rots = random_gaussians(rng, 3, 8, boxes[:, :3], spread=1.8, scale=(0.1, 1.0))
     idx, probs = splat_instances(means, scales, rots, GRID, threshold=1e-300, return_probs=True,
-                                 convention="guide-cuda", labels=labels, boxes=boxes)
+                                 convention="guide-cuda", labels=labels, boxes=boxes, protocol=PROTO)
     size = (50, 50, 20)
     origin = crop_around(boxes[:, :3], GRID, size)
     t = [torch.tensor(x, dtype=torch.float64) for x in (means, scales, rots)]
-    p, inside = splat_probs(*t, GRID, origin, size, convention="guide-cuda", labels=labels, boxes=boxes)
+    p, inside = splat_probs(*t, GRID, origin, size, convention="guide-cuda", labels=labels, boxes=boxes,
+                            protocol=PROTO)
     for i in range(3):
         ref = crop_of(numba_dense(idx[i], probs[i], GRID), origin[i], size)
         # numba returns every footprint voxel at this threshold: the same set as `inside`
@@ -105,7 +108,7 @@ def test_gradients_flow_to_means_scales_and_rotations():
     rng = np.random.default_rng(0)
     means, scales, rots = random_gaussians(rng, 2, 4, np.array([[0.0, 0, 1], [5, 5, 1]]), spread=1.0)
     t = [torch.tensor(x, dtype=torch.float32, requires_grad=True) for x in (means, scales, rots)]
-    p, _ = splat_probs(*t, GRID, crop_around(means[:, 0], GRID, (16, 16, 8)), (16, 16, 8))
+    p, _ = splat_probs(*t, GRID, crop_around(means[:, 0], GRID, (16, 16, 8)), (16, 16, 8), protocol=PROTO)
     p.sum().backward()
     for x in t:
         assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0

@@ -16,13 +16,15 @@ from guide_bench.formats.occ3d import read_occ3d_labels
 from guide_bench.synth import catalog, sensors
 from guide_bench.synth.validate import infos_boxes_in_ego
 
+P = load_protocol()
+
 REAL = Path(__file__).parent / "data" / "occ3d_real_frame" / "labels.npz"
 
 
 @pytest.fixture(scope="session")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth_tiny")
-    summary = synth.generate(out, "tiny", seed=0)
+    summary = synth.generate(out, P, "tiny", seed=0)
     return out, summary
 
 
@@ -73,7 +75,7 @@ def test_tables_load_with_devkit(tiny, nusc):
 
 
 def test_gt_copy_scores_are_one(tiny):
-    report = synth.check(tiny[0])
+    report = synth.check(tiny[0], P)
     scores = report["devkit_gt_copy"]
     assert scores["mAP"] == pytest.approx(1.0) and scores["NDS"] == pytest.approx(1.0)
     assert scores["AMOTA"] == pytest.approx(1.0) and scores["IDS"] == 0
@@ -100,7 +102,7 @@ def test_annotations_valid(nusc):
         names = [attr[t] for t in ann["attribute_tokens"]]
         allowed = catalog.allowed_attributes(cat)
         assert len(names) <= 1 and set(names) <= set(allowed), (cat, names)
-        if allowed and catalog.detection_name(cat):
+        if allowed and catalog.detection_name(cat, P):
             assert len(names) == 1, cat  # detection classes with attributes always carry one
         assert ann["visibility_token"] in {"1", "2", "3", "4"}
         w, ln, h = ann["size"]
@@ -154,7 +156,7 @@ def test_infos_agree_with_tables(nusc, infos):
             assert info["valid_flag"][j] == (ann["num_lidar_pts"] > 0)
             assert nusc.instance[info["instance_inds"][j]]["token"] == ann["instance_token"]
             assert inst_index[ann["instance_token"]] == info["instance_inds"][j]
-            name = catalog.detection_name(ann["category_name"]) or ann["category_name"]
+            name = catalog.detection_name(ann["category_name"], P) or ann["category_name"]
             assert info["gt_names"][j] == name
             # velocity: the devkit's box_velocity rotated into the lidar frame
             v = nusc.box_velocity(token)
@@ -180,7 +182,7 @@ def test_masks_are_ray_casts_to_the_first_occupied_voxel(tiny, infos):
     grid = load_protocol().grid
     free = load_protocol().occ3d_index("free")
     info = infos["infos"][3]
-    labels = read_occ3d_labels(tiny[0] / "gts" / info["scene_name"] / info["token"] / "labels.npz")
+    labels = read_occ3d_labels(tiny[0] / "gts" / info["scene_name"] / info["token"] / "labels.npz", P)
     occupied = labels.semantics != free
     lidar = cast_rays_reference(occupied, np.array(sensors.LIDAR_TRANSLATION), sensors.lidar_rays(), grid)
     np.testing.assert_array_equal(lidar, labels.mask_lidar)
@@ -195,7 +197,7 @@ def test_masks_are_ray_casts_to_the_first_occupied_voxel(tiny, infos):
 def test_labels_and_ground(tiny, infos):
     p = load_protocol()
     for info in infos["infos"]:
-        labels = read_occ3d_labels(tiny[0] / "gts" / info["scene_name"] / info["token"] / "labels.npz",
+        labels = read_occ3d_labels(tiny[0] / "gts" / info["scene_name"] / info["token"] / "labels.npz", P,
                                    sample=info["token"])
         sem = labels.semantics
         present = set(np.unique(sem).tolist())
@@ -223,20 +225,20 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     again = tmp_path / "again"
     # an interrupted run left its first scene behind: the rerun reuses it, and the bytes are equal
     preset = dataset.PRESETS["tiny"]
-    first_job = dataset.scene_jobs(again, preset, 0, 1.0, preset.camera_size)[0]
+    first_job = dataset.scene_jobs(again, preset, 0, 1.0, P, preset.camera_size)[0]
     dataset._scene_job_resumable(first_job)
     assert dataset._part_path(first_job).exists()
-    synth.generate(again, "tiny", seed=0)
+    synth.generate(again, P, "tiny", seed=0)
     assert not (again / dataset.PARTS_DIR).exists()
     first = _tree_digest(tiny[0])
     assert _tree_digest(again) == first
     other = tmp_path / "other"
-    synth.generate(other, "tiny", seed=1)
+    synth.generate(other, P, "tiny", seed=1)
     digest = _tree_digest(other)
     assert digest["v1.0-trainval/sample_annotation.json"] != first["v1.0-trainval/sample_annotation.json"]
     # writing seed 0 over the seed-1 dataset leaves exactly the seed-0 dataset (stale labels and
     # sensor files removed); two worker processes give the same bytes as one
-    synth.generate(other, "tiny", seed=0, workers=2)
+    synth.generate(other, P, "tiny", seed=0, workers=2)
     assert _tree_digest(other) == first
 
 
@@ -251,7 +253,7 @@ def test_no_train_scene_shares_a_random_stream_with_a_val_scene(tmp_path):
         out = set()
         for name in presets:
             p = dataset.PRESETS[name]
-            for job in dataset.scene_jobs(tmp_path, p, 0, 1.0):
+            for job in dataset.scene_jobs(tmp_path, p, 0, 1.0, P):
                 if job[4] == split:
                     rng = np.random.default_rng(dataset.scene_stream(0, job[2], split))
                     out.add(tuple(rng.random(4)))
@@ -264,7 +266,7 @@ def test_no_train_scene_shares_a_random_stream_with_a_val_scene(tmp_path):
 
 
 def test_real_occ3d_fixture_reads():
-    labels = read_occ3d_labels(REAL)
+    labels = read_occ3d_labels(REAL, P)
     free = load_protocol().occ3d_index("free")
     assert labels.semantics.shape == (200, 200, 16)
     assert abs((labels.semantics == free).mean() - 0.939) < 0.001
@@ -280,11 +282,11 @@ def test_cli_no_progress_writes_no_bar(tmp_path, capsys):
 
 def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="unknown synth preset"):
-        synth.generate(tmp_path, "huge")
+        synth.generate(tmp_path, P, "huge")
     with pytest.raises(ValueError, match="seed"):
-        synth.generate(tmp_path, "tiny", seed=-1)
+        synth.generate(tmp_path, P, "tiny", seed=-1)
     with pytest.raises(FileNotFoundError, match="not a synth dataset"):
-        synth.check(tmp_path)
+        synth.check(tmp_path, P)
     assert cli.main(["synth"]) == 1  # neither --out nor --check: one clear error line
 
 
@@ -306,7 +308,7 @@ def test_median_island_is_other_flat(seed):
 
     p = load_protocol()
     other_flat = p.occ3d_index("other_flat")
-    scene = build_scene("t", 3, np.random.default_rng(seed), 1.0)
+    scene = build_scene("t", 3, np.random.default_rng(seed), 1.0, P)
     assert scene.median and (scene.cross is None) == (seed == 22)
     # on the road, where the roadside strips (some of them other_flat) do not reach
     u, v = np.meshgrid(np.arange(-40, 40, 0.4) + 0.2, np.arange(-2, 2, 0.4) + 0.2, indexing="ij")

@@ -15,13 +15,15 @@ from guide_bench.synth.catalog import occ3d_class
 from guide_bench.synth.render import render
 from tests.camera_reference import ray_boxes_reference, render_reference
 
+P = load_protocol()
+
 TINY = dataset.PRESETS["tiny"]
 
 
 @pytest.fixture(scope="module")
 def tiny_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth_cam")
-    dataset.generate(out, "tiny", seed=0)
+    dataset.generate(out, P, "tiny", seed=0)
     return out
 
 
@@ -35,7 +37,7 @@ def nusc(tiny_dir):
 @pytest.fixture(scope="module")
 def scene0(tiny_dir):
     """The first tiny scene re-created in memory, with its renders of sample 2."""
-    job = dataset.scene_jobs(tiny_dir, TINY, 0, 1.0, TINY.camera_size)[0]
+    job = dataset.scene_jobs(tiny_dir, TINY, 0, 1.0, P, TINY.camera_size)[0]
     scene, _ = dataset.scene_of_job(job)
     k = 2
     frame = render(scene, k)
@@ -156,7 +158,7 @@ def test_box_centres_project_onto_their_objects(nusc, scene0):
 def _categories_of(det):
     from guide_bench.synth.catalog import CATEGORIES, detection_name
 
-    return {c for c in CATEGORIES if detection_name(c) in det}
+    return {c for c in CATEGORIES if detection_name(c, P) in det}
 
 
 def _inside_any(p, boxes):
@@ -200,7 +202,7 @@ def test_visible_object_surface_voxels(tiny_dir, nusc, scene0):
     scene, _, k, frame, look, images = scene0
     grid = load_protocol().grid
     token = _sample_token(nusc, scene.name, k)
-    labels = read_occ3d_labels(tiny_dir / "gts" / scene.name / token / "labels.npz")
+    labels = read_occ3d_labels(tiny_dir / "gts" / scene.name / token / "labels.npz", P)
     np.testing.assert_array_equal(labels.semantics, frame.semantics)
     shape_inst = _instance_of_shape(frame, look)
     lo = np.asarray(grid.range_min)
@@ -218,7 +220,7 @@ def test_visible_object_surface_voxels(tiny_dir, nusc, scene0):
         idx = np.floor((p.T - lo) / grid.voxel_size).astype(int)
         inside = ((idx >= 0) & (idx < np.array(grid.shape))).all(1)
         idx, inst = idx[inside], inst[inside]
-        cls = np.array([occ3d_class(scene.instances[i].category) for i in inst])
+        cls = np.array([occ3d_class(scene.instances[i].category, P) for i in inst])
         sem = labels.semantics[idx[:, 0], idx[:, 1], idx[:, 2]]
         same_class += int((sem == cls).sum())
         in_mask += int(labels.mask_camera[idx[:, 0], idx[:, 1], idx[:, 2]].sum())
@@ -255,7 +257,7 @@ def test_jpeg_bytes_are_reproducible(scene0):
 
 def test_no_sensor_files_option(tmp_path):
     out = Path(tmp_path)
-    dataset.generate(out, "tiny", seed=0, sensor_files=False)
+    dataset.generate(out, P, "tiny", seed=0, sensor_files=False)
     assert not (out / "samples").exists() or not any((out / "samples").rglob("*.*"))
 
 
@@ -278,7 +280,7 @@ def test_check_finds_missing_and_broken_sensor_files(tiny_dir, tmp_path):
     rep = sensor_file_report(broken)
     assert rep["missing"] == [f"samples/CAM_FRONT/{jpgs[0].name}"]
     assert len(rep["bad"]) == 3 and "16x9" in " ".join(rep["bad"])
-    stats = dataset_statistics(broken)
+    stats = dataset_statistics(broken, P)
     text = format_report({"dir": str(broken), "version": "v1.0-trainval", "sensor_files": rep,
                           "statistics": stats})
     assert "1 missing, 3 unreadable -> FAILED" in text

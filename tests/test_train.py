@@ -11,9 +11,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from guide_bench.core.protocol import load_protocol  # noqa: E402
 from guide_bench.model import train as T  # noqa: E402
 from guide_bench.model.train_data import TrainCache, clips, kmeans_anchors  # noqa: E402
 from tests.train_helpers import FakeConfig, FakeGUIDE, make_cache  # noqa: E402
+
+P = load_protocol()
 
 
 @pytest.fixture(scope="module")
@@ -50,12 +53,12 @@ def test_kmeans_anchors_are_centres():
 
 def test_resume_continues_to_the_same_numbers(cache, tmp_path):
     full = tmp_path / "full"
-    T.train(opts(cache, full), model_factory=FakeGUIDE, config=FakeConfig())
+    T.train(opts(cache, full), P, model_factory=FakeGUIDE, config=FakeConfig())
     part = tmp_path / "part"
-    T.train(opts(cache, part, steps=4), model_factory=FakeGUIDE, config=FakeConfig(),
+    T.train(opts(cache, part, steps=4), P, model_factory=FakeGUIDE, config=FakeConfig(),
             on_step=_stop_after(2))  # killed after the checkpoint at step 2
     assert len(rows(part)) == 2
-    T.train(opts(cache, part, extra={"resume": True}), model_factory=FakeGUIDE, config=FakeConfig())
+    T.train(opts(cache, part, extra={"resume": True}), P, model_factory=FakeGUIDE, config=FakeConfig())
     a, b = rows(full), rows(part)
     assert [r["step"] for r in b] == ["1", "2", "3", "4"]
     for ra, rb in zip(a, b):
@@ -95,7 +98,7 @@ def _swallow_stop(monkeypatch):
 def test_nan_loss_stops_naming_step_and_term_and_keeps_last_checkpoint(cache, tmp_path):
     run = tmp_path / "nan"
     with pytest.raises(T.TrainingDiverged, match=r"step 3: loss term cls_0 is nan.*step 2"):
-        T.train(opts(cache, run, steps=6), model_factory=lambda c: FakeGUIDE(c, nan_at_call=3),
+        T.train(opts(cache, run, steps=6), P, model_factory=lambda c: FakeGUIDE(c, nan_at_call=3),
                 config=FakeConfig())
     assert T.latest_checkpoint(run).name == "step_000002"
     assert len(rows(run)) == 2
@@ -113,13 +116,13 @@ def _ddp_worker(rank, world, port, cache_path, out):
     torch.set_num_threads(1)
     o = T.TrainOptions(cache=cache_path, out=out, config="fake", steps=3, warmup=1, ckpt_every=3, lr=1e-3,
                        progress=False, threads=1, seed=3, accum=1, batch_size=1)
-    T.train(o, model_factory=FakeGUIDE, config=FakeConfig())
+    T.train(o, P, model_factory=FakeGUIDE, config=FakeConfig())
     torch.distributed.destroy_process_group()
 
 
 def test_two_ddp_processes_give_the_one_process_loss_curve(cache, tmp_path):
     one = tmp_path / "one"
-    T.train(opts(cache, one, steps=3, warmup=1, ckpt_every=3, accum=2), model_factory=FakeGUIDE,
+    T.train(opts(cache, one, steps=3, warmup=1, ckpt_every=3, accum=2), P, model_factory=FakeGUIDE,
             config=FakeConfig())
     two = tmp_path / "two"
     torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), str(cache.path), str(two)), nprocs=2)
@@ -153,7 +156,7 @@ def test_real_guide_trains_two_steps_and_predict_reads_the_checkpoint(tmp_path):
     cache = make_cache(tmp_path / "c", 1, 2, w=128, h=64)
     cfg = small_guide_config()
     run = tmp_path / "run"
-    T.train(opts(cache, run, steps=2, warmup=1, ckpt_every=2, config="tiny-test"), config=cfg)
+    T.train(opts(cache, run, steps=2, warmup=1, ckpt_every=2, config="tiny-test"), P, config=cfg)
     r = rows(run)
     assert len(r) == 2 and all(np.isfinite(float(x["total"])) for x in r)
     assert {"cls_0", "box_0", "cls_1", "cls_2", "vox", "depth"} <= set(r[0])

@@ -15,12 +15,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from guide_bench.core.protocol import load_protocol
+
 torch = pytest.importorskip("torch")
 
 from guide_bench.model import checkpoint as ckpt  # noqa: E402
 from guide_bench.model import train as T  # noqa: E402
 from guide_bench.model.train_data import ensure_cache  # noqa: E402
 from tests.train_helpers import FakeConfig, FakeGUIDE, make_cache  # noqa: E402
+
+P = load_protocol()
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,7 +43,7 @@ def opts(cache, out, **kw):
 
 def train(cache, out, **kw):
     calls = kw.pop("on_step", None)
-    return T.train(opts(cache, out, **kw), model_factory=FakeGUIDE, config=FakeConfig(), on_step=calls)
+    return T.train(opts(cache, out, **kw), P, model_factory=FakeGUIDE, config=FakeConfig(), on_step=calls)
 
 
 class _Stop(Exception):
@@ -133,14 +137,14 @@ def test_train_refuses_infos_without_gt_boxes_before_any_work(tmp_path):
         pickle.dump({"infos": [info]}, f)
     cache_dir = tmp_path / "cache"
     with pytest.raises(ValueError) as e:
-        ensure_cache(cache_dir, tmp_path, infos, "train", None, load_config("tiny"), progress=False)
+        ensure_cache(cache_dir, tmp_path, infos, "train", None, load_config("tiny"), P, progress=False)
     assert _one_line(e) == (f"{infos}: sample tok0: field gt_boxes missing (training needs token, "
                             "lidar_path, gt_boxes, gt_names, lidar2ego_rotation, lidar2ego_translation)")
     assert not cache_dir.exists()
     with open(infos, "wb") as f:
         pickle.dump({"infos": [{**info, "gt_boxes": np.zeros((1, 9))}]}, f)
     with pytest.raises(ValueError, match=r"tok0: field gt_boxes has shape \(1, 9\), expected \(1, 7\)"):
-        ensure_cache(cache_dir, tmp_path, infos, "train", None, load_config("tiny"), progress=False)
+        ensure_cache(cache_dir, tmp_path, infos, "train", None, load_config("tiny"), P, progress=False)
 
 
 def test_a_failed_cache_build_leaves_no_files(tmp_path, monkeypatch):
@@ -165,7 +169,7 @@ def test_a_failed_cache_build_leaves_no_files(tmp_path, monkeypatch):
         pickle.dump({"infos": [info]}, f)
     from guide_bench.model.config import load_config
     with pytest.raises(ValueError, match="broken"):
-        ensure_cache(cache_dir, tmp_path, infos, "train", None, load_config("tiny"), progress=False)
+        ensure_cache(cache_dir, tmp_path, infos, "train", None, load_config("tiny"), P, progress=False)
     assert not cache_dir.exists()
 
 
@@ -258,7 +262,7 @@ def test_ctrl_c_during_the_final_checkpoint_completes_the_run(cache, tmp_path, m
         return (_sigint_in(ckpt.save_run_checkpoint) if a[1] == 4 else ckpt.save_run_checkpoint)(*a, **k)
 
     monkeypatch.setattr(T, "save_run_checkpoint", save)
-    summary = T.train(opts(cache, run, ckpt_every=4), model_factory=FakeGUIDE, config=FakeConfig())
+    summary = T.train(opts(cache, run, ckpt_every=4), P, model_factory=FakeGUIDE, config=FakeConfig())
     assert summary["end_step"] == 4
     assert ckpt.latest_checkpoint(run).name == "step_000004" and (run / "loss_curve.png").is_file()
 
@@ -268,7 +272,7 @@ def test_ctrl_c_during_an_intermediate_checkpoint_stops_after_it(cache, tmp_path
     monkeypatch.setattr(T, "save_run_checkpoint", _sigint_in(ckpt.save_run_checkpoint))
     steps = []
     with pytest.raises(KeyboardInterrupt):
-        T.train(opts(cache, run), model_factory=FakeGUIDE, config=FakeConfig(),
+        T.train(opts(cache, run), P, model_factory=FakeGUIDE, config=FakeConfig(),
                 on_step=lambda s, _: steps.append(s))
     assert steps == [1, 2]
     ck = ckpt.latest_checkpoint(run)
@@ -289,7 +293,8 @@ def test_ctrl_c_during_an_intermediate_checkpoint_stops_after_it(cache, tmp_path
 ])
 def test_train_options_out_of_range_are_refused(cache, tmp_path, field, value, message):
     with pytest.raises(ValueError) as e:
-        T.train(opts(cache, tmp_path / "run", **{field: value}), model_factory=FakeGUIDE, config=FakeConfig())
+        T.train(opts(cache, tmp_path / "run", **{field: value}), P, model_factory=FakeGUIDE,
+                config=FakeConfig())
     assert str(e.value) == message
     assert not (tmp_path / "run").exists()
 

@@ -88,7 +88,7 @@ def tiny(tmp_path_factory):
     from guide_bench import synth
 
     root = tmp_path_factory.mktemp("tiny")
-    synth.generate(root, "tiny", seed=0)
+    synth.generate(root, P, "tiny", seed=0)
     return root
 
 
@@ -140,7 +140,7 @@ def test_score_out_of_another_run_is_refused_and_never_mixes_files(case, tmp_pat
 
     d, _, preds = case
     other = tmp_path / "other.pkl"
-    with PredictionWriter(other) as w:
+    with PredictionWriter(other, P) as w:
         for token, plist in preds.items():
             w.add(token, [x[0] for x in plist[:1]], [x[1] for x in plist[:1]], [x[2] for x in plist[:1]])
     out = tmp_path / "run"

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from guide_bench.core.protocol import load_protocol
 from guide_bench.model.train_data import build_cache
 
 W, H = 32, 16
@@ -57,7 +58,7 @@ def make_cache(root: Path, n_scenes: int = 2, per_scene: int = 3, seed: int = 0,
                            "projection_mat": np.stack([_projection(c, w, h) for c in range(6)]),
                            "image_wh": np.tile([w, h], (6, 1)), "T_global": t_global,
                            "timestamp": 1e9 + 0.5 * k, "scene_token": f"scene{s}", "sample_token": tok})
-    return build_cache(frames, infos, None, root / "cache", (w, h), root, progress=False)
+    return build_cache(frames, infos, None, root / "cache", (w, h), root, load_protocol(), progress=False)
 
 
 class FakeConfig:
