@@ -16,7 +16,7 @@ import numpy as np
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.outdir import own_out_dir
-from guide_bench.core.protocol import Protocol
+from guide_bench.core.protocol import Protocol, protocol_from_dict
 from guide_bench.synth import catalog, sensors
 from guide_bench.synth.camera import render_cameras, scene_look
 from guide_bench.synth.files import write_json, write_npz, write_png_gray
@@ -112,7 +112,7 @@ PARTS_DIR = ".synth_parts"  # finished scenes of an interrupted run; removed whe
 
 def _part_path(job) -> Path:
     out_dir, _, index, name = job[:4]
-    key = token(*job[1:-1], json.dumps(job[-1].to_dict(), sort_keys=True), SCHEMA)  # the protocol's values
+    key = token(*job[1:-1], json.dumps(job[-1], sort_keys=True), SCHEMA)  # the protocol by its values
     return Path(out_dir) / PARTS_DIR / f"{index:04d}-{name}-{key[:12]}.pkl"
 
 
@@ -140,7 +140,7 @@ def scene_of_job(job):
     """The annotated scene of a job (and its random stream, positioned after the layout)."""
     _, seed, index, name, split, density, n_samples, showcase = job[:8]
     rng = np.random.default_rng(scene_stream(seed, index, split))
-    scene = build_scene(name, n_samples, rng, density, job[10], showcase)
+    scene = build_scene(name, n_samples, rng, density, protocol_from_dict(job[10]), showcase)
     counts = {}
     for k in range(n_samples):  # which candidates the lidar sees, with all candidates present
         cand = [i for i, inst in enumerate(scene.instances) if k in inst.samples]
@@ -164,9 +164,10 @@ def scene_stream(seed: int, index: int, split: str) -> np.random.SeedSequence:
 
 def _scene_job(job):
     """Generate one scene: write its labels, return its table records and infos (plain data)."""
-    out_dir, seed, index, name, split, density, n_samples, showcase, camera_size, preset, protocol = job
+    out_dir, seed, index, name, split, density, n_samples, showcase, camera_size, preset, _ = job
     key = token_key(preset, seed)
     scene, rng = scene_of_job(job)
+    protocol = scene.protocol
     st = token(key, name, "scene")
     log_token = token(key, name, "log")
     location = LOCATIONS[int(rng.integers(len(LOCATIONS)))]
@@ -448,12 +449,12 @@ def _remove_stale_sensor_files(out: Path, results: list[dict]) -> None:
 def scene_jobs(out: Path, p: Preset, seed: int, density: float, protocol: Protocol, camera_size=None,
                version: str = VERSION) -> list[tuple]:
     """One job per scene: (out_dir, seed, index, name, split, density, samples, showcase, camera_size,
-    preset name, protocol)."""
+    preset name, protocol as plain data: jobs go to worker processes)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 10**6]))
     names = scene_names(p, version)
     jitter = np.exp(p.density_jitter * rng.standard_normal(len(names)))
     return [(str(out), int(seed), i, n, s, float(density * p.densities[i % len(p.densities)] * jitter[i]),
-             p.samples_per_scene, p.showcase_first and i == 0, camera_size, p.name, protocol)
+             p.samples_per_scene, p.showcase_first and i == 0, camera_size, p.name, protocol.to_dict())
             for i, (n, s) in enumerate(names)]
 
 
