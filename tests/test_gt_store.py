@@ -92,7 +92,7 @@ def test_train_resolves_gt_by_its_split(tmp_path, monkeypatch):
     (tmp_path / "nusc").mkdir()
     seen = []
 
-    def fake_cache(cache_dir, nusc, infos, split, gt, config, progress=True):
+    def fake_cache(cache_dir, nusc, infos, split, gt, config, protocol, progress=True):
         seen.append((split, gt))
         Path(cache_dir).mkdir(parents=True)
         (Path(cache_dir) / "manifest.json").write_text("{}")
