@@ -14,7 +14,7 @@ from numba import njit
 from benchmarks.harness import compare
 from guide_bench.core.geometry import quat_mul
 from guide_bench.core.protocol import load_protocol
-from guide_bench.splat import _kernels as _k
+from guide_bench.splat import kernels as _k
 from guide_bench.splat import splatting as sp
 
 P = load_protocol()
@@ -113,9 +113,9 @@ def count_pairs(means, scales, rotations, grid, tolerance=None):
     """Voxel-Gaussian pairs inside the supports (the work the exact kernel must do)."""
     tol = load_protocol().splat.exact_tolerance if tolerance is None else tolerance
     ok = np.ones(means.shape[:2], dtype=bool)
-    gauss, g_off, counts = sp._compact(means, scales, rotations, ok, conjugate=False)
+    gauss, g_off, counts = sp.compact_gaussians(means, scales, rotations, ok, conjugate=False)
     qcut = 2.0 * np.log(np.maximum(counts, 1) / tol)
-    lo, vs, shape = sp._grid_args(grid)
+    lo, vs, shape = sp.grid_args(grid)
     return int(_count_pairs(gauss, g_off, qcut, lo, vs, shape))
 
 
@@ -130,7 +130,7 @@ def _count_pairs(gauss, g_off, qcut, lo, vs, shape):
             i0 = np.empty(3, dtype=np.int64)
             i1 = np.empty(3, dtype=np.int64)
             for a in range(3):
-                i0[a], i1[a] = _k._index_range(gp[a], half[a], lo[a], vs, shape[a])
+                i0[a], i1[a] = _k.index_range(gp[a], half[a], lo[a], vs, shape[a])
             for ix in range(i0[0], i1[0]):
                 for iy in range(i0[1], i1[1]):
                     for iz in range(i0[2], i1[2]):
@@ -205,7 +205,7 @@ def run(quick: bool = False):
                                   repeat=21), pairs))
     ok = np.ones(m.shape[:2], dtype=bool)
     out.append(compare(f"precision matrices for {n_big} x 48 (precompute) vs the whole exact splat",
-                       lambda: sp._compact(m, s, r, ok, conjugate=False), fast, repeat=7))
+                       lambda: sp.compact_gaussians(m, s, r, ok, conjugate=False), fast, repeat=7))
     m6, s6, r6, _, _ = nuscenes_like_frame(60, 32, seed=2)
     pairs6 = count_pairs(m6, s6, r6, grid04)
     out.append(_with_rate(compare("exact 0.4 m, realistic frame 60 x 32: numba vs vectorised numpy",

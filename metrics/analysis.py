@@ -183,7 +183,7 @@ def _sample_pass(p_label, order, p_off, p_vox, g_label, g_off, g_vox, cam_bits, 
 
 
 @njit(cache=True, nogil=True)
-def _box_visibility(boxes, sample_row, cam_bits, lo, vs, shape):
+def box_visibility(boxes, sample_row, cam_bits, lo, vs, shape):
     """Per box: fraction of the voxel centres inside it (inclusive) that are in mask_camera.
 
     A box holding no voxel centre takes the camera bit of the voxel holding its centre; a
@@ -270,7 +270,7 @@ class AnalysisAccumulator:
         local = np.column_stack([match, same[:, 1].astype(np.int64), other[:, 1].astype(np.int64)])
         gt_rows = np.arange(int(store.inst_offsets[s]), int(store.inst_offsets[s + 1]))
         lo, shape = np.asarray(grid.range_min, np.float64), np.asarray(grid.shape, np.int64)
-        vis = _box_visibility(np.ascontiguousarray(store.inst_box[gt_rows], np.float64),
+        vis = box_visibility(np.ascontiguousarray(store.inst_box[gt_rows], np.float64),
                               np.zeros(len(g_label), np.int64), cam[None, :], lo, float(grid.voxel_size),
                               shape)
         self._rows.append((s, pred.labels, pred.scores, local, iou, same[:, 0], other[:, 0], ij, psize, raw,

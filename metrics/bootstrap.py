@@ -20,7 +20,7 @@ from metrics.occupancy import compute
 from metrics.schema import headline_values
 
 
-class _Prepared:
+class Prepared:
     """The run's statistics and its scenes; :meth:`values` scores one re-weighting."""
 
     def __init__(self, stats: OccupancyStats, protocol):
@@ -42,7 +42,7 @@ def bootstrap(stats: OccupancyStats, protocol, n: int, seed: int = 0, progress: 
     """95% percentile intervals of the headline numbers over ``n`` scene resamples."""
     if n < 2:
         raise UserError(f"--bootstrap needs at least 2 replicates, got {n}")
-    prep = _Prepared(stats, protocol)
+    prep = Prepared(stats, protocol)
     rng = np.random.default_rng(seed)
     replicates = Progress(range(n), unit="resamples", desc="bootstrap", disable=not progress)
     draws = [prep.values(prep.draw(rng)) for _ in replicates]
@@ -68,7 +68,7 @@ def paired_bootstrap_all(stats_a: OccupancyStats, stats_b: OccupancyStats, proto
         raise UserError(f"the paired bootstrap needs at least 2 replicates, got {n}")
     if not np.array_equal(stats_a.sample_index, stats_b.sample_index):
         raise UserError("paired bootstrap needs both runs scored on the same samples")
-    pa, pb = _Prepared(stats_a, protocol), _Prepared(stats_b, protocol)
+    pa, pb = Prepared(stats_a, protocol), Prepared(stats_b, protocol)
     ones = np.ones(stats_a.n_samples, np.int64)
     va, vb = pa.values(ones), pb.values(ones)
     rng = np.random.default_rng(seed)

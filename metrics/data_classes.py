@@ -71,11 +71,11 @@ class OccupancyStats:
         idx = np.concatenate([p.sample_index for p in parts])
         if len(np.unique(idx)) != len(idx):
             raise UserError("cannot merge occupancy statistics: shards share samples")
-        cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in _ARRAY_FIELDS}
+        cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in ARRAY_FIELDS}
         return OccupancyStats(self.class_names, self.thresholds, self.miou_classes, **cat)
 
 
-_ARRAY_FIELDS = (
+ARRAY_FIELDS = (
     "sample_index", "sample_scene", "n_gt", "pred_sample", "pred_inst", "pred_label", "pred_score",
     "pred_tp", "pred_iou", "miou_tp", "miou_pred", "miou_gt",
 )

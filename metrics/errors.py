@@ -67,7 +67,7 @@ def _ap(tp, npos, occ) -> float:
                              occ.ap_min_precision)[0]
 
 
-class _ClassLists:
+class ClassLists:
     """Per class: prediction rows in pooled order; GT counts; what every oracle needs."""
 
     def __init__(self, a: AnalysisStats, protocol):
@@ -150,7 +150,7 @@ def _set_means(ap: dict, protocol, thresholds) -> tuple[dict, dict]:
 
 def error_breakdown(a: AnalysisStats, protocol) -> dict:
     """Counts per threshold, class and type, and every oracle's AP and mAP_occ gain (JSON-ready keys)."""
-    lists = _ClassLists(a, protocol)
+    lists = ClassLists(a, protocol)
     names, ths = a.class_names, a.thresholds
     key = thr_key
     counts = {}

@@ -34,7 +34,7 @@ def _object_rows(df, obj_frequencies):
         yield frames[rows], miss[rows]
 
 
-def _track_initialization_duration(df, obj_frequencies) -> float:
+def track_initialization_duration(df, obj_frequencies) -> float:
     tid, missed = 0, 0
     for frames, miss in _object_rows(df, obj_frequencies):
         hit = np.flatnonzero(~miss)
@@ -46,7 +46,7 @@ def _track_initialization_duration(df, obj_frequencies) -> float:
     return np.nan if matched == 0 else tid / matched
 
 
-def _longest_gap_duration(df, obj_frequencies) -> float:
+def longest_gap_duration(df, obj_frequencies) -> float:
     if len(obj_frequencies.index) == 0:
         return np.nan
     lgd, missed = 0, 0
@@ -64,7 +64,7 @@ def _longest_gap_duration(df, obj_frequencies) -> float:
     return np.nan if matched_tracks == 0 else lgd / matched_tracks
 
 
-def _num_fragmentations(df, obj_frequencies) -> int:
+def num_fragmentations(df, obj_frequencies) -> int:
     fra = 0
     for _, miss in _object_rows(df, obj_frequencies):
         hit = np.flatnonzero(~miss)
@@ -85,8 +85,8 @@ def fast_tracking_metrics():
 
     def create():
         mh = original()
-        for fn, name in ((_num_fragmentations, "num_fragmentations_custom"),
-                         (_track_initialization_duration, "tid"), (_longest_gap_duration, "lgd")):
+        for fn, name in ((num_fragmentations, "num_fragmentations_custom"),
+                         (track_initialization_duration, "tid"), (longest_gap_duration, "lgd")):
             mh.register(fn, ["obj_frequencies"], formatter=mh.metrics[name]["formatter"], name=name)
         return mh
 

@@ -323,7 +323,7 @@ def sample_fscore(g, p, m, cfg: SemanticConfig, use_lattice: bool = True) -> tup
     if gt_idx.size == 0:
         return 0.0, 0.0, 0.0  # the released code raises here (a KD-tree of no points); no point is accurate
     t_acc, t_cmpl = cfg.fscore_threshold_acc, cfg.fscore_threshold_complete
-    off_acc, off_cmpl = _lattice_offsets(cfg.voxel_size, t_acc), _lattice_offsets(cfg.voxel_size, t_cmpl)
+    off_acc, off_cmpl = lattice_offsets(cfg.voxel_size, t_acc), lattice_offsets(cfg.voxel_size, t_cmpl)
     if use_lattice and off_acc is not None and off_cmpl is not None:
         shape = np.asarray(cfg.shape, np.int64)
         accuracy = _n_near(pred_idx, gt_occ, off_acc, shape) / pred_idx.size
@@ -337,7 +337,7 @@ def sample_fscore(g, p, m, cfg: SemanticConfig, use_lattice: bool = True) -> tup
 
 
 @cache
-def _lattice_offsets(voxel: float, t: float) -> np.ndarray | None:
+def lattice_offsets(voxel: float, t: float) -> np.ndarray | None:
     """(K, 3) integer offsets d with voxel * |d| < t, shortest first; None when some |d| is within
     1e-9 m of t (the float comparison of the released code decides those)."""
     r = int(np.ceil(t / voxel)) + 1

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from guide_bench.core.errors import UserError
-from metrics import _ray_counts
+from metrics import ray_kernels
 from metrics.ray_cast import check_rays, lidar_end_points, lidar_rays, occupancy_bits, to_voxel_units, walk
 
 THRESHOLDS = (1.0, 2.0, 4.0)  # metres, on |d_pred - d_gt|
@@ -87,7 +87,7 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
     dist, vox = np.empty((2, n), np.float32), np.empty((2, n), np.int64)
     walk(occupancy_bits(gt_flat, pred_flat, cfg.free), 2, shape, ov, ev, cfg.voxel_size, dist, vox, parallel)
     inst = [_EMPTY if a is None else np.asarray(a).reshape(-1) for a in (gt_inst, pred_inst)]
-    g, p, gd, pd, gi, pi = _ray_counts.kept_rays(gt_flat, pred_flat, inst[0], inst[1], vox, dist, cfg.free)
+    g, p, gd, pd, gi, pi = ray_kernels.kept_rays(gt_flat, pred_flat, inst[0], inst[1], vox, dist, cfg.free)
     return SampleRays(gt_label=g, pred_label=p, gt_dist=gd, pred_dist=pd,
                       gt_inst=None if gt_inst is None else gi, pred_inst=None if pred_inst is None else pi,
                       n_cast=vox.shape[1])
@@ -111,8 +111,8 @@ class SampleCounts:
 def sample_counts(cfg: RayConfig, rays: SampleRays) -> SampleCounts:
     """RayIoU ray counts (and RayPQ segment counts when both instance arrays are present)."""
     g, p = np.asarray(rays.gt_label, np.int64), np.asarray(rays.pred_label, np.int64)
-    l1 = _ray_counts.l1_errors(np.asarray(rays.gt_dist, np.float32), np.asarray(rays.pred_dist, np.float32))
-    gt_cnt, pred_cnt, tp = _ray_counts.iou_counts(g, p, l1, _thresholds(cfg), len(cfg.class_names))
+    l1 = ray_kernels.l1_errors(np.asarray(rays.gt_dist, np.float32), np.asarray(rays.pred_dist, np.float32))
+    gt_cnt, pred_cnt, tp = ray_kernels.iou_counts(g, p, l1, _thresholds(cfg), len(cfg.class_names))
     pq = None
     if rays.gt_inst is not None and rays.pred_inst is not None:
         pq = pq_counts(cfg, g, rays.gt_inst, p, rays.pred_inst, l1)
@@ -210,7 +210,7 @@ def relabel_gt_segments(cfg: RayConfig, gt_label: np.ndarray, gt_inst: np.ndarra
     instance's rays all carry one class, else 0 (every other class: one segment per sample;
     a thing ray without a pure instance: the class's pseudo-segment)."""
     ids = _instance_ids(gt_inst)
-    return _ray_counts.gt_segment_ids(np.asarray(gt_label, np.int64), ids, cfg.things)
+    return ray_kernels.gt_segment_ids(np.asarray(gt_label, np.int64), ids, cfg.things)
 
 
 def _instance_ids(gt_inst) -> np.ndarray:
@@ -228,7 +228,7 @@ def pq_counts(cfg: RayConfig, gt_label, gt_inst, pred_label, pred_inst, l1):
     Intersections count the rays of a GT and a predicted segment of the same class within the
     distance threshold; a pair with IoU > 0.5 is a TP, unmatched segments of at least
     MIN_SEGMENT_RAYS rays are FN / FP."""
-    return _ray_counts.pq_counts(np.asarray(gt_label, np.int64), _instance_ids(gt_inst),
+    return ray_kernels.pq_counts(np.asarray(gt_label, np.int64), _instance_ids(gt_inst),
                                  np.asarray(pred_label, np.int64), np.asarray(pred_inst, np.int64),
                                  np.asarray(l1, np.float32), cfg.things, cfg.free, _thresholds(cfg),
                                  MIN_SEGMENT_RAYS, len(cfg.class_names))

@@ -21,7 +21,7 @@ import numpy as np
 
 from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import atomic_write, read_npy_member, zip_add_array, zip_add_bytes
-from metrics.data_classes import _ARRAY_FIELDS, OccupancyStats
+from metrics.data_classes import ARRAY_FIELDS, OccupancyStats
 
 FILENAME = "occupancy_stats.npz"
 FORMAT = "guide-bench-occupancy-stats"
@@ -49,7 +49,7 @@ def write_occupancy_stats(path: str | os.PathLike, stats: OccupancyStats, sample
             "sample_tokens": [str(tokens[i]) for i in stats.sample_index], "inputs": dict(inputs or {})}
     with atomic_write(path) as f, zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         zip_add_bytes(zf, "meta.json", json.dumps(meta, sort_keys=True).encode())
-        for name in _ARRAY_FIELDS:
+        for name in ARRAY_FIELDS:
             zip_add_array(zf, f"{name}.npy", getattr(stats, name))
 
 
@@ -68,10 +68,10 @@ def read_occupancy_stats(path: str | os.PathLike) -> tuple[OccupancyStats, dict]
                 raise UserError(f"{path}: occupancy statistics version {meta.get('version')!r}, this "
                                  f"guide-bench reads version {VERSION}; score the run again")
             names = set(zf.namelist())
-            missing = [f"{n}.npy" for n in _ARRAY_FIELDS if f"{n}.npy" not in names]
+            missing = [f"{n}.npy" for n in ARRAY_FIELDS if f"{n}.npy" not in names]
             if missing:
                 raise UserError(f"{path}: lacks {missing}")
-            arrays = {n: read_npy_member(zf, f"{n}.npy") for n in _ARRAY_FIELDS}
+            arrays = {n: read_npy_member(zf, f"{n}.npy") for n in ARRAY_FIELDS}
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, EOFError, zlib.error) as e:
         raise UserError(f"{path}: corrupt occupancy statistics ({e})") from None
     try:

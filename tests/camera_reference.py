@@ -32,15 +32,15 @@ def ray_boxes_reference(origin, d, boxes):
 
 
 def _slab(row, dx, dy, dz, t_max):
-    c, s = row[C._C], row[C._S]
+    c, s = row[C.COL_COS], row[C.COL_SIN]
     lx = c * dx + s * dy
     ly = -s * dx + c * dy
     t0 = np.zeros_like(dx)
     t1 = t_max.copy()
     axis = np.full(dx.shape, -1, np.int64)
     ok = np.ones(dx.shape, bool)
-    for k, (o, d, h) in enumerate(((row[C._OX], lx, row[C._HL]), (row[C._OY], ly, row[C._HW]),
-                                   (row[C._OZ], dz, row[C._HH]))):
+    for k, (o, d, h) in enumerate(((row[C.COL_OX], lx, row[C.COL_HL]), (row[C.COL_OY], ly, row[C.COL_HW]),
+                                   (row[C.COL_OZ], dz, row[C.COL_HH]))):
         par = np.abs(d) < 1e-12
         ok &= ~(par & (abs(o) > h))
         safe = np.where(par, 1.0, d)

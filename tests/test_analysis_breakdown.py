@@ -156,7 +156,7 @@ def test_per_sample_counts_and_miou_contribution_leave_one_out():
 def test_box_visibility_matches_the_box_voxel_mask_reference():
     """The numba box walk against guide_bench.core.geometry.box_voxel_mask on random boxes."""
     from guide_bench.core.geometry import box_voxel_mask
-    from metrics.analysis import _box_visibility
+    from metrics.analysis import box_visibility
 
     rng = np.random.default_rng(0)
     cams = rng.random((3, V)) < 0.6
@@ -165,7 +165,7 @@ def test_box_visibility_matches_the_box_voxel_mask_reference():
                              rng.uniform(0.1, 12, 300), rng.uniform(0.1, 4, 300), rng.uniform(0.1, 4, 300),
                              rng.uniform(-np.pi, np.pi, 300)])
     rows = rng.integers(0, 3, 300)
-    got = _box_visibility(boxes, rows, bits, np.asarray(P.grid.range_min, float), P.grid.voxel_size,
+    got = box_visibility(boxes, rows, bits, np.asarray(P.grid.range_min, float), P.grid.voxel_size,
                           np.asarray(P.grid.shape, np.int64))
     n_empty = 0
     for n in range(300):

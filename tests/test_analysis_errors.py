@@ -184,13 +184,13 @@ def _insert_positions_loop(a, later_first, kept, added):
 
 @pytest.mark.parametrize("seed", [0, 3])
 def test_insert_positions_equal_a_pairwise_count_with_many_ties(seed):
-    from metrics.errors import _ClassLists
+    from metrics.errors import ClassLists
     from tests.metrics_helpers import random_case
 
     store, preds = random_case(seed, n_samples=16)
     tied = {t: [(lab, round(score, 1), v) for lab, score, v in p] for t, p in preds.items()}  # many ties
     a = accumulate_analysis(store, to_sample_predictions(tied), P)
-    lists = _ClassLists(a, P)
+    lists = ClassLists(a, P)
     rng = np.random.default_rng(seed)
     n_ties = 0
     for c in range(len(P.detection_classes)):
@@ -208,12 +208,12 @@ def test_insert_positions_equal_a_pairwise_count_with_many_ties(seed):
 @pytest.mark.parametrize("seed", range(4))
 def test_classification_oracle_insertion_equals_a_full_resort(seed):
     """Inserting the reclassified TPs by rank gives the list a full pooled re-sort gives."""
-    from metrics.errors import _ClassLists
+    from metrics.errors import ClassLists
     from tests.metrics_helpers import random_case
 
     store, preds = random_case(seed, n_samples=16)
     a = accumulate_analysis(store, to_sample_predictions(preds), P)
-    lists = _ClassLists(a, P)
+    lists = ClassLists(a, P)
     n_added = 0
     for c in range(len(P.detection_classes)):
         for t in range(len(a.thresholds)):

@@ -1,4 +1,4 @@
-"""Numeric options are range-checked by the parser (guide_bench/commands/_args.py), in every command."""
+"""Numeric options are range-checked by the parser (guide_bench/commands/arguments.py), in every command."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import argparse
 import pytest
 
 from guide_bench.cli import build_parser
-from guide_bench.commands._args import at_least, int_list, number_in
+from guide_bench.commands.arguments import at_least, int_list, number_in
 
 OTHERS = {"predict", "train"}  # their options are checked in their own tests
 LEAD: set[str] = set()  # every command's options are checked here

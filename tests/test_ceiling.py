@@ -178,7 +178,7 @@ def test_ceiling_command_writes_summaries(tmp_path, capsys):
     assert (tmp_path / "out" / "box" / "metrics_summary.json").stat().st_mtime_ns == stamp
     again = json.loads((tmp_path / "out" / "ceiling_summary.json").read_text())
     assert again["runs"] == summary["runs"]
-    with pytest.raises(SystemExit):  # the parser refuses it (guide_bench/commands/_args.py)
+    with pytest.raises(SystemExit):  # the parser refuses it (guide_bench/commands/arguments.py)
         main(["ceiling", "--gt", str(tmp_path), "--k", "0", "--out", str(tmp_path / "o2")])
     assert main(["ceiling", "--gt", str(tmp_path), "--voxel-size", "0.3", "--out", str(tmp_path / "o3")]) == 1
     assert "voxel size 0.3 m must divide" in capsys.readouterr().err

@@ -58,10 +58,10 @@ def test_dask_is_imported_only_with_scheduler():
 
 
 def test_the_kill_of_a_worker_slow_to_exit_at_shutdown_is_not_warned(caplog):
-    from guide_bench.core.cluster import _quiet_distributed
+    from guide_bench.core.cluster import quiet_distributed
 
     nanny = logging.getLogger("distributed.nanny")
-    with caplog.at_level(logging.WARNING, logger="distributed"), _quiet_distributed():
+    with caplog.at_level(logging.WARNING, logger="distributed"), quiet_distributed():
         nanny.warning("Worker process still alive after %.1f seconds, killing", 4.0)
         nanny.warning("Worker exceeded 95% memory budget. Restarting")
     assert [r.getMessage() for r in caplog.records] == ["Worker exceeded 95% memory budget. Restarting"]

@@ -16,7 +16,7 @@ from guide_bench.formats.gt_store import read_gt_store
 from guide_bench.formats.predictions import read_predictions
 from metrics import accumulate, compute
 from metrics.bootstrap import paired_bootstrap_all
-from metrics.data_classes import _ARRAY_FIELDS
+from metrics.data_classes import ARRAY_FIELDS
 from metrics.stats_file import FILENAME, read_occupancy_stats, write_occupancy_stats
 from reports.comparison import signed_pct
 from tests.metrics_helpers import random_case, write_case, write_preds
@@ -46,7 +46,7 @@ def test_stats_file_round_trips_exactly(case, tmp_path):
     d, store, stats = case
     back, meta = read_occupancy_stats(d / "runs" / "preds" / FILENAME)
     st = stats["preds"]
-    for name in _ARRAY_FIELDS:
+    for name in ARRAY_FIELDS:
         a, b = getattr(st, name), getattr(back, name)
         assert a.dtype == b.dtype and np.array_equal(a, b), name
     assert (back.class_names, back.thresholds, back.miou_classes) == (st.class_names, st.thresholds,

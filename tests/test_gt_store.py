@@ -156,9 +156,7 @@ def test_npy_members_read_back_exactly(tmp_path):
     import io
     import zipfile
 
-    from guide_bench.core.fileio import read_npy_member as _npy_member
-    from guide_bench.core.fileio import zip_add_array, zip_add_bytes
-    from guide_bench.formats.gt_store import _read_members
+    from guide_bench.core.fileio import read_npy_member, zip_add_array, zip_add_bytes
 
     rng = np.random.default_rng(0)
     arrays = {"f": np.asfortranarray(rng.random((5, 7))), "u": np.array(["a", "bcd", ""]),
@@ -176,12 +174,12 @@ def test_npy_members_read_back_exactly(tmp_path):
         np.save(buf, np.arange(10))
         zip_add_bytes(zf, "cut.npy", buf.getvalue()[:-64])  # 16 of the 80 data bytes
     with zipfile.ZipFile(path) as zf:
-        got = _read_members(zf, list(arrays))
+        got = {k: read_npy_member(zf, f"{k}.npy") for k in arrays}  # what the GT store reader calls
         for k, a in arrays.items():
             assert got[k].dtype == a.dtype and got[k].shape == a.shape and np.array_equal(got[k], a)
         assert got["f"].flags.f_contiguous and got["big"].flags.writeable
         with pytest.raises(EOFError, match="16 of 80 bytes"):
-            _npy_member(zf, "cut.npy", chunk=7)
+            read_npy_member(zf, "cut.npy", chunk=7)
 
 
 def test_npy_members_read_on_many_threads_at_once(tmp_path):

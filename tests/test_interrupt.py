@@ -122,7 +122,7 @@ def _raise_on_call(k: int, real):
 def test_synth_interrupt_message(tmp_path, monkeypatch, capsys):
     from guide_bench.synth import dataset
 
-    monkeypatch.setattr(dataset, "_scene_job_resumable", _raise_on_call(2, dataset._scene_job_resumable))
+    monkeypatch.setattr(dataset, "scene_job_resumable", _raise_on_call(2, dataset.scene_job_resumable))
     assert main(["synth", "--out", str(tmp_path / "d"), "--preset", "tiny"]) == 130
     assert capsys.readouterr().err.splitlines()[-1] == \
         "guide-bench synth: interrupted after 1 of 2 scenes; rerun to resume"

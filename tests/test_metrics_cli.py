@@ -84,19 +84,19 @@ def test_compare_paired_bootstrap(case, capsys):
 
 def test_bootstrap_identity_weights_reproduce_the_point_estimate(case):
     from metrics import accumulate, compute
-    from metrics.bootstrap import _Prepared
+    from metrics.bootstrap import Prepared
     from tests.metrics_helpers import to_sample_predictions
 
     d, store, preds = case
     stats = accumulate(store, to_sample_predictions(preds), P)
     res = compute(stats, P).summary()
-    vals = _Prepared(stats, P).values(np.ones(stats.n_samples, np.int64))
+    vals = Prepared(stats, P).values(np.ones(stats.n_samples, np.int64))
     assert vals["occupancy.mAP_occ.10"] == pytest.approx(res["mAP_occ"]["10"], abs=1e-12)
     assert vals["occupancy.miou.mIoU_10"] == pytest.approx(res["miou"]["mIoU_10"], abs=1e-12)
     got = vals["occupancy.crowding.low.mAP_0.1"]
     assert got == pytest.approx(res["crowding"]["low"]["mAP_0.1"], abs=1e-12)
     # doubling every scene doubles every mIoU count (tp, pred and gt alike): mIoU unchanged
-    twice = _Prepared(stats, P).values(np.full(stats.n_samples, 2, np.int64))
+    twice = Prepared(stats, P).values(np.full(stats.n_samples, 2, np.int64))
     assert twice["occupancy.miou.mIoU_10"] == pytest.approx(res["miou"]["mIoU_10"], abs=1e-12)
 
 
@@ -108,7 +108,7 @@ def test_bootstrap_weight_two_is_the_split_taken_twice(case):
     import dataclasses
 
     from metrics import accumulate, compute
-    from metrics.bootstrap import _Prepared
+    from metrics.bootstrap import Prepared
     from tests.metrics_helpers import to_sample_predictions
 
     d, store, preds = case
@@ -119,8 +119,8 @@ def test_bootstrap_weight_two_is_the_split_taken_twice(case):
     copy = dataclasses.replace(stats, sample_index=stats.sample_index + shift,
                                pred_sample=stats.pred_sample + shift)
     doubled = compute(stats.merge(copy), P).summary()
-    once = _Prepared(stats, P).values(np.ones(stats.n_samples, np.int64))
-    twice = _Prepared(stats, P).values(np.full(stats.n_samples, 2, np.int64))
+    once = Prepared(stats, P).values(np.ones(stats.n_samples, np.int64))
+    twice = Prepared(stats, P).values(np.full(stats.n_samples, 2, np.int64))
     assert twice["occupancy.mAP_occ.10"] == pytest.approx(doubled["mAP_occ"]["10"], abs=1e-12)
     assert twice["occupancy.mAP_occ.10"] != pytest.approx(once["occupancy.mAP_occ.10"], abs=1e-6)
     got = twice["occupancy.crowding.low.mAP_0.1"]

@@ -181,7 +181,7 @@ def test_lookup_table_and_binary_search_give_the_same_pairs(monkeypatch):
     g = torch.Generator().manual_seed(4)
     idx = torch.randint(0, 9, (2, 300, 3), generator=g)          # duplicates and two samples
     table = subm_pairs(idx, 5)
-    monkeypatch.setattr(sparse_conv, "_MAX_LOOKUP", 0)
+    monkeypatch.setattr(sparse_conv, "MAX_LOOKUP", 0)
     search = subm_pairs(idx, 5)
     assert len(table[0]) > 1000
     for a, b in zip(table, search):

@@ -41,10 +41,10 @@ def test_a_users_omp_num_threads_caps_the_default(monkeypatch):
 def test_cgroup_quota(tmp_path):
     p = tmp_path / "cpu.max"
     p.write_text("max 100000\n")
-    assert threads._cgroup_quota(p) is None
+    assert threads.cgroup_quota(p) is None
     p.write_text("150000 100000\n")
-    assert threads._cgroup_quota(p) == 2            # ceil(1.5)
-    assert threads._cgroup_quota(tmp_path / "none") is None
+    assert threads.cgroup_quota(p) == 2            # ceil(1.5)
+    assert threads.cgroup_quota(tmp_path / "none") is None
 
 
 def test_prepare_sets_passive_waiting_unless_the_user_chose(monkeypatch):

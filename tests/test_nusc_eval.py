@@ -368,9 +368,9 @@ def test_fast_custom_tracking_metrics_equal_the_devkit(seed):
     from nuscenes.eval.tracking import metrics as devkit
 
     df, freq = _random_events(seed)
-    assert nt._num_fragmentations(df, freq) == devkit.num_fragmentations_custom(df, freq)
-    assert nt._track_initialization_duration(df, freq) == devkit.track_initialization_duration(df, freq)
-    assert nt._longest_gap_duration(df, freq) == devkit.longest_gap_duration(df, freq)
+    assert nt.num_fragmentations(df, freq) == devkit.num_fragmentations_custom(df, freq)
+    assert nt.track_initialization_duration(df, freq) == devkit.track_initialization_duration(df, freq)
+    assert nt.longest_gap_duration(df, freq) == devkit.longest_gap_duration(df, freq)
 
 
 def test_fast_tracking_eval_equals_devkit_eval(tmp_path):

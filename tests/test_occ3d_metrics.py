@@ -404,12 +404,12 @@ def test_panoptic_random_grids_equal_the_restated_release_and_merge():
 def test_fscore_lattice_path_equals_kd_tree_and_the_kit(t):
     """The grid-offset count equals nearest-neighbour distances; at 0.4 m and 0.8 m (lattice
     lengths, where float rounding decides) the KD-tree path runs and matches the restatement."""
-    from metrics.occ3d_semantic import _lattice_offsets, sample_fscore
+    from metrics.occ3d_semantic import lattice_offsets, sample_fscore
 
     rng = np.random.default_rng(int(t * 10))
     cfg = SemanticConfig(**{**semantic_config(P).__dict__, "shape": (16, 14, 6),
                             "fscore_threshold_acc": t, "fscore_threshold_complete": t})
-    assert (_lattice_offsets(cfg.voxel_size, t) is None) == (t in (0.4, 0.8))
+    assert (lattice_offsets(cfg.voxel_size, t) is None) == (t in (0.4, 0.8))
     kit = KitFScore(threshold_acc=t, threshold_complete=t)
     for _ in range(4):
         gt, pred, cam, _ = _random_sample(rng, cfg.shape, p_free=0.85)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from benchmarks.reference import ray as ref
-from metrics import _ray_counts
+from metrics import ray_kernels
 from metrics.ray import (
     MIN_SEGMENT_RAYS,
     RayConfig,
@@ -44,7 +44,7 @@ def random_rays(rng, n, n_ids, big_ids=False):
 def test_counts_equal_the_numpy_reference(seed, n, n_ids, big):
     rng = np.random.default_rng(seed)
     g, p, gi, pi, gd, pd = random_rays(rng, n, n_ids, big)
-    l1 = _ray_counts.l1_errors(gd, pd)
+    l1 = ray_kernels.l1_errors(gd, pd)
     assert np.array_equal(l1, np.abs(pd - gd))
     got = sample_counts(CFG, SampleRays(g, p, gd, pd, gi, pi, n_cast=n))
     want = ref.reference_iou_counts(g, p, l1, CFG.thresholds, len(OCC3D))
@@ -114,10 +114,10 @@ def test_pq_counts_with_more_pairs_than_the_tables_hold():
     pi = np.concatenate([np.arange(1000), rng.integers(0, 1000, n - 1000)]).astype(np.int64)
     pi[:20] = -1  # rays without a predicted instance
     gd = rng.uniform(0, 40, n).astype(np.float32)
-    l1 = _ray_counts.l1_errors(gd, gd + rng.normal(0, 1, n).astype(np.float32))
+    l1 = ray_kernels.l1_errors(gd, gd + rng.normal(0, 1, n).astype(np.float32))
     got = pq_counts(CFG, g, gi, g, pi, l1)
     want = ref.reference_pq_counts(CFG.things, FREE, CFG.thresholds, MIN_SEGMENT_RAYS, g, gi, g, pi, l1)
     for a, b in zip(got, want):
         assert np.array_equal(a, b)
-    assert len(np.unique(gi)) * len(np.unique(pi[pi >= 0])) > _ray_counts._TABLE  # the sorting path
+    assert len(np.unique(gi)) * len(np.unique(pi[pi >= 0])) > ray_kernels.TABLE  # the sorting path
     assert got[0].sum() > 0  # a predicted instance on one ray matches its ray's GT instance

@@ -10,8 +10,8 @@ import pytest
 
 from benchmarks.reference.splat import exact_dense, guide_cuda_restated, rotation_matrix, voxel_centres
 from guide_bench.core.protocol import Grid, load_protocol
-from guide_bench.splat import _kernels as _k
 from guide_bench.splat import guide_cuda_centre_voxel, guide_cuda_geometry, splat_instances, support_qcut
+from guide_bench.splat import kernels as _k
 from guide_bench.splat import splatting as _sp
 
 PROTO = load_protocol()
@@ -99,10 +99,10 @@ def _random_precision(rng, lo_scale=0.05, hi_scale=2.0):
 
 
 def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
-    """The exact kernel's box recurrence (_mul_box: first row along z, then blocks of lanes
+    """The exact kernel's box recurrence (mul_box: first row along z, then blocks of lanes
     E *= Ry, Ry *= e^{-Pyy h^2} row to row) against exp(-q/2) evaluated directly, on random
     3D quadratics and boxes up to 64 x 64 voxels whose q stays below the kernel's switch to
-    direct exp (_Q_RECURRENCE_MAX). Stated bound: |E - exp(-q/2)| <= 2e-12 exp(-q/2) + 1e-15:
+    direct exp (Q_RECURRENCE_MAX). Stated bound: |E - exp(-q/2)| <= 2e-12 exp(-q/2) + 1e-15:
     each multiplication adds ~1 ulp, E after j rows and k lanes carries ~(j + k)^2 / 2 ulp,
     < 8192 ulp = 1.8e-12 on a 64 x 64 box (the 1e-15: E is read back as 1 - plane)."""
     rng = np.random.default_rng(7)
@@ -115,7 +115,7 @@ def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
         jj, kk = np.meshgrid(np.arange(ny), np.arange(n), indexing="ij")
         d = np.stack([np.full(jj.shape, d0[0]), d0[1] + jj * vs, d0[2] + kk * vs], -1)
         q = np.einsum("...a,ab,...b->...", d, prec, d)
-        if q.max() > _k._Q_RECURRENCE_MAX:
+        if q.max() > _k.Q_RECURRENCE_MAX:
             continue
         tested += 1
         h2 = vs * vs
@@ -125,7 +125,7 @@ def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
         nw = (n + _k.W - 1) // _k.W * _k.W
         stride = n + _k.W - 1
         plane = np.ones(ny * stride)
-        _k._mul_box(plane, 0, stride, n, ny, q[0, 0], qj, qk, pyy * h2, pzz * h2, pyz * h2, 0.0,
+        _k.mul_box(plane, 0, stride, n, ny, q[0, 0], qj, qk, pyy * h2, pzz * h2, pyz * h2, 0.0,
                     math.exp(-pzz * h2), math.exp(-pyy * h2), math.exp(-pyz * h2))
         e = 1.0 - plane.reshape(ny, stride)[:, :n]
         want = np.exp(-0.5 * q)
@@ -136,13 +136,13 @@ def test_slab_recurrence_matches_direct_exp_on_random_quadratics():
 
 
 def test_box_recurrence_touches_only_its_box():
-    """_mul_box on a plane of sentinel values: rows and lanes outside the box (before it,
+    """mul_box on a plane of sentinel values: rows and lanes outside the box (before it,
     past its last lane within the vector padding, past its last row) keep their values
     exactly; an empty box (0 rows or 0 lanes) changes nothing."""
     stride, ny, n, off = 11, 3, 5, 2 * 11 + 1
     for rows, lanes in ((ny, n), (0, n), (ny, 0)):
         plane = np.full(8 * stride, 0.75)
-        _k._mul_box(plane, off, stride, lanes, rows, 0.5, 0.1, -0.2, 0.05, 0.08, 0.01, 0.0,
+        _k.mul_box(plane, off, stride, lanes, rows, 0.5, 0.1, -0.2, 0.05, 0.08, 0.01, 0.0,
                     math.exp(-0.08), math.exp(-0.05), math.exp(-0.01))
         touched = np.zeros(plane.shape, dtype=bool)
         for j in range(rows):
@@ -163,7 +163,7 @@ def test_thin_tilted_gaussian_uses_direct_exp_and_stays_within_tolerance():
     cond = cov[1:, 1:] - np.outer(cov[1:, 0], cov[0, 1:]) / cov[0, 0]  # (y, z) | x
     half = np.sqrt(np.diag(cond) * support_qcut(1, TOL))  # the section box at the mean's x
     q_corner = max(d @ np.linalg.inv(cond) @ d for d in (half, half * [1, -1]))
-    assert q_corner > _k._Q_RECURRENCE_MAX
+    assert q_corner > _k.Q_RECURRENCE_MAX
     for voxel in (0.4, 0.1):
         grid = SMALL.scaled(voxel)
         idx, probs = splat_instances(means, scales, rots, grid, threshold=1e-300, return_probs=True,
@@ -270,7 +270,7 @@ def test_padding_and_valid_mask_equal_the_unpadded_instance():
 
 
 def test_parallel_equals_serial(monkeypatch):
-    monkeypatch.setattr("guide_bench.splat.splatting._PARALLEL_MIN_VOXELS", 0)  # small input, threads anyway
+    monkeypatch.setattr("guide_bench.splat.splatting.PARALLEL_MIN_VOXELS", 0)  # small input, threads anyway
     rng = np.random.default_rng(4)
     means, scales, rots = random_instances(rng, 20, 8, centre_box=30.0)
     a = splat_instances(means, scales, rots, GRID, parallel=True, protocol=PROTO)
@@ -287,15 +287,15 @@ def test_parallel_equals_serial(monkeypatch):
 
 
 def test_on_threads_false_runs_a_prange_kernel_on_the_calling_thread_alone():
-    """_on_threads(False, ...) runs every iteration of a prange kernel on one thread and
+    """on_threads(False, ...) runs every iteration of a prange kernel on one thread and
     restores numba's thread count afterwards, also when the kernel raises."""
     threads = numba.get_num_threads()
     ids = np.full(4096, -1, dtype=np.int64)
-    _sp._on_threads(False, _thread_ids, ids)
+    _sp.on_threads(False, _thread_ids, ids)
     assert set(ids.tolist()) == {0}
     assert numba.get_num_threads() == threads
     with pytest.raises(ValueError, match="probe"):
-        _sp._on_threads(False, _thread_ids_or_raise, ids)
+        _sp.on_threads(False, _thread_ids_or_raise, ids)
     assert numba.get_num_threads() == threads
 
 
@@ -314,24 +314,24 @@ def _thread_ids_or_raise(out):
 
 
 def test_batches_are_consecutive_ranges_within_the_budget(monkeypatch):
-    """_batches: consecutive instance ranges of at most _BATCH_VOXELS region voxels (an
+    """voxel_batches: consecutive instance ranges of at most BATCH_VOXELS region voxels (an
     instance over the budget alone in its batch); one range when everything fits."""
-    monkeypatch.setattr("guide_bench.splat.splatting._BATCH_VOXELS", 10)
+    monkeypatch.setattr("guide_bench.splat.splatting.BATCH_VOXELS", 10)
     sizes = np.array([5, 5, 5, 20, 1, 0, 9])
     # 5 + 5 = 10 fits; + 5 would be 15; 20 alone; 1 + 0 + 9 = 10 fits
-    assert list(_sp._batches(sizes)) == [(0, 2), (2, 3), (3, 4), (4, 7)]
-    assert list(_sp._batches(np.array([3, 3, 4]))) == [(0, 3)]
+    assert list(_sp.voxel_batches(sizes)) == [(0, 2), (2, 3), (3, 4), (4, 7)]
+    assert list(_sp.voxel_batches(np.array([3, 3, 4]))) == [(0, 3)]
 
 
 def test_batches_and_kept_buffers_give_the_same_sets(monkeypatch):
     """Many small batches through the kept capacity buffers (grown, reused, and released
-    when over _KEEP_VOXELS) equal one batch; a stale kept buffer must not leak members."""
+    when over KEEP_VOXELS) equal one batch; a stale kept buffer must not leak members."""
     rng = np.random.default_rng(7)
     means, scales, rots = random_instances(rng, 20, 8, centre_box=30.0)
     one, p_one = splat_instances(means, scales, rots, GRID, return_probs=True, protocol=PROTO)
-    monkeypatch.setattr("guide_bench.splat.splatting._BATCH_VOXELS", 1)  # one instance per batch
+    monkeypatch.setattr("guide_bench.splat.splatting.BATCH_VOXELS", 1)  # one instance per batch
     for keep in (10**9, 0):
-        monkeypatch.setattr("guide_bench.splat.splatting._KEEP_VOXELS", keep)
+        monkeypatch.setattr("guide_bench.splat.splatting.KEEP_VOXELS", keep)
         for _ in range(2):
             many, p_many = splat_instances(means, scales, rots, GRID, return_probs=True, protocol=PROTO)
             assert sum(len(x) for x in many) > 0

@@ -226,8 +226,8 @@ def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     # an interrupted run left its first scene behind: the rerun reuses it, and the bytes are equal
     preset = dataset.PRESETS["tiny"]
     first_job = dataset.scene_jobs(again, preset, 0, 1.0, P, preset.camera_size)[0]
-    dataset._scene_job_resumable(first_job)
-    assert dataset._part_path(first_job).exists()
+    dataset.scene_job_resumable(first_job)
+    assert dataset.part_path(first_job).exists()
     synth.generate(again, P, "tiny", seed=0)
     assert not (again / dataset.PARTS_DIR).exists()
     first = _tree_digest(tiny[0])

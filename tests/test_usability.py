@@ -218,12 +218,12 @@ def test_bootstrap_per_class_ap_at_identity_weights_is_the_point_estimate(case):
 
     from guide_bench.formats.predictions import read_predictions
     from metrics import accumulate, compute
-    from metrics.bootstrap import _Prepared
+    from metrics.bootstrap import Prepared
 
     d, store, _ = case
     stats = accumulate(store, read_predictions(d / "preds.pkl", P), P)
     ap = compute(stats, P).summary()["AP"]
-    vals = _Prepared(stats, P).values(np.ones(stats.n_samples, np.int64))
+    vals = Prepared(stats, P).values(np.ones(stats.n_samples, np.int64))
     for c in P.detection_classes:
         for t in P.occupancy_map.iou_thresholds:
             want, got = ap[c][f"{t:g}"], vals[f"occupancy.AP.{c}.{t:g}"]

@@ -59,7 +59,7 @@ def reference_cast(occ: np.ndarray, shape, origins_vox: np.ndarray, ends_vox: np
 
 
 # ----------------------------------------------------------------------------- counts
-# The numpy counting metrics.ray used before its numba kernels (metrics._ray_counts): whole-array
+# The numpy counting metrics.ray used before its numba kernels (metrics.ray_kernels): whole-array
 # bincounts and np.unique, the reference the kernels are tested against.
 
 _CODE = 1 << 32  # (id, class) pair code = id * _CODE + class

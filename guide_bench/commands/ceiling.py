@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from guide_bench.commands._args import int_list, number_in
+from guide_bench.commands.arguments import int_list, number_in
 from guide_bench.core.fileio import atomic_write, sha256_file
 from guide_bench.core.interrupt import Progress
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, Grid, load_protocol

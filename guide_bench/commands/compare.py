@@ -35,7 +35,7 @@ def metric_keys(protocol) -> list[str]:
 
 
 def add_arguments(p) -> None:
-    from guide_bench.commands._args import at_least
+    from guide_bench.commands.arguments import at_least
 
     keys = metric_keys(load_protocol(DEFAULT_PROTOCOL))
     p.add_argument("a", help="run A: a run directory of `guide-bench score`, or a prediction file")

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from guide_bench.baseline import NAME as RUN_NAME
-from guide_bench.commands._args import at_least
+from guide_bench.commands.arguments import at_least
 from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
 

@@ -9,7 +9,7 @@ import logging
 import time
 from pathlib import Path
 
-from guide_bench.commands._args import at_least
+from guide_bench.commands.arguments import at_least
 from guide_bench.core.errors import UserError
 
 HELP = "predict + score every checkpoint of a training run on held-out scenes (model extra)"

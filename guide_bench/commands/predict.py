@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 from pathlib import Path
 
-from guide_bench.commands._args import at_least, number_in
+from guide_bench.commands.arguments import at_least, number_in
 from guide_bench.core.errors import UserError
 
 HELP = "run the reference GUIDE model (torch) on a nuScenes split and write a prediction file"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from guide_bench.commands._args import number_in
+from guide_bench.commands.arguments import number_in
 from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from guide_bench.commands._args import number_in
+from guide_bench.commands.arguments import number_in
 from guide_bench.core.errors import UserError
 
 HELP = "draw one sample of a scored run: voxels by outcome (TP, FP, missed GT), bird's-eye view"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from guide_bench.commands._args import at_least, number_in
+from guide_bench.commands.arguments import at_least, number_in
 from guide_bench.core.errors import UserError
 
 HELP = "write a synthetic nuScenes + Occ3D dataset (or --check one)"

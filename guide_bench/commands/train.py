@@ -8,7 +8,7 @@ import signal
 import threading
 from pathlib import Path
 
-from guide_bench.commands._args import at_least, number_in
+from guide_bench.commands.arguments import at_least, number_in
 from guide_bench.core.errors import UserError
 
 HELP = "train the reference GUIDE model on a nuScenes(-like) dataset (needs the model extra: torch)"

@@ -93,7 +93,7 @@ class _NoShutdownKills(logging.Filter):
 
 
 @contextmanager
-def _quiet_distributed():
+def quiet_distributed():
     """Dask's INFO lines (and its shutdown chatter) only with -v; its warnings always, but for
     the kill of a worker slow to exit at the end (:class:`_NoShutdownKills`)."""
     logger = logging.getLogger("distributed")
@@ -114,7 +114,7 @@ def connect(address: str):
     """A ``distributed.Client`` for ``address``; ``local:N`` starts (and stops) a LocalCluster."""
     kind, value = parse_scheduler(address)
     distributed = _distributed()
-    with _quiet_distributed(), _connect(distributed, kind, value) as client:
+    with quiet_distributed(), _connect(distributed, kind, value) as client:
         yield client
 
 

@@ -35,7 +35,7 @@ from torch import nn
 
 from guide_bench.core.errors import UserError
 
-_MAX_LOOKUP = 1 << 25  # key spaces up to this (128 MB of int32) use a lookup table
+MAX_LOOKUP = 1 << 25  # key spaces up to this (128 MB of int32) use a lookup table
 
 
 def voxel_indices(xyz: torch.Tensor, voxel: float) -> torch.Tensor:
@@ -95,7 +95,7 @@ def _half_pairs(idx: torch.Tensor, kernel: int, shape=None):
     qkeys = keys[None] + dkey                                                        # valid where ok
     rows = torch.arange(flat.shape[0], device=idx.device)
     n_keys = B * span
-    if n_keys <= _MAX_LOOKUP:  # a dense key -> row table: one gather instead of a binary search
+    if n_keys <= MAX_LOOKUP:  # a dense key -> row table: one gather instead of a binary search
         lut = torch.full((n_keys,), flat.shape[0], dtype=torch.int32, device=idx.device)
         lut.scatter_reduce_(0, keys, rows.to(torch.int32), reduce="amin")  # first inserted wins
         pos = lut[qkeys.clamp(0, n_keys - 1)]

@@ -39,11 +39,11 @@ def usable_cpus() -> int:
         n = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):  # not Linux
         n = os.cpu_count() or 1
-    quota = _cgroup_quota()
+    quota = cgroup_quota()
     return max(1, min(n, quota) if quota else n)
 
 
-def _cgroup_quota(path: Path = Path("/sys/fs/cgroup/cpu.max")) -> int | None:
+def cgroup_quota(path: Path = Path("/sys/fs/cgroup/cpu.max")) -> int | None:
     """``ceil(quota / period)`` of cgroup v2's ``cpu.max`` ("max 100000": no quota)."""
     try:
         quota, period = path.read_text().split()[:2]

@@ -1,7 +1,7 @@
 """Gaussian splatting engine: Gaussians -> voxel sets (numba), Gaussian fit, finer-grid GT.
 
 - :mod:`guide_bench.splat.splatting`: the public splat API (validation, batching) re-exported here;
-- :mod:`guide_bench.splat._kernels`: its private numba kernels;
+- :mod:`guide_bench.splat.kernels`: its private numba kernels;
 - :mod:`guide_bench.splat.gaussian_fit`: K Gaussians fitted to an instance's voxels (ceiling);
 - :mod:`guide_bench.splat.fine_gt`: the GT store seen at 0.2 / 0.1 m (``score --voxel-size``).
 """

@@ -28,17 +28,17 @@ import numpy as np
 
 from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import Grid, Protocol
-from guide_bench.splat import _kernels as _k
+from guide_bench.splat import kernels as _k
 
 log = logging.getLogger(__name__)
 
 CONVENTIONS = ("exact", "guide-cuda")
 # Region voxels per kernel call (each reserves 8 bytes of output capacity, 16 with probs).
-_BATCH_VOXELS = 32_000_000
+BATCH_VOXELS = 32_000_000
 # Capacity buffers up to this many entries are kept between calls (64 MB of int64).
-_KEEP_VOXELS = 8_000_000
+KEEP_VOXELS = 8_000_000
 # Below this many region voxels in a call, the exact splat runs on one thread.
-_PARALLEL_MIN_VOXELS = 100_000
+PARALLEL_MIN_VOXELS = 100_000
 
 
 def splat_instances(
@@ -197,20 +197,20 @@ def support_qcut(k: int, tolerance: float) -> float:
     return 2.0 * math.log(max(k, 1) / tolerance)
 
 
-def _compact(means, scales, rotations, ok, conjugate, parallel=True):
+def compact_gaussians(means, scales, rotations, ok, conjugate, parallel=True):
     """Valid Gaussians as one parameter table, instance i owning rows g_off[i]:g_off[i+1]
     (computed straight from the (N, K) inputs: the old copy-then-compute took 3.8 ms at 900 x 48)."""
     counts = ok.sum(axis=1)
     g_off = np.zeros(len(counts) + 1, dtype=np.int64)
     np.cumsum(counts, out=g_off[1:])
     parallel = parallel and ok.size >= 1024  # waking the threads costs more for a few Gaussians
-    gauss = _on_threads(parallel, _k._gaussian_params_masked, np.ascontiguousarray(means),
+    gauss = on_threads(parallel, _k._gaussian_params_masked, np.ascontiguousarray(means),
                         np.ascontiguousarray(scales), np.ascontiguousarray(rotations),
                         np.ascontiguousarray(ok), g_off, conjugate)
     return gauss, g_off, counts
 
 
-def _on_threads(parallel, kernel, *args):
+def on_threads(parallel, kernel, *args):
     """``kernel(*args)``, a ``prange`` kernel, on numba's threads, or with ``parallel`` False
     on the calling thread alone (numba's thread count is per calling thread, so this does not
     affect other threads): waking the threads costs more than a small job."""
@@ -224,7 +224,7 @@ def _on_threads(parallel, kernel, *args):
         numba.set_num_threads(threads)
 
 
-def _grid_args(grid):
+def grid_args(grid):
     return (np.asarray(grid.range_min, dtype=np.float64), float(grid.voxel_size),
             np.asarray(grid.shape, dtype=np.int64))
 
@@ -233,15 +233,15 @@ def _region_sizes(reg):
     return np.prod(np.maximum(reg[:, 1::2] - reg[:, 0::2], 0), axis=1)
 
 
-def _batches(sizes):
+def voxel_batches(sizes):
     """Consecutive instance ranges whose regions (the output capacity reserved for them,
-    ``np.empty``, so pages never written cost nothing) total at most _BATCH_VOXELS."""
-    if int(sizes.sum()) <= _BATCH_VOXELS:
+    ``np.empty``, so pages never written cost nothing) total at most BATCH_VOXELS."""
+    if int(sizes.sum()) <= BATCH_VOXELS:
         yield 0, len(sizes)
         return
     start, acc = 0, 0
     for i, s in enumerate(sizes.tolist()):
-        if acc and acc + s > _BATCH_VOXELS:
+        if acc and acc + s > BATCH_VOXELS:
             yield start, i
             start, acc = i, 0
         acc += s
@@ -253,7 +253,7 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n, parallel):
     indexed by instance (g_off-like offsets are sliced and rebased), shared the arguments
     after them."""
     idx_out, p_out = [None] * n, [None] * n
-    batches = list(_batches(sizes))
+    batches = list(voxel_batches(sizes))
     cap = max(int(sizes[a:b].sum()) for a, b in batches)
     # Members are written as int32 when every linear index fits (half the bytes to write and
     # fault in: 0.1 m grids have 41 M voxels) and widened to int64 when packed.
@@ -267,7 +267,7 @@ def _run_batches(kernel, per_inst, shared, sizes, want_probs, n, parallel):
 
 # Capacity buffers kept between calls (the kernel writes members there before they are
 # packed): a fresh one costs its page faults and zeroing on every call, 6 ms of a 900 x 48
-# frame at 0.4 m. At most _KEEP_VOXELS entries each (64 MB; 128 MB with probs) are kept.
+# frame at 0.4 m. At most KEEP_VOXELS entries each (64 MB; 128 MB with probs) are kept.
 _SCRATCH_LOCK = threading.Lock()
 _SCRATCH = {"idx": np.empty(0, dtype=np.int32), "p": np.empty(0)}
 
@@ -285,7 +285,7 @@ def _scratch(cap, want_probs, idx_dtype):
         if want_probs and len(_SCRATCH["p"]) < cap:
             _SCRATCH["p"] = np.empty(cap)
         yield _SCRATCH["idx"], _SCRATCH["p"] if want_probs else np.empty(0)
-        if cap > _KEEP_VOXELS:  # do not hold on to more
+        if cap > KEEP_VOXELS:  # do not hold on to more
             _SCRATCH["idx"], _SCRATCH["p"] = np.empty(0, dtype=idx_dtype), np.empty(0)
     finally:
         _SCRATCH_LOCK.release()
@@ -298,15 +298,15 @@ def _run_batch(kernel, per_inst, shared, sizes, want_probs, a, b, buf_idx, buf_p
     out_idx = buf_idx[: r_off[-1]]
     out_p = buf_p[: r_off[-1] if want_probs else 0]
     counts = np.zeros(b - a, dtype=np.int64)
-    _on_threads(parallel, kernel, *per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
+    on_threads(parallel, kernel, *per_inst(a, b, r_off), *shared, want_probs, out_idx, out_p, counts)
     # Members packed into one array per batch, each instance a view of it.
     c_off = np.zeros(b - a + 1, dtype=np.int64)
     np.cumsum(counts, out=c_off[1:])
     packed = np.empty(c_off[-1], dtype=np.int64)
-    _on_threads(parallel, _k._pack, out_idx, r_off, counts, c_off, packed)
+    on_threads(parallel, _k._pack, out_idx, r_off, counts, c_off, packed)
     if want_probs:
         packed_p = np.empty(c_off[-1])
-        _on_threads(parallel, _k._pack, out_p, r_off, counts, c_off, packed_p)
+        on_threads(parallel, _k._pack, out_p, r_off, counts, c_off, packed_p)
     c = c_off.tolist()  # python ints slice faster than numpy ones (900 views: 0.40 -> 0.15 ms)
     for j in range(b - a):
         idx_out[a + j] = packed[c[j]:c[j + 1]]
@@ -331,13 +331,13 @@ def _splat_exact(means, scales, rotations, ok, grid, thr, tol, want_probs, paral
     n = means.shape[0]
     if n == 0:
         return ([], []) if want_probs else []
-    gauss, g_off, counts = _compact(means, scales, rotations, ok, conjugate=False, parallel=parallel)
+    gauss, g_off, counts = compact_gaussians(means, scales, rotations, ok, conjugate=False, parallel=parallel)
     qcut = 2.0 * np.log(np.maximum(counts, 1) / tol)  # support_qcut per instance
-    lo, vs, shape = _grid_args(grid)
-    reg = _on_threads(parallel and n >= 8, _k._exact_regions, gauss, g_off, qcut, lo, vs, shape)
+    lo, vs, shape = grid_args(grid)
+    reg = on_threads(parallel and n >= 8, _k._exact_regions, gauss, g_off, qcut, lo, vs, shape)
     sizes = _region_sizes(reg)
     # Threads pay off only with enough work (waking them costs more than a small frame).
-    parallel = parallel and sizes.sum() >= _PARALLEL_MIN_VOXELS and n >= 8
+    parallel = parallel and sizes.sum() >= PARALLEL_MIN_VOXELS and n >= 8
 
     def per_inst(a, b, r_off):
         g0 = g_off[a]
@@ -438,7 +438,7 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
     gvox = ((local - (-half_m).astype(f32)) * inv).astype(np.int64)
     max_scale = np.where(ok, scales.max(axis=2), 0.0).astype(f32)
     radius = np.maximum(np.ceil(max_scale * inv).astype(np.int64), 1)
-    gauss, g_off, _ = _compact(means, scales, rotations, ok, conjugate=True, parallel=parallel)
+    gauss, g_off, _ = compact_gaussians(means, scales, rotations, ok, conjugate=True, parallel=parallel)
     gvox, radius = gvox[ok], radius[ok]
     # Evaluation point of grid voxel u: the float32 crop point of cell u - win.
     dloc = local[ok].astype(np.float64)
@@ -458,7 +458,7 @@ def _splat_guide_cuda(means, scales, rotations, ok, grid, thr, labels, boxes, pr
         return (gauss[g0:g1], g_off[a:b + 1] - g0, gvox[g0:g1], radius[g0:g1], dloc[g0:g1],
                 win[a:b], reg[a:b], ev[a:b], fill[a:b], r_off, thr32[a:b])
 
-    parallel = parallel and sizes.sum() >= _PARALLEL_MIN_VOXELS and n >= 8
+    parallel = parallel and sizes.sum() >= PARALLEL_MIN_VOXELS and n >= 8
     return _run_batches(_k._splat_cuda_batch, per_inst, (lut, pts, vs, shape), sizes, want_probs, n,
                         parallel)
 

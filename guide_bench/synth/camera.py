@@ -44,7 +44,7 @@ NOISE_TILE = 256
 PLAIN, BODY, CABIN, TYRE, STRIPES, CONE, HEAD, FACADE, FOLIAGE, BUSBOX, TRUCKBOX = range(11)
 
 # box attribute columns: centre, half sizes, yaw cos/sin, camera origin in the box frame, distance bound
-_CX, _CY, _CZ, _HL, _HW, _HH, _C, _S, _OX, _OY, _OZ, _NEAR = range(12)
+COL_CX, COL_CY, COL_CZ, COL_HL, COL_HW, COL_HH, COL_COS, COL_SIN, COL_OX, COL_OY, COL_OZ, COL_NEAR = range(12)
 
 
 @dataclass
@@ -320,14 +320,14 @@ def box_table(boxes, origin) -> np.ndarray:
     out[:, 0:3] = boxes[:, 0:3]
     out[:, 3:6] = 0.5 * boxes[:, 3:6]
     c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    out[:, _C], out[:, _S] = c, s
+    out[:, COL_COS], out[:, COL_SIN] = c, s
     dx, dy = origin[0] - boxes[:, 0], origin[1] - boxes[:, 1]
-    out[:, _OX] = c * dx + s * dy
-    out[:, _OY] = -s * dx + c * dy
-    out[:, _OZ] = origin[2] - boxes[:, 2]
+    out[:, COL_OX] = c * dx + s * dy
+    out[:, COL_OY] = -s * dx + c * dy
+    out[:, COL_OZ] = origin[2] - boxes[:, 2]
     r = np.sqrt((out[:, 3:6] ** 2).sum(1))
-    dist = np.sqrt(dx * dx + dy * dy + out[:, _OZ] ** 2)
-    out[:, _NEAR] = np.maximum(dist - r, 0.0) * (1 - 1e-9) - 1e-6
+    dist = np.sqrt(dx * dx + dy * dy + out[:, COL_OZ] ** 2)
+    out[:, COL_NEAR] = np.maximum(dist - r, 0.0) * (1 - 1e-9) - 1e-6
     return out
 
 
@@ -365,7 +365,7 @@ def _tile_lists(boxes, table, camera, width, height):
     x1 = np.clip(np.floor(np.clip(umax, -big, big) + 1) // TILE, 0, tw - 1).astype(np.int64)
     y0 = np.clip(np.floor(np.clip(vmin, -big, big) - 1) // TILE, 0, th - 1).astype(np.int64)
     y1 = np.clip(np.floor(np.clip(vmax, -big, big) + 1) // TILE, 0, th - 1).astype(np.int64)
-    order = np.argsort(table[:, _NEAR], kind="stable")
+    order = np.argsort(table[:, COL_NEAR], kind="stable")
     order = order[keep[order]].astype(np.int64)
     start, items = _bin(order, x0, x1, y0, y1, tw, th)
     return start, items, tw
@@ -611,8 +611,8 @@ def shade(dx, dy, dz, t, idx, axis, gcls, origin, table, color, material, road, 
                 light *= ((shadow[i, j] * (1.0 - ax) + shadow[i + 1, j] * ax) * (1.0 - ay)
                           + (shadow[i, j + 1] * (1.0 - ax) + shadow[i + 1, j + 1] * ax) * ay)
         else:
-            c, s = table[idx, _C], table[idx, _S]
-            ox, oy, oz = x - table[idx, _CX], y - table[idx, _CY], z - table[idx, _CZ]
+            c, s = table[idx, COL_COS], table[idx, COL_SIN]
+            ox, oy, oz = x - table[idx, COL_CX], y - table[idx, COL_CY], z - table[idx, COL_CZ]
             lx = c * ox + s * oy
             ly = -s * ox + c * oy
             if axis == 0:
@@ -623,7 +623,8 @@ def shade(dx, dy, dz, t, idx, axis, gcls, origin, table, color, material, road, 
                 ld = dz
             sign = -1.0 if ld > 0 else 1.0
             r, g, b = _box_albedo(material[idx], color[idx, 0], color[idx, 1], color[idx, 2], lx, ly, oz,
-                                  table[idx, _HL], table[idx, _HW], table[idx, _HH], axis, sign, noise)
+                                  table[idx, COL_HL], table[idx, COL_HW], table[idx, COL_HH], axis, sign,
+                                  noise)
             if axis == 0:
                 nx, ny, nz = sign * c, sign * s, 0.0
             elif axis == 1:
@@ -684,12 +685,12 @@ def _render(origin, rot, kinv, width, height, table, start, items, tw, color, ma
             tile = trow * tw + px // TILE
             for e in range(start[tile], start[tile + 1]):
                 i = items[e]
-                if table[i, _NEAR] > best:
+                if table[i, COL_NEAR] > best:
                     break
-                c, s = table[i, _C], table[i, _S]
-                t, ax = ray_box(table[i, _OX], table[i, _OY], table[i, _OZ],
+                c, s = table[i, COL_COS], table[i, COL_SIN]
+                t, ax = ray_box(table[i, COL_OX], table[i, COL_OY], table[i, COL_OZ],
                                 c * dx + s * dy, -s * dx + c * dy, dz,
-                                table[i, _HL], table[i, _HW], table[i, _HH], best)
+                                table[i, COL_HL], table[i, COL_HW], table[i, COL_HH], best)
                 if t > 0 and (t < best or (t == best and i < best_i)):
                     best, best_i, best_axis = t, i, ax
             gcls = -1

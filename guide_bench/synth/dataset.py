@@ -110,17 +110,17 @@ def _visibility_token(n_vox: int, n_vis: int) -> str:
 PARTS_DIR = ".synth_parts"  # finished scenes of an interrupted run; removed when the run completes
 
 
-def _part_path(job) -> Path:
+def part_path(job) -> Path:
     out_dir, _, index, name = job[:4]
     key = token(*job[1:-1], json.dumps(job[-1], sort_keys=True), SCHEMA)  # the protocol by its values
     return Path(out_dir) / PARTS_DIR / f"{index:04d}-{name}-{key[:12]}.pkl"
 
 
-def _scene_job_resumable(job):
+def scene_job_resumable(job):
     """A scene job that reuses the saved result of an interrupted run with the same parameters."""
     from guide_bench.core.safe_pickle import safe_load
 
-    path = _part_path(job)
+    path = part_path(job)
     if path.exists():
         return safe_load(path)
     result = _scene_job(job)
@@ -473,11 +473,11 @@ def _run_jobs(jobs, workers, progress):
                         disable=not progress)
 
     if workers == 1 or len(jobs) == 1:
-        return [r for r in track(map(_scene_job_resumable, jobs))]
+        return [r for r in track(map(scene_job_resumable, jobs))]
     # spawn, not fork: a parent that already ran a parallel numba kernel holds OpenMP threads,
     # and forked children hang in their first parallel region (seen with the omp layer)
     with worker_pool(workers, _one_thread, start_method="spawn") as pool:  # Ctrl-C stops them at once
-        return [r for r in track(pool.imap(_scene_job_resumable, jobs))]
+        return [r for r in track(pool.imap(scene_job_resumable, jobs))]
 
 
 def _write_tables_and_infos(out: Path, results: list[dict], version: str) -> dict:

@@ -136,7 +136,7 @@ def _wdot(a, b, d):
 
 
 @njit(inline="always")
-def _index_range(centre, half, lo, vs, n):
+def index_range(centre, half, lo, vs, n):
     """Voxel indices i in [0, n) whose centre lo + (i + 0.5) vs lies in [centre-half, centre+half]."""
     i0 = math.ceil((centre - half - lo) / vs - 0.5)
     i1 = math.floor((centre + half - lo) / vs - 0.5) + 1
@@ -159,9 +159,9 @@ def _region_of(gauss, g0, g1, qc, lo, vs, shape, reg, i):
     """reg[i] = the region of the Gaussians g0:g1 (left zero when empty)."""
     b0, b1, b2, b3, b4, b5 = shape[0], 0, shape[1], 0, shape[2], 0
     for g in range(g0, g1):
-        i0, i1 = _index_range(gauss[g, MX], math.sqrt(qc * gauss[g, SXX]), lo[0], vs, shape[0])
-        j0, j1 = _index_range(gauss[g, MY], math.sqrt(qc * gauss[g, SYY]), lo[1], vs, shape[1])
-        k0, k1 = _index_range(gauss[g, MZ], math.sqrt(qc * gauss[g, SZZ]), lo[2], vs, shape[2])
+        i0, i1 = index_range(gauss[g, MX], math.sqrt(qc * gauss[g, SXX]), lo[0], vs, shape[0])
+        j0, j1 = index_range(gauss[g, MY], math.sqrt(qc * gauss[g, SYY]), lo[1], vs, shape[1])
+        k0, k1 = index_range(gauss[g, MZ], math.sqrt(qc * gauss[g, SZZ]), lo[2], vs, shape[2])
         if i0 < i1:
             b0, b1 = min(b0, i0), max(b1, i1)
         if j0 < j1:
@@ -174,7 +174,7 @@ def _region_of(gauss, g0, g1, qc, lo, vs, shape, reg, i):
 
 # q (Mahalanobis^2) above which the recurrence is not used for a slab: exp(-q/2) and the
 # ratios of neighbouring voxels stay within 1e-217..1e217, far from float64 under/overflow.
-_Q_RECURRENCE_MAX = 1000.0
+Q_RECURRENCE_MAX = 1000.0
 
 
 # Lanes are taken in blocks of W (one AVX2 vector of float64); plane rows are padded so a
@@ -183,7 +183,7 @@ W = 4
 
 
 @njit(fastmath=True, inline="always")
-def _mul_box(plane, off, stride, n, ny, q0, qj, qk, ajj, akk, ajk, ecut, sz, sy, cyz):
+def mul_box(plane, off, stride, n, ny, q0, qj, qk, ajj, akk, ajk, ecut, sz, sy, cyz):
     """plane[off + j stride + k] *= 1 - E(j, k) for rows j < ny and lanes k < n of a box where
     E = exp(-q/2) >= ecut, q(j, k) = q0 + qj j + qk k + ajj j^2 + akk k^2 + 2 ajk j k; sz, sy,
     cyz are e^{-akk}, e^{-ajj}, e^{-ajk}. Three exps: the first row follows by recurrence
@@ -361,7 +361,7 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
     inside its support d^T P d <= qc, over the (y, z) box of the support's section at this x
     (_plane_boxes). q is a quadratic in the box's (row j, lane k) indices, so p = exp(-q/2) follows from row
     to row by two multiplications per voxel (E *= Ry, Ry *= e^{-Pyy vs^2}), the box's first
-    row by recurrence along z (_mul_box); direct exp when q in the box is too large for the
+    row by recurrence along z (mul_box); direct exp when q in the box is too large for the
     recurrence. Members (p >= thr) are written at out_idx[o:] in C order; returns how many.
 
     (The per-plane work is written out here, not in a helper: numba increfs and decrefs
@@ -406,12 +406,12 @@ def _splat_exact_one(gauss, g0, g1, qc, reg, lo, vs, shape, thr, want_probs, out
             qy = q0 + (qj + ajj * jm) * jm  # q is convex: its maximum over the box is at a corner
             qmax = max(max(q0, q0 + (qk + akk * km) * km),
                        max(qy, qy + (qk + akk * km + 2.0 * ajk * jm) * km))
-            if qmax > _Q_RECURRENCE_MAX:
+            if qmax > Q_RECURRENCE_MAX:
                 for j in range(ny):
                     _mul_row_direct(plane, off + j * nz, n, q0 + (qj + ajj * j) * j, qk + 2.0 * ajk * j,
                                     akk, qc)
                 continue
-            _mul_box(plane, off, nz, n, ny, q0, qj, qk, ajj, akk, ajk, ecut, tab[k, T_SZ], tab[k, T_SY],
+            mul_box(plane, off, nz, n, ny, q0, qj, qk, ajj, akk, ajk, ecut, tab[k, T_SZ], tab[k, T_SY],
                      tab[k, T_CYZ])
         # Members of the plane's touched rectangle (boxes change nothing else), which is then
         # reset to 1 for the next plane.

@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit
 
 _DENSE = 1 << 22  # value ranges up to this are compacted through a lookup table, larger by sorting
-_TABLE = 1 << 20  # RayPQ's segment and pair tables up to this size; beyond, segments are sorted
+TABLE = 1 << 20  # RayPQ's segment and pair tables up to this size; beyond, segments are sorted
 
 
 @njit(cache=True, nogil=True)
@@ -179,7 +179,7 @@ def pq_counts(g_label, g_inst, p_label, p_inst, l1, things, free, thr, min_rays,
         g_max = max(g_max, g_inst[i])
         if p_ok[i]:
             p_max = max(p_max, p_id[i])
-    if free * (g_max + 1) <= _TABLE and free * (p_max + 1) <= _TABLE:
+    if free * (g_max + 1) <= TABLE and free * (p_max + 1) <= TABLE:
         out = _pq_tables(g_label, g_inst, p_label, p_id, g_ok, p_ok, l1, things, free, thr, min_rays,
                          n_classes, g_max + 1, p_max + 1)
         if out[0]:
@@ -282,7 +282,7 @@ def _pq_tables(g_label, g_inst, p_label, p_id, g_ok, p_ok, l1, things, free, thr
     tp = np.zeros((J, n_classes), np.int64)
     fp, fn = np.zeros_like(tp), np.zeros_like(tp)
     iou_sum = np.zeros((J, n_classes), np.float64)
-    if offset[free] > _TABLE:
+    if offset[free] > TABLE:
         return False, tp, iou_sum, fp, fn
     inter = np.zeros((J, offset[free]), np.int64)
     for i in range(n):
