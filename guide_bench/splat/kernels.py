@@ -1,4 +1,6 @@
-"""Numba kernels behind :mod:`guide_bench.splat` (private: no validation here).
+"""Numba kernels behind :mod:`guide_bench.splat` (no validation here: call them through the
+validated API of :mod:`guide_bench.splat.splatting`; the few without an underscore are the
+ones tests compare against their references by name).
 
 All arrays are C-contiguous float64/int64. A Gaussian is one row of ``gauss``:
 ``[mx, my, mz, Pxx, Pyy, Pzz, Pxy, Pyz, Pxz, Sxx, Syy, Szz, Sxy, Syz, Sxz]`` with P the
