@@ -44,6 +44,8 @@ def test_writer_round_trip_and_atomic(tmp_path):
         w.add("s0", [0], [0.5], [[1]])
         raise RuntimeError("model crashed")
     assert not (tmp_path / "never.pkl").exists()
+    with pytest.raises(TypeError, match="protocol must be a loaded Protocol, got 'guide-occ-v1'"):
+        PredictionWriter(tmp_path / "named.pkl", "guide-occ-v1")  # the caller loads it: no default here
 
 
 def test_index_triplets_and_instance_grid_equal_linear(tmp_path):

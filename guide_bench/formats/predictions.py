@@ -492,8 +492,8 @@ class PredictionWriter:
 
     def __init__(self, path: str | os.PathLike, protocol: Protocol, meta: dict | None = None):
         self.path = Path(path)
-        if not isinstance(protocol, Protocol):  # a name: the caller loads it (core.protocol.load_protocol)
-            raise TypeError(f"PredictionWriter: protocol must be a Protocol, got {type(protocol).__name__}")
+        if not isinstance(protocol, Protocol):  # e.g. a name: load it first (core.protocol.load_protocol)
+            raise TypeError(f"PredictionWriter: protocol must be a loaded Protocol, got {protocol!r}")
         self.protocol = protocol
         self.results: dict = {}
         # extra meta fields (e.g. "model": {"config", "weights", "checkpoint"}); readers ignore unknown ones
