@@ -18,6 +18,7 @@ PQ = SQ RQ; a class without TP, FP or FN is NaN and left out of the means.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,16 +47,23 @@ class PanopticStats:
     tp: np.ndarray | None = None
     fp: np.ndarray | None = None
     fn: np.ndarray | None = None
-    iou_sum: np.ndarray | None = None
     tokens: list = field(default_factory=list)
+    # per-sample IoU sums, totalled with one rounding (math.fsum) so that shards merged in any
+    # order give the one-pass number exactly
+    iou_parts: list = field(default_factory=list, repr=False)
 
     def __post_init__(self):
         C = self.cfg.n_classes
         for k in ("tp", "fp", "fn"):
             if getattr(self, k) is None:
                 setattr(self, k, np.zeros(C, np.int64))
-        if self.iou_sum is None:
-            self.iou_sum = np.zeros(C, np.float64)
+
+    @property
+    def iou_sum(self) -> np.ndarray:
+        """(C,) float64: the sum over samples of the TP pairs' IoUs, rounded once."""
+        if not self.iou_parts:
+            return np.zeros(self.cfg.n_classes, np.float64)
+        return np.array([math.fsum(col) for col in np.stack(self.iou_parts).T])
 
     @property
     def n_samples(self) -> int:
@@ -73,7 +81,7 @@ class PanopticStats:
         pi = _check_instances(pred_inst, cfg, f"{w}: predicted instances").reshape(-1)[m]
         tp, iou, fp, fn = sample_counts(cfg, gs, gi, ps, pi)
         self.tp += tp
-        self.iou_sum += iou
+        self.iou_parts.append(np.asarray(iou, np.float64))
         self.fp += fp
         self.fn += fn
         self.tokens.append(token)
@@ -84,8 +92,10 @@ class PanopticStats:
         both = (set(self.tokens) & set(other.tokens)) - {""}
         if both:
             raise UserError(f"panoptic statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
-        return PanopticStats(self.cfg, self.tp + other.tp, self.fp + other.fp, self.fn + other.fn,
-                             self.iou_sum + other.iou_sum, self.tokens + other.tokens)
+        out = PanopticStats(self.cfg, self.tp + other.tp, self.fp + other.fp, self.fn + other.fn,
+                            self.tokens + other.tokens)
+        out.iou_parts = self.iou_parts + other.iou_parts
+        return out
 
     def compute(self) -> dict:
         """PQ, SQ, RQ (means over the classes 0..16 that have a TP, FP or FN) and per class."""
@@ -159,3 +169,34 @@ def sample_counts(cfg: SemanticConfig, gs, gi, ps, pi):
     fn += np.bincount(g_cls[(g_area >= big) & ~g_hit], minlength=C)
     fp += np.bincount(p_cls[(p_area >= big) & ~p_hit], minlength=C)
     return tp, iou_sum, fp, fn
+
+
+class PanopticAccumulator:
+    """Voxel PQ of the samples it is given (metrics/sample.py): GT semantics and instances from the
+    sample's ``pano_gt`` grids (a sparseocc build-gt tree), the masks from ``occ3d_gt``, the
+    prediction's semantics and instances from ``pred_grids``."""
+
+    name = "panoptic"
+
+    def __init__(self, cfg: SemanticConfig):
+        self.cfg, self.stats = cfg, PanopticStats(cfg)
+
+    def update(self, sample) -> None:
+        from metrics.occ3d_semantic import combine_masks
+
+        masks = sample.grid("occ3d_gt")
+        g_sem, g_inst = sample.grid("pano_gt")
+        p_sem, p_inst = sample.grid("pred_grids")
+        if p_inst is None:
+            raise UserError(f"sample {sample.token}: the prediction has no instance grid (pano_inst or "
+                            "instances), but voxel PQ runs on this split")
+        mask = combine_masks(masks.mask_camera, masks.mask_lidar, self.cfg.mask)
+        self.stats.update(g_sem, g_inst, p_sem, p_inst, mask, sample.token)
+
+    def merge(self, other: PanopticAccumulator) -> PanopticAccumulator:
+        out = PanopticAccumulator(self.cfg)
+        out.stats = self.stats.merge(other.stats)
+        return out
+
+    def result(self) -> PanopticStats:
+        return self.stats

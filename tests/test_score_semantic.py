@@ -97,3 +97,28 @@ def test_semantic_refusals_come_before_any_work(tiny, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not-a-token" in err[0] and "not in the GT" in err[0]
     assert not out.exists()
+
+
+def test_voxel_pq_with_a_sparseocc_gt_equals_the_restated_release(tiny, tmp_path):
+    """A sparseocc build-gt beside the Occ3D tree: the semantic baseline's instance grids get voxel
+    PQ, equal to the restated released Metric_Panoptic over the same files."""
+    from benchmarks.reference.occ3d_metrics import SparseOccPanoptic
+
+    d, _ = tiny
+    gt = tmp_path / "gt_sparseocc"
+    assert main(["build-gt", "--infos", str(d / "data" / "nuscenes_infos_val.pkl"), "--occ3d",
+                 str(d / "data" / "gts"), "--out", str(gt), "--convention", "sparseocc", "--workers", "1",
+                 "--no-progress"]) == 0
+    assert main(["score", str(d / "sem"), "--gt", str(gt), "--occ3d", str(d / "data" / "gts"),
+                 "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    s = json.loads((tmp_path / "run" / "metrics_summary.json").read_text())
+    ref = SparseOccPanoptic(min_points=P.semantic.panoptic_min_segment_voxels)
+    tree = Occ3DTree(d / "data" / "gts")
+    for scene, token in tree.samples:
+        g = np.load(gt / scene / token / "labels.npz")
+        p = np.load(d / "sem" / f"{token}.npz")
+        ref.add_batch(p["pred"], g["semantics"], p["pano_inst"], g["instances"],
+                      tree.get(scene, token).mask_camera.astype(bool))
+    for name, want in zip(("PQ", "SQ", "RQ"), ref.means()):
+        assert s["panoptic"][name] == pytest.approx(want, abs=1e-12), name
+    assert 0 < s["panoptic"]["PQ"] < 1 and s["occupancy"] is None

@@ -103,6 +103,10 @@ def _families(inputs: Inputs) -> list[tuple[str, object]]:
 
         sem_cfg = semantic_config(inputs.protocol, o.mask)
         out.append(("semantic", lambda: SemanticAccumulator(sem_cfg)))
+        if inputs.panoptic_gt is not None:
+            from metrics.occ3d_panoptic import PanopticAccumulator
+
+            out.append(("panoptic", lambda: PanopticAccumulator(sem_cfg)))
     if o.ray is not None:
         from metrics.ray_eval import RayAccumulator, ray_config
 

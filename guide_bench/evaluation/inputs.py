@@ -42,6 +42,7 @@ class Inputs:
     loaders: dict = field(default_factory=dict)  # grid name -> (sample -> tuple)
     poses: object | None = None
     occ3d: object | None = None  # the Occ3D gts tree (--occ3d)
+    panoptic_gt: Path | None = None  # the GT tree with instances voxel PQ reads, if it runs
     notes: list[str] = field(default_factory=list)
     nusc: object | None = None  # the devkit's NuScenes tables (--nusc)
     ray_kind: str = ""  # what the ray metrics' prediction grids are (recorded in the summary)
@@ -93,7 +94,33 @@ def open_inputs(o: EvalOptions) -> Inputs:
         _paint_instances(inputs, background)
     if o.ray is not None:
         _open_rays(inputs)
+    if o.occ3d is not None:
+        _open_panoptic(inputs)
     return inputs
+
+
+def _open_panoptic(inputs: Inputs) -> None:
+    """Voxel PQ runs beside the semantic metrics when a GT tree with instances is at hand (a
+    sparseocc GT store's directory, or a sparseocc --ray-gt) and the predictions carry instances."""
+    from metrics.ray_eval import GTSource, ray_config
+
+    o, store = inputs.options, inputs.store
+    candidates = []
+    if store is not None and store.meta.get("convention") == "sparseocc":
+        candidates.append(inputs.store_path.parent)
+    if o.ray is not None and o.ray.gt is not None:
+        candidates.append(Path(o.ray.gt))
+    cfg = ray_config(inputs.protocol)
+    trees = [t for t in (GTSource(c, cfg) for c in candidates) if t.with_instances]
+    if not trees or not inputs.n_samples:
+        return
+    if inputs.semantic_preds is not None:
+        first = next((t for t in inputs.tokens if t in inputs.semantic_preds), None)
+        if first is None or inputs.semantic_preds.get(first)[1] is None:
+            return  # semantic grids without instances: no voxel PQ
+    tree = trees[0]
+    inputs.panoptic_gt = tree.root
+    inputs.loaders["pano_gt"] = lambda s: tree.get(s.scene, s.token)
 
 
 def _open_nusc(inputs: Inputs) -> None:

@@ -61,6 +61,9 @@ def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float) -> Evaluation
         from metrics.occ3d_semantic import semantic_blocks
 
         summary["semantic"], details["semantic"] = semantic_blocks(accs["semantic"].result())
+    if "panoptic" in accs:
+        summary["panoptic"] = accs["panoptic"].result().compute()
+        summary["panoptic"]["gt"] = str(inputs.panoptic_gt.resolve())
     if "analysis" in accs:
         from metrics.analysis_output import build_analysis
 
