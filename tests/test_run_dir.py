@@ -1,0 +1,132 @@
+"""Pins the run directory as score writes it: a refused, failed or interrupted re-score leaves the
+previous results byte for byte (and does no work when the refusal needs no sample), a finished one
+leaves no file of the earlier run beside its summary, and two runs into one OUT exclude each other."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import metrics.occupancy as occ
+from guide_bench.cli import main
+from guide_bench.core.errors import UserError
+from guide_bench.core.protocol import load_protocol
+from guide_bench.formats import run_dir
+from tests.metrics_helpers import random_case, write_case
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture()
+def scored(tmp_path):
+    store, preds = random_case(5, n_samples=12)
+    write_case(tmp_path, store, preds)
+    out = tmp_path / "run"
+    assert main(["score", str(tmp_path / "preds.pkl"), "--gt", str(tmp_path / "gt"), "--out", str(out),
+                 "--no-progress"]) == 0
+    files = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    want = {run_dir.SUMMARY, run_dir.DETAILS, run_dir.ANALYSIS, run_dir.PER_SAMPLE, run_dir.STATS}
+    assert want <= set(files)
+    return tmp_path, out, files
+
+
+def _unchanged(out: Path, files: dict) -> None:
+    now = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file() and not p.name.startswith(".")}
+    assert now == files
+    assert not [p for p in out.iterdir() if p.name.startswith((".tmp-", ".staging-"))]
+
+
+def _rescore(d, out, *extra):
+    return main(["score", str(d / "preds.pkl"), "--gt", str(d / "gt"), "--out", str(out), "--no-progress",
+                 "--overwrite", "--bootstrap", "5", *extra])
+
+
+def test_a_bad_sample_half_way_keeps_the_old_results(scored, monkeypatch):
+    d, out, files = scored
+    calls = []
+    real = occ.checked_prediction
+
+    def bad_at_seventh(pred, token, *a):
+        calls.append(token)
+        if len(calls) == 7:
+            raise UserError(f"preds.pkl: sample {token}: field labels is broken")
+        return real(pred, token, *a)
+
+    monkeypatch.setattr(occ, "checked_prediction", bad_at_seventh)
+    assert _rescore(d, out) == 1
+    _unchanged(out, files)
+
+
+def test_an_interrupted_rescore_keeps_the_old_results(scored, monkeypatch):
+    d, out, files = scored
+    calls = []
+    real = occ.checked_prediction
+
+    def interrupt_at_seventh(pred, token, *a):
+        calls.append(token)
+        if len(calls) == 7:
+            raise KeyboardInterrupt
+        return real(pred, token, *a)
+
+    monkeypatch.setattr(occ, "checked_prediction", interrupt_at_seventh)
+    assert _rescore(d, out, "--no-analysis") == 130
+    _unchanged(out, files)
+
+
+def test_a_refused_protocol_value_does_no_work_and_writes_nothing(scored, monkeypatch, capsys):
+    d, out, files = scored
+    raw = load_protocol().to_dict()
+    raw["occupancy_map"]["tp_iou_strictly_greater"] = False
+    proto = d / "protocol.json"
+    proto.write_text(json.dumps(raw))
+    monkeypatch.setattr(occ, "checked_prediction", lambda *a: pytest.fail("a sample was scored"))
+    assert _rescore(d, out, "--protocol", str(proto)) == 1
+    assert "strict IoU > t rule only" in capsys.readouterr().err
+    _unchanged(out, files)
+    fresh = d / "fresh"
+    assert main(["score", str(d / "preds.pkl"), "--gt", str(d / "gt"), "--out", str(fresh),
+                 "--protocol", str(proto), "--no-progress"]) == 1
+    assert not (fresh / run_dir.SUMMARY).exists()
+
+
+def test_a_ray_typo_is_refused_before_any_sample(scored, monkeypatch, capsys):
+    d, out, files = scored
+    monkeypatch.setattr(occ, "checked_prediction", lambda *a: pytest.fail("a sample was scored"))
+    assert _rescore(d, out, "--ray", "--ray-gt", str(d / "no-such-dir")) == 1
+    assert "--ray-gt" in capsys.readouterr().err
+    _unchanged(out, files)
+
+
+def test_a_rescore_without_analysis_removes_the_old_analysis(scored):
+    d, out, _ = scored
+    assert _rescore(d, out, "--no-analysis") == 0
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    assert run_dir.SUMMARY in names and run_dir.ANALYSIS not in names and run_dir.PER_SAMPLE not in names
+    s = json.loads((out / run_dir.SUMMARY).read_text())
+    assert s["bootstrap"]["n"] == 5
+
+
+def test_two_scores_into_one_out_one_is_refused(scored, tmp_path):
+    """A second score while the first holds OUT: refused in one line naming the owner."""
+    d, out, files = scored
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from guide_bench.core.outdir import own_out_dir\n"
+         "with own_out_dir(sys.argv[1], 'score'):\n print('held', flush=True); time.sleep(60)", str(out)],
+        cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        r = subprocess.run([sys.executable, "-m", "guide_bench", "score", str(d / "preds.pkl"), "--gt",
+                            str(d / "gt"), "--out", str(out), "--no-progress", "--overwrite"],
+                           cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True,
+                           text=True)
+        assert r.returncode == 1
+        err = r.stderr.strip().splitlines()
+        assert len(err) == 1 and "is in use by `guide-bench score`" in err[0]
+        assert f"pid {holder.pid}" in err[0]
+        _unchanged(out, files)
+    finally:
+        holder.kill()
+        holder.wait()
