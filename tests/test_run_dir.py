@@ -130,3 +130,18 @@ def test_two_scores_into_one_out_one_is_refused(scored, tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_a_failure_after_the_walk_keeps_the_old_results(scored, monkeypatch):
+    """Ctrl-C in a late stage (here while the details are built; the issue saw it in the devkit
+    stage): before, the old summary was already deleted."""
+    import metrics.summary
+
+    d, out, files = scored
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(metrics.summary, "build_details", interrupted)
+    assert _rescore(d, out) == 130
+    _unchanged(out, files)
