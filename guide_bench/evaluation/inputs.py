@@ -243,10 +243,11 @@ def _open_rays(inputs: Inputs) -> None:
         raise UserError("--ray needs --ray-gt DIR (the Occ3D gts or a sparseocc build-gt output): the GT "
                         f"store {inputs.store_path} was built in the "
                         f"{inputs.store.meta.get('convention')!r} convention")
-    if inputs.occ3d is not None and Path(gt_dir).resolve() == inputs.occ3d.root.resolve():
+    ray_gt = GTSource(gt_dir, cfg)
+    if not ray_gt.with_instances and inputs.occ3d is not None \
+            and Path(gt_dir).resolve() == inputs.occ3d.root.resolve():
         inputs.loaders["ray_gt"] = lambda s: (s.grid("occ3d_gt").semantics, None)  # one read of the file
     else:
-        ray_gt = GTSource(gt_dir, cfg)
         inputs.loaders["ray_gt"] = lambda s: ray_gt.get(s.scene, s.token)
     if r.preds is not None:
         source = SparseOccPredictions(r.preds, cfg)
