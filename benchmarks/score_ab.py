@@ -28,10 +28,10 @@ HERE = Path(__file__).resolve().parents[1]
 def _data(work: Path, preset: str, k: int) -> tuple[Path, Path]:
     """(GT store directory, Gaussian prediction file), made once in ``work``."""
     from guide_bench.cli import main
-    from guide_bench.commands.ceiling import ceiling_predictions
     from guide_bench.core.protocol import load_protocol
     from guide_bench.formats.gt_store import read_gt_store
     from guide_bench.formats.predictions import file_meta
+    from guide_bench.splat.ceiling import ceiling_predictions
 
     data, gt, preds = work / "data", work / "gt", work / f"gaussians_k{k}.pkl"
     if not (gt / "gt_store_val.npz").exists():

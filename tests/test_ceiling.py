@@ -10,11 +10,11 @@ import pytest
 
 from benchmarks.reference.splat import rotation_matrix
 from guide_bench.cli import main
-from guide_bench.commands.ceiling import ceiling_predictions, iou, voxel_centres_of
 from guide_bench.core.geometry import box_voxels
 from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.gt_store import write_gt_store
 from guide_bench.splat import splat_instances
+from guide_bench.splat.ceiling import ceiling_predictions, iou, voxel_centres_of
 from guide_bench.splat.gaussian_fit import fit_gaussians, matrix_to_quaternion
 from metrics import evaluate_occupancy
 from tests.metrics_helpers import V, block, lin, make_store

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import time
 from pathlib import Path
 
@@ -117,79 +116,13 @@ def options(args):
 
 def run(args) -> int:
     from guide_bench.evaluation import save
+    from reports.console import format_run
 
     t0 = time.perf_counter()
     out = Path(args.out)
     ev = save(options(args), out, args.overwrite)
     for note in ev.notes:
         print(f"note: {note}")
-    print(format_run(ev, args.classes))
+    print(format_run(ev.summary, ev.occupancy, args.classes, ev.bootstrap))
     print(f"wrote {out / 'metrics_summary.json'} and its companions ({time.perf_counter() - t0:.1f} s)")
     return 0
-
-
-def format_run(ev, classes: str) -> str:
-    """What score prints: the occupancy table, then one line per other family."""
-    from metrics.ray_eval import format_ray
-
-    s, lines = ev.summary, []
-    if ev.occupancy is not None:
-        lines.append(format_table(ev.occupancy, classes, ev.bootstrap))
-    if s.get("detection"):
-        d = s["detection"]
-        lines.append(f"  nuScenes detection: mAP {_pct(d['mAP']).strip()}  NDS {_pct(d['NDS']).strip()}")
-    if s.get("tracking"):
-        t = s["tracking"]
-        lines.append(f"  nuScenes tracking: AMOTA {_pct(t['AMOTA']).strip()}  IDS {t['IDS']:.0f}")
-    if s.get("ray"):
-        lines.append(format_ray(s["ray"]))
-    if s.get("semantic"):
-        lines.append(format_semantic(s["semantic"], s["n_samples"]))
-    return "\n".join(lines)
-
-
-def format_semantic(block: dict, n_samples: int) -> str:
-    """The Occ3D semantic numbers with the choices that define them (which mean, which mask)."""
-    p, g, f = block["protocol"], block["geometry"], block["fscore"]
-    left_out = ", ".join(block["nan_classes"])
-    nan = f"; no GT or prediction of {left_out} (left out)" if left_out else ""
-    return (f"  Occ3D semantic ({n_samples} samples, mask {p['mask']}, mIoU over {p['miou_divisor']} classes"
-            f"{nan}): mIoU {_pct(block['mIoU']).strip()}   geometry IoU {_pct(g['IoU']).strip()} "
-            f"(P {_pct(g['precision']).strip()}, R {_pct(g['recall']).strip()})   "
-            f"F-score {_pct(f['F']).strip()}")
-
-
-def _pct(x) -> str:
-    return "   n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:6.2f}"
-
-
-def format_table(result, classes: str, boot: dict | None = None) -> str:
-    """A short terminal table (x100, as papers print them)."""
-    from metrics import schema  # noqa: PLC0415
-
-    s = result.summary()
-    occ_keys = list(s["mAP_occ"])
-    lines = [f"guide-bench score: {result.n_samples} samples, protocol {result.protocol_name} (x100)"]
-    thr = list(s["mAP"][classes])
-    lines.append(f"  {'class set':<10} {'mAP_occ':>8} " + " ".join(f"{'@' + t:>7}" for t in thr))
-    for k in [classes] + [k for k in occ_keys if k != classes]:
-        ci = ""
-        if boot and boot["ci95"].get(schema.key(schema.map_occ_path(k))):
-            lo, hi = boot["ci95"][schema.key(schema.map_occ_path(k))]
-            ci = f"   95% CI [{_pct(lo).strip()}, {_pct(hi).strip()}]"
-        lines.append(f"  {k:<10} {_pct(s['mAP_occ'][k]):>8} "
-                     + " ".join(f"{_pct(s['mAP'][k][t]):>7}" for t in thr) + ci)
-    lines.append("  per class AP@" + "/".join(thr) + ":")
-    for c, d in s["AP"].items():
-        lines.append(f"    {c:<22}" + " ".join(_pct(v) for v in d.values()))
-    mi = s["miou"]
-    mkey = next(k for k in result.miou if k != schema.GENERAL_MIOU)
-    lines.append(f"  {mkey} {_pct(mi[mkey]).strip()}   general-obstacle mIoU "
-                 f"{_pct(mi[schema.GENERAL_MIOU]).strip()}")
-    ckey = schema.crowding_map_name(result.crowding_threshold)
-    cr = " ".join(f"{lvl} {_pct(d[ckey]).strip()} (n={d['n_samples']})" for lvl, d in s["crowding"].items())
-    lines.append(f"  crowding mAP@{result.crowding_threshold:g}: {cr}")
-    if s["classes_without_gt"]:
-        lines.append("  classes without GT (AP n/a, left out of the means): "
-                     + ", ".join(s["classes_without_gt"]))
-    return "\n".join(lines)
