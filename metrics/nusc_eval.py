@@ -110,6 +110,7 @@ def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     """Run an initialised devkit ``TrackingEval`` (its ``tracks_gt``, ``tracks_pred``, ``cfg``);
     ``fast``: with :func:`fast_tracking_metrics` (identical numbers, linear time); ``workers``:
     the classes accumulated in that many processes (:func:`classes_in_parallel`)."""
+    canonical_scene_order(ev)
     gt_counts = gt_boxes_per_class(ev)
     with (fast_tracking_metrics() if fast else contextlib.nullcontext(),
           classes_in_parallel(ev, workers, gt_counts)):
@@ -117,6 +118,18 @@ def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     no_gt = [c for c in ev.cfg.class_names if c not in gt_counts]
     _warn_no_gt("tracking", no_gt, len(ev.cfg.class_names))
     return summarize_tracking(metrics.serialize(), no_gt)
+
+
+def canonical_scene_order(ev) -> None:
+    """Put an initialised TrackingEval's scenes in token order. The devkit collects them in a
+    ``set`` of scene tokens, whose order changes with Python's per-process string hashing; the
+    accumulation walks the scenes in that order and MOTP / AMOTP sum their distances in it, so
+    two identical runs differed in the last digits."""
+    from collections import defaultdict
+
+    for name in ("tracks_gt", "tracks_pred"):
+        tracks = getattr(ev, name)
+        setattr(ev, name, defaultdict(lambda: defaultdict(list), sorted(tracks.items())))
 
 
 @contextlib.contextmanager

@@ -488,3 +488,52 @@ def test_py2_pickle_with_non_ascii_bytes_named(tmp_path):
     want = f"{path}: not a readable pickle (a Python 2 string holds non-ASCII bytes: "
     assert str(e.value).startswith(want)
     assert str(e.value).endswith("save the file again with Python 3")
+
+
+# ------------------------------------------------------------------------ same inputs, same bytes
+
+TRACKING_CHILD = textwrap.dedent("""
+    import json, sys
+    from guide_bench.core.protocol import load_protocol
+    from metrics.nusc_eval import devkit_bars, load_nusc, run_tracking_eval
+    p = load_protocol()
+    with devkit_bars(False):
+        r = run_tracking_eval(load_nusc(sys.argv[1], "v1.0-trainval"), sys.argv[2], "val", sys.argv[3], p)
+    print(json.dumps(r, sort_keys=True))
+""")
+
+
+def test_tracking_bytes_do_not_depend_on_string_hashing(tmp_path, monkeypatch):
+    """The devkit gathers the scenes in a set: with 8 scenes, two hash seeds walk them in other
+    orders (seeds 1 and 2 do), which changed per-class MOTP / AMOTP in the last digits."""
+    from guide_bench import synth
+    from guide_bench.baseline import write_baseline
+    from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.gt_store import read_gt_store
+    from guide_bench.formats.predictions import read_predictions
+    from guide_bench.synth import dataset
+    from metrics.nusc_eval import load_nusc
+    from metrics.nusc_results import build_results, split_samples, write_results
+
+    eight = dataclasses.replace(dataset.PRESETS["tiny"], name="eight", n_val=8, samples_per_scene=4,
+                                showcase_first=False)
+    monkeypatch.setitem(dataset.PRESETS, "eight", eight)
+    data = tmp_path / "data"
+    synth.generate(data, "eight", sensor_files=False)
+    assert main(["build-gt", "--nusc", str(data), "--occ3d", str(data / "gts"), "--out", str(tmp_path / "gt"),
+                 "--no-progress", "--workers", "1"]) == 0
+    write_baseline(read_gt_store(tmp_path / "gt"), tmp_path / "base.pkl")
+    preds = read_predictions(tmp_path / "base.pkl")
+    samples = split_samples(load_nusc(data, "v1.0-trainval"), "val")
+    tracking_json = tmp_path / "results_nusc_tracking.json"
+    write_results(tracking_json, build_results({t: preds.detections(t) for t in preds.tokens}, samples,
+                                               "tracking", load_protocol()))
+    outs = []
+    for seed in ("1", "2"):
+        run = subprocess.run([sys.executable, "-c", TRACKING_CHILD, str(data), str(tracking_json),
+                              str(tmp_path / f"out{seed}")], cwd=REPO, capture_output=True, text=True,
+                             env=dict(os.environ, PYTHONHASHSEED=seed), timeout=300)
+        assert run.returncode == 0, run.stderr
+        outs.append(run.stdout)
+    assert json.loads(outs[0])["per_class"]["car"]["MOTP"] > 0  # per-class values are compared too
+    assert outs[0] == outs[1]
