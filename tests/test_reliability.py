@@ -537,3 +537,41 @@ def test_tracking_bytes_do_not_depend_on_string_hashing(tmp_path, monkeypatch):
         outs.append(run.stdout)
     assert json.loads(outs[0])["per_class"]["car"]["MOTP"] > 0  # per-class values are compared too
     assert outs[0] == outs[1]
+
+
+# ------------------------------------------------------------------------ crash consistency
+
+# build-gt in a child that SIGKILLs itself inside its N-th zip member write (labels.npz members
+# first, 4 per sample, then the GT store's): a kill inside a labels write, inside the final store
+# write, or between them.
+KILL_CHILD = textwrap.dedent("""
+    import os, signal, sys
+    from guide_bench.core import fileio
+    from guide_bench.formats import gt_store
+    real, n = fileio.zip_add_array, [0]
+    def dying(zf, name, arr, *a, **k):
+        n[0] += 1
+        if n[0] == int(sys.argv[1]):
+            zf.fp.write(b"half a member")  # some bytes of it reach the temp file
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(zf, name, arr, *a, **k)
+    fileio.zip_add_array = gt_store.zip_add_array = dying
+    from guide_bench.cli import main
+    raise SystemExit(main(sys.argv[2:]))
+""")
+
+
+@pytest.mark.parametrize("kill_at", [3, 10, 21, 30])  # labels of samples 1 and 3, store start, store end
+def test_build_gt_killed_anywhere_reruns_to_the_same_bytes(tmp_path, kill_at):
+    _, occ3d, infos = small_dataset(tmp_path / "data")
+    ref, out = tmp_path / "ref", tmp_path / "gt"
+    args = ["build-gt", "--infos", str(infos), "--occ3d", str(occ3d), "--out", str(out), "--workers", "1",
+            "--no-progress"]
+    assert main([*args[:-4], str(ref), *args[-3:]]) == 0  # the uninterrupted run
+    killed = subprocess.run([sys.executable, "-c", KILL_CHILD, str(kill_at), *args], cwd=REPO,
+                            capture_output=True, text=True, timeout=120)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    left = tree_bytes(out)
+    assert any(k.endswith(".tmp") for k in left) and LOCK_NAME in left  # what a kill leaves
+    assert main(args) == 0
+    assert tree_bytes(out) == tree_bytes(ref)  # no temp, no lock, the same bytes
