@@ -575,3 +575,36 @@ def test_build_gt_killed_anywhere_reruns_to_the_same_bytes(tmp_path, kill_at):
     assert any(k.endswith(".tmp") for k in left) and LOCK_NAME in left  # what a kill leaves
     assert main(args) == 0
     assert tree_bytes(out) == tree_bytes(ref)  # no temp, no lock, the same bytes
+
+
+def test_synth_sigterm_stops_its_spawn_workers_and_resumes(tmp_path):
+    from guide_bench import synth
+    from guide_bench.synth.dataset import PARTS_DIR
+
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    synth.generate(ref, "tiny", sensor_files=False)
+    cmd = ["synth", "--out", str(out), "--preset", "tiny", "--no-sensor-files", "--workers", "2",
+           "--no-progress"]
+    child = subprocess.Popen([sys.executable, "-m", "guide_bench", *cmd], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env=dict(os.environ, NUMBA_NUM_THREADS="1"))
+    try:
+        deadline = time.monotonic() + 120
+        while len(workers := _children(child.pid)) < 2:  # the resource tracker and the pool's workers
+            assert child.poll() is None and time.monotonic() < deadline, child.communicate()
+            time.sleep(0.05)
+        time.sleep(1.0)
+        child.send_signal(signal.SIGTERM)
+        _, err = child.communicate(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 143, err
+    assert err.strip().splitlines()[-1].startswith("guide-bench synth: interrupted after "), err
+    assert "Traceback" not in err
+    parts = sorted((out / PARTS_DIR).glob("*.pkl")) if (out / PARTS_DIR).exists() else []
+    time.sleep(3.0)  # a worker that outlived its parent would write its part now
+    assert not any(_alive(w) for w in workers)
+    assert (sorted((out / PARTS_DIR).glob("*.pkl")) if (out / PARTS_DIR).exists() else []) == parts
+    synth.generate(out, "tiny", sensor_files=False)
+    assert tree_bytes(out) == tree_bytes(ref)
