@@ -14,6 +14,7 @@ import sys
 
 from guide_bench import __version__
 from guide_bench.core.cluster import ClusterError
+from guide_bench.core.fileio import DiskFull
 
 # command name -> module under guide_bench.commands
 COMMANDS: dict[str, str] = {
@@ -86,9 +87,9 @@ def _run(parser: argparse.ArgumentParser, args) -> int:
         return 2
     try:
         return int(args._run(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError, ClusterError) as e:
-        # User errors (bad files, bad arguments, an unreachable --scheduler) end with one clear
-        # line, not a traceback.
+    except (ValueError, TypeError, FileNotFoundError, ClusterError, DiskFull) as e:
+        # User errors (bad files, bad arguments, an unreachable --scheduler, a full disk) end with
+        # one clear line, not a traceback.
         if args.verbose:
             raise
         print(f"guide-bench {args.command}: error: {e}", file=sys.stderr)

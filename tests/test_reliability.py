@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -608,3 +610,53 @@ def test_synth_sigterm_stops_its_spawn_workers_and_resumes(tmp_path):
     assert (sorted((out / PARTS_DIR).glob("*.pkl")) if (out / PARTS_DIR).exists() else []) == parts
     synth.generate(out, "tiny", sensor_files=False)
     assert tree_bytes(out) == tree_bytes(ref)
+
+
+# ------------------------------------------------------------------------ disk full
+
+
+class _FullDisk(io.RawIOBase):
+    """A file on a full device: every write fails with ENOSPC."""
+
+    def writable(self):
+        return True
+
+    def write(self, b):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_disk_full_keeps_the_old_file_and_says_so_in_one_line(tmp_path, monkeypatch, capsys):
+    from guide_bench.core import fileio
+
+    samples, occ3d, infos = small_dataset(tmp_path / "data")
+    args = ["build-gt", "--infos", str(infos), "--occ3d", str(occ3d), "--out", str(tmp_path / "gt"),
+            "--workers", "1", "--no-progress"]
+    assert main(args) == 0
+    want = tree_bytes(tmp_path / "gt")
+    (next((tmp_path / "gt").rglob("labels.npz"))).unlink()  # the rerun has something to write
+    class FullOs:  # fileio's ``os``, whose fdopen opens a file on a full device
+        def __getattr__(self, name):
+            return getattr(os, name)
+
+        @staticmethod
+        def fdopen(fd, mode="r", *a, **k):
+            os.close(fd)
+            raw = io.BufferedWriter(_FullDisk())
+            return raw if "b" in mode else io.TextIOWrapper(raw)
+
+    monkeypatch.setattr(fileio, "os", FullOs())
+    capsys.readouterr()
+    assert main(args) == 1
+    out = capsys.readouterr().out
+    assert "failed 1" in out and "No space left on device while writing it (the file is unchanged)" in out
+    monkeypatch.undo()
+    assert main(args) == 0
+    assert tree_bytes(tmp_path / "gt") == want  # nothing left behind, the rerun completes
+    store = tmp_path / "gt" / "gt_store_val.npz"
+    old = store.read_bytes()
+    monkeypatch.setattr(fileio, "os", FullOs())
+    with pytest.raises(fileio.DiskFull) as e:
+        fileio.write_npz(store, {"a": np.zeros(3)})
+    assert str(e.value) == (f"{store}: No space left on device while writing it (the file is unchanged); "
+                            "free some space and rerun")
+    assert store.read_bytes() == old and not list(store.parent.glob("*.tmp"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import hashlib
 import os
@@ -35,10 +36,22 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb"):
             yield f
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.errno in _DISK_FULL:
+            full = DiskFull(f"{path}: {os.strerror(e.errno)} while writing it (the file is unchanged); "
+                            "free some space and rerun")
+            full.errno = e.errno
+            raise full from None
         raise
+
+
+_DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+
+
+class DiskFull(OSError):
+    """A write ran out of space (or quota); the message names the file (the CLI prints it)."""
 
 
 def temp_glob(path: str | os.PathLike) -> str:
