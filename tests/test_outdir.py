@@ -264,3 +264,16 @@ def test_kill_during_replace_repaired_by_next_run(tmp_path, when):
             else {f"results_{k}.json": "old " + k for k in "abd"})
     assert _results(out) == want
     assert sorted(p.name for p in out.iterdir()) == sorted(want)  # no staging dir, no record, no lock
+
+
+def test_out_created_for_a_run_that_wrote_nothing_is_removed(tmp_path):
+    with pytest.raises(ValueError), own_out_dir(tmp_path / "new", "build-gt"):
+        raise ValueError("bad input")
+    assert not (tmp_path / "new").exists()
+    with own_out_dir(tmp_path / "kept", "build-gt"):
+        (tmp_path / "kept" / "x").write_text("a result")
+    assert (tmp_path / "kept" / "x").exists()
+    (tmp_path / "old").mkdir()
+    with own_out_dir(tmp_path / "old", "build-gt"):
+        pass
+    assert (tmp_path / "old").is_dir()  # it was there before the run

@@ -53,11 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from gt_builder.loaders import load_devkit, load_infos, split_from_infos_name
-    from gt_builder.runner import run_build
-    from guide_bench.core.fileio import sha256_file
+    from guide_bench.core.outdir import own_out_dir
     from guide_bench.core.protocol import load_protocol
-    from guide_bench.formats.dataset_id import tables_fingerprint
 
     if bool(args.nusc) == bool(args.infos):
         raise ValueError("give exactly one of --nusc DIR or --infos PKL")
@@ -75,6 +72,16 @@ def run(args) -> int:
     protocol = load_protocol(args.protocol)
     if not Path(args.occ3d).is_dir():  # checked before anything is read or written
         raise FileNotFoundError(f"--occ3d {args.occ3d}: directory does not exist")
+    with own_out_dir(args.out, "build-gt"):  # a second run into OUT is refused before reading anything
+        return _build(args, protocol)
+
+
+def _build(args, protocol) -> int:
+    from gt_builder.loaders import load_devkit, load_infos, split_from_infos_name
+    from gt_builder.runner import run_build
+    from guide_bench.core.fileio import sha256_file
+    from guide_bench.formats.dataset_id import tables_fingerprint
+
     t0 = time.perf_counter()
     if args.nusc:
         split = args.split or "val"

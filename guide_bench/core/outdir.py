@@ -179,9 +179,11 @@ def _parse(data: bytes) -> dict | None:
 @contextlib.contextmanager
 def own_out_dir(out: str | os.PathLike, command: str) -> Iterator[OutDirLock]:
     """Create OUT if missing and hold its lock for the block (see the module docstring): refused
-    with ``OutDirInUse`` while another live run holds it. On acquisition, a replacement a killed
+    with ``OutDirInUse`` while another live run holds it; an OUT created here and still empty at
+    the end is removed again. On acquisition, a replacement a killed
     run left half done is finished and the temps of dead runs are removed. Re-entrant within one
     process (a command run by another command into the same OUT)."""
+    created = not Path(out).exists()
     Path(out).mkdir(parents=True, exist_ok=True)
     key = Path(out).resolve()
     held = _HELD.get(key)
@@ -201,6 +203,9 @@ def own_out_dir(out: str | os.PathLike, command: str) -> Iterator[OutDirLock]:
     finally:
         _HELD.pop(key, None)
         lock.release()
+        if created:  # a run that wrote nothing (refused input) leaves no empty OUT behind
+            with contextlib.suppress(OSError):
+                Path(out).rmdir()
 
 
 def file_lock_path(path: str | os.PathLike) -> Path:
