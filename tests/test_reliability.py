@@ -660,3 +660,21 @@ def test_disk_full_keeps_the_old_file_and_says_so_in_one_line(tmp_path, monkeypa
     assert str(e.value) == (f"{store}: No space left on device while writing it (the file is unchanged); "
                             "free some space and rerun")
     assert store.read_bytes() == old and not list(store.parent.glob("*.tmp"))
+
+
+@pytest.mark.parametrize("command", ["report", "ceiling", "demo"])
+def test_report_ceiling_and_demo_refused_while_another_run_owns_out(tmp_path, capsys, command):
+    out = tmp_path / "out"
+    argv = {"report": ["report", str(tmp_path), "--out", str(out)],
+            "ceiling": ["ceiling", "--gt", str(tmp_path / "missing.npz"), "--out", str(out)],
+            "demo": ["demo", "--preset", "tiny", "--out", str(out)]}[command]
+    if command == "ceiling":  # it reads the store before it writes: give it one
+        from guide_bench.formats.gt_store import write_gt_store
+        from tests.metrics_helpers import V, block, make_store
+
+        write_gt_store(tmp_path / "missing.npz", make_store([{"gts": [(0, block(1, 2, 1, 2, 1, 2))],
+                                                             "cam": np.ones(V, bool)}]))
+    with held(out, command) as holder:
+        assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"is in use by `guide-bench {command}` (pid {holder.pid}" in err

@@ -184,8 +184,7 @@ def parse_ks(text: str) -> list[int]:
 
 
 def run(args) -> int:
-    from metrics import evaluate_occupancy  # noqa: PLC0415
-    from metrics.summary import build_details, build_summary, write_json  # noqa: PLC0415
+    from guide_bench.core.outdir import own_out_dir  # noqa: PLC0415
 
     protocol = load_protocol(args.protocol)
     vs = protocol.grid.voxel_size if args.voxel_size is None else args.voxel_size
@@ -200,6 +199,14 @@ def run(args) -> int:
         inputs["fine_gt"] = store.meta["fine_gt"]
         print(f"note: {store.meta['fine_gt']}")
     out = Path(args.out)
+    with own_out_dir(out, "ceiling"):  # one run per OUT
+        return _run_all(args, store, protocol, inputs, vs, ks, out)
+
+
+def _run_all(args, store, protocol, inputs: dict, vs: float, ks, out: Path) -> int:
+    from metrics import evaluate_occupancy  # noqa: PLC0415
+    from metrics.summary import build_details, build_summary, write_json  # noqa: PLC0415
+
     runs = [("box", None)] if "box" in args.repr else []
     runs += [("gaussians", k) for k in ks] if "gaussians" in args.repr else []
     table = {}

@@ -110,10 +110,16 @@ def _model_runs(out: Path) -> list[tuple[Path, list[str], Path | None]]:
 
 def run(args) -> int:
     from guide_bench.cli import build_parser
+    from guide_bench.core.outdir import own_out_dir
 
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     out = Path(args.out).resolve()
+    with own_out_dir(out, "demo"):  # one demo per OUT; each stage also owns its own directory
+        return _run(args, out, build_parser)
+
+
+def _run(args, out: Path, build_parser) -> int:
     data, gt, run_dir, report_dir = out / "dataset", out / "gt", out / "runs" / RUN_NAME, out / "report"
     preds = run_dir / "predictions.pkl"
     store_path = gt / "gt_store_val.npz"

@@ -57,6 +57,10 @@ def run(args) -> int:
         bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score)
         worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score)
                  for tok in worst_tokens(args.runs[0])]
-    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst, mixed_gt=args.mixed_gt)
+    from guide_bench.core.outdir import own_out_dir
+
+    with own_out_dir(args.out, "report"):  # one run per OUT
+        path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst,
+                            mixed_gt=args.mixed_gt)
     print(f"report: {path}")
     return 0
