@@ -196,6 +196,16 @@ def _results(out: Path) -> dict[str, str]:
     return {p.name: p.read_text() for p in out.iterdir() if not p.name.startswith(".")}
 
 
+def test_replace_at_end_with_a_family_of_everything_keeps_the_control_files(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.json").write_text("old")
+    with own_out_dir(out, "report"):
+        with stage_and_replace(out, ["*", "**/*"]) as stage:
+            (stage / "new.json").write_text("new")
+        assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME, "new.json"]
+
+
 def test_replace_at_end(tmp_path):
     out = tmp_path / "out"
     out.mkdir()

@@ -93,7 +93,6 @@ class OutDirLock:
         self.out, self.command = Path(out), command
         self.path = Path(lock_path) if lock_path is not None else self.out / LOCK_NAME
         self._fd: int | None = None
-        self._depth = 0
 
     @property
     def info(self) -> dict:
@@ -179,20 +178,16 @@ def _parse(data: bytes) -> dict | None:
 @contextlib.contextmanager
 def own_out_dir(out: str | os.PathLike, command: str) -> Iterator[OutDirLock]:
     """Create OUT if missing and hold its lock for the block (see the module docstring): refused
-    with ``OutDirInUse`` while another live run holds it; an OUT created here and still empty at
-    the end is removed again. On acquisition, a replacement a killed
-    run left half done is finished and the temps of dead runs are removed. Re-entrant within one
-    process (a command run by another command into the same OUT)."""
+    with ``OutDirInUse`` while another live run holds it. On acquisition, a replacement a killed
+    run left half done is finished and the temps of dead runs are removed; an OUT created here
+    and still empty at the end is removed again. Re-entrant within one process (a command run
+    by another command into the same OUT)."""
     created = not Path(out).exists()
     Path(out).mkdir(parents=True, exist_ok=True)
     key = Path(out).resolve()
     held = _HELD.get(key)
     if held is not None:
-        held._depth += 1
-        try:
-            yield held
-        finally:
-            held._depth -= 1
+        yield held
         return
     lock = OutDirLock(out, command).acquire()
     _HELD[key] = lock
@@ -311,7 +306,8 @@ def stage_and_replace(out: str | os.PathLike, names: Iterable[str]) -> Iterator[
         _remove(staging)
         raise
     new = sorted(p.relative_to(staging).as_posix() for p in staging.rglob("*") if p.is_file())
-    old = {p.relative_to(out).as_posix() for pat in names for p in out.glob(pat) if p.is_file()}
+    old = {p.relative_to(out).as_posix() for pat in names for p in out.glob(pat)
+           if p.is_file() and not p.relative_to(out).parts[0].startswith(".")}  # not the lock, temps
     record = {"staging": staging.name, "new": new, "remove": sorted(old - set(new))}
     tmp = out / f".{COMMIT_NAME}.{secrets.token_hex(4)}.tmp"
     tmp.write_text(json.dumps(record, indent=1))
