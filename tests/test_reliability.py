@@ -678,3 +678,39 @@ def test_report_ceiling_and_demo_refused_while_another_run_owns_out(tmp_path, ca
         assert main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert f"is in use by `guide-bench {command}` (pid {holder.pid}" in err
+
+
+# the watchdog used where PR_SET_PDEATHSIG is missing: the child pretends not to be Linux
+WATCHDOG_CHILD = textwrap.dedent("""
+    import os, sys, time
+    sys.platform = "darwin"
+    from guide_bench.core.interrupt import worker_pool
+    def pid_then_sleep(_):
+        time.sleep(60)
+    with worker_pool(2) as pool:
+        pool.map_async(pid_then_sleep, range(2))
+        time.sleep(60)
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_watchdog_ends_workers_of_a_killed_parent_without_prctl(tmp_path):
+    child = subprocess.Popen([sys.executable, "-c", WATCHDOG_CHILD], cwd=REPO, stderr=subprocess.PIPE,
+                             text=True)
+    deadline = time.monotonic() + 60
+    while len(workers := _children(child.pid)) < 2:
+        assert child.poll() is None and time.monotonic() < deadline, child.communicate()
+        time.sleep(0.05)
+    time.sleep(0.5)
+    child.kill()
+    _, err = child.communicate(timeout=10)
+    deadline = time.monotonic() + 5
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        assert not any(_alive(w) for w in workers), "workers outlived their killed parent"
+        assert "Traceback" not in err
+    finally:
+        for w in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(w, signal.SIGKILL)
