@@ -24,9 +24,12 @@ COMMANDS: dict[str, str] = {
     "compare": "compare",
     "ceiling": "ceiling",
     "report": "report",
+    "show": "show",
     "demo": "demo",
     "predict": "predict",
     "train": "train",
+    "ship": "ship",
+    "evaluate-run": "evaluate_run",
 }
 
 
@@ -75,6 +78,13 @@ def main(argv: list[str] | None = None) -> int:
     if code == interrupt.EXIT_INTERRUPTED and interrupt.terminated():
         return interrupt.EXIT_TERMINATED
     return code
+
+
+def run(argv: list[str]) -> int:
+    """Run one subcommand in this process exactly as the command line does (its logging,
+    one-line errors and exit codes), e.g. ``run(["predict", "--nusc", "D", "--out", "p.pkl"])``;
+    returns the exit code."""
+    return main(list(argv))
 
 
 def _run(parser: argparse.ArgumentParser, args) -> int:

@@ -14,17 +14,16 @@ standard library, numpy and pandas are used: reading results never needs the GT 
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-SUMMARY = "metrics_summary.json"
-DETAILS = "metrics_details.json"
-ANALYSIS = "metrics_analysis.json"
-PER_SAMPLE = "per_sample.csv"
+from guide_bench.formats import run_dir
+from guide_bench.formats.run_dir import ANALYSIS, DETAILS, PER_SAMPLE, SUMMARY  # noqa: F401 (the run dir's names)
+from reports.frames import gt_store_labels, gt_store_sha256, summary_frame  # noqa: F401 (public here too)
 
 
 @dataclass(frozen=True)
@@ -36,28 +35,24 @@ class RunFiles:
     analysis: dict | None
 
 
-def _read_json(path: Path, schema: str, strict: bool = True) -> dict:
-    """A JSON object whose 'schema' field is ``schema`` (``strict=False``: or absent)."""
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(data, dict) or data.get("schema", None if strict else schema) != schema:
-        raise ValueError(f"{path}: field 'schema' is not {schema!r}")
-    return data
-
-
 def _run_dir(path) -> Path:
+    """The run directory ``path`` names: the directory itself, or the one holding a file of it."""
     p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"run directory {p} does not exist")
     d = p if p.is_dir() else p.parent
     if not (d / SUMMARY).exists():
         raise FileNotFoundError(f"{d / SUMMARY} does not exist (run `guide-bench score` first)")
     return d
 
 
-def load(run_dirs, names=None) -> Results:
+def load(run_dirs, names=None, mixed_gt: bool = False) -> Results:
     """Results of one run directory, or of several (a list); runs are named by their directory
-    (the full path where two names clash) unless ``names`` are given."""
+    (the full path where two names clash) unless ``names`` are given.
+
+    Runs scored on different GT stores do not compare: they are refused (ValueError) unless
+    ``mixed_gt``, which appends ``[GT <hash>]`` to every run's name so no frame mixes them silently.
+    """
     dirs = [run_dirs] if isinstance(run_dirs, (str, os.PathLike)) else list(run_dirs)
     dirs = [_run_dir(d) for d in dirs]
     if names is None:
@@ -66,29 +61,10 @@ def load(run_dirs, names=None) -> Results:
     if len(names) != len(dirs):
         raise ValueError(f"{len(names)} names for {len(dirs)} runs")
     runs = []
-    for name, d in zip(names, dirs):
-        details = d / DETAILS
-        analysis = d / ANALYSIS
-        runs.append(RunFiles(
-            str(name), d, _read_json(d / SUMMARY, "guide-bench-metrics-summary"),
-            _read_json(details, "guide-bench-metrics-details", strict=False) if details.exists() else None,
-            _read_json(analysis, "guide-bench-metrics-analysis") if analysis.exists() else None))
-    return Results(runs)
-
-
-def summary_frame(named_summaries) -> pd.DataFrame:
-    """One row per (name, metrics_summary dict): its numbers as dotted-path columns, NaN for null,
-    ``<key>_lo`` / ``<key>_hi`` for bootstrap intervals (what the report's tables are cut from)."""
-    rows = []
-    for name, summary in named_summaries:
-        row = {"run": name, "n_samples": summary.get("n_samples")}
-        for block in ("occupancy", "detection", "tracking"):
-            _flatten(summary.get(block), block, row)
-        for key, ci in ((summary.get("bootstrap") or {}).get("ci95") or {}).items():
-            if ci is not None and None not in ci:
-                row[f"{key}_lo"], row[f"{key}_hi"] = float(ci[0]), float(ci[1])
-        rows.append(row)
-    return pd.DataFrame(rows)
+    for name, d in zip(names, dirs):  # schemas and versions checked by the run directory's reader
+        runs.append(RunFiles(str(name), d, run_dir.read(d, SUMMARY), run_dir.read(d, DETAILS, required=False),
+                             run_dir.read(d, ANALYSIS, required=False)))
+    return Results(runs, mixed_gt)
 
 
 def _num(x) -> float:
@@ -102,11 +78,15 @@ def _frame(rows: list[dict], columns: list[str]) -> pd.DataFrame:
 class Results:
     """One or more scored runs; every method returns a new DataFrame."""
 
-    def __init__(self, runs: list[RunFiles]):
-        self.runs = list(runs)
+    def __init__(self, runs: list[RunFiles], mixed_gt: bool = False):
+        runs = list(runs)
+        labels = gt_store_labels([(r.name, r.summary) for r in runs], mixed_gt)
+        self.runs = [r if r.name == n else dataclasses.replace(r, name=n) for r, n in zip(runs, labels)]
+        self.mixed_gt = mixed_gt
 
     def __add__(self, other: Results) -> Results:
-        return Results(self.runs + other.runs)
+        """Both runs' lists (refused if their GT stores differ, unless either allows mixed GT)."""
+        return Results(self.runs + other.runs, self.mixed_gt or other.mixed_gt)
 
     @property
     def names(self) -> list[str]:
@@ -124,9 +104,11 @@ class Results:
     # ------------------------------------------------------------------ headline numbers
 
     def summary(self) -> pd.DataFrame:
-        """One row per run: every number of metrics_summary.json's occupancy, detection and
-        tracking blocks as a column named by its dotted path (``occupancy.mAP_occ.10``), plus
-        ``<key>_lo`` / ``<key>_hi`` where the run has bootstrap intervals."""
+        """One row per run: every number of metrics_summary.json (its occupancy, detection,
+        tracking and ray blocks, eval time, bootstrap settings; not the protocol's configuration)
+        as a column named by its dotted path (``occupancy.mAP_occ.10``, ``ray.RayIoU``), plus
+        ``<key>_lo`` / ``<key>_hi`` where the run has bootstrap intervals, and the ``protocol``,
+        ``gt_store_sha256`` and ``predictions_sha256`` of the run."""
         return summary_frame([(r.name, r.summary) for r in self.runs])
 
     def per_class(self) -> pd.DataFrame:
@@ -248,6 +230,29 @@ class Results:
             frames.append(sub[["run", "rank", *[c for c in sub.columns if c not in ("run", "rank")]]])
         return pd.concat(frames, ignore_index=True)
 
+    # ------------------------------------------------------------------ pictures
+
+    def show(self, sample, ax=None, gt=None, predictions=None, threshold=None):
+        """Draw the bird's-eye panel of one sample of a one-run Results into ``ax`` (a new
+        figure when None) and return the axis: voxels by outcome (TP, FP, missed GT) at IoU >
+        ``threshold`` (default the protocol's crowding threshold), GT outlines, labels, rings.
+        ``sample``: a token or a position in the GT store; ``gt`` / ``predictions`` default to
+        the files the run was scored on (docs/api.md; reports/show.py)."""
+        from reports import show as show_mod
+
+        if len(self.runs) != 1:
+            raise ValueError(f"show() draws one run; this Results holds {len(self.runs)} (index it: "
+                             "results.load(run).show(...))")
+        run = self.runs[0]
+        view, _, _ = show_mod.load_view(run.path, run.summary, sample, gt, predictions, threshold)
+        if ax is None:
+            import matplotlib.pyplot as plt
+
+            _, ax = plt.subplots(figsize=(8, 7))
+        show_mod.draw_bev(ax, view, f"{run.name}: sample {view.token} ({view.scene}) at IoU > "
+                                    f"{view.match.threshold:g}")
+        return ax
+
     # ------------------------------------------------------------------ devkit
 
     def detection(self, per_class: bool = False) -> pd.DataFrame:
@@ -293,15 +298,3 @@ def _bin_order(runs, by) -> list[str]:
             if lab not in out:
                 out.append(lab)
     return out
-
-
-def _flatten(node, prefix: str, row: dict) -> None:
-    """Numbers of nested dicts as dotted-path columns; null -> NaN; a missing block adds nothing."""
-    if isinstance(node, dict):
-        for k, v in node.items():
-            _flatten(v, f"{prefix}.{k}", row)
-    elif node is None:
-        if "." in prefix:
-            row[prefix] = float("nan")
-    elif isinstance(node, (int, float)) and not isinstance(node, bool):
-        row[prefix] = node

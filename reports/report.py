@@ -20,7 +20,9 @@ import numpy as np
 
 from guide_bench.core.fileio import atomic_write
 from guide_bench.core.protocol import Protocol
+from guide_bench.formats import run_dir
 from reports import analysis, plots, tables
+from reports.frames import gt_store_labels, gt_store_sha256
 from reports.tables import Run
 
 log = logging.getLogger(__name__)
@@ -36,13 +38,15 @@ class BEVSample:
     pred: list[tuple[str, float, np.ndarray]]
     camera_columns: np.ndarray | None = None
     min_score: float = 0.0
+    source: str = "prediction"  # whose predictions: the run's name, or the file's
 
 
 def bev_sample_from(store, predictions, protocol: Protocol, token: str | None = None,
-                    min_score: float = 0.3) -> BEVSample:
+                    min_score: float = 0.3, source: str = "prediction") -> BEVSample:
     """Pick a sample (default: the one with the most GT instances) from a GT store and a
     mapping token -> {"labels", "scores", "voxels"} (or an object with ``get(token)``
-    returning a prediction with labels, scores, vox_offsets, vox_index)."""
+    returning a prediction with labels, scores, vox_offsets, vox_index); ``source`` names whose
+    predictions they are (the plots' titles say it)."""
     p = protocol
     names = p.detection_classes
     if token is None:
@@ -71,7 +75,7 @@ def bev_sample_from(store, predictions, protocol: Protocol, token: str | None = 
     # what the metric sees: predicted voxels AND-ed with mask_camera (docs/protocol.md section 3)
     pred = [(c, sc, v[camera[v]]) for c, sc, v in pred]
     cam = camera.reshape(shape).any(axis=2)
-    return BEVSample(token, shape, gt, pred, cam, min_score)
+    return BEVSample(token, shape, gt, pred, cam, min_score, source)
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -81,22 +85,15 @@ def _write_text(path: Path, text: str) -> None:
 
 def gt_store_of(run: Run) -> str | None:
     """The sha256 of the GT store a run was scored on (None in summaries that lack it)."""
-    gt = (run.summary.get("inputs") or {}).get("gt_store") or {}
-    return gt.get("sha256")
+    return gt_store_sha256(run.summary)
 
 
 def check_gt_stores(runs: list[Run], mixed_gt: bool = False) -> list[Run]:
     """Runs scored on different GT stores are not comparable: refuse them, or with
     ``mixed_gt`` mark every row with its store's hash."""
-    stores = {gt_store_of(r) for r in runs} - {None}
-    if len(stores) <= 1:
-        return runs
-    if not mixed_gt:
-        which = ", ".join(f"{r.name} (GT store {(gt_store_of(r) or 'unknown')[:8]}, "
-                          f"{r.summary.get('n_samples')} samples)" for r in runs)
-        raise ValueError(f"the runs were scored on different GT stores: {which}; report them "
-                         "separately, or pass --mixed-gt to mark each row with its GT store")
-    return [Run(f"{r.name} [GT {(gt_store_of(r) or 'unknown')[:8]}]", r.summary) for r in runs]
+    labels = gt_store_labels([(r.name, r.summary) for r in runs], mixed_gt,
+                             "report them separately, or pass --mixed-gt to mark each row with its GT store")
+    return [Run(n, r.summary) for r, n in zip(runs, labels)]
 
 
 def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False,
@@ -118,7 +115,7 @@ def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False
     _write_text(out / "tables.json", raw + "\n")
     figures = _plots(runs, run_dirs, out / "plots", bev, p)
     md = _markdown(runs, all_tables, figures, out)
-    section = analysis.write_section(run_dirs, [r.name for r in runs], out, p, worst_bevs)
+    section = analysis.write_section(run_dirs, [r.name for r in runs], out, p, worst_bevs, mixed_gt)
     if section:
         md = md.rstrip("\n") + "\n\n" + "\n".join(section)
     path = out / "report.md"
@@ -134,7 +131,7 @@ def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: 
         if details_path is None:
             log.info("%s: no metrics_details.json, no PR curves", run.name)
             continue
-        details = details_by_run[run.name] = json.loads(details_path.read_text())
+        details = details_by_run[run.name] = run_dir.read(details_path.parent, run_dir.DETAILS)
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in run.name)
         figures.append((f"Precision-recall curves, {run.name}",
                         plots.plot_pr_curves(details, run.name, plot_dir / f"pr_{safe}.png", p)))
@@ -148,11 +145,12 @@ def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: 
                     plots.plot_crowding(runs, plot_dir / "crowding.png", p)))
     if bev is not None:
         g = p.grid
-        title = (f"Sample {bev.token}: GT instances (left); predictions with score >= {bev.min_score:g}, "
-                 "AND-ed with mask_camera (right)")
-        figures.append((f"Bird's-eye view of sample {bev.token}", plots.plot_bev_instances(
-            bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred, plot_dir / "bev_sample.png", title,
-            bev.camera_columns, protocol=p)))
+        title = (f"Sample {bev.token}: GT instances (left); predictions of {bev.source} with score >= "
+                 f"{bev.min_score:g}, AND-ed with mask_camera (right)")
+        figures.append((f"Bird's-eye view of sample {bev.token}, predictions of {bev.source}",
+                        plots.plot_bev_instances(bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred,
+                                                 plot_dir / "bev_sample.png", title, bev.camera_columns,
+                                                 protocol=p, pred_label=bev.source)))
     return figures
 
 

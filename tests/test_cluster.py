@@ -4,6 +4,7 @@ fail on a bad scene with the serial run's message. Skipped without the cluster e
 
 import dataclasses
 import json
+import logging
 import os
 import pickle
 import signal
@@ -49,11 +50,25 @@ def test_bad_scheduler_is_one_line_before_any_work(tmp_path, capsys):
 
 def test_dask_is_imported_only_with_scheduler():
     code = ("import sys, guide_bench.cli, gt_builder.runner, guide_bench.commands.score\n"
-            "import guide_bench.core.cluster, guide_bench.commands.score_cluster\n"
+            "import guide_bench.core.cluster, guide_bench.evaluation.cluster\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env=dict(os.environ, PYTHONPATH=os.getcwd()))
     assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
+
+
+def test_the_kill_of_a_worker_slow_to_exit_at_shutdown_is_not_warned(caplog):
+    from guide_bench.core.cluster import _quiet_distributed
+
+    nanny = logging.getLogger("distributed.nanny")
+    with caplog.at_level(logging.WARNING, logger="distributed"), _quiet_distributed():
+        nanny.warning("Worker process still alive after %.1f seconds, killing", 4.0)
+        nanny.warning("Worker exceeded 95% memory budget. Restarting")
+    assert [r.getMessage() for r in caplog.records] == ["Worker exceeded 95% memory budget. Restarting"]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="distributed"):  # the filter is gone afterwards
+        nanny.warning("Worker process still alive after 4.0 seconds, killing")
+    assert len(caplog.records) == 1
 
 
 def test_scene_shards_keep_serial_order_within_and_first_appearance_across():
@@ -64,8 +79,9 @@ def test_scene_shards_keep_serial_order_within_and_first_appearance_across():
 
 def test_scene_shards_merged_in_any_order_equal_one_accumulate():
     """What score --scheduler does with the per-scene results, on interleaved scenes."""
-    from guide_bench.commands.score_cluster import in_store_order
     from metrics import accumulate
+    from metrics.occupancy import OccupancyAccumulator
+    from metrics.sample import EvalSample
     from tests.metrics_helpers import to_sample_predictions
 
     protocol = P
@@ -74,8 +90,14 @@ def test_scene_shards_merged_in_any_order_equal_one_accumulate():
     preds = to_sample_predictions(raw)
     whole = accumulate(store, preds, protocol)
     shards = scene_shards(range(10), lambda s: store.scene_name[s])
-    parts = [accumulate(store, preds, protocol, sh.items) for sh in shards[::-1]]
-    merged = in_store_order(parts[0].merge(*parts[1:]))
+    client = OccupancyAccumulator(store, protocol)
+    for sh in shards[::-1]:  # each shard on its own "worker", records sent back in any order
+        worker = OccupancyAccumulator(store, protocol)
+        for s in sh.items:
+            token = str(store.sample_token[s])
+            worker.update(EvalSample(s, token, str(store.scene_name[s]), preds.get(token)))
+        client.add_shard(worker.shard())
+    merged = client.in_position_order().result()
     assert len(whole.pred_sample) > 0
     for f in dataclasses.fields(whole):
         a, b = getattr(whole, f.name), getattr(merged, f.name)
@@ -197,8 +219,9 @@ def test_predict_on_cluster_equals_serial(cluster, tiny, tmp_path):
     outs = []
     for name, extra in (("serial", []), ("dist", ["--scheduler", cluster.scheduler_address])):
         out = tmp_path / f"{name}.pkl"
-        assert main(["predict", "--config", "tiny", "--infos", str(tmp_path / "infos.pkl"), "--data-root",
-                     str(tiny), "--out", str(out), "--threads", "1", "--no-progress", *extra]) == 0
+        assert main(["predict", "--random-weights", "--config", "tiny", "--infos",
+                     str(tmp_path / "infos.pkl"), "--data-root", str(tiny), "--out", str(out),
+                     "--threads", "1", "--no-progress", *extra]) == 0
         outs.append(out.read_bytes())
         assert not (tmp_path / f"{name}.pkl.parts").exists()
     assert outs[0] == outs[1]

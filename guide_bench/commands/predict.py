@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import contextlib
-import logging
 from pathlib import Path
+
+from guide_bench.commands._args import at_least, number_in
 
 HELP = "run the reference GUIDE model (torch) on a nuScenes split and write a prediction file"
 DESCRIPTION = """\
@@ -15,49 +16,55 @@ velocities, scores, cls_scores and track ids; with --gaussians also the raw Gaus
 `score --splat exact|guide-cuda --voxel-size 0.2` voxelizes those).
 
 Without --checkpoint the shipped guide-tiny-synth weights are used (the tiny model trained on
-the synthetic train scenes; docs/model.md); --random-weights runs the untrained model and the
-file says so (meta.model.weights); `score` and `report` repeat it. --voxels-from boxes
+the synthetic train scenes; docs/model.md); another --config needs --checkpoint FILE;
+--random-weights runs the untrained model and the file says so (meta.model.weights); `score`
+and `report` repeat it. --voxels-from boxes
 voxelises the model's boxes instead of splatting its Gaussians (same weights); --boxes-out FILE
 writes that file too from the same forward pass. --temporal auto (default) shares the instance
-bank between frames only for checkpoints trained with it (train --clip-len > 1). Needs the
-`model` extra (torch, safetensors).
+bank between frames only for checkpoints trained with it (train --clip-len > 1). --quirks
+release keeps the released code's bugs (the default for a released .pth), fixed the intended
+behaviour (the default otherwise). Needs the `model` extra (torch, safetensors).
 
 Finished scenes are kept in OUT.parts/ and skipped on a re-run (resume after Ctrl-C); the
 parts are merged into OUT at the end. --shard i/n runs scenes i, i+n, ... (0 <= i < n) so
 several machines share a split; combine their files with --merge.
 
 Examples:
-  guide-bench predict --config tiny --nusc data/mini --split val --out preds.pkl
+  guide-bench predict --nusc data/mini --split val --out preds.pkl
   guide-bench predict --nusc data/mini --split val --out gs.pkl --boxes-out boxes.pkl
+  guide-bench predict --random-weights --config tiny --nusc data/mini --split val --out untrained.pkl
   guide-bench predict --checkpoint guide_gs32.pth --config official --nusc /data/nuscenes \\
       --version v1.0-trainval --split val --out preds.pkl --shard 0/4
   guide-bench predict --merge preds.0.pkl preds.1.pkl preds.2.pkl preds.3.pkl --out preds.pkl
 """
 
-log = logging.getLogger(__name__)
-
-
 def add_arguments(parser) -> None:
     parser.add_argument("--checkpoint", metavar="FILE",
                         help=".pth (released, mmcv) or .safetensors (own); default the shipped "
-                             "guide-tiny-synth weights (trained on the synthetic train scenes) unless "
-                             "--config names another config (then random weights)")
+                             "guide-tiny-synth weights (trained on the synthetic train scenes); another "
+                             "--config needs a checkpoint or --random-weights")
     parser.add_argument("--random-weights", action="store_true",
                         help="no checkpoint: the untrained model (random weights), as a reference row")
-    parser.add_argument("--seed", type=int, default=0, help="torch seed of the random weights (default 0)")
+    parser.add_argument("--seed", type=at_least(0), default=0,
+                        help="torch seed of the random weights (default 0)")
     parser.add_argument("--voxels-from", choices=("gaussians", "boxes"), default="gaussians",
                         help="instance voxels from the model's Gaussians (guide-cuda splat, default) or "
                              "from its boxes (voxel centres inside the box): same weights, two shapes")
     parser.add_argument("--boxes-out", metavar="FILE",
                         help="also write the same predictions with voxels from the model's boxes to FILE "
                              "(one forward pass for both files: the same detections, two shapes)")
-    parser.add_argument("--occ-threshold", type=float, default=0.2, metavar="T",
+    parser.add_argument("--occ-threshold", type=number_in(0, 1, hi_open=True), default=0.2, metavar="T",
                         help="instances with a score above T get voxels (default 0.2, the released "
                              "post-processing; a predictor setting, not the metric's)")
     parser.add_argument("--temporal", choices=("auto", "on", "off"), default="auto",
                         help="share the instance bank between the frames of a scene (tracking): auto "
                              "(default) = only for checkpoints trained with it (--clip-len > 1); the "
                              "shipped single-frame checkpoint runs each frame on its own")
+    parser.add_argument("--quirks", choices=("release", "fixed"), default=None,
+                        help="the released code's bugs (stale cache attended after a gap > 2 s, "
+                             "cls_scores in the top-k order) kept or fixed; default release for a "
+                             "released .pth checkpoint, fixed otherwise (docs/model.md); recorded in "
+                             "the file's meta.model.quirks")
     parser.add_argument("--config", default=None,
                         help="official, tiny or a JSON file (default: the checkpoint's embedded config, "
                              "else tiny)")
@@ -69,11 +76,14 @@ def add_arguments(parser) -> None:
     src.add_argument("--data-root", metavar="DIR", help="with --infos: root of the image paths")
     parser.add_argument("--out", metavar="FILE", required=True, help="prediction file to write (.pkl)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    parser.add_argument("--samples", type=int, metavar="N", help="only the first N samples (in order)")
+    parser.add_argument("--samples", type=at_least(1), metavar="N",
+                        help="only the first N samples (in order)")
     parser.add_argument("--gaussians", action="store_true", help="also store the raw Gaussians")
     parser.add_argument("--shard", metavar="I/N", help="run only every N-th scene starting at I")
     parser.add_argument("--merge", nargs="+", metavar="FILE", help="merge shard files into --out and exit")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--threads", type=at_least(1), metavar="N",
+                        help="CPU threads (default: the CPUs this process may use that the load leaves "
+                             "free; a resumed run keeps its first count; docs/model.md)")
     parser.add_argument("--protocol", default=None, help="evaluation protocol (default guide-occ-v1)")
     parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
                         help="run the scenes on a Dask cluster: tcp://HOST:PORT, a scheduler file .json, "
@@ -120,7 +130,7 @@ def _model_id(m):
     if not isinstance(m, dict):
         return None
     return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"),
-            m.get("voxels_from"), m.get("temporal"), m.get("occ_threshold"))
+            m.get("voxels_from"), m.get("temporal"), m.get("occ_threshold"), m.get("quirks"))
 
 
 def run(args) -> int:
@@ -152,26 +162,34 @@ def _run(args, protocol) -> int:
         from guide_bench.core.cluster import parse_scheduler
 
         parse_scheduler(args.scheduler)  # fail before loading the model
+    from guide_bench.model import threads
+
+    threads.prepare()  # before torch loads its OpenMP runtime
     try:
         import torch
     except ImportError:
         raise ValueError("predict needs torch: pip install 'guide-bench[model]'") from None
     from guide_bench.model import runner
+    from guide_bench.model.config import load_config
     from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint
 
     torch.manual_seed(args.seed)  # the random weights (--random-weights) are reproducible
 
     if args.random_weights and args.checkpoint:
         raise ValueError("give --checkpoint FILE or --random-weights, not both")
+    if args.config is not None:
+        load_config(args.config)  # a typo fails here, before anything is said about weights
     checkpoint = args.checkpoint
     if checkpoint is None and not args.random_weights:
         if args.config not in (None, SHIPPED_CONFIG):
             # the shipped weights are tiny-synth's: another config without a checkpoint is untrained
-            log.warning("no checkpoint for config %s: random weights", args.config)
-        else:
-            checkpoint = default_checkpoint()
-            if checkpoint is None:
-                log.warning("the shipped checkpoint is not installed: random weights")
+            raise ValueError(f"no weights for config {args.config} (the shipped checkpoint is "
+                             f"{SHIPPED_CONFIG}'s): give --checkpoint FILE, or --random-weights to run "
+                             "it untrained")
+        checkpoint = default_checkpoint()
+        if checkpoint is None:
+            raise ValueError("the shipped checkpoint is not installed: give --checkpoint FILE, or "
+                             "--random-weights to run the model untrained")
 
     summary = runner.predict(
         checkpoint=checkpoint, config=None if args.checkpoint is None and checkpoint else args.config,
@@ -180,7 +198,7 @@ def _run(args, protocol) -> int:
         samples=args.samples, gaussians=args.gaussians, shard=shard, threads=args.threads,
         protocol=protocol, progress=not args.no_progress, scheduler=args.scheduler,
         voxels_from=args.voxels_from, temporal=args.temporal, boxes_out=args.boxes_out,
-        occ_threshold=args.occ_threshold)
+        occ_threshold=args.occ_threshold, quirks=args.quirks)
     if summary["interrupted"]:
         print(f"interrupted: {summary['scenes_done']} finished scene(s) kept in {summary['parts']}; "
               "run the same command again to resume")

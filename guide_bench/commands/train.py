@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import signal
+import threading
 from pathlib import Path
+
+from guide_bench.commands._args import at_least, number_in
 
 HELP = "train the reference GUIDE model on a nuScenes(-like) dataset (needs the model extra: torch)"
 DESCRIPTION = """\
@@ -36,49 +41,68 @@ def add_arguments(parser) -> None:
                         "without it the voxel loss is off")
     parser.add_argument("--out", required=True, help="run directory (log, curves, checkpoints)")
     parser.add_argument("--cache", default=None, help="training cache directory (default OUT/cache)")
-    parser.add_argument("--steps", type=int, default=4000, help="optimizer steps (default 4000)")
-    parser.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (default 2e-4)")
-    parser.add_argument("--warmup", type=int, default=200, help="warm-up steps (default 200)")
-    parser.add_argument("--weight-decay", type=float, default=0.01)
-    parser.add_argument("--grad-clip", type=float, default=10.0)
-    parser.add_argument("--batch-size", type=int, default=1, help="clips per micro-batch (default 1)")
-    parser.add_argument("--accum", type=int, default=1, help="micro-batches per process per step")
-    parser.add_argument("--clip-len", type=int, default=1,
+    parser.add_argument("--steps", type=at_least(1), default=4000, help="optimizer steps (default 4000)")
+    parser.add_argument("--lr", type=number_in(0, lo_open=True), default=2e-4,
+                        help="peak learning rate (default 2e-4)")
+    parser.add_argument("--warmup", type=at_least(0), default=200, help="warm-up steps (default 200)")
+    parser.add_argument("--weight-decay", type=number_in(0), default=0.01)
+    parser.add_argument("--grad-clip", type=number_in(0, lo_open=True), default=10.0)
+    parser.add_argument("--batch-size", type=at_least(1), default=1, help="clips per micro-batch (default 1)")
+    parser.add_argument("--accum", type=at_least(1), default=1, help="micro-batches per process per step")
+    parser.add_argument("--clip-len", type=at_least(1), default=1,
                         help="frames per clip; > 1 trains the temporal instance bank (default 1)")
-    parser.add_argument("--voxel-loss-from", type=int, default=0, help="step the voxel loss starts at")
+    parser.add_argument("--voxel-loss-from", type=at_least(0), default=0,
+                        help="step the voxel loss starts at")
     parser.add_argument("--no-depth-loss", action="store_true", help="no dense depth supervision")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--ckpt-every", type=int, default=100, help="checkpoint every N steps")
-    parser.add_argument("--keep-ckpts", type=int, default=5, help="checkpoints kept (default 5)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch's)")
+    parser.add_argument("--seed", type=at_least(0), default=0)
+    parser.add_argument("--ckpt-every", type=at_least(1), default=100, help="checkpoint every N steps")
+    parser.add_argument("--keep-ckpts", type=at_least(0), default=5,
+                        help="checkpoints kept (default 5; 0: all)")
+    parser.add_argument("--threads", type=at_least(1), default=None, metavar="N",
+                        help="CPU threads per process (default: the free CPUs shared among the local "
+                             "processes; --resume keeps the run's count; docs/model.md)")
     parser.add_argument("--init-from", default=None, help="start from these weights (a checkpoint)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT's latest checkpoint")
-    parser.add_argument("--samples", type=int, default=None,
+    parser.add_argument("--samples", type=at_least(1), default=None,
                         help="train on the first N samples only (scene order), e.g. an overfit check")
     parser.add_argument("--cache-only", action="store_true", help="build the training cache and stop")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
+    from guide_bench.model import threads  # noqa: PLC0415
+
+    threads.prepare()  # before torch loads its OpenMP runtime
     try:
         import torch  # noqa: F401, PLC0415
     except ImportError:
         raise ValueError("train needs torch: pip install 'guide-bench[model]'") from None
-    from guide_bench.model import train as T  # noqa: PLC0415
+    from guide_bench.core.outdir import own_out_dir  # noqa: PLC0415
     from guide_bench.model.config import load_config  # noqa: PLC0415
+    from guide_bench.model.distributed import rank_world  # noqa: PLC0415
+
+    rank, _ = rank_world()
+    config = load_config(args.config)
+    if not Path(args.nusc).is_dir():
+        raise FileNotFoundError(f"--nusc {args.nusc}: not a directory")
+    # one training run per run directory (rank 0 writes it; a second run is refused in one line)
+    with own_out_dir(args.out, "train") if rank == 0 else contextlib.nullcontext():
+        return _train(args, config, rank)
+
+
+def _train(args, config, rank: int) -> int:
+    from guide_bench.formats.gt_store import resolve_store_path  # noqa: PLC0415
+    from guide_bench.model import train as T  # noqa: PLC0415
+    from guide_bench.model.distributed import wait_for_file  # noqa: PLC0415
     from guide_bench.model.train_data import ensure_cache  # noqa: PLC0415
 
-    rank, _ = _rank()
-    config = load_config(args.config)
-    out = Path(args.out)
+    out, nusc = Path(args.out), Path(args.nusc)
     cache_dir = Path(args.cache) if args.cache else out / "cache"
-    nusc = Path(args.nusc)
-    if not nusc.is_dir():
-        raise FileNotFoundError(f"--nusc {nusc}: not a directory")
     infos = Path(args.infos) if args.infos else nusc / f"nuscenes_infos_{args.split}.pkl"
+    gt = resolve_store_path(args.gt, args.split) if args.gt else None
     if rank == 0:
-        ensure_cache(cache_dir, nusc, infos, args.split, args.gt, config, progress=not args.no_progress)
-    _barrier_file(cache_dir / "manifest.json")
+        ensure_cache(cache_dir, nusc, infos, args.split, gt, config, progress=not args.no_progress)
+    wait_for_file(cache_dir / "manifest.json")
     if args.cache_only:
         print(f"training cache: {cache_dir}")
         return 0
@@ -98,28 +122,24 @@ def run(args) -> int:
         print(f"guide-bench train: stopped: {e}")
         return 3
     except KeyboardInterrupt:
-        ck = T.latest_checkpoint(out)
+        try:
+            ck = T.latest_checkpoint(out)
+        except ValueError:
+            ck = None
         print(f"guide-bench train: interrupted; latest checkpoint {ck} (continue with --resume)")
         return 130
     if rank == 0:
-        print(f"trained steps {summary['start_step']}..{summary['end_step']}: {out}")
-        print(f"  log {out / 'train_log.csv'}, curve {out / 'loss_curve.png'}, "
-              f"checkpoint {T.latest_checkpoint(out)}")
+        # the run is complete: a Ctrl-C now must not turn the report into "interrupted" (exit 130)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:
+            print(f"trained steps {summary['start_step']}..{summary['end_step']}: {out}")
+            print(f"  log {out / 'train_log.csv'}, curve {out / 'loss_curve.png'}, "
+                  f"checkpoint {T.latest_checkpoint(out)}")
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
     return 0
 
 
-def _rank() -> tuple[int, int]:
-    import os  # noqa: PLC0415
-
-    return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
-
-
-def _barrier_file(path: Path, timeout: float = 7200.0) -> None:
-    """Other ranks wait for rank 0's cache (the process group is not up yet)."""
-    import time  # noqa: PLC0415
-
-    t0 = time.time()
-    while not path.exists():
-        if time.time() - t0 > timeout:
-            raise FileNotFoundError(f"{path}: the training cache did not appear")
-        time.sleep(2.0)
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()

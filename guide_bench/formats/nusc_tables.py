@@ -35,7 +35,7 @@ def load_tables(dataroot: str | os.PathLike, version: str):
         raise ValueError(_bad_json(table_dir)) from None
     except KeyError as e:  # the devkit's reverse index met a missing field or a dangling token
         raise ValueError(_explain_key_error(table_dir, e.args[0] if e.args else "")) from None
-    except (AssertionError, TypeError, OSError) as e:
+    except (AssertionError, TypeError, OSError, IndexError) as e:  # e.g. a table file missing or empty
         raise ValueError(f"{table_dir}: cannot load the nuScenes tables ({e!r})") from None
     check_tables(nusc, table_dir)
     return nusc
