@@ -145,3 +145,23 @@ def test_a_failure_after_the_walk_keeps_the_old_results(scored, monkeypatch):
     monkeypatch.setattr(metrics.summary, "build_details", interrupted)
     assert _rescore(d, out) == 130
     _unchanged(out, files)
+
+
+def test_predictions_of_another_dataset_are_refused_before_any_sample(tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    from guide_bench.formats.gt_store import write_gt_store
+    from guide_bench.formats.predictions import PredictionWriter
+
+    store, preds = random_case(6, n_samples=4)
+    fp = {"version": "v1.0-trainval", "n_samples": 4}
+    store = dataclasses.replace(store, meta={**store.meta, "dataset": {**fp, "sha256": "a" * 64}})
+    write_gt_store(tmp_path / "gt" / "gt_store_test.npz", store)
+    with PredictionWriter(tmp_path / "p.pkl", meta={"dataset": {**fp, "sha256": "b" * 64}}) as w:
+        for token, plist in preds.items():
+            w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
+    monkeypatch.setattr(occ, "checked_prediction", lambda *a: pytest.fail("a sample was scored"))
+    assert main(["score", str(tmp_path / "p.pkl"), "--gt", str(tmp_path / "gt"), "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 1
+    assert "made from another dataset" in capsys.readouterr().err
+    assert not (tmp_path / "o" / run_dir.SUMMARY).exists()

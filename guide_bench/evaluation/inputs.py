@@ -163,6 +163,9 @@ def _instance_inputs(o: EvalOptions, store, store_path) -> Inputs:
         preds.materialize(voxelizer(o.splat, protocol, grid), grid)
     elif o.splat is not None:
         raise UserError(f"--splat {o.splat}: {o.preds} holds voxel predictions, not Gaussians; drop --splat")
+    from guide_bench.formats.dataset_id import check_same_dataset
+
+    check_same_dataset(store.meta, preds.meta, str(store_path), str(o.preds))  # same nuScenes tables
     n_missing = preds.check_coverage(store.sample_token.tolist(), o.allow_missing)
     scoring, scoring_store, notes = protocol, store, []
     if o.fine:
