@@ -198,3 +198,18 @@ def test_released_guide_dump_with_torch_tensors_and_infos(tmp_path):
     short.write_bytes(pickle.dumps({"infos": [{"token": "a", "timestamp": 1}]}))
     with pytest.raises(ValueError, match="2 results but the infos list 1 samples"):
         read_predictions(dump, infos=short)
+
+
+def test_a_sample_with_too_many_instances_is_refused_before_its_voxels_are_read():
+    from guide_bench.core.errors import UserError
+    from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.predictions import MAX_INSTANCES_PER_SAMPLE, sample_from_entry
+
+    n = MAX_INSTANCES_PER_SAMPLE + 1
+    entry = {"labels": np.zeros(n, np.int64), "scores": np.ones(n), "voxels": None,
+             "voxel_index": np.zeros(0, np.int64), "voxel_offsets": np.zeros(n + 1, np.int64)}
+    with pytest.raises(UserError, match=f"field labels has {n} instances; guide-bench scores at most"):
+        sample_from_entry(entry, load_protocol(), "p.pkl: sample t")
+    ok = {k: (v[:-1] if k in ("labels", "scores") else v[:-1] if k == "voxel_offsets" else v)
+          for k, v in entry.items()}
+    assert len(sample_from_entry(ok, load_protocol(), "p.pkl: sample t")) == MAX_INSTANCES_PER_SAMPLE

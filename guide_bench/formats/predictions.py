@@ -268,7 +268,17 @@ def _int_array(x, at: str, field: str, ndim: int = 1) -> np.ndarray:
     return a.astype(np.int64, copy=False)
 
 
+# Predicted instances a sample may hold. The released GUIDE keeps its top 300 queries (900 at
+# most); the bound keeps one sample's scoring and analysis memory to a few hundred MB instead of
+# letting a runaway file (10^7 instances: ~12 GB) take the machine.
+MAX_INSTANCES_PER_SAMPLE = 100_000
+
+
 def _labels_scores(entry, n_classes: int, at: str) -> tuple[np.ndarray, np.ndarray]:
+    n = len(entry["labels"]) if hasattr(entry["labels"], "__len__") else 0
+    if n > MAX_INSTANCES_PER_SAMPLE:
+        raise UserError(f"{at}: field labels has {n} instances; guide-bench scores at most "
+                        f"{MAX_INSTANCES_PER_SAMPLE} a sample (keep the top-scoring ones)")
     labels = _int_array(entry["labels"], at, "labels")
     scores = np.asarray(entry["scores"])
     if scores.size == 0:
