@@ -195,3 +195,31 @@ def test_the_devkit_tables_and_the_json_tables_give_the_same_keyframes(mini):
         assert x.lidar_token == y.lidar_token
         np.testing.assert_array_equal(x.ego2global_rotation, y.ego2global_rotation)
         np.testing.assert_array_equal(x.lidar2ego_translation, y.lidar2ego_translation)
+
+
+def test_the_commands_end_to_end_with_split_val_on_the_mini_layout(mini, tmp_path, capsys):
+    """build-gt, score --nusc and score --ray through the CLI with `--split val` on v1.0-mini: the
+    same samples; a GT store of another split is refused before any sample."""
+    from guide_bench.baseline import write_baseline
+    from guide_bench.cli import main
+    from guide_bench.formats.gt_store import read_gt_store
+
+    common = ["--nusc", str(mini), "--version", "v1.0-mini"]
+    gt = tmp_path / "gt"
+    assert main(["build-gt", *common, "--occ3d", str(mini / "gts"), "--split", "val", "--out", str(gt),
+                 "--convention", "sparseocc", "--workers", "1", "--no-progress"]) == 0
+    store = read_gt_store(gt / "gt_store_val.npz")
+    write_baseline(store, tmp_path / "p.pkl", seed=0)
+    out = tmp_path / "run"
+    assert main(["score", str(tmp_path / "p.pkl"), "--gt", str(gt), "--out", str(out), *common,
+                 "--split", "val", "--ray", "--no-progress"]) == 0
+    s = json.loads((out / "metrics_summary.json").read_text())
+    assert s["n_samples"] == store.n_samples == 6 and s["ray"]["n_samples"] == 6
+    assert s["detection"]["n_samples"] == 6 and s["tracking"]["n_samples"] == 6
+    assert main(["build-gt", *common, "--occ3d", str(mini / "gts"), "--split", "train", "--out",
+                 str(tmp_path / "gt_train"), "--workers", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["score", str(tmp_path / "p.pkl"), "--gt", str(tmp_path / "gt_train"), "--out",
+                 str(tmp_path / "bad"), *common, "--split", "val", "--no-progress", "--allow-missing"]) == 1
+    err = capsys.readouterr().err
+    assert "the split has 6 samples, the GT store" in err or "not in the GT split" in err

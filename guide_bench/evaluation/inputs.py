@@ -130,7 +130,13 @@ def _open_nusc(inputs: Inputs) -> None:
 
     n, preds = inputs.options.nusc, inputs.preds
     inputs.nusc = load_nusc(n.dataroot, n.version)
-    split_samples(inputs.nusc, n.split)
+    in_split = {s.token for s in split_samples(inputs.nusc, n.split)}
+    if inputs.store is not None and set(inputs.tokens) != in_split:
+        extra = sorted(set(inputs.tokens) - in_split)
+        raise UserError(f"--nusc {n.dataroot} --split {n.split}: the split has {len(in_split)} samples, "
+                        f"the GT store {inputs.store_path} {inputs.n_samples}"
+                        + (f" ({len(extra)} not in the split, e.g. {extra[0]})" if extra else "")
+                        + "; build the GT store of the same split")
     if n.detection_json is None and n.tracking_json is None and not preds.has_detections:
         raise UserError(f"--nusc given but {preds.where} has no 'detections' (boxes) in any sample and no "
                         "results JSON was passed: nothing to evaluate with the nuScenes devkit")
