@@ -15,6 +15,7 @@ import sys
 from guide_bench import __version__
 from guide_bench.core.cluster import ClusterError
 from guide_bench.core.fileio import DiskFull
+from guide_bench.core.interrupt import WorkerDied
 
 # command name -> module under guide_bench.commands
 COMMANDS: dict[str, str] = {
@@ -97,9 +98,9 @@ def _run(parser: argparse.ArgumentParser, args) -> int:
         return 2
     try:
         return int(args._run(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError, ClusterError, DiskFull) as e:
-        # User errors (bad files, bad arguments, an unreachable --scheduler, a full disk) end with
-        # one clear line, not a traceback.
+    except (ValueError, TypeError, FileNotFoundError, ClusterError, DiskFull, WorkerDied) as e:
+        # User errors (bad files, bad arguments, an unreachable --scheduler, a full disk) and a
+        # killed worker end with one clear line, not a traceback.
         if args.verbose:
             raise
         print(f"guide-bench {args.command}: error: {e}", file=sys.stderr)

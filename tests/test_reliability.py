@@ -714,3 +714,33 @@ def test_watchdog_ends_workers_of_a_killed_parent_without_prctl(tmp_path):
         for w in workers:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(w, signal.SIGKILL)
+
+
+# build-gt whose worker on the third sample is killed (as the out-of-memory killer would)
+OOM_CHILD = textwrap.dedent("""
+    import os, signal, sys
+    import gt_builder.runner as runner
+    real = runner.process_sample
+    def dies_on_third(sample, *a, **k):
+        if sample.token == "tok02":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(sample, *a, **k)
+    runner.process_sample = dies_on_third
+    from guide_bench.cli import main
+    raise SystemExit(main(sys.argv[1:]))
+""")
+
+
+def test_a_killed_worker_stops_the_run_with_one_line_instead_of_a_hang(tmp_path):
+    samples, occ3d, infos = small_dataset(tmp_path / "data", n_samples=8)
+    out = tmp_path / "gt"
+    args = ["build-gt", "--infos", str(infos), "--occ3d", str(occ3d), "--out", str(out), "--workers", "2",
+            "--no-progress"]
+    run = subprocess.run([sys.executable, "-c", OOM_CHILD, *args], cwd=REPO, capture_output=True, text=True,
+                         timeout=60, env=dict(os.environ, NUMBA_NUM_THREADS="1"))
+    assert run.returncode == 1, run.stderr
+    assert run.stderr.strip().splitlines() == [
+        "guide-bench build-gt: error: a worker process ended in the middle of its work (killed by SIGKILL); "
+        "stopped: a rerun resumes what was finished"]
+    assert not (out / LOCK_NAME).exists()
+    assert build(samples, out).ok  # and the rerun completes

@@ -14,7 +14,9 @@ process leaves the pool by an exception the workers are terminated first and the
 torn down with a time limit, so a stuck result handler cannot hang the exit. Workers die with
 their parent however it dies (SIGKILL included): on Linux the kernel kills them
 (``PR_SET_PDEATHSIG``), elsewhere a watchdog thread ends them when the pipe multiprocessing keeps
-to the parent closes; either way they exit without a traceback.
+to the parent closes; either way they exit without a traceback. The other way round, a worker
+that dies while its parent lives (the out-of-memory killer) raises ``WorkerDied`` in the parent
+instead of leaving it waiting forever for the lost task.
 """
 
 from __future__ import annotations
@@ -178,26 +180,63 @@ def die_with_parent(parent_pid: int) -> None:
 def _init_worker(parent_pid, initializer, initargs) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's business
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # Pool.terminate's SIGTERM ends a worker at once
+    if hasattr(signal, "SIGUSR1"):
+        signal.signal(signal.SIGUSR1, signal.SIG_DFL)  # the parent's worker watch is not the worker's
     die_with_parent(parent_pid)
     if initializer is not None:
         initializer(*initargs)
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended in the middle of the work (e.g. the out-of-memory killer's
+    SIGKILL); multiprocessing would wait forever for its lost task."""
 
 
 @contextlib.contextmanager
 def worker_pool(workers: int, initializer=None, initargs: tuple = (), start_method: str | None = None):
     """A multiprocessing Pool (``start_method``, default fork where available) whose workers
     ignore SIGINT; leaving the block by an exception (Ctrl-C included) stops the workers within
-    seconds."""
+    seconds. A worker that dies inside the block (in the main thread) raises ``WorkerDied``
+    there instead of leaving the pool waiting forever for its task."""
     method = start_method or ("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     pool = mp.get_context(method).Pool(workers, initializer=_init_worker,
                                        initargs=(os.getpid(), initializer, initargs))
+    done = threading.Event()
+    watch = threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGUSR1")
+    if watch:  # the watcher wakes the main thread with SIGUSR1, whose handler raises WorkerDied
+        died: list[str] = []
+        old = signal.signal(signal.SIGUSR1, lambda *_: _raise_worker_died(died))
+        watcher = threading.Thread(target=_watch_workers, args=(list(pool._pool), done, died), daemon=True,
+                                   name="guide-bench-watch-workers")
+        watcher.start()
     try:
         yield pool
     except BaseException:
+        done.set()
         stop_pool(pool)
         raise
+    finally:
+        done.set()
+        if watch:
+            watcher.join()  # no SIGUSR1 can come once the handler is gone (its default ends the process)
+            signal.signal(signal.SIGUSR1, old)
     pool.close()
     pool.join()
+
+
+def _raise_worker_died(died: list[str]):
+    raise WorkerDied(f"a worker process ended in the middle of its work ({died[0]}); stopped: a rerun "
+                     "resumes what was finished")
+
+
+def _watch_workers(procs, done: threading.Event, died: list) -> None:
+    """Signal the main thread (SIGUSR1) when one of ``procs`` ends unasked."""
+    while not done.wait(0.2):
+        code = next((p.exitcode for p in procs if p.exitcode not in (None, 0)), None)
+        if code is not None and not done.is_set():
+            died.append(f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit status {code}")
+            os.kill(os.getpid(), signal.SIGUSR1)
+            return
 
 
 def stop_pool(pool, timeout: float = STOP_TIMEOUT_S) -> None:
