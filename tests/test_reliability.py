@@ -741,6 +741,6 @@ def test_a_killed_worker_stops_the_run_with_one_line_instead_of_a_hang(tmp_path)
     assert run.returncode == 1, run.stderr
     assert run.stderr.strip().splitlines() == [
         "guide-bench build-gt: error: a worker process ended in the middle of its work (killed by SIGKILL); "
-        "stopped: a rerun resumes what was finished"]
+        "stopped, rerun the command"]
     assert not (out / LOCK_NAME).exists()
     assert build(samples, out).ok  # and the rerun completes

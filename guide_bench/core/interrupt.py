@@ -225,8 +225,8 @@ def worker_pool(workers: int, initializer=None, initargs: tuple = (), start_meth
 
 
 def _raise_worker_died(died: list[str]):
-    raise WorkerDied(f"a worker process ended in the middle of its work ({died[0]}); stopped: a rerun "
-                     "resumes what was finished")
+    raise WorkerDied(f"a worker process ended in the middle of its work ({died[0]}); stopped, rerun "
+                     "the command")
 
 
 def _watch_workers(procs, done: threading.Event, died: list) -> None:
