@@ -21,6 +21,7 @@ from guide_bench.core.errors import (
     UserError,
 )
 from guide_bench.core.fileio import DiskFull
+from guide_bench.core.interrupt import WorkerDied
 
 # command name -> module under guide_bench.commands
 COMMANDS: dict[str, str] = {
@@ -111,8 +112,9 @@ def _run(parser: argparse.ArgumentParser, args) -> int:
         return EXIT_USAGE
     try:
         return int(args._run(args) or 0)
-    except (UserError, OSError, ClusterError, DiskFull) as e:
-        # Bad input, a file system problem (a full disk too), an unreachable --scheduler: one line.
+    except (UserError, OSError, ClusterError, DiskFull, WorkerDied) as e:
+        # Bad input, a file system problem (a full disk too), an unreachable --scheduler, a worker
+        # killed from outside: one line.
         if args.verbose:
             raise
         print(f"guide-bench {args.command}: error: {e}", file=sys.stderr)

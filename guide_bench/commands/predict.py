@@ -169,7 +169,7 @@ def _run(args, protocol) -> int:
     try:
         import torch
     except ImportError:
-        raise UserError("predict needs torch: pip install 'guide-bench[model]'") from None
+        raise UserError("predict needs torch: pip install -e '.[model]' (from the clone)") from None
     from guide_bench.model import runner
     from guide_bench.model.config import load_config
     from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint

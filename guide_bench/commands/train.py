@@ -77,7 +77,7 @@ def run(args) -> int:
     try:
         import torch  # noqa: F401, PLC0415
     except ImportError:
-        raise UserError("train needs torch: pip install 'guide-bench[model]'") from None
+        raise UserError("train needs torch: pip install -e '.[model]' (from the clone)") from None
     from guide_bench.core.outdir import own_out_dir  # noqa: PLC0415
     from guide_bench.model.config import load_config  # noqa: PLC0415
     from guide_bench.model.distributed import rank_world  # noqa: PLC0415
