@@ -165,3 +165,73 @@ def test_predictions_of_another_dataset_are_refused_before_any_sample(tmp_path, 
                  "--no-progress"]) == 1
     assert "made from another dataset" in capsys.readouterr().err
     assert not (tmp_path / "o" / run_dir.SUMMARY).exists()
+
+
+# score in a child that SIGKILLs itself at a chosen point: in the walk (the 5th sample), inside
+# the staged write (half of its 2nd JSON file written), or inside the commit (after the 2nd of
+# the renames that replace the old results).
+KILL_CHILD = """
+import os, signal, sys
+point = sys.argv[1]
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
+import metrics.occupancy as occ, metrics.summary as summary, guide_bench.core.outdir as outdir
+if point == "walk":
+    real, n = occ.checked_prediction, [0]
+    def dying(*a):
+        n[0] += 1
+        if n[0] == 5:
+            die()
+        return real(*a)
+    occ.checked_prediction = dying
+elif point == "write":
+    real, n = summary.write_json, [0]
+    def dying(path, data):
+        n[0] += 1
+        if n[0] == 2:
+            open(path, "w").write('{"half": ')
+            die()
+        return real(path, data)
+    summary.write_json = dying
+else:
+    real, n = os.replace, [0]
+    def dying(a, b):
+        real(a, b)
+        if ".staging-" in str(a) and ".staging-" not in str(b):  # staged -> OUT: the commit
+            n[0] += 1
+            if n[0] == 2:
+                die()
+    outdir.os.replace = dying
+from guide_bench.cli import main
+raise SystemExit(main(sys.argv[2:]))
+"""
+
+
+def _outputs(out: Path) -> dict:
+    """Every file under ``out`` (relative name -> bytes), the summary without its eval time."""
+    files = {}
+    for p in sorted(out.rglob("*")):
+        if p.is_file():
+            data = p.read_bytes()
+            if p.name == run_dir.SUMMARY:
+                s = json.loads(data)
+                s.pop("eval_time_s")
+                data = json.dumps(s).encode()
+            files[p.relative_to(out).as_posix()] = data
+    return files
+
+
+@pytest.mark.parametrize("point", ["walk", "write", "commit"])
+def test_score_killed_anywhere_keeps_or_finishes_the_results(scored, point):
+    d, out, _ = scored
+    before = _outputs(out)
+    args = ["score", str(d / "preds.pkl"), "--gt", str(d / "gt"), "--out", str(out), "--no-progress"]
+    killed = subprocess.run([sys.executable, "-c", KILL_CHILD, point, *args], cwd=ROOT, capture_output=True,
+                            text=True, timeout=300, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert killed.returncode == -9, killed.stderr
+    left = _outputs(out)
+    if point != "commit":  # killed before the commit point: the old results, whole
+        assert {k: v for k, v in left.items() if not k.startswith(".")} == before
+    assert main(args) == 0  # the rerun finishes or redoes the replacement, removes every temp
+    assert _outputs(out) == before
+
