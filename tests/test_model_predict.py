@@ -373,7 +373,7 @@ def test_quirks_are_recorded_and_release_emits_cls_scores_in_the_top_k_order(wor
         # the same max sigmoids, in the top-k (descending) order instead of the boxes' order
         assert np.array_equal(r["cls_scores"], np.sort(f["cls_scores"])[::-1])
         assert not np.array_equal(r["cls_scores"], f["cls_scores"])
-    from guide_bench.commands.predict import merge
+    from guide_bench.formats.predictions import merge_prediction_files as merge
 
     with pytest.raises(ValueError, match="another model"):     # files of both quirks do not merge
         merge([tmp_path / "f.pkl", tmp_path / "r.pkl"], tmp_path / "m.pkl")

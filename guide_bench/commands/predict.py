@@ -104,36 +104,6 @@ def _parse_shard(text):
     return i, n
 
 
-def merge(files, out, protocol) -> int:
-    """Combine prediction files of disjoint samples (same model) into ``out``; returns #samples."""
-    from guide_bench.formats.dataset_id import check_same_dataset
-    from guide_bench.formats.predictions import PredictionWriter, read_predictions
-
-    model_meta, writer, first = None, None, None
-    for f in files:
-        preds = read_predictions(f, protocol)
-        m = preds.meta.get("model")
-        if writer is None:
-            model_meta, first = m, preds.meta
-            keep = {k: preds.meta[k] for k in ("model", "dataset") if preds.meta.get(k)}
-            writer = PredictionWriter(out, preds.protocol, meta=keep or None)
-        elif _model_id(m) != _model_id(model_meta):
-            raise UserError(f"{f}: made by another model ({_model_id(m)}) than {files[0]} "
-                             f"({_model_id(model_meta)})")
-        else:
-            check_same_dataset(first, preds.meta, files[0], f)
-        writer.add_entries(preds.results)
-    writer.write()
-    return len(writer.results)
-
-
-def _model_id(m):
-    if not isinstance(m, dict):
-        return None
-    return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"),
-            m.get("voxels_from"), m.get("temporal"), m.get("occ_threshold"), m.get("quirks"))
-
-
 def run(args) -> int:
     from guide_bench.core.outdir import own_out_file, sweep_stale
     from guide_bench.core.protocol import load_protocol
@@ -151,7 +121,9 @@ def run(args) -> int:
 
 def _run(args, protocol) -> int:
     if args.merge:
-        n = merge(args.merge, args.out, protocol)
+        from guide_bench.formats.predictions import merge_prediction_files
+
+        n = merge_prediction_files(args.merge, args.out, protocol)
         print(f"merged {len(args.merge)} files, {n} samples -> {args.out}")
         return 0
     if bool(args.nusc) == bool(args.infos):
