@@ -376,4 +376,4 @@ def test_quirks_are_recorded_and_release_emits_cls_scores_in_the_top_k_order(wor
     from guide_bench.formats.predictions import merge_prediction_files as merge
 
     with pytest.raises(ValueError, match="another model"):     # files of both quirks do not merge
-        merge([tmp_path / "f.pkl", tmp_path / "r.pkl"], tmp_path / "m.pkl")
+        merge([tmp_path / "f.pkl", tmp_path / "r.pkl"], tmp_path / "m.pkl", load_protocol())
