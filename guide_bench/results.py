@@ -92,6 +92,17 @@ class Results:
     def names(self) -> list[str]:
         return [r.name for r in self.runs]
 
+    def _with(self, block: str, what: str) -> list[RunFiles]:
+        """The runs whose summary has ``block`` (the others are left out of the frame); a
+        ValueError in one line when none has it."""
+        have = [r for r in self.runs if r.summary.get(block)]
+        if not have:
+            numbers, how = {
+                "occupancy": ("instance occupancy", "a semantic-only run is scored without --gt GT_STORE"),
+                "semantic": ("Occ3D semantic", "score with --occ3d DIR, the Occ3D gts tree")}[block]
+            raise ValueError(f"{what}: no run has {numbers} numbers ({', '.join(self.names)}; {how})")
+        return have
+
     def _need(self, run: RunFiles, what: str, attr: str):
         data = getattr(run, attr)
         if data is None:
@@ -105,16 +116,17 @@ class Results:
 
     def summary(self) -> pd.DataFrame:
         """One row per run: every number of metrics_summary.json (its occupancy, detection,
-        tracking and ray blocks, eval time, bootstrap settings; not the protocol's configuration)
-        as a column named by its dotted path (``occupancy.mAP_occ.10``, ``ray.RayIoU``), plus
-        ``<key>_lo`` / ``<key>_hi`` where the run has bootstrap intervals, and the ``protocol``,
-        ``gt_store_sha256`` and ``predictions_sha256`` of the run."""
+        tracking, ray and semantic blocks, eval time, bootstrap settings; not the protocol's
+        configuration) as a column named by its dotted path (``occupancy.mAP_occ.10``,
+        ``ray.RayIoU``, ``semantic.mIoU``), plus ``<key>_lo`` / ``<key>_hi`` where the run has
+        bootstrap intervals, and the ``protocol``, ``gt_store_sha256``, ``predictions_sha256`` and
+        ``semantic_mask`` of the run. A semantic-only run has NaN in the occupancy columns."""
         return summary_frame([(r.name, r.summary) for r in self.runs])
 
     def per_class(self) -> pd.DataFrame:
         """run, class, threshold, AP, npos, n_pred, tp, fp (counts need metrics_details.json)."""
         rows = []
-        for r in self.runs:
+        for r in self._with("occupancy", "per_class()"):
             det = ((r.details or {}).get("occupancy") or {}).get("per_class") or {}
             for c, per_t in r.summary["occupancy"]["AP"].items():
                 for t, ap in per_t.items():
@@ -126,7 +138,7 @@ class Results:
     def per_threshold(self) -> pd.DataFrame:
         """run, class_set, threshold, mAP; and per class set the mAP_occ (mean over thresholds)."""
         rows = []
-        for r in self.runs:
+        for r in self._with("occupancy", "per_threshold()"):
             occ = r.summary["occupancy"]
             for s, per_t in occ["mAP"].items():
                 for t, v in per_t.items():
@@ -134,13 +146,104 @@ class Results:
                                  "mAP_occ": _num(occ["mAP_occ"][s])})
         return _frame(rows, ["run", "class_set", "threshold", "mAP", "mAP_occ"])
 
+    # ------------------------------------------------------------------ Occ3D semantic (score --occ3d)
+
+    def semantic(self, per_class: bool = False) -> pd.DataFrame:
+        """The Occ3D semantic numbers of the runs scored with --occ3d (docs/occ3d_metrics.md).
+
+        Default: run, mask, n_samples, mIoU (the mean over ``miou_divisor`` = 17 classes, free
+        excluded), miou_divisor, IoU_free, geometry_IoU, precision, recall (occupied = not free),
+        F, accuracy, completeness (the F-score). ``per_class``: run, class (the Occ3D name of the
+        label id), class_id, IoU, one row per averaged class in id order (free is not a row)."""
+        rows = []
+        for r in self._with("semantic", "semantic()"):
+            sem = r.summary["semantic"]
+            proto = sem["protocol"]
+            if per_class:
+                rows += [{"run": r.name, "class": c, "class_id": proto["classes"].index(c), "IoU": _num(v)}
+                         for c, v in sem["IoU_per_class"].items()]
+                continue
+            geo, fs = sem["geometry"], sem["fscore"]
+            rows.append({"run": r.name, "mask": proto["mask"], "n_samples": sem["n_samples"],
+                         "mIoU": _num(sem["mIoU"]), "miou_divisor": proto["miou_divisor"],
+                         "IoU_free": _num(sem["IoU_free"]), "geometry_IoU": _num(geo["IoU"]),
+                         "precision": _num(geo["precision"]), "recall": _num(geo["recall"]),
+                         **{k: _num(fs[k]) for k in SEMANTIC_FSCORE}})
+        cols = (["run", "class", "class_id", "IoU"] if per_class else
+                ["run", "mask", "n_samples", "mIoU", "miou_divisor", "IoU_free", "geometry_IoU", "precision",
+                 "recall", *SEMANTIC_FSCORE])
+        return _frame(rows, cols)
+
+    def semantic_bins(self, per_class: bool = False) -> pd.DataFrame:
+        """The Occ3D numbers per BEV distance ring of the voxel centres (runs scored with --occ3d).
+
+        Default: run, range (ordered labels ``0-20 m`` ... ``>=40 m``), range_lo, range_hi (m;
+        inf for the last ring), n_voxels, mIoU, geometry_IoU, precision, recall. ``per_class``:
+        run, range, class, IoU."""
+        rows = []
+        for r in self._with("semantic", "semantic_bins()"):
+            for b in r.summary["semantic"]["per_distance_bin"]:
+                lo, hi = b["range_m"]
+                label = ring_label(lo, hi)
+                if per_class:
+                    rows += [{"run": r.name, "range": label, "class": c, "IoU": _num(v)}
+                             for c, v in b["IoU_per_class"].items()]
+                    continue
+                geo = b["geometry"]
+                rows.append({"run": r.name, "range": label, "range_lo": float(lo),
+                             "range_hi": float("inf") if hi is None else float(hi), "n_voxels": b["n_voxels"],
+                             "mIoU": _num(b["mIoU"]), "geometry_IoU": _num(geo["IoU"]),
+                             "precision": _num(geo["precision"]), "recall": _num(geo["recall"])})
+        cols = (["run", "range", "class", "IoU"] if per_class else
+                ["run", "range", "range_lo", "range_hi", "n_voxels", "mIoU", "geometry_IoU", "precision",
+                 "recall"])
+        df = _frame(rows, cols)
+        order = list(dict.fromkeys(df["range"]))  # every run's rings, in their order
+        df["range"] = pd.Categorical(df["range"], categories=order, ordered=True)
+        return df
+
+    def semantic_per_sample(self) -> pd.DataFrame:
+        """run, sample, F, accuracy, completeness, mIoU_sample (the mean of the sample's own class
+        IoUs; the split's mIoU is a ratio of sums, not their mean), geometry_IoU, n_voxels (the
+        scored voxels), from metrics_details.json, in the order scored."""
+        frames = []
+        for r in self._with("semantic", "semantic_per_sample()"):
+            ps = pd.DataFrame(self._semantic_details(r, "semantic_per_sample()")["per_sample"])
+            ps = ps.rename(columns={"token": "sample"})
+            ps.insert(0, "run", r.name)
+            frames.append(ps[SEMANTIC_PER_SAMPLE])
+        return pd.concat(frames, ignore_index=True)
+
+    def semantic_confusion(self, run: str | None = None) -> pd.DataFrame:
+        """The Occ3D confusion matrix of one run (``run``: its name; default the only run scored
+        with --occ3d): voxel counts, rows the GT class, columns the predicted class, both by
+        Occ3D name in label-id order, free last (metrics_details.json)."""
+        have = self._with("semantic", "semantic_confusion()")
+        if run is None and len(have) > 1:
+            raise ValueError(f"semantic_confusion(): {len(have)} runs have Occ3D numbers "
+                             f"({', '.join(r.name for r in have)}); name one with run=")
+        pick = have[0] if run is None else next((r for r in have if r.name == run), None)
+        if pick is None:
+            raise ValueError(f"semantic_confusion(run={run!r}): runs with Occ3D numbers are "
+                             f"{[r.name for r in have]}")
+        d = self._semantic_details(pick, "semantic_confusion()")
+        names = pd.Index(d["classes"])
+        return pd.DataFrame(d["confusion"], index=names.rename("gt"), columns=names.rename("pred"))
+
+    def _semantic_details(self, run: RunFiles, what: str) -> dict:
+        d = self._need(run, what, "details").get("semantic")
+        if not d:
+            raise ValueError(f"{run.path / DETAILS}: no 'semantic' block though the summary has one "
+                             "(rerun `guide-bench score`)")
+        return d
+
     # ------------------------------------------------------------------ analysis
 
     def per_sample(self) -> pd.DataFrame:
         """run, sample, threshold, n_gt, crowding_level, n_pred, tp, fp, fn, mIoU voxel counts,
         miou_contribution, and the error types (per_sample.csv)."""
         frames = []
-        for r in self.runs:
+        for r in self._with("occupancy", "per_sample()"):
             path = r.path / PER_SAMPLE
             if not path.exists():
                 raise FileNotFoundError(f"{path} does not exist "
@@ -155,7 +258,7 @@ class Results:
         classes), dmAP@t (mAP_t gain of the type's oracle) and dmAP_occ (mAP_occ gain).
         ``per_class``: run, class, threshold, type, count, AP, AP_fixed, dAP."""
         rows = []
-        for r in self.runs:
+        for r in self._with("occupancy", "errors()"):
             e = self._need(r, "errors()", "analysis")["errors"]
             sets = r.summary["protocol"]["occupancy_map"]["class_sets"]
             ths = list(e["counts"])
@@ -185,7 +288,7 @@ class Results:
         Default: run, bin, npos, n_pred, mAP@t per threshold and mAP_occ over ``class_set``.
         ``per_class``: run, bin, class, threshold, AP, npos, n_pred, tp."""
         rows = []
-        for r in self.runs:
+        for r in self._with("occupancy", "bins()"):
             b = self._need(r, "bins()", "analysis")["breakdowns"]
             if by not in b:
                 raise ValueError(f"bins(by={by!r}): known properties are {sorted(b)}")
@@ -210,7 +313,7 @@ class Results:
     def bin_pr(self, by: str = "distance", class_set: str = "10") -> pd.DataFrame:
         """run, bin, threshold, recall, precision: the class-mean interpolated PR curve per bin."""
         rows = []
-        for r in self.runs:
+        for r in self._with("occupancy", "bin_pr()"):
             b = self._need(r, "bin_pr()", "analysis")["breakdowns"][by]
             for lab in b["labels"]:
                 for t, curve in b["bins"][lab]["mean_precision"][class_set].items():
@@ -220,9 +323,10 @@ class Results:
 
     def worst_samples(self) -> pd.DataFrame:
         """The per-sample rows (at the crowding threshold) of each run's worst samples, worst first."""
+        runs = self._with("occupancy", "worst_samples()")
         ps = self.per_sample()
         frames = []
-        for r in self.runs:
+        for r in runs:
             w = self._need(r, "worst_samples()", "analysis")["worst_samples"]
             sub = ps[(ps["run"] == r.name) & (ps["threshold"].sub(w["threshold"]).abs() < 1e-9)]
             sub = sub.set_index("sample").loc[w["samples"]].reset_index()
@@ -243,7 +347,7 @@ class Results:
         if len(self.runs) != 1:
             raise ValueError(f"show() draws one run; this Results holds {len(self.runs)} (index it: "
                              "results.load(run).show(...))")
-        run = self.runs[0]
+        run = self._with("occupancy", "show()")[0]
         view, _, _ = show_mod.load_view(run.path, run.summary, sample, gt, predictions, threshold)
         if ax is None:
             import matplotlib.pyplot as plt
@@ -282,6 +386,16 @@ class Results:
                 for c, m in d["per_class"].items():
                     rows.append({"run": r.name, "class": c, **{k: _num(v) for k, v in m.items()}})
         return pd.DataFrame(rows)
+
+
+SEMANTIC_FSCORE = ("F", "accuracy", "completeness")
+SEMANTIC_PER_SAMPLE = ["run", "sample", "F", "accuracy", "completeness", "mIoU_sample", "geometry_IoU",
+                       "n_voxels"]
+
+
+def ring_label(lo, hi) -> str:
+    """A distance ring's label: ``0-20 m``, ``>=40 m`` (the last ring has no upper edge)."""
+    return f">={lo:g} m" if hi is None else f"{lo:g}-{hi:g} m"
 
 
 def _count(counts: dict, typ: str) -> int:

@@ -31,16 +31,20 @@ def gt_store_labels(named_summaries, mixed_gt: bool = False,
 
 
 # Summary fields that are not numbers of the run: the protocol is its configuration (named by the
-# ``protocol`` column), the intervals become ``<key>_lo`` / ``<key>_hi`` columns.
-_NOT_FLATTENED = ("protocol", "bootstrap.ci95")
+# ``protocol`` column), as are the Occ3D metrics' choices (their mask is the ``semantic_mask``
+# column); the intervals become ``<key>_lo`` / ``<key>_hi`` columns.
+_NOT_FLATTENED = ("protocol", "bootstrap.ci95", "semantic.protocol")
 
 
 def summary_frame(named_summaries) -> pd.DataFrame:
     """One row per (name, metrics_summary dict): every number of the summary (the protocol's
     configuration aside) as a column named by its dotted path (``occupancy.mAP_occ.10``,
     ``ray.RayIoU``, ``eval_time_s``; list items by their index), NaN for null; ``<key>_lo`` /
-    ``<key>_hi`` for bootstrap intervals; and the ``protocol`` name, ``gt_store_sha256`` and
-    ``predictions_sha256`` (what the report's tables are cut from)."""
+    ``<key>_hi`` for bootstrap intervals; and the ``protocol`` name, ``gt_store_sha256``,
+    ``predictions_sha256`` and ``semantic_mask`` (the Occ3D mask; None without Occ3D numbers).
+    A block that is null (``occupancy`` of a semantic-only run) adds no column: in a frame of
+    several runs its columns are NaN for that run. This frame is what the report's tables are cut
+    from."""
     rows = []
     for name, summary in named_summaries:
         proto = summary.get("protocol")
@@ -48,7 +52,8 @@ def summary_frame(named_summaries) -> pd.DataFrame:
         row = {"run": name, "n_samples": summary.get("n_samples"),
                "protocol": proto.get("name") if isinstance(proto, dict) else proto,
                "gt_store_sha256": gt_store_sha256(summary),
-               "predictions_sha256": (inputs.get("predictions") or {}).get("sha256")}
+               "predictions_sha256": (inputs.get("predictions") or {}).get("sha256"),
+               "semantic_mask": ((summary.get("semantic") or {}).get("protocol") or {}).get("mask")}
         for k, v in summary.items():
             if k != "n_samples":
                 _flatten(v, k, row)
