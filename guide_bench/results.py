@@ -23,7 +23,7 @@ import pandas as pd
 
 from guide_bench.formats import run_dir
 from guide_bench.formats.run_dir import ANALYSIS, DETAILS, PER_SAMPLE, SUMMARY  # noqa: F401 (the run dir's names)
-from reports.frames import gt_store_labels, gt_store_sha256, summary_frame  # noqa: F401 (public here too)
+from reports.frames import gt_store_labels, gt_store_sha256, ring_label, summary_frame  # noqa: F401 (public too)
 
 
 @dataclass(frozen=True)
@@ -391,11 +391,6 @@ class Results:
 SEMANTIC_FSCORE = ("F", "accuracy", "completeness")
 SEMANTIC_PER_SAMPLE = ["run", "sample", "F", "accuracy", "completeness", "mIoU_sample", "geometry_IoU",
                        "n_voxels"]
-
-
-def ring_label(lo, hi) -> str:
-    """A distance ring's label: ``0-20 m``, ``>=40 m`` (the last ring has no upper edge)."""
-    return f">={lo:g} m" if hi is None else f"{lo:g}-{hi:g} m"
 
 
 def _count(counts: dict, typ: str) -> int:

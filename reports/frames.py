@@ -6,6 +6,11 @@ from __future__ import annotations
 import pandas as pd
 
 
+def ring_label(lo, hi) -> str:
+    """A distance ring's label: ``0-20 m``, ``>=40 m`` (the last ring has no upper edge)."""
+    return f">={lo:g} m" if hi is None else f"{lo:g}-{hi:g} m"
+
+
 def gt_store_sha256(summary: dict) -> str | None:
     """The sha256 of the GT store a run was scored on (None in summaries that lack it)."""
     gt = (summary.get("inputs") or {}).get("gt_store") or {}

@@ -7,7 +7,8 @@
   bootstrap error bars (and detection AP if present);
 - :func:`plot_crowding`: mAP @ IoU 0.1 by crowding level across runs, bootstrap error bars;
 - :func:`plot_bev_instances`: a bird's-eye view of one sample, GT instance voxels beside the
-  predicted ones, filled by class, outlined by match status.
+  predicted ones, filled by class, outlined by match status;
+- :func:`plot_confusion`: the Occ3D confusion matrix of one run, row-normalised.
 """
 
 from __future__ import annotations
@@ -449,3 +450,56 @@ def plot_bev_instances(
     fixed_layout(fig, left=0.75, right=0.2, bottom=0.6 + 0.2 * n_rows, top=0.55 + 0.2 * len(lines),
                  wspace=0.25)
     return _save(fig, path, crop=False)
+
+
+def row_shares(confusion) -> np.ndarray:
+    """Each row of a (GT, prediction) count matrix divided by its sum: the share of the GT class's
+    voxels per predicted class; NaN rows where the class has no GT voxel."""
+    cm = np.asarray(confusion, np.float64)
+    n = cm.sum(axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, cm / np.where(n > 0, n, 1), np.nan)
+
+
+def share_text(v: float) -> str:
+    """A cell's label: the share x100 rounded, ``<1`` for a non-zero share under 0.5%, empty for 0."""
+    if not np.isfinite(v) or v == 0:
+        return ""
+    return "<1" if 100 * v < 0.5 else f"{100 * v:.0f}"
+
+
+def plot_confusion(confusion, classes, path, title: str, free: str = "free") -> Path:
+    """The Occ3D confusion matrix of one run, row-normalised: row = GT class (its voxel count in
+    the tick label), column = predicted class, cell = the share of the row's voxels (x100, the
+    colour and the number); a class without GT voxels is a grey row. Thin lines set ``free`` (in
+    the matrix, never averaged) apart."""
+    cm = np.asarray(confusion, np.int64)
+    shares = row_shares(cm)
+    n = len(classes)
+    gt_voxels = cm.sum(axis=1)
+    fig, ax = plt.subplots(figsize=(11.5, 10))
+    cmap = plt.get_cmap("Blues").with_extremes(bad="0.85")  # grey: a GT class without voxels
+    image = ax.imshow(np.ma.masked_invalid(shares), cmap=cmap, vmin=0, vmax=1, interpolation="nearest")
+    for i in range(n):
+        for j in range(n):
+            text = share_text(shares[i, j])
+            if text:
+                ax.text(j, i, text, ha="center", va="center", fontsize=7.5,
+                        color="white" if shares[i, j] > 0.55 else "black")
+    ax.set_xticks(range(n))
+    ax.set_xticklabels(classes, rotation=50, ha="right", rotation_mode="anchor", fontsize=9)
+    ax.set_yticks(range(n))
+    ax.set_yticklabels([f"{c} ({k:,})" if k else f"{c} (no GT)" for c, k in zip(classes, gt_voxels)],
+                       fontsize=9)
+    ax.set_xlabel("predicted class")
+    ax.set_ylabel("GT class (its scored voxels)")
+    if free in classes:
+        k = list(classes).index(free)
+        for edge in (k - 0.5, k + 0.5):
+            ax.axhline(edge, color="0.3", lw=0.8)
+            ax.axvline(edge, color="0.3", lw=0.8)
+    bar = fig.colorbar(image, ax=ax, fraction=0.04, pad=0.02)
+    bar.set_label("share of the GT class's voxels (cells: x100, rounded)")
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)

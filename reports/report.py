@@ -5,7 +5,8 @@ Layout of the output directory::
     report.md              all tables and plots, the file to open
     tables/<name>.md|.csv  one table each (CSV: raw values, fractions not x100)
     tables.json            every table's raw values
-    plots/*.png            PR curves per run, per-class AP, crowding, bird's-eye view
+    plots/*.png            PR curves per run, per-class AP, crowding, bird's-eye view, the Occ3D
+                           confusion matrix per run scored with --occ3d
 """
 
 from __future__ import annotations
@@ -125,16 +126,21 @@ def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False
 
 
 def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: Protocol) -> list:
-    figures, details_by_run = [], {}
+    figures, details_by_run, confusions = [], {}, []
     for run, d in zip(runs, run_dirs):
         details_path = _details_path(d)
         if details_path is None:
             log.info("%s: no metrics_details.json, no PR curves", run.name)
             continue
-        details = details_by_run[run.name] = run_dir.read(details_path.parent, run_dir.DETAILS)
+        details = run_dir.read(details_path.parent, run_dir.DETAILS)
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in run.name)
-        figures.append((f"Precision-recall curves, {run.name}",
-                        plots.plot_pr_curves(details, run.name, plot_dir / f"pr_{safe}.png", p)))
+        if details.get("occupancy"):  # a semantic-only run has no instance curves
+            details_by_run[run.name] = details
+            figures.append((f"Precision-recall curves, {run.name}",
+                            plots.plot_pr_curves(details, run.name, plot_dir / f"pr_{safe}.png", p)))
+        if details.get("semantic") and run.summary.get("semantic"):
+            confusions.append((f"Occ3D confusion matrix, {run.name}", _confusion_plot(
+                run, details["semantic"], plot_dir / f"confusion_{safe}.png")))
     if len(details_by_run) > 1:  # the runs overlaid, one figure per IoU threshold
         for t in (f"{t:g}" for t in p.occupancy_map.iou_thresholds):
             figures.append((f"Precision-recall at IoU > {t}, runs overlaid",
@@ -151,7 +157,16 @@ def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: 
                         plots.plot_bev_instances(bev.shape, (g.range_min, g.range_max), bev.gt, bev.pred,
                                                  plot_dir / "bev_sample.png", title, bev.camera_columns,
                                                  protocol=p, pred_label=bev.source)))
-    return figures
+    return figures + confusions
+
+
+def _confusion_plot(run: Run, detail: dict, path: Path) -> Path:
+    sem = run.summary["semantic"]
+    proto = sem["protocol"]
+    title = (f"Occ3D confusion, {run.name}: each GT row's voxels by predicted class (%), mask "
+             f"{proto['mask']}, {sem['n_samples']} samples; mIoU {100 * (sem['mIoU'] or float('nan')):.2f} "
+             f"over {proto['miou_divisor']} classes (free excluded)")
+    return plots.plot_confusion(detail["confusion"], detail["classes"], path, title)
 
 
 def _details_path(run_dir) -> Path | None:
@@ -171,9 +186,12 @@ def _markdown(runs, all_tables, figures, out: Path) -> str:
         model = ((s.get("inputs") or {}).get("predictions") or {}).get("model") or {}
         random = isinstance(model, dict) and model.get("weights") == "random weights"
         weights = ", **predictions of a model with random weights**" if random else ""
+        sem = s.get("semantic") or {}
+        kind = ("" if not sem else f", Occ3D mask {sem['protocol']['mask']}"
+                + (", semantic only (no instance numbers)" if s.get("occupancy") is None else ""))
         lines.append(f"- **{run.name}**: {s.get('n_samples')} samples, protocol {pname}, "
                      f"voxel {s.get('voxel_size')} m, guide-bench {s.get('toolkit_version')}{weights}"
-                     + (f", GT store sha256 {gt[:12]}" if gt else ""))
+                     + (f", GT store sha256 {gt[:12]}" if gt else "") + kind)
     lines.append("")
     for t in all_tables:
         lines += [tables.to_markdown(t), ""]

@@ -22,7 +22,7 @@ import pandas as pd
 from guide_bench.core.protocol import Protocol
 from metrics import schema
 from metrics.schema import READABLE_VERSIONS, SUMMARY_SCHEMA
-from reports.frames import summary_frame
+from reports.frames import ring_label, summary_frame
 from reports.paper import PAPER_ROWS, PAPER_SETTING
 
 REPORTED_MARK = "†"
@@ -88,8 +88,11 @@ def load_summary(path: str | os.PathLike) -> dict:
     if data.get("schema_version") not in READABLE_VERSIONS:
         raise ValueError(f"{path}: metrics summary schema_version {data.get('schema_version')!r}; "
                          f"this guide-bench reads {list(READABLE_VERSIONS)}")
-    if not isinstance(data.get("occupancy"), dict):
+    if "occupancy" not in data or not isinstance(data["occupancy"], (dict, type(None))):
         raise ValueError(f"{path}: field 'occupancy' missing or not an object")
+    if data["occupancy"] is None and not isinstance(data.get("semantic"), dict):
+        raise ValueError(f"{path}: neither instance occupancy numbers (field 'occupancy' is null) nor "
+                         "Occ3D semantic ones (field 'semantic')")
     return data
 
 
@@ -152,6 +155,9 @@ def _notes(rows: list[Row], runs: list[Run], columns: list[Column]) -> list[str]
         notes.append(f"[lo, hi]: bootstrap 95% interval, resampling {'/'.join(sorted(unit))}s "
                      f"({', '.join(sorted(n))} resamples).")
     for run in runs:
+        if run.summary.get("occupancy") is None and "occupancy" in sections:
+            notes.append(f"{run.name}: a semantic-only run (scored with --occ3d, without --gt): no instance "
+                         "occupancy numbers, shown as –; its Occ3D numbers are in the semantic table.")
         missing = (run.summary.get("occupancy") or {}).get("classes_without_gt") or []
         if missing and "occupancy" in sections:
             notes.append(f"{run.name}: no GT for {', '.join(missing)} in the evaluated split; AP_occ is "
@@ -236,6 +242,64 @@ def per_class_miou_table(runs, p: Protocol) -> Table:
     return _table("per_class_miou", "Per-class IoU (semantic occupancy, foreground)", cols, runs, False)
 
 
+def _semantic_runs(runs) -> list[Run]:
+    return [r for r in runs if r.summary.get("semantic")]
+
+
+def _semantic_setting(runs) -> tuple[str, list[str]]:
+    """The caption's mask and divisor ("mIoU over 17 classes (free excluded), mask camera") and
+    the notes on the runs without Occ3D numbers and on masks that differ."""
+    sem = _semantic_runs(runs)
+    masks = {r.name: r.summary["semantic"]["protocol"]["mask"] for r in sem}
+    divisors = sorted({r.summary["semantic"]["protocol"]["miou_divisor"] for r in sem})
+    notes = [f"{r.name}: not scored with --occ3d (no Occ3D numbers)." for r in runs if r not in sem]
+    if len(set(masks.values())) == 1:
+        mask = f"mask {next(iter(masks.values()))}"
+    else:
+        mask = "masks differ"
+        notes.append("The runs were scored with different masks (" + ", ".join(f"{n}: {m}" for n, m in
+                     masks.items()) + "): their numbers do not compare.")
+    n = "/".join(str(d) for d in divisors)
+    return f"mIoU over {n} classes (free excluded), {mask}", notes
+
+
+def semantic_table(runs, p: Protocol) -> Table:
+    """Occ3D semantic occupancy (score --occ3d): mIoU, geometry IoU, F-score and the IoU of each
+    averaged class under its Occ3D name, with the mask and the mean's divisor in the caption."""
+    classes = p.occ3d_classes[:p.occ3d_index("free")]
+    cols = [Column(("semantic", "mIoU"), "mIoU"), Column(("semantic", "geometry", "IoU"), "geometry IoU"),
+            Column(("semantic", "fscore", "F"), "F-score")]
+    cols += [Column(("semantic", "IoU_per_class", c), c) for c in classes]
+    setting, notes = _semantic_setting(runs)
+    notes = [f"mIoU: Occ3D's Metric_mIoU, one (GT, prediction) confusion matrix summed over the split, "
+             f"IoU = TP / (TP + FP + FN) per class, the mean over the {len(classes)} classes shown (free is "
+             "in the matrix, so a class predicted on free GT is a false positive, but it is not averaged); "
+             "a class without GT and prediction anywhere is – and left out of the mean. Geometry IoU: "
+             "occupied (any class but free) against free on the same voxels. F-score: Metric_FScore "
+             "(voxel centres, 0.6 m, the mean over samples). Classes are named by their Occ3D label id "
+             "(docs/occ3d_metrics.md: the challenge kit prints some per-class lines under other names).",
+             *notes]
+    for r in _semantic_runs(runs):
+        nan = r.summary["semantic"].get("nan_classes") or []
+        if nan:
+            notes.append(f"{r.name}: no GT and no prediction of {', '.join(nan)} anywhere: – and left out "
+                         "of its mIoU.")
+    return Table("semantic", f"Occ3D semantic occupancy: {setting}", cols, _rows(runs, cols, False), notes)
+
+
+def semantic_distance_table(runs) -> Table:
+    """mIoU and geometry IoU per BEV distance ring (the rings of the first run with Occ3D numbers)."""
+    first = _semantic_runs(runs)[0].summary["semantic"]
+    rings = [ring_label(*b["range_m"]) for b in first["per_distance_bin"]]
+    cols = [Column(("semantic", "per_distance_bin", str(i), *key), f"{head} {lab}")
+            for key, head in ((("mIoU",), "mIoU"), (("geometry", "IoU"), "geometry IoU"))
+            for i, lab in enumerate(rings)]
+    setting, notes = _semantic_setting(runs)
+    return Table("semantic_distance", f"Occ3D mIoU and geometry IoU by BEV distance of the voxel centre: "
+                 f"{setting}", cols, _rows(runs, cols, False),
+                 ["Each ring has its own confusion matrix; the rings partition the scored voxels.", *notes])
+
+
 def detection_table(runs, p: Protocol) -> Table:
     cols = [Column(("detection", k), k, "float" if k.startswith("mA") and k != "mAP" else "pct")
             for k in ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE")]
@@ -265,6 +329,8 @@ def all_tables(runs: list[Run], protocol: Protocol, paper: bool = False) -> list
         tables.append(tracking_table(runs, p))
     if any(r.summary.get("ray") for r in runs):
         tables.append(ray_table(runs))
+    if _semantic_runs(runs):
+        tables += [semantic_table(runs, p), semantic_distance_table(runs)]
     return tables
 
 
