@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.commands.demo import _has_model
+from guide_bench.commands.demo import MODEL_RUNS, _has_model
+from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.gt_store import read_gt_store
 from metrics.schema import SUMMARY_SCHEMA
+
+P = load_protocol()
 
 # Golden numbers of `guide-bench demo --preset tiny` (seed 0), as raw fractions. A change of
 # any of them means the synthetic data, the GT, the baseline or a metric changed: if on
@@ -45,11 +48,32 @@ GOLDEN_CI95 = {
     "occupancy.mAP_occ.8": [0.14299570417850313, 0.22837940073341564],
     "occupancy.miou.mIoU_10": [0.16807461629843368, 0.1905661166315244],
 }
+# - 2026-12-22 (Occ3D semantic metrics, issue 27): every score reads the Occ3D tree; the numbers
+#   above unchanged; the semantic numbers of the degraded-gt run (its instances painted over free
+#   space) and of the new degraded-gt-semantic run pinned in GOLDEN_SEMANTIC.
+GOLDEN_SEMANTIC = {
+    "degraded-gt:semantic.mIoU": 0.10844861605271654,
+    "degraded-gt:semantic.geometry.IoU": 0.0633356790992259,
+    "degraded-gt:semantic.fscore.F": 0.21299442230848178,
+    "degraded-gt-semantic:semantic.mIoU": 0.4548025760855317,
+    "degraded-gt-semantic:semantic.geometry.IoU": 0.7084459918268577,
+    "degraded-gt-semantic:semantic.fscore.F": 0.9304839634282308,
+}
 GOLDEN_MAIN_ROW = ("| degraded-gt | 62.93 | 67.40 | 77.72 | 3 | 18.44 [16.81, 19.06] "
                    "| 15.81 [14.30, 22.84] | 14.53 [14.53, 17.32] |")
 
-# synth, build-gt, baseline, score, report; with the model: predict + score for three rows
-N_STAGES = 5 + 5 * _has_model()  # predict (Gaussians + boxes), 2 scores; predict + score untrained
+# synth, build-gt, baseline, score, the semantic baseline and its score, report; with the model:
+# predict + score for three rows
+N_STAGES = 7 + 5 * _has_model()  # predict (Gaussians + boxes), 2 scores; predict + score untrained
+
+
+def at(summary: dict, key: str):
+    """A dotted summary key ("occupancy.mAP.10.0.1": keys may hold dots; "run:" prefixes dropped)."""
+    node, key = summary, key.split(":", 1)[-1]
+    while key:
+        k = next(k for k in sorted(node, key=len, reverse=True) if key == k or key.startswith(k + "."))
+        node, key = node[k], key[len(k) + 1:]
+    return node
 
 
 @pytest.fixture(scope="module")
@@ -84,14 +108,7 @@ def test_demo_writes_the_whole_chain(demo, capsys):
 def test_demo_golden_numbers(demo):
     s = json.loads((demo / "runs" / "degraded-gt" / "metrics_summary.json").read_text())
 
-    def at(key):  # a dotted summary key ("occupancy.mAP.10.0.1": keys may hold dots)
-        node = s
-        while key:
-            k = next(k for k in sorted(node, key=len, reverse=True) if key == k or key.startswith(k + "."))
-            node, key = node[k], key[len(k) + 1:]
-        return node
-
-    got = {k: at(k) for k in GOLDEN}
+    got = {k: at(s, k) for k in GOLDEN}
     assert got == pytest.approx(GOLDEN, rel=1e-9, abs=1e-12)
     ci = s["bootstrap"]["ci95"]
     for k, want in GOLDEN_CI95.items():
@@ -136,6 +153,40 @@ def test_demo_redoes_stages_after_a_missing_output(demo, capsys):
     assert f"[{N_STAGES}/{N_STAGES}] report    done in" in out
 
 
+def test_demo_scores_every_run_on_the_occ3d_labels(demo):
+    """Every run has Occ3D numbers: the instance runs painted over free space, the semantic
+    baseline from its grids alone; the report has the semantic table and a confusion plot per run."""
+    runs = demo / "runs"
+    inst = json.loads((runs / "degraded-gt" / "metrics_summary.json").read_text())
+    sem = json.loads((runs / "degraded-gt-semantic" / "metrics_summary.json").read_text())
+    assert sem["occupancy"] is None and sem["n_samples"] == inst["n_samples"] == 12
+    assert inst["semantic"]["protocol"]["mask"] == sem["semantic"]["protocol"]["mask"] == "camera"
+    # both paint the same degraded-gt instances: over free space, or over the GT's thinned stuff
+    # classes (object GT voxels cleared), so every object class has the same TP, FP and FN
+    objects = list(P.detection_classes)  # the Occ3D names of classes 1..10
+    for c in objects:
+        assert inst["semantic"]["IoU_per_class"][c] == sem["semantic"]["IoU_per_class"][c], c
+    stuff = [c for c in P.occ3d_classes[:-1] if c not in objects]
+    assert all(inst["semantic"]["IoU_per_class"][c] == 0 for c in stuff)  # never predicted
+    assert all(0.5 < sem["semantic"]["IoU_per_class"][c] < 1 for c in stuff)  # 15% thinned
+    assert sem["semantic"]["mIoU"] > inst["semantic"]["mIoU"] > 0
+    got = {k: at(s, k) for s, run in ((inst, "degraded-gt"), (sem, "degraded-gt-semantic"))
+           for k in GOLDEN_SEMANTIC if k.startswith(run + ":")}
+    assert got == pytest.approx(GOLDEN_SEMANTIC, rel=1e-9, abs=1e-12)
+    rep = demo / "report"
+    md = (rep / "report.md").read_text()
+    table = (rep / "tables" / "semantic.md").read_text()
+    assert "mIoU over 17 classes (free excluded), mask camera" in table
+    assert "| degraded-gt |" in table and "| degraded-gt-semantic |" in table
+    models = [r for pair in MODEL_RUNS for r in pair if r] if _has_model() else []
+    names = ["degraded-gt", "degraded-gt-semantic", *models]
+    for name in names:
+        assert (rep / "plots" / f"confusion_{name}.png").read_bytes()[:4] == b"\x89PNG"
+        assert f"plots/confusion_{name}.png" in md
+    main_md = (rep / "tables" / "main.md").read_text()
+    assert "| degraded-gt-semantic |" + " – |" * 7 in main_md  # no instance numbers: missing
+
+
 @pytest.mark.skipif(not _has_model(), reason="needs torch and the shipped checkpoint")
 def test_demo_scores_the_shipped_model_next_to_the_baseline(demo):
     md = (demo / "report" / "tables" / "main.md").read_text()
@@ -151,7 +202,7 @@ def test_demo_scores_the_shipped_model_next_to_the_baseline(demo):
 
 
 def test_docs_list_the_demo_stages_it_runs():
-    """docs/report.md's stage table names every stage `demo` runs, in order (10 with the model)."""
+    """docs/report.md's stage table names every stage `demo` runs, in order (12 with the model)."""
     import re
     from pathlib import Path
 
@@ -161,8 +212,8 @@ def test_docs_list_the_demo_stages_it_runs():
     demo_doc = (root / "docs" / "report.md").read_text().split("# The demo", 1)[1]
     rows = re.findall(r"^\| (\d+) ([\w:-]+) \|", demo_doc, flags=re.M)
     assert [int(k) for k, _ in rows] == list(range(1, len(rows) + 1))
-    assert [name for _, name in rows] == stage_names(True) and len(rows) == 10
-    assert len(stage_names(False)) == 5 and "stage 5 of 5" in demo_doc
+    assert [name for _, name in rows] == stage_names(True) and len(rows) == 12
+    assert len(stage_names(False)) == 7 and "stage 7 of 7" in demo_doc
     # the extras install from the clone (the package is not on an index); predict and train's
     # messages are another change's
     others = {"predict.py", "train.py"}

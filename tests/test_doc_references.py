@@ -10,7 +10,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 # Pages the toolkit writes (report, ceiling) that the docs name; every other .md must be tracked.
-WRITTEN_PAGES = {"report.md", "main.md", "ceiling.md", "comparison.md"}
+WRITTEN_PAGES = {"report.md", "main.md", "ceiling.md", "comparison.md", "semantic.md", "semantic_distance.md"}
 # A path of the machine the toolkit was written on (its datasets under /work/data, which the
 # benchmarks read by default, are data, not documents). Split so this file does not match itself.
 MACHINE_PATH = re.compile("/" + r"work/(?!data\b)")

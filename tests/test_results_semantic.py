@@ -65,8 +65,13 @@ def test_semantic_frame_is_the_confusion_matrix_of_each_run(sem_runs):
         assert row.n_samples == 12
     # the semantic baseline keeps the GT's stuff classes; the instances alone have none of them
     assert df.loc["sem", "mIoU"] > df.loc["inst", "mIoU"]
-    stuff = pc[(pc.run == "inst") & (pc.class_id >= 11)]
-    assert (stuff.IoU == 0).all()
+    stuff = pc[(pc.run == "inst") & ~pc["class"].isin(P.detection_classes)]
+    assert len(stuff) == 7 and (stuff.IoU == 0).all()
+    # both paint the same instances (over free space / over stuff with the object GT cleared), so
+    # every object class has the same TP, FP and FN: the same IoU, bit for bit
+    objects = pc[pc["class"].isin(P.detection_classes)]
+    objects = objects.pivot_table(index="class", columns="run", values="IoU")
+    assert len(objects) == 10 and (objects["inst"] == objects["sem"]).all()
 
 
 def test_semantic_bins_partition_the_split(sem_runs):

@@ -8,9 +8,10 @@ import time
 from pathlib import Path
 
 from guide_bench.baseline import NAME as RUN_NAME
+from guide_bench.baseline_semantic import NAME as SEMANTIC_RUN
 from guide_bench.commands._args import at_least
 
-HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baseline, score, report"
+HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baselines, score, report"
 DESCRIPTION = """\
 Runs every stage in this process, as a user would run the commands one by one:
 
@@ -20,14 +21,18 @@ Runs every stage in this process, as a user would run the commands one by one:
                 misses, false positives, box noise, shapes from boxes or perturbed GT voxels,
                 quality-correlated scores, velocities and track ids); NOT a model
   4. score      mAP_occ, mIoU, crowding (with scene-bootstrap 95% intervals), nuScenes
-                detection and tracking (devkit)
+                detection and tracking (devkit), and the Occ3D semantic numbers of its
+                instances painted over free space (--occ3d)
+  5. baseline   the "degraded-gt-semantic" baseline: a directory of Occ3D semantic grids (the
+                GT's stuff classes thinned, the degraded-gt instances painted over them)
+  6. score      its Occ3D semantic numbers only (--occ3d, no instance GT)
   with the model extra (torch and the shipped checkpoint), the GUIDE rows:
-  5. predict    the shipped checkpoint on the val camera images (its Gaussians, and from the
+  7. predict    the shipped checkpoint on the val camera images (its Gaussians, and from the
                 same pass its boxes voxelised); the longest stage with the next predict
-  6-7. score    both
-  8. predict    the same network with random weights
-  9. score      it
-  10. report    tables (markdown, CSV) and plots (stage 5 without the model extra)
+  8-9. score    both
+  10. predict   the same network with random weights
+  11. score     it
+  12. report    tables (markdown, CSV) and plots (stage 7 without the model extra)
 
 A stage whose outputs exist (same preset and seed) is skipped; --force redoes everything.
 The numbers measure the baseline on synthetic data: they say nothing about any method.
@@ -109,7 +114,7 @@ MODEL_RUNS = (("guide-tiny-synth", "guide-tiny-synth-boxes"), ("guide-untrained"
 
 def stage_names(model: bool) -> list[str]:
     """The demo's stages in order (with the model rows when ``model``)."""
-    names = ["synth", "build-gt", "baseline", "score"]
+    names = ["synth", "build-gt", "baseline", "score", f"baseline:{SEMANTIC_RUN}", f"score:{SEMANTIC_RUN}"]
     for run, boxes in MODEL_RUNS if model else ():
         names += [f"predict:{run}", f"score:{run}", *([f"score:{boxes}"] if boxes else [])]
     return [*names, "report"]
@@ -133,13 +138,17 @@ def run(args) -> int:
     out = Path(args.out).resolve()
     data, gt, run_dir, report_dir = out / "dataset", out / "gt", out / "runs" / RUN_NAME, out / "report"
     preds = run_dir / "predictions.pkl"
+    sem_dir = out / "runs" / SEMANTIC_RUN
+    sem_preds = sem_dir / "predictions"
+    gts = data / "gts"  # the Occ3D gts tree: every score gets the semantic numbers from it
     store_path = gt / "gt_store_val.npz"
     version, split = "v1.0-trainval", "val"
     t0 = time.perf_counter()
     print(f"guide-bench demo: preset {args.preset}, seed {args.seed}, output {out}", flush=True)
     model = _has_model()
     model_runs = _model_runs(out) if model else []
-    st = _Stages(out, {"preset": args.preset, "seed": args.seed, "model": model}, args.force,
+    # "occ3d": the scores read the Occ3D tree (a state written before they did is redone)
+    st = _Stages(out, {"preset": args.preset, "seed": args.seed, "model": model, "occ3d": True}, args.force,
                  len(stage_names(model)))
     progress = [] if not args.no_progress else ["--no-progress"]
     workers = [] if args.workers is None else ["--workers", str(args.workers)]
@@ -168,6 +177,16 @@ def run(args) -> int:
 
         write_baseline(read_gt_store(store_path), preds, seed=args.seed)
 
+    def semantic_baseline():
+        import shutil
+
+        from guide_bench.baseline_semantic import write_semantic_baseline
+        from guide_bench.formats.gt_store import read_gt_store
+
+        if sem_preds.exists():  # no grid of an earlier seed may stay among the new ones
+            shutil.rmtree(sem_preds)
+        write_semantic_baseline(read_gt_store(store_path), gts, sem_preds, seed=args.seed)
+
     def report():
         from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
         from guide_bench.formats.gt_store import read_gt_store
@@ -181,7 +200,7 @@ def run(args) -> int:
         worst = [bev_sample_from(store, predictions, protocol, tok, source=RUN_NAME)
                  for tok in worst_tokens(run_dir)]
         model_dirs = [r for d, _, b in model_runs for r in (d, b) if r is not None]
-        write_report([run_dir, *model_dirs], report_dir, protocol, paper_rows=True, bev=bev,
+        write_report([run_dir, sem_dir, *model_dirs], report_dir, protocol, paper_rows=True, bev=bev,
                      worst_bevs=worst)
 
     st.run("synth", f"synthetic dataset ({args.preset}) -> {data}", [data / version / "sample.json"], dataset)
@@ -190,12 +209,17 @@ def run(args) -> int:
                             "--occ3d", str(data / "gts"), "--split", split, "--out", str(gt),
                             *workers, *progress]))
     st.run("baseline", f"'{RUN_NAME}' baseline predictions -> {preds}", [preds], baseline)
-    st.run("score", f"occupancy + nuScenes detection/tracking -> {run_dir}",
+    st.run("score", f"occupancy + nuScenes detection/tracking + Occ3D semantic -> {run_dir}",
            [run_dir / "metrics_summary.json"],
-           lambda: command(["score", str(preds), "--gt", str(store_path), "--out", str(run_dir),
-                            "--nusc", str(data), "--version", version, "--split", split,
-                            "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), "--overwrite",
-                            *progress]))
+           lambda: command(["score", str(preds), "--gt", str(store_path), "--occ3d", str(gts),
+                            "--out", str(run_dir), "--nusc", str(data), "--version", version,
+                            "--split", split, "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed),
+                            "--overwrite", *progress]))
+    st.run(f"baseline:{SEMANTIC_RUN}", f"'{SEMANTIC_RUN}' semantic grids -> {sem_preds}",
+           [sem_preds], semantic_baseline)
+    st.run(f"score:{SEMANTIC_RUN}", f"Occ3D semantic only -> {sem_dir}", [sem_dir / "metrics_summary.json"],
+           lambda: command(["score", str(sem_preds), "--occ3d", str(gts), "--out", str(sem_dir),
+                            "--overwrite", *progress]))
     for d, weights, boxes in model_runs:
         also = ["--boxes-out", str(boxes / "predictions.pkl")] if boxes else []
 
@@ -204,8 +228,8 @@ def run(args) -> int:
                      "--out", str(d / "predictions.pkl"), *also, *progress])
 
         def score(d=d):
-            command(["score", str(d / "predictions.pkl"), "--gt", str(store_path), "--out", str(d),
-                     "--nusc", str(data), "--version", version, "--split", split,
+            command(["score", str(d / "predictions.pkl"), "--gt", str(store_path), "--occ3d", str(gts),
+                     "--out", str(d), "--nusc", str(data), "--version", version, "--split", split,
                      "--bootstrap", str(BOOTSTRAP), "--seed", str(args.seed), "--overwrite",
                      *progress])
 
@@ -213,14 +237,14 @@ def run(args) -> int:
         st.run(f"predict:{d.name}", f"GUIDE on the {split} camera images -> {where}",
                [d / "predictions.pkl", *([boxes / "predictions.pkl"] if boxes else [])], predict)
         for run in [d, *([boxes] if boxes else [])]:
-            st.run(f"score:{run.name}", f"occupancy + detection/tracking -> {run}",
+            st.run(f"score:{run.name}", f"occupancy + detection/tracking + Occ3D semantic -> {run}",
                    [run / "metrics_summary.json"], lambda run=run: score(run))
     if not model_runs:
         print("(no torch or no shipped checkpoint: the GUIDE rows are skipped; "
               "pip install -e '.[model]' in the guide-bench clone)", flush=True)
     st.run("report", f"tables and plots -> {report_dir}", [report_dir / "report.md"], report)
     st.counter.finish()
-    main_md = (report_dir / "tables" / "main.md").read_text()
-    print(f"\n{main_md}\ndemo finished in {time.perf_counter() - t0:.1f} s", flush=True)
+    main_md, semantic_md = ((report_dir / "tables" / f"{t}.md").read_text() for t in ("main", "semantic"))
+    print(f"\n{main_md}\n{semantic_md}\ndemo finished in {time.perf_counter() - t0:.1f} s", flush=True)
     print(f"report: {report_dir / 'report.md'}")
     return 0
