@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from guide_bench.core.errors import UserError
 from guide_bench.formats import run_dir
 from guide_bench.formats.run_dir import ANALYSIS, DETAILS, PER_SAMPLE, SUMMARY  # noqa: F401 (the run dir's names)
 from reports.frames import gt_store_labels, gt_store_sha256, ring_label, summary_frame  # noqa: F401 (public too)
@@ -59,7 +60,7 @@ def load(run_dirs, names=None, mixed_gt: bool = False) -> Results:
         base = [d.name for d in dirs]
         names = [str(d) if base.count(n) > 1 else n for d, n in zip(dirs, base)]
     if len(names) != len(dirs):
-        raise ValueError(f"{len(names)} names for {len(dirs)} runs")
+        raise UserError(f"{len(names)} names for {len(dirs)} runs")
     runs = []
     for name, d in zip(names, dirs):  # schemas and versions checked by the run directory's reader
         runs.append(RunFiles(str(name), d, run_dir.read(d, SUMMARY), run_dir.read(d, DETAILS, required=False),
@@ -94,13 +95,13 @@ class Results:
 
     def _with(self, block: str, what: str) -> list[RunFiles]:
         """The runs whose summary has ``block`` (the others are left out of the frame); a
-        ValueError in one line when none has it."""
+        UserError (a ValueError) in one line when none has it."""
         have = [r for r in self.runs if r.summary.get(block)]
         if not have:
             numbers, how = {
                 "occupancy": ("instance occupancy", "a semantic-only run is scored without --gt GT_STORE"),
                 "semantic": ("Occ3D semantic", "score with --occ3d DIR, the Occ3D gts tree")}[block]
-            raise ValueError(f"{what}: no run has {numbers} numbers ({', '.join(self.names)}; {how})")
+            raise UserError(f"{what}: no run has {numbers} numbers ({', '.join(self.names)}; {how})")
         return have
 
     def _need(self, run: RunFiles, what: str, attr: str):
@@ -220,11 +221,11 @@ class Results:
         Occ3D name in label-id order, free last (metrics_details.json)."""
         have = self._with("semantic", "semantic_confusion()")
         if run is None and len(have) > 1:
-            raise ValueError(f"semantic_confusion(): {len(have)} runs have Occ3D numbers "
+            raise UserError(f"semantic_confusion(): {len(have)} runs have Occ3D numbers "
                              f"({', '.join(r.name for r in have)}); name one with run=")
         pick = have[0] if run is None else next((r for r in have if r.name == run), None)
         if pick is None:
-            raise ValueError(f"semantic_confusion(run={run!r}): runs with Occ3D numbers are "
+            raise UserError(f"semantic_confusion(run={run!r}): runs with Occ3D numbers are "
                              f"{[r.name for r in have]}")
         d = self._semantic_details(pick, "semantic_confusion()")
         names = pd.Index(d["classes"])
@@ -233,7 +234,7 @@ class Results:
     def _semantic_details(self, run: RunFiles, what: str) -> dict:
         d = self._need(run, what, "details").get("semantic")
         if not d:
-            raise ValueError(f"{run.path / DETAILS}: no 'semantic' block though the summary has one "
+            raise UserError(f"{run.path / DETAILS}: no 'semantic' block though the summary has one "
                              "(rerun `guide-bench score`)")
         return d
 
@@ -291,7 +292,7 @@ class Results:
         for r in self._with("occupancy", "bins()"):
             b = self._need(r, "bins()", "analysis")["breakdowns"]
             if by not in b:
-                raise ValueError(f"bins(by={by!r}): known properties are {sorted(b)}")
+                raise UserError(f"bins(by={by!r}): known properties are {sorted(b)}")
             for lab in b[by]["labels"]:
                 d = b[by]["bins"][lab]
                 if per_class:
@@ -345,7 +346,7 @@ class Results:
         from reports import show as show_mod
 
         if len(self.runs) != 1:
-            raise ValueError(f"show() draws one run; this Results holds {len(self.runs)} (index it: "
+            raise UserError(f"show() draws one run; this Results holds {len(self.runs)} (index it: "
                              "results.load(run).show(...))")
         run = self._with("occupancy", "show()")[0]
         view, _, _ = show_mod.load_view(run.path, run.summary, sample, gt, predictions, threshold)

@@ -19,6 +19,7 @@ import os
 import types
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.interrupt import Progress
 from guide_bench.core.protocol import Protocol
 from guide_bench.formats.nuscenes import eval_set
@@ -114,6 +115,7 @@ def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     """Run an initialised devkit ``TrackingEval`` (its ``tracks_gt``, ``tracks_pred``, ``cfg``);
     ``fast``: with :func:`fast_tracking_metrics` (identical numbers, linear time); ``workers``:
     the classes accumulated in that many processes (:func:`classes_in_parallel`)."""
+    canonical_scene_order(ev)
     gt_counts = gt_boxes_per_class(ev)
     with (fast_tracking_metrics() if fast else contextlib.nullcontext(),
           classes_in_parallel(ev, workers, gt_counts)):
@@ -121,6 +123,18 @@ def tracking_from_eval(ev, fast: bool = True, workers: int = 1) -> dict:
     no_gt = [c for c in ev.cfg.class_names if c not in gt_counts]
     _warn_no_gt("tracking", no_gt, len(ev.cfg.class_names))
     return summarize_tracking(metrics.serialize(), no_gt)
+
+
+def canonical_scene_order(ev) -> None:
+    """Put an initialised TrackingEval's scenes in token order. The devkit collects them in a
+    ``set`` of scene tokens, whose order changes with Python's per-process string hashing; the
+    accumulation walks the scenes in that order and MOTP / AMOTP sum their distances in it, so
+    two identical runs differed in the last digits."""
+    from collections import defaultdict
+
+    for name in ("tracks_gt", "tracks_pred"):
+        tracks = getattr(ev, name)
+        setattr(ev, name, defaultdict(lambda: defaultdict(list), sorted(tracks.items())))
 
 
 _PROGRESS = contextvars.ContextVar("devkit_progress", default=False)
@@ -278,7 +292,7 @@ def evaluate_prediction_file(preds, nusc_dir, version: str, split: str, out_dir,
         if found:
             detections = found
     if detections is None and detection_json is None and tracking_json is None:
-        raise ValueError("--nusc given but the prediction file has no 'detections' (boxes) in any sample "
+        raise UserError("--nusc given but the prediction file has no 'detections' (boxes) in any sample "
                          "and no results JSON was passed: nothing to evaluate with the nuScenes devkit")
     return evaluate_boxes(detections, nusc_dir, version, split, out_dir, protocol, detection_json,
                           tracking_json)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import pandas as pd
 
+from guide_bench.core.errors import UserError
+
 
 def ring_label(lo, hi) -> str:
     """A distance ring's label: ``0-20 m``, ``>=40 m`` (the last ring has no upper edge)."""
@@ -30,7 +32,7 @@ def gt_store_labels(named_summaries, mixed_gt: bool = False,
     if not mixed_gt:
         which = ", ".join(f"{n} (GT store {(gt_store_sha256(s) or 'unknown')[:8]}, "
                           f"{s.get('n_samples')} samples)" for n, s in named)
-        raise ValueError(f"the runs were scored on different GT stores: {which}; {advice}")
+        raise UserError(f"the runs were scored on different GT stores: {which}; {advice}")
     marks = [f" [GT {(gt_store_sha256(s) or 'unknown')[:8]}]" for _, s in named]
     return [n if n.endswith(m) else n + m for (n, _), m in zip(named, marks)]
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -488,3 +490,257 @@ def test_py2_pickle_with_non_ascii_bytes_named(tmp_path):
     want = f"{path}: not a readable pickle (a Python 2 string holds non-ASCII bytes: "
     assert str(e.value).startswith(want)
     assert str(e.value).endswith("save the file again with Python 3")
+
+
+# ------------------------------------------------------------------------ same inputs, same bytes
+
+TRACKING_CHILD = textwrap.dedent("""
+    import json, sys
+    from guide_bench.core.protocol import load_protocol
+    from metrics.nusc_eval import devkit_bars, load_nusc, run_tracking_eval
+    p = load_protocol()
+    with devkit_bars(False):
+        r = run_tracking_eval(load_nusc(sys.argv[1], "v1.0-trainval"), sys.argv[2], "val", sys.argv[3], p)
+    print(json.dumps(r, sort_keys=True))
+""")
+
+
+def test_tracking_bytes_do_not_depend_on_string_hashing(tmp_path, monkeypatch):
+    """The devkit gathers the scenes in a set: with 8 scenes, two hash seeds walk them in other
+    orders (seeds 1 and 2 do), which changed per-class MOTP / AMOTP in the last digits."""
+    from guide_bench import synth
+    from guide_bench.baseline import write_baseline
+    from guide_bench.core.protocol import load_protocol
+    from guide_bench.formats.gt_store import read_gt_store
+    from guide_bench.formats.predictions import read_predictions
+    from guide_bench.synth import dataset
+    from metrics.nusc_eval import load_nusc
+    from metrics.nusc_results import build_results, split_samples, write_results
+
+    eight = dataclasses.replace(dataset.PRESETS["tiny"], name="eight", n_val=8, samples_per_scene=4,
+                                showcase_first=False)
+    monkeypatch.setitem(dataset.PRESETS, "eight", eight)
+    data = tmp_path / "data"
+    synth.generate(data, "eight", sensor_files=False)
+    assert main(["build-gt", "--nusc", str(data), "--occ3d", str(data / "gts"), "--out", str(tmp_path / "gt"),
+                 "--no-progress", "--workers", "1"]) == 0
+    write_baseline(read_gt_store(tmp_path / "gt"), tmp_path / "base.pkl")
+    preds = read_predictions(tmp_path / "base.pkl")
+    samples = split_samples(load_nusc(data, "v1.0-trainval"), "val")
+    tracking_json = tmp_path / "results_nusc_tracking.json"
+    write_results(tracking_json, build_results({t: preds.detections(t) for t in preds.tokens}, samples,
+                                               "tracking", load_protocol()))
+    outs = []
+    for seed in ("1", "2"):
+        run = subprocess.run([sys.executable, "-c", TRACKING_CHILD, str(data), str(tracking_json),
+                              str(tmp_path / f"out{seed}")], cwd=REPO, capture_output=True, text=True,
+                             env=dict(os.environ, PYTHONHASHSEED=seed), timeout=300)
+        assert run.returncode == 0, run.stderr
+        outs.append(run.stdout)
+    assert json.loads(outs[0])["per_class"]["car"]["MOTP"] > 0  # per-class values are compared too
+    assert outs[0] == outs[1]
+
+
+# ------------------------------------------------------------------------ crash consistency
+
+# build-gt in a child that SIGKILLs itself inside its N-th zip member write (labels.npz members
+# first, 4 per sample, then the GT store's): a kill inside a labels write, inside the final store
+# write, or between them.
+KILL_CHILD = textwrap.dedent("""
+    import os, signal, sys
+    from guide_bench.core import fileio
+    from guide_bench.formats import gt_store
+    real, n = fileio.zip_add_array, [0]
+    def dying(zf, name, arr, *a, **k):
+        n[0] += 1
+        if n[0] == int(sys.argv[1]):
+            zf.fp.write(b"half a member")  # some bytes of it reach the temp file
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(zf, name, arr, *a, **k)
+    fileio.zip_add_array = gt_store.zip_add_array = dying
+    from guide_bench.cli import main
+    raise SystemExit(main(sys.argv[2:]))
+""")
+
+
+@pytest.mark.parametrize("kill_at", [3, 10, 21, 30])  # labels of samples 1 and 3, store start, store end
+def test_build_gt_killed_anywhere_reruns_to_the_same_bytes(tmp_path, kill_at):
+    _, occ3d, infos = small_dataset(tmp_path / "data")
+    ref, out = tmp_path / "ref", tmp_path / "gt"
+    args = ["build-gt", "--infos", str(infos), "--occ3d", str(occ3d), "--out", str(out), "--workers", "1",
+            "--no-progress"]
+    assert main([*args[:-4], str(ref), *args[-3:]]) == 0  # the uninterrupted run
+    killed = subprocess.run([sys.executable, "-c", KILL_CHILD, str(kill_at), *args], cwd=REPO,
+                            capture_output=True, text=True, timeout=120)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    left = tree_bytes(out)
+    assert any(k.endswith(".tmp") for k in left) and LOCK_NAME in left  # what a kill leaves
+    assert main(args) == 0
+    assert tree_bytes(out) == tree_bytes(ref)  # no temp, no lock, the same bytes
+
+
+def test_synth_sigterm_stops_its_spawn_workers_and_resumes(tmp_path):
+    from guide_bench import synth
+    from guide_bench.synth.dataset import PARTS_DIR
+
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    synth.generate(ref, "tiny", sensor_files=False)
+    cmd = ["synth", "--out", str(out), "--preset", "tiny", "--no-sensor-files", "--workers", "2",
+           "--no-progress"]
+    child = subprocess.Popen([sys.executable, "-m", "guide_bench", *cmd], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env=dict(os.environ, NUMBA_NUM_THREADS="1"))
+    try:
+        deadline = time.monotonic() + 120
+        while len(workers := _children(child.pid)) < 2:  # the resource tracker and the pool's workers
+            assert child.poll() is None and time.monotonic() < deadline, child.communicate()
+            time.sleep(0.05)
+        time.sleep(1.0)
+        child.send_signal(signal.SIGTERM)
+        _, err = child.communicate(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 143, err
+    assert err.strip().splitlines()[-1].startswith("guide-bench synth: interrupted after "), err
+    assert "Traceback" not in err
+    parts = sorted((out / PARTS_DIR).glob("*.pkl")) if (out / PARTS_DIR).exists() else []
+    time.sleep(3.0)  # a worker that outlived its parent would write its part now
+    assert not any(_alive(w) for w in workers)
+    assert (sorted((out / PARTS_DIR).glob("*.pkl")) if (out / PARTS_DIR).exists() else []) == parts
+    synth.generate(out, "tiny", sensor_files=False)
+    assert tree_bytes(out) == tree_bytes(ref)
+
+
+# ------------------------------------------------------------------------ disk full
+
+
+class _FullDisk(io.RawIOBase):
+    """A file on a full device: every write fails with ENOSPC."""
+
+    def writable(self):
+        return True
+
+    def write(self, b):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_disk_full_keeps_the_old_file_and_says_so_in_one_line(tmp_path, monkeypatch, capsys):
+    from guide_bench.core import fileio
+
+    samples, occ3d, infos = small_dataset(tmp_path / "data")
+    args = ["build-gt", "--infos", str(infos), "--occ3d", str(occ3d), "--out", str(tmp_path / "gt"),
+            "--workers", "1", "--no-progress"]
+    assert main(args) == 0
+    want = tree_bytes(tmp_path / "gt")
+    (next((tmp_path / "gt").rglob("labels.npz"))).unlink()  # the rerun has something to write
+    class FullOs:  # fileio's ``os``, whose fdopen opens a file on a full device
+        def __getattr__(self, name):
+            return getattr(os, name)
+
+        @staticmethod
+        def fdopen(fd, mode="r", *a, **k):
+            os.close(fd)
+            raw = io.BufferedWriter(_FullDisk())
+            return raw if "b" in mode else io.TextIOWrapper(raw)
+
+    monkeypatch.setattr(fileio, "os", FullOs())
+    capsys.readouterr()
+    assert main(args) == 1
+    out = capsys.readouterr().out
+    assert "failed 1" in out and "No space left on device while writing it (the file is unchanged)" in out
+    monkeypatch.undo()
+    assert main(args) == 0
+    assert tree_bytes(tmp_path / "gt") == want  # nothing left behind, the rerun completes
+    store = tmp_path / "gt" / "gt_store_val.npz"
+    old = store.read_bytes()
+    monkeypatch.setattr(fileio, "os", FullOs())
+    with pytest.raises(fileio.DiskFull) as e:
+        fileio.write_npz(store, {"a": np.zeros(3)})
+    assert str(e.value) == (f"{store}: No space left on device while writing it (the file is unchanged); "
+                            "free some space and rerun")
+    assert store.read_bytes() == old and not list(store.parent.glob("*.tmp"))
+
+
+@pytest.mark.parametrize("command", ["report", "ceiling", "demo"])
+def test_report_ceiling_and_demo_refused_while_another_run_owns_out(tmp_path, capsys, command):
+    out = tmp_path / "out"
+    argv = {"report": ["report", str(tmp_path), "--out", str(out)],
+            "ceiling": ["ceiling", "--gt", str(tmp_path / "missing.npz"), "--out", str(out)],
+            "demo": ["demo", "--preset", "tiny", "--out", str(out)]}[command]
+    if command == "ceiling":  # it reads the store before it writes: give it one
+        from guide_bench.formats.gt_store import write_gt_store
+        from tests.metrics_helpers import V, block, make_store
+
+        write_gt_store(tmp_path / "missing.npz", make_store([{"gts": [(0, block(1, 2, 1, 2, 1, 2))],
+                                                             "cam": np.ones(V, bool)}]))
+    with held(out, command) as holder:
+        assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"is in use by `guide-bench {command}` (pid {holder.pid}" in err
+
+
+# the watchdog used where PR_SET_PDEATHSIG is missing: the child pretends not to be Linux
+WATCHDOG_CHILD = textwrap.dedent("""
+    import os, sys, time
+    sys.platform = "darwin"
+    from guide_bench.core.interrupt import worker_pool
+    def pid_then_sleep(_):
+        time.sleep(60)
+    with worker_pool(2) as pool:
+        pool.map_async(pid_then_sleep, range(2))
+        time.sleep(60)
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_watchdog_ends_workers_of_a_killed_parent_without_prctl(tmp_path):
+    child = subprocess.Popen([sys.executable, "-c", WATCHDOG_CHILD], cwd=REPO, stderr=subprocess.PIPE,
+                             text=True)
+    deadline = time.monotonic() + 60
+    while len(workers := _children(child.pid)) < 2:
+        assert child.poll() is None and time.monotonic() < deadline, child.communicate()
+        time.sleep(0.05)
+    time.sleep(0.5)
+    child.kill()
+    _, err = child.communicate(timeout=10)
+    deadline = time.monotonic() + 5
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        assert not any(_alive(w) for w in workers), "workers outlived their killed parent"
+        assert "Traceback" not in err
+    finally:
+        for w in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(w, signal.SIGKILL)
+
+
+# build-gt whose worker on the third sample is killed (as the out-of-memory killer would)
+OOM_CHILD = textwrap.dedent("""
+    import os, signal, sys
+    import gt_builder.runner as runner
+    real = runner.process_sample
+    def dies_on_third(sample, *a, **k):
+        if sample.token == "tok02":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(sample, *a, **k)
+    runner.process_sample = dies_on_third
+    from guide_bench.cli import main
+    raise SystemExit(main(sys.argv[1:]))
+""")
+
+
+def test_a_killed_worker_stops_the_run_with_one_line_instead_of_a_hang(tmp_path):
+    samples, occ3d, infos = small_dataset(tmp_path / "data", n_samples=8)
+    out = tmp_path / "gt"
+    args = ["build-gt", "--infos", str(infos), "--occ3d", str(occ3d), "--out", str(out), "--workers", "2",
+            "--no-progress"]
+    run = subprocess.run([sys.executable, "-c", OOM_CHILD, *args], cwd=REPO, capture_output=True, text=True,
+                         timeout=60, env=dict(os.environ, NUMBA_NUM_THREADS="1"))
+    assert run.returncode == 1, run.stderr
+    assert run.stderr.strip().splitlines() == [
+        "guide-bench build-gt: error: a worker process ended in the middle of its work (killed by SIGKILL); "
+        "stopped, rerun the command"]
+    assert not (out / LOCK_NAME).exists()
+    assert build(samples, out).ok  # and the rerun completes

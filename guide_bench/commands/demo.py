@@ -10,6 +10,7 @@ from pathlib import Path
 from guide_bench.baseline import NAME as RUN_NAME
 from guide_bench.baseline_semantic import NAME as SEMANTIC_RUN
 from guide_bench.commands._args import at_least
+from guide_bench.core.errors import UserError
 
 HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baselines, score, report"
 DESCRIPTION = """\
@@ -134,8 +135,14 @@ def _model_runs(out: Path) -> list[tuple[Path, list[str], Path | None]]:
 
 def run(args) -> int:
     from guide_bench.cli import build_parser
+    from guide_bench.core.outdir import own_out_dir
 
     out = Path(args.out).resolve()
+    with own_out_dir(out, "demo"):  # one demo per OUT; each stage also owns its own directory
+        return _run(args, out, build_parser)
+
+
+def _run(args, out: Path, build_parser) -> int:
     data, gt, run_dir, report_dir = out / "dataset", out / "gt", out / "runs" / RUN_NAME, out / "report"
     preds = run_dir / "predictions.pkl"
     sem_dir = out / "runs" / SEMANTIC_RUN
@@ -159,7 +166,7 @@ def run(args) -> int:
         a = parser.parse_args(argv)
         code = a._run(a)
         if code:
-            raise ValueError(f"`guide-bench {' '.join(argv)}` failed with exit code {code}")
+            raise UserError(f"`guide-bench {' '.join(argv)}` failed with exit code {code}")
 
     def dataset():
         from guide_bench.synth import generate

@@ -49,6 +49,8 @@ import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from guide_bench.core.errors import UserError
+
 try:
     import fcntl
 except ImportError:  # pragma: no cover - not POSIX: O_EXCL creation and a pid check instead
@@ -64,7 +66,7 @@ STAGING_PREFIX = ".staging-"
 _HELD: dict[Path, OutDirLock] = {}  # locks this process holds, by resolved OUT (re-entrant)
 
 
-class OutDirInUse(ValueError):
+class OutDirInUse(UserError):
     """OUT is held by another live run (a user error: one line, exit 1)."""
 
 
@@ -93,7 +95,6 @@ class OutDirLock:
         self.out, self.command = Path(out), command
         self.path = Path(lock_path) if lock_path is not None else self.out / LOCK_NAME
         self._fd: int | None = None
-        self._depth = 0
 
     @property
     def info(self) -> dict:
@@ -180,17 +181,15 @@ def _parse(data: bytes) -> dict | None:
 def own_out_dir(out: str | os.PathLike, command: str) -> Iterator[OutDirLock]:
     """Create OUT if missing and hold its lock for the block (see the module docstring): refused
     with ``OutDirInUse`` while another live run holds it. On acquisition, a replacement a killed
-    run left half done is finished and the temps of dead runs are removed. Re-entrant within one
-    process (a command run by another command into the same OUT)."""
+    run left half done is finished and the temps of dead runs are removed; an OUT created here
+    and still empty at the end is removed again. Re-entrant within one process (a command run
+    by another command into the same OUT)."""
+    created = not Path(out).exists()
     Path(out).mkdir(parents=True, exist_ok=True)
     key = Path(out).resolve()
     held = _HELD.get(key)
     if held is not None:
-        held._depth += 1
-        try:
-            yield held
-        finally:
-            held._depth -= 1
+        yield held
         return
     lock = OutDirLock(out, command).acquire()
     _HELD[key] = lock
@@ -201,6 +200,9 @@ def own_out_dir(out: str | os.PathLike, command: str) -> Iterator[OutDirLock]:
     finally:
         _HELD.pop(key, None)
         lock.release()
+        if created:  # a run that wrote nothing (refused input) leaves no empty OUT behind
+            with contextlib.suppress(OSError):
+                Path(out).rmdir()
 
 
 def file_lock_path(path: str | os.PathLike) -> Path:
@@ -306,7 +308,8 @@ def stage_and_replace(out: str | os.PathLike, names: Iterable[str]) -> Iterator[
         _remove(staging)
         raise
     new = sorted(p.relative_to(staging).as_posix() for p in staging.rglob("*") if p.is_file())
-    old = {p.relative_to(out).as_posix() for pat in names for p in out.glob(pat) if p.is_file()}
+    old = {p.relative_to(out).as_posix() for pat in names for p in out.glob(pat)
+           if p.is_file() and not p.relative_to(out).parts[0].startswith(".")}  # not the lock, temps
     record = {"staging": staging.name, "new": new, "remove": sorted(old - set(new))}
     tmp = out / f".{COMMIT_NAME}.{secrets.token_hex(4)}.tmp"
     tmp.write_text(json.dumps(record, indent=1))
@@ -329,7 +332,7 @@ def _finish_commit(out: Path) -> None:
         path.unlink()
         return
     if not staging.name.startswith(STAGING_PREFIX) or any(".." in Path(n).parts for n in new + remove):
-        raise ValueError(f"{path}: not a commit record written by guide-bench; remove it")
+        raise UserError(f"{path}: not a commit record written by guide-bench; remove it")
     resumed = 0
     for name in new:
         src = staging / name

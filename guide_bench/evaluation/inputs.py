@@ -42,6 +42,7 @@ class Inputs:
     loaders: dict = field(default_factory=dict)  # grid name -> (sample -> tuple)
     poses: object | None = None
     occ3d: object | None = None  # the Occ3D gts tree (--occ3d)
+    panoptic_gt: Path | None = None  # the GT tree with instances voxel PQ reads, if it runs
     notes: list[str] = field(default_factory=list)
     nusc: object | None = None  # the devkit's NuScenes tables (--nusc)
     ray_kind: str = ""  # what the ray metrics' prediction grids are (recorded in the summary)
@@ -93,7 +94,33 @@ def open_inputs(o: EvalOptions) -> Inputs:
         _paint_instances(inputs, background)
     if o.ray is not None:
         _open_rays(inputs)
+    if o.occ3d is not None:
+        _open_panoptic(inputs)
     return inputs
+
+
+def _open_panoptic(inputs: Inputs) -> None:
+    """Voxel PQ runs beside the semantic metrics when a GT tree with instances is at hand (a
+    sparseocc GT store's directory, or a sparseocc --ray-gt) and the predictions carry instances."""
+    from metrics.ray_eval import GTSource, ray_config
+
+    o, store = inputs.options, inputs.store
+    candidates = []
+    if store is not None and store.meta.get("convention") == "sparseocc":
+        candidates.append(inputs.store_path.parent)
+    if o.ray is not None and o.ray.gt is not None:
+        candidates.append(Path(o.ray.gt))
+    cfg = ray_config(inputs.protocol)
+    trees = [t for t in (GTSource(c, cfg) for c in candidates) if t.with_instances]
+    if not trees or not inputs.n_samples:
+        return
+    if inputs.semantic_preds is not None:
+        first = next((t for t in inputs.tokens if t in inputs.semantic_preds), None)
+        if first is None or inputs.semantic_preds.get(first)[1] is None:
+            return  # semantic grids without instances: no voxel PQ
+    tree = trees[0]
+    inputs.panoptic_gt = tree.root
+    inputs.loaders["pano_gt"] = lambda s: tree.get(s.scene, s.token)
 
 
 def _open_nusc(inputs: Inputs) -> None:
@@ -103,7 +130,13 @@ def _open_nusc(inputs: Inputs) -> None:
 
     n, preds = inputs.options.nusc, inputs.preds
     inputs.nusc = load_nusc(n.dataroot, n.version)
-    split_samples(inputs.nusc, n.split)
+    in_split = {s.token for s in split_samples(inputs.nusc, n.split)}
+    if inputs.store is not None and set(inputs.tokens) != in_split:
+        extra = sorted(set(inputs.tokens) - in_split)
+        raise UserError(f"--nusc {n.dataroot} --split {n.split}: the split has {len(in_split)} samples, "
+                        f"the GT store {inputs.store_path} {inputs.n_samples}"
+                        + (f" ({len(extra)} not in the split, e.g. {extra[0]})" if extra else "")
+                        + "; build the GT store of the same split")
     if n.detection_json is None and n.tracking_json is None and not preds.has_detections:
         raise UserError(f"--nusc given but {preds.where} has no 'detections' (boxes) in any sample and no "
                         "results JSON was passed: nothing to evaluate with the nuScenes devkit")
@@ -136,6 +169,9 @@ def _instance_inputs(o: EvalOptions, store, store_path) -> Inputs:
         preds.materialize(voxelizer(o.splat, protocol, grid), grid)
     elif o.splat is not None:
         raise UserError(f"--splat {o.splat}: {o.preds} holds voxel predictions, not Gaussians; drop --splat")
+    from guide_bench.formats.dataset_id import check_same_dataset
+
+    check_same_dataset(store.meta, preds.meta, str(store_path), str(o.preds))  # same nuScenes tables
     n_missing = preds.check_coverage(store.sample_token.tolist(), o.allow_missing)
     scoring, scoring_store, notes = protocol, store, []
     if o.fine:
@@ -216,10 +252,11 @@ def _open_rays(inputs: Inputs) -> None:
         raise UserError("--ray needs --ray-gt DIR (the Occ3D gts or a sparseocc build-gt output): the GT "
                         f"store {inputs.store_path} was built in the "
                         f"{inputs.store.meta.get('convention')!r} convention")
-    if inputs.occ3d is not None and Path(gt_dir).resolve() == inputs.occ3d.root.resolve():
+    ray_gt = GTSource(gt_dir, cfg)
+    if not ray_gt.with_instances and inputs.occ3d is not None \
+            and Path(gt_dir).resolve() == inputs.occ3d.root.resolve():
         inputs.loaders["ray_gt"] = lambda s: (s.grid("occ3d_gt").semantics, None)  # one read of the file
     else:
-        ray_gt = GTSource(gt_dir, cfg)
         inputs.loaders["ray_gt"] = lambda s: ray_gt.get(s.scene, s.token)
     if r.preds is not None:
         source = SparseOccPredictions(r.preds, cfg)

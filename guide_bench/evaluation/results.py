@@ -61,6 +61,9 @@ def assemble(inputs: Inputs, accs: dict, workdir: Path, t0: float) -> Evaluation
         from metrics.occ3d_semantic import semantic_blocks
 
         summary["semantic"], details["semantic"] = semantic_blocks(accs["semantic"].result())
+    if "panoptic" in accs:
+        summary["panoptic"] = accs["panoptic"].result().compute()
+        summary["panoptic"]["gt"] = str(inputs.panoptic_gt.resolve())
     if "analysis" in accs:
         from metrics.analysis_output import build_analysis
 
@@ -115,6 +118,10 @@ def _inputs_block(inputs: Inputs) -> dict:
         for key, path in (("detection_json", n.detection_json), ("tracking_json", n.tracking_json)):
             if path is not None:
                 block["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
+    if o.occ3d is not None:
+        block["occ3d"] = {"path": str(Path(o.occ3d).resolve()), "mask": o.mask}
+    if inputs.semantic_preds is not None:
+        block["predictions"]["layout"] = inputs.semantic_preds.layout
     if "ray" in inputs.hashes:
         block["ray"] = inputs.hashes["ray"]
     return block
