@@ -40,7 +40,7 @@ def gt_store_labels(named_summaries, mixed_gt: bool = False,
 # Summary fields that are not numbers of the run: the protocol is its configuration (named by the
 # ``protocol`` column), as are the Occ3D metrics' choices (their mask is the ``semantic_mask``
 # column); the intervals become ``<key>_lo`` / ``<key>_hi`` columns.
-_NOT_FLATTENED = ("protocol", "bootstrap.ci95", "semantic.protocol")
+_NOT_FLATTENED = ("protocol", "bootstrap.ci95", "semantic.protocol", "panoptic.protocol")
 
 
 def summary_frame(named_summaries) -> pd.DataFrame:

@@ -208,6 +208,10 @@ def numeric_leaves(node, prefix=""):
         yield prefix, node
 
 
+# the protocol's configuration and the Occ3D blocks' choices: not numbers of the run, no columns
+CONFIGURATION = ("protocol.", "semantic.protocol.", "panoptic.protocol.")
+
+
 def assert_every_number_reaches_the_frame(run_dir):
     """Every number of the run's metrics_summary.json outside the protocol's configuration is a
     column of results.load(run).summary() with the same value; intervals as _lo/_hi; and the GT
@@ -216,7 +220,7 @@ def assert_every_number_reaches_the_frame(run_dir):
     row = results.load(run_dir).summary().iloc[0]
     n = 0
     for path, v in numeric_leaves(s):
-        if path.startswith("protocol.") or (v is None and "." not in path):  # a block not computed
+        if path.startswith(CONFIGURATION) or (v is None and "." not in path):  # a block not computed
             continue
         if path.startswith("bootstrap.ci95."):
             if v is None:  # no interval (every replicate NaN): no column, asserted below

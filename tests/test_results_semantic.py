@@ -13,7 +13,7 @@ import pytest
 
 from guide_bench import results
 from tests.semantic_helpers import P, make_semantic_runs
-from tests.test_results_api import numeric_leaves
+from tests.test_results_api import CONFIGURATION, numeric_leaves
 
 FREE = P.occ3d_index("free")
 NAMES = list(P.occ3d_classes)
@@ -166,7 +166,7 @@ def test_summary_frame_of_a_semantic_only_run(sem_runs):
     row = results.load(sem_runs / "sem").summary().iloc[0]
     n = 0
     for path, v in numeric_leaves(s):
-        if path.startswith(("protocol.", "semantic.protocol.")) or (v is None and "." not in path):
+        if path.startswith(CONFIGURATION) or (v is None and "." not in path):
             continue
         assert row[path] == v or (v is None and math.isnan(row[path])), path
         n += 1
