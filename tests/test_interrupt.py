@@ -182,8 +182,9 @@ def test_ceiling_and_demo_interrupt_messages(tiny, tmp_path, monkeypatch, capsys
     monkeypatch.setattr(baseline, "write_baseline", _raise_on_call(1, baseline.write_baseline))
     from guide_bench.commands import demo
 
-    # 5 + predict (Gaussians and boxes in one pass) + 2 scores, + predict and score untrained
-    stages = 10 if demo._has_model() else 5
+    # 7 (the semantic baseline and its score among them) + predict (Gaussians and boxes in one
+    # pass) + 2 scores, + predict and score untrained
+    stages = 12 if demo._has_model() else 7
     assert main(["demo", "--preset", "tiny", "--out", str(tmp_path / "demo"), "--no-progress"]) == 130
     assert capsys.readouterr().err.splitlines()[-1] == \
         f"guide-bench demo: interrupted after 2 of {stages} stages; rerun to resume"
