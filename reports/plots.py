@@ -462,10 +462,13 @@ def row_shares(confusion) -> np.ndarray:
 
 
 def share_text(v: float) -> str:
-    """A cell's label: the share x100 rounded, ``<1`` for a non-zero share under 0.5%, empty for 0."""
+    """A cell's label: the share x100 rounded; ``<1`` for a non-zero share under 0.5% and ``>99``
+    for one over 99.5% but not all (so rounding never hides the rest of the row); empty for 0."""
     if not np.isfinite(v) or v == 0:
         return ""
-    return "<1" if 100 * v < 0.5 else f"{100 * v:.0f}"
+    if 100 * v < 0.5:
+        return "<1"
+    return ">99" if 99.5 <= 100 * v and v < 1 else f"{100 * v:.0f}"
 
 
 def plot_confusion(confusion, classes, path, title: str, free: str = "free") -> Path:

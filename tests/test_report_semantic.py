@@ -130,6 +130,7 @@ def test_confusion_figure_artists(sem_runs, tmp_path, figures):
 def test_confusion_plot_of_a_hand_built_matrix(tmp_path, figures):
     # rows: GT a (10 voxels: 7 a, 2 b, 1 free), b (none), free (1000: 1 a, 999 free)
     cm = np.array([[7, 2, 1], [0, 0, 0], [1, 0, 999]])
+    assert [plots.share_text(v) for v in (1.0, 0.996, 0.994, 0.004, 0.0)] == ["100", ">99", "99", "<1", ""]
     plots.plot_confusion(cm, ["a", "b", "free"], tmp_path / "c.png", "t")
     ax = figures["c.png"].axes[0]
     image = next(a for a in ax.get_children() if isinstance(a, AxesImage))
@@ -138,7 +139,7 @@ def test_confusion_plot_of_a_hand_built_matrix(tmp_path, figures):
     np.testing.assert_allclose(arr[0], [7 / 10, 2 / 10, 1 / 10])
     np.testing.assert_allclose(arr[2], [1 / 1000, 0, 999 / 1000])
     texts = sorted((round(t.get_position()[1]), round(t.get_position()[0]), t.get_text()) for t in ax.texts)
-    assert texts == [(0, 0, "70"), (0, 1, "20"), (0, 2, "10"), (2, 0, "<1"), (2, 2, "100")]
+    assert texts == [(0, 0, "70"), (0, 1, "20"), (0, 2, "10"), (2, 0, "<1"), (2, 2, ">99")]
     assert [t.get_text() for t in ax.get_yticklabels()] == ["a (10)", "b (no GT)", "free (1,000)"]
 
 
