@@ -265,6 +265,9 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
     from guide_bench.formats.predictions import read_predictions
 
     run_dir = Path(run_dir)
+    if summary.get("occupancy") is None:
+        raise UserError(f"{run_dir}: a semantic-only run (scored with --occ3d, without --gt): it has no "
+                        "instance predictions to draw")
     protocol = protocol_from_dict(summary["protocol"], f"{run_dir / 'metrics_summary.json'}: protocol")
     if gt is None or predictions is None:
         rec_gt, rec_preds = run_inputs(summary, run_dir)

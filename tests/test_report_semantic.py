@@ -163,3 +163,12 @@ def test_an_undefined_class_is_missing_and_said(sem_runs):
     row = next(line for line in md.splitlines() if line.startswith("| x |")).split(" | ")
     assert row[1 + 3 + NAMES.index("trailer")] == "–"
     assert "x: no GT and no prediction of trailer anywhere: – and left out of its mIoU." in md
+
+
+def test_show_refuses_a_semantic_only_run_in_one_line(sem_runs, tmp_path, capsys):
+    for sample in ("0", "worst:1"):
+        out = str(tmp_path / "x.png")
+        assert main(["show", str(sem_runs / "sem"), "--sample", sample, "--out", out]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and ("semantic-only run" in err[0] or "no run has instance occupancy" in err[0])
+    assert not (tmp_path / "x.png").exists()

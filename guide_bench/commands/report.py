@@ -10,7 +10,8 @@ from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
 DESCRIPTION = """\
-Read RUN_DIR/metrics_summary.json (and metrics_details.json for PR curves) of each run and
+Read RUN_DIR/metrics_summary.json (and metrics_details.json for PR curves and the Occ3D
+confusion matrices) of each run and
 write, into --out: report.md (every table and plot), tables/*.md and *.csv (raw values),
 tables.json and plots/*.png. Runs are rows; --paper-rows adds the GUIDE paper's reported
 figures, marked as reported. --gt and --predictions add a bird's-eye view of one sample.
