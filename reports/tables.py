@@ -272,13 +272,16 @@ def semantic_table(runs, p: Protocol) -> Table:
             Column(("semantic", "fscore", "F"), "F-score")]
     cols += [Column(("semantic", "IoU_per_class", c), c) for c in classes]
     setting, notes = _semantic_setting(runs)
+    t = {f"{v:g}" for r in _semantic_runs(runs)
+         for v in r.summary["semantic"]["protocol"]["fscore_thresholds_m"].values()}
     notes = [f"mIoU: Occ3D's Metric_mIoU, one (GT, prediction) confusion matrix summed over the split, "
              f"IoU = TP / (TP + FP + FN) per class, the mean over the {len(classes)} classes shown (free is "
              "in the matrix, so a class predicted on free GT is a false positive, but it is not averaged); "
              "a class without GT and prediction anywhere is – and left out of the mean. Geometry IoU: "
              "occupied (any class but free) against free on the same voxels. F-score: Metric_FScore "
-             "(voxel centres, 0.6 m, the mean over samples). Classes are named by their Occ3D label id "
-             "(docs/occ3d_metrics.md: the challenge kit prints some per-class lines under other names).",
+             f"(voxel centres, {'/'.join(sorted(t))} m, the mean over samples). Classes are named by their "
+             "Occ3D label id (docs/occ3d_metrics.md: the challenge kit prints some per-class lines under "
+             "other names).",
              *notes]
     for r in _semantic_runs(runs):
         nan = r.summary["semantic"].get("nan_classes") or []
@@ -296,6 +299,11 @@ def semantic_distance_table(runs) -> Table:
             for key, head in ((("mIoU",), "mIoU"), (("geometry", "IoU"), "geometry IoU"))
             for i, lab in enumerate(rings)]
     setting, notes = _semantic_setting(runs)
+    for r in _semantic_runs(runs):
+        own = [ring_label(*b["range_m"]) for b in r.summary["semantic"]["per_distance_bin"]]
+        if own != rings:
+            notes.append(f"{r.name}: scored with other rings ({', '.join(own)}); its columns are its rings "
+                         "in order, not the headers'.")
     return Table("semantic_distance", f"Occ3D mIoU and geometry IoU by BEV distance of the voxel centre: "
                  f"{setting}", cols, _rows(runs, cols, False),
                  ["Each ring has its own confusion matrix; the rings partition the scored voxels.", *notes])

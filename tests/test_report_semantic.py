@@ -172,3 +172,18 @@ def test_show_refuses_a_semantic_only_run_in_one_line(sem_runs, tmp_path, capsys
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and ("semantic-only run" in err[0] or "no run has instance occupancy" in err[0])
     assert not (tmp_path / "x.png").exists()
+
+
+def test_the_rings_table_says_when_a_run_has_other_rings(sem_runs):
+    a = json.loads((sem_runs / "sem" / "metrics_summary.json").read_text())
+    b = json.loads(json.dumps(a))
+    b["semantic"]["per_distance_bin"] = b["semantic"]["per_distance_bin"][:2]
+    b["semantic"]["per_distance_bin"][1]["range_m"] = [20.0, None]
+    t = tables.semantic_distance_table([tables.Run("a", a), tables.Run("b", b)])
+    assert [c.header for c in t.columns][:4] == ["mIoU 0-20 m", "mIoU 20-30 m", "mIoU 30-40 m", "mIoU >=40 m"]
+    note = ("b: scored with other rings (0-20 m, >=20 m); its columns are its rings in order, "
+            "not the headers'.")
+    assert note in t.notes
+    assert t.value("b", "semantic.per_distance_bin.2.mIoU") is None  # it has two rings
+    fscore = tables.to_markdown(tables.semantic_table([tables.Run("a", a)], P))
+    assert "Metric_FScore (voxel centres, 0.6 m, the mean over samples)" in fscore
