@@ -101,9 +101,10 @@ def _timed(factory, name: str, spent: dict):
 def _reference(gt_dir: Path, pred_dir: Path, n: int) -> float:
     """Seconds a sample of the restated released Metric_mIoU + Metric_FScore (camera mask)."""
     from benchmarks.reference.occ3d_metrics import KitFScore, KitMIoU
+    from guide_bench.core.protocol import load_protocol
     from guide_bench.formats.occ3d import Occ3DTree
 
-    tree = Occ3DTree(gt_dir)
+    tree = Occ3DTree(gt_dir, load_protocol())
     from benchmarks.bench_occ3d import _kd_nearest
 
     tree_name, nearest = _kd_nearest()

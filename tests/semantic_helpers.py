@@ -21,7 +21,7 @@ def make_semantic_runs(d):
                  str(d / "data" / "gts"), "--out", str(d / "gt"), "--workers", "1", "--no-progress"]) == 0
     store = read_gt_store(d / "gt" / "gt_store_val.npz")
     write_semantic_baseline(store, d / "data" / "gts", d / "sem", seed=0, protocol=P)
-    write_baseline(store, d / "inst.pkl", seed=0)
+    write_baseline(store, d / "inst.pkl", P, seed=0)
     gts, runs = str(d / "data" / "gts"), d / "runs"
     commands = {"sem": [str(d / "sem"), "--occ3d", gts],
                 "sem-lidar": [str(d / "sem"), "--occ3d", gts, "--mask", "lidar"],

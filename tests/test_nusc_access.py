@@ -209,7 +209,7 @@ def test_the_commands_end_to_end_with_split_val_on_the_mini_layout(mini, tmp_pat
     assert main(["build-gt", *common, "--occ3d", str(mini / "gts"), "--split", "val", "--out", str(gt),
                  "--convention", "sparseocc", "--workers", "1", "--no-progress"]) == 0
     store = read_gt_store(gt / "gt_store_val.npz")
-    write_baseline(store, tmp_path / "p.pkl", seed=0)
+    write_baseline(store, tmp_path / "p.pkl", P, seed=0)
     out = tmp_path / "run"
     assert main(["score", str(tmp_path / "p.pkl"), "--gt", str(gt), "--out", str(out), *common,
                  "--split", "val", "--ray", "--no-progress"]) == 0

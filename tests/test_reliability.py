@@ -521,11 +521,11 @@ def test_tracking_bytes_do_not_depend_on_string_hashing(tmp_path, monkeypatch):
                                 showcase_first=False)
     monkeypatch.setitem(dataset.PRESETS, "eight", eight)
     data = tmp_path / "data"
-    synth.generate(data, "eight", sensor_files=False)
+    synth.generate(data, load_protocol(), "eight", sensor_files=False)
     assert main(["build-gt", "--nusc", str(data), "--occ3d", str(data / "gts"), "--out", str(tmp_path / "gt"),
                  "--no-progress", "--workers", "1"]) == 0
-    write_baseline(read_gt_store(tmp_path / "gt"), tmp_path / "base.pkl")
-    preds = read_predictions(tmp_path / "base.pkl")
+    write_baseline(read_gt_store(tmp_path / "gt"), tmp_path / "base.pkl", load_protocol())
+    preds = read_predictions(tmp_path / "base.pkl", load_protocol())
     samples = split_samples(load_nusc(data, "v1.0-trainval"), "val")
     tracking_json = tmp_path / "results_nusc_tracking.json"
     write_results(tracking_json, build_results({t: preds.detections(t) for t in preds.tokens}, samples,
@@ -584,7 +584,7 @@ def test_synth_sigterm_stops_its_spawn_workers_and_resumes(tmp_path):
     from guide_bench.synth.dataset import PARTS_DIR
 
     ref, out = tmp_path / "ref", tmp_path / "out"
-    synth.generate(ref, "tiny", sensor_files=False)
+    synth.generate(ref, P, "tiny", sensor_files=False)
     cmd = ["synth", "--out", str(out), "--preset", "tiny", "--no-sensor-files", "--workers", "2",
            "--no-progress"]
     child = subprocess.Popen([sys.executable, "-m", "guide_bench", *cmd], cwd=REPO,
@@ -608,7 +608,7 @@ def test_synth_sigterm_stops_its_spawn_workers_and_resumes(tmp_path):
     time.sleep(3.0)  # a worker that outlived its parent would write its part now
     assert not any(_alive(w) for w in workers)
     assert (sorted((out / PARTS_DIR).glob("*.pkl")) if (out / PARTS_DIR).exists() else []) == parts
-    synth.generate(out, "tiny", sensor_files=False)
+    synth.generate(out, P, "tiny", sensor_files=False)
     assert tree_bytes(out) == tree_bytes(ref)
 
 

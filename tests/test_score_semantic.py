@@ -113,7 +113,7 @@ def test_voxel_pq_with_a_sparseocc_gt_equals_the_restated_release(tiny, tmp_path
                  "--out", str(tmp_path / "run"), "--no-progress"]) == 0
     s = json.loads((tmp_path / "run" / "metrics_summary.json").read_text())
     ref = SparseOccPanoptic(min_points=P.semantic.panoptic_min_segment_voxels)
-    tree = Occ3DTree(d / "data" / "gts")
+    tree = Occ3DTree(d / "data" / "gts", P)
     for scene, token in tree.samples:
         g = np.load(gt / scene / token / "labels.npz")
         p = np.load(d / "sem" / f"{token}.npz")

@@ -190,7 +190,8 @@ def _run(args, out: Path, call) -> int:
 
         if sem_preds.exists():  # no grid of an earlier seed may stay among the new ones
             shutil.rmtree(sem_preds)
-        write_semantic_baseline(read_gt_store(store_path), gts, sem_preds, seed=args.seed)
+        write_semantic_baseline(read_gt_store(store_path), gts, sem_preds, load_protocol(DEFAULT_PROTOCOL),
+                                seed=args.seed)
 
     def report():
         from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol

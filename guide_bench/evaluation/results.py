@@ -119,12 +119,31 @@ def _inputs_block(inputs: Inputs) -> dict:
             if path is not None:
                 block["nusc"][key] = {"path": str(Path(path).resolve()), "sha256": sha256_file(path)}
     if o.occ3d is not None:
-        block["occ3d"] = {"path": str(Path(o.occ3d).resolve()), "mask": o.mask}
+        tree = inputs.occ3d
+        names = [tree.path(s, t).relative_to(tree.root) for s, t in tree.samples]
+        block["occ3d"] = {"path": str(Path(o.occ3d).resolve()), "mask": o.mask,
+                          "listing_sha256": _listing_sha256(tree.root, names)}
     if inputs.semantic_preds is not None:
-        block["predictions"]["layout"] = inputs.semantic_preds.layout
+        sp = inputs.semantic_preds
+        block["predictions"]["layout"] = sp.layout
+        block["predictions"]["listing_sha256"] = _listing_sha256(sp.root, [sp.files[t].relative_to(sp.root)
+                                                                          for t in sp.tokens])
     if "ray" in inputs.hashes:
         block["ray"] = inputs.hashes["ray"]
     return block
+
+
+def _listing_sha256(root: Path, names: list[Path]) -> str:
+    """A fingerprint of a directory of per-sample files: sha256 of each file's relative name, size
+    and modification time, in sorted order (what tells two trees apart without reading them all
+    twice; the files' bytes are read by the walk itself)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(names):
+        st = (root / name).stat()
+        h.update(f"{name.as_posix()}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
 
 
 def _devkit(inputs: Inputs, boxes, workdir: Path) -> dict:
