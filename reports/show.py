@@ -117,13 +117,43 @@ def outcome_voxels(view: SampleView) -> dict[str, np.ndarray]:
     return {"TP": tp, "FP": np.setdiff1d(pred_all, tp), "missed": np.setdiff1d(gt_all, tp)}
 
 
+def _first_outcome(cells: list[np.ndarray], n_cells: int) -> np.ndarray:
+    """(n_cells,) int8: per cell the position in ``cells`` of the first list holding it, -1 none."""
+    out = np.full(n_cells, -1, np.int8)
+    for k in reversed(range(len(cells))):  # the first written last: it wins
+        out[cells[k]] = k
+    return out
+
+
 def outcome_columns(view: SampleView) -> np.ndarray:
     """(nx, ny) int8: per column the index in OUTCOMES of the first outcome it holds, -1 none."""
     nx, ny, nz = view.shape
-    out = np.full(nx * ny, -1, np.int8)
-    for k in reversed(range(len(OUTCOMES))):  # TP last: it wins
-        out[np.unique(outcome_voxels(view)[OUTCOMES[k]] // nz)] = k
-    return out.reshape(nx, ny)
+    vox = outcome_voxels(view)
+    return _first_outcome([vox[k] // nz for k in OUTCOMES], nx * ny).reshape(nx, ny)
+
+
+def _side_cells(vox: np.ndarray, shape) -> np.ndarray:
+    """The (x, z) cells ``x * nz + z`` of linear voxel indices: the voxels seen from the side."""
+    nx, ny, nz = shape
+    v = np.asarray(vox, np.int64)
+    return (v // (ny * nz)) * nz + v % nz
+
+
+def outcome_profile(view: SampleView) -> np.ndarray:
+    """(nx, nz) int8: per (x, z) cell, the index in OUTCOMES of the first outcome of any voxel of
+    that row across y (the side view), -1 none."""
+    nx, _, nz = view.shape
+    vox = outcome_voxels(view)
+    return _first_outcome([_side_cells(vox[k], view.shape) for k in OUTCOMES], nx * nz).reshape(nx, nz)
+
+
+def _outcome_image(codes: np.ndarray, colours) -> np.ndarray:
+    """RGBA image of an int8 code array: code k in ``colours[k]``, transparent where -1."""
+    from matplotlib.colors import to_rgba
+
+    table = np.zeros((len(colours) + 1, 4))
+    table[:-1] = [to_rgba(c) for c in colours]
+    return table[codes]  # -1 picks the last row: transparent
 
 
 def counts(view: SampleView) -> dict[str, int]:
@@ -142,24 +172,20 @@ def _centre(vox, view: SampleView) -> tuple[float, float]:
     return y0 + (ys.mean() + 0.5) * (y1 - y0) / ny, x0 + (xs.mean() + 0.5) * (x1 - x0) / nx
 
 
-def draw_bev(ax, view: SampleView, title: str | None = None) -> dict[str, int]:
+def draw_bev(ax, view: SampleView, title: str | None = None, legend: bool = True) -> dict[str, int]:
     """Draw the panel into ``ax``; returns :func:`counts`. Artists: the background and outcome
     images (gids ``background``, ``outcomes``), GT outlines (``gt-outline:<i>``), labels
     (``gt:<i> pred:<k>`` a matched pair, ``gt:<i>`` a missed GT, ``pred:<k>`` a false positive),
-    rings (``ring:<m>``)."""
+    rings (``ring:<m>``); ``legend``: the panel's own legend (a figure draws one for all panels)."""
     from matplotlib.collections import LineCollection
-    from matplotlib.colors import to_rgba
-    from matplotlib.patches import Circle, Patch
+    from matplotlib.patches import Circle
 
     (x0, y0, _), (x1, y1, _) = view.grid_range
     extent = (y0, y1, x0, x1)  # x forward up, y left to the left: rows of the images are x
     n = counts(view)
     bg = plots._background_image(view.shape, view.camera_columns)
     ax.imshow(bg, origin="lower", extent=extent, interpolation="nearest", zorder=0, gid="background")
-    cols = outcome_columns(view)
-    img = np.zeros((*cols.shape, 4))
-    for k, name in enumerate(OUTCOMES):
-        img[cols == k] = to_rgba(OUTCOME_COLOURS[name])
+    img = _outcome_image(outcome_columns(view), [OUTCOME_COLOURS[k] for k in OUTCOMES])
     ax.imshow(img, origin="lower", extent=extent, interpolation="nearest", zorder=1, gid="outcomes")
     for i, (_, vox) in enumerate(view.gt):
         if len(vox):
@@ -195,13 +221,47 @@ def draw_bev(ax, view: SampleView, title: str | None = None) -> dict[str, int]:
     t = view.match.threshold
     ax.set_title(title or f"sample {view.token}: at IoU > {t:g}, {n['tp']} TP, {n['fp']} FP, "
                           f"{n['fn']} missed of {len(view.gt)} GT", fontsize=9)
+    if legend:
+        ax.legend(handles=legend_handles(n), fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                  frameon=False)
+    return n
+
+
+def legend_handles(n: dict[str, int]) -> list:
+    """The instance panels' legend entries: the outcomes with their voxel counts, the GT outline,
+    the columns outside the camera view."""
+    from matplotlib.patches import Patch
+
     handles = [Patch(color=OUTCOME_COLOURS[k], label=f"{OUTCOME_LABELS[k]} ({n[f'{k}_voxels']})")
                for k in OUTCOMES]
-    handles += [Patch(facecolor="none", edgecolor="k", label="GT instance"),
-                Patch(facecolor=plots.OUTSIDE_CAMERA, edgecolor="0.6", lw=0.5,
-                      label="outside the camera view")]
-    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
-    return n
+    return handles + [Patch(facecolor="none", edgecolor="k", label="GT instance"),
+                      Patch(facecolor=plots.OUTSIDE_CAMERA, edgecolor="0.6", lw=0.5,
+                            label="outside the camera view")]
+
+
+def draw_profile(ax, view: SampleView) -> None:
+    """The side view (x forward up, z across): per (x, z) cell the first outcome of the voxels
+    of that row across y (TP, FP, missed, as the bird's-eye panel), GT instances outlined in x-z,
+    so a prediction floating above or sunk below its GT shows. Artists: the image ``profile`` and
+    the outlines ``gt-profile-outline:<i>``."""
+    from matplotlib.collections import LineCollection
+
+    nx, _, nz = view.shape
+    (x0, _, z0), (x1, _, z1) = view.grid_range
+    img = _outcome_image(outcome_profile(view), [OUTCOME_COLOURS[k] for k in OUTCOMES])
+    ax.imshow(img, origin="lower", extent=(z0, z1, x0, x1), interpolation="nearest", aspect="auto",
+              zorder=1, gid="profile")
+    side, side_range = (nx, nz, 1), ((x0, z0, 0.0), (x1, z1, 1.0))  # (x, z) cells as columns
+    for i, (_, vox) in enumerate(view.gt):
+        if len(vox):
+            segs = plots._outline_segments(_side_cells(vox, view.shape), side, side_range)  # (z, x)
+            ax.add_collection(LineCollection(segs, colors="k", linewidths=0.6, zorder=2,
+                                             gid=f"gt-profile-outline:{i}"))
+    ax.set_xlim(z0, z1)
+    ax.set_xlabel("z (m, up)")
+    ax.set_title("side view (all y)", fontsize=9)
+    ax.tick_params(labelleft=False)
+    ax.grid(axis="x", color="0.85", lw=0.5)
 
 
 def resolve_sample(store, spec: str) -> int:
@@ -285,15 +345,29 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
     return view, protocol, row
 
 
-def figure(view: SampleView, run_name: str, per_sample_row=None):
-    """A one-panel figure of ``view`` whose title names the run, the sample, its scene and its
-    headline numbers (from the run's per_sample.csv row when given)."""
-    fig, ax = plots.plt.subplots(figsize=(11, 8.4))
-    n = draw_bev(ax, view)
-    head = f"{run_name}: sample {view.token} (#{view.index}, {view.scene}), {len(view.gt)} GT"
+def headline(view: SampleView, run_name: str, n: dict, per_sample_row=None) -> str:
+    """The figure's title: the run, the sample (token, position, scene) and its numbers."""
+    head = (f"{run_name}: sample {view.token} (#{view.index}, {view.scene}); at IoU > "
+            f"{view.match.threshold:g} {n['tp']} TP, {n['fp']} FP, {n['fn']} missed of {len(view.gt)} GT")
     if per_sample_row is not None:
-        head += (f", crowding {per_sample_row['crowding_level']}, mIoU contribution "
+        head += (f"; crowding {per_sample_row['crowding_level']}, mIoU contribution "
                  f"{100 * float(per_sample_row['miou_contribution']):+.2f} (x100)")
-    fig.suptitle(head, fontsize=10)
-    fig.tight_layout()
+    return head
+
+
+def figure(view: SampleView, run_name: str, per_sample_row=None):
+    """The figure of one sample: the bird's-eye panel and beside it the side view (same x axis),
+    one legend, a title naming the run, the sample, its scene and its headline numbers (from the
+    run's per_sample.csv row when given). Laid out at fixed sizes (no text-measuring passes)."""
+    fig = plots.plt.figure(figsize=(11.5, 8.2))
+    gs = fig.add_gridspec(1, 2, width_ratios=(8, 1.9), wspace=0.04)
+    ax = fig.add_subplot(gs[0])
+    n = draw_bev(ax, view, legend=False)
+    side = fig.add_subplot(gs[1], sharey=ax)
+    draw_profile(side, view)
+    ax.set_title("bird's-eye view (a column shows the first of TP, FP, missed it holds)", fontsize=9)
+    fig.legend(handles=legend_handles(n), fontsize=8, loc="lower center", ncol=5, frameon=False,
+               bbox_to_anchor=(0.5, 0.0))
+    fig.suptitle(headline(view, run_name, n, per_sample_row), fontsize=10)
+    plots.fixed_layout(fig, left=0.8, right=0.2, bottom=1.1, top=0.6, wspace=0.04)
     return fig, n

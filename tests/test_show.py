@@ -79,6 +79,53 @@ def test_hand_built_sample_colours_each_outcome():
     plots.plt.close(fig)
 
 
+def test_the_side_view_shows_a_floating_prediction_above_its_gt():
+    """A car predicted 2 voxels too high (z 6..8 over GT z 4..6, IoU 0 so an FP) beside the hand
+    sample: in the side view its cells sit above the GT's outline, in the FP colour."""
+    view, car, ped, extra, fp = hand_view()
+    fig, side = plots.plt.subplots()
+    S.draw_profile(side, view)
+    img = next(im for im in side.images if im.get_gid() == "profile").get_array()
+    nz = SHAPE[2]
+    assert img.shape == (SHAPE[0], nz, 4)
+
+    def cells(outcome):
+        want = np.array(to_rgba(S.OUTCOME_COLOURS[outcome]))
+        return {(int(x), int(z)) for x, z in zip(*np.nonzero(np.all(np.isclose(img, want), axis=2)))}
+
+    # (x, z) of each block: x rows and z slices it spans (any y)
+    assert cells("TP") == {(x, z) for x in (100, 101) for z in (4, 5)}
+    assert cells("FP") == {(102, z) for z in (4, 5)} | {(130, 4)}
+    assert cells("missed") == {(80, z) for z in range(4, 8)}
+    assert {c.get_gid() for c in side.collections} == {"gt-profile-outline:0", "gt-profile-outline:1"}
+    # the car's outline runs at its z range: from z0 + 4 voxels to z0 + 6 voxels, metres
+    z0, v = P.grid.range_min[2], P.grid.voxel_size
+    segs = next(c for c in side.collections if c.get_gid() == "gt-profile-outline:0").get_segments()
+    zs = {round(float(z), 6) for seg in segs for z in np.asarray(seg)[:, 0]}
+    assert zs == {round(z0 + 4 * v, 6), round(z0 + 5 * v, 6), round(z0 + 6 * v, 6)}
+    plots.plt.close(fig)
+
+    store = make_store([{"gts": [(CAR, car)], "cam": np.ones(V, bool)}])
+    high = block(100, 102, 120, 122, 6, 8)
+    floating = S.sample_view(store, _preds({"tok0000": [(CAR, 0.9, high)]}), P, 0, 0.1)
+    prof = S.outcome_profile(floating)
+    fp_k, miss_k = S.OUTCOMES.index("FP"), S.OUTCOMES.index("missed")
+    assert {tuple(c) for c in np.argwhere(prof == fp_k)} == {(x, z) for x in (100, 101) for z in (6, 7)}
+    assert {tuple(c) for c in np.argwhere(prof == miss_k)} == {(x, z) for x in (100, 101) for z in (4, 5)}
+
+
+def test_the_figure_has_both_panels_one_legend_and_a_title_naming_everything():
+    view, *_ = hand_view()
+    fig, n = S.figure(view, "myrun")
+    bev, side = fig.axes
+    assert side.get_shared_y_axes().joined(bev, side)  # the same x (forward) axis
+    assert bev.get_legend() is None and side.get_legend() is None and len(fig.legends) == 1
+    title = fig._suptitle.get_text()
+    assert title.startswith("myrun: sample tok0000 (#0, ") and "1 TP, 1 FP, 1 missed of 2 GT" in title
+    assert "scene" in title or view.scene in title
+    plots.plt.close(fig)
+
+
 def test_a_tie_and_a_strict_threshold_match_as_the_metric():
     car = block(100, 102, 120, 122, 4, 6)
     half = car[:4]                                   # IoU 4 / 8 = 0.5 exactly
