@@ -264,6 +264,214 @@ def draw_profile(ax, view: SampleView) -> None:
     ax.grid(axis="x", color="0.85", lw=0.5)
 
 
+# ----------------------------------------------------------------------------- semantics
+
+SEM_OUTCOMES = ("correct", "wrong class", "missed", "false occupied")
+SEM_COLOURS = {"correct": "#009E73", "wrong class": "#D55E00", "missed": "#CC79A7",
+               "false occupied": "#E69F00"}  # Okabe-Ito bluish green, vermillion; as above for the others
+
+
+@dataclass
+class SemanticView:
+    """One sample's Occ3D semantics as the semantic metrics score them: flat GT and predicted
+    labels (a predicted ignore label already made free), and the scored voxels (the run's mask,
+    distance filter, GT not the ignore label)."""
+
+    token: str
+    shape: tuple[int, int, int]
+    grid_range: tuple[tuple[float, float, float], tuple[float, float, float]]
+    classes: tuple[str, ...]  # free last
+    gt: np.ndarray
+    pred: np.ndarray
+    scored: np.ndarray
+
+    @property
+    def free(self) -> int:
+        return len(self.classes) - 1
+
+
+def semantic_view(token: str, gt_labels, pred_sem, cfg) -> SemanticView:
+    """``gt_labels``: an Occ3D labels record; ``pred_sem``: the predicted label grid; ``cfg``: the
+    run's metrics.occ3d_semantic.SemanticConfig."""
+    from metrics.occ3d_semantic import _voxel_geometry, check_labels, combine_masks
+
+    g = check_labels(gt_labels.semantics, cfg, f"sample {token}: GT semantics").reshape(-1)
+    p = check_labels(pred_sem, cfg, f"sample {token}: predicted semantics").reshape(-1).copy()
+    p[p == cfg.ignore] = cfg.free  # "nothing predicted here" is scored as free
+    keep, _ = _voxel_geometry(cfg)
+    scored = combine_masks(gt_labels.mask_camera, gt_labels.mask_lidar, cfg.mask).reshape(-1) & keep
+    scored &= g != cfg.ignore
+    lo = tuple(cfg.range_min)
+    hi = tuple(a + n * cfg.voxel_size for a, n in zip(lo, cfg.shape))
+    return SemanticView(token, tuple(cfg.shape), (lo, hi), tuple(cfg.class_names), g, p, scored)
+
+
+def semantic_confusion(sv: SemanticView) -> np.ndarray:
+    """(C, C) int64 confusion[gt, pred] of the sample's scored voxels (the metric's matrix)."""
+    C = len(sv.classes)
+    m = sv.scored
+    code = sv.gt[m].astype(np.int64) * C + sv.pred[m]
+    return np.bincount(code, minlength=C * C).reshape(C, C)
+
+
+def semantic_outcome_voxels(sv: SemanticView) -> dict[str, np.ndarray]:
+    """Linear indices of the scored voxels by outcome: correct (GT class predicted), wrong class
+    (another non-free class), missed (GT occupied, predicted free), false occupied (GT free,
+    predicted occupied). Scored free-free voxels have none."""
+    g, p, F = sv.gt, sv.pred, sv.free
+    m = sv.scored
+    occ_g, occ_p = m & (g != F), m & (p != F)
+    masks = {"correct": occ_g & (g == p), "wrong class": occ_g & occ_p & (g != p),
+             "missed": occ_g & ~occ_p, "false occupied": occ_p & ~occ_g}
+    return {k: np.flatnonzero(v) for k, v in masks.items()}
+
+
+def semantic_columns(sv: SemanticView) -> np.ndarray:
+    """(nx, ny) int8: per column the index in SEM_OUTCOMES of its highest voxel that has an
+    outcome (the scene seen from above), -1 none."""
+    nx, ny, nz = sv.shape
+    code = np.full(nx * ny * nz, -1, np.int8)
+    for k, vox in enumerate(semantic_outcome_voxels(sv).values()):
+        code[vox] = k
+    code = code.reshape(nx, ny, nz)
+    has = code >= 0
+    top = nz - 1 - np.argmax(has[:, :, ::-1], axis=2)
+    out = np.take_along_axis(code, top[:, :, None], axis=2)[:, :, 0]
+    return np.where(has.any(axis=2), out, -1).astype(np.int8)
+
+
+def semantic_numbers(sv: SemanticView) -> dict:
+    """The sample's voxel counts by outcome and its own numbers, as the run's per-sample table
+    gives them: ``mIoU_sample`` (mean over the non-free classes present of TP / (TP + FP + FN)),
+    ``geometry_IoU`` (occupied = not free), ``n_voxels`` (scored); ``per_class``: for each class
+    present, its correct / wrong class / missed voxels (by GT class) and false occupied (by
+    predicted class); ``confusions``: the three largest (GT, predicted, voxels) between classes."""
+    cm, F = semantic_confusion(sv), sv.free
+    tp, n_gt, n_pred = np.diag(cm), cm.sum(axis=1), cm.sum(axis=0)
+    union = n_gt + n_pred - tp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = tp[:F] / union[:F]
+    present = union[:F] > 0
+    miou = float(iou[present].mean()) if present.any() else float("nan")
+    vox = {k: int(len(v)) for k, v in semantic_outcome_voxels(sv).items()}
+    occ = vox["correct"] + vox["wrong class"] + vox["missed"] + vox["false occupied"]
+    geo = (vox["correct"] + vox["wrong class"]) / occ if occ else float("nan")
+    per_class = {}
+    for c in np.flatnonzero(present):
+        row = {"correct": int(tp[c]), "wrong class": int(n_gt[c] - tp[c] - cm[c, F]),
+               "missed": int(cm[c, F]), "false occupied": int(cm[F, c])}
+        per_class[sv.classes[c]] = row
+    off = cm[:F, :F].copy()
+    np.fill_diagonal(off, 0)
+    top = [(int(i), int(j)) for i, j in zip(*np.unravel_index(np.argsort(-off, axis=None)[:3], off.shape))]
+    confusions = [(sv.classes[i], sv.classes[j], int(off[i, j])) for i, j in top if off[i, j] > 0]
+    return {"voxels": vox, "mIoU_sample": miou, "geometry_IoU": geo, "n_voxels": int(cm.sum()),
+            "per_class": per_class, "confusions": confusions}
+
+
+def semantic_handles(numbers: dict) -> list:
+    from matplotlib.patches import Patch
+
+    return [Patch(color=SEM_COLOURS[k], label=f"semantic: {k} ({numbers['voxels'][k]})")
+            for k in SEM_OUTCOMES]
+
+
+def draw_semantic(ax, sv: SemanticView, camera_columns=None, legend: bool = True) -> dict:
+    """The bird's-eye panel of the semantics: per column the outcome of its highest scored voxel
+    that has one (SEM_OUTCOMES), and in a box the classes present with their counts. Artists: the
+    image ``semantic-outcomes``, the box ``semantic-classes``. Returns :func:`semantic_numbers`."""
+    (x0, y0, _), (x1, y1, _) = sv.grid_range
+    extent = (y0, y1, x0, x1)
+    n = semantic_numbers(sv)
+    bg = plots._background_image(sv.shape, camera_columns)
+    ax.imshow(bg, origin="lower", extent=extent, interpolation="nearest", zorder=0)
+    img = _outcome_image(semantic_columns(sv), [SEM_COLOURS[k] for k in SEM_OUTCOMES])
+    ax.imshow(img, origin="lower", extent=extent, interpolation="nearest", zorder=1, gid="semantic-outcomes")
+    ax.plot([0], [0], marker="^", color="k", ms=7, zorder=4)
+    lines = ["voxels by class:", "correct / wrong / missed / false occ."]
+    for cls, row in sorted(n["per_class"].items(), key=lambda kv: -sum(kv[1].values())):
+        lines.append(f"{cls}: " + " / ".join(str(row[k]) for k in SEM_OUTCOMES))
+    if n["confusions"]:
+        lines += ["", "most confused, GT -> predicted:"]
+        lines += [f"  {a} -> {b}: {v}" for a, b, v in n["confusions"]]
+    ax.text(1.02, 1.0, "\n".join(lines), transform=ax.transAxes, fontsize=6.5, va="top", ha="left",
+            family="monospace", gid="semantic-classes")
+    ax.set_xlim(y1, y0)
+    ax.set_ylim(x0, x1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("y (m, left)")
+    ax.set_title(f"semantics (top scored voxel per column): mIoU {100 * n['mIoU_sample']:.1f}, "
+                 f"geometry IoU {100 * n['geometry_IoU']:.1f}", fontsize=9)
+    if legend:
+        ax.legend(handles=semantic_handles(n), fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                  frameon=False)
+    return n
+
+
+def _semantic_config(summary: dict, protocol: Protocol):
+    """The SemanticConfig the run was scored with (its summary's semantic choices)."""
+    from metrics.occ3d_semantic import semantic_config
+
+    ch = summary["semantic"]["protocol"]
+    lo, hi = ch.get("distance_filter_m") or (None, None)
+    return semantic_config(protocol, ch["mask"], lo, hi, ch.get("distance_at", "centre"))
+
+
+def load_semantic(run_dir, summary: dict, token: str, occ3d, protocol: Protocol, predictions=None,
+                  prediction_path=None) -> SemanticView | None:
+    """The semantic view of one sample of a run with semantic numbers (None without them):
+    the GT from the Occ3D tree ``occ3d`` (not recorded in the summary), the predictions as the
+    run scored them (a directory of semantic grids, or the instance ``predictions`` painted over
+    free space or the run's ray background); checked against the run's per-sample numbers."""
+    from guide_bench.formats.occ3d import Occ3DTree
+    from metrics.ray_eval import PaintedPredictions, SparseOccPredictions, ray_config
+
+    if "semantic" not in summary:
+        return None
+    run_dir = Path(run_dir)
+    cfg = _semantic_config(summary, protocol)
+    tree = Occ3DTree(occ3d, cfg.shape)
+    scene = tree.scene_of(token)
+    if scene is None:
+        raise ValueError(f"--occ3d {tree.root}: no labels.npz of sample {token} "
+                         f"(expected {tree.root}/<scene>/{token}/labels.npz)")
+    inputs = summary.get("inputs") or {}
+    rec = inputs.get("predictions") or {}
+    if rec.get("source") == "semantic grids":
+        from guide_bench.formats.semantic_preds import open_semantic_predictions
+
+        path = prediction_path or rec.get("path")
+        grids = open_semantic_predictions(path, cfg.shape, None, cfg.n_classes, cfg.ignore).get(token)
+        sem = grids[0] if grids is not None else np.full(cfg.shape, cfg.free, np.uint8)
+    else:
+        bg = (inputs.get("ray") or {}).get("background")
+        rcfg = ray_config(protocol)
+        painter = PaintedPredictions(protocol, rcfg, SparseOccPredictions(bg, rcfg) if bg else None)
+        sem, _ = painter.paint(token, predictions.get(token) if predictions is not None else None)
+    sv = semantic_view(token, tree.get(scene, token), sem, cfg)
+    check_semantic_against_run(semantic_numbers(sv), run_dir, token)
+    return sv
+
+
+def check_semantic_against_run(n: dict, run_dir: Path, token: str) -> None:
+    """The drawn scored-voxel count and per-sample mIoU must be the run's (metrics_details.json)."""
+    from guide_bench.formats import run_dir as rd
+
+    details = rd.read(run_dir, rd.DETAILS, required=False) or {}
+    ps = (details.get("semantic") or {}).get("per_sample")
+    if not ps or token not in ps["token"]:
+        return
+    i = ps["token"].index(token)
+    want_n, want_m = int(ps["n_voxels"][i]), ps["mIoU_sample"][i]
+    want_m = float("nan") if want_m is None else float(want_m)
+    same = want_n == n["n_voxels"] and (np.isnan(want_m) and np.isnan(n["mIoU_sample"])
+                                        or abs(want_m - n["mIoU_sample"]) < 1e-9)
+    if not same:
+        raise ValueError(f"{run_dir} sample {token}: drawn semantics ({n['n_voxels']} scored voxels, mIoU "
+                         f"{n['mIoU_sample']:.4f}) but the run scored ({want_n}, {want_m:.4f}): the Occ3D "
+                         "tree or the predictions differ from the ones the run was scored on")
+
+
 def resolve_sample(store, spec: str) -> int:
     """A sample position from a token or a position in the store (ValueError naming it)."""
     hits = np.flatnonzero(store.sample_token == spec)
@@ -317,6 +525,22 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
     ones metrics_summary.json records), its protocol, matched at ``threshold`` (default the
     crowding threshold, the one per_sample.csv's worst samples use); checked against the run's
     per_sample.csv when it has one. Returns (view, protocol, the sample's per_sample.csv row or None)."""
+    view, protocol, row, _ = _load_instances(run_dir, summary, sample, gt, predictions, threshold)
+    return view, protocol, row
+
+
+def load_sample(run_dir, summary: dict, sample: str, gt=None, predictions=None, threshold=None, occ3d=None):
+    """As :func:`load_view`, and the sample's semantic view when the run has semantic numbers
+    and ``occ3d`` (the Occ3D gts tree) is given (else None). Returns (view, semantic view,
+    protocol, row)."""
+    view, protocol, row, preds = _load_instances(run_dir, summary, sample, gt, predictions, threshold)
+    sem = None
+    if occ3d is not None and "semantic" in summary:
+        sem = load_semantic(run_dir, summary, view.token, occ3d, protocol, preds)
+    return view, sem, protocol, row
+
+
+def _load_instances(run_dir, summary, sample, gt, predictions, threshold):
     import pandas as pd
 
     from guide_bench.core.protocol import protocol_from_dict
@@ -324,6 +548,9 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
     from guide_bench.formats.predictions import read_predictions
 
     run_dir = Path(run_dir)
+    if ((summary.get("inputs") or {}).get("predictions") or {}).get("source") == "semantic grids":
+        raise ValueError(f"{run_dir}: scored on a directory of semantic grids; show draws runs of instance "
+                         "predictions (with their semantics beside them when scored with --occ3d)")
     protocol = protocol_from_dict(summary["protocol"], f"{run_dir / 'metrics_summary.json'}: protocol")
     if gt is None or predictions is None:
         rec_gt, rec_preds = run_inputs(summary, run_dir)
@@ -342,32 +569,43 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
         rows = ps[(ps["sample"] == view.token) & ((ps["threshold"] - t).abs() < 1e-9)]
         check_against_run(counts(view), rows, f"{run_dir} sample {view.token}")
         row = rows.iloc[0] if len(rows) else None
-    return view, protocol, row
+    return view, protocol, row, preds
 
 
-def headline(view: SampleView, run_name: str, n: dict, per_sample_row=None) -> str:
+def headline(view: SampleView, run_name: str, n: dict, per_sample_row=None, sem: dict | None = None) -> str:
     """The figure's title: the run, the sample (token, position, scene) and its numbers."""
-    head = (f"{run_name}: sample {view.token} (#{view.index}, {view.scene}); at IoU > "
-            f"{view.match.threshold:g} {n['tp']} TP, {n['fp']} FP, {n['fn']} missed of {len(view.gt)} GT")
+    head = (f"{run_name}: sample {view.token} (#{view.index}, {view.scene})\ninstances at IoU > "
+            f"{view.match.threshold:g}: {n['tp']} TP, {n['fp']} FP, {n['fn']} missed of {len(view.gt)} GT")
     if per_sample_row is not None:
         head += (f"; crowding {per_sample_row['crowding_level']}, mIoU contribution "
                  f"{100 * float(per_sample_row['miou_contribution']):+.2f} (x100)")
+    if sem is not None:
+        head += (f"; semantics: mIoU {100 * sem['mIoU_sample']:.1f}, geometry IoU "
+                 f"{100 * sem['geometry_IoU']:.1f} over {sem['n_voxels']} scored voxels")
     return head
 
 
-def figure(view: SampleView, run_name: str, per_sample_row=None):
+def figure(view: SampleView, run_name: str, per_sample_row=None, sem: SemanticView | None = None):
     """The figure of one sample: the bird's-eye panel and beside it the side view (same x axis),
-    one legend, a title naming the run, the sample, its scene and its headline numbers (from the
-    run's per_sample.csv row when given). Laid out at fixed sizes (no text-measuring passes)."""
-    fig = plots.plt.figure(figsize=(11.5, 8.2))
-    gs = fig.add_gridspec(1, 2, width_ratios=(8, 1.9), wspace=0.04)
+    then the semantic panel when ``sem`` is given; one legend, a title naming the run, the sample,
+    its scene and its headline numbers (from the run's per_sample.csv row when given). Laid out at
+    fixed sizes (no text-measuring passes). Returns (figure, counts, semantic numbers or None)."""
+    right = 0.2 if sem is None else 2.5  # the semantic panel's class box sits right of it
+    fig = plots.plt.figure(figsize=(11.5, 8.4) if sem is None else (16.8, 7.6))
+    ratios = (8, 1.9) if sem is None else (8, 1.9, 0.45, 8)
+    gs = fig.add_gridspec(1, len(ratios), width_ratios=ratios, wspace=0.04)
     ax = fig.add_subplot(gs[0])
     n = draw_bev(ax, view, legend=False)
     side = fig.add_subplot(gs[1], sharey=ax)
     draw_profile(side, view)
     ax.set_title("bird's-eye view (a column shows the first of TP, FP, missed it holds)", fontsize=9)
-    fig.legend(handles=legend_handles(n), fontsize=8, loc="lower center", ncol=5, frameon=False,
+    handles, sn = legend_handles(n), None
+    if sem is not None:
+        sax = fig.add_subplot(gs[3], sharex=ax, sharey=ax)
+        sn = draw_semantic(sax, sem, view.camera_columns, legend=False)
+        handles += semantic_handles(sn)
+    fig.legend(handles=handles, fontsize=8, loc="lower center", ncol=5, frameon=False,
                bbox_to_anchor=(0.5, 0.0))
-    fig.suptitle(headline(view, run_name, n, per_sample_row), fontsize=10)
-    plots.fixed_layout(fig, left=0.8, right=0.2, bottom=1.1, top=0.6, wspace=0.04)
-    return fig, n
+    fig.suptitle(headline(view, run_name, n, per_sample_row, sn), fontsize=10)
+    plots.fixed_layout(fig, left=0.8, right=right, bottom=1.2, top=0.75, wspace=0.04)
+    return fig, n, sn

@@ -116,7 +116,7 @@ def test_the_side_view_shows_a_floating_prediction_above_its_gt():
 
 def test_the_figure_has_both_panels_one_legend_and_a_title_naming_everything():
     view, *_ = hand_view()
-    fig, n = S.figure(view, "myrun")
+    fig, n, _ = S.figure(view, "myrun")
     bev, side = fig.axes
     assert side.get_shared_y_axes().joined(bev, side)  # the same x (forward) axis
     assert bev.get_legend() is None and side.get_legend() is None and len(fig.legends) == 1
@@ -208,3 +208,68 @@ def test_a_gt_directory_with_two_splits_gives_the_runs_store(runs, tmp_path):  #
                  "--predictions", str(d / "a.pkl")]) == 0
     assert main(["show", str(d / "runs" / "a"), "--sample", "0", "--gt", str(gt),
                  "--out", str(tmp_path / "s.png")]) == 0
+
+
+def hand_semantics():
+    """Occ3D grids of one sample: ground correct / wrong class / missed in three columns, a car
+    correct with a voxel floating above it, a pedestrian on free space, an ignore-label GT voxel
+    and a column outside the camera mask (neither scored)."""
+    from guide_bench.formats.occ3d import Occ3DLabels
+    from metrics.occ3d_semantic import semantic_config
+
+    cfg = semantic_config(P, "camera")
+    c = {n: P.occ3d_classes.index(n) for n in ("driveable_surface", "sidewalk", "car", "pedestrian")}
+    F = cfg.free
+    gt = np.full(SHAPE, F, np.uint8)
+    pred = np.full(SHAPE, F, np.uint8)
+    gt[50:53, 50, 2] = c["driveable_surface"]
+    pred[50, 50, 2], pred[51, 50, 2] = c["driveable_surface"], c["sidewalk"]   # (52, 50, 2) missed
+    gt[60, 60, 3:6] = pred[60, 60, 3:6] = c["car"]
+    pred[60, 60, 8] = c["car"]                                                 # floating: false occupied
+    pred[70, 70, 3] = c["pedestrian"]                                          # on free GT
+    gt[80, 80, 3], pred[80, 80, 3] = 255, c["car"]                             # GT ignore: not scored
+    gt[90, 90, 3] = pred[90, 90, 3] = c["car"]
+    cam = np.ones(SHAPE, np.uint8)
+    cam[90, 90, :] = 0                                                         # not seen: not scored
+    labels = Occ3DLabels(gt, np.ones(SHAPE, np.uint8), cam)
+    return S.semantic_view("tok0000", labels, pred, cfg), labels, pred, cfg, c
+
+
+def test_hand_built_semantics_count_and_colour_each_outcome():
+    from metrics.occ3d_semantic import SemanticStats
+
+    sv, labels, pred, cfg, c = hand_semantics()
+    n = S.semantic_numbers(sv)
+    assert n["voxels"] == {"correct": 1 + 3, "wrong class": 1, "missed": 1, "false occupied": 2}
+    assert n["n_voxels"] == SHAPE[0] * SHAPE[1] * SHAPE[2] - SHAPE[2] - 1
+    # present: driveable_surface 1 / 3, sidewalk 0 / 1, car 3 / 4, pedestrian 0 / 1
+    assert n["mIoU_sample"] == pytest.approx((1 / 3 + 0 + 3 / 4 + 0) / 4, abs=1e-12)
+    assert n["geometry_IoU"] == pytest.approx((4 + 1) / (4 + 1 + 1 + 2), abs=1e-12)
+    assert n["per_class"]["driveable_surface"] == {"correct": 1, "wrong class": 1, "missed": 1,
+                                                   "false occupied": 0}
+    assert n["per_class"]["car"] == {"correct": 3, "wrong class": 0, "missed": 0, "false occupied": 1}
+    assert n["confusions"] == [("driveable_surface", "sidewalk", 1)]
+    # the metric's own per-sample numbers of the same grids
+    stats = SemanticStats(cfg)
+    stats.update(labels.semantics, pred, labels.mask_camera.astype(bool), "tok0000")
+    ps = stats.per_sample()
+    assert ps["n_voxels"] == [n["n_voxels"]]
+    assert ps["mIoU_sample"][0] == pytest.approx(n["mIoU_sample"], abs=1e-12)
+    assert ps["geometry_IoU"][0] == pytest.approx(n["geometry_IoU"], abs=1e-12)
+
+    fig, ax = plots.plt.subplots()
+    S.draw_semantic(ax, sv)
+    img = next(im for im in ax.images if im.get_gid() == "semantic-outcomes").get_array()
+    expected = {"correct": {(50, 50)}, "wrong class": {(51, 50)}, "missed": {(52, 50)},
+                "false occupied": {(60, 60), (70, 70)}}  # (60, 60): its top voxel floats
+    for outcome, cells in expected.items():
+        want = np.array(to_rgba(S.SEM_COLOURS[outcome]))
+        got = {(int(x), int(y)) for x, y in zip(*np.nonzero(np.all(np.isclose(img, want), axis=2)))}
+        assert got == cells, outcome
+    assert int((img[..., 3] > 0).sum()) == 5
+    box = next(t for t in ax.texts if t.get_gid() == "semantic-classes").get_text()
+    assert "driveable_surface: 1 / 1 / 1 / 0" in box and "car: 3 / 0 / 0 / 1" in box and "sidewalk: 0" in box
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == [
+        "semantic: correct (4)", "semantic: wrong class (1)", "semantic: missed (1)",
+        "semantic: false occupied (2)"]
+    plots.plt.close(fig)

@@ -6,18 +6,23 @@ from pathlib import Path
 
 from guide_bench.commands._args import number_in
 
-HELP = "draw one sample of a scored run: voxels by outcome (TP, FP, missed GT), bird's-eye view"
+HELP = "draw one sample of a scored run: voxels by outcome (TP, FP, missed GT), from above and the side"
 DESCRIPTION = """\
 Draw one sample of a run scored by `guide-bench score`: every voxel column coloured by its
 outcome at one IoU threshold (true positive, false positive, missed GT voxel; matched as the
 metric matches), GT instances outlined, each instance labelled with class, score and IoU,
-distance rings, the ego and the columns no camera sees. The GT store and the prediction file
-are the ones the run was scored on (metrics_summary.json records them) unless --gt and
---predictions are given. --sample worst:K draws the run's K worst samples into the folder --out.
+distance rings, the ego and the columns no camera sees; beside it the side view (x-z) of the
+same outcomes, where a prediction floating above or sunk below its GT shows. A run scored with
+--occ3d gets a third panel with --occ3d DIR (the Occ3D gts tree; the summary does not record
+it): per column correct class, wrong class, missed or false occupied, the classes present with
+their counts. The GT store and the prediction file are the ones the run was scored on
+(metrics_summary.json records them) unless --gt and --predictions are given. --sample worst:K
+draws the run's K worst samples into the folder --out.
 
 examples:
   guide-bench show runs/mine --sample 12 --out sample12.png
   guide-bench show runs/mine --sample worst:5 --out runs/mine/worst
+  guide-bench show runs/mine --sample 3 --occ3d data/gts --out sample3.png
 """
 
 
@@ -28,6 +33,8 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="PNG file (a folder for worst:K)")
     p.add_argument("--gt", help="GT store file or directory (default: the one the run was scored on)")
     p.add_argument("--predictions", help="prediction file (default: the one the run was scored on)")
+    p.add_argument("--occ3d", help="the Occ3D gts tree the run was scored on with --occ3d (adds the semantic "
+                   "panel)")
     p.add_argument("--iou", type=number_in(0, 1, hi_open=True), default=None,
                    help="IoU threshold of the matching (default: the protocol's crowding threshold, 0.1)")
 
@@ -47,10 +54,16 @@ def run(args) -> int:
         outs = [Path(args.out) / f"worst_{i}_{t}.png" for i, t in enumerate(tokens, 1)]
     else:
         tokens, outs = [args.sample], [Path(args.out)]
+    if "semantic" in r.summary and args.occ3d is None:
+        print(f"{r.path}: the run has semantic numbers; pass --occ3d DIR for the semantic panel")
     for token, out in zip(tokens, outs):
-        view, _, row = show_mod.load_view(r.path, r.summary, token, args.gt, args.predictions, args.iou)
-        fig, n = show_mod.figure(view, r.name, row)
-        plots._save(fig, out)
-        print(f"{out}: sample {view.token}, {n['tp']} TP, {n['fp']} FP, {n['fn']} missed at IoU > "
-              f"{view.match.threshold:g}")
+        view, sem, _, row = show_mod.load_sample(r.path, r.summary, token, args.gt, args.predictions,
+                                                 args.iou, args.occ3d)
+        fig, n, sn = show_mod.figure(view, r.name, row, sem)
+        plots._save(fig, out, crop=False)
+        line = (f"{out}: sample {view.token}, {n['tp']} TP, {n['fp']} FP, {n['fn']} missed at IoU > "
+                f"{view.match.threshold:g}")
+        if sn is not None:
+            line += f"; semantic mIoU {100 * sn['mIoU_sample']:.1f} over {sn['n_voxels']} scored voxels"
+        print(line)
     return 0
