@@ -273,3 +273,65 @@ def test_hand_built_semantics_count_and_colour_each_outcome():
         "semantic: correct (4)", "semantic: wrong class (1)", "semantic: missed (1)",
         "semantic: false occupied (2)"]
     plots.plt.close(fig)
+
+
+@pytest.fixture(scope="module")
+def semantic_run(tmp_path_factory):
+    """The tiny synthetic dataset, its GT store and Occ3D tree, two of every three visible GT
+    instances predicted as themselves, scored with --occ3d."""
+    from guide_bench.formats.predictions import PredictionWriter
+
+    d = tmp_path_factory.mktemp("show_semantic")
+    assert main(["synth", "--out", str(d / "data"), "--preset", "tiny"]) == 0
+    assert main(["build-gt", "--infos", str(d / "data" / "nuscenes_infos_val.pkl"), "--occ3d",
+                 str(d / "data" / "gts"), "--out", str(d / "gt"), "--workers", "1", "--no-progress"]) == 0
+    store = read_gt_store(d / "gt" / "gt_store_val.npz")
+    with PredictionWriter(d / "inst.pkl") as w:
+        for s in range(store.n_samples):
+            sl = store.instances(s)
+            keep = [i for i in range(sl.start, sl.stop) if len(store.voxels(i)) and i % 3]
+            w.add(str(store.sample_token[s]), store.inst_label[keep], 1.0 - 0.01 * np.arange(len(keep)),
+                  [store.voxels(i) for i in keep])
+    assert main(["score", str(d / "inst.pkl"), "--gt", str(d / "gt"), "--occ3d", str(d / "data" / "gts"),
+                 "--out", str(d / "run"), "--no-progress"]) == 0
+    return d, store
+
+
+def test_a_semantic_run_gets_the_semantic_panel_with_the_runs_numbers(semantic_run, tmp_path, capsys):
+    import shutil
+
+    from guide_bench.formats.occ3d import Occ3DTree
+
+    d, store = semantic_run
+    summary = json.loads((d / "run" / "metrics_summary.json").read_text())
+    ps = json.loads((d / "run" / "metrics_details.json").read_text())["semantic"]["per_sample"]
+    token = str(store.sample_token[2])
+    view, sem, _, row = S.load_sample(d / "run", summary, token, occ3d=d / "data" / "gts")
+    n = S.semantic_numbers(sem)
+    i = ps["token"].index(token)
+    assert n["n_voxels"] == ps["n_voxels"][i] and n["mIoU_sample"] == pytest.approx(ps["mIoU_sample"][i])
+    assert n["geometry_IoU"] == pytest.approx(ps["geometry_IoU"][i])
+    fig, counts, sn = S.figure(view, "run", row, sem)
+    assert len(fig.axes) == 3 and len(fig.legends) == 1
+    assert f"semantics: mIoU {100 * ps['mIoU_sample'][i]:.1f}" in fig._suptitle.get_text()
+    plots.plt.close(fig)
+    # painted over free space, every predicted voxel is a GT voxel of its class: nothing wrong or floating
+    assert n["voxels"]["wrong class"] == 0 and n["voxels"]["correct"] > 0
+
+    assert main(["show", str(d / "run"), "--sample", token, "--out", str(tmp_path / "s.png")]) == 0
+    assert "pass --occ3d DIR for the semantic panel" in capsys.readouterr().out
+    assert main(["show", str(d / "run"), "--sample", token, "--occ3d", str(d / "data" / "gts"),
+                 "--out", str(tmp_path / "s.png")]) == 0
+    assert f"semantic mIoU {100 * ps['mIoU_sample'][i]:.1f}" in capsys.readouterr().out
+    # another tree: the sample's GT changed, refused in one line
+    other = tmp_path / "gts"
+    shutil.copytree(d / "data" / "gts", other)
+    tree = Occ3DTree(other)
+    path = tree.path(tree.scene_of(token), token)
+    lab = tree.get(tree.scene_of(token), token)
+    sem_gt = lab.semantics.copy()
+    sem_gt[lab.mask_camera.astype(bool) & (sem_gt == 17)] = P.occ3d_classes.index("car")
+    np.savez_compressed(path, semantics=sem_gt, mask_lidar=lab.mask_lidar, mask_camera=lab.mask_camera)
+    assert main(["show", str(d / "run"), "--sample", token, "--occ3d", str(other),
+                 "--out", str(tmp_path / "s.png")]) == 1
+    assert "differ from the ones the run was scored on" in capsys.readouterr().err
