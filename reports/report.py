@@ -97,12 +97,14 @@ def check_gt_stores(runs: list[Run], mixed_gt: bool = False) -> list[Run]:
 
 
 def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False,
-                 bev: BEVSample | None = None, worst_bevs=(), mixed_gt: bool = False) -> Path:
+                 bev: BEVSample | None = None, worst_bevs=(), mixed_gt: bool = False,
+                 worst_k: int = 3) -> Path:
     """Write the report of ``run_dirs`` into ``out_dir``; returns the path of report.md.
 
     Runs scored on different GT stores are refused unless ``mixed_gt`` (rows then marked). Runs
     scored with the analysis (metrics_analysis.json) get the error-analysis section
-    (reports/analysis.py); ``worst_bevs`` are bird's-eye views of the first run's worst samples.
+    (reports/analysis.py); ``worst_bevs`` are bird's-eye views of the first run's worst samples;
+    ``worst_k``: the "Worst samples" section's figures per run (0: none).
     """
     p = protocol
     out = Path(out_dir)
@@ -118,10 +120,44 @@ def write_report(run_dirs, out_dir, protocol: Protocol, paper_rows: bool = False
     section = analysis.write_section(run_dirs, [r.name for r in runs], out, p, worst_bevs, mixed_gt)
     if section:
         md = md.rstrip("\n") + "\n\n" + "\n".join(section)
+    worst = _worst_sample_section(runs, run_dirs, out, worst_k)
+    if worst:
+        md = md.rstrip("\n") + "\n\n" + "\n".join(worst)
     path = out / "report.md"
     _write_text(path, md)
     log.info("report of %d run(s) written to %s", len(runs), path)
     return path
+
+
+def _worst_sample_section(runs: list[Run], run_dirs, out: Path, k: int) -> list[str]:
+    """report.md lines of "Worst samples": per run with the analysis, the `guide-bench show`
+    figure of each of its ``k`` worst samples (plots/worst/), drawn from the GT store and the
+    predictions its summary records; a run whose files are not there gets a line saying so."""
+    from reports import show
+
+    lines = []
+    for run, d in zip(runs, run_dirs):
+        tokens = analysis.worst_tokens(d)[:k]
+        if not tokens:
+            continue
+        lines += [f"### {run.name}", ""]
+        safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in run.name)
+        for rank, token in enumerate(tokens, 1):
+            try:
+                view, _, row = show.load_view(d, run.summary, token)
+            except (FileNotFoundError, ValueError) as e:  # files moved, Gaussians, semantic grids
+                log.warning("%s: no worst-sample figures: %s", run.name, e)
+                lines += [f"No figures: {e}.", ""]
+                break
+            fig, n, _ = show.figure(view, run.name, row)
+            path = plots._save(fig, out / "plots" / "worst" / f"{safe}_{rank}_{token}.png", crop=False)
+            caption = (f"{run.name}, worst sample {rank}: {token} ({n['tp']} TP, {n['fp']} FP, "
+                       f"{n['fn']} missed)")
+            lines += [f"![{caption}]({os.path.relpath(path, out)})", ""]
+    if not lines:
+        return []
+    return ["## Worst samples", "", f"The {k} samples of each run that lose the most (the analysis' worst "
+            "samples), by outcome from above and from the side (`guide-bench show`).", "", *lines]
 
 
 def _plots(runs: list[Run], run_dirs, plot_dir: Path, bev: BEVSample | None, p: Protocol) -> list:

@@ -335,3 +335,26 @@ def test_a_semantic_run_gets_the_semantic_panel_with_the_runs_numbers(semantic_r
     assert main(["show", str(d / "run"), "--sample", token, "--occ3d", str(other),
                  "--out", str(tmp_path / "s.png")]) == 1
     assert "differ from the ones the run was scored on" in capsys.readouterr().err
+
+
+def test_the_report_has_each_runs_worst_samples_drawn(runs, tmp_path):  # noqa: F811
+    import shutil
+
+    d, store = runs
+    moved = tmp_path / "moved"
+    shutil.copytree(d / "runs" / "b", moved)  # b's summary records a.pkl / b.pkl: hide its predictions
+    summary = json.loads((moved / "metrics_summary.json").read_text())
+    summary["inputs"]["predictions"]["path"] = str(tmp_path / "nowhere.pkl")
+    (moved / "metrics_summary.json").write_text(json.dumps(summary))
+    out = tmp_path / "rep"
+    assert main(["report", str(d / "runs" / "a"), str(moved), "--out", str(out), "--worst", "2"]) == 0
+    md = (out / "report.md").read_text()
+    section = md.split("\n## Worst samples\n", 1)[1]
+    worst = json.loads((d / "runs" / "a" / "metrics_analysis.json").read_text())["worst_samples"]["samples"]
+    for rank, token in enumerate(worst[:2], 1):
+        png = out / "plots" / "worst" / f"a_{rank}_{token}.png"
+        assert png.read_bytes()[:4] == b"\x89PNG" and f"(plots/worst/a_{rank}_{token}.png)" in section
+    assert not (out / "plots" / "worst" / f"a_3_{worst[2]}.png").exists()
+    assert "### moved" in section and "No figures:" in section and "nowhere.pkl" in section
+    assert main(["report", str(d / "runs" / "a"), "--out", str(tmp_path / "none"), "--worst", "0"]) == 0
+    assert "## Worst samples" not in (tmp_path / "none" / "report.md").read_text().splitlines()

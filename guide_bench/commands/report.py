@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from guide_bench.commands._args import number_in
+from guide_bench.commands._args import at_least, number_in
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
@@ -33,6 +33,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--bev-min-score", type=number_in(0, 1), default=0.3,
                         help="predictions shown in the bird's-eye view need at least this score "
                         "(default 0.3)")
+    parser.add_argument("--worst", type=at_least(0), default=3, metavar="K",
+                        help="the 'Worst samples' section: `guide-bench show` figures of each run's K worst "
+                        "samples (default 3; 0: none)")
     parser.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
     parser.add_argument("--mixed-gt", action="store_true",
                         help="put runs scored on different GT stores in one report, each row marked with "
@@ -75,6 +78,7 @@ def run(args) -> int:
         bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score, source)
         worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score, source)
                  for tok in worst_tokens(args.runs[0])]
-    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst, mixed_gt=args.mixed_gt)
+    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst, mixed_gt=args.mixed_gt,
+                        worst_k=args.worst)
     print(f"report: {path}")
     return 0
