@@ -142,13 +142,13 @@ def _worst_sample_section(runs: list[Run], run_dirs, out: Path, k: int) -> list[
             continue
         lines += [f"### {run.name}", ""]
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in run.name)
-        for rank, token in enumerate(tokens, 1):
-            try:
-                view, _, row = show.load_view(d, run.summary, token)
-            except (FileNotFoundError, ValueError) as e:  # files moved, Gaussians, semantic grids
-                log.warning("%s: no worst-sample figures: %s", run.name, e)
-                lines += [f"No figures: {e}.", ""]
-                break
+        try:
+            views = list(show.iter_samples(d, run.summary, tokens))
+        except (FileNotFoundError, ValueError) as e:  # files moved, Gaussians, semantic grids
+            log.warning("%s: no worst-sample figures: %s", run.name, e)
+            lines += [f"No figures: {e}.", ""]
+            continue
+        for rank, (token, (view, _, _, row)) in enumerate(zip(tokens, views), 1):
             fig, n, _ = show.figure(view, run.name, row)
             path = plots._save(fig, out / "plots" / "worst" / f"{safe}_{rank}_{token}.png", crop=False)
             caption = (f"{run.name}, worst sample {rank}: {token} ({n['tp']} TP, {n['fp']} FP, "

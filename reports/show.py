@@ -4,13 +4,18 @@ The bird's-eye panel of instance occupancy: every voxel column coloured by its o
 IoU threshold, matched as the metric matches (metrics.matching: the sample's predictions in
 score order, ties as the protocol says, each taking the free GT of its class with the highest
 IoU, a TP above the threshold), GT instances outlined, each instance labelled with its class,
-score and IoU; distance rings, the ego and the columns no camera sees.
+score and IoU (of the false positives, the 20 highest scores from 0.3 up), distance rings, the
+ego and the columns no camera sees. Beside it the side view (x-z): the same outcomes seen
+across y, so a prediction floating above or sunk below its GT shows. With the run's semantic
+numbers and its Occ3D tree, a third panel: per column the semantic outcome of its highest
+scored voxel (correct class, wrong class, missed, false occupied), the classes present with
+their counts.
 
 Outcomes, of the voxels the metric sees (predictions AND-ed with mask_camera when the protocol
 says so): **TP** a predicted voxel of a matched prediction inside its GT; **FP** any other
 predicted voxel; **missed** a GT voxel no matched prediction covers (all voxels of a missed GT).
 A column shows the first of TP, FP, missed that it holds. Colours are Okabe-Ito (readable with
-the common colour-vision deficiencies).
+the common colour-vision deficiencies); one legend for the figure.
 """
 
 from __future__ import annotations
@@ -28,6 +33,11 @@ OUTCOMES = ("TP", "FP", "missed")
 OUTCOME_COLOURS = {"TP": "#0072B2", "FP": "#E69F00", "missed": "#CC79A7"}  # blue, orange, purple
 OUTCOME_LABELS = {"TP": "true positive voxels", "FP": "false positive voxels", "missed": "missed GT voxels"}
 RINGS_M = (10, 20, 30, 40)
+# False positives labelled: the FP_LABELS_MAX highest-scoring from FP_LABEL_MIN_SCORE up. A
+# model's many low-score predictions would bury the picture in text (and each label costs
+# milliseconds to draw); the voxels of all of them are drawn.
+FP_LABEL_MIN_SCORE = 0.3
+FP_LABELS_MAX = 20
 
 
 @dataclass
@@ -172,6 +182,14 @@ def _centre(vox, view: SampleView) -> tuple[float, float]:
     return y0 + (ys.mean() + 0.5) * (y1 - y0) / ny, x0 + (xs.mean() + 0.5) * (x1 - x0) / nx
 
 
+def labelled_false_positives(view: SampleView) -> list[int]:
+    """The false positives (with voxels) that get a label: score >= FP_LABEL_MIN_SCORE, the
+    FP_LABELS_MAX highest scores (the earlier instance on a tie), in score order."""
+    fps = [k for k, ((_, score, vox), g) in enumerate(zip(view.pred, view.match.gt_of_pred))
+           if g < 0 and len(vox) and score >= FP_LABEL_MIN_SCORE]
+    return sorted(fps, key=lambda k: (-view.pred[k][1], k))[:FP_LABELS_MAX]
+
+
 def draw_bev(ax, view: SampleView, title: str | None = None, legend: bool = True) -> dict[str, int]:
     """Draw the panel into ``ax``; returns :func:`counts`. Artists: the background and outcome
     images (gids ``background``, ``outcomes``), GT outlines (``gt-outline:<i>``), labels
@@ -190,7 +208,8 @@ def draw_bev(ax, view: SampleView, title: str | None = None, legend: bool = True
     for i, (_, vox) in enumerate(view.gt):
         if len(vox):
             ax.add_collection(LineCollection(plots._outline_segments(vox, view.shape, view.grid_range),
-                                             colors="k", linewidths=0.8, zorder=2, gid=f"gt-outline:{i}"))
+                                             colors="k", linewidths=0.8, zorder=2, gid=f"gt-outline:{i}"),
+                              autolim=False)
     # one label per matched pair (at its GT), per missed GT and per false positive
     for i, (cls, vox) in enumerate(view.gt):
         if not len(vox):
@@ -202,10 +221,16 @@ def draw_bev(ax, view: SampleView, title: str | None = None, legend: bool = True
             text, gid = f"{cls} missed", f"gt:{i}"
         ax.text(*_centre(vox, view), text, fontsize=6, ha="center", va="top", zorder=3, gid=gid,
                 color="k" if k >= 0 else "#7a3b64")
-    for k, (cls, score, vox) in enumerate(view.pred):
-        if len(vox) and view.match.gt_of_pred[k] < 0:
-            ax.text(*_centre(vox, view), f"{cls} {score:.2f} FP (IoU {view.match.iou[k]:.2f})", fontsize=6,
-                    ha="center", va="bottom", zorder=3, color="#a36f00", gid=f"pred:{k}")
+    fps = labelled_false_positives(view)
+    for k in fps:
+        cls, score, vox = view.pred[k]
+        ax.text(*_centre(vox, view), f"{cls} {score:.2f} FP (IoU {view.match.iou[k]:.2f})", fontsize=6,
+                ha="center", va="bottom", zorder=3, color="#a36f00", gid=f"pred:{k}")
+    quiet = sum(len(v) > 0 and g < 0 for (_, _, v), g in zip(view.pred, view.match.gt_of_pred)) - len(fps)
+    if quiet:
+        ax.text(0.01, 0.01, f"{quiet} more false positives drawn, not labelled (labels: the "
+                f"{FP_LABELS_MAX} highest scores >= {FP_LABEL_MIN_SCORE:g})", transform=ax.transAxes,
+                fontsize=7, color="#a36f00", gid="unlabelled-fp")
     half = plots._view(view.shape, view.grid_range, [v for _, v in view.gt] + [v for _, _, v in view.pred])
     for r in RINGS_M:
         if r < half * 1.5:
@@ -256,7 +281,7 @@ def draw_profile(ax, view: SampleView) -> None:
         if len(vox):
             segs = plots._outline_segments(_side_cells(vox, view.shape), side, side_range)  # (z, x)
             ax.add_collection(LineCollection(segs, colors="k", linewidths=0.6, zorder=2,
-                                             gid=f"gt-profile-outline:{i}"))
+                                             gid=f"gt-profile-outline:{i}"), autolim=False)
     ax.set_xlim(z0, z1)
     ax.set_xlabel("z (m, up)")
     ax.set_title("side view (all y)", fontsize=9)
@@ -525,7 +550,7 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
     ones metrics_summary.json records), its protocol, matched at ``threshold`` (default the
     crowding threshold, the one per_sample.csv's worst samples use); checked against the run's
     per_sample.csv when it has one. Returns (view, protocol, the sample's per_sample.csv row or None)."""
-    view, protocol, row, _ = _load_instances(run_dir, summary, sample, gt, predictions, threshold)
+    view, _, protocol, row = load_sample(run_dir, summary, sample, gt, predictions, threshold)
     return view, protocol, row
 
 
@@ -533,14 +558,12 @@ def load_sample(run_dir, summary: dict, sample: str, gt=None, predictions=None, 
     """As :func:`load_view`, and the sample's semantic view when the run has semantic numbers
     and ``occ3d`` (the Occ3D gts tree) is given (else None). Returns (view, semantic view,
     protocol, row)."""
-    view, protocol, row, preds = _load_instances(run_dir, summary, sample, gt, predictions, threshold)
-    sem = None
-    if occ3d is not None and "semantic" in summary:
-        sem = load_semantic(run_dir, summary, view.token, occ3d, protocol, preds)
-    return view, sem, protocol, row
+    return next(iter_samples(run_dir, summary, [sample], gt, predictions, threshold, occ3d))
 
 
-def _load_instances(run_dir, summary, sample, gt, predictions, threshold):
+def iter_samples(run_dir, summary: dict, samples, gt=None, predictions=None, threshold=None, occ3d=None):
+    """:func:`load_sample` of each of ``samples``, the files read once: yields (view, semantic
+    view or None, protocol, row)."""
     import pandas as pd
 
     from guide_bench.core.protocol import protocol_from_dict
@@ -561,15 +584,19 @@ def _load_instances(run_dir, summary, sample, gt, predictions, threshold):
         raise ValueError(f"{predictions}: Gaussian predictions; show draws voxel predictions (score writes "
                          "them with --write-preds / predict --boxes-out)")
     t = protocol.crowding.iou_threshold if threshold is None else float(threshold)
-    view = sample_view(store, preds, protocol, resolve_sample(store, str(sample)), t)
-    row = None
     csv = run_dir / "per_sample.csv"
-    if csv.exists():
-        ps = pd.read_csv(csv, dtype={"sample": str, "crowding_level": str})
-        rows = ps[(ps["sample"] == view.token) & ((ps["threshold"] - t).abs() < 1e-9)]
-        check_against_run(counts(view), rows, f"{run_dir} sample {view.token}")
-        row = rows.iloc[0] if len(rows) else None
-    return view, protocol, row, preds
+    ps = pd.read_csv(csv, dtype={"sample": str, "crowding_level": str}) if csv.exists() else None
+    for sample in samples:
+        view = sample_view(store, preds, protocol, resolve_sample(store, str(sample)), t)
+        row = None
+        if ps is not None:
+            rows = ps[(ps["sample"] == view.token) & ((ps["threshold"] - t).abs() < 1e-9)]
+            check_against_run(counts(view), rows, f"{run_dir} sample {view.token}")
+            row = rows.iloc[0] if len(rows) else None
+        sem = None
+        if occ3d is not None and "semantic" in summary:
+            sem = load_semantic(run_dir, summary, view.token, occ3d, protocol, preds)
+        yield view, sem, protocol, row
 
 
 def headline(view: SampleView, run_name: str, n: dict, per_sample_row=None, sem: dict | None = None) -> str:

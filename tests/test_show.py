@@ -79,6 +79,23 @@ def test_hand_built_sample_colours_each_outcome():
     plots.plt.close(fig)
 
 
+def test_false_positive_labels_the_20_highest_scores_from_0_3_up():
+    car = block(100, 102, 120, 122, 4, 6)
+    store = make_store([{"gts": [(CAR, car)], "cam": np.ones(V, bool)}])
+    scores = [0.1, 0.29, *np.linspace(0.3, 0.9, 25)]   # 27 FPs: 2 below 0.3, 25 from 0.3 up
+    fps = [(CAR, float(sc), block(20 + 3 * i, 21 + 3 * i, 40, 41, 4, 5)) for i, sc in enumerate(scores)]
+    view = S.sample_view(store, _preds({"tok0000": [(CAR, 0.95, car), *fps]}), P, 0, 0.1)
+    fig, ax = plots.plt.subplots()
+    S.draw_bev(ax, view)
+    gids = {t.get_gid() for t in ax.texts if t.get_gid()}
+    top = {f"pred:{k}" for k in range(1 + 2 + 5, 1 + 27)}  # the last 20 of the rising scores
+    assert gids == {"gt:0 pred:0", "unlabelled-fp"} | top
+    note = next(t for t in ax.texts if t.get_gid() == "unlabelled-fp").get_text()
+    assert note.startswith(f"{27 - 20} more false positives drawn")
+    assert S.counts(view)["fp"] == 27  # all counted and drawn
+    plots.plt.close(fig)
+
+
 def test_the_side_view_shows_a_floating_prediction_above_its_gt():
     """A car predicted 2 voxels too high (z 6..8 over GT z 4..6, IoU 0 so an FP) beside the hand
     sample: in the side view its cells sit above the GT's outline, in the FP colour."""
@@ -162,10 +179,14 @@ def test_results_show_draws_into_an_axis_and_names_run_and_sample(runs):  # noqa
     entry = read_predictions(d / "a.pkl", P).get(token)
     camera = store.camera_mask(3)
     off = entry.vox_offsets
-    pred_ids = {f"pred:{k}" for k in range(len(entry.labels))
-                if camera[entry.vox_index[off[k]:off[k + 1]]].any()}
+    seen = [k for k in range(len(entry.labels)) if camera[entry.vox_index[off[k]:off[k + 1]]].any()]
+    matched = set(S.sample_view(store, read_predictions(d / "a.pkl", P), P, 3, 0.1).match.pred_of_gt) - {-1}
+    fps = sorted((k for k in seen if k not in matched and entry.scores[k] >= 0.3),
+                 key=lambda k: (-entry.scores[k], k))[:20]
+    pred_ids = {f"pred:{k}" for k in matched | set(fps)}
     labelled = {part for t in ax.texts if t.get_gid() for part in t.get_gid().split()}
-    assert labelled == gt_ids | pred_ids  # every instance labelled (a matched pair once)
+    # every GT and matched prediction labelled (a pair once), the FPs from score 0.3 up, at most 20
+    assert labelled - {"unlabelled-fp"} == gt_ids | pred_ids
     assert r.show(3).get_title() == ax.get_title()  # a position works as well as the token
     plots.plt.close("all")
     with pytest.raises(ValueError, match="show\\(\\) draws one run"):

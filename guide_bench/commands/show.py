@@ -56,9 +56,8 @@ def run(args) -> int:
         tokens, outs = [args.sample], [Path(args.out)]
     if "semantic" in r.summary and args.occ3d is None:
         print(f"{r.path}: the run has semantic numbers; pass --occ3d DIR for the semantic panel")
-    for token, out in zip(tokens, outs):
-        view, sem, _, row = show_mod.load_sample(r.path, r.summary, token, args.gt, args.predictions,
-                                                 args.iou, args.occ3d)
+    loaded = show_mod.iter_samples(r.path, r.summary, tokens, args.gt, args.predictions, args.iou, args.occ3d)
+    for (view, sem, _, row), out in zip(loaded, outs):
         fig, n, sn = show_mod.figure(view, r.name, row, sem)
         plots._save(fig, out, crop=False)
         line = (f"{out}: sample {view.token}, {n['tp']} TP, {n['fp']} FP, {n['fn']} missed at IoU > "
