@@ -230,7 +230,8 @@ def draw_bev(ax, view: SampleView, title: str | None = None, legend: bool = True
     if quiet:
         ax.text(0.01, 0.01, f"{quiet} more false positives drawn, not labelled (labels: the "
                 f"{FP_LABELS_MAX} highest scores >= {FP_LABEL_MIN_SCORE:g})", transform=ax.transAxes,
-                fontsize=7, color="#a36f00", gid="unlabelled-fp")
+                fontsize=7, color="#a36f00", va="bottom", zorder=5, gid="unlabelled-fp",
+                bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.85, "pad": 1.5})
     half = plots._view(view.shape, view.grid_range, [v for _, v in view.gt] + [v for _, _, v in view.pred])
     for r in RINGS_M:
         if r < half * 1.5:
