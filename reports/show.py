@@ -63,6 +63,7 @@ class SampleView:
     gt: list[tuple[str, np.ndarray]]
     pred: list[tuple[str, float, np.ndarray]]
     match: Match
+    cameras: list | None = None  # reports.show_cameras.CameraView of the six cameras (--nusc)
 
 
 def match_sample(gt, pred, threshold: float, protocol: Protocol) -> Match:
@@ -555,14 +556,16 @@ def load_view(run_dir, summary: dict, sample: str, gt=None, predictions=None, th
     return view, protocol, row
 
 
-def load_sample(run_dir, summary: dict, sample: str, gt=None, predictions=None, threshold=None, occ3d=None):
+def load_sample(run_dir, summary: dict, sample: str, gt=None, predictions=None, threshold=None, occ3d=None,
+                nusc=None):
     """As :func:`load_view`, and the sample's semantic view when the run has semantic numbers
-    and ``occ3d`` (the Occ3D gts tree) is given (else None). Returns (view, semantic view,
-    protocol, row)."""
-    return next(iter_samples(run_dir, summary, [sample], gt, predictions, threshold, occ3d))
+    and ``occ3d`` (the Occ3D gts tree) is given (else None); with ``nusc`` (the nuScenes root of
+    the camera images) the view's ``cameras``. Returns (view, semantic view, protocol, row)."""
+    return next(iter_samples(run_dir, summary, [sample], gt, predictions, threshold, occ3d, nusc))
 
 
-def iter_samples(run_dir, summary: dict, samples, gt=None, predictions=None, threshold=None, occ3d=None):
+def iter_samples(run_dir, summary: dict, samples, gt=None, predictions=None, threshold=None, occ3d=None,
+                 nusc=None):
     """:func:`load_sample` of each of ``samples``, the files read once: yields (view, semantic
     view or None, protocol, row)."""
     import pandas as pd
@@ -597,7 +600,37 @@ def iter_samples(run_dir, summary: dict, samples, gt=None, predictions=None, thr
         sem = None
         if occ3d is not None and "semantic" in summary:
             sem = load_semantic(run_dir, summary, view.token, occ3d, protocol, preds)
+        if nusc is not None:
+            view.cameras = _cameras(nusc, summary, store, preds, view)
         yield view, sem, protocol, row
+
+
+def _cameras(nusc, summary: dict, store, preds, view: SampleView):
+    """The six CameraViews of a view: the store's GT boxes, the predicted detection boxes from
+    FP_LABEL_MIN_SCORE up, the voxels by outcome."""
+    from reports import show_cameras
+
+    version = ((summary.get("inputs") or {}).get("nusc") or {}).get("version", "v1.0-trainval")
+    tables = _tables(str(nusc), version)
+    sl = store.instances(view.index)
+    det = preds.detections(view.token)
+    boxes = np.zeros((0, 9)) if det is None else det["boxes"][det["scores"] >= FP_LABEL_MIN_SCORE]
+    return show_cameras.camera_views(tables, view.token, store.ego2global_translation[view.index],
+                                     store.ego2global_rotation[view.index], store.inst_box[sl], boxes,
+                                     outcome_voxels(view), view.shape, view.grid_range)
+
+
+_TABLES: dict = {}
+
+
+def _tables(root: str, version: str):
+    """One nuscenes Tables per dataset (its JSON read once for a folder of figures)."""
+    from guide_bench.formats.nuscenes import Tables
+
+    if (root, version) not in _TABLES:
+        _TABLES.clear()
+        _TABLES[(root, version)] = Tables(root, version)
+    return _TABLES[(root, version)]
 
 
 def headline(view: SampleView, run_name: str, n: dict, per_sample_row=None, sem: dict | None = None) -> str:
@@ -619,9 +652,15 @@ def figure(view: SampleView, run_name: str, per_sample_row=None, sem: SemanticVi
     its scene and its headline numbers (from the run's per_sample.csv row when given). Laid out at
     fixed sizes (no text-measuring passes). Returns (figure, counts, semantic numbers or None)."""
     right = 0.2 if sem is None else 2.5  # the semantic panel's class box sits right of it
-    fig = plots.plt.figure(figsize=(11.5, 8.4) if sem is None else (16.8, 7.6))
+    w, h = (11.5, 8.4) if sem is None else (16.8, 7.6)
+    cam_h = 0.0 if not view.cameras else 2 * (w - 1.0) / 3 * 9 / 16 + 0.6  # two rows of 16:9 images
+    fig = plots.plt.figure(figsize=(w, h + cam_h))
     ratios = (8, 1.9) if sem is None else (8, 1.9, 0.45, 8)
-    gs = fig.add_gridspec(1, len(ratios), width_ratios=ratios, wspace=0.04)
+    rows = fig.add_gridspec(2, 1, height_ratios=(h - 1.95, cam_h), hspace=0.12) if view.cameras else None
+    if rows is None:
+        gs = fig.add_gridspec(1, len(ratios), width_ratios=ratios, wspace=0.04)
+    else:
+        gs = rows[0].subgridspec(1, len(ratios), width_ratios=ratios, wspace=0.04)
     ax = fig.add_subplot(gs[0])
     n = draw_bev(ax, view, legend=False)
     side = fig.add_subplot(gs[1], sharey=ax)
@@ -632,8 +671,19 @@ def figure(view: SampleView, run_name: str, per_sample_row=None, sem: SemanticVi
         sax = fig.add_subplot(gs[3], sharex=ax, sharey=ax)
         sn = draw_semantic(sax, sem, view.camera_columns, legend=False)
         handles += semantic_handles(sn)
+    if view.cameras:
+        from matplotlib.lines import Line2D
+
+        from reports.show_cameras import draw_cameras
+
+        cams = rows[1].subgridspec(2, 3, wspace=0.03, hspace=0.12)
+        draw_cameras([fig.add_subplot(cams[i // 3, i % 3]) for i in range(6)], view.cameras, OUTCOME_COLOURS)
+        handles += [Line2D([], [], color="k", lw=1.2, label="GT box (cameras)"),
+                    Line2D([], [], color="#E69F00", lw=0.9, ls=(0, (3, 2)),
+                           label=f"predicted box, score >= {FP_LABEL_MIN_SCORE:g} (cameras)")]
     fig.legend(handles=handles, fontsize=8, loc="lower center", ncol=5, frameon=False,
                bbox_to_anchor=(0.5, 0.0))
     fig.suptitle(headline(view, run_name, n, per_sample_row, sn), fontsize=10)
-    plots.fixed_layout(fig, left=0.8, right=right, bottom=1.2, top=0.75, wspace=0.04)
+    top = 0.95 if view.cameras else 0.75
+    plots.fixed_layout(fig, left=0.8, right=right, bottom=1.2, top=top, wspace=0.04)
     return fig, n, sn

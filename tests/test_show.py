@@ -379,3 +379,91 @@ def test_the_report_has_each_runs_worst_samples_drawn(runs, tmp_path):  # noqa: 
     assert "### moved" in section and "No figures:" in section and "nowhere.pkl" in section
     assert main(["report", str(d / "runs" / "a"), "--out", str(tmp_path / "none"), "--worst", "0"]) == 0
     assert "## Worst samples" not in (tmp_path / "none" / "report.md").read_text().splitlines()
+
+
+def _devkit_corners(box, ego_t, ego_q, rec, intrinsic):
+    """(8, 2) pixels of an ego-frame box as the devkit takes an annotation into a camera
+    (nuscenes.utils Box: to global, to the camera's ego pose, to the sensor, view_points)."""
+    from nuscenes.utils.data_classes import Box
+    from nuscenes.utils.geometry_utils import view_points
+    from pyquaternion import Quaternion
+
+    x, y, z, length, width, height, yaw = box[:7]
+    b = Box([x, y, z], [width, length, height], Quaternion(axis=[0, 0, 1], angle=yaw))
+    b.rotate(Quaternion(ego_q))
+    b.translate(np.asarray(ego_t))
+    b.translate(-rec.ego2global_translation)
+    b.rotate(Quaternion(rec.ego2global_rotation).inverse)
+    b.translate(-rec.sensor2ego_translation)
+    b.rotate(Quaternion(rec.sensor2ego_rotation).inverse)
+    return view_points(b.corners(), intrinsic, normalize=True)[:2].T
+
+
+def _sorted_rows(a):
+    a = np.round(np.asarray(a), 6)
+    return a[np.lexsort(a.T[::-1])]
+
+
+def test_box_projection_is_the_devkits_on_random_poses():
+    from guide_bench.formats.nuscenes import SensorRecord
+    from reports import show_cameras as C
+
+    rng = np.random.default_rng(0)
+
+    def quat():
+        q = rng.normal(size=4)
+        return q / np.linalg.norm(q)
+
+    k = np.array([[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]])
+    checked = 0
+    for _ in range(50):
+        rec = SensorRecord("CAM_FRONT", "t", "f.jpg", k, rng.normal(size=3), quat(), rng.normal(size=3) * 50,
+                           quat())
+        ego_t, ego_q = rng.normal(size=3) * 50, quat()
+        box = np.r_[rng.normal(size=3) * 10, rng.uniform(0.5, 5, 3), rng.uniform(-np.pi, np.pi)]
+        r, t = C.ego_to_camera(rec, ego_t, ego_q)
+        segs = C.box_segments(box, r, t, k)
+        uv, depth = C.project(C.box_corners(box), r, t, k)
+        if segs is None:
+            assert (depth <= C.MIN_DEPTH_M).any()
+            continue
+        checked += 1
+        assert segs.shape == (12, 2, 2)
+        want = _devkit_corners(box, ego_t, ego_q, rec, k)
+        assert np.allclose(_sorted_rows(uv), _sorted_rows(want), atol=1e-6)
+        # the edges run between the corners, all of them
+        assert {tuple(np.round(p, 6)) for p in segs.reshape(-1, 2)} == {tuple(np.round(p, 6)) for p in uv}
+    assert checked >= 5
+
+
+def test_show_with_nusc_draws_the_six_cameras_with_the_devkits_boxes(semantic_run, tmp_path):
+    from nuscenes import NuScenes
+    from nuscenes.utils.geometry_utils import BoxVisibility, view_points
+
+    from reports import show_cameras
+
+    d, store = semantic_run
+    summary = json.loads((d / "run" / "metrics_summary.json").read_text())
+    view, _, _, row = S.load_sample(d / "run", summary, 2, nusc=d / "data")
+    assert [c.channel for c in view.cameras] == list(show_cameras.CAMERAS)
+    nusc = NuScenes("v1.0-trainval", str(d / "data"), verbose=False)
+    sample = nusc.get("sample", view.token)
+    for cam in view.cameras:  # the synthetic images are the size their intrinsics are for
+        _, boxes, k = nusc.get_sample_data(sample["data"][cam.channel], box_vis_level=BoxVisibility.ANY)
+        want = [_sorted_rows(view_points(b.corners(), np.array(k), normalize=True)[:2].T) for b in boxes]
+        got = [_sorted_rows(np.unique(s.reshape(-1, 2), axis=0)) for s in cam.gt_boxes]
+        for g in got:  # every GT box drawn is an annotation the devkit projects to the same pixels
+            assert any(np.allclose(g, wnt, atol=1e-3) for wnt in want), cam.channel
+        assert len(got) <= len(want)
+    assert sum(len(c.gt_boxes) for c in view.cameras) > 0
+    fig, n, _ = S.figure(view, "run", row)
+    cam_axes = [a for a in fig.axes if a.get_title().startswith("CAM_")]
+    assert len(cam_axes) == 6
+    for a, cam in zip(cam_axes, view.cameras):
+        gids = {c.get_gid() for c in a.collections}
+        assert ("gt-boxes" in gids) == bool(cam.gt_boxes)
+        drawn = sum(len(c.get_offsets()) for c in a.collections if (c.get_gid() or "").startswith("points:"))
+        assert drawn == sum(len(p) for p in cam.points.values())
+    plots.plt.close(fig)
+    assert main(["show", str(d / "run"), "--sample", "2", "--nusc", str(d / "data"),
+                 "--out", str(tmp_path / "c.png")]) == 0

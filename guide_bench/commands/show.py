@@ -15,9 +15,10 @@ distance rings, the ego and the columns no camera sees; beside it the side view 
 same outcomes, where a prediction floating above or sunk below its GT shows. A run scored with
 --occ3d gets a third panel with --occ3d DIR (the Occ3D gts tree; the summary does not record
 it): per column correct class, wrong class, missed or false occupied, the classes present with
-their counts. The GT store and the prediction file are the ones the run was scored on
-(metrics_summary.json records them) unless --gt and --predictions are given. --sample worst:K
-draws the run's K worst samples into the folder --out.
+their counts. --nusc DIR (the dataset root) adds the six cameras with the GT and predicted
+boxes and the voxels by outcome projected. The GT store and the prediction file are the ones
+the run was scored on (metrics_summary.json records them) unless --gt and --predictions are
+given. --sample worst:K draws the run's K worst samples into the folder --out.
 
 examples:
   guide-bench show runs/mine --sample 12 --out sample12.png
@@ -35,6 +36,8 @@ def add_arguments(p) -> None:
     p.add_argument("--predictions", help="prediction file (default: the one the run was scored on)")
     p.add_argument("--occ3d", help="the Occ3D gts tree the run was scored on with --occ3d (adds the semantic "
                    "panel)")
+    p.add_argument("--nusc", help="the nuScenes root with the camera images (samples/CAM_*): adds the six "
+                   "cameras with the GT and predicted boxes and the voxels by outcome projected")
     p.add_argument("--iou", type=number_in(0, 1, hi_open=True), default=None,
                    help="IoU threshold of the matching (default: the protocol's crowding threshold, 0.1)")
 
@@ -56,7 +59,8 @@ def run(args) -> int:
         tokens, outs = [args.sample], [Path(args.out)]
     if "semantic" in r.summary and args.occ3d is None:
         print(f"{r.path}: the run has semantic numbers; pass --occ3d DIR for the semantic panel")
-    loaded = show_mod.iter_samples(r.path, r.summary, tokens, args.gt, args.predictions, args.iou, args.occ3d)
+    loaded = show_mod.iter_samples(r.path, r.summary, tokens, args.gt, args.predictions, args.iou, args.occ3d,
+                                   args.nusc)
     for (view, sem, _, row), out in zip(loaded, outs):
         fig, n, sn = show_mod.figure(view, r.name, row, sem)
         plots._save(fig, out, crop=False)
