@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from guide_bench.commands._args import at_least
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "build instance occupancy GT (GUIDE or SparseOcc convention) and the compact GT store"
@@ -55,26 +56,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from gt_builder.loaders import load_devkit, load_infos, split_from_infos_name
-    from gt_builder.runner import run_build
-    from guide_bench.core.fileio import sha256_file
+    from guide_bench.core.outdir import own_out_dir
     from guide_bench.core.protocol import load_protocol
-    from guide_bench.formats.dataset_id import tables_fingerprint
 
     if bool(args.nusc) == bool(args.infos):
-        raise ValueError("give exactly one of --nusc DIR or --infos PKL")
+        raise UserError("give exactly one of --nusc DIR or --infos PKL")
     if args.scheduler is not None:
         from guide_bench.core.cluster import parse_scheduler
 
         parse_scheduler(args.scheduler)  # fail before reading the inputs
         if args.workers is not None:
-            raise ValueError("--workers is for local processes; with --scheduler the cluster's workers run")
+            raise UserError("--workers is for local processes; with --scheduler the cluster's workers run")
     if args.convention == "sparseocc" and args.pass2_rule == "last":
-        raise ValueError("--pass2-rule last applies to the guide convention; "
+        raise UserError("--pass2-rule last applies to the guide convention; "
                          "sparseocc uses the nearest centre")
     protocol = load_protocol(args.protocol)
     if not Path(args.occ3d).is_dir():  # checked before anything is read or written
         raise FileNotFoundError(f"--occ3d {args.occ3d}: directory does not exist")
+    with own_out_dir(args.out, "build-gt"):  # a second run into OUT is refused before reading anything
+        return _build(args, protocol)
+
+
+def _build(args, protocol) -> int:
+    from gt_builder.loaders import load_devkit, load_infos, split_from_infos_name
+    from gt_builder.runner import run_build
+    from guide_bench.core.fileio import sha256_file
+    from guide_bench.formats.dataset_id import tables_fingerprint
+
     t0 = time.perf_counter()
     if args.nusc:
         split = args.split or "val"

@@ -9,6 +9,8 @@ from pathlib import Path
 
 from guide_bench.baseline import NAME as RUN_NAME
 from guide_bench.commands._args import at_least
+from guide_bench.core.errors import UserError
+from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol
 
 HELP = "the whole chain on the built-in synthetic dataset: synth, build-gt, baseline, score, report"
 DESCRIPTION = """\
@@ -129,8 +131,14 @@ def _model_runs(out: Path) -> list[tuple[Path, list[str], Path | None]]:
 
 def run(args) -> int:
     from guide_bench.cli import build_parser
+    from guide_bench.core.outdir import own_out_dir
 
     out = Path(args.out).resolve()
+    with own_out_dir(out, "demo"):  # one demo per OUT; each stage also owns its own directory
+        return _run(args, out, build_parser)
+
+
+def _run(args, out: Path, build_parser) -> int:
     data, gt, run_dir, report_dir = out / "dataset", out / "gt", out / "runs" / RUN_NAME, out / "report"
     preds = run_dir / "predictions.pkl"
     store_path = gt / "gt_store_val.npz"
@@ -150,7 +158,7 @@ def run(args) -> int:
         a = parser.parse_args(argv)
         code = a._run(a)
         if code:
-            raise ValueError(f"`guide-bench {' '.join(argv)}` failed with exit code {code}")
+            raise UserError(f"`guide-bench {' '.join(argv)}` failed with exit code {code}")
 
     def dataset():
         from guide_bench.synth import generate
@@ -159,14 +167,14 @@ def run(args) -> int:
         # without them the chain scores occupancy labels only (no images or sweeps: short)
         sensors = {"camera_size": CAMERA_SIZE} if model else {"sensor_files": False}
         n_workers = args.workers or min(2, os.cpu_count() or 1)
-        generate(data, args.preset, seed=args.seed, workers=n_workers, progress=not args.no_progress,
-                 **sensors)
+        generate(data, load_protocol(DEFAULT_PROTOCOL), args.preset, seed=args.seed, workers=n_workers,
+                 progress=not args.no_progress, **sensors)
 
     def baseline():
         from guide_bench.baseline import write_baseline
         from guide_bench.formats.gt_store import read_gt_store
 
-        write_baseline(read_gt_store(store_path), preds, seed=args.seed)
+        write_baseline(read_gt_store(store_path), preds, load_protocol(DEFAULT_PROTOCOL), seed=args.seed)
 
     def report():
         from guide_bench.core.protocol import DEFAULT_PROTOCOL, load_protocol

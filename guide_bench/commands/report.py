@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from guide_bench.commands._args import at_least, number_in
+from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
@@ -64,7 +65,7 @@ def run(args) -> int:
             raise FileNotFoundError(f"run directory {d} does not exist")
     bev, worst = None, []
     if bool(args.gt) != bool(args.predictions):
-        raise ValueError("--gt and --predictions go together (both are needed for the bird's-eye view)")
+        raise UserError("--gt and --predictions go together (both are needed for the bird's-eye view)")
     if args.gt:
         from guide_bench.formats.gt_store import read_gt_store
         from guide_bench.formats.predictions import read_predictions
@@ -78,7 +79,10 @@ def run(args) -> int:
         bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score, source)
         worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score, source)
                  for tok in worst_tokens(args.runs[0])]
-    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst, mixed_gt=args.mixed_gt,
-                        worst_k=args.worst)
+    from guide_bench.core.outdir import own_out_dir
+
+    with own_out_dir(args.out, "report"):  # one run per OUT
+        path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst,
+                            mixed_gt=args.mixed_gt, worst_k=args.worst)
     print(f"report: {path}")
     return 0

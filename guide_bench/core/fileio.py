@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import hashlib
 import os
@@ -12,6 +13,8 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from guide_bench.core.errors import UserError
 
 # Zip member date used by every writer: equal data gives equal bytes, whenever it is written.
 FIXED_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
@@ -35,10 +38,22 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb"):
             yield f
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.errno in _DISK_FULL:
+            full = DiskFull(f"{path}: {os.strerror(e.errno)} while writing it (the file is unchanged); "
+                            "free some space and rerun")
+            full.errno = e.errno
+            raise full from None
         raise
+
+
+_DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+
+
+class DiskFull(OSError):
+    """A write ran out of space (or quota); the message names the file (the CLI prints it)."""
 
 
 def temp_glob(path: str | os.PathLike) -> str:
@@ -84,7 +99,7 @@ def zip_add_array(zf: zipfile.ZipFile, name: str, arr: np.ndarray, compresslevel
     """Stream ``arr`` as the ``.npy`` member ``name`` (no copy of a large grid), fixed date."""
     arr = np.ascontiguousarray(arr)
     if arr.dtype.hasobject:
-        raise TypeError(f"zip member {name}: object arrays are not written (they would need pickle)")
+        raise UserError(f"zip member {name}: object arrays are not written (they would need pickle)")
     info = zipfile.ZipInfo(name, date_time=FIXED_ZIP_TIME)
     info.compress_type = zipfile.ZIP_DEFLATED
     setattr(info, _LEVEL_ATTR, compresslevel)
@@ -126,12 +141,12 @@ def _read_npy(f, what: str, chunk: int) -> np.ndarray:
     with _NPY_HEADER_LOCK:
         version = np.lib.format.read_magic(f)
         if version not in ((1, 0), (2, 0)):
-            raise ValueError(f"{what}: unsupported .npy version {version}")
+            raise UserError(f"{what}: unsupported .npy version {version}")
         read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                        else np.lib.format.read_array_header_2_0)
         shape, fortran, dtype = read_header(f)
     if dtype.hasobject:
-        raise ValueError(f"{what}: object arrays are not allowed")
+        raise UserError(f"{what}: object arrays are not allowed")
     arr = np.empty(shape, dtype, order="F" if fortran else "C")
     buf = arr.reshape(-1, order="A").view(np.uint8)
     pos = 0

@@ -10,8 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
+from guide_bench.core.errors import UserError
 from guide_bench.core.fileio import read_npy_member
-from guide_bench.core.protocol import load_protocol
+from guide_bench.core.protocol import Protocol
 
 KEYS = ("semantics", "mask_lidar", "mask_camera")
 
@@ -23,32 +24,33 @@ class Occ3DLabels:
     mask_camera: np.ndarray  # uint8 0/1
 
 
-def read_occ3d_labels(path: str | os.PathLike, sample: str | None = None, shape=None) -> Occ3DLabels:
-    """Read and check one Occ3D labels file; errors name the file, the sample and the field.
-    Safe to call from several threads (members are read with core.fileio.read_npy_member)."""
-    shape = tuple(shape or load_protocol().grid.shape)
-    n_classes = len(load_protocol().occ3d_classes)
+def read_occ3d_labels(path: str | os.PathLike, protocol: Protocol, sample: str | None = None) -> Occ3DLabels:
+    """Read and check one Occ3D labels file against ``protocol`` (its grid shape and Occ3D class
+    count); errors name the file, the sample and the field. Safe to call from several threads
+    (members are read with core.fileio.read_npy_member)."""
+    shape = tuple(protocol.grid.shape)
+    n_classes = len(protocol.occ3d_classes)
     where = f"{path}" + (f" (sample {sample})" if sample else "")
     if not os.path.exists(path):
         raise FileNotFoundError(f"Occ3D labels file {where} does not exist")
     arrays, names = read_npz_fields(path, where, KEYS, "corrupt labels.npz")
     missing = [k for k in KEYS if k not in arrays]
     if missing:
-        raise ValueError(f"{where}: missing field(s) {missing} (has {names})")
+        raise UserError(f"{where}: missing field(s) {missing} (has {names})")
     for k in KEYS:
         a = arrays[k]
         if a.shape != shape:
-            raise ValueError(f"{where}: field {k} has shape {a.shape}, expected {shape}")
+            raise UserError(f"{where}: field {k} has shape {a.shape}, expected {shape}")
         if a.dtype != np.uint8:
-            raise ValueError(f"{where}: field {k} has dtype {a.dtype}, expected uint8")
+            raise UserError(f"{where}: field {k} has dtype {a.dtype}, expected uint8")
     if arrays["semantics"].max() >= n_classes:
-        raise ValueError(
+        raise UserError(
             f"{where}: field semantics has class {int(arrays['semantics'].max())}, "
             f"Occ3D has {n_classes} classes"
         )
     for k in ("mask_lidar", "mask_camera"):
         if arrays[k].max() > 1:
-            raise ValueError(f"{where}: field {k} must be 0/1, has {int(arrays[k].max())}")
+            raise UserError(f"{where}: field {k} must be 0/1, has {int(arrays[k].max())}")
     return Occ3DLabels(**{k: arrays[k] for k in KEYS})
 
 
@@ -65,22 +67,23 @@ def read_npz_fields(path, where: str, wanted, corrupt: str = "corrupt .npz"):
                     try:
                         arrays[k] = read_npy_member(z, n)
                     except ValueError as e:
-                        raise ValueError(f"{where}: field {k}: {e}") from None
+                        raise UserError(f"{where}: field {k}: {e}") from None
             return arrays, sorted(members)
     except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
-        raise ValueError(f"{where}: {corrupt} ({e})") from None
+        raise UserError(f"{where}: {corrupt} ({e})") from None
 
 
 class Occ3DTree:
     """An Occ3D ``gts`` tree: ``<root>/<scene_name>/<sample_token>/labels.npz``.
 
     ``samples``: the (scene, token) pairs that have a labels.npz, sorted; ``get(scene, token)``
-    reads and checks one (:func:`read_occ3d_labels`); ``scene_of(token)`` finds a token's scene.
+    reads and checks one against ``protocol`` (:func:`read_occ3d_labels`); ``scene_of(token)``
+    finds a token's scene.
     """
 
-    def __init__(self, root: str | os.PathLike, shape=None):
+    def __init__(self, root: str | os.PathLike, protocol: Protocol):
         self.root = Path(root)
-        self.shape = tuple(shape or load_protocol().grid.shape)
+        self.protocol = protocol
         if not self.root.is_dir():
             raise FileNotFoundError(f"Occ3D gts directory {self.root} does not exist")
         samples = []
@@ -93,7 +96,7 @@ class Occ3DTree:
         for scene, token in self.samples:
             if token in self._scene_of:
                 first = self._scene_of[token]
-                raise ValueError(f"{self.root}: sample {token} is in scenes {first} and {scene}")
+                raise UserError(f"{self.root}: sample {token} is in scenes {first} and {scene}")
             self._scene_of[token] = scene
 
     def __len__(self) -> int:
@@ -110,4 +113,4 @@ class Occ3DTree:
         return self.root / scene / token / "labels.npz"
 
     def get(self, scene: str, token: str) -> Occ3DLabels:
-        return read_occ3d_labels(self.path(scene, token), sample=token, shape=self.shape)
+        return read_occ3d_labels(self.path(scene, token), self.protocol, sample=token)

@@ -24,7 +24,8 @@ import math
 import numpy as np
 import torch
 
-from guide_bench.core.protocol import Grid, Protocol, load_protocol
+from guide_bench.core.errors import UserError
+from guide_bench.core.protocol import Grid, Protocol
 
 
 def quat_to_rot(q: torch.Tensor) -> torch.Tensor:
@@ -56,8 +57,8 @@ def _crop_index(origin: np.ndarray, size) -> np.ndarray:
 
 
 def splat_probs(means, scales, rotations, grid: Grid, origin, size, convention: str = "exact",
-                valid=None, tolerance: float | None = None, labels=None, boxes=None,
-                protocol: Protocol | None = None):
+                valid=None, tolerance: float | None = None, labels=None, boxes=None, *,
+                protocol: Protocol):
     """Instance probabilities on crops.
 
     means, scales (N, K, 3), rotations (N, K, 4) torch tensors (any float dtype; gradients
@@ -68,7 +69,6 @@ def splat_probs(means, scales, rotations, grid: Grid, origin, size, convention: 
     where the numba splat defines p (inside the grid; for guide-cuda also inside the box
     footprint). Outside ``inside`` probs are 0.
     """
-    protocol = protocol or load_protocol()
     n, k = means.shape[:2]
     size = tuple(int(s) for s in size)
     dev, dt = means.device, means.dtype
@@ -99,11 +99,11 @@ def splat_probs(means, scales, rotations, grid: Grid, origin, size, convention: 
         fill = np.zeros_like(in_grid)
     elif convention == "guide-cuda":
         if labels is None or boxes is None:
-            raise ValueError("splat_probs: convention 'guide-cuda' needs labels and boxes")
+            raise UserError("splat_probs: convention 'guide-cuda' needs labels and boxes")
         q, use, inside, fill = _guide_cuda_terms(safe_means, safe_scales, rot, valid, grid, idx, in_grid,
                                                  labels, boxes, protocol)
     else:
-        raise ValueError(f"splat_probs: unknown convention {convention!r}")
+        raise UserError(f"splat_probs: unknown convention {convention!r}")
     pk = torch.where(use, torch.exp(-0.5 * q), torch.zeros((), dtype=dt, device=dev))
     p = 1.0 - torch.prod(1.0 - pk, dim=1)  # (N, V)
     inside_t = torch.as_tensor(inside, device=dev)
