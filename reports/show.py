@@ -458,10 +458,10 @@ def load_semantic(run_dir, summary: dict, token: str, occ3d, protocol: Protocol,
         return None
     run_dir = Path(run_dir)
     cfg = _semantic_config(summary, protocol)
-    tree = Occ3DTree(occ3d, cfg.shape)
+    tree = Occ3DTree(occ3d, protocol)
     scene = tree.scene_of(token)
     if scene is None:
-        raise ValueError(f"--occ3d {tree.root}: no labels.npz of sample {token} "
+        raise UserError(f"--occ3d {tree.root}: no labels.npz of sample {token} "
                          f"(expected {tree.root}/<scene>/{token}/labels.npz)")
     inputs = summary.get("inputs") or {}
     rec = inputs.get("predictions") or {}
@@ -495,7 +495,7 @@ def check_semantic_against_run(n: dict, run_dir: Path, token: str) -> None:
     same = want_n == n["n_voxels"] and (np.isnan(want_m) and np.isnan(n["mIoU_sample"])
                                         or abs(want_m - n["mIoU_sample"]) < 1e-9)
     if not same:
-        raise ValueError(f"{run_dir} sample {token}: drawn semantics ({n['n_voxels']} scored voxels, mIoU "
+        raise UserError(f"{run_dir} sample {token}: drawn semantics ({n['n_voxels']} scored voxels, mIoU "
                          f"{n['mIoU_sample']:.4f}) but the run scored ({want_n}, {want_m:.4f}): the Occ3D "
                          "tree or the predictions differ from the ones the run was scored on")
 
@@ -577,7 +577,7 @@ def iter_samples(run_dir, summary: dict, samples, gt=None, predictions=None, thr
 
     run_dir = Path(run_dir)
     if ((summary.get("inputs") or {}).get("predictions") or {}).get("source") == "semantic grids":
-        raise ValueError(f"{run_dir}: scored on a directory of semantic grids; show draws runs of instance "
+        raise UserError(f"{run_dir}: scored on a directory of semantic grids; show draws runs of instance "
                          "predictions (with their semantics beside them when scored with --occ3d)")
     protocol = protocol_from_dict(summary["protocol"], f"{run_dir / 'metrics_summary.json'}: protocol")
     if gt is None or predictions is None:

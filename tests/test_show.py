@@ -307,7 +307,7 @@ def semantic_run(tmp_path_factory):
     assert main(["build-gt", "--infos", str(d / "data" / "nuscenes_infos_val.pkl"), "--occ3d",
                  str(d / "data" / "gts"), "--out", str(d / "gt"), "--workers", "1", "--no-progress"]) == 0
     store = read_gt_store(d / "gt" / "gt_store_val.npz")
-    with PredictionWriter(d / "inst.pkl") as w:
+    with PredictionWriter(d / "inst.pkl", P) as w:
         for s in range(store.n_samples):
             sl = store.instances(s)
             keep = [i for i in range(sl.start, sl.stop) if len(store.voxels(i)) and i % 3]
@@ -347,7 +347,7 @@ def test_a_semantic_run_gets_the_semantic_panel_with_the_runs_numbers(semantic_r
     # another tree: the sample's GT changed, refused in one line
     other = tmp_path / "gts"
     shutil.copytree(d / "data" / "gts", other)
-    tree = Occ3DTree(other)
+    tree = Occ3DTree(other, P)
     path = tree.path(tree.scene_of(token), token)
     lab = tree.get(tree.scene_of(token), token)
     sem_gt = lab.semantics.copy()
