@@ -6,13 +6,16 @@ Inputs: bench_score's synthetic GT store and predictions (``--quick``: 300 sampl
 cached); the sample with the most GT instances. Timed, in this process: building the view
 (the sample's instances, the metric's matching), the whole figure to PNG bytes without and
 with the semantic panel (Occ3D grids made from the same sample: a ground layer under the GT
-instances, the predictions painted over free space), and savefig alone of a built figure. The issue's
-target: a figure in well under a second.
+instances, the predictions painted over free space), and savefig alone of a built figure. The
+issue's target: a figure in well under a second. Beside the wall times, the median CPU time of
+the figures (a loaded machine inflates it less).
 """
 
 from __future__ import annotations
 
 import io
+import statistics
+import time
 
 import numpy as np
 
@@ -37,6 +40,15 @@ def _semantic(store, preds, protocol, s: int, token: str):
     labels = Occ3DLabels(gt, np.ones(shape, np.uint8), cam)
     pred, _ = PaintedPredictions(protocol, ray_config(protocol)).paint(token, preds.get(token))
     return show.semantic_view(token, labels, pred, cfg)
+
+
+def _cpu_median(fn, repeat: int) -> float:
+    runs = []
+    for _ in range(repeat):
+        t0 = time.process_time()
+        fn()
+        runs.append(time.process_time() - t0)
+    return statistics.median(runs)
 
 
 def run(quick: bool = False) -> list[Comparison]:
@@ -72,6 +84,9 @@ def run(quick: bool = False) -> list[Comparison]:
                       time_call("figure + PNG", lambda: png(False), repeat=repeat), None),
            Comparison("show: one figure to PNG with the semantic panel",
                       time_call("figure + PNG (semantic)", lambda: png(True), repeat=repeat), None)]
+    for semantic in (False, True):
+        print(f"  CPU per figure{' (semantic)' if semantic else ''}: "
+              f"{_cpu_median(lambda semantic=semantic: png(semantic), repeat) * 1e3:.0f} ms", flush=True)
     fig, _, _ = show.figure(view, "bench")
     buf = io.BytesIO()
     encode = time_call("savefig", lambda: fig.savefig(buf, format="png", dpi=110), repeat=repeat)
