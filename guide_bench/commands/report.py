@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from guide_bench.commands._args import number_in
+from guide_bench.commands._args import at_least, number_in
 from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
@@ -35,6 +35,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--bev-min-score", type=number_in(0, 1), default=0.3,
                         help="predictions shown in the bird's-eye view need at least this score "
                         "(default 0.3)")
+    parser.add_argument("--worst", type=at_least(0), default=3, metavar="K",
+                        help="the 'Worst samples' section: `guide-bench show` figures of each run's K worst "
+                        "samples (default 3; 0: none)")
     parser.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
     parser.add_argument("--mixed-gt", action="store_true",
                         help="put runs scored on different GT stores in one report, each row marked with "
@@ -81,6 +84,6 @@ def run(args) -> int:
 
     with own_out_dir(args.out, "report"):  # one run per OUT
         path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst,
-                            mixed_gt=args.mixed_gt)
+                            mixed_gt=args.mixed_gt, worst_k=args.worst)
     print(f"report: {path}")
     return 0
