@@ -21,6 +21,7 @@ KNOWN = {
     "tests/test_demo.py": {"guide_bench.commands.demo._has_model"},
     "tests/test_interrupt.py": {"guide_bench.commands.demo._has_model"},
     "tests/test_plot_artists.py": {"reports.plots._save", "reports.plots._outline_segments"},
+    "tests/test_report_semantic.py": {"reports.plots._save"},
     "tests/test_reports.py": {"reports.plots._view", "reports.plots._outline_segments"},
     "tests/test_usability.py": {"reports.plots._grouped_bars", "reports.plots._ci"},
 }

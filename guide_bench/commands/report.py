@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from guide_bench.commands.arguments import number_in
+from guide_bench.commands.arguments import at_least, number_in
 from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import DEFAULT_PROTOCOL
 
 HELP = "tables (markdown, CSV) and plots of scored runs, side by side"
 DESCRIPTION = """\
-Read RUN_DIR/metrics_summary.json (and metrics_details.json for PR curves) of each run and
+Read RUN_DIR/metrics_summary.json (and metrics_details.json for PR curves and the Occ3D
+confusion matrices) of each run and
 write, into --out: report.md (every table and plot), tables/*.md and *.csv (raw values),
 tables.json and plots/*.png. Runs are rows; --paper-rows adds the GUIDE paper's reported
 figures, marked as reported. --gt and --predictions add a bird's-eye view of one sample.
@@ -34,6 +35,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--bev-min-score", type=number_in(0, 1), default=0.3,
                         help="predictions shown in the bird's-eye view need at least this score "
                         "(default 0.3)")
+    parser.add_argument("--worst", type=at_least(0), default=3, metavar="K",
+                        help="the 'Worst samples' section: `guide-bench show` figures of each run's K worst "
+                        "samples (default 3; 0: none)")
     parser.add_argument("--protocol", default=DEFAULT_PROTOCOL, help="protocol name or JSON path")
     parser.add_argument("--mixed-gt", action="store_true",
                         help="put runs scored on different GT stores in one report, each row marked with "
@@ -76,6 +80,10 @@ def run(args) -> int:
         bev = bev_sample_from(store, preds, protocol, args.sample, args.bev_min_score, source)
         worst = [bev_sample_from(store, preds, protocol, tok, args.bev_min_score, source)
                  for tok in worst_tokens(args.runs[0])]
-    path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst, mixed_gt=args.mixed_gt)
+    from guide_bench.core.outdir import own_out_dir
+
+    with own_out_dir(args.out, "report"):  # one run per OUT
+        path = write_report(args.runs, args.out, protocol, args.paper_rows, bev, worst,
+                            mixed_gt=args.mixed_gt, worst_k=args.worst)
     print(f"report: {path}")
     return 0

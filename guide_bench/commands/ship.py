@@ -34,7 +34,7 @@ def run(args) -> int:
     try:
         import torch  # noqa: F401, PLC0415
     except ImportError:
-        raise UserError("ship needs torch: pip install 'guide-bench[model]'") from None
+        raise UserError("ship needs torch: pip install -e '.[model]' (from the clone)") from None
     from guide_bench.model.ship import ship  # noqa: PLC0415
 
     size = ship(args.src, args.dst, note)

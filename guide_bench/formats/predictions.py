@@ -268,7 +268,17 @@ def _int_array(x, at: str, field: str, ndim: int = 1) -> np.ndarray:
     return a.astype(np.int64, copy=False)
 
 
+# Predicted instances a sample may hold. The released GUIDE keeps its top 300 queries (900 at
+# most); the bound keeps one sample's scoring and analysis memory to a few hundred MB instead of
+# letting a runaway file (10^7 instances: ~12 GB) take the machine.
+MAX_INSTANCES_PER_SAMPLE = 100_000
+
+
 def _labels_scores(entry, n_classes: int, at: str) -> tuple[np.ndarray, np.ndarray]:
+    n = len(entry["labels"]) if hasattr(entry["labels"], "__len__") else 0
+    if n > MAX_INSTANCES_PER_SAMPLE:
+        raise UserError(f"{at}: field labels has {n} instances; guide-bench scores at most "
+                        f"{MAX_INSTANCES_PER_SAMPLE} a sample (keep the top-scoring ones)")
     labels = _int_array(entry["labels"], at, "labels")
     scores = np.asarray(entry["scores"])
     if scores.size == 0:
@@ -493,7 +503,7 @@ class PredictionWriter:
     def __init__(self, path: str | os.PathLike, protocol: Protocol, meta: dict | None = None):
         self.path = Path(path)
         if not isinstance(protocol, Protocol):  # e.g. a name: load it first (core.protocol.load_protocol)
-            raise TypeError(f"PredictionWriter: protocol must be a loaded Protocol, got {protocol!r}")
+            raise UserError(f"PredictionWriter: protocol must be a loaded Protocol, got {protocol!r}")
         self.protocol = protocol
         self.results: dict = {}
         # extra meta fields (e.g. "model": {"config", "weights", "checkpoint"}); readers ignore unknown ones
@@ -539,3 +549,35 @@ class PredictionWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             self.write()
+
+
+# --------------------------------------------------------------------------------------------- merging
+
+
+def merge_prediction_files(files, out, protocol) -> int:
+    """Combine prediction files of disjoint samples (same model) into ``out``; returns #samples."""
+    from guide_bench.formats.dataset_id import check_same_dataset
+
+    model_meta, writer, first = None, None, None
+    for f in files:
+        preds = read_predictions(f, protocol)
+        m = preds.meta.get("model")
+        if writer is None:
+            model_meta, first = m, preds.meta
+            keep = {k: preds.meta[k] for k in ("model", "dataset") if preds.meta.get(k)}
+            writer = PredictionWriter(out, preds.protocol, meta=keep or None)
+        elif _model_id(m) != _model_id(model_meta):
+            raise UserError(f"{f}: made by another model ({_model_id(m)}) than {files[0]} "
+                             f"({_model_id(model_meta)})")
+        else:
+            check_same_dataset(first, preds.meta, files[0], f)
+        writer.add_entries(preds.results)
+    writer.write()
+    return len(writer.results)
+
+
+def _model_id(m):
+    if not isinstance(m, dict):
+        return None
+    return (m.get("config"), m.get("weights"), m.get("checkpoint_sha256"), m.get("gaussians"),
+            m.get("voxels_from"), m.get("temporal"), m.get("occ_threshold"), m.get("quirks"))
