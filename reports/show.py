@@ -448,7 +448,7 @@ def _semantic_config(summary: dict, protocol: Protocol):
 def load_semantic(run_dir, summary: dict, token: str, occ3d, protocol: Protocol, predictions=None,
                   prediction_path=None) -> SemanticView | None:
     """The semantic view of one sample of a run with semantic numbers (None without them):
-    the GT from the Occ3D tree ``occ3d`` (not recorded in the summary), the predictions as the
+    the GT from the Occ3D tree ``occ3d`` (default: the one the summary records), the predictions as the
     run scored them (a directory of semantic grids, or the instance ``predictions`` painted over
     free space or the run's ray background); checked against the run's per-sample numbers."""
     from guide_bench.formats.occ3d import Occ3DTree
@@ -590,6 +590,9 @@ def iter_samples(run_dir, summary: dict, samples, gt=None, predictions=None, thr
         raise UserError(f"{predictions}: Gaussian predictions; show draws voxel predictions (score writes "
                          "them with --write-preds / predict --boxes-out)")
     t = protocol.crowding.iou_threshold if threshold is None else float(threshold)
+    if occ3d is None:  # the Occ3D tree the run was scored on, where its summary records it
+        recorded = ((summary.get("inputs") or {}).get("occ3d") or {}).get("path")
+        occ3d = recorded if recorded and Path(recorded).is_dir() else None
     csv = run_dir / "per_sample.csv"
     ps = pd.read_csv(csv, dtype={"sample": str, "crowding_level": str}) if csv.exists() else None
     for sample in samples:

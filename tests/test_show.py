@@ -339,8 +339,9 @@ def test_a_semantic_run_gets_the_semantic_panel_with_the_runs_numbers(semantic_r
     # painted over free space, every predicted voxel is a GT voxel of its class: nothing wrong or floating
     assert n["voxels"]["wrong class"] == 0 and n["voxels"]["correct"] > 0
 
+    # without --occ3d the tree the summary records is used
     assert main(["show", str(d / "run"), "--sample", token, "--out", str(tmp_path / "s.png")]) == 0
-    assert "pass --occ3d DIR for the semantic panel" in capsys.readouterr().out
+    assert f"semantic mIoU {100 * ps['mIoU_sample'][i]:.1f}" in capsys.readouterr().out
     assert main(["show", str(d / "run"), "--sample", token, "--occ3d", str(d / "data" / "gts"),
                  "--out", str(tmp_path / "s.png")]) == 0
     assert f"semantic mIoU {100 * ps['mIoU_sample'][i]:.1f}" in capsys.readouterr().out

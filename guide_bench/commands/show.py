@@ -14,8 +14,8 @@ outcome at one IoU threshold (true positive, false positive, missed GT voxel; ma
 metric matches), GT instances outlined, each instance labelled with class, score and IoU,
 distance rings, the ego and the columns no camera sees; beside it the side view (x-z) of the
 same outcomes, where a prediction floating above or sunk below its GT shows. A run scored with
---occ3d gets a third panel with --occ3d DIR (the Occ3D gts tree; the summary does not record
-it): per column correct class, wrong class, missed or false occupied, the classes present with
+--occ3d gets a third panel (the Occ3D gts tree the summary records, or --occ3d DIR):
+per column correct class, wrong class, missed or false occupied, the classes present with
 their counts. --nusc DIR (the dataset root) adds the six cameras with the GT and predicted
 boxes and the voxels by outcome projected. The GT store and the prediction file are the ones
 the run was scored on (metrics_summary.json records them) unless --gt and --predictions are
@@ -58,7 +58,8 @@ def run(args) -> int:
         outs = [Path(args.out) / f"worst_{i}_{t}.png" for i, t in enumerate(tokens, 1)]
     else:
         tokens, outs = [args.sample], [Path(args.out)]
-    if "semantic" in r.summary and args.occ3d is None:
+    recorded = ((r.summary.get("inputs") or {}).get("occ3d") or {}).get("path")
+    if "semantic" in r.summary and args.occ3d is None and not (recorded and Path(recorded).is_dir()):
         print(f"{r.path}: the run has semantic numbers; pass --occ3d DIR for the semantic panel")
     loaded = show_mod.iter_samples(r.path, r.summary, tokens, args.gt, args.predictions, args.iou, args.occ3d,
                                    args.nusc)
