@@ -259,6 +259,8 @@ def train(opts: TrainOptions, protocol: Protocol, model_factory=None, on_step=No
         with atomic_write(run / "run.json", "w") as f:
             json.dump({"options": asdict(opts), "world_size": world, "n_clips": len(all_clips),
                        "n_samples": len(cache)}, f, indent=1)
+    if rank == 0 and start == opts.steps:  # resumed after the final checkpoint: its plot may be missing
+        plot_curve(run / "train_log.csv", run / "loss_curve.png")
     w = LossWeights()
     bar = tqdm(total=opts.steps, initial=start, desc="train", unit="step",
                disable=not (opts.progress and rank == 0), dynamic_ncols=True)

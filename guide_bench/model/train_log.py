@@ -19,6 +19,7 @@ class CsvLog:
         self.path = path
         self.rows: list[dict] = []
         if resume_step is not None and path.exists():
+            _drop_torn_row(path)
             self.rows = [r for r in read_rows(path) if int(r["step"]) <= resume_step]
         self.fields: list[str] | None = list(self.rows[0].keys()) if self.rows else None
         self._rewrite()
@@ -40,6 +41,16 @@ class CsvLog:
         self.rows.append(row)
         with open(self.path, "a", newline="") as f:
             csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore").writerow(row)
+
+
+def _drop_torn_row(path: Path) -> None:
+    """A kill inside ``add``'s append leaves a last line without its newline. Its step is after
+    the last checkpoint (a checkpoint is written after its step's row), so a resumed run drops it
+    with the other rows after that step."""
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
 
 
 def read_rows(path: Path) -> list[dict]:
