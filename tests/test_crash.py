@@ -250,7 +250,7 @@ elif point == "state":  # inside the n-th checkpoint's state.pt
                 real_save(obj, Half(h), *a, **k)
         return real_save(obj, f, *a, **k)
     torch.save = save
-else:  # inside the n-th atomic write of checkpoints/latest.json or loss_curve.png
+else:  # inside the n-th atomic write of the file named point
     real_atomic = fileio.atomic_write
     @contextlib.contextmanager
     def dying(path, mode="wb"):
@@ -294,10 +294,11 @@ def train_case(tmp_path_factory):
 
 # between 3: after step 3 (the checkpoint of step 2 written); log 2: inside step 3's log row
 # (the second appended);
-# state 1 / 2: inside the checkpoint of step 2 / the final one; latest.json 2: the final
-# checkpoint's directory in place, latest.json half-written; loss_curve.png 2: the final plot.
+# state 1 / 2: inside the checkpoint of step 2 / the final one; model.safetensors 2: inside the
+# final weights; latest.json 2: the final checkpoint's directory in place, latest.json
+# half-written; loss_curve.png 2: inside the final plot.
 @pytest.mark.parametrize("point, n", [("between", 3), ("log", 2), ("state", 1), ("state", 2),
-                                      ("latest.json", 2), ("loss_curve.png", 2)])
+                                      ("model.safetensors", 2), ("latest.json", 2), ("loss_curve.png", 2)])
 def test_train_killed_anywhere_resumes_to_the_same_bytes(train_case, point, n):
     from guide_bench.model import train as T
     from tests.train_helpers import FakeConfig, FakeGUIDE
@@ -305,7 +306,7 @@ def test_train_killed_anywhere_resumes_to_the_same_bytes(train_case, point, n):
     opts, run, ref = train_case
     shutil.rmtree(run, ignore_errors=True)
     run_killed(TRAIN_CHILD, point, n, json.dumps(opts))
-    if point in ("state", "latest.json", "loss_curve.png"):
+    if point not in ("between", "log"):
         assert temps(tree_bytes(run))  # the half-written file of the kill
     resumed = T.TrainOptions(**dict(opts, extra={"resume": True}))
     summary = T.train(resumed, P, model_factory=FakeGUIDE, config=FakeConfig())
