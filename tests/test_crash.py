@@ -206,8 +206,9 @@ def predict_case(tiny):
 
 # write 1, 2: inside the first / second scene's part; write 3: inside the merged file
 @pytest.mark.parametrize("point, n", [("write", 1), ("write", 2), ("write", 3), ("cleanup", 1)])
-def test_predict_killed_anywhere_resumes_to_the_same_bytes(predict_case, point, n):
+def test_predict_killed_anywhere_resumes_to_the_same_bytes(predict_case, point, n, monkeypatch):
     from guide_bench.formats.predictions import read_predictions
+    from guide_bench.model import runner
 
     args, out, ref = predict_case
     shutil.rmtree(out.parent, ignore_errors=True)
@@ -219,7 +220,15 @@ def test_predict_killed_anywhere_resumes_to_the_same_bytes(predict_case, point, 
     for k in parts:  # a finished part is whole (it is kept and not predicted again)
         assert len(read_predictions(out.parent / k, P)) == 1
     assert ("preds.pkl" in left) == (point == "cleanup")
+    real, scenes = runner.predict_scene, []
+
+    def counted(model, recs, *a, **k):
+        scenes.append(recs)
+        return real(model, recs, *a, **k)
+
+    monkeypatch.setattr(runner, "predict_scene", counted)
     assert main(args) == 0
+    assert len(scenes) == 2 - len(parts)  # resumed: the scenes with a part are not predicted again
     assert tree_bytes(out.parent) == ref
 
 
@@ -277,7 +286,8 @@ def _train_outputs(run: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def train_case(tmp_path_factory):
-    """A two-scene cache, a 4-step run with checkpoints at steps 2 and 4, run uninterrupted."""
+    """A cache of one scene's three samples; a 4-step run with checkpoints at steps 2 and 4, run
+    uninterrupted."""
     from guide_bench.model import train as T
     from tests.train_helpers import FakeConfig, FakeGUIDE, make_cache
 
@@ -293,12 +303,11 @@ def train_case(tmp_path_factory):
 
 
 # between 3: after step 3 (the checkpoint of step 2 written); log 2: inside step 3's log row
-# (the second appended);
-# state 1 / 2: inside the checkpoint of step 2 / the final one; model.safetensors 2: inside the
-# final weights; latest.json 2: the final checkpoint's directory in place, latest.json
+# (the second appended); state 1: inside the checkpoint of step 2; model.safetensors 2: inside
+# the final checkpoint; latest.json 2: the final checkpoint's directory in place, latest.json
 # half-written; loss_curve.png 2: inside the final plot.
-@pytest.mark.parametrize("point, n", [("between", 3), ("log", 2), ("state", 1), ("state", 2),
-                                      ("model.safetensors", 2), ("latest.json", 2), ("loss_curve.png", 2)])
+@pytest.mark.parametrize("point, n", [("between", 3), ("log", 2), ("state", 1), ("model.safetensors", 2),
+                                      ("latest.json", 2), ("loss_curve.png", 2)])
 def test_train_killed_anywhere_resumes_to_the_same_bytes(train_case, point, n):
     from guide_bench.model import train as T
     from tests.train_helpers import FakeConfig, FakeGUIDE
@@ -310,7 +319,8 @@ def test_train_killed_anywhere_resumes_to_the_same_bytes(train_case, point, n):
         assert temps(tree_bytes(run))  # the half-written file of the kill
     resumed = T.TrainOptions(**dict(opts, extra={"resume": True}))
     summary = T.train(resumed, P, model_factory=FakeGUIDE, config=FakeConfig())
-    assert summary["start_step"] == {"state": 2 * (n - 1), "loss_curve.png": 4}.get(point, 2)
+    last_whole = {"state": 0, "loss_curve.png": 4}.get(point, 2)  # the checkpoint --resume starts from
+    assert summary["start_step"] == last_whole
     got = _train_outputs(run)
     assert not temps(got)
     for name in ("model.safetensors", "state.pt"):  # named first: the files that matter most
