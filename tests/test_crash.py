@@ -192,6 +192,7 @@ raise SystemExit(main(sys.argv[3:]))
 @pytest.fixture(scope="module")
 def predict_case(tiny):
     """Random weights on the two frames (one per scene), one thread; an uninterrupted run."""
+    pytest.importorskip("torch")
     d = tiny
     out = d / "predicted" / "preds.pkl"
     args = ["predict", "--random-weights", "--config", "tiny", "--infos",
@@ -288,6 +289,7 @@ def _train_outputs(run: Path) -> dict:
 def train_case(tmp_path_factory):
     """A cache of one scene's three samples; a 4-step run with checkpoints at steps 2 and 4, run
     uninterrupted."""
+    pytest.importorskip("torch")
     from guide_bench.model import train as T
     from tests.train_helpers import FakeConfig, FakeGUIDE, make_cache
 
