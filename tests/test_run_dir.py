@@ -157,7 +157,8 @@ def test_predictions_of_another_dataset_are_refused_before_any_sample(tmp_path, 
     fp = {"version": "v1.0-trainval", "n_samples": 4}
     store = dataclasses.replace(store, meta={**store.meta, "dataset": {**fp, "sha256": "a" * 64}})
     write_gt_store(tmp_path / "gt" / "gt_store_test.npz", store)
-    with PredictionWriter(tmp_path / "p.pkl", meta={"dataset": {**fp, "sha256": "b" * 64}}) as w:
+    meta = {"dataset": {**fp, "sha256": "b" * 64}}
+    with PredictionWriter(tmp_path / "p.pkl", load_protocol(), meta=meta) as w:
         for token, plist in preds.items():
             w.add(token, [x[0] for x in plist], [x[1] for x in plist], [x[2] for x in plist])
     monkeypatch.setattr(occ, "checked_prediction", lambda *a: pytest.fail("a sample was scored"))
