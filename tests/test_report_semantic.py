@@ -170,7 +170,8 @@ def test_show_refuses_a_semantic_only_run_in_one_line(sem_runs, tmp_path, capsys
         out = str(tmp_path / "x.png")
         assert main(["show", str(sem_runs / "sem"), "--sample", sample, "--out", out]) == 1
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and ("semantic-only run" in err[0] or "no run has instance occupancy" in err[0])
+        assert len(err) == 1 and ("scored without instance metrics" in err[0]
+                                  or "no run has instance occupancy" in err[0])
     assert not (tmp_path / "x.png").exists()
 
 
