@@ -224,7 +224,8 @@ def _run(args, out: Path, call) -> int:
     st.run(f"baseline:{SEMANTIC_RUN}", f"'{SEMANTIC_RUN}' semantic grids -> {sem_preds}",
            [sem_preds], semantic_baseline)
     st.run(f"score:{SEMANTIC_RUN}", f"Occ3D semantic only -> {sem_dir}", [sem_dir / "metrics_summary.json"],
-           lambda: command(["score", str(sem_preds), "--occ3d", str(gts), "--out", str(sem_dir),
+           lambda: command(["score", str(sem_preds), "--gt", str(store_path), "--occ3d", str(gts),
+                            "--out", str(sem_dir),
                             "--overwrite", *progress]))
     for d, weights, boxes in model_runs:
         also = ["--boxes-out", str(boxes / "predictions.pkl")] if boxes else []

@@ -136,7 +136,8 @@ class SemanticPredictions:
         missing = sorted(gt - set(self.files))
         if missing and not allow_missing:
             raise UserError(f"{self.root}: no prediction for {len(missing)} GT samples, e.g. {missing[0]} "
-                             "(--allow-missing scores them as all free)")
+                            "(--gt GT_STORE scores the samples of the store's split only; --allow-missing "
+                            "scores the missing ones as all free)")
         return missing
 
 
