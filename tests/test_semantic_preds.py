@@ -156,7 +156,7 @@ def test_match_tokens(tmp_path):
     assert p.match_tokens(TOK[:2]) == []
     with pytest.raises(ValueError, match=rf"{TOK[1]}.npz: sample {TOK[1]} is not in the GT"):
         p.match_tokens(TOK[:1])
-    with pytest.raises(ValueError, match=r"no prediction for 1 GT samples, e.g. c{32} \(--gt GT_STORE scores"):
+    with pytest.raises(ValueError, match=r"no prediction for 1 GT samples, e.g. c{32} \(--gt GT_STORE"):
         p.match_tokens(TOK)
     assert p.match_tokens(TOK, allow_missing=True) == [TOK[2]]
 
