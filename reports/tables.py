@@ -157,7 +157,7 @@ def _notes(rows: list[Row], runs: list[Run], columns: list[Column]) -> list[str]
                      f"({', '.join(sorted(n))} resamples).")
     for run in runs:
         if run.summary.get("occupancy") is None and "occupancy" in sections:
-            notes.append(f"{run.name}: a semantic-only run (scored with --occ3d, without --gt): no instance "
+            notes.append(f"{run.name}: a semantic-only run (semantic grids scored with --occ3d): no instance "
                          "occupancy numbers, shown as –; its Occ3D numbers are in the semantic table.")
         missing = (run.summary.get("occupancy") or {}).get("classes_without_gt") or []
         if missing and "occupancy" in sections:

@@ -52,7 +52,7 @@ def test_report_with_a_semantic_only_run_among_instance_runs(sem_runs, tmp_path)
     main_rows = {line.split(" | ")[0][2:]: line for line in lines
                  if line.startswith("| ") and not line.startswith("| run")}
     assert main_rows["sem"] == "| sem |" + " – |" * 7  # missing, not a crash
-    assert "sem: a semantic-only run (scored with --occ3d, without --gt)" in md
+    assert "sem: a semantic-only run (semantic grids scored with --occ3d)" in md
     main_csv = pd.read_csv(out / "tables" / "main.csv").set_index("run")
     assert main_csv.loc["sem"].drop("reported_in_paper").isna().all()
     for png in ("confusion_inst.png", "confusion_sem.png", "pr_inst.png", "pr_plain.png"):
