@@ -29,7 +29,7 @@ def _inside(geo, b, px, py, pz):
 
 
 @njit(cache=True)
-def _pass1(sem, inst, open_, cx, cy, cz, geo, rng, box_cls, box_code, box_id, none_id, next_id, out_id):
+def pass1(sem, inst, open_, cx, cy, cz, geo, rng, box_cls, box_code, box_id, none_id, next_id, out_id):
     """Pass 1, boxes in order: an open voxel (a candidate not yet taken) inside box b, of the
     box's class, gets the box's id (``box_id[b]``, or the running ``next_id`` when it is >= 0)
     and is closed; a general object (``box_code[b] >= 0``) also relabels it. ``out_id[b]``
@@ -115,7 +115,7 @@ def run_passes(sem, cand, centres, geo1, rng1, geo2, rng2, centre, box_cls, box_
     out_id = np.empty(len(box_cls), np.int64)
     cx, cy, cz = centres
     open_ = cand
-    next_id = _pass1(sem, inst, open_, cx, cy, cz, geo1, rng1, box_cls, box_code, box_id,
+    next_id = pass1(sem, inst, open_, cx, cy, cz, geo1, rng1, box_cls, box_code, box_id,
                      none_id, 1 if sequential else -1, out_id)
     rec = np.flatnonzero(out_id != none_id)
     best = np.full(n if nearest else 1, 1e8, best_dtype)

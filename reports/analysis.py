@@ -147,7 +147,7 @@ def plot_errors(res: results_mod.Results, path) -> Path:
         ax_c.set_title(f"{run}: errors by type", fontsize=10)
         ax_c.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
-    return plots._save(fig, path)
+    return plots.save_figure(fig, path)
 
 
 COUNT_BAND, COUNT_Y = (102, 116), 109  # AP x100 axis: the GT counts' band, above every line (AP <= 100)
@@ -190,7 +190,7 @@ def plot_ap_by_distance(res: results_mod.Results, path, protocol) -> Path:
     fig.suptitle("AP_occ (mean over IoU thresholds) by BEV distance; n = GTs per bin (grey band; "
                  "missing point: no GT)", fontsize=11)
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
-    return plots._save(fig, path)
+    return plots.save_figure(fig, path)
 
 
 def plot_pr_per_bin(res: results_mod.Results, run: str, path, protocol) -> Path:
@@ -229,7 +229,7 @@ def plot_pr_per_bin(res: results_mod.Results, run: str, path, protocol) -> Path:
     fig.suptitle(f"{run}: precision-recall per bin (mean over the classes with GT in the bin; "
                  "legend: bin, mAP x100, GTs)", fontsize=11)
     plots.fixed_layout(fig, left=0.8, right=0.2, bottom=0.55, top=0.75, wspace=0.12, hspace=0.12)
-    return plots._save(fig, path, crop=False)
+    return plots.save_figure(fig, path, crop=False)
 
 
 # ----------------------------------------------------------------------------- section

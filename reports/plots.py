@@ -29,7 +29,7 @@ from reports.tables import Run, lookup  # noqa: E402
 _DPI = 110
 
 
-def _save(fig, path: str | os.PathLike, crop: bool = True) -> Path:
+def save_figure(fig, path: str | os.PathLike, crop: bool = True) -> Path:
     """Write the figure as a PNG; ``crop``: to its artists' extent (an extra layout pass; figures
     laid out by :func:`fixed_layout` with everything inside them skip it)."""
     from guide_bench.core.fileio import atomic_write
@@ -92,7 +92,7 @@ def plot_pr_curves(details: dict, run_name: str, path, protocol: Protocol) -> Pa
                   f"AP {' / '.join(aps)}" if npos is not None else None)
     _pr_finish(fig, axes, len(classes), _pr_legend_handles(ths, colours, p.occupancy_map.ap_min_recall),
                f"Instance occupancy precision-recall: {run_name} (AP x100 at IoU > {' / '.join(ths)})")
-    return _save(fig, path, crop=False)
+    return save_figure(fig, path, crop=False)
 
 
 def plot_pr_runs(details_by_run: dict[str, dict], threshold: str, path,
@@ -121,7 +121,7 @@ def plot_pr_runs(details_by_run: dict[str, dict], threshold: str, path,
     handles += _pr_legend_handles([], [], p.occupancy_map.ap_min_recall)
     _pr_finish(fig, axes, len(classes), handles,
                f"Precision-recall at IoU > {threshold}, runs overlaid (AP x100: {' / '.join(names)})")
-    return _save(fig, path, crop=False)
+    return save_figure(fig, path, crop=False)
 
 
 def _pr_grid(n_classes: int, ncol: int = 5):
@@ -153,7 +153,7 @@ def _pr_finish(fig, axes, n_classes: int, handles, title: str) -> None:
     fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 4), fontsize=8, frameon=False)
 
 
-def _ci(run: Run, key: str):
+def ci_errors(run: Run, key: str):
     """The run's bootstrap 95% interval of a summary key, or None."""
     ci = ((run.summary.get("bootstrap") or {}).get("ci95") or {}).get(key)
     return None if ci is None or any(v is None for v in ci) else ci
@@ -182,7 +182,7 @@ def _sqrt_axis(ax, top: float) -> None:
 ZERO_MARK, MISSING_MARK = "0", "n/a"  # bar-less values: an AP of 0 and an undefined one
 
 
-def _grouped_bars(ax, labels, series: dict[str, list], ylabel: str, errors: dict[str, list] | None = None):
+def grouped_bars(ax, labels, series: dict[str, list], ylabel: str, errors: dict[str, list] | None = None):
     """Bars per label and series (x100); ``errors``: per series, per label a (lo, hi) interval or
     None, drawn as error bars. A value of 0 is marked "0" in its series' colour, a missing one
     "n/a" in grey; where one series would vanish beside another the axis is square-root scaled."""
@@ -229,7 +229,7 @@ def plot_per_class_ap(runs: list[Run], path, protocol: Protocol) -> Path:
     ths = [f"{t:g}" for t in p.occupancy_map.iou_thresholds]
     panels = [(f"AP_occ @ IoU {t} x100",
                {r.name: [lookup(r.summary, ("occupancy", "AP", c, t)) for c in classes] for r in runs},
-               {r.name: [_ci(r, f"occupancy.AP.{c}.{t}") for c in classes] for r in runs}) for t in ths]
+               {r.name: [ci_errors(r, f"occupancy.AP.{c}.{t}") for c in classes] for r in runs}) for t in ths]
     if any(r.summary.get("detection") for r in runs):
         panels.append(("detection AP (nuScenes) x100",
                        {r.name: [lookup(r.summary, ("detection", "per_class_AP", c)) for c in classes]
@@ -237,10 +237,10 @@ def plot_per_class_ap(runs: list[Run], path, protocol: Protocol) -> Path:
     fig, axes = plt.subplots(len(panels), 1, figsize=(max(8, 0.9 * len(classes) * max(1, len(runs) / 2)),
                                                       3.2 * len(panels)), squeeze=False)
     for ax, (ylabel, series, errors) in zip(axes[:, 0], panels):
-        _grouped_bars(ax, classes, series, ylabel, errors)
+        grouped_bars(ax, classes, series, ylabel, errors)
     axes[0, 0].set_title("Per-class AP across runs")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_crowding(runs: list[Run], path, protocol: Protocol) -> Path:
@@ -251,7 +251,8 @@ def plot_crowding(runs: list[Run], path, protocol: Protocol) -> Path:
     t = schema.thr_key(p.crowding.iou_threshold)
     leaf = schema.crowding_map_name(p.crowding.iou_threshold)
     series = {r.name: [lookup(r.summary, schema.crowding_path(lv, leaf)) for lv in levels] for r in runs}
-    errors = {r.name: [_ci(r, schema.key(schema.crowding_path(lv, leaf))) for lv in levels] for r in runs}
+    errors = {r.name: [ci_errors(r, schema.key(schema.crowding_path(lv, leaf))) for lv in levels]
+              for r in runs}
     labels = []
     for lv in levels:
         ns = {lookup(r.summary, ("occupancy", "crowding", lv, "n_samples")) for r in runs}
@@ -259,11 +260,11 @@ def plot_crowding(runs: list[Run], path, protocol: Protocol) -> Path:
         labels.append(f"{lv}\n({int(n)} samples)" if n is not None else lv)
     n_cls = len(p.class_set(p.crowding.class_set))
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    _grouped_bars(ax, labels, series, f"mAP @ IoU {t} ({n_cls} classes) x100", errors)
+    grouped_bars(ax, labels, series, f"mAP @ IoU {t} ({n_cls} classes) x100", errors)
     ax.set_xticklabels(labels, rotation=0, ha="center")
     ax.set_title(f"mAP @ IoU {t} by crowding level (class set {p.crowding.class_set})")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 MATCHED, UNMATCHED = "#00a000", "#e00000"  # outline colours: matched / not matched
@@ -329,7 +330,7 @@ def _background_image(shape, camera_columns: np.ndarray | None) -> np.ndarray:
     return img
 
 
-def _outline_segments(vox, shape, grid_range, grow: int = 0) -> np.ndarray:
+def outline_segments(vox, shape, grid_range, grow: int = 0) -> np.ndarray:
     """[n, 2, 2] (y, x) segments in metres of the footprint's boundary: every voxel edge between
     a column the instance occupies and one it does not; ``grow``: of the footprint grown by that
     many columns all round (8-neighbours), so the line runs outside the instance's own columns."""
@@ -362,11 +363,11 @@ def _outline(ax, vox, shape, grid_range, colour) -> None:
     if len(vox):
         from matplotlib.collections import LineCollection
 
-        ax.add_collection(LineCollection(_outline_segments(vox, shape, grid_range, OUTLINE_GROW),
+        ax.add_collection(LineCollection(outline_segments(vox, shape, grid_range, OUTLINE_GROW),
                                          colors=[colour], linewidths=0.9, zorder=Z_OUTLINE))
 
 
-def _view(shape, grid_range, instances, margin=4.0, min_half=15.0):
+def view_half_width(shape, grid_range, instances, margin=4.0, min_half=15.0):
     """Window centred on the ego (symmetric in x and y) that holds every drawn voxel."""
     vox = [np.asarray(v, dtype=np.int64) for v in instances if len(v)]
     (x0, y0, _), (x1, y1, _) = grid_range
@@ -413,7 +414,7 @@ def plot_bev_instances(
     pred_of_gt, gt_of_pred = match_instances(gt_instances, pred_instances, match_iou)
     pred_inst = [(c, v) for c, _, v in pred_instances]
     n_match = sum(i >= 0 for i in pred_of_gt)
-    half = _view(shape, grid_range, [v for _, v in gt_instances] + [v for _, v in pred_inst])
+    half = view_half_width(shape, grid_range, [v for _, v in gt_instances] + [v for _, v in pred_inst])
     fig, axes = plt.subplots(1, 2, figsize=(12, 6.6))
     panels = ((axes[0], gt_instances, pred_of_gt,
                f"GT: {len(gt_instances)} instances, {n_match} matched"),
@@ -449,7 +450,7 @@ def plot_bev_instances(
     n_rows = int(np.ceil(len(handles) / ncol))
     fixed_layout(fig, left=0.75, right=0.2, bottom=0.6 + 0.2 * n_rows, top=0.55 + 0.2 * len(lines),
                  wspace=0.25)
-    return _save(fig, path, crop=False)
+    return save_figure(fig, path, crop=False)
 
 
 def row_shares(confusion) -> np.ndarray:
@@ -505,4 +506,4 @@ def plot_confusion(confusion, classes, path, title: str, free: str = "free") -> 
     bar.set_label("share of the GT class's voxels (cells: x100, rounded)")
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -152,7 +152,7 @@ def _worst_sample_section(runs: list[Run], run_dirs, out: Path, k: int) -> list[
             continue
         for rank, (token, (view, _, _, row)) in enumerate(zip(tokens, views), 1):
             fig, n, _ = show.figure(view, run.name, row)
-            path = plots._save(fig, out / "plots" / "worst" / f"{safe}_{rank}_{token}.png", crop=False)
+            path = plots.save_figure(fig, out / "plots" / "worst" / f"{safe}_{rank}_{token}.png", crop=False)
             caption = (f"{run.name}, worst sample {rank}: {token} ({n['tp']} TP, {n['fp']} FP, "
                        f"{n['fn']} missed)")
             lines += [f"![{caption}]({os.path.relpath(path, out)})", ""]

@@ -209,7 +209,7 @@ def draw_bev(ax, view: SampleView, title: str | None = None, legend: bool = True
     ax.imshow(img, origin="lower", extent=extent, interpolation="nearest", zorder=1, gid="outcomes")
     for i, (_, vox) in enumerate(view.gt):
         if len(vox):
-            ax.add_collection(LineCollection(plots._outline_segments(vox, view.shape, view.grid_range),
+            ax.add_collection(LineCollection(plots.outline_segments(vox, view.shape, view.grid_range),
                                              colors="k", linewidths=0.8, zorder=2, gid=f"gt-outline:{i}"),
                               autolim=False)
     # one label per matched pair (at its GT), per missed GT and per false positive
@@ -234,7 +234,8 @@ def draw_bev(ax, view: SampleView, title: str | None = None, legend: bool = True
                 f"{FP_LABELS_MAX} highest scores >= {FP_LABEL_MIN_SCORE:g})", transform=ax.transAxes,
                 fontsize=7, color="#a36f00", va="bottom", zorder=5, gid="unlabelled-fp",
                 bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.85, "pad": 1.5})
-    half = plots._view(view.shape, view.grid_range, [v for _, v in view.gt] + [v for _, _, v in view.pred])
+    shown = [v for _, v in view.gt] + [v for _, _, v in view.pred]
+    half = plots.view_half_width(view.shape, view.grid_range, shown)
     for r in RINGS_M:
         if r < half * 1.5:
             ax.add_patch(Circle((0, 0), r, fill=False, ls=":", lw=0.6, color="0.45", zorder=2,
@@ -282,7 +283,7 @@ def draw_profile(ax, view: SampleView) -> None:
     side, side_range = (nx, nz, 1), ((x0, z0, 0.0), (x1, z1, 1.0))  # (x, z) cells as columns
     for i, (_, vox) in enumerate(view.gt):
         if len(vox):
-            segs = plots._outline_segments(_side_cells(vox, view.shape), side, side_range)  # (z, x)
+            segs = plots.outline_segments(_side_cells(vox, view.shape), side, side_range)  # (z, x)
             ax.add_collection(LineCollection(segs, colors="k", linewidths=0.6, zorder=2,
                                              gid=f"gt-profile-outline:{i}"), autolim=False)
     ax.set_xlim(z0, z1)

@@ -6,7 +6,7 @@ import pytest
 
 from gt_builder.box_geometry import ego_box_geometry
 from gt_builder.build import build_sample, store_part
-from gt_builder.kernels import _pass1
+from gt_builder.kernels import pass1
 from guide_bench.core.geometry import voxel_centres
 from guide_bench.formats.occ3d import Occ3DLabels
 from tests.build_gt_helpers import CX, OCC, SHAPE, P, box_on_bounds, box_on_centres, grid, sample
@@ -138,7 +138,7 @@ def test_face_exactly_on_a_float32_centre_is_inside_and_float64_centre_face_is_n
         inst = np.full(sem.size, -1, np.int64)
         eb = ego_box_geometry(s)
         out = np.empty(1, np.int64)
-        _pass1(sem.reshape(-1).copy(), inst, np.ones(sem.size, np.bool_), *voxel_centres(P.grid),
+        pass1(sem.reshape(-1).copy(), inst, np.ones(sem.size, np.bool_), *voxel_centres(P.grid),
                eb.geometry(), eb.index_ranges(P.grid), np.array([CAR]), np.array([-1]), np.array([1]),
                -1, -1, out)
         assert list(inst.reshape(SHAPE)[8:11, 20, Z]) == want

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.commands.demo import MODEL_RUNS, _has_model
+from guide_bench.commands.demo import MODEL_RUNS, has_model
 from guide_bench.core.protocol import load_protocol
 from guide_bench.formats.gt_store import read_gt_store
 from metrics.schema import SUMMARY_SCHEMA
@@ -64,7 +64,7 @@ GOLDEN_MAIN_ROW = ("| degraded-gt | 62.93 | 67.40 | 77.72 | 3 | 18.44 [16.81, 19
 
 # synth, build-gt, baseline, score, the semantic baseline and its score, report; with the model:
 # predict + score for three rows
-N_STAGES = 7 + 5 * _has_model()  # predict (Gaussians + boxes), 2 scores; predict + score untrained
+N_STAGES = 7 + 5 * has_model()  # predict (Gaussians + boxes), 2 scores; predict + score untrained
 
 
 def at(summary: dict, key: str):
@@ -178,7 +178,7 @@ def test_demo_scores_every_run_on_the_occ3d_labels(demo):
     table = (rep / "tables" / "semantic.md").read_text()
     assert "mIoU over 17 classes (free excluded), mask camera" in table
     assert "| degraded-gt |" in table and "| degraded-gt-semantic |" in table
-    models = [r for pair in MODEL_RUNS for r in pair if r] if _has_model() else []
+    models = [r for pair in MODEL_RUNS for r in pair if r] if has_model() else []
     names = ["degraded-gt", "degraded-gt-semantic", *models]
     for name in names:
         assert (rep / "plots" / f"confusion_{name}.png").read_bytes()[:4] == b"\x89PNG"
@@ -187,7 +187,7 @@ def test_demo_scores_every_run_on_the_occ3d_labels(demo):
     assert "| degraded-gt-semantic |" + " – |" * 7 in main_md  # no instance numbers: missing
 
 
-@pytest.mark.skipif(not _has_model(), reason="needs torch and the shipped checkpoint")
+@pytest.mark.skipif(not has_model(), reason="needs torch and the shipped checkpoint")
 def test_demo_scores_the_shipped_model_next_to_the_baseline(demo):
     md = (demo / "report" / "tables" / "main.md").read_text()
     for row in ("| degraded-gt |", "| guide-tiny-synth |", "| guide-tiny-synth-boxes |",

@@ -185,7 +185,7 @@ def test_ceiling_and_demo_interrupt_messages(tiny, tmp_path, monkeypatch, capsys
 
     # 7 (the semantic baseline and its score among them) + predict (Gaussians and boxes in one
     # pass) + 2 scores, + predict and score untrained
-    stages = 12 if demo._has_model() else 7
+    stages = 12 if demo.has_model() else 7
     assert main(["demo", "--preset", "tiny", "--out", str(tmp_path / "demo"), "--no-progress"]) == 130
     assert capsys.readouterr().err.splitlines()[-1] == \
         f"guide-bench demo: interrupted after 2 of {stages} stages; rerun to resume"

@@ -27,7 +27,7 @@ def figures(monkeypatch):
         saved[str(path).rsplit("/", 1)[-1]] = fig
         return path
 
-    monkeypatch.setattr(plots, "_save", keep)
+    monkeypatch.setattr(plots, "save_figure", keep)
     yield saved
     for fig in saved.values():
         plots.plt.close(fig)
@@ -96,14 +96,14 @@ def test_bev_outlines_lie_over_the_fill_one_column_outside_and_classes_are_not_g
 def test_bev_outline_is_the_grown_footprint_boundary():
     shape, grid = (4, 5, 2), ((0.0, 0.0, 0.0), (2.0, 2.5, 1.0))   # 0.5 m voxels
     vox = np.array([(1 * 5 + 2) * 2])                                # column x index 1, y index 2
-    segs = plots._outline_segments(vox, shape, grid, grow=1)
+    segs = plots.outline_segments(vox, shape, grid, grow=1)
     # grown to x indices 0..2, y indices 1..3: the square x in [0, 1.5] m, y in [0.5, 2.0] m
     ys, xs = segs[..., 0], segs[..., 1]
     assert len(segs) == 4 * 3 and ys.min() == 0.5 and ys.max() == 2.0 and xs.min() == 0.0 and xs.max() == 1.5
     on_edge = np.isclose(ys, 0.5) | np.isclose(ys, 2.0) | np.isclose(xs, 0.0) | np.isclose(xs, 1.5)
     assert on_edge.all()  # nothing runs along the instance's own column x [0.5, 1], y [1, 1.5]
     # at the grid's edge the grown footprint goes past it (drawn outside the view)
-    corner = plots._outline_segments(np.array([0]), shape, grid, grow=1)
+    corner = plots.outline_segments(np.array([0]), shape, grid, grow=1)
     assert corner[..., 1].min() == -0.5 and corner[..., 0].min() == -0.5
 
 

@@ -16,15 +16,7 @@ PACKAGES = ("guide_bench", "gt_builder", "metrics", "reports")
 # Uses left in modules other sessions were editing when the rule came; each is to be made
 # public (or tested through the public API) there. The list must shrink, never grow: a fixed
 # entry fails the test below until it is removed here.
-KNOWN = {
-    "tests/test_build_gt.py": {"gt_builder.kernels._pass1"},
-    "tests/test_demo.py": {"guide_bench.commands.demo._has_model"},
-    "tests/test_interrupt.py": {"guide_bench.commands.demo._has_model"},
-    "tests/test_plot_artists.py": {"reports.plots._save", "reports.plots._outline_segments"},
-    "tests/test_report_semantic.py": {"reports.plots._save"},
-    "tests/test_reports.py": {"reports.plots._view", "reports.plots._outline_segments"},
-    "tests/test_usability.py": {"reports.plots._grouped_bars", "reports.plots._ci"},
-}
+KNOWN: dict[str, set[str]] = {}  # every test uses public names only
 
 
 def _is_module(name: str) -> bool:

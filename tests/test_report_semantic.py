@@ -34,7 +34,7 @@ def figures(monkeypatch):
         saved[str(path).rsplit("/", 1)[-1]] = fig
         return path
 
-    monkeypatch.setattr(plots, "_save", keep)
+    monkeypatch.setattr(plots, "save_figure", keep)
     yield saved
     for fig in saved.values():
         plots.plt.close(fig)

@@ -169,9 +169,9 @@ def test_bev_view_is_centred_on_the_ego():
     nz = shape[2]
     # one voxel column at x index 150 (x = 20.2 m), y index 60 (y = -15.8 m)
     vox = [np.array([(150 * shape[1] + 60) * nz])]
-    half = plots._view(shape, (P.grid.range_min, P.grid.range_max), vox)
+    half = plots.view_half_width(shape, (P.grid.range_min, P.grid.range_max), vox)
     assert half == pytest.approx(20.2 + 4.0)  # the larger |coordinate| + margin, both axes
-    assert plots._view(shape, (P.grid.range_min, P.grid.range_max), []) == 40.0
+    assert plots.view_half_width(shape, (P.grid.range_min, P.grid.range_max), []) == 40.0
 
 
 def test_bev_outline_runs_along_the_footprint_voxel_edges():
@@ -182,7 +182,7 @@ def test_bev_outline_runs_along_the_footprint_voxel_edges():
         return np.array([(x * ny + y) * nz + z for x, y in xy for z in range(nz)])   # both z voxels
 
     def edges(vox):
-        segs = plots._outline_segments(vox, shape, grid)
+        segs = plots.outline_segments(vox, shape, grid)
         return sorted(tuple(sorted(map(tuple, np.round(s, 9).tolist()))) for s in segs)
 
     # one column at x index 1, y index 2: the square x in [0.5, 1.0], y in [1.0, 1.5] ((y, x) points)

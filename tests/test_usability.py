@@ -240,11 +240,11 @@ def test_error_bars_come_from_the_bootstrap_intervals():
     s["bootstrap"]["ci95"] = {"occupancy.AP.car.0.1": [0.1, 0.5]}
     run, bare = Run("a", s), Run("b", _summary())
     bare.summary["bootstrap"] = None
-    assert plots._ci(run, "occupancy.AP.car.0.1") == [0.1, 0.5]
-    assert plots._ci(bare, "occupancy.AP.car.0.1") is None
+    assert plots.ci_errors(run, "occupancy.AP.car.0.1") == [0.1, 0.5]
+    assert plots.ci_errors(bare, "occupancy.AP.car.0.1") is None
     fig, ax = plots.plt.subplots()
-    plots._grouped_bars(ax, ["car", "bus"], {"a": [0.3, 0.2], "b": [0.1, None]}, "AP",
-                        {"a": [plots._ci(run, "occupancy.AP.car.0.1"), None], "b": [None, None]})
+    plots.grouped_bars(ax, ["car", "bus"], {"a": [0.3, 0.2], "b": [0.1, None]}, "AP",
+                        {"a": [plots.ci_errors(run, "occupancy.AP.car.0.1"), None], "b": [None, None]})
     bars = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
     assert len(bars) == 1
     (line,) = bars[0].lines[2]  # the vertical whisker

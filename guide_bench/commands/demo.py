@@ -100,7 +100,7 @@ class _Stages:
 CAMERA_SIZE = (256, 144)
 
 
-def _has_model() -> bool:
+def has_model() -> bool:
     try:
         import torch  # noqa: F401, PLC0415
     except ImportError:
@@ -153,7 +153,7 @@ def _run(args, out: Path, call) -> int:
     version, split = "v1.0-trainval", "val"
     t0 = time.perf_counter()
     print(f"guide-bench demo: preset {args.preset}, seed {args.seed}, output {out}", flush=True)
-    model = _has_model()
+    model = has_model()
     model_runs = _model_runs(out) if model else []
     # "occ3d": the scores read the Occ3D tree (a state written before they did is redone)
     st = _Stages(out, {"preset": args.preset, "seed": args.seed, "model": model, "occ3d": True}, args.force,

@@ -65,7 +65,7 @@ def run(args) -> int:
                                    args.nusc)
     for (view, sem, _, row), out in zip(loaded, outs):
         fig, n, sn = show_mod.figure(view, r.name, row, sem)
-        plots._save(fig, out, crop=False)
+        plots.save_figure(fig, out, crop=False)
         line = (f"{out}: sample {view.token}, {n['tp']} TP, {n['fp']} FP, {n['fn']} missed at IoU > "
                 f"{view.match.threshold:g}")
         if sn is not None:
