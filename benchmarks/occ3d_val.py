@@ -149,12 +149,12 @@ def main(argv=None) -> int:
 
         ray_origins.load_poses = lambda source, version="v1.0-trainval": _Poses(origins)
         inputs = prepare(o)
-        families = ev_mod._families
+        families = ev_mod.families
 
         def timed_families(inp):
             return [(name, lambda f=f, name=name: _timed(f, name, spent)) for name, f in families(inp)]
 
-        ev_mod._families = timed_families
+        ev_mod.families = timed_families
         small = prepare(EvalOptions(preds=pred_dir, protocol=o.protocol, occ3d=gt_dir, progress=False,
                                     ray=o.ray, allow_missing=True))
         small.tokens, small.scenes = small.tokens[:2], small.scenes[:2]

@@ -192,10 +192,15 @@ class RayAccumulator:
         self.stats.add_counts(sample_counts(self.cfg, rays), len(origins), token)
         self.no_origin += len(origins) == 0
 
+    def __getstate__(self) -> dict:
+        # shipped from a cluster worker: the counts, not the split's poses (the client has them)
+        return {**self.__dict__, "poses": None}
+
     def merge(self, other: RayAccumulator) -> RayAccumulator:
         if None not in (self.panoptic, other.panoptic) and self.panoptic != other.panoptic:
             raise UserError("ray statistics: some samples carry instance grids and others do not")
-        out = RayAccumulator(self.cfg, self.poses, self.parallel)
+        poses = self.poses if self.poses is not None else other.poses
+        out = RayAccumulator(self.cfg, poses, self.parallel)
         out.stats = self.stats.merge(other.stats)
         out.panoptic = self.panoptic if self.panoptic is not None else other.panoptic
         out.no_origin = self.no_origin + other.no_origin

@@ -77,6 +77,25 @@ def test_scene_shards_keep_serial_order_within_and_first_appearance_across():
         Shard("a", [("a", 1), ("a", 3)]), Shard("b", [("b", 2), ("b", 5)]), Shard("c", [("c", 4)])]
 
 
+def test_scene_runs_cut_the_positions_where_the_scene_changes():
+    from guide_bench.evaluation.cluster import scene_runs
+
+    assert scene_runs(["a", "a", "b", "a", "a"]) == [Shard("a", [0, 1]), Shard("b", [2]), Shard("a", [3, 4])]
+    assert scene_runs([]) == []
+
+
+def test_a_worker_refuses_a_prediction_file_that_is_not_the_clients(tiny, preds, serial_gt):
+    """walk_positions (what a worker runs) checks the files it opened against the client's sha256."""
+    from guide_bench.evaluation import EvalOptions
+    from guide_bench.evaluation.cluster import walk_positions
+
+    o = EvalOptions(preds=preds, protocol=P, gt=serial_gt, occ3d=tiny / "gts", progress=False)
+    with pytest.raises(ValueError, match=r"preds\.pkl: the prediction file this worker reads differs"):
+        walk_positions([0], o, {"predictions": "0" * 64}, ("semantic",))
+    (acc,) = walk_positions([0, 1], o, {}, ("semantic",))
+    assert acc.result().n_samples == 2
+
+
 def test_scene_shards_merged_in_any_order_equal_one_accumulate():
     """What score --scheduler does with the per-scene results, on interleaved scenes."""
     from metrics import accumulate
@@ -200,6 +219,41 @@ def test_score_gaussians_at_finer_voxel_size_on_cluster_equals_serial(cluster, t
         dist = _score(preds, tmp_path, tmp_path / f"d{vs}", *args, "--scheduler", cluster.scheduler_address)
         assert serial[0] == dist[0] == 0 and serial[1:] == dist[1:]
         assert 0 < serial[1]["occupancy"]["AP"]["car"]["0.3"] < 1  # the FP ranks first
+
+
+def _score_families(preds, out, *args):
+    rc = main(["score", str(preds), "--out", str(out), "--no-progress", *args])
+    summary = json.loads((out / "metrics_summary.json").read_text())
+    summary.pop("eval_time_s")
+    return rc, summary, (out / "metrics_details.json").read_bytes()
+
+
+def test_occ3d_and_ray_families_on_cluster_equal_serial(cluster, tiny, preds, serial_gt, tmp_path):
+    """Instance metrics, the Occ3D semantic metrics and RayIoU in one walk: each worker opens the
+    inputs from their paths; the merged numbers and files are the serial run's."""
+    args = ("--gt", str(serial_gt), "--occ3d", str(tiny / "gts"), "--ray", "--ray-origins",
+            str(tiny / "nuscenes_infos_val.pkl"), "--bootstrap", "5")
+    serial = _score_families(preds, tmp_path / "serial", *args)
+    dist = _score_families(preds, tmp_path / "dist", *args, "--scheduler", cluster.scheduler_address)
+    assert serial[0] == dist[0] == 0
+    s = serial[1]
+    assert s["occupancy"]["mAP_occ"]["10"] > 0
+    assert 0 < s["semantic"]["mIoU"] < 1 and 0 < s["ray"]["RayIoU"] < 1
+    assert serial[1:] == dist[1:]
+
+
+def test_semantic_grids_on_cluster_equal_serial(cluster, tiny, serial_gt, tmp_path):
+    """A directory of semantic grids with only --occ3d (no GT store) on the cluster."""
+    from guide_bench.baseline_semantic import write_semantic_baseline
+    from guide_bench.formats.gt_store import read_gt_store
+
+    write_semantic_baseline(read_gt_store(serial_gt), tiny / "gts", tmp_path / "sem", seed=0, protocol=P)
+    args = ("--occ3d", str(tiny / "gts"), "--mask", "both")
+    serial = _score_families(tmp_path / "sem", tmp_path / "serial", *args)
+    dist = _score_families(tmp_path / "sem", tmp_path / "dist", *args, "--scheduler",
+                           cluster.scheduler_address)
+    assert serial[0] == dist[0] == 0 and 0 < serial[1]["semantic"]["mIoU"] < 1
+    assert serial[1:] == dist[1:]
 
 
 def test_predict_on_cluster_equals_serial(cluster, tiny, tmp_path):

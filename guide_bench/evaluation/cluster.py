@@ -1,15 +1,22 @@
-"""``score --scheduler``: the walk's instance families per scene on a Dask cluster.
+"""``score --scheduler``: the walk's families per scene on a Dask cluster, in two ways.
 
-The client has read and checked the prediction file (as the local run does); each scene task
-gets that scene's raw prediction entries (shipped with the task, so a re-run after a worker
-died needs nothing the dead worker held) and reads the GT store from its path, which the
-workers must see (docs/cluster.md). A task runs the same walk over its scene and returns each
-accumulator's per-sample records; the client adds them to its own accumulators and puts them
-in store order, which is what the local walk builds, so every number and file is the same.
+- Instance families only (occupancy, analysis; :func:`walk_by_scene`): the client has read and
+  checked the prediction file (as the local run does); each scene task gets that scene's raw
+  prediction entries (shipped with the task, so a re-run after a worker died needs nothing the
+  dead worker held) and reads the GT store from its path.
+- Any other family (the Occ3D semantic metrics, voxel PQ, RayIoU/RayPQ; :func:`walk_reopened`):
+  these read per-sample grid files, so each worker opens the same inputs from their paths, once
+  per worker process, and checks that its GT store and prediction file are the client's (sha256).
+  A task walks one run of consecutive samples of one scene.
+
+Either way the workers must see the input paths (docs/cluster.md), a task runs the same
+accumulators as the local walk over its samples, and the client merges them in sample order,
+which is what the local walk builds, so every number and file is the same.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import sys
@@ -25,7 +32,7 @@ from guide_bench.formats.predictions import PredictionFile
 from guide_bench.splat.fine_gt import FineGTStore, protocol_at
 from metrics.sample import EvalSample
 
-FAMILIES = ("occupancy", "analysis")  # what a worker can run (it holds the GT store only)
+FAMILIES = ("occupancy", "analysis")  # what a worker holding the GT store only can run
 
 
 def _accumulator(name: str, store, protocol):
@@ -36,6 +43,13 @@ def _accumulator(name: str, store, protocol):
     from metrics.analysis import AnalysisAccumulator
 
     return AnalysisAccumulator(store, protocol)
+
+
+def walk_on_cluster(inputs, names: list[str], scheduler: str, progress: bool = True) -> list:
+    """The merged accumulators ``names`` of the local walk, computed on the cluster."""
+    if all(n in FAMILIES for n in names):
+        return walk_by_scene(inputs, names, scheduler, progress)
+    return walk_reopened(inputs, names, scheduler, progress)
 
 
 def walk_by_scene(inputs, names: list[str], scheduler: str, progress: bool = True) -> list:
@@ -94,3 +108,78 @@ def _worker_store(store_path: str, store_sha: str, voxel_size, protocol_json: st
         return store, protocol, protocol
     fine = FineGTStore(store, protocol.grid.voxel_size, voxel_size)
     return fine, protocol, protocol_at(protocol, voxel_size)
+
+
+# ----------------------------------------------------------------------------- workers open the inputs
+
+
+def scene_runs(scenes: list[str]) -> list[Shard]:
+    """The positions 0..n-1 cut where the scene changes: Shards of consecutive positions, so that
+    merging the shards' accumulators in shard order is merging them in sample order."""
+    out: list[Shard] = []
+    for i, scene in enumerate(scenes):
+        if out and out[-1].name == scene:
+            out[-1].items.append(i)
+        else:
+            out.append(Shard(scene, [i]))
+    return out
+
+
+def walk_reopened(inputs, names: list[str], scheduler: str, progress: bool = True) -> list:
+    """The merged accumulators ``names``, each task's worker opening the inputs itself."""
+    from guide_bench.evaluation.families import families
+
+    factories = dict(families(inputs))
+    accs = [factories[n]() for n in names]
+    tasks = scene_runs(inputs.scenes)
+    worker_options = dataclasses.replace(inputs.options, scheduler=None, progress=False, threads=1)
+    checked = {k: inputs.hashes[k] for k in ("gt_store", "predictions") if inputs.hashes.get(k)}
+    parts: list = [None] * len(tasks)
+    bar = tqdm(total=inputs.n_samples, desc="score", unit="sample", file=sys.stderr, disable=not progress)
+    for i, shipped in map_scenes(walk_positions, tasks, scheduler=scheduler,
+                                 common=(worker_options, checked, tuple(names)), desc="score"):
+        parts[i] = shipped
+        bar.update(len(tasks[i].items))
+    bar.close()
+    for shipped in parts:  # in sample order
+        for k, part in enumerate(shipped):
+            if hasattr(accs[k], "add_shard"):
+                accs[k].add_shard(part)
+            else:
+                accs[k] = accs[k].merge(part)
+    return [a.in_position_order() if hasattr(a, "in_position_order") else a for a in accs]
+
+
+def walk_positions(positions, options, hashes: dict, names: tuple) -> list:
+    """On a worker: the accumulators ``names`` over the samples at ``positions``. Families whose
+    accumulator holds the GT store (occupancy, analysis) ship their per-sample records instead."""
+    from guide_bench.evaluation.families import families
+
+    inputs = _worker_inputs(options, hashes)
+    factories = dict(families(inputs))
+    accs = [factories[n]() for n in names]
+    for i in positions:
+        sample = inputs.sample(i)
+        for acc in accs:
+            acc.update(sample)
+    return [acc.shard() if hasattr(acc, "shard") else acc for acc in accs]
+
+
+_OPENED: dict = {}  # this worker process's inputs, by the options that opened them (the last run's)
+
+
+def _worker_inputs(options, hashes: dict):
+    from guide_bench.evaluation.inputs import open_inputs
+
+    key = repr(options)
+    if key not in _OPENED:
+        _OPENED.clear()
+        inputs = open_inputs(options, devkit=False)
+        for name, sha in hashes.items():
+            if inputs.hashes.get(name) != sha:
+                path, what = ((inputs.store_path, "GT store") if name == "gt_store"
+                              else (options.preds, "prediction file"))
+                raise UserError(f"{path}: the {what} this worker reads differs from the client's "
+                                "(sha256); the workers must see the same files (docs/cluster.md)")
+        _OPENED[key] = inputs
+    return _OPENED[key]

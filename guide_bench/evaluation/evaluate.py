@@ -15,9 +15,8 @@ import logging
 import time
 from pathlib import Path
 
-import numba
-
 from guide_bench.core.walk import walk
+from guide_bench.evaluation.families import families, threads_for
 from guide_bench.evaluation.inputs import Inputs, open_inputs
 from guide_bench.evaluation.options import EvalOptions, check
 from guide_bench.evaluation.results import Evaluation, assemble
@@ -42,18 +41,18 @@ def evaluate(o: EvalOptions | Inputs, workdir: str | Path | None = None) -> Eval
     t0 = time.perf_counter()
     inputs = o if isinstance(o, Inputs) else prepare(o)
     o = inputs.options
-    families = _families(inputs)
+    fams = families(inputs)
     want_boxes = o.nusc is not None and o.nusc.detection_json is None and o.nusc.tracking_json is None
-    names = [name for name, _ in families]
+    names = [name for name, _ in fams]
     if o.scheduler is not None:
-        from guide_bench.evaluation.cluster import walk_by_scene
+        from guide_bench.evaluation.cluster import walk_on_cluster
 
-        accs = walk_by_scene(inputs, names, o.scheduler, o.progress)
+        accs = walk_on_cluster(inputs, names, o.scheduler, o.progress)
         accs += [_collect_boxes(inputs)] if want_boxes else []
     else:
-        factories = [f for _, f in families] + ([BoxesAccumulator] if want_boxes else [])
+        factories = [f for _, f in fams] + ([BoxesAccumulator] if want_boxes else [])
         accs = walk(inputs.n_samples, lambda i: inputs.sample(i, want_boxes), factories,
-                    threads=_threads(o, inputs), progress=o.progress, desc="score")
+                    threads=threads_for(inputs), progress=o.progress, desc="score")
     by_name = dict(zip(names + (["boxes"] if want_boxes else []), accs))
     return assemble(inputs, by_name, Path(workdir), t0)
 
@@ -78,42 +77,6 @@ def save(o: EvalOptions, out: str | Path, overwrite: bool = False) -> Evaluation
                 write_files(stage, ev, Path(tmp))
         run_dir.remove_empty_result_dirs(out)
     return ev
-
-
-def _threads(o: EvalOptions, inputs: Inputs) -> int:
-    """Samples on numba's threads, unless a Gaussian file splats each sample on them already."""
-    if o.threads is not None:
-        return o.threads
-    return 1 if inputs.has_gaussians else numba.get_num_threads()
-
-
-def _families(inputs: Inputs) -> list[tuple[str, object]]:
-    """(name, factory) of every accumulator this evaluation runs, in the order they update."""
-    o, out = inputs.options, []
-    if inputs.store is not None and inputs.preds is not None:
-        from metrics.occupancy import OccupancyAccumulator
-
-        out.append(("occupancy", lambda: OccupancyAccumulator(inputs.store, inputs.protocol)))
-        if o.analysis and not o.fine:
-            from metrics.analysis import AnalysisAccumulator
-
-            out.append(("analysis", lambda: AnalysisAccumulator(inputs.store, inputs.protocol)))
-    if o.occ3d is not None:
-        from metrics.occ3d_semantic import SemanticAccumulator, semantic_config
-
-        sem_cfg = semantic_config(inputs.protocol, o.mask)
-        out.append(("semantic", lambda: SemanticAccumulator(sem_cfg)))
-        if inputs.panoptic_gt is not None:
-            from metrics.occ3d_panoptic import PanopticAccumulator
-
-            out.append(("panoptic", lambda: PanopticAccumulator(sem_cfg)))
-    if o.ray is not None:
-        from metrics.ray_eval import RayAccumulator, ray_config
-
-        cfg = ray_config(inputs.protocol)
-        parallel = _threads(o, inputs) == 1
-        out.append(("ray", lambda: RayAccumulator(cfg, inputs.poses, parallel)))
-    return out
 
 
 class BoxesAccumulator:

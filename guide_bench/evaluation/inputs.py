@@ -66,8 +66,9 @@ class Inputs:
         return EvalSample(i, token, scene, pred, det, self.loaders)
 
 
-def open_inputs(o: EvalOptions) -> Inputs:
-    """Open and check every input; raises UserError before any sample is scored."""
+def open_inputs(o: EvalOptions, devkit: bool = True) -> Inputs:
+    """Open and check every input; raises UserError before any sample is scored. ``devkit``:
+    also load the nuScenes tables of ``--nusc`` (a cluster worker does not need them)."""
     from guide_bench.formats.gt_store import read_gt_store, resolve_store_path
 
     store = store_path = None
@@ -81,7 +82,7 @@ def open_inputs(o: EvalOptions) -> Inputs:
     else:
         inputs = _instance_inputs(o, store, store_path)
     inputs.hashes.update(hashes.result())
-    if o.nusc is not None:
+    if o.nusc is not None and devkit:
         _open_nusc(inputs)
     if o.occ3d is not None:
         _open_occ3d(inputs)

@@ -124,9 +124,6 @@ def check(o: EvalOptions) -> None:
         from guide_bench.core.cluster import parse_scheduler
 
         parse_scheduler(o.scheduler)
-        if o.semantic_preds or o.ray is not None or o.occ3d is not None:
-            raise UserError("--scheduler distributes the instance metrics (a GT store and a prediction "
-                            "file); drop --ray / --occ3d or --scheduler")
 
 
 def _check_semantic_run(o: EvalOptions) -> None:
