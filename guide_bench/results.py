@@ -100,7 +100,8 @@ class Results:
         if not have:
             numbers, how = {
                 "occupancy": ("instance occupancy", "a semantic-only run is scored without --gt GT_STORE"),
-                "semantic": ("Occ3D semantic", "score with --occ3d DIR, the Occ3D gts tree")}[block]
+                "semantic": ("Occ3D semantic", "score with --occ3d DIR, the Occ3D gts tree"),
+                "ray": ("RayIoU", "score with --ray")}[block]
             raise UserError(f"{what}: no run has {numbers} numbers ({', '.join(self.names)}; {how})")
         return have
 
@@ -184,24 +185,19 @@ class Results:
         rows = []
         for r in self._with("semantic", "semantic_bins()"):
             for b in r.summary["semantic"]["per_distance_bin"]:
-                lo, hi = b["range_m"]
-                label = ring_label(lo, hi)
+                ring = _ring(b)
                 if per_class:
-                    rows += [{"run": r.name, "range": label, "class": c, "IoU": _num(v)}
+                    rows += [{"run": r.name, "range": ring["range"], "class": c, "IoU": _num(v)}
                              for c, v in b["IoU_per_class"].items()]
                     continue
                 geo = b["geometry"]
-                rows.append({"run": r.name, "range": label, "range_lo": float(lo),
-                             "range_hi": float("inf") if hi is None else float(hi), "n_voxels": b["n_voxels"],
+                rows.append({"run": r.name, **ring, "n_voxels": b["n_voxels"],
                              "mIoU": _num(b["mIoU"]), "geometry_IoU": _num(geo["IoU"]),
                              "precision": _num(geo["precision"]), "recall": _num(geo["recall"])})
         cols = (["run", "range", "class", "IoU"] if per_class else
                 ["run", "range", "range_lo", "range_hi", "n_voxels", "mIoU", "geometry_IoU", "precision",
                  "recall"])
-        df = _frame(rows, cols)
-        order = list(dict.fromkeys(df["range"]))  # every run's rings, in their order
-        df["range"] = pd.Categorical(df["range"], categories=order, ordered=True)
-        return df
+        return _ordered_rings(_frame(rows, cols))
 
     def semantic_per_sample(self) -> pd.DataFrame:
         """run, sample, F, accuracy, completeness, mIoU_sample (the mean of the sample's own class
@@ -237,6 +233,24 @@ class Results:
             raise UserError(f"{run.path / DETAILS}: no 'semantic' block though the summary has one "
                              "(rerun `guide-bench score`)")
         return d
+
+    # ------------------------------------------------------------------ SparseOcc's ray metrics (score --ray)
+
+    def ray_bins(self) -> pd.DataFrame:
+        """RayIoU per BEV distance ring of the rays' GT hit voxel centres (runs scored with --ray;
+        docs/ray_metrics.md): run, range (ordered labels as in semantic_bins()), range_lo,
+        range_hi, n_rays (the kept rays of the ring), RayIoU and RayIoU@<t> per depth threshold.
+        Runs whose ray block has no rings (scored by an older guide-bench) are left out."""
+        have = [r for r in self._with("ray", "ray_bins()") if "RayIoU_per_distance_bin" in r.summary["ray"]]
+        if not have:
+            raise UserError(f"ray_bins(): no run has RayIoU per distance ring ({', '.join(self.names)}; "
+                             "scored by an older guide-bench: score with --ray again)")
+        rows = [{"run": r.name, **_ring(b), "n_rays": b["n_rays"],
+                 **{k: _num(v) for k, v in b.items() if k.startswith("RayIoU")}}
+                for r in have for b in r.summary["ray"]["RayIoU_per_distance_bin"]]
+        thresholds = dict.fromkeys(k for row in rows for k in row if k.startswith("RayIoU@"))
+        return _ordered_rings(_frame(rows, ["run", "range", "range_lo", "range_hi", "n_rays", "RayIoU",
+                                            *thresholds]))
 
     # ------------------------------------------------------------------ analysis
 
@@ -392,6 +406,19 @@ class Results:
 SEMANTIC_FSCORE = ("F", "accuracy", "completeness")
 SEMANTIC_PER_SAMPLE = ["run", "sample", "F", "accuracy", "completeness", "mIoU_sample", "geometry_IoU",
                        "n_voxels"]
+
+
+def _ring(b: dict) -> dict:
+    """A distance ring's label and edges (m; inf for the last ring's upper edge)."""
+    lo, hi = b["range_m"]
+    return {"range": ring_label(lo, hi), "range_lo": float(lo),
+            "range_hi": float("inf") if hi is None else float(hi)}
+
+
+def _ordered_rings(df: pd.DataFrame) -> pd.DataFrame:
+    order = list(dict.fromkeys(df["range"]))  # every run's rings, in their order
+    df["range"] = pd.Categorical(df["range"], categories=order, ordered=True)
+    return df
 
 
 def _count(counts: dict, typ: str) -> int:

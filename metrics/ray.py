@@ -3,14 +3,16 @@
 Per sample, the prediction and the GT are cast from the same origins (metrics.ray_cast);
 rays whose GT label is free are dropped. :func:`cast_sample` casts one sample,
 :meth:`RayStats.add` turns its rays into counts summed over samples (``merge`` combines
-shards) and :func:`compute` gives every number. Class indices are the Occ3D ones (0 others ... 16
-vegetation, 17 free); the tables cover the 17 non-free classes.
+shards) and :func:`compute` gives every number, also per BEV distance ring of the rays' GT
+hits. Class indices are the Occ3D ones (0 others ... 16 vegetation, 17 free); the tables cover
+the 17 non-free classes.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cache
 
 import numpy as np
 
@@ -37,10 +39,26 @@ class RayConfig:
     range_min: tuple[float, float, float] = (-40.0, -40.0, -1.0)
     voxel_size: float = 0.4
     thresholds: tuple[float, ...] = THRESHOLDS
+    # ring edges of the GT hit's BEV distance (m), as the semantic metrics' (protocol.semantic)
+    distance_bins_m: tuple[float, ...] = (0.0, 20.0, 30.0, 40.0)
+
+    def __post_init__(self):
+        e = self.distance_bins_m
+        if not e or e[0] < 0 or any(b <= a for a, b in zip(e, e[1:])):
+            raise UserError(f"ray distance_bins_m {e}: expected increasing edges >= 0")
 
     @property
     def free(self) -> int:
         return len(self.class_names) - 1
+
+    @property
+    def n_bins(self) -> int:
+        return len(self.distance_bins_m)
+
+    def bin_ranges(self) -> list[tuple[float, float | None]]:
+        """[lo, hi) per ring in metres; the last ring has no upper edge (None)."""
+        e = self.distance_bins_m
+        return [(float(e[i]), float(e[i + 1]) if i + 1 < len(e) else None) for i in range(len(e))]
 
     @property
     def things(self) -> np.ndarray:
@@ -59,6 +77,7 @@ class SampleRays:
     gt_inst: np.ndarray | None = None
     pred_inst: np.ndarray | None = None
     n_cast: int = 0  # rays cast before dropping the free-GT ones
+    gt_voxel: np.ndarray | None = None  # flat index of the GT hit voxel (None: the rays are in no ring)
 
 
 def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_sem: np.ndarray,
@@ -87,10 +106,30 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
     dist, vox = np.empty((2, n), np.float32), np.empty((2, n), np.int64)
     walk(occupancy_bits(gt_flat, pred_flat, cfg.free), 2, shape, ov, ev, cfg.voxel_size, dist, vox, parallel)
     inst = [_EMPTY if a is None else np.asarray(a).reshape(-1) for a in (gt_inst, pred_inst)]
-    g, p, gd, pd, gi, pi = ray_kernels.kept_rays(gt_flat, pred_flat, inst[0], inst[1], vox, dist, cfg.free)
+    g, p, gd, pd, gi, pi, gv = ray_kernels.kept_rays(gt_flat, pred_flat, inst[0], inst[1], vox, dist,
+                                                     cfg.free)
     return SampleRays(gt_label=g, pred_label=p, gt_dist=gd, pred_dist=pd,
                       gt_inst=None if gt_inst is None else gi, pred_inst=None if pred_inst is None else pi,
-                      n_cast=vox.shape[1])
+                      n_cast=vox.shape[1], gt_voxel=gv)
+
+
+@cache
+def _column_rings(cfg: RayConfig) -> np.ndarray:
+    """Per BEV column (x * Y + y) of the grid: the ring of its centre's distance from the ego
+    (-1: below the first edge); the arithmetic of metrics.occ3d_semantic's rings, so a voxel is
+    in the same ring for both."""
+    X, Y, _ = cfg.shape
+    x = cfg.range_min[0] + (np.arange(X) + 0.5) * cfg.voxel_size
+    y = cfg.range_min[1] + (np.arange(Y) + 0.5) * cfg.voxel_size
+    d = np.hypot(x[:, None], y[None, :]).reshape(-1)
+    rings = np.searchsorted(np.asarray(cfg.distance_bins_m, np.float64), d, side="right") - 1
+    rings.flags.writeable = False
+    return rings
+
+
+def ray_rings(cfg: RayConfig, gt_voxel: np.ndarray) -> np.ndarray:
+    """Per ray: the distance ring of its GT hit voxel (flat index), -1 below the first edge."""
+    return _column_rings(cfg)[np.asarray(gt_voxel, np.int64) // cfg.shape[2]]
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -106,17 +145,27 @@ class SampleCounts:
     pq: tuple | None  # pq_counts' (TP, IoU sum, FP, FN), None without instances
     n_rays: int
     n_cast: int
+    ring_rays: np.ndarray  # (B,) kept rays per distance ring
+    ring_gt_cnt: np.ndarray  # (B, C)
+    ring_pred_cnt: np.ndarray  # (B, C)
+    ring_tp: np.ndarray  # (B, J, C)
 
 
 def sample_counts(cfg: RayConfig, rays: SampleRays) -> SampleCounts:
-    """RayIoU ray counts (and RayPQ segment counts when both instance arrays are present)."""
+    """RayIoU ray counts, whole and per distance ring (and RayPQ segment counts when both
+    instance arrays are present)."""
     g, p = np.asarray(rays.gt_label, np.int64), np.asarray(rays.pred_label, np.int64)
     l1 = ray_kernels.l1_errors(np.asarray(rays.gt_dist, np.float32), np.asarray(rays.pred_dist, np.float32))
-    gt_cnt, pred_cnt, tp = ray_kernels.iou_counts(g, p, l1, _thresholds(cfg), len(cfg.class_names))
+    # counted per group, group 0 the rays in no ring, groups 1.. the rings: the whole is their sum
+    ring = np.full(len(g), -1, np.int64) if rays.gt_voxel is None else ray_rings(cfg, rays.gt_voxel)
+    n, gt_cnt, pred_cnt, tp = ray_kernels.iou_counts(g, p, l1, ring + 1, cfg.n_bins + 1, _thresholds(cfg),
+                                                     len(cfg.class_names))
     pq = None
     if rays.gt_inst is not None and rays.pred_inst is not None:
         pq = pq_counts(cfg, g, rays.gt_inst, p, rays.pred_inst, l1)
-    return SampleCounts(gt_cnt=gt_cnt, pred_cnt=pred_cnt, tp=tp, pq=pq, n_rays=len(g), n_cast=rays.n_cast)
+    return SampleCounts(gt_cnt=gt_cnt.sum(0), pred_cnt=pred_cnt.sum(0), tp=tp.sum(0), pq=pq, n_rays=len(g),
+                        n_cast=rays.n_cast, ring_rays=n[1:], ring_gt_cnt=gt_cnt[1:],
+                        ring_pred_cnt=pred_cnt[1:], ring_tp=tp[1:])
 
 
 def _thresholds(cfg: RayConfig) -> np.ndarray:
@@ -128,9 +177,13 @@ def _zeros(cfg: RayConfig, dtype=np.int64) -> np.ndarray:
     return np.zeros((len(cfg.thresholds), len(cfg.class_names)), dtype)
 
 
+_RING_COUNTS = ("ring_rays", "ring_gt_cnt", "ring_pred_cnt", "ring_tp")
+
+
 @dataclass
 class RayStats:
-    """Sums over samples: RayIoU ray counts and RayPQ segment counts per (threshold, class)."""
+    """Sums over samples: RayIoU ray counts (also per distance ring) and RayPQ segment counts per
+    (threshold, class)."""
 
     cfg: RayConfig
     n_samples: int = 0
@@ -140,6 +193,10 @@ class RayStats:
     gt_cnt: np.ndarray | None = None  # (C,)
     pred_cnt: np.ndarray | None = None  # (C,)
     tp: np.ndarray | None = None  # (J, C)
+    ring_rays: np.ndarray | None = None  # (B,) the same per distance ring of the GT hit
+    ring_gt_cnt: np.ndarray | None = None  # (B, C)
+    ring_pred_cnt: np.ndarray | None = None  # (B, C)
+    ring_tp: np.ndarray | None = None  # (B, J, C)
     pq_samples: int = 0  # samples with instance grids
     pq_tp: np.ndarray | None = None
     pq_fp: np.ndarray | None = None
@@ -157,6 +214,11 @@ class RayStats:
         for k in ("tp", "pq_tp", "pq_fp", "pq_fn"):
             if getattr(self, k) is None:
                 setattr(self, k, _zeros(self.cfg))
+        B, J = self.cfg.n_bins, len(self.cfg.thresholds)
+        for k, shape in (("ring_rays", (B,)), ("ring_gt_cnt", (B, C)), ("ring_pred_cnt", (B, C)),
+                         ("ring_tp", (B, J, C))):
+            if getattr(self, k) is None:
+                setattr(self, k, np.zeros(shape, np.int64))
 
     def add(self, rays: SampleRays, n_origins: int, token: str = "") -> None:
         """Add one sample's kept rays (RayPQ too when both instance arrays are present)."""
@@ -167,6 +229,8 @@ class RayStats:
         self.gt_cnt += c.gt_cnt
         self.pred_cnt += c.pred_cnt
         self.tp += c.tp
+        for k in _RING_COUNTS:
+            setattr(self, k, getattr(self, k) + getattr(c, k))
         if c.pq is not None:
             tp, iou, fp, fn = c.pq
             self.pq_tp += tp
@@ -189,7 +253,7 @@ class RayStats:
             raise UserError(f"ray statistics overlap in {len(both)} samples, e.g. {sorted(both)[0]}")
         out = RayStats(self.cfg)
         for k in ("n_samples", "n_rays", "n_cast", "n_origins", "pq_samples", "gt_cnt", "pred_cnt", "tp",
-                  "pq_tp", "pq_fp", "pq_fn"):
+                  *_RING_COUNTS, "pq_tp", "pq_fp", "pq_fn"):
             setattr(out, k, getattr(self, k) + getattr(other, k))
         out.sample_tokens = self.sample_tokens + other.sample_tokens
         out.pq_iou_parts = self.pq_iou_parts + other.pq_iou_parts
@@ -243,25 +307,38 @@ def _nanmean(a) -> float:
     return float(a.mean()) if a.size else float("nan")
 
 
+def _ray_iou(cfg: RayConfig, gt_cnt, pred_cnt, tp) -> np.ndarray:
+    """(J, free) IoU per threshold and non-free class; NaN where a class has no ray."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (tp / (gt_cnt + pred_cnt - tp))[:, : cfg.free]
+
+
+def _rayiou_means(iou: np.ndarray, thr_keys: list[str]) -> dict:
+    return {"RayIoU": _nanmean(iou), **{f"RayIoU@{k}": _nanmean(iou[j]) for j, k in enumerate(thr_keys)}}
+
+
 def compute(stats: RayStats) -> dict:
     """RayIoU (and RayPQ when instance grids were given) as a summary dict (raw fractions, NaN
-    where undefined)."""
+    where undefined); RayIoU also per distance ring of the GT hits."""
     cfg = stats.cfg
     names = cfg.class_names[: cfg.free]
     F = cfg.free
-    with np.errstate(divide="ignore", invalid="ignore"):
-        iou = (stats.tp / (stats.gt_cnt + stats.pred_cnt - stats.tp))[:, :F]
+    iou = _ray_iou(cfg, stats.gt_cnt, stats.pred_cnt, stats.tp)
     thr_keys = [f"{t:g}" for t in cfg.thresholds]
     out = {
         "n_samples": stats.n_samples, "n_origins": stats.n_origins, "n_rays_cast": stats.n_cast,
         "n_rays_kept": stats.n_rays, "thresholds_m": list(cfg.thresholds),
-        "RayIoU": _nanmean(iou),
-        **{f"RayIoU@{k}": _nanmean(iou[j]) for j, k in enumerate(thr_keys)},
+        **_rayiou_means(iou, thr_keys),
         "RayIoU_per_class": {c: {k: float(iou[j, i]) for j, k in enumerate(thr_keys)}
                              for i, c in enumerate(names)},
         "ray_counts": {c: {"gt": int(stats.gt_cnt[i]), "pred": int(stats.pred_cnt[i]),
                            "tp": {k: int(stats.tp[j, i]) for j, k in enumerate(thr_keys)}}
                        for i, c in enumerate(names)},
+        "RayIoU_per_distance_bin": [
+            {"range_m": [lo, hi], "n_rays": int(stats.ring_rays[b]),
+             **_rayiou_means(_ray_iou(cfg, stats.ring_gt_cnt[b], stats.ring_pred_cnt[b], stats.ring_tp[b]),
+                             thr_keys)}
+            for b, (lo, hi) in enumerate(cfg.bin_ranges())],
     }
     if stats.pq_samples:
         if stats.pq_samples != stats.n_samples:

@@ -29,14 +29,16 @@ INSTANCE_KEYS = ("pano_inst", "instances")
 
 
 def ray_config(protocol: Protocol):
-    """The metrics.ray configuration of a protocol (its grid and Occ3D classes)."""
+    """The metrics.ray configuration of a protocol (its grid, Occ3D classes and the semantic
+    metrics' distance rings)."""
     from metrics.ray import RayConfig
 
     g = protocol.grid
     if protocol.occ3d_classes[-1] != "free":
         raise UserError(f"protocol {protocol.name}: the last Occ3D class must be 'free' for the ray metrics")
     return RayConfig(class_names=tuple(protocol.occ3d_classes), shape=tuple(g.shape),
-                     range_min=tuple(g.range_min), voxel_size=float(g.voxel_size))
+                     range_min=tuple(g.range_min), voxel_size=float(g.voxel_size),
+                     distance_bins_m=tuple(float(e) for e in protocol.semantic.distance_bins_m))
 
 
 def _load_npz(path: Path, where: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:

@@ -17,7 +17,8 @@ TABLE = 1 << 20  # RayPQ's segment and pair tables up to this size; beyond, segm
 @njit(cache=True, nogil=True)
 def kept_rays(gt, pred, gt_inst, pred_inst, vox, dist, free):
     """The rays whose GT hit is not free: (GT label, predicted label, GT distance, predicted
-    distance, GT instance, predicted instance); an empty instance grid gives an empty array."""
+    distance, GT instance, predicted instance, GT hit voxel's flat index: its distance ring);
+    an empty instance grid gives an empty array."""
     n = vox.shape[1]
     keep = np.empty(n, np.bool_)
     m = 0
@@ -26,6 +27,7 @@ def kept_rays(gt, pred, gt_inst, pred_inst, vox, dist, free):
         m += keep[i]
     g_lab, p_lab = np.empty(m, np.int64), np.empty(m, np.int64)
     g_d, p_d = np.empty(m, np.float32), np.empty(m, np.float32)
+    g_vox = np.empty(m, np.int64)
     with_g, with_p = len(gt_inst) > 0, len(pred_inst) > 0
     g_in, p_in = np.empty(m if with_g else 0, np.int64), np.empty(m if with_p else 0, np.int64)
     j = 0
@@ -34,12 +36,13 @@ def kept_rays(gt, pred, gt_inst, pred_inst, vox, dist, free):
             gv, pv = vox[0, i], vox[1, i]
             g_lab[j], p_lab[j] = gt[gv], pred[pv]
             g_d[j], p_d[j] = dist[0, i], dist[1, i]
+            g_vox[j] = gv
             if with_g:
                 g_in[j] = gt_inst[gv]
             if with_p:
                 p_in[j] = pred_inst[pv]
             j += 1
-    return g_lab, p_lab, g_d, p_d, g_in, p_in
+    return g_lab, p_lab, g_d, p_d, g_in, p_in, g_vox
 
 
 @njit(cache=True, nogil=True)
@@ -52,22 +55,25 @@ def l1_errors(gt_dist, pred_dist):
 
 
 @njit(cache=True, nogil=True)
-def iou_counts(g, p, l1, thr, n_classes):
-    """Per class: GT rays, predicted rays, and per threshold (float32) the true positives
-    (same class, ``l1 < thr``); labels outside [0, n_classes) are not counted."""
-    gt_cnt, pred_cnt = np.zeros(n_classes, np.int64), np.zeros(n_classes, np.int64)
-    tp = np.zeros((len(thr), n_classes), np.int64)
+def iou_counts(g, p, l1, group, n_groups, thr, n_classes):
+    """Per group of rays (``group[i]`` in [0, n_groups): the distance rings) and class: GT rays,
+    predicted rays, and per threshold (float32) the true positives (same class, ``l1 < thr``);
+    labels outside [0, n_classes) are not counted. Also each group's number of rays."""
+    n = np.zeros(n_groups, np.int64)
+    gt_cnt, pred_cnt = np.zeros((n_groups, n_classes), np.int64), np.zeros((n_groups, n_classes), np.int64)
+    tp = np.zeros((n_groups, len(thr), n_classes), np.int64)
     for i in range(len(g)):
-        gi, pi = g[i], p[i]
+        r, gi, pi = group[i], g[i], p[i]
+        n[r] += 1
         if 0 <= pi < n_classes:
-            pred_cnt[pi] += 1
+            pred_cnt[r, pi] += 1
         if 0 <= gi < n_classes:
-            gt_cnt[gi] += 1
+            gt_cnt[r, gi] += 1
             if gi == pi:
                 for j in range(len(thr)):
                     if l1[i] < thr[j]:
-                        tp[j, gi] += 1
-    return gt_cnt, pred_cnt, tp
+                        tp[r, j, gi] += 1
+    return n, gt_cnt, pred_cnt, tp
 
 
 @njit(cache=True, nogil=True)

@@ -200,6 +200,31 @@ def ray_table(runs) -> Table:
                    "thresholds on the depth error in metres. RayPQ needs instance GT (sparseocc build-gt)."])
 
 
+def _ray_rings(run: Run) -> list[dict] | None:
+    return (run.summary.get("ray") or {}).get("RayIoU_per_distance_bin")
+
+
+def ray_distance_table(runs) -> Table:
+    """RayIoU and kept rays per BEV distance ring of the GT hits (the rings of the first run that
+    has them); a row per run with ray rings."""
+    ringed = [r for r in runs if _ray_rings(r)]
+    rings = [ring_label(*b["range_m"]) for b in _ray_rings(ringed[0])]
+    cols = [Column(("ray", "RayIoU_per_distance_bin", str(i), key), f"{head} {lab}", kind)
+            for key, head, kind in (("RayIoU", "RayIoU", "pct"), ("n_rays", "rays", "count"))
+            for i, lab in enumerate(rings)]
+    notes = [f"{r.name}: its ray block has no distance rings (scored by an older guide-bench)."
+             for r in runs if r.summary.get("ray") and r not in ringed]
+    for r in ringed:
+        own = [ring_label(*b["range_m"]) for b in _ray_rings(r)]
+        if own != rings:
+            notes.append(f"{r.name}: scored with other rings ({', '.join(own)}); its columns are its rings "
+                         "in order, not the headers'.")
+    return Table("ray_distance", "RayIoU by BEV distance of the GT hit voxel's centre (guide-bench's rings, "
+                 "not SparseOcc's)", cols, _rows(ringed, cols, False),
+                 ["A ray counts in the ring of the GT voxel it hits; the rings partition the kept rays, and "
+                  "each ring's RayIoU is the whole's formula on its rays.", *notes])
+
+
 def general_obstacles_table(runs, p: Protocol, paper=False) -> Table:
     cols = [Column(schema.miou_class_path(c), f"{c} mIoU") for c in p.miou.general_classes]
     cols += [Column(schema.miou_path(schema.GENERAL_MIOU), "mean mIoU"),
@@ -338,6 +363,8 @@ def all_tables(runs: list[Run], protocol: Protocol, paper: bool = False) -> list
         tables.append(tracking_table(runs, p))
     if any(r.summary.get("ray") for r in runs):
         tables.append(ray_table(runs))
+    if any(_ray_rings(r) for r in runs):
+        tables.append(ray_distance_table(runs))
     if _semantic_runs(runs):
         tables += [semantic_table(runs, p), semantic_distance_table(runs)]
     return tables

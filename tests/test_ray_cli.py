@@ -108,6 +108,15 @@ def test_ray_numbers_reach_the_report_and_the_frame(tiny):
     assert float(main_csv["ray.RayPQ"]) == s["ray"]["RayPQ"]
     md = (d / "report_r" / "tables" / "main.md").read_text()
     assert f"| {100 * s['ray']['RayIoU']:.2f} | {100 * s['ray']['RayPQ']:.2f} |" in md
+    # the rings: the frame, the report's table, and the rings' rays are the kept rays
+    rings = s["ray"]["RayIoU_per_distance_bin"]
+    assert sum(b["n_rays"] for b in rings) == s["ray"]["n_rays_kept"]
+    bins = results.load(d / "painted_r").ray_bins()
+    assert list(bins.n_rays) == [b["n_rays"] for b in rings]
+    want = [np.nan if b["RayIoU"] is None else b["RayIoU"] for b in rings]
+    np.testing.assert_array_equal(bins.RayIoU, want)
+    ring_csv = next(csv.DictReader((d / "report_r" / "tables" / "ray_distance.csv").open()))
+    assert float(ring_csv["ray.RayIoU_per_distance_bin.0.RayIoU"]) == rings[0]["RayIoU"]
 
 
 def test_samples_on_threads_give_the_one_thread_statistics(tiny):
@@ -118,7 +127,8 @@ def test_samples_on_threads_give_the_one_thread_statistics(tiny):
     poses = poses_from_infos(d / "data" / "nuscenes_infos_val.pkl")
     one, three = (evaluate_rays(store, GTSource(d / "gt", CFG), preds, poses, CFG, threads=n) for n in (1, 3))
     assert one.pq_samples == store.n_samples and one.sample_tokens == three.sample_tokens
-    for k in ("gt_cnt", "pred_cnt", "tp", "pq_tp", "pq_iou", "pq_fp", "pq_fn"):
+    for k in ("gt_cnt", "pred_cnt", "tp", "ring_rays", "ring_gt_cnt", "ring_pred_cnt", "ring_tp", "pq_tp",
+              "pq_iou", "pq_fp", "pq_fn"):
         assert np.array_equal(getattr(one, k), getattr(three, k)), k
     assert (one.n_rays, one.n_cast, one.n_origins) == (three.n_rays, three.n_cast, three.n_origins)
 

@@ -90,7 +90,7 @@ def test_kept_rays_equal_the_numpy_gather():
         got = cast_sample(CFG, origins, gt, pred, a, b)
         full = cast_sample(CFG, origins, gt, pred, gi, pi)
         assert len(got.gt_label) > 1000
-        for name in ("gt_label", "pred_label", "gt_dist", "pred_dist"):
+        for name in ("gt_label", "pred_label", "gt_dist", "pred_dist", "gt_voxel"):
             assert np.array_equal(getattr(got, name), getattr(full, name))
         assert (got.gt_inst is None) == (a is None) and (got.pred_inst is None) == (b is None)
     from metrics.ray_cast import cast_rays, lidar_end_points, lidar_rays, to_voxel_units
@@ -99,8 +99,10 @@ def test_kept_rays_equal_the_numpy_gather():
     ev = lidar_end_points(origins, lidar_rays(), CFG.range_min, CFG.voxel_size)
     dist, vox = cast_rays([gt != FREE, pred != FREE], shape, ov, ev, CFG.voxel_size)
     want = ref.reference_kept_rays(gt, pred, gi, pi, vox, dist, FREE)
-    for a, b in zip((full.gt_label, full.pred_label, full.gt_dist, full.pred_dist, full.gt_inst,
-                     full.pred_inst), want):
+    got = (full.gt_label, full.pred_label, full.gt_dist, full.pred_dist, full.gt_inst, full.pred_inst,
+           full.gt_voxel)
+    assert len(got) == len(want)
+    for a, b in zip(got, want):
         assert np.array_equal(a, b)
 
 

@@ -67,7 +67,8 @@ _CODE = 1 << 32  # (id, class) pair code = id * _CODE + class
 
 def reference_kept_rays(gt, pred, gt_inst, pred_inst, vox, dist, free):
     """(GT label, predicted label, GT distance, predicted distance, GT instance, predicted
-    instance) of the rays whose GT hit is not free; instances None when their grid is None."""
+    instance, GT hit voxel) of the rays whose GT hit is not free; instances None when their grid
+    is None."""
     gt, pred = np.asarray(gt).reshape(-1), np.asarray(pred).reshape(-1)
     g_lab = gt[vox[0]].astype(np.int64)
     keep = g_lab != free
@@ -77,7 +78,7 @@ def reference_kept_rays(gt, pred, gt_inst, pred_inst, vox, dist, free):
         return None if grid is None else np.asarray(grid).reshape(-1)[v].astype(np.int64)
 
     return (g_lab[keep], pred[pv].astype(np.int64), dist[0][keep], dist[1][keep], inst(gt_inst, gv),
-            inst(pred_inst, pv))
+            inst(pred_inst, pv), gv)
 
 
 def reference_iou_counts(g, p, l1, thresholds, n_classes):
