@@ -28,6 +28,8 @@ def figures(monkeypatch):
         return path
 
     monkeypatch.setattr(plots, "save_figure", keep)
+    # a report holds more than pyplot's 20 figures; here they stay open on purpose
+    monkeypatch.setitem(plots.plt.rcParams, "figure.max_open_warning", 0)
     yield saved
     for fig in saved.values():
         plots.plt.close(fig)
