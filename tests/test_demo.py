@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from guide_bench.cli import main
-from guide_bench.commands.demo import MODEL_RUNS, has_model
 from guide_bench.core.protocol import load_protocol
+from guide_bench.demo import MODEL_RUNS, has_model
 from guide_bench.formats.gt_store import read_gt_store
 from metrics.schema import SUMMARY_SCHEMA
 
@@ -206,7 +206,7 @@ def test_docs_list_the_demo_stages_it_runs():
     import re
     from pathlib import Path
 
-    from guide_bench.commands.demo import stage_names
+    from guide_bench.demo import stage_names
 
     root = Path(__file__).resolve().parent.parent
     demo_doc = (root / "docs" / "report.md").read_text().split("# The demo", 1)[1]

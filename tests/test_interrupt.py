@@ -181,7 +181,7 @@ def test_ceiling_and_demo_interrupt_messages(tiny, tmp_path, monkeypatch, capsys
     import guide_bench.baseline as baseline
 
     monkeypatch.setattr(baseline, "write_baseline", _raise_on_call(1, baseline.write_baseline))
-    from guide_bench.commands import demo
+    from guide_bench import demo
 
     # 7 (the semantic baseline and its score among them) + predict (Gaussians and boxes in one
     # pass) + 2 scores, + predict and score untrained

@@ -25,12 +25,13 @@ LAYER_OF = (
     ("guide_bench.model", "model"),
     ("guide_bench.evaluation", "evaluation"),
     ("reports", "reports"),
+    ("guide_bench.demo", "demo"),
     ("guide_bench.commands", "cli"),
     ("guide_bench.cli", "cli"),
     ("guide_bench.__main__", "cli"),
 )
 # What each layer may import: foundations < file formats < engines (independent of each other)
-# < the model and the reports < the CLI.
+# < the model and the reports < the demo's chain < the CLI.
 ENGINES = ("splat", "synth", "baseline", "gt_builder", "metrics")
 ALLOWED = {
     "core": {"core"},
@@ -39,7 +40,9 @@ ALLOWED = {
     "model": {"core", "formats", "splat", "gt_builder", "model"},
     "reports": {"core", "formats", "metrics", "reports"},
     "evaluation": {"core", "formats", "splat", "metrics", "evaluation"},
-    "cli": {"core", "formats", *ENGINES, "model", "reports", "evaluation", "cli"},
+    # the demo's chain runs commands only through the callable the CLI hands it
+    "demo": {"core", "formats", *ENGINES, "model", "reports", "evaluation", "demo"},
+    "cli": {"core", "formats", *ENGINES, "model", "reports", "evaluation", "demo", "cli"},
 }
 # Third-party packages only some layers may import.
 RESTRICTED = {"torch": {"model", "cli"}}
