@@ -168,7 +168,7 @@ def test_real_guide_trains_two_steps_and_predict_reads_the_checkpoint(tmp_path):
 
 
 def test_evaluate_run_reads_the_tracked_numbers_from_a_summary():
-    from guide_bench.commands.evaluate_run import metrics_row
+    from guide_bench.model.evaluate_run import metrics_row
 
     summary = {"n_samples": 160,
                "occupancy": {"mAP_occ": {"10": 0.25, "8": 0.3}, "AP": {"car": {"0.1": 0.5, "0.2": 0.4}}},

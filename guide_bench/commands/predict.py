@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-from pathlib import Path
-
 from guide_bench.commands.arguments import at_least, number_in
 from guide_bench.core.errors import UserError
 
@@ -105,17 +102,12 @@ def _parse_shard(text):
 
 
 def run(args) -> int:
-    from guide_bench.core.outdir import own_out_file, sweep_stale
     from guide_bench.core.protocol import load_protocol
+    from guide_bench.model.predict import own_outputs
 
     protocol = load_protocol(args.protocol) if args.protocol else load_protocol()
-    with contextlib.ExitStack() as owned:  # one run per output file (and its FILE.parts/)
-        for out in sorted({Path(args.out).absolute(), *([Path(args.boxes_out).absolute()]
-                                                        if args.boxes_out and not args.merge else [])}):
-            owned.enter_context(own_out_file(out, "predict"))
-            parts = out.with_name(out.name + ".parts")
-            if parts.is_dir():
-                sweep_stale(parts)  # half-written parts of a killed run; finished parts are kept
+    # one run per output file (and its FILE.parts/); --merge writes --out only
+    with own_outputs([args.out, *([args.boxes_out] if args.boxes_out and not args.merge else [])]):
         return _run(args, protocol)
 
 
@@ -135,43 +127,15 @@ def _run(args, protocol) -> int:
         from guide_bench.core.cluster import parse_scheduler
 
         parse_scheduler(args.scheduler)  # fail before loading the model
-    from guide_bench.model import threads
+    from guide_bench.model.predict import predict_with_weights
 
-    threads.prepare()  # before torch loads its OpenMP runtime
-    try:
-        import torch
-    except ImportError:
-        raise UserError("predict needs torch: pip install -e '.[model]' (from the clone)") from None
-    from guide_bench.model import runner
-    from guide_bench.model.config import load_config
-    from guide_bench.model.weights import SHIPPED_CONFIG, default_checkpoint
-
-    torch.manual_seed(args.seed)  # the random weights (--random-weights) are reproducible
-
-    if args.random_weights and args.checkpoint:
-        raise UserError("give --checkpoint FILE or --random-weights, not both")
-    if args.config is not None:
-        load_config(args.config)  # a typo fails here, before anything is said about weights
-    checkpoint = args.checkpoint
-    if checkpoint is None and not args.random_weights:
-        if args.config not in (None, SHIPPED_CONFIG):
-            # the shipped weights are tiny-synth's: another config without a checkpoint is untrained
-            raise UserError(f"no weights for config {args.config} (the shipped checkpoint is "
-                             f"{SHIPPED_CONFIG}'s): give --checkpoint FILE, or --random-weights to run "
-                             "it untrained")
-        checkpoint = default_checkpoint()
-        if checkpoint is None:
-            raise UserError("the shipped checkpoint is not installed: give --checkpoint FILE, or "
-                             "--random-weights to run the model untrained")
-
-    summary = runner.predict(
-        checkpoint=checkpoint, config=None if args.checkpoint is None and checkpoint else args.config,
-        nusc=args.nusc, version=args.version,
-        split=args.split, infos=args.infos, data_root=args.data_root, out=args.out, device=args.device,
-        samples=args.samples, gaussians=args.gaussians, shard=shard, threads=args.threads,
-        protocol=protocol, progress=not args.no_progress, scheduler=args.scheduler,
-        voxels_from=args.voxels_from, temporal=args.temporal, boxes_out=args.boxes_out,
-        occ_threshold=args.occ_threshold, quirks=args.quirks)
+    summary = predict_with_weights(
+        checkpoint=args.checkpoint, random_weights=args.random_weights, seed=args.seed, config=args.config,
+        protocol=protocol, nusc=args.nusc, version=args.version, split=args.split, infos=args.infos,
+        data_root=args.data_root, out=args.out, device=args.device, samples=args.samples,
+        gaussians=args.gaussians, shard=shard, threads=args.threads, progress=not args.no_progress,
+        scheduler=args.scheduler, voxels_from=args.voxels_from, temporal=args.temporal,
+        boxes_out=args.boxes_out, occ_threshold=args.occ_threshold, quirks=args.quirks)
     if summary["interrupted"]:
         print(f"interrupted: {summary['scenes_done']} finished scene(s) kept in {summary['parts']}; "
               "run the same command again to resume")
@@ -180,6 +144,3 @@ def _run(args, protocol) -> int:
     print(f"wrote {summary['samples']} samples of {summary['scenes']} scenes to {args.out}{also} "
           f"({summary['weights']}, config {summary['config']}, {summary['frames_per_s']:.2f} frames/s)")
     return 0
-
-
-
