@@ -4,6 +4,7 @@ and the load, passive OpenMP waiting, one count for torch and numba, kept across
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -112,3 +113,28 @@ def test_the_command_line_loads_no_openmp_runtime_before_the_command_runs():
     r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
                        capture_output=True, text=True, check=True)
     assert r.stdout.split() == ["False", "False"]
+
+
+def test_evaluate_run_sets_the_wait_policy_before_torch_is_imported(tmp_path):
+    """evaluate-run's predicts run in its process: the policy must be set before its own first
+    torch import (the wait policy seen at that import is recorded by an import hook)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "checkpoints").mkdir()
+    code = ("import importlib.abc, os, sys\n"
+            "seen = []\n"
+            "class Hook(importlib.abc.MetaPathFinder):\n"
+            "    def find_spec(self, name, path, target=None):\n"
+            "        if name == 'torch' and not seen:\n"
+            "            seen.append(os.environ.get('OMP_WAIT_POLICY'))\n"
+            "sys.meta_path.insert(0, Hook())\n"
+            "from guide_bench.model.evaluate_run import evaluate_run\n"
+            f"evaluate_run(__import__('pathlib').Path({str(tmp_path)!r}), None, None, None)\n"
+            "print(seen)\n")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "['PASSIVE']"

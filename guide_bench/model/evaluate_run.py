@@ -92,6 +92,9 @@ def evaluate_run(run: Path, nusc, gt, run_command: RunCommand, split="val", watc
                  voxels_from=("gaussians",), bootstrap=100, poll=60.0, every: int = 1) -> None:
     """Evaluate each checkpoint of ``run`` (every ``every``-th) not yet in eval_log.csv; with
     ``watch``, poll every ``poll`` s until the run's last step is evaluated."""
+    from guide_bench.model import threads
+
+    threads.prepare()  # before torch is imported: libgomp reads the wait policy once
     from guide_bench.model import checkpoint as ckpt  # noqa: PLC0415 (torch)
 
     log_path = run / "eval_log.csv"
