@@ -1,8 +1,24 @@
-"""The whole head against a restatement of the released orchestration (issue 30): float64, the
-tiny config, quirks "release", three frames of one scene: a first frame, a second 0.5 s later
-with ego motion, a third after a 3 s gap (the release keeps attending to the stale cache).
+"""The whole head against a restatement of the released orchestration (issue 30): float64,
+quirks "release", three frames of one scene: a first frame, a second 0.5 s later with ego
+motion, a third after a 3 s gap (the release keeps attending to the stale cache).
 benchmarks/reference/guide_head.py restates the released files; both read the same parameters
-and the same image features."""
+and the same image features.
+
+Two configs. ``tiny`` (128 dims, 4 groups, 3 levels, 1 + 2 decoders, 96 / 32 queries, 8
+Gaussians). ``official-width``: the ``official`` config with every width the head's wiring
+depends on unchanged (embed dims 256, 8 DFG groups, 8 attention heads on 512, 4 feature levels
+at strides 4..32, 1 + 5 decoders = the released 49-layer operation order, 32 Gaussians per
+instance, 7 fixed + 6 / 2 learnable key points, the encoder splits 128/32/32/64 and 128/96/32,
+10 classes, the released ranges, units and constants). Reduced, for time only (three frames
+through both in ~20 s on one thread, the dense reference DFG being the cost): 48 queries with
+32 cached (the official 900 / 600 has the same 2 / 3 ratio; the release's ``num_anchor``,
+``num_temp_instances`` and the Gaussian refinement's ``n`` are config values, so this is the
+released code at another config; the decoder's ``num_output`` 300 becomes 48); a 128x64 input and
+a ResNet-18 layout of width 16 in place of ResNet-50 (the backbone is not part of the compared
+head: both read the same feature maps, of the FPN's official 256 channels at 4 levels). What
+the widths add over ``tiny``: the 4th level, 8 groups, 5 Gaussian decoders (a longer chain of
+refinements, the temporal embeddings updated four more times) and 48 x 32 = 1536 Gaussian
+sites in the SubM conv."""
 
 from __future__ import annotations
 
@@ -16,7 +32,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from benchmarks.reference.guide_head import ReleasedHead, released_decode  # noqa: E402
-from guide_bench.model import build_model  # noqa: E402
+from guide_bench.model import build_model, load_config  # noqa: E402
 from guide_bench.model.deformable import FeatureTables  # noqa: E402
 from guide_bench.model.postprocess import decode, occupancy_mask  # noqa: E402
 
@@ -111,11 +127,22 @@ def _compare_decoded(out, ref, f):
     _equal(occupancy_mask(got), want["occ"].numpy(), "occupancy selection" + tag)
 
 
-def build_tiny():
-    """The tiny model in float64 with a fixed seed, quirks "release"."""
+def _official_width() -> dict:
+    """The official widths with fewer queries, a small image and a light backbone (see above)."""
+    d = load_config("official").to_dict()
+    d.update(name="official-width", num_queries=48, num_cached=32, image_size=(128, 64),
+             backbone_depth=18, backbone_width=16)
+    return d
+
+
+CONFIGS = {"tiny": "tiny", "official-width": _official_width()}
+
+
+def build(config):
+    """The model in float64 with a fixed seed, quirks "release"."""
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    m = build_model("tiny").double().eval()
+    m = build_model(load_config(config)).double().eval()
     m.set_quirks("release")
     bank = m.head.det_head.instance_bank
     g = torch.Generator().manual_seed(1)
@@ -123,8 +150,9 @@ def build_tiny():
         bank.instance_feature.copy_(torch.randn(bank.instance_feature.shape, generator=g, dtype=torch.double))
         bank.gs_feature.copy_(torch.randn(bank.gs_feature.shape, generator=g, dtype=torch.double) * 0.5)
         # the release's classifier bias init (prior 0.01) and wider logits: confidences spread over
-        # ~(0.03, 0.93), so the decayed cached confidence wins in some slots (24 of 32 in frame 2)
-        # and only some instances pass the occupancy threshold
+        # ~(0.03, 0.93) (official-width ~(0.03, 0.74)), so the decayed cached confidence wins in
+        # some slots (frames 2 / 3, of 32: tiny 24 / 18, official-width 3 / 15) and only some
+        # instances pass the occupancy threshold (tiny ~40 of 96, official-width ~20 of 48)
         for layer in m.head.det_head.layers:
             if hasattr(layer, "cls_layers"):
                 layer.cls_layers[-1].bias.fill_(-math.log(99))
@@ -132,8 +160,9 @@ def build_tiny():
     return m
 
 
-def test_three_frames_agree_with_the_released_orchestration():
-    model = build_tiny()
+@pytest.mark.parametrize("config", list(CONFIGS))
+def test_three_frames_agree_with_the_released_orchestration(config):
+    model = build(CONFIGS[config])
     cfg = model.cfg
     ref_head = ReleasedHead(model)
     temporal = []

@@ -241,6 +241,9 @@ def gaussian_key_points(gen, gs, feat):
     return (rot[:, :, None] @ pts[..., None]).squeeze(-1) + gs[..., None, :3]
 
 
+DENSE_BLOCK = 64                    # instances per sample_dense call (speed only)
+
+
 class _Weights:
     """The [B, M, cams, levels, pts, groups] weights in the form sample_dense reads."""
 
@@ -266,7 +269,11 @@ def dfg(layer, kps, feat, anchor, embed, tables, metas):
     uv = p2d[..., :2] / torch.clamp(p2d[..., 2:3], min=1e-5) / metas["image_wh"][:, :, None, None]
     # the deformable-aggregation kernel samples only strictly inside the image
     vis = (uv[..., 0] > 0) & (uv[..., 0] < 1) & (uv[..., 1] > 0) & (uv[..., 1] < 1)
-    sampled = sample_dense(tables, uv, vis, _Weights(weights))
+    # blocks of instances (each one's sum is its own): the dense sampling's [cams, G, C/G, M, P]
+    # temporaries stay in cache, ~3x faster at the official widths; equal up to rounding
+    sampled = torch.cat([sample_dense(tables, uv[:, :, i:i + DENSE_BLOCK], vis[:, :, i:i + DENSE_BLOCK],
+                                      _Weights(weights[:, i:i + DENSE_BLOCK]))
+                         for i in range(0, m, DENSE_BLOCK)], dim=1)
     return torch.cat([layer.output_proj(sampled), feat], dim=-1)
 
 
@@ -293,10 +300,14 @@ def refine_ins(layer, inst, anchor, anchor_embed, time_interval):
     return box, layer.cls_layers(inst), layer.quality_layers(feature)
 
 
-def refine_gs(layer, gs_feature, anchor, anchor_embed, gs_anchor, gs_anchor_embed, time_interval, unit):
+def refine_gs(layer, gs_feature, anchor, anchor_embed, gs_anchor, gs_anchor_embed, time_interval, unit,
+              n, k):
     """DualRefinementModule_GS (restrict_xyz): offsets += (2 safe_sigmoid - 1) * unit, scale
-    clamp(softplus_10, 0.01, max), quaternion normalised; the box from mean_k(gs + embed)."""
-    bs, n = anchor.shape[:2]
+    clamp(softplus_10, 0.01, max), quaternion normalised; the box from mean_k(gs + embed).
+    ``n``, ``k``: the module's constructor sizes, which its reshapes use (the released config
+    writes ``n=900`` apart from the bank's ``num_anchor``; a run with fewer queries sets both)."""
+    bs = anchor.shape[0]
+    c = gs_feature.shape[-1]
     gs_feature = gs_feature + gs_anchor_embed
     out = layer.layers_gs(gs_feature)
     prob = 2 * safe_sigmoid(out[..., :3]) - 1
@@ -304,8 +315,8 @@ def refine_gs(layer, gs_feature, anchor, anchor_embed, gs_anchor, gs_anchor_embe
     xyz = delta + gs_anchor[..., :3]
     scales = torch.clamp(F.softplus(out[..., 3:6], beta=10), 0.01, GS_MAX_SCALE)
     rot = F.normalize(out[..., 6:10], dim=-1)
-    new_gs = torch.cat([xyz, scales, rot], dim=-1).reshape(bs, n, -1, 10)
-    inst = torch.mean(gs_feature.reshape(bs, n, new_gs.shape[2], -1), dim=2)
+    new_gs = torch.cat([xyz, scales, rot], dim=-1).reshape(bs, n, k, 10)
+    inst = torch.mean(gs_feature.reshape(bs, n, k, c), dim=2)
     feature = inst + anchor_embed
     box = velocity_refine(layer.layers_ins(feature), anchor, time_interval)
     return box, new_gs, layer.cls_layers(inst), layer.quality_layers(feature)
@@ -385,7 +396,7 @@ class ReleasedHead:
             elif op == "refine_gs":
                 anchor, gs_anchor, cls, qt = refine_gs(layer, gs_feature, anchor, anchor_embed,
                                                        gs_anchor.flatten(1, 2), gs_anchor_embed, dt,
-                                                       self.unit)
+                                                       self.unit, self.cfg.num_queries, k)
                 self._append(out, anchor, cls, qt, gs_anchor)
                 anchor_embed = box_encoder(p.anchor_encoder, anchor)
                 if len(out["prediction"]) > NUM_SINGLE_FRAME_DECODER and temp_embed is not None:
