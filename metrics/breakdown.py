@@ -15,24 +15,11 @@ import numpy as np
 from metrics import crowding as crowding_mod
 from metrics.analysis import AnalysisStats, class_orders
 from metrics.ap import average_precision
+from metrics.bins import assign_bins, bin_labels
 from metrics.occupancy import nanmean
 from metrics.schema import thr_key
 
 PROPERTIES = ("distance", "size", "visibility", "class", "crowding")
-
-
-def bin_labels(edges, unit: str = "") -> list[str]:
-    """'0-10', '10-20', ..., '>=40' style labels of edges e0 < ... < en (last bin open)."""
-    e = [f"{x:g}" for x in edges]
-    return [f"{a}-{b}{unit}" for a, b in zip(e, e[1:])] + [f">={e[-1]}{unit}"]
-
-
-def assign_bins(values: np.ndarray, edges) -> np.ndarray:
-    """Bin index of each value: [e_i, e_i+1), last bin [e_n, inf); -1 below e0 or NaN."""
-    v = np.asarray(values, float)
-    out = np.searchsorted(np.asarray(edges, float), v, side="right") - 1
-    out[np.isnan(v)] = -1
-    return out.astype(np.int64)
 
 
 def property_bins(a: AnalysisStats, prop: str, protocol) -> tuple[list[str], np.ndarray, np.ndarray]:

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from guide_bench.core.errors import UserError
-from metrics.occ3d_semantic import SemanticConfig, _nanmean, _voxel_geometry, check_labels, check_mask
+from metrics.means import nanmean
+from metrics.occ3d_semantic import SemanticConfig, check_labels, check_mask, voxel_geometry
 
 
 def _check_instances(a, cfg: SemanticConfig, what: str) -> np.ndarray:
@@ -73,7 +74,7 @@ class PanopticStats:
         """Add one sample: label and instance grids of GT and prediction, bool grid of scored voxels."""
         cfg = self.cfg
         w = f"sample {token}" if token else "sample"
-        keep, _ = _voxel_geometry(cfg)
+        keep, _ = voxel_geometry(cfg)
         m = check_mask(mask, cfg, f"{w}: mask").reshape(-1) & keep
         gs = check_labels(gt_sem, cfg, f"{w}: GT semantics").reshape(-1)[m].astype(np.int64)
         ps = check_labels(pred_sem, cfg, f"{w}: predicted semantics").reshape(-1)[m].astype(np.int64)
@@ -111,7 +112,7 @@ class PanopticStats:
             "protocol": {"classes": list(names), "things": list(cfg.panoptic_things), "mask": cfg.mask,
                          "iou_above": cfg.panoptic_iou_above, "min_segment_voxels": cfg.panoptic_min_segment,
                          "eps": cfg.panoptic_eps},
-            "n_samples": self.n_samples, "PQ": _nanmean(pq), "SQ": _nanmean(sq), "RQ": _nanmean(rq),
+            "n_samples": self.n_samples, "PQ": nanmean(pq), "SQ": nanmean(sq), "RQ": nanmean(rq),
             "nan_classes": [names[c] for c in range(F) if empty[c]],
             "per_class": {names[c]: {"PQ": float(pq[c]), "SQ": float(sq[c]), "RQ": float(rq[c]),
                                      "TP": int(tp[c]), "FP": int(fp[c]), "FN": int(fn[c])} for c in range(F)},

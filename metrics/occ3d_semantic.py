@@ -31,6 +31,8 @@ from scipy.spatial import cKDTree
 
 from guide_bench.core.errors import UserError
 from guide_bench.core.protocol import MASK_MODES, Protocol
+from metrics.bins import assign_bins, bev_distance, bin_ranges
+from metrics.means import nanmean
 
 DISTANCE_AT = ("centre", "lower_corner")  # where a voxel's BEV distance is measured (see SemanticConfig)
 
@@ -95,8 +97,7 @@ class SemanticConfig:
         return len(self.distance_bins_m)
 
     def bin_ranges(self) -> list[tuple[float, float | None]]:
-        e = self.distance_bins_m
-        return [(float(e[i]), float(e[i + 1]) if i + 1 < len(e) else None) for i in range(len(e))]
+        return bin_ranges(self.distance_bins_m)
 
 
 def semantic_config(protocol: Protocol, mask: str | None = None, min_distance_m: float | None = None,
@@ -135,20 +136,16 @@ def combine_masks(mask_camera: np.ndarray, mask_lidar: np.ndarray, mode: str) ->
 
 
 @cache
-def _voxel_geometry(cfg: SemanticConfig) -> tuple[np.ndarray, np.ndarray]:
+def voxel_geometry(cfg: SemanticConfig) -> tuple[np.ndarray, np.ndarray]:
     """Per flat voxel: kept by the distance filter (bool), and its distance bin (-1: none)."""
-    X, Y, Z = cfg.shape
-    half = 0.5 if cfg.distance_at == "centre" else 0.0
-    x = cfg.range_min[0] + (np.arange(X) + half) * cfg.voxel_size
-    y = cfg.range_min[1] + (np.arange(Y) + half) * cfg.voxel_size
-    d = np.hypot(x[:, None], y[None, :])  # (X, Y) BEV distance
+    Z = cfg.shape[2]
+    d = bev_distance(cfg.shape, cfg.range_min, cfg.voxel_size, cfg.distance_at == "centre")
     keep = np.ones_like(d, bool)
     if cfg.min_distance_m is not None:
         keep &= d >= cfg.min_distance_m
     if cfg.max_distance_m is not None:
         keep &= d <= cfg.max_distance_m
-    edges = np.asarray(cfg.distance_bins_m, np.float64)
-    b = np.searchsorted(edges, d, side="right") - 1  # [e_i, e_i+1) -> i; below e0 -> -1
+    b = assign_bins(d, cfg.distance_bins_m)  # [e_i, e_i+1) -> i; below e0 -> -1
     keep3 = np.repeat(keep.reshape(-1), Z)
     bin3 = np.repeat(b.reshape(-1), Z).astype(np.int64)
     keep3.flags.writeable = bin3.flags.writeable = False
@@ -229,7 +226,7 @@ class SemanticStats:
         where = f"sample {token}" if token else "sample"
         g = check_labels(gt_sem, cfg, f"{where}: GT semantics").reshape(-1)
         p = check_labels(pred_sem, cfg, f"{where}: predicted semantics").reshape(-1)
-        keep, vbin = _voxel_geometry(cfg)
+        keep, vbin = voxel_geometry(cfg)
         m = check_mask(mask, cfg, f"{where}: mask").reshape(-1) & keep
         cm_bins = _confusion_by_bin(g, p, m, vbin, cfg)
         cm = cm_bins.sum(axis=0)
@@ -276,7 +273,7 @@ class SemanticStats:
                       for a in (self.sample_tp, self.sample_gt, self.sample_pred))
         with np.errstate(divide="ignore", invalid="ignore"):
             iou = tp / (gt + pr - tp)
-        miou = [_nanmean(r[:F]) for r in iou]
+        miou = [nanmean(r[:F]) for r in iou]
         # occupied = not free: TP = voxels neither GT- nor predicted-free
         n = gt.sum(axis=1)
         occ_tp = n - gt[:, F] - pr[:, F] + tp[:, F]
@@ -369,12 +366,6 @@ def _n_near(idx, occ, offsets, shape):
 # ----------------------------------------------------------------------------- numbers
 
 
-def _nanmean(a) -> float:
-    a = np.asarray(a, np.float64)
-    a = a[~np.isnan(a)]
-    return float(a.mean()) if a.size else float("nan")
-
-
 def _mean(values) -> float:
     """Mean over samples, exactly independent of the order shards were merged in."""
     return math.fsum(values) / len(values) if len(values) else float("nan")
@@ -394,7 +385,7 @@ def iou_numbers(cm: np.ndarray, cfg: SemanticConfig) -> dict:
     occ_fn = int(cm[:F, F].sum())  # GT occupied, predicted free
     return {
         "n_voxels": int(cm.sum()),
-        "mIoU": _nanmean(iou[:F]),
+        "mIoU": nanmean(iou[:F]),
         "IoU_per_class": {names[c]: float(iou[c]) for c in range(F)},
         "IoU_free": float(iou[F]),
         "nan_classes": [names[c] for c in range(F) if np.isnan(iou[c])],

@@ -19,6 +19,7 @@ from metrics import crowding as crowding_mod
 from metrics.ap import average_precision
 from metrics.data_classes import ClassThresholdResult, OccupancyResult, OccupancyStats
 from metrics.matching import score_sample
+from metrics.means import nanmean
 from metrics.miou import iou_per_class
 from metrics.sample import EvalSample
 from metrics.schema import GENERAL_MIOU, miou_name
@@ -281,12 +282,6 @@ def class_results(stats: OccupancyStats, protocol, orders: list[np.ndarray] | No
                 npos=npos, n_pred=len(tp), tp=n_tp, fp=len(tp) - n_tp, ap=ap,
                 precision=curve, recall=recall, matched_iou=matched)
     return out
-
-
-def nanmean(values) -> float:
-    vals = np.asarray(list(values), dtype=float)
-    vals = vals[~np.isnan(vals)]
-    return float(vals.mean()) if len(vals) else float("nan")
 
 
 def set_means(per_class, protocol, thresholds) -> tuple[dict, dict]:

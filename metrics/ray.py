@@ -18,6 +18,8 @@ import numpy as np
 
 from guide_bench.core.errors import UserError
 from metrics import ray_kernels
+from metrics.bins import assign_bins, bev_distance, bin_ranges
+from metrics.means import nanmean
 from metrics.ray_cast import check_rays, lidar_end_points, lidar_rays, occupancy_bits, to_voxel_units, walk
 
 THRESHOLDS = (1.0, 2.0, 4.0)  # metres, on |d_pred - d_gt|
@@ -57,8 +59,7 @@ class RayConfig:
 
     def bin_ranges(self) -> list[tuple[float, float | None]]:
         """[lo, hi) per ring in metres; the last ring has no upper edge (None)."""
-        e = self.distance_bins_m
-        return [(float(e[i]), float(e[i + 1]) if i + 1 < len(e) else None) for i in range(len(e))]
+        return bin_ranges(self.distance_bins_m)
 
     @property
     def things(self) -> np.ndarray:
@@ -116,13 +117,10 @@ def cast_sample(cfg: RayConfig, origins_m: np.ndarray, gt_sem: np.ndarray, pred_
 @cache
 def _column_rings(cfg: RayConfig) -> np.ndarray:
     """Per BEV column (x * Y + y) of the grid: the ring of its centre's distance from the ego
-    (-1: below the first edge); the arithmetic of metrics.occ3d_semantic's rings, so a voxel is
-    in the same ring for both."""
-    X, Y, _ = cfg.shape
-    x = cfg.range_min[0] + (np.arange(X) + 0.5) * cfg.voxel_size
-    y = cfg.range_min[1] + (np.arange(Y) + 0.5) * cfg.voxel_size
-    d = np.hypot(x[:, None], y[None, :]).reshape(-1)
-    rings = np.searchsorted(np.asarray(cfg.distance_bins_m, np.float64), d, side="right") - 1
+    (-1: below the first edge), by the semantic metrics' functions (a voxel is in one ring for
+    both)."""
+    d = bev_distance(cfg.shape, cfg.range_min, cfg.voxel_size).reshape(-1)
+    rings = assign_bins(d, cfg.distance_bins_m)
     rings.flags.writeable = False
     return rings
 
@@ -301,12 +299,6 @@ def pq_counts(cfg: RayConfig, gt_label, gt_inst, pred_label, pred_inst, l1):
 # ----------------------------------------------------------------------------- numbers
 
 
-def _nanmean(a) -> float:
-    a = np.asarray(a, np.float64)
-    a = a[~np.isnan(a)]
-    return float(a.mean()) if a.size else float("nan")
-
-
 def _ray_iou(cfg: RayConfig, gt_cnt, pred_cnt, tp) -> np.ndarray:
     """(J, free) IoU per threshold and non-free class; NaN where a class has no ray."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -314,7 +306,7 @@ def _ray_iou(cfg: RayConfig, gt_cnt, pred_cnt, tp) -> np.ndarray:
 
 
 def _rayiou_means(iou: np.ndarray, thr_keys: list[str]) -> dict:
-    return {"RayIoU": _nanmean(iou), **{f"RayIoU@{k}": _nanmean(iou[j]) for j, k in enumerate(thr_keys)}}
+    return {"RayIoU": nanmean(iou), **{f"RayIoU@{k}": nanmean(iou[j]) for j, k in enumerate(thr_keys)}}
 
 
 def compute(stats: RayStats) -> dict:
@@ -351,8 +343,8 @@ def compute(stats: RayStats) -> dict:
         empty = (tp + fp + fn) == 0
         pq[empty], sq[empty], rq[empty] = np.nan, np.nan, np.nan
         out.update({
-            "RayPQ": _nanmean(pq),
-            **{f"RayPQ@{k}": _nanmean(pq[j]) for j, k in enumerate(thr_keys)},
+            "RayPQ": nanmean(pq),
+            **{f"RayPQ@{k}": nanmean(pq[j]) for j, k in enumerate(thr_keys)},
             "RayPQ_per_class": {c: {k: {"PQ": float(pq[j, i]), "SQ": float(sq[j, i]), "RQ": float(rq[j, i]),
                                         "TP": int(tp[j, i]), "FP": int(fp[j, i]), "FN": int(fn[j, i])}
                                     for j, k in enumerate(thr_keys)} for i, c in enumerate(names)},

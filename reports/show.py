@@ -322,12 +322,12 @@ class SemanticView:
 def semantic_view(token: str, gt_labels, pred_sem, cfg) -> SemanticView:
     """``gt_labels``: an Occ3D labels record; ``pred_sem``: the predicted label grid; ``cfg``: the
     run's metrics.occ3d_semantic.SemanticConfig."""
-    from metrics.occ3d_semantic import _voxel_geometry, check_labels, combine_masks
+    from metrics.occ3d_semantic import check_labels, combine_masks, voxel_geometry
 
     g = check_labels(gt_labels.semantics, cfg, f"sample {token}: GT semantics").reshape(-1)
     p = check_labels(pred_sem, cfg, f"sample {token}: predicted semantics").reshape(-1).copy()
     p[p == cfg.ignore] = cfg.free  # "nothing predicted here" is scored as free
-    keep, _ = _voxel_geometry(cfg)
+    keep, _ = voxel_geometry(cfg)
     scored = combine_masks(gt_labels.mask_camera, gt_labels.mask_lidar, cfg.mask).reshape(-1) & keep
     scored &= g != cfg.ignore
     lo = tuple(cfg.range_min)

@@ -68,12 +68,17 @@ def _batch(cfg, i):
     return batch
 
 
+WORST: dict[str, float] = {}  # per output family, the largest relative difference (printed with -s)
+
+
 def _close(got, want, what):
     got, want = torch.as_tensor(got).double(), torch.as_tensor(want).double()
     assert got.shape == want.shape and want.numel(), what
     atol = ATOL_SCALE * float(want.abs().max())
     err = (got - want).abs()
     rel = float((err / torch.clamp(want.abs(), min=atol / RTOL)).max())
+    family = what.split("[")[0]
+    WORST[family] = max(WORST.get(family, 0.0), rel)
     assert bool((err <= RTOL * want.abs() + atol).all()), f"{what}: max rel {rel:.3g}"
 
 
@@ -166,6 +171,7 @@ def test_three_frames_agree_with_the_released_orchestration(config):
     cfg = model.cfg
     ref_head = ReleasedHead(model)
     temporal = []
+    WORST.clear()
     with torch.no_grad():
         for f in range(len(FRAMES)):
             batch = _batch(cfg, f)
@@ -179,3 +185,4 @@ def test_three_frames_agree_with_the_released_orchestration(config):
     # frame 2 fuses the cache; frame 3 (3 s gap) still attends to it under the release's rules
     assert temporal == [0, cfg.num_cached, cfg.num_cached]
     assert ref_head.bank.mask.tolist() == [False]
+    print(f"\n{config}: max relative difference " + ", ".join(f"{k} {v:.2g}" for k, v in WORST.items()))

@@ -12,27 +12,11 @@ from guide_bench.cli import main
 from guide_bench.core.protocol import load_protocol
 from reports import analysis, plots
 from reports.tables import Run
+from tests.plot_helpers import figures  # noqa: F401 (the fixture)
 from tests.test_reports import summary
 from tests.test_results_api import runs  # noqa: F401 (the scored runs fixture)
 
 P = load_protocol()
-
-
-@pytest.fixture
-def figures(monkeypatch):
-    """Every figure the report saves, by file name, kept open for reading."""
-    saved = {}
-
-    def keep(fig, path, crop=True):
-        saved[str(path).rsplit("/", 1)[-1]] = fig
-        return path
-
-    monkeypatch.setattr(plots, "save_figure", keep)
-    # a report holds more than pyplot's 20 figures; here they stay open on purpose
-    monkeypatch.setitem(plots.plt.rcParams, "figure.max_open_warning", 0)
-    yield saved
-    for fig in saved.values():
-        plots.plt.close(fig)
 
 
 @pytest.fixture
@@ -120,7 +104,7 @@ def test_ap_by_distance_counts_sit_above_every_line(report_figures):
         assert max(ys, default=0) < lo < analysis.COUNT_Y < hi == ax.get_ylim()[1]
 
 
-def test_per_class_ap_keeps_small_bars_visible_and_tells_zero_from_missing(figures):
+def test_per_class_ap_keeps_small_bars_visible_and_tells_zero_from_missing(figures):  # noqa: F811
     base = summary(0, boxes=False)
     model = summary(1, boxes=False, bootstrap=False)
     for per_t in model["occupancy"]["AP"].values():

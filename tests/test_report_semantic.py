@@ -15,6 +15,7 @@ from matplotlib.image import AxesImage
 from guide_bench import results
 from guide_bench.cli import main
 from reports import plots, tables
+from tests.plot_helpers import figures  # noqa: F401 (the fixture)
 from tests.semantic_helpers import P, make_semantic_runs
 
 NAMES = list(P.occ3d_classes)
@@ -23,21 +24,6 @@ NAMES = list(P.occ3d_classes)
 @pytest.fixture(scope="module")
 def sem_runs(tmp_path_factory):
     return make_semantic_runs(tmp_path_factory.mktemp("sem_report")) / "runs"
-
-
-@pytest.fixture
-def figures(monkeypatch):
-    """Every figure the report saves, by file name, kept open for reading."""
-    saved = {}
-
-    def keep(fig, path, crop=True):
-        saved[str(path).rsplit("/", 1)[-1]] = fig
-        return path
-
-    monkeypatch.setattr(plots, "save_figure", keep)
-    yield saved
-    for fig in saved.values():
-        plots.plt.close(fig)
 
 
 def _report(sem_runs, out, names):
@@ -107,7 +93,7 @@ def test_masks_that_differ_are_said_in_the_caption(sem_runs, tmp_path):
     assert not list((out / "plots").glob("pr_*.png"))
 
 
-def test_confusion_figure_artists(sem_runs, tmp_path, figures):
+def test_confusion_figure_artists(sem_runs, tmp_path, figures):  # noqa: F811
     _report(sem_runs, tmp_path / "rep", ["sem", "inst"])
     fig = figures["confusion_sem.png"]
     ax = fig.axes[0]
@@ -127,7 +113,7 @@ def test_confusion_figure_artists(sem_runs, tmp_path, figures):
     assert "confusion_inst.png" in figures
 
 
-def test_confusion_plot_of_a_hand_built_matrix(tmp_path, figures):
+def test_confusion_plot_of_a_hand_built_matrix(tmp_path, figures):  # noqa: F811
     # rows: GT a (10 voxels: 7 a, 2 b, 1 free), b (none), free (1000: 1 a, 999 free)
     cm = np.array([[7, 2, 1], [0, 0, 0], [1, 0, 999]])
     assert [plots.share_text(v) for v in (1.0, 0.996, 0.994, 0.004, 0.0)] == ["100", ">99", "99", "<1", ""]
