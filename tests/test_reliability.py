@@ -744,3 +744,30 @@ def test_a_killed_worker_stops_the_run_with_one_line_instead_of_a_hang(tmp_path)
         "stopped, rerun the command"]
     assert not (out / LOCK_NAME).exists()
     assert build(samples, out).ok  # and the rerun completes
+
+
+FORKED_SIGTERM = textwrap.dedent("""
+    import os, signal, sys, time
+    from guide_bench.core import interrupt
+    with interrupt.sigterm_as_interrupt():
+        pid = os.fork()
+        if pid == 0:  # a worker just forked: the CLI's handler is still installed
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(5)
+            except BaseException as e:
+                print("raised", type(e).__name__, file=sys.stderr)
+                os._exit(3)
+            os._exit(0)
+        _, status = os.waitpid(pid, 0)
+    print(os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM)
+""")
+
+
+def test_a_worker_forked_under_the_clis_sigterm_handler_ends_quietly_on_sigterm():
+    """A pool may terminate a worker it just forked before the worker's initializer reset the
+    CLI's SIGTERM handler: the worker ends as by SIGTERM's default, not with a traceback."""
+    run = subprocess.run([sys.executable, "-c", FORKED_SIGTERM], cwd=REPO, capture_output=True, text=True,
+                         timeout=30)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "True" and run.stderr == ""

@@ -118,7 +118,16 @@ def terminated() -> bool:
     return bool(_TERMINATED)
 
 
+_OWNER: list[int] = []  # the pid whose SIGTERM handler is ours (forked children inherit it)
+
+
 def _raise_terminated(signum, frame):
+    if _OWNER and os.getpid() != _OWNER[-1]:
+        # a worker forked from the CLI, before its initializer reset the handler (a pool's
+        # terminate can reach it there): end as SIGTERM's default would, without a traceback
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return
     _TERMINATED.append(True)
     raise Terminated
 
@@ -130,11 +139,13 @@ def sigterm_as_interrupt():
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    _OWNER.append(os.getpid())
     old = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, old)
+        _OWNER.pop()
 
 
 def message() -> str:
